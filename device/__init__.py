@@ -1,0 +1,1 @@
+"""pinfactory device package."""

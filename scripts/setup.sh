@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Prepare a fresh Debian machine for pinfactory: Mesa's EGL/GLES (llvmpipe) when missing,
+# then a .venv with torch's CPU build first and the project with all its extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+have_lib 'libEGL.so.1' || need_apt+=(libegl1)
+have_lib 'libGLESv2.so.2' || need_apt+=(libgles2)
+[ -e /usr/share/glvnd/egl_vendor.d/50_mesa.json ] || need_apt+=(libegl-mesa0)
+ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1 || need_apt+=(libgl1-mesa-dri)
+if [ ${#need_apt[@]} -gt 0 ]; then
+    echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders)"
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"
+fi
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+    echo "setup: creating .venv"
+    "$PY" -m venv .venv
+fi
+# torch's CPU build first: an open range would otherwise pull a multi-GB CUDA build.
+.venv/bin/python -c 'import torch' 2>/dev/null || .venv/bin/pip install -q torch==2.13.0
+.venv/bin/pip install -q -e '.[device,trainer,dev]'
+touch .venv/.pinfactory-ready

@@ -1,0 +1,1 @@
+"""pinfactory trainer package."""
