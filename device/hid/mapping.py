@@ -1,0 +1,121 @@
+"""Mappings from RL action spaces to HID reports.
+
+Each mapping turns one action into the reports to send, in order, to one HID function.
+Actions arrive as Python or numpy scalars/arrays; anything out of range or of the wrong shape
+raises ValueError naming the field, the value and the allowed range.
+
+Key codes are Keyboard/Keypad page (0x07) usages from the HID Usage Tables 1.12, section 10:
+Right 0x4F, Left 0x50, Down 0x51, Up 0x52, ``a`` 0x04, ``b`` 0x05.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from device.hid.descriptors import ABS_AXIS_MAX, ABS_MOUSE, KEYBOARD, REL_AXIS_MAX, REL_MOUSE
+from device.hid.reports import AbsMouseReport, KeyboardReport, RelMouseReport, check_int
+
+KEY_A, KEY_B = 0x04, 0x05
+KEY_RIGHT, KEY_LEFT, KEY_DOWN, KEY_UP = 0x4F, 0x50, 0x51, 0x52
+BUTTON_LEFT = 0x01
+
+
+def _scalar(field: str, action: object, n: int) -> int:
+    arr = np.asarray(action)
+    if arr.shape not in ((), (1,)):
+        raise ValueError(f"{field} has shape {arr.shape}, expected a scalar in 0..{n - 1}")
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{field}={action!r} is not an integer (range 0..{n - 1})")
+    return check_int(field, int(arr.reshape(())), 0, n - 1)
+
+
+@dataclass(frozen=True)
+class RelativeNudgeMapping:
+    """Discrete(6): 0 none, 1 up, 2 down, 3 left, 4 right, 5 left click.
+
+    A nudge is one relative report of ``step`` counts; a click is button-down then button-up
+    with no motion, so the host sees a complete click within one decision.
+    """
+
+    step: int = 10
+
+    function = REL_MOUSE
+    n = 6
+    NAMES = ("none", "up", "down", "left", "right", "click")
+
+    def __post_init__(self) -> None:
+        check_int("step", self.step, 1, REL_AXIS_MAX)
+
+    def __call__(self, action: object) -> list[RelMouseReport]:
+        a = _scalar("action", action, self.n)
+        s = self.step
+        if a == 5:
+            return [RelMouseReport(buttons=BUTTON_LEFT), RelMouseReport()]
+        dx, dy = ((0, 0), (0, -s), (0, s), (-s, 0), (s, 0))[a]
+        return [RelMouseReport(dx=dx, dy=dy)]
+
+
+@dataclass(frozen=True)
+class AbsolutePointerMapping:
+    """Box(low, high, shape=(2,)) -> absolute pointer position; ``low`` is -1.0 or 0.0.
+
+    The ends of the box map to 0 and ABS_AXIS_MAX, rounding to the nearest logical unit.
+    """
+
+    low: float = -1.0
+    high: float = 1.0
+
+    function = ABS_MOUSE
+    shape = (2,)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.low < self.high):
+            raise ValueError(
+                f"box bounds low={self.low}, high={self.high} must be finite with low<high"
+            )
+
+    def __call__(self, action: object) -> list[AbsMouseReport]:
+        arr = np.asarray(action, dtype=np.float64)
+        if arr.shape != self.shape:
+            raise ValueError(f"action has shape {arr.shape}, expected {self.shape}")
+        coords = []
+        for name, v in zip(("x", "y"), arr.tolist(), strict=True):
+            if not (self.low <= v <= self.high):  # also rejects NaN
+                raise ValueError(f"action {name}={v} out of range {self.low}..{self.high}")
+            coords.append(round((v - self.low) / (self.high - self.low) * ABS_AXIS_MAX))
+        return [AbsMouseReport(x=coords[0], y=coords[1])]
+
+
+@dataclass(frozen=True)
+class KeyChordMapping:
+    """MultiDiscrete([5, 2, 2]): arrow (none/up/down/left/right), key A held, key B held.
+
+    Each action is the full keyboard state, so a key held over several steps stays down on
+    the host and is released the first step it is 0.
+    """
+
+    key_a: int = KEY_A
+    key_b: int = KEY_B
+
+    function = KEYBOARD
+    nvec = (5, 2, 2)
+    FIELDS = ("arrow", "key_a", "key_b")
+    ARROWS = (0, KEY_UP, KEY_DOWN, KEY_LEFT, KEY_RIGHT)
+
+    def __call__(self, action: Sequence[int] | np.ndarray) -> list[KeyboardReport]:
+        arr = np.asarray(action)
+        if arr.shape != (len(self.nvec),):
+            raise ValueError(f"action has shape {arr.shape}, expected ({len(self.nvec)},)")
+        if not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"action={arr.tolist()} is not integer-valued")
+        vals = [
+            check_int(f"action[{i}] ({name})", int(v), 0, n - 1)
+            for i, (name, v, n) in enumerate(zip(self.FIELDS, arr.tolist(), self.nvec, strict=True))
+        ]
+        keys = [self.ARROWS[vals[0]]] if vals[0] else []
+        keys += [k for k, on in ((self.key_a, vals[1]), (self.key_b, vals[2])) if on]
+        return [KeyboardReport(keys=tuple(keys))]

@@ -1,0 +1,114 @@
+"""The MiniConv -> GLSL compiler: spec + weights + profile -> a deterministic bundle.
+
+Pass order: the preprocess pass (captured frame -> newest slot of the frame stack), then each
+layer's passes, one per four output channels. The last layer renders into one atlas texture,
+output texture t at columns [t * W', (t + 1) * W'), so the whole feature map is read back with a
+single glReadPixels.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from shaders import glsl
+from shaders.bundle import BUNDLE_SCHEMA_VERSION, Bundle
+from shaders.profiles import DeviceProfile, get_profile
+from shaders.spec import ConvLayer, EncoderSpec
+from shaders.tensorfile import save_tensors
+from shaders.weights import check_weights, weight_names
+
+VERTEX_SHADER = "vertex.glsl"
+PREPROCESS_SHADER = "preprocess.glsl"
+WEIGHTS_FILE = "weights.safetensors"
+OUTPUT_TEXTURE = "features"
+
+
+def _tensor_bytes(weights: dict[str, np.ndarray]) -> bytes:
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / WEIGHTS_FILE
+        save_tensors(path, weights)
+        return path.read_bytes()
+
+
+def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
+                    profile: DeviceProfile | str) -> Bundle:
+    """Compile a checked spec and its weights for `profile` into a bundle."""
+    if isinstance(profile, str):
+        profile = get_profile(profile)
+    spec.check_budget(profile)
+    weights = check_weights(spec, weights)
+    dialect = glsl.Dialect(profile.glsl_version)
+    files: dict[str, bytes] = {
+        VERTEX_SHADER: dialect.vertex_shader().encode(),
+        PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width).encode(),
+        WEIGHTS_FILE: _tensor_bytes(weights),
+    }
+    stack = [f"stack{i}" for i in range(spec.frame_stack)]
+    textures: dict[str, dict[str, int]] = {
+        name: {"width": spec.width, "height": spec.height} for name in stack}
+    passes: list[dict[str, Any]] = [{
+        "name": "preprocess", "shader": PREPROCESS_SHADER, "layer": None,
+        "inputs": ["frame"], "output": "stack[newest]", "viewport": [0, 0, spec.width,
+                                                                      spec.height],
+        "samples": 1, "textures": 1, "macs": 0,
+    }]
+    geometry = spec.geometry()
+    inputs = stack
+    for g in geometry:
+        last = g.index == len(geometry) - 1
+        outs = []
+        if last:
+            textures[OUTPUT_TEXTURE] = {"width": g.out_width * g.out_textures,
+                                        "height": g.out_height}
+        for t in range(g.out_textures):
+            x_offset = t * g.out_width if last else 0
+            if isinstance(g.layer, ConvLayer):
+                w, b = (weights[n] for n in weight_names(g.index))
+                source = glsl.conv_pass(dialect, g, t, w, b, x_offset)
+                pass_inputs = inputs
+                macs = g.macs // g.out_textures
+            else:
+                source = glsl.pool_pass(dialect, g, x_offset)
+                pass_inputs = [inputs[t]]
+                macs = 0
+            name = f"layer{g.index}_{g.layer.type}_out{t}"
+            shader = f"{name}.glsl"
+            files[shader] = source.encode()
+            out_name = OUTPUT_TEXTURE if last else f"layer{g.index}_t{t}"
+            if not last:
+                textures[out_name] = {"width": g.out_width, "height": g.out_height}
+            outs.append(out_name)
+            passes.append({
+                "name": name, "shader": shader, "layer": g.index, "inputs": list(pass_inputs),
+                "output": out_name, "viewport": [x_offset, 0, g.out_width, g.out_height],
+                "samples": g.samples_per_pass, "textures": g.textures_per_pass, "macs": macs,
+                "quant_scale": 1.0 / 255.0,
+            })
+        inputs = outs
+    k, h, w = spec.output_shape
+    manifest = {
+        "schema_version": BUNDLE_SCHEMA_VERSION,
+        "profile": profile.name,
+        "glsl_version": profile.glsl_version,
+        "gles_major": profile.gles_major,
+        "encoder": spec.to_dict(),
+        "input": {"height": spec.height, "width": spec.width, "frame_stack": spec.frame_stack,
+                  "channels_per_frame": spec.channels_per_frame, "frame_format": "RGBA8",
+                  "preprocess": "nearest resize of a crop window (shaders.preprocess)"},
+        "vertex_shader": VERTEX_SHADER,
+        "weights": WEIGHTS_FILE,
+        "textures": textures,
+        "passes": passes,
+        "output": {
+            "texture": OUTPUT_TEXTURE, "shape": [k, h, w], "dtype": "uint8",
+            "bytes": k * h * w, "scale": 1.0 / 255.0,
+            "layout": "channel c is RGBA component c % 4 of atlas columns "
+                      "[(c // 4) * W, (c // 4 + 1) * W); rows top to bottom",
+        },
+    }
+    return Bundle.create(manifest, files)

@@ -1,0 +1,188 @@
+"""GLSL source generation for MiniConv passes, in GLSL ES 1.00 and GLSL ES 3.00.
+
+Every pass draws one full-viewport quad. A fragment at ``gl_FragCoord.xy = (x + 0.5, y + 0.5)``
+computes output texel (x, y) of four channels; row y of every texture is row y of the numpy
+arrays (no flips anywhere). Inputs are sampled with NEAREST filtering at texel centres; zero
+padding is an explicit mask because CLAMP_TO_EDGE would repeat the edge texel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shaders.spec import ConvLayer, LayerGeometry, PoolLayer
+
+
+def float_literal(value: float) -> str:
+    """A GLSL float literal that parses back to exactly the same float32."""
+    v = np.float32(value)
+    text = np.format_float_scientific(v, unique=True, trim="-")  # shortest exact float32 repr
+    mantissa, _, exponent = text.partition("e")
+    if "." not in mantissa:
+        mantissa += ".0"
+    return f"{mantissa}e{int(exponent)}" if exponent and int(exponent) != 0 else mantissa
+
+
+class Dialect:
+    """The handful of spellings that differ between GLSL ES 1.00 and 3.00."""
+
+    def __init__(self, glsl_version: str) -> None:
+        if glsl_version not in ("100", "300 es"):
+            raise ValueError(f"glsl_version = {glsl_version!r}: must be '100' or '300 es'")
+        self.version = glsl_version
+        self.es3 = glsl_version == "300 es"
+
+    def header(self) -> str:
+        return f"#version {self.version}\nprecision highp float;\nprecision highp int;\n"
+
+    def fragment_prologue(self) -> str:
+        return "out vec4 fragColor;\n" if self.es3 else ""
+
+    @property
+    def texture(self) -> str:
+        return "texture" if self.es3 else "texture2D"
+
+    @property
+    def frag_color(self) -> str:
+        return "fragColor" if self.es3 else "gl_FragColor"
+
+    def vertex_shader(self) -> str:
+        attr = "in" if self.es3 else "attribute"
+        return (f"#version {self.version}\nprecision highp float;\n{attr} vec2 a_position;\n"
+                "void main() {\n    gl_Position = vec4(a_position, 0.0, 1.0);\n}\n")
+
+
+def texel_bytes(d: Dialect) -> str:
+    """GLSL helper returning the exact bytes 0..255 of a texel.
+
+    Texture units may return unorm8 values with a few bits of error (llvmpipe's fixed-point
+    paths do); rounding recovers the stored byte exactly, so sampling precision never matters.
+    """
+    return (f"vec4 texel_bytes(sampler2D s, vec2 uv) {{\n"
+            f"    return floor({d.texture}(s, uv) * 255.0 + 0.5);\n}}\n")
+
+
+STORE_RGBA8 = """vec4 store_rgba8(vec4 z) {
+    // Round as the spec defines, so the RGBA8 target receives exact multiples of 1/255.
+    return floor(clamp(z, 0.0, 1.0) * 255.0 + 0.5) / 255.0;
+}
+"""
+
+
+def _vec2(x: float, y: float) -> str:
+    return f"vec2({float_literal(x)}, {float_literal(y)})"
+
+
+def _axis_masks(size: int, out_size: int, stride: int, pad: int, kernel: int) -> list[bool]:
+    """For each kernel offset: can a tap at that offset fall outside [0, size)?"""
+    needs = []
+    for d in range(kernel):
+        lo, hi = d - pad, (out_size - 1) * stride - pad + d
+        needs.append(lo < 0 or hi > size - 1)
+    return needs
+
+
+def conv_pass(d: Dialect, g: LayerGeometry, out_texture: int, weight: np.ndarray,
+              bias: np.ndarray, x_offset: int = 0) -> str:
+    """Fragment shader for output texture `out_texture` (channels 4t..4t+3) of a conv layer."""
+    layer = g.layer
+    assert isinstance(layer, ConvLayer)
+    k, s = layer.kernel, layer.stride
+    pad_y, pad_x = layer.pad_before(g.in_height), layer.pad_before(g.in_width)
+    mask_x = _axis_masks(g.in_width, g.out_width, s, pad_x, k)
+    mask_y = _axis_masks(g.in_height, g.out_height, s, pad_y, k)
+    oc = slice(4 * out_texture, 4 * out_texture + 4)
+    lines = [d.header(), d.fragment_prologue()]
+    lines += [f"uniform sampler2D u_in{j};\n" for j in range(g.in_textures)]
+    lines.append(f"const vec2 IN_SIZE = {_vec2(g.in_width, g.in_height)};\n")
+    lines.append(STORE_RGBA8)
+    lines.append(texel_bytes(d))
+    lines.append("float inside(float p, float size) {\n"
+                 "    return step(0.0, p) * step(p, size - 1.0);\n}\n")
+    lines.append("void main() {\n")
+    lines.append(f"    vec2 o = floor(gl_FragCoord.xy) - {_vec2(x_offset, 0)};\n")
+    lines.append(f"    vec2 base = o * {float_literal(s)} - {_vec2(pad_x, pad_y)};\n")
+    b = bias[oc]
+    lines.append("    vec4 bias = vec4(" + ", ".join(float_literal(v) for v in b) + ");\n")
+    lines.append("    vec4 acc = vec4(0.0);  // in byte units: sum of w * (255 * x)\n")
+    for dx in range(k):
+        if mask_x[dx]:
+            lines.append(f"    float mx{dx} = inside(base.x + {float_literal(dx)}, IN_SIZE.x);\n")
+    for dy in range(k):
+        if mask_y[dy]:
+            lines.append(f"    float my{dy} = inside(base.y + {float_literal(dy)}, IN_SIZE.y);\n")
+    for dy in range(k):
+        for dx in range(k):
+            lines.append(f"    {{\n        vec2 uv = (base + {_vec2(dx + 0.5, dy + 0.5)}) "
+                         "/ IN_SIZE;\n")
+            terms = []
+            for j in range(g.in_textures):
+                cols = []
+                for c in range(4):
+                    ic = 4 * j + c
+                    col = weight[oc, ic, dy, dx] if ic < g.in_channels else np.zeros(4)
+                    cols.append("vec4(" + ", ".join(float_literal(v) for v in col) + ")")
+                terms.append(f"mat4({', '.join(cols)}) * texel_bytes(u_in{j}, uv)")
+            tap = "\n            + ".join(terms)
+            mask = [m for m, need in ((f"mx{dx}", mask_x[dx]), (f"my{dy}", mask_y[dy])) if need]
+            if mask:
+                lines.append(f"        acc += ({' * '.join(mask)}) * ({tap});\n    }}\n")
+            else:
+                lines.append(f"        acc += {tap};\n    }}\n")
+    lines.append("    vec4 y = bias + acc / 255.0;\n")
+    scale = float_literal(layer.scale)
+    z = f"0.5 + {scale} * y" if layer.activation == "clamp" else f"{scale} * y"
+    lines.append(f"    {d.frag_color} = store_rgba8({z});\n}}\n")
+    return "".join(lines)
+
+
+def pool_pass(d: Dialect, g: LayerGeometry, x_offset: int = 0) -> str:
+    """Fragment shader pooling one RGBA8 texture (bound as u_in0) with a k x k, stride-k window."""
+    layer = g.layer
+    assert isinstance(layer, PoolLayer)
+    k, n = layer.kernel, layer.kernel * layer.kernel
+    lines = [d.header(), d.fragment_prologue(), "uniform sampler2D u_in0;\n", texel_bytes(d),
+             f"const vec2 IN_SIZE = {_vec2(g.in_width, g.in_height)};\n", "void main() {\n",
+             f"    vec2 o = floor(gl_FragCoord.xy) - {_vec2(x_offset, 0)};\n",
+             f"    vec2 base = o * {float_literal(k)};\n"]
+    taps = [f"texel_bytes(u_in0, (base + {_vec2(dx + 0.5, dy + 0.5)}) / IN_SIZE)"
+            for dy in range(k) for dx in range(k)]
+    if layer.mode == "max":
+        lines.append(f"    vec4 m = {taps[0]};\n")
+        lines += [f"    m = max(m, {t});\n" for t in taps[1:]]
+        lines.append(f"    {d.frag_color} = m / 255.0;\n}}\n")
+    else:
+        lines.append("    vec4 total = vec4(0.0);\n")
+        # Sum exact integer bytes, then round as integers do: floor((sum + n / 2) / n).
+        lines += [f"    total += {t};\n" for t in taps]
+        lines.append(f"    {d.frag_color} = floor((total + {float_literal(n // 2)}) / "
+                     f"{float_literal(n)}) / 255.0;\n}}\n")
+    return "".join(lines)
+
+
+def preprocess_pass(d: Dialect, out_height: int, out_width: int) -> str:
+    """Fragment shader of the preprocess step (see `shaders.preprocess` for the formula).
+
+    Uniforms: u_frame (the captured frame), u_src_size (its width, height), u_crop (x, y, width,
+    height of the window in source pixels).
+    """
+    out = _vec2(out_width, out_height)
+    return "".join([
+        d.header(), d.fragment_prologue(),
+        "uniform sampler2D u_frame;\nuniform vec2 u_src_size;\nuniform vec4 u_crop;\n",
+        texel_bytes(d),
+        f"const vec2 OUT_SIZE = {out};\n",
+        "void main() {\n",
+        "    vec2 o = floor(gl_FragCoord.xy);\n",
+        "    // The guard 1/(4 * OUT_SIZE) absorbs float rounding, never moving the exact floor.\n",
+        "    vec2 q = floor((2.0 * o + 1.0) * u_crop.zw / (2.0 * OUT_SIZE)"
+        " + 1.0 / (4.0 * OUT_SIZE));\n",
+        "    vec4 c = texel_bytes(u_frame, (u_crop.xy + q + 0.5) / u_src_size);\n",
+        f"    {d.frag_color} = vec4(c.rgb / 255.0, 0.0);\n}}\n",
+    ])
+
+
+def null_pass(d: Dialect) -> str:
+    """A pass that samples nothing, for measuring the executor's fixed cost per pass."""
+    return "".join([d.header(), d.fragment_prologue(), "void main() {\n",
+                    f"    {d.frag_color} = vec4(0.0);\n}}\n"])

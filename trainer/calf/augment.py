@@ -1,0 +1,99 @@
+"""State augmentation for delayed control: received-frame stack, actions in flight, age.
+
+The augmented observation is one flat float32 vector, in this order:
+
+- the last ``frame_stack`` *received* observations, oldest first (every non-stale arrival is
+  pushed, so a burst of arrivals fills the stack with consecutive frames; after reset the
+  stack holds copies of the initial observation);
+- the last ``action_history`` actions *sent* by the policy, oldest first: one-hot for
+  Discrete, the flattened action for Box; zeros stand for "none sent yet";
+- optionally the returned observation's age, in control periods.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+
+class Augmenter:
+    """Builds the augmented observation vector and its space."""
+
+    def __init__(
+        self,
+        obs_space: spaces.Space,
+        act_space: spaces.Space,
+        frame_stack: int,
+        action_history: int,
+        age_feature: bool,
+        period_ms: float,
+    ) -> None:
+        if frame_stack < 1:
+            raise ValueError(f"frame_stack={frame_stack!r} is outside the allowed range [1, inf)")
+        if action_history < 0:
+            raise ValueError(
+                f"action_history={action_history!r} is outside the allowed range [0, inf)"
+            )
+        if not isinstance(obs_space, spaces.Box):
+            raise ValueError(f"state augmentation needs a Box observation space, got {obs_space}")
+        self._k = frame_stack
+        self._m = action_history
+        self._age = age_feature
+        self._period = period_ms
+        self._discrete: tuple[int, np.ndarray] | None = None
+
+        lows = [np.tile(obs_space.low.ravel().astype(np.float32), frame_stack)]
+        highs = [np.tile(obs_space.high.ravel().astype(np.float32), frame_stack)]
+        if action_history:
+            if isinstance(act_space, spaces.Discrete):
+                n = int(act_space.n)
+                self._discrete = (int(act_space.start), np.eye(n, dtype=np.float32))
+                a_low, a_high = np.zeros(n, np.float32), np.ones(n, np.float32)
+            elif isinstance(act_space, spaces.Box):
+                a_low = act_space.low.ravel().astype(np.float32)
+                a_high = act_space.high.ravel().astype(np.float32)
+            else:
+                raise ValueError(f"action history supports Discrete and Box, got {act_space}")
+            # zeros mean "none sent yet", so the bounds must admit them
+            lows.append(np.tile(np.minimum(a_low, 0), action_history))
+            highs.append(np.tile(np.maximum(a_high, 0), action_history))
+            self._no_action = np.zeros(a_low.shape, np.float32)
+        if age_feature:
+            lows.append(np.zeros(1, np.float32))
+            highs.append(np.full(1, np.inf, np.float32))
+        self.space = spaces.Box(np.concatenate(lows), np.concatenate(highs), dtype=np.float32)
+        self._frames: deque[np.ndarray] = deque(maxlen=frame_stack)
+        self._actions: deque[np.ndarray] = deque(maxlen=max(action_history, 1))
+
+    def reset(self, obs: Any) -> None:
+        """Start an episode from the initial observation."""
+        first = np.array(obs, dtype=np.float32).ravel()
+        self._frames.extend([first] * self._k)
+        if self._m:
+            self._actions.extend([self._no_action] * self._m)
+
+    def receive(self, obs: Any) -> None:
+        """An observation arrived (newer than any before it)."""
+        self._frames.append(np.array(obs, dtype=np.float32).ravel())
+
+    def sent(self, action: Any) -> None:
+        """The policy sent an action."""
+        if not self._m:
+            return
+        if self._discrete is not None:
+            start, eye = self._discrete
+            self._actions.append(eye[int(action) - start])
+        else:
+            self._actions.append(np.array(action, dtype=np.float32).ravel())
+
+    def observe(self, age_ms: float) -> np.ndarray:
+        """The augmented observation for the current step."""
+        parts = list(self._frames)
+        if self._m:
+            parts.extend(self._actions)
+        if self._age:
+            parts.append(np.array([age_ms / self._period], dtype=np.float32))
+        return np.concatenate(parts)

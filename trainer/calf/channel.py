@@ -1,0 +1,97 @@
+"""Runtime state of one link direction: packet fate on send, newest-wins delivery on receive.
+
+``Transmitter`` decides, per packet, when it arrives (or that it never does). ``NewestReceiver``
+holds packets in flight in a heap ordered by arrival time and applies the reordering rule of
+``trainer.calf.models``: the receiver uses the newest item (highest sequence number) that has
+arrived; an arrival older than the newest already delivered is stale, dropped and counted.
+Ties in arrival time are broken by sequence number, so delivery is fully deterministic.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from trainer.calf.models import LinkModel
+
+
+class Transmitter:
+    """Per-packet fate on one link: queue (maybe dropped), loss, then propagation delay."""
+
+    __slots__ = ("_delay", "_lost", "queue", "sent", "lost", "queue_drops")
+
+    def __init__(self, link: LinkModel, seed: np.random.SeedSequence) -> None:
+        delay_seed, loss_seed = seed.spawn(2)
+        self._delay = link.delay.sampler(np.random.default_rng(delay_seed))
+        self._lost = link.loss.sampler(np.random.default_rng(loss_seed))
+        self.queue = link.bandwidth.queue() if link.bandwidth is not None else None
+        self.sent = 0
+        self.lost = 0
+        self.queue_drops = 0
+
+    def send(self, t_ms: float, bits: float = 0.0) -> float | None:
+        """Offer a packet at ``t_ms``; its arrival time in ms, or None if dropped or lost."""
+        self.sent += 1
+        if self.queue is not None:
+            departure = self.queue.admit(t_ms, bits)
+            if departure is None:
+                self.queue_drops += 1
+                return None
+            t_ms = departure
+        if self._lost():
+            self.lost += 1
+            return None
+        return t_ms + self._delay()
+
+    def clear(self) -> None:
+        """Forget any queue backlog (the clock restarts); random streams and counts continue."""
+        if self.queue is not None:
+            self.queue.clear()
+
+
+class NewestReceiver:
+    """Packets in flight, delivered newest-wins when their arrival time has come."""
+
+    __slots__ = ("_heap", "latest", "latest_seq", "latest_sent_ms", "stale", "delivered",
+                 "on_deliver")
+
+    def __init__(self, on_deliver: Callable[[Any], None] | None = None) -> None:
+        self._heap: list[tuple[float, int, float, Any]] = []
+        self.on_deliver = on_deliver
+        self.latest: Any = None
+        self.latest_seq = -1
+        self.latest_sent_ms = 0.0
+        self.stale = 0
+        self.delivered = 0
+
+    def reset(self, item: Any = None, seq: int = -1, sent_ms: float = 0.0) -> None:
+        """Empty the heap and start from ``item`` as the newest delivered (if given)."""
+        self._heap.clear()
+        self.latest, self.latest_seq, self.latest_sent_ms = item, seq, sent_ms
+
+    def push(self, arrival_ms: float, seq: int, sent_ms: float, item: Any) -> None:
+        """Put an item in flight; ``seq`` must increase with send order."""
+        heapq.heappush(self._heap, (arrival_ms, seq, sent_ms, item))
+
+    def poll(self, now_ms: float) -> bool:
+        """Deliver everything that has arrived by ``now_ms``; True if ``latest`` changed."""
+        heap = self._heap
+        changed = False
+        while heap and heap[0][0] <= now_ms:
+            _, seq, sent_ms, item = heapq.heappop(heap)
+            if seq <= self.latest_seq:
+                self.stale += 1
+                continue
+            self.latest, self.latest_seq, self.latest_sent_ms = item, seq, sent_ms
+            self.delivered += 1
+            changed = True
+            if self.on_deliver is not None:
+                self.on_deliver(item)
+        return changed
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._heap)

@@ -1,0 +1,227 @@
+"""A Gymnasium wrapper that puts an ``EdgeModel`` between environment and policy, in simulated time.
+
+Time model (no sleeping): step ``k`` happens at ``t_k = k * period_ms``.
+
+1. The policy's action ``a_k`` (chosen from the newest observation that had arrived by
+   ``t_k``) is sent on the **downlink** at ``t_k`` and arrives at ``t_k + delay`` or is lost.
+2. The environment applies the newest action that has arrived by ``t_k``; if none has
+   arrived since the last one it holds the last applied action; before any action has ever
+   arrived in the episode it applies ``default_action`` (zeros / the space's first element
+   unless configured).
+3. The environment advances one period; the observation it emits describes ``t_{k+1}`` and
+   is sent on the **uplink** at ``t_{k+1}``.
+4. The observation returned is the newest (highest sequence) one that has arrived by
+   ``t_{k+1}``; stale late arrivals are dropped and counted (see ``trainer.calf.models``).
+
+Initial observation rule: the observation from ``reset`` is available to the policy
+immediately (age 0) and is not subject to loss, so the policy always has something to act on.
+
+Zero delay and no loss (the ``baseline`` regime) make the wrapper transparent: the applied
+action is the one just chosen and the observation is the one just emitted.
+
+Rewards, ``terminated`` and ``truncated`` pass through undelayed: they are training signals,
+not part of the control loop.
+
+Seeding: the wrapper's random streams are derived from ``reset(seed=...)`` (or the
+constructor's ``seed``); a reset without a seed continues the streams, so a seeded run is
+reproducible episode after episode, as under SB3's vectorised auto-reset.
+
+``info["calf"]`` holds, per step: ``obs_age_ms`` (now minus the send time of the observation
+returned), ``act_age_ms`` (age of the applied action when it was applied; None for the
+default), and per-episode counts ``obs_lost``, ``obs_dropped`` (full queue), ``obs_stale``,
+``act_lost``, ``act_dropped``, ``act_stale``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from trainer.calf.augment import Augmenter
+from trainer.calf.channel import NewestReceiver, Transmitter
+from trainer.calf.models import EdgeModel
+
+# Mixed into the seed so the shim's streams differ from the environment's own for one seed.
+_SEED_SALT = 0xCA1F
+_HEADER_BITS = 5 * 8  # the wire protocol's frame header
+
+
+def _body_bits(space: spaces.Space) -> int:
+    if isinstance(space, spaces.Discrete):
+        return 32
+    if isinstance(space, spaces.Dict):
+        return sum(_body_bits(s) for s in space.spaces.values())
+    if isinstance(space, spaces.Tuple):
+        return sum(_body_bits(s) for s in space.spaces)
+    itemsize = np.dtype(space.dtype).itemsize if space.dtype is not None else 4
+    return 8 * itemsize * int(np.prod(space.shape or (1,)))
+
+
+def payload_bits(space: spaces.Space) -> int:
+    """Bits on the wire for one item of ``space``: its flat numeric payload plus a header."""
+    return _HEADER_BITS + _body_bits(space)
+
+
+def default_action_for(space: spaces.Space) -> Any:
+    """The action applied before any arrives: the Discrete start, else zeros of the space."""
+    if isinstance(space, spaces.Discrete):
+        return np.int64(space.start)
+    if isinstance(space, spaces.Box | spaces.MultiBinary | spaces.MultiDiscrete):
+        return np.zeros(space.shape, dtype=space.dtype)
+    raise ValueError(f"no default action for {space}; pass default_action=")
+
+
+def _snapshot(x: Any) -> Any:
+    """Copy arrays that might be reused in place by whoever produced them."""
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if isinstance(x, dict):
+        return {k: _snapshot(v) for k, v in x.items()}
+    return x
+
+
+class VirtualClockShim(gym.Wrapper):
+    """Delay, drop and reorder observations and actions with an ``EdgeModel`` in virtual time.
+
+    Args:
+        env: the environment (the edge device side).
+        edge: the network model; uplink carries observations, downlink actions.
+        period_ms: control period, the virtual time one ``step`` takes (CartPole: 20 ms).
+        default_action: applied until the first action arrives in an episode.
+        frame_stack: if > 1, the observation is the last ``frame_stack`` received
+            observations, oldest first (flattened, float32; needs a Box observation space).
+        action_history: if > 0, appends the last ``action_history`` actions sent (one-hot for
+            Discrete), oldest first; zeros stand for "none sent yet".
+        age_feature: if True, appends the returned observation's age in control periods.
+        obs_bits, action_bits: packet sizes for the bandwidth model (default from the spaces).
+        seed: seeds the network streams until a ``reset(seed=...)`` reseeds them.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        edge: EdgeModel,
+        *,
+        period_ms: float = 20.0,
+        default_action: Any = None,
+        frame_stack: int = 1,
+        action_history: int = 0,
+        age_feature: bool = False,
+        obs_bits: int | None = None,
+        action_bits: int | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(env)
+        if not isinstance(edge, EdgeModel):
+            raise ValueError(f"edge={edge!r} is not an EdgeModel (see trainer.calf.preset)")
+        if not period_ms > 0:
+            raise ValueError(f"period_ms={period_ms!r} is outside the allowed range (0, inf)")
+        self.edge = edge
+        self.period_ms = float(period_ms)
+        if default_action is None:
+            default_action = default_action_for(env.action_space)
+        elif not env.action_space.contains(default_action):
+            raise ValueError(f"default_action={default_action!r} is not in {env.action_space}")
+        self.default_action = default_action
+        self._obs_bits = payload_bits(env.observation_space) if obs_bits is None else obs_bits
+        self._act_bits = payload_bits(env.action_space) if action_bits is None else action_bits
+
+        self._augment: Augmenter | None = None
+        if frame_stack > 1 or action_history > 0 or age_feature:
+            self._augment = Augmenter(
+                env.observation_space, env.action_space, frame_stack, action_history,
+                age_feature, self.period_ms,
+            )
+            self.observation_space = self._augment.space
+
+        self._obs_rx = NewestReceiver(self._augment.receive if self._augment else None)
+        self._act_rx = NewestReceiver()
+        self._seed(np.random.SeedSequence(seed) if seed is not None else np.random.SeedSequence())
+        self._counts0 = (0, 0, 0, 0, 0, 0)
+        self._k = 0
+        self._seq = 0
+        self._applied: Any = default_action
+        self._applied_sent_ms: float | None = None
+
+    def _seed(self, seq: np.random.SeedSequence) -> None:
+        up, down = seq.spawn(2)
+        self._up = Transmitter(self.edge.uplink, up)
+        self._down = Transmitter(self.edge.downlink, down)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None:
+            self._seed(np.random.SeedSequence([seed, _SEED_SALT]))
+        self._counts0 = (self._up.lost, self._up.queue_drops, self._down.lost,
+                         self._down.queue_drops, self._obs_rx.stale, self._act_rx.stale)
+        self._up.clear()
+        self._down.clear()
+        self._k = 0
+        self._seq = 0
+        self._applied = self.default_action
+        self._applied_sent_ms = None
+        obs = _snapshot(obs)
+        self._obs_rx.reset(obs, 0, 0.0)
+        self._act_rx.reset()
+        if self._augment is not None:
+            self._augment.reset(obs)
+            obs = self._augment.observe(0.0)
+        info = dict(info)
+        info["calf"] = self._stats(0.0)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        period = self.period_ms
+        now = self._k * period
+        self._seq += 1
+        seq = self._seq
+        action = _snapshot(action)
+        if self._augment is not None:
+            self._augment.sent(action)
+        arrival = self._down.send(now, self._act_bits)
+        if arrival is not None:
+            self._act_rx.push(arrival, seq, now, action)
+        act_rx = self._act_rx
+        if act_rx.poll(now):
+            self._applied = act_rx.latest
+            self._applied_sent_ms = act_rx.latest_sent_ms
+
+        obs, reward, terminated, truncated, info = self.env.step(self._applied)
+
+        self._k += 1
+        now = self._k * period
+        arrival = self._up.send(now, self._obs_bits)
+        if arrival is not None:
+            self._obs_rx.push(arrival, seq, now, _snapshot(obs))
+        obs_rx = self._obs_rx
+        obs_rx.poll(now)
+        age = now - obs_rx.latest_sent_ms
+        out = obs_rx.latest if self._augment is None else self._augment.observe(age)
+        info["calf"] = self._stats(age)
+        return out, reward, terminated, truncated, info
+
+    def _stats(self, age_ms: float) -> dict[str, Any]:
+        c = self._counts0
+        sent = self._applied_sent_ms
+        applied_at = (self._k - 1) * self.period_ms
+        return {
+            "obs_age_ms": age_ms,
+            "act_age_ms": None if sent is None else applied_at - sent,
+            "obs_lost": self._up.lost - c[0],
+            "obs_dropped": self._up.queue_drops - c[1],
+            "obs_stale": self._obs_rx.stale - c[4],
+            "act_lost": self._down.lost - c[2],
+            "act_dropped": self._down.queue_drops - c[3],
+            "act_stale": self._act_rx.stale - c[5],
+        }
+
+    @property
+    def virtual_time_ms(self) -> float:
+        """Virtual time since the last reset."""
+        return self._k * self.period_ms
+

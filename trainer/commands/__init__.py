@@ -1,0 +1,1 @@
+"""Subcommands of the `pinfactory` command line, one module each."""

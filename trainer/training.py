@@ -1,0 +1,124 @@
+"""Train a pixel policy with Stable-Baselines3 and save what the device and server need."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from shaders.encoder_file import EncoderFile
+
+log = logging.getLogger(__name__)
+
+ALGORITHMS = ("ppo", "a2c", "dqn", "sac", "ddpg", "td3")
+ON_POLICY = ("ppo", "a2c")
+
+
+@dataclass
+class TrainConfig:
+    """Everything one training run needs; the CLI fills it from flags or a TOML file."""
+
+    algo: str = "ppo"
+    task: str = "cartpole"
+    encoder: str = "miniconv-4"
+    steps: int = 20_000
+    seed: int = 0
+    out: str = "runs/train"
+    features_dim: int = 256
+    n_envs: int = 4
+    buffer_size: int = 20_000
+    learning_rate: float | None = None
+    progress: bool = True
+    tensorboard: bool = True
+
+    def validate(self) -> None:
+        from trainer.envs import PIXEL_TASKS
+        from trainer.extractor import ENCODERS
+
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"algo = {self.algo!r}: must be one of {', '.join(ALGORITHMS)}")
+        if self.task not in PIXEL_TASKS:
+            raise ValueError(f"task = {self.task!r}: must be one of {', '.join(PIXEL_TASKS)}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder = {self.encoder!r}: must be one of {', '.join(ENCODERS)}")
+        for name in ("steps", "n_envs", "buffer_size", "features_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+
+
+def _algo_class(algo: str) -> Any:
+    import stable_baselines3 as sb3
+
+    return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN, "sac": sb3.SAC,
+            "ddpg": sb3.DDPG, "td3": sb3.TD3}[algo]
+
+
+def build_model(cfg: TrainConfig, env: Any = None) -> Any:
+    """An SB3 model for `cfg` on its pixel task (a vectorised env is made when not given)."""
+    import numpy as np
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from trainer.envs import make_pixel_env
+    from trainer.extractor import policy_kwargs_for
+
+    cfg.validate()
+    on_policy = cfg.algo in ON_POLICY
+    if env is None:
+        env = make_vec_env(lambda: make_pixel_env(cfg.task), n_envs=cfg.n_envs if on_policy else 1,
+                           seed=cfg.seed)
+    kwargs: dict[str, Any] = dict(
+        policy_kwargs=policy_kwargs_for(cfg.encoder, cfg.features_dim), seed=cfg.seed, verbose=0,
+        tensorboard_log=str(Path(cfg.out) / "tb") if cfg.tensorboard else None,
+    )
+    if cfg.learning_rate is not None:
+        kwargs["learning_rate"] = cfg.learning_rate
+    if cfg.algo == "ppo":
+        kwargs.update(n_steps=128, batch_size=128, n_epochs=4, ent_coef=0.01)
+    elif not on_policy:
+        kwargs.update(buffer_size=cfg.buffer_size, learning_starts=min(1000, cfg.steps // 10),
+                      optimize_memory_usage=True,
+                      replay_buffer_kwargs=dict(handle_timeout_termination=False))
+        if cfg.algo in ("ddpg", "td3"):
+            n = env.action_space.shape[0]
+            kwargs["action_noise"] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
+        if cfg.algo == "sac":
+            kwargs.update(batch_size=64)
+    return _algo_class(cfg.algo)("CnnPolicy", env, **kwargs)
+
+
+def find_extractor(model: Any) -> Any:
+    """The features extractor the acting network uses (actor for off-policy algorithms)."""
+    policy = model.policy
+    for owner in (getattr(policy, "actor", None), getattr(policy, "q_net", None), policy):
+        if owner is not None and getattr(owner, "features_extractor", None) is not None:
+            return owner.features_extractor
+    raise ValueError(f"{type(model).__name__}: no features extractor found")
+
+
+def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None) -> Path:
+    """Save the SB3 model (desktop only) and, for MiniConv, the device-facing encoder files."""
+    from trainer.extractor import MiniConvExtractor
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.zip")
+    (out / "train.json").write_text(json.dumps({**asdict(cfg), **(extra or {})}, indent=2) + "\n")
+    extractor = find_extractor(model)
+    if isinstance(extractor, MiniConvExtractor):
+        head = {k: v.detach().cpu().numpy() for k, v in extractor.head.state_dict().items()}
+        EncoderFile(extractor.spec, extractor.encoder.export_weights(), head,
+                    metadata={"algo": cfg.algo, "task": cfg.task, "seed": cfg.seed,
+                              "steps": cfg.steps, "features_dim": cfg.features_dim}).save(out)
+    return out
+
+
+def train(cfg: TrainConfig) -> tuple[Any, Path]:
+    """Train and save; returns the model and the output directory."""
+    model = build_model(cfg)
+    log.info("training %s with %s on pixel %s for %d steps (seed %d)",
+             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed)
+    model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
+    return model, save_run(model, cfg)
