@@ -60,7 +60,7 @@ class Bundle:
 
     @classmethod
     def load(cls, directory: str | Path) -> Bundle:
-        """Read and verify a bundle directory; errors (ValueError, FileNotFoundError) name the file."""
+        """Read and verify a bundle directory; every error names the offending file."""
         d = Path(directory)
         path = d / MANIFEST
         if not path.exists():

@@ -15,7 +15,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
-    "device": ("device.cli", "edge-device commands: encode, bench, run"),
+    "device": ("device.cli", "edge-device commands: encode, bench"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
 }
 

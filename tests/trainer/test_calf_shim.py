@@ -210,3 +210,14 @@ def test_sb3_ppo_learns_through_the_shim() -> None:
         oa, ra, da, _ = a.step(acts)
         ob, rb, db, _ = b.step(acts)
         assert np.array_equal(oa, ob) and np.array_equal(da, db)
+
+
+@pytest.mark.parametrize("kw", [{}, {"frame_stack": 3, "action_history": 2, "age_feature": True}])
+def test_passes_gymnasium_and_sb3_env_checkers(kw: dict) -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = VirtualClockShim(gym.make("CartPole-v1"), preset("wifi-normal"), **kw)
+    with pytest.warns(UserWarning):  # CartPole's Box bounds are infinite
+        check_env(env, skip_render_check=True)
+    sb3_check_env(env, warn=False)

@@ -83,7 +83,7 @@ def _snapshot(x: Any) -> Any:
     return x
 
 
-class VirtualClockShim(gym.Wrapper):
+class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Delay, drop and reorder observations and actions with an ``EdgeModel`` in virtual time.
 
     Args:
@@ -114,7 +114,12 @@ class VirtualClockShim(gym.Wrapper):
         action_bits: int | None = None,
         seed: int | None = None,
     ) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, edge=edge, period_ms=period_ms, default_action=default_action,
+            frame_stack=frame_stack, action_history=action_history, age_feature=age_feature,
+            obs_bits=obs_bits, action_bits=action_bits, seed=seed,
+        )
+        gym.Wrapper.__init__(self, env)
         if not isinstance(edge, EdgeModel):
             raise ValueError(f"edge={edge!r} is not an EdgeModel (see trainer.calf.preset)")
         if not period_ms > 0:
@@ -171,6 +176,8 @@ class VirtualClockShim(gym.Wrapper):
         if self._augment is not None:
             self._augment.reset(obs)
             obs = self._augment.observe(0.0)
+        else:
+            obs = _snapshot(obs)
         info = dict(info)
         info["calf"] = self._stats(0.0)
         return obs, info
@@ -201,7 +208,8 @@ class VirtualClockShim(gym.Wrapper):
         obs_rx = self._obs_rx
         obs_rx.poll(now)
         age = now - obs_rx.latest_sent_ms
-        out = obs_rx.latest if self._augment is None else self._augment.observe(age)
+        # A copy: the same observation may be returned again while nothing newer arrives.
+        out = _snapshot(obs_rx.latest) if self._augment is None else self._augment.observe(age)
         info["calf"] = self._stats(age)
         return out, reward, terminated, truncated, info
 

@@ -1,0 +1,139 @@
+"""`pinfactory device …`: the edge-device commands (no torch needed).
+
+    pinfactory device encode BUNDLE IMAGE... [--out DIR] [--executor gl|numpy]
+    pinfactory device bench BUNDLE [--frames N] [--frame-size H W]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="device_command", required=True)
+    enc = sub.add_parser("encode", help="encode images into uint8 feature maps (.npy)")
+    enc.add_argument("bundle", help="bundle directory written by `pinfactory export`")
+    enc.add_argument("images", nargs="+", help="image files, encoded as consecutive frames")
+    enc.add_argument("--out", default=".", help="directory for the .npy feature maps")
+    enc.add_argument("--executor", default="gl", choices=("gl", "numpy"),
+                     help="gl (default) or the numpy CPU fallback")
+    enc.add_argument("--independent", action="store_true",
+                     help="start a new frame stack for every image")
+    enc.add_argument("--crop", type=int, nargs=4, metavar=("X", "Y", "W", "H"),
+                     help="crop window of each image, in pixels")
+    bench = sub.add_parser("bench", help="frames/s, per-pass time and readback time")
+    bench.add_argument("bundle", help="bundle directory")
+    bench.add_argument("--frames", type=int, default=200, help="timed frames (default 200)")
+    bench.add_argument("--frame-size", type=int, nargs=2, metavar=("H", "W"),
+                       help="captured frame size (default: the encoder input size)")
+    bench.add_argument("--executor", default="gl", choices=("gl", "numpy"))
+    bench.add_argument("--json", help="also write the figures to this JSON file")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.device_command == "encode":
+        return _encode(args)
+    return _bench(args)
+
+
+def _load_image(path: str):
+    import numpy as np
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            return np.asarray(img.convert("RGBA"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: image not found") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+
+
+def _encode(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from device.executors import open_bundle_executor
+    from shaders.preprocess import CropWindow
+
+    executor = open_bundle_executor(args.bundle, args.executor)
+    crop = CropWindow(*args.crop) if args.crop else None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for path in args.images:
+            if args.independent:
+                executor.reset()
+            features = executor.push_frame(_load_image(path), crop)
+            target = out / f"{Path(path).stem}.npy"
+            np.save(target, features, allow_pickle=False)
+            print(f"{path} -> {target} {features.shape[0]}x{features.shape[1]}x"
+                  f"{features.shape[2]} uint8 ({features.nbytes} bytes)")
+    finally:
+        executor.close()
+    return 0
+
+
+def bench_executor(executor, frames: int, frame_size: tuple[int, int]) -> dict:
+    """Time `frames` captured frames through `executor`; medians in milliseconds."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    pool = [rng.integers(0, 256, (*frame_size, 4), np.uint8) for _ in range(8)]
+    for f in pool[:5]:
+        executor.push_frame(f)
+    totals = []
+    for i in range(frames):
+        t0 = time.perf_counter()
+        executor.push_frame(pool[i % len(pool)])
+        totals.append(time.perf_counter() - t0)
+    result = {"executor": executor.name, "frames": frames, "frame_size": list(frame_size),
+              "frame_ms_median": statistics.median(totals) * 1e3,
+              "fps_median": 1.0 / statistics.median(totals)}
+    if executor.name == "gl":
+        per_pass: list[list[float]] = []
+        readback = []
+        for i in range(min(frames, 50)):
+            executor.upload_frame(pool[i % len(pool)])
+            executor.preprocess(None)
+            timings: list[float] = []
+            executor.run_layers(timings)
+            per_pass.append(timings)
+            t0 = time.perf_counter()
+            executor.read_features()
+            readback.append(time.perf_counter() - t0)
+        names = [p.name for p in executor._layer_passes]
+        result["pass_ms_median"] = {n: statistics.median(col) * 1e3
+                                    for n, col in zip(names, zip(*per_pass))}
+        result["readback_ms_median"] = statistics.median(readback) * 1e3
+        result["renderer"] = executor.context.describe()
+    return result
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from device.executors import open_bundle_executor
+
+    if args.frames < 1:
+        raise ValueError(f"--frames = {args.frames}: must be >= 1")
+    executor = open_bundle_executor(args.bundle, args.executor)
+    size = tuple(args.frame_size) if args.frame_size else (executor.spec.height,
+                                                           executor.spec.width)
+    try:
+        result = bench_executor(executor, args.frames, size)
+    finally:
+        executor.close()
+    print(f"{result['executor']} executor, {size[1]}x{size[0]} frames: "
+          f"{result['fps_median']:.1f} frames/s (median {result['frame_ms_median']:.3f} ms)")
+    if "pass_ms_median" in result:
+        for name, ms in result["pass_ms_median"].items():
+            print(f"  {name:<22}{ms:8.3f} ms")
+        print(f"  {'readback':<22}{result['readback_ms_median']:8.3f} ms")
+        print(f"  renderer: {result['renderer']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    sys.stdout.flush()
+    return 0

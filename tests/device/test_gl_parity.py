@@ -1,0 +1,100 @@
+"""The GLSL passes on a real driver (Mesa llvmpipe in CI) against the numpy reference."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from device.gl.executor import GLExecutor
+from shaders.compiler import compile_encoder
+from shaders.preprocess import CropWindow, preprocess_frame
+from shaders.reference import NumpyExecutor
+from shaders.spec import PRESETS
+from shaders.weights import random_weights
+from tests.strategies import encoder_specs
+from trainer.parity import compare
+
+
+def assert_parity(a: np.ndarray, b: np.ndarray) -> None:
+    p = compare(a, b)
+    assert p.max_difference <= 1 and p.exact_fraction >= 0.999, p.line("gl vs numpy")
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(spec=encoder_specs(), seed=st.integers(0, 2**31 - 1))
+def test_random_specs_match_the_reference(egl_context, spec, seed):
+    rng = np.random.default_rng(seed)
+    weights = random_weights(spec, rng)
+    bundle = compile_encoder(spec, weights, "llvmpipe")
+    ref = NumpyExecutor(spec, weights)
+    with GLExecutor(bundle, context=egl_context) as gl:
+        for _ in range(2):
+            obs = rng.integers(0, 256, (spec.height, spec.width, 3 * spec.frame_stack), np.uint8)
+            assert_parity(gl.encode_stack(obs), ref.encode_stack(obs))
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_match_on_stacks_and_captured_frames(egl_context, preset):
+    spec = PRESETS[preset]
+    rng = np.random.default_rng(1)
+    weights = random_weights(spec, rng)
+    ref = NumpyExecutor(spec, weights)
+    with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
+        obs = rng.integers(0, 256, (84, 84, 9), np.uint8)
+        assert_parity(gl.encode_stack(obs), ref.encode_stack(obs))
+        # Captured frames of other sizes go through the preprocess pass and the GPU stack.
+        for i in range(5):
+            frame = rng.integers(0, 256, (400 + i, 600, 4), np.uint8)
+            assert_parity(gl.push_frame(frame), ref.push_frame(frame))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(h=st.integers(8, 300), w=st.integers(8, 300), out=st.integers(4, 96),
+       channels=st.sampled_from([3, 4]), data=st.data())
+def test_preprocess_pass_is_exact(egl_context, h, w, out, channels, data):
+    spec = PRESETS["miniconv-4"].with_input(out, out)
+    cw = data.draw(st.integers(1, w))
+    ch = data.draw(st.integers(1, h))
+    crop = CropWindow(data.draw(st.integers(0, w - cw)), data.draw(st.integers(0, h - ch)), cw, ch)
+    rng = np.random.default_rng(h * w)
+    frame = rng.integers(0, 256, (h, w, channels), np.uint8)
+    weights = random_weights(spec, rng)
+    with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
+        gl.upload_frame(frame)
+        gl.preprocess(crop)
+        got = gl.read_stack_frame(spec.frame_stack - 1)
+    np.testing.assert_array_equal(got, preprocess_frame(frame, out, out, crop))
+
+
+def test_stack_keeps_the_last_frames_on_the_gpu(egl_context):
+    spec = PRESETS["miniconv-4"]
+    rng = np.random.default_rng(2)
+    weights = random_weights(spec, rng)
+    frames = [rng.integers(0, 256, (90, 120, 4), np.uint8) for _ in range(5)]
+    with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
+        for f in frames:
+            gl.push_frame(f)
+        stacked = [gl.read_stack_frame(i) for i in range(3)]
+    for got, f in zip(stacked, frames[-3:]):
+        np.testing.assert_array_equal(got, preprocess_frame(f, 84, 84))
+
+
+def test_gles3_dialect_for_the_jetson_matches(egl_context_es3):
+    spec = PRESETS["miniconv-16"]
+    rng = np.random.default_rng(3)
+    weights = random_weights(spec, rng)
+    bundle = compile_encoder(spec, weights, "jetson-nano")
+    assert bundle.text("vertex.glsl").startswith("#version 300 es")
+    obs = rng.integers(0, 256, (84, 84, 9), np.uint8)
+    with GLExecutor(bundle, context=egl_context_es3) as gl:
+        assert_parity(gl.encode_stack(obs), NumpyExecutor(spec, weights).encode_stack(obs))
+
+
+def test_wrong_frames_are_refused_naming_both(egl_context):
+    spec = PRESETS["miniconv-4"]
+    weights = random_weights(spec, np.random.default_rng(0))
+    with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
+        with pytest.raises(ValueError, match=r"expected uint8 \(84, 84, 9\).*float32 \(84, 84, 9\)"):
+            gl.encode_stack(np.zeros((84, 84, 9), np.float32))
+        with pytest.raises(ValueError, match=r"frame: expected uint8.*\(10, 10, 2\)"):
+            gl.push_frame(np.zeros((10, 10, 2), np.uint8))

@@ -1,0 +1,39 @@
+"""`pinfactory export MODEL --profile P --out BUNDLE [--report]`: compile a trained encoder."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="a training run directory (with encoder.json) or encoder.json")
+    p.add_argument("--profile", default="pi-zero-2w",
+                   help="pi-zero-2w, jetson-nano or llvmpipe (default pi-zero-2w)")
+    p.add_argument("--out", help="bundle directory to write")
+    p.add_argument("--report", action="store_true", help="print the cost model")
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="compile for another encoder input size (same layers and weights)")
+    p.add_argument("--frame-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="captured frame size for the report's raw-frame comparison")
+
+
+def run(args: argparse.Namespace) -> int:
+    from shaders.compiler import compile_encoder
+    from shaders.cost import frame_cost
+    from shaders.encoder_file import EncoderFile
+
+    if not args.out and not args.report:
+        raise ValueError("--out: give a bundle directory to write (or --report to only print "
+                         "the cost model)")
+    saved = EncoderFile.load(args.model)
+    spec = saved.spec.with_input(*args.input_size) if args.input_size else saved.spec
+    bundle = compile_encoder(spec, saved.weights, args.profile)
+    if args.out:
+        bundle.write(args.out)
+        k, h, w = spec.output_shape
+        print(f"wrote {args.out}: {len(bundle.passes)} passes for {args.profile}, "
+              f"features {k}x{h}x{w} uint8, content hash {bundle.manifest['content_hash'][:16]}")
+    if args.report:
+        print(frame_cost(bundle, frame_size=tuple(args.frame_size) if args.frame_size
+                         else None).report())
+    return 0
