@@ -1,1 +1,77 @@
-"""pinfactory bridge package."""
+"""pinfactory bridge: the wire protocol between edge devices and the policy server.
+
+Packets and codecs (``bridge.packets``, ``bridge.codecs``), framing
+(``bridge.framing``), authentication (``bridge.auth``) and asyncio transports over TCP,
+Unix domain sockets and UDP (``bridge.server``, ``bridge.client``, ``bridge.udp``).
+The byte layout is specified in docs/protocol.md.
+"""
+
+from .auth import Authenticator, KeyStore, auth_response, generate_key
+from .client import Connection, connect_tcp, connect_unix
+from .codecs import ActionKind, ActionValue, FeatureMap, Frame, Observation, PixelFormat
+from .errors import ConnectionClosed, ErrorCode, ProtocolError, RemoteError
+from .framing import StreamDecoder, decode_datagram
+from .packets import (
+    MAX_PAYLOAD,
+    PROTOCOL_VERSION,
+    Action,
+    Bye,
+    Control,
+    Data,
+    Error,
+    Heartbeat,
+    Hello,
+    HelloStage,
+    Packet,
+    PacketType,
+    decode_payload,
+    encode,
+)
+from .server import Server, serve_tcp, serve_unix
+from .session import ServerOptions, ServerSession
+from .udp import MAX_DATAGRAM_PAYLOAD, UdpServer, connect_udp, serve_udp
+
+__all__ = [
+    "MAX_DATAGRAM_PAYLOAD",
+    "MAX_PAYLOAD",
+    "PROTOCOL_VERSION",
+    "Action",
+    "ActionKind",
+    "ActionValue",
+    "Authenticator",
+    "Bye",
+    "Connection",
+    "ConnectionClosed",
+    "Control",
+    "Data",
+    "Error",
+    "ErrorCode",
+    "FeatureMap",
+    "Frame",
+    "Heartbeat",
+    "Hello",
+    "HelloStage",
+    "KeyStore",
+    "Observation",
+    "Packet",
+    "PacketType",
+    "PixelFormat",
+    "ProtocolError",
+    "RemoteError",
+    "Server",
+    "ServerOptions",
+    "ServerSession",
+    "StreamDecoder",
+    "UdpServer",
+    "auth_response",
+    "connect_tcp",
+    "connect_udp",
+    "connect_unix",
+    "decode_datagram",
+    "decode_payload",
+    "encode",
+    "generate_key",
+    "serve_tcp",
+    "serve_udp",
+    "serve_unix",
+]

@@ -212,7 +212,9 @@ class GLExecutor:
         gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbos[self._out_tex])
         gl.glReadPixels(0, 0, aw, h, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE, self._atlas)
         k, oh, ow = self.spec.output_shape
-        return self._atlas.reshape(oh, k // 4, ow, 4).transpose(1, 3, 0, 2).reshape(k, oh, ow)
+        # A fresh array: callers keep feature maps while the atlas buffer is reused.
+        planes = self._atlas.reshape(oh, k // 4, ow, 4).transpose(1, 3, 0, 2)
+        return np.array(planes, copy=True).reshape(k, oh, ow)
 
     def check_stack(self, stack: np.ndarray) -> None:
         want = (self.spec.height, self.spec.width, self.spec.observation_channels)

@@ -6,7 +6,6 @@ import struct
 
 import numpy as np
 import pytest
-from bridge_support import feature_map
 
 from bridge import (
     MAX_PAYLOAD,
@@ -29,6 +28,7 @@ from bridge import (
     decode_payload,
     encode,
 )
+from tests.bridge.bridge_support import feature_map
 
 
 def roundtrip(packet):
@@ -117,10 +117,17 @@ def test_header_and_data_layout_are_big_endian_byte_for_byte():
     body = FeatureMap(np.array([[[1, 2]]], dtype=np.uint8), 0.5)
     wire = bytes(encode(Data(stream_id=1, seq=2, body=body, t_send_ns=3)))
     expected = (
-        bytes([PacketType.DATA]) + (20 + 11 + 2).to_bytes(4, "big")
-        + (1).to_bytes(4, "big") + (2).to_bytes(8, "big") + (3).to_bytes(8, "big")
-        + bytes([1]) + (1).to_bytes(2, "big") + (1).to_bytes(2, "big") + (2).to_bytes(2, "big")
-        + struct.pack(">f", 0.5) + b"\x01\x02"
+        bytes([PacketType.DATA])
+        + (20 + 11 + 2).to_bytes(4, "big")
+        + (1).to_bytes(4, "big")
+        + (2).to_bytes(8, "big")
+        + (3).to_bytes(8, "big")
+        + bytes([1])
+        + (1).to_bytes(2, "big")
+        + (1).to_bytes(2, "big")
+        + (2).to_bytes(2, "big")
+        + struct.pack(">f", 0.5)
+        + b"\x01\x02"
     )
     assert wire == expected
 

@@ -40,8 +40,10 @@ def test_presets_match_on_stacks_and_captured_frames(egl_context, preset):
     weights = random_weights(spec, rng)
     ref = NumpyExecutor(spec, weights)
     with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
-        obs = rng.integers(0, 256, (84, 84, 9), np.uint8)
-        assert_parity(gl.encode_stack(obs), ref.encode_stack(obs))
+        batch = rng.integers(0, 256, (4, 84, 84, 9), np.uint8)
+        # Results are kept while later frames run: each must stay its own array.
+        ours = np.stack([gl.encode_stack(obs) for obs in batch])
+        assert_parity(ours, np.stack([ref.encode_stack(obs) for obs in batch]))
         # Captured frames of other sizes go through the preprocess pass and the GPU stack.
         for i in range(5):
             frame = rng.integers(0, 256, (400 + i, 600, 4), np.uint8)

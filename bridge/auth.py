@@ -1,0 +1,134 @@
+"""Per-device keys and the HMAC challenge-response that authenticates a HELLO."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import secrets
+import struct
+import sys
+import time
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+NONCE_SIZE = 32
+MIN_KEY_SIZE = 16
+_VERSION = struct.Struct(">H")
+
+
+def auth_response(key: bytes, nonce: bytes, device_id: str, version: int) -> bytes:
+    """HMAC-SHA256(key, nonce || device_id (UTF-8) || version (u16, big-endian))."""
+    message = nonce + device_id.encode() + _VERSION.pack(version)
+    return hmac.new(key, message, hashlib.sha256).digest()
+
+
+def generate_key() -> bytes:
+    """A fresh random 32-byte device key."""
+    return secrets.token_bytes(32)
+
+
+class KeyStore(Mapping[str, bytes]):
+    """Device id -> key, read from a JSON or TOML file with hex-encoded keys.
+
+    Both formats hold one table ``devices``::
+
+        {"devices": {"pi-01": "9f86d081..."}}        # keys.json
+        [devices]                                     # keys.toml
+        pi-01 = "9f86d081..."
+    """
+
+    def __init__(self, keys: Mapping[str, bytes]) -> None:
+        for device_id, key in keys.items():
+            if len(key) < MIN_KEY_SIZE:
+                raise ValueError(
+                    f"key for device {device_id!r} is {len(key)} bytes, "
+                    f"shorter than minimum {MIN_KEY_SIZE}"
+                )
+        self._keys = dict(keys)
+
+    @classmethod
+    def load(cls, path: str | Path) -> KeyStore:
+        """Read a key file; the format follows the suffix (``.toml``, otherwise JSON)."""
+        path = Path(path)
+        text = path.read_text()
+        document = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        devices = document.get("devices") if isinstance(document, dict) else None
+        if not isinstance(devices, dict):
+            raise ValueError(f"{path}: no 'devices' table mapping device ids to hex keys")
+        keys = {}
+        for device_id, hex_key in devices.items():
+            try:
+                keys[device_id] = bytes.fromhex(hex_key)
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}: key for device {device_id!r} is not hex") from None
+        return cls(keys)
+
+    def save(self, path: str | Path) -> None:
+        """Write the store in the format its suffix names (``.toml``, otherwise JSON)."""
+        path = Path(path)
+        hex_keys = {device_id: key.hex() for device_id, key in self._keys.items()}
+        if path.suffix == ".toml":
+            # json.dumps quoting yields valid TOML basic strings for ids and hex keys.
+            lines = [f"{json.dumps(d)} = {json.dumps(k)}" for d, k in hex_keys.items()]
+            path.write_text("[devices]\n" + "".join(line + "\n" for line in lines))
+        else:
+            path.write_text(json.dumps({"devices": hex_keys}, indent=2) + "\n")
+
+    def __getitem__(self, device_id: str) -> bytes:
+        return self._keys[device_id]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+
+class Authenticator:
+    """Server side of the handshake: issues single-use nonces and verifies responses.
+
+    A nonce is bound to the device id and version it was issued for, verifies at most
+    once (it is removed whether or not the response matches) and expires after
+    ``challenge_ttl`` seconds. At most ``max_pending`` challenges are outstanding; the
+    oldest is dropped first.
+    """
+
+    def __init__(
+        self, keys: Mapping[str, bytes], *, challenge_ttl: float = 30.0, max_pending: int = 4096
+    ) -> None:
+        self._keys = keys
+        self._challenge_ttl = challenge_ttl
+        self._max_pending = max_pending
+        self._pending: OrderedDict[bytes, tuple[str, int, float]] = OrderedDict()
+
+    def challenge(self, device_id: str, version: int) -> bytes:
+        """A fresh nonce for ``device_id``; issued even for unknown ids, which then fail."""
+        nonce = secrets.token_bytes(NONCE_SIZE)
+        self._pending[nonce] = (device_id, version, time.monotonic() + self._challenge_ttl)
+        while len(self._pending) > self._max_pending:
+            self._pending.popitem(last=False)
+        return nonce
+
+    def verify(self, nonce: bytes, device_id: str, version: int, response: bytes) -> bool:
+        """Whether ``response`` answers ``nonce`` for this device; consumes the nonce."""
+        issued = self._pending.pop(nonce, None)
+        if issued is None:
+            return False
+        issued_id, issued_version, deadline = issued
+        key = self._keys.get(device_id)
+        if key is None or (issued_id, issued_version) != (device_id, version):
+            return False
+        expected = auth_response(key, nonce, device_id, version)
+        return hmac.compare_digest(expected, response) and time.monotonic() <= deadline
+
+    @property
+    def pending(self) -> int:
+        """Challenges issued and not yet answered."""
+        return len(self._pending)

@@ -1,0 +1,319 @@
+"""The server side of one peer: handshake state machine and packet dispatch.
+
+A session is transport-neutral: the stream and datagram servers feed it decoded packets
+and give it two callbacks, one that writes bytes to the peer and one that ends the peer's
+connection. Any misbehaviour of the peer ends in ``fail``: an ERROR packet, then close.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from .auth import Authenticator
+from .codecs import ActionValue
+from .errors import ErrorCode, ProtocolError
+from .packets import (
+    MAX_PAYLOAD,
+    PROTOCOL_VERSION,
+    Action,
+    Bye,
+    Control,
+    Data,
+    Error,
+    Heartbeat,
+    Hello,
+    HelloStage,
+    Packet,
+    encode,
+)
+
+logger = logging.getLogger(__name__)
+
+ActionHandler = Callable[
+    ["ServerSession", Data], "ActionValue | None | Awaitable[ActionValue | None]"
+]
+"""Maps one DATA packet to an action value (or None: no ACTION is sent); may be async."""
+
+ControlHandler = Callable[["ServerSession", Control], "Packet | None | Awaitable[Packet | None]"]
+"""Handles one CONTROL packet and may return a packet to send back; may be async."""
+
+
+@dataclass(frozen=True)
+class ServerOptions:
+    """Per-session limits shared by every transport's server."""
+
+    max_payload: int = MAX_PAYLOAD
+    """Largest payload accepted from a peer (at most MAX_PAYLOAD)."""
+    handshake_timeout: float = 10.0
+    """Seconds a peer has to complete authentication."""
+    idle_timeout: float | None = None
+    """Seconds without any packet from an authenticated peer before it is dropped."""
+    max_inflight: int = 64
+    """Async handler calls outstanding per peer before the server stops reading from it."""
+    control_handler: ControlHandler | None = None
+    """Receives CONTROL packets; without one they are ignored."""
+
+
+DEFAULT_OPTIONS = ServerOptions()
+
+
+class _State:
+    AWAIT_HELLO = "await-hello"
+    AWAIT_RESPONSE = "await-response"
+    READY = "ready"
+    CLOSED = "closed"
+
+
+class ServerSession:
+    """One peer as the server sees it.
+
+    Handlers receive the session: ``device_id`` and ``peer`` identify the sender, ``send``
+    pushes a packet to it and ``close`` ends it.
+    """
+
+    def __init__(
+        self,
+        *,
+        peer: str,
+        handler: ActionHandler,
+        authenticator: Authenticator | None,
+        options: ServerOptions,
+        write: Callable[[bytes | bytearray], None],
+        close_transport: Callable[[], None],
+        set_paused: Callable[[bool], None] | None = None,
+    ) -> None:
+        self.peer = peer
+        self.device_id: str | None = None
+        self._handler = handler
+        self._authenticator = authenticator
+        self._options = options
+        self._write = write
+        self._close_transport = close_transport
+        self._set_paused = set_paused
+        self._state = _State.AWAIT_HELLO
+        self._nonce = b""
+        self._tasks: set[asyncio.Task] = set()
+        self._loop = asyncio.get_running_loop()
+        self._last_seen = time.monotonic()
+        self._timer: asyncio.TimerHandle | None = self._loop.call_later(
+            options.handshake_timeout, self._handshake_expired
+        )
+
+    @property
+    def authenticated(self) -> bool:
+        """Whether the handshake has completed and DATA is accepted."""
+        return self._state == _State.READY
+
+    @property
+    def closed(self) -> bool:
+        """Whether the session has ended; later packets are ignored."""
+        return self._state == _State.CLOSED
+
+    @property
+    def inflight(self) -> int:
+        """Async handler calls not yet finished."""
+        return len(self._tasks)
+
+    def send(self, packet: Packet) -> None:
+        """Write ``packet`` to the peer (dropped silently once the session is closed)."""
+        if self._state != _State.CLOSED:
+            self._write(encode(packet, self._options.max_payload))
+
+    def close(self, reason: str = "") -> None:
+        """Say BYE and end the session."""
+        if self._state != _State.CLOSED:
+            self.send(Bye(reason))
+            self._end()
+
+    def fail(self, code: ErrorCode, message: str) -> None:
+        """Send ERROR(code, message) and end the session."""
+        if self._state != _State.CLOSED:
+            logger.info("closing %s (%s): %s: %s", self.peer, self.device_id, code.name, message)
+            self.send(Error(code, message))
+            self._end()
+
+    def connection_lost(self) -> None:
+        """The transport is gone: stop timers and pending handler calls."""
+        self._end(close_transport=False)
+
+    def handle(self, packet: Packet, t_recv_ns: int) -> None:
+        """Act on one packet received at ``t_recv_ns`` (server monotonic clock)."""
+        kind = type(packet)
+        if self._state == _State.READY:
+            self._last_seen = time.monotonic()
+            if kind is Data:
+                self._on_data(packet, t_recv_ns)
+            elif kind is Heartbeat:
+                if not packet.echo:
+                    self.send(Heartbeat(packet.t_ns, echo=True))
+            elif kind is Control:
+                self._on_control(packet)
+            elif kind is Bye:
+                self.close("bye")
+            elif kind is Error:
+                logger.info("peer %s reported %s", self.peer, packet)
+                self._end()
+            else:
+                self.fail(ErrorCode.UNEXPECTED_PACKET, f"{_describe(packet)} after authentication")
+        elif self._state == _State.AWAIT_HELLO:
+            self._on_client_hello(packet)
+        elif self._state == _State.AWAIT_RESPONSE:
+            self._on_response(packet)
+
+    def _on_client_hello(self, packet: Packet) -> None:
+        if type(packet) is not Hello or packet.stage != HelloStage.CLIENT_HELLO:
+            self.fail(ErrorCode.UNEXPECTED_PACKET, f"expected HELLO, got {_describe(packet)}")
+            return
+        if packet.version != PROTOCOL_VERSION:
+            self.fail(
+                ErrorCode.UNSUPPORTED_VERSION,
+                f"protocol version {packet.version} is not supported (server speaks "
+                f"{PROTOCOL_VERSION})",
+            )
+            return
+        self.device_id = packet.device_id
+        if self._authenticator is None:
+            self._accept()
+            return
+        self._nonce = self._authenticator.challenge(packet.device_id, packet.version)
+        self._state = _State.AWAIT_RESPONSE
+        self.send(Hello(HelloStage.CHALLENGE, packet.device_id, self._nonce))
+
+    def _on_response(self, packet: Packet) -> None:
+        if type(packet) is not Hello or packet.stage != HelloStage.RESPONSE:
+            self.fail(
+                ErrorCode.UNEXPECTED_PACKET, f"expected HELLO RESPONSE, got {_describe(packet)}"
+            )
+            return
+        assert self._authenticator is not None and self.device_id is not None
+        if packet.device_id != self.device_id or not self._authenticator.verify(
+            self._nonce, self.device_id, packet.version, packet.token
+        ):
+            self.fail(ErrorCode.AUTH_FAILED, f"authentication failed for device {self.device_id!r}")
+            return
+        self._accept()
+
+    def _accept(self) -> None:
+        self._state = _State.READY
+        self._cancel_timer()
+        if self._options.idle_timeout is not None:
+            self._timer = self._loop.call_later(self._options.idle_timeout, self._idle_check)
+        self.send(Hello(HelloStage.ACCEPT, self.device_id or ""))
+
+    def _on_data(self, data: Data, t_recv_ns: int) -> None:
+        try:
+            result = self._handler(self, data)
+        except Exception:
+            self._handler_crashed("action handler")
+            return
+        if inspect.isawaitable(result):
+            self._track(self._reply_later(result, data, t_recv_ns))
+        else:
+            self._reply(data, t_recv_ns, result)
+
+    def _on_control(self, control: Control) -> None:
+        handler = self._options.control_handler
+        if handler is None:
+            logger.debug(
+                "ignoring CONTROL %r from %s: no control handler", control.command, self.peer
+            )
+            return
+        try:
+            result = handler(self, control)
+        except Exception:
+            self._handler_crashed("control handler")
+            return
+        if inspect.isawaitable(result):
+            self._track(self._send_later(result))
+        elif result is not None:
+            self.send(result)
+
+    def _reply(self, data: Data, t_recv_ns: int, value: ActionValue | None) -> None:
+        if value is None:
+            return
+        action = Action(
+            data.stream_id, data.seq, value, data.t_send_ns, t_recv_ns, time.monotonic_ns()
+        )
+        try:
+            self.send(action)
+        except ProtocolError as exc:
+            logger.error("action handler returned an unencodable action: %s", exc)
+            self.fail(ErrorCode.INTERNAL, "server produced an invalid action")
+
+    async def _reply_later(self, pending: Awaitable, data: Data, t_recv_ns: int) -> None:
+        try:
+            value = await pending
+        except Exception:
+            self._handler_crashed("action handler")
+            return
+        self._reply(data, t_recv_ns, value)
+
+    async def _send_later(self, pending: Awaitable) -> None:
+        try:
+            packet = await pending
+        except Exception:
+            self._handler_crashed("control handler")
+            return
+        if packet is not None:
+            self.send(packet)
+
+    def _track(self, coroutine) -> None:
+        task = self._loop.create_task(coroutine)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        if len(self._tasks) == self._options.max_inflight and self._set_paused:
+            self._set_paused(True)
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if len(self._tasks) == self._options.max_inflight - 1 and self._set_paused:
+            self._set_paused(False)
+
+    def _handler_crashed(self, which: str) -> None:
+        logger.exception("%s failed for %s (%s)", which, self.peer, self.device_id)
+        self.fail(ErrorCode.INTERNAL, f"{which} failed")
+
+    def _handshake_expired(self) -> None:
+        self._timer = None
+        self.fail(
+            ErrorCode.TIMEOUT,
+            f"no authentication within handshake_timeout {self._options.handshake_timeout} s",
+        )
+
+    def _idle_check(self) -> None:
+        timeout = self._options.idle_timeout
+        assert timeout is not None
+        idle = time.monotonic() - self._last_seen
+        if idle >= timeout:
+            self._timer = None
+            self.fail(ErrorCode.TIMEOUT, f"idle {idle:.1f} s exceeds idle_timeout {timeout} s")
+        else:
+            self._timer = self._loop.call_later(timeout - idle, self._idle_check)
+
+    def _cancel_timer(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+    def _end(self, close_transport: bool = True) -> None:
+        if self._state == _State.CLOSED:
+            return
+        self._state = _State.CLOSED
+        self._cancel_timer()
+        current = asyncio.current_task(self._loop)
+        for task in self._tasks:
+            if task is not current:
+                task.cancel()
+        if close_transport:
+            self._close_transport()
+
+
+def _describe(packet: Packet) -> str:
+    if type(packet) is Hello:
+        return f"HELLO {packet.stage.name}"
+    return type(packet).__name__.upper()

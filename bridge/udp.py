@@ -1,0 +1,216 @@
+"""UDP transport: one packet per datagram, for streams that tolerate loss.
+
+The handshake runs over the same socket. The server keys sessions by the peer's address
+(host, port); a CLIENT_HELLO from an address always starts a fresh handshake for it, and
+the client retransmits CLIENT_HELLO when a reply is lost. A peer that misbehaves gets an
+ERROR datagram and its session is dropped; other addresses are unaffected. DATA arriving
+while a peer already has ``max_inflight`` handler calls outstanding is dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any, cast
+
+from ._net import peer_name
+from .auth import Authenticator
+from .client import Connection, open_authenticated
+from .errors import ProtocolError
+from .framing import decode_datagram
+from .packets import HEADER_SIZE, Data, Hello, HelloStage
+from .session import ActionHandler, ServerOptions, ServerSession
+
+logger = logging.getLogger(__name__)
+
+MAX_DATAGRAM_PAYLOAD = 65507 - HEADER_SIZE
+"""Largest payload that fits one IPv4 UDP datagram."""
+
+DEFAULT_UDP_OPTIONS = ServerOptions(max_payload=MAX_DATAGRAM_PAYLOAD, idle_timeout=60.0)
+"""UDP has no connection to lose, so idle sessions expire after a minute by default."""
+
+Address = Any
+
+
+class UdpServer:
+    """A bound UDP endpoint serving one session per peer address."""
+
+    def __init__(
+        self, handler: ActionHandler, keys: Mapping[str, bytes] | None, options: ServerOptions
+    ) -> None:
+        if options.max_payload > MAX_DATAGRAM_PAYLOAD:
+            options = replace(options, max_payload=MAX_DATAGRAM_PAYLOAD)
+        self.options = options
+        self._handler = handler
+        self._authenticator = Authenticator(keys) if keys is not None else None
+        self._sessions: dict[Address, ServerSession] = {}
+        self._transport: asyncio.DatagramTransport | None = None
+        self._closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    @property
+    def address(self) -> Any:
+        """The bound ``(host, port)``."""
+        assert self._transport is not None
+        return self._transport.get_extra_info("sockname")
+
+    @property
+    def port(self) -> int:
+        """The bound UDP port (useful after binding port 0)."""
+        return self.address[1]
+
+    @property
+    def sessions(self) -> frozenset[ServerSession]:
+        """The sessions currently known, authenticated or not."""
+        return frozenset(self._sessions.values())
+
+    def close(self) -> None:
+        """Say BYE to every peer and close the socket."""
+        for session in list(self._sessions.values()):
+            session.close("server shutting down")
+        if self._transport is not None:
+            self._transport.close()
+
+    async def wait_closed(self) -> None:
+        """Wait until the socket has closed."""
+        await self._closed
+
+    async def __aenter__(self) -> UdpServer:
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self.close()
+        await self.wait_closed()
+
+    def _datagram_received(self, datagram: bytes, addr: Address) -> None:
+        t_recv_ns = time.monotonic_ns()
+        session = self._sessions.get(addr)
+        try:
+            packet = decode_datagram(datagram, self.options.max_payload)
+        except ProtocolError as exc:
+            (session or self._open(addr)).fail(exc.code, str(exc))
+            return
+        restart = type(packet) is Hello and packet.stage == HelloStage.CLIENT_HELLO
+        if session is None or restart:
+            if session is not None:
+                session.connection_lost()
+            session = self._open(addr)
+        elif type(packet) is Data and session.inflight >= self.options.max_inflight:
+            return
+        session.handle(packet, t_recv_ns)
+
+    def _open(self, addr: Address) -> ServerSession:
+        transport = self._transport
+        assert transport is not None
+
+        def write(data: bytes | bytearray) -> None:
+            transport.sendto(data, addr)
+
+        def forget() -> None:
+            if self._sessions.get(addr) is session:
+                del self._sessions[addr]
+
+        session = ServerSession(
+            peer=peer_name(addr),
+            handler=self._handler,
+            authenticator=self._authenticator,
+            options=self.options,
+            write=write,
+            close_transport=forget,
+        )
+        self._sessions[addr] = session
+        return session
+
+    def _connection_lost(self) -> None:
+        for session in list(self._sessions.values()):
+            session.connection_lost()
+        self._sessions.clear()
+        if not self._closed.done():
+            self._closed.set_result(None)
+
+
+class _DatagramServerProtocol(asyncio.DatagramProtocol):
+    def __init__(self, server: UdpServer) -> None:
+        self._server = server
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._server._transport = cast(asyncio.DatagramTransport, transport)
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self._server._datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        logger.debug("UDP send error: %s", exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._server._connection_lost()
+
+
+async def serve_udp(
+    host: str,
+    port: int,
+    handler: ActionHandler,
+    *,
+    keys: Mapping[str, bytes] | None,
+    options: ServerOptions = DEFAULT_UDP_OPTIONS,
+) -> UdpServer:
+    """Serve bridge sessions over UDP; ``options.max_payload`` is capped to one datagram."""
+    server = UdpServer(handler, keys, options)
+    loop = asyncio.get_running_loop()
+    await loop.create_datagram_endpoint(
+        lambda: _DatagramServerProtocol(server), local_addr=(host, port)
+    )
+    return server
+
+
+class _DatagramClientProtocol(asyncio.DatagramProtocol):
+    def __init__(self, max_payload: int) -> None:
+        self._max_payload = max_payload
+        self.connection: Connection
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        datagrams = cast(asyncio.DatagramTransport, transport)
+        self.connection = Connection(
+            datagrams.sendto, datagrams.close, max_payload=self._max_payload
+        )
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        try:
+            packet = decode_datagram(data, self._max_payload)
+        except ProtocolError as exc:
+            # A lossy link may corrupt one datagram; that alone is no reason to hang up.
+            logger.warning("dropping bad datagram from server: %s", exc)
+            return
+        self.connection.deliver(packet)
+
+    def error_received(self, exc: Exception) -> None:
+        logger.debug("UDP error: %s", exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.connection.connection_lost(exc)
+
+
+async def connect_udp(
+    host: str,
+    port: int,
+    *,
+    device_id: str,
+    key: bytes | None,
+    max_payload: int = MAX_DATAGRAM_PAYLOAD,
+    timeout: float = 2.0,
+    attempts: int = 3,
+) -> Connection:
+    """Open a UDP link and authenticate, retransmitting the handshake up to ``attempts``.
+
+    Use ``request(data, timeout=...)`` on the result: a lost datagram never gets an ACTION.
+    """
+    loop = asyncio.get_running_loop()
+    _, protocol = await loop.create_datagram_endpoint(
+        lambda: _DatagramClientProtocol(min(max_payload, MAX_DATAGRAM_PAYLOAD)),
+        remote_addr=(host, port),
+    )
+    return await open_authenticated(
+        protocol.connection, device_id, key, timeout=timeout, attempts=attempts
+    )
