@@ -106,9 +106,10 @@ def bench_executor(executor, frames: int, frame_size: tuple[int, int]) -> dict:
             t0 = time.perf_counter()
             executor.read_features()
             readback.append(time.perf_counter() - t0)
-        names = [p.name for p in executor._layer_passes]
+        columns = zip(*per_pass, strict=True)
         result["pass_ms_median"] = {n: statistics.median(col) * 1e3
-                                    for n, col in zip(names, zip(*per_pass))}
+                                    for n, col in zip(executor.layer_pass_names, columns,
+                                                      strict=True)}
         result["readback_ms_median"] = statistics.median(readback) * 1e3
         result["renderer"] = executor.context.describe()
     return result

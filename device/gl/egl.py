@@ -21,11 +21,18 @@ class EGLUnavailable(RuntimeError):
     """No usable EGL/GLES on this machine."""
 
 
+def _short(exc: BaseException) -> str:
+    """First line of an exception (PyOpenGL's GLError spans many lines)."""
+    first = (str(exc).strip().splitlines() or [""])[0].rstrip(" ,(")
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
 def _load_egl():
     try:
         from OpenGL import EGL
     except Exception as exc:  # ImportError, or PyOpenGL failing to find libEGL
-        raise EGLUnavailable(f"EGL is not available ({exc}); install {EGL_PACKAGES}") from None
+        raise EGLUnavailable(f"EGL is not available ({_short(exc)}); install {EGL_PACKAGES}") \
+            from None
     # PyOpenGL's EGL wrappers need error checking on at import; GL calls are checked explicitly.
     import OpenGL
 
@@ -53,10 +60,17 @@ class EGLContext:
         except Exception as exc:
             if isinstance(exc, EGLUnavailable):
                 raise
-            raise EGLUnavailable(f"EGL is not available ({exc}); install {EGL_PACKAGES}") from None
+            raise EGLUnavailable(f"EGL is not available ({_short(exc)}); install "
+                                 f"{EGL_PACKAGES}") from None
         major, minor = EGL.EGLint(), EGL.EGLint()
-        if not EGL.eglInitialize(self.display, ctypes.pointer(major), ctypes.pointer(minor)):
-            raise EGLUnavailable(f"eglInitialize failed; install {EGL_PACKAGES}")
+        try:
+            ok = EGL.eglInitialize(self.display, ctypes.pointer(major), ctypes.pointer(minor))
+        except Exception as exc:
+            ok, reason = False, _short(exc)
+        else:
+            reason = "no driver answered"
+        if not ok:
+            raise EGLUnavailable(f"eglInitialize failed ({reason}); install {EGL_PACKAGES}")
         self.egl_version = (major.value, minor.value)
         EGL.eglBindAPI(EGL.EGL_OPENGL_ES_API)
         config = self._choose_config(EGL)

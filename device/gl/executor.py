@@ -173,6 +173,10 @@ class GLExecutor:
     def output_shape(self) -> tuple[int, int, int]:
         return self.spec.output_shape
 
+    @property
+    def layer_pass_names(self) -> list[str]:
+        return [p.name for p in self._layer_passes]
+
     def reset(self) -> None:
         self._filled = False
         self._ring = list(range(self.spec.frame_stack))

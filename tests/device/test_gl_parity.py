@@ -77,7 +77,7 @@ def test_stack_keeps_the_last_frames_on_the_gpu(egl_context):
         for f in frames:
             gl.push_frame(f)
         stacked = [gl.read_stack_frame(i) for i in range(3)]
-    for got, f in zip(stacked, frames[-3:]):
+    for got, f in zip(stacked, frames[-3:], strict=False):
         np.testing.assert_array_equal(got, preprocess_frame(f, 84, 84))
 
 
@@ -96,7 +96,8 @@ def test_wrong_frames_are_refused_naming_both(egl_context):
     spec = PRESETS["miniconv-4"]
     weights = random_weights(spec, np.random.default_rng(0))
     with GLExecutor(compile_encoder(spec, weights, "llvmpipe"), context=egl_context) as gl:
-        with pytest.raises(ValueError, match=r"expected uint8 \(84, 84, 9\).*float32 \(84, 84, 9\)"):
+        wrong = r"expected uint8 \(84, 84, 9\).*float32 \(84, 84, 9\)"
+        with pytest.raises(ValueError, match=wrong):
             gl.encode_stack(np.zeros((84, 84, 9), np.float32))
         with pytest.raises(ValueError, match=r"frame: expected uint8.*\(10, 10, 2\)"):
             gl.push_frame(np.zeros((10, 10, 2), np.uint8))

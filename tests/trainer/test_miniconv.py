@@ -1,0 +1,61 @@
+"""The torch encoder trains as the device runs: parity with the numpy reference, STE, shapes."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from shaders.reference import NumpyExecutor
+from shaders.spec import PRESETS
+from shaders.weights import random_weights
+from tests.strategies import encoder_specs
+from trainer.miniconv import MiniConvEncoder, MiniConvHead, store_rgba8
+from trainer.parity import torch_vs_executor
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(spec=encoder_specs(), seed=st.integers(0, 2**31 - 1))
+def test_torch_eval_matches_numpy_reference_on_random_specs(spec, seed):
+    rng = np.random.default_rng(seed)
+    encoder = MiniConvEncoder(spec)
+    encoder.load_weights(random_weights(spec, rng))
+    stacks = rng.integers(0, 256, (3, spec.height, spec.width, 3 * spec.frame_stack), np.uint8)
+    parity = torch_vs_executor(encoder, NumpyExecutor(spec, encoder.export_weights()), stacks)
+    assert parity.ok(), parity.line("torch vs numpy")
+
+
+def test_storage_rounds_like_rgba8_with_a_straight_through_gradient():
+    z = torch.tensor([-0.3, 0.0, 0.5 / 255, 0.3, 1.0, 1.7], requires_grad=True)
+    q = store_rgba8(z)
+    assert torch.equal(q * 255, torch.tensor([0.0, 0.0, 1.0, 77.0, 255.0, 255.0]))
+    q.sum().backward()
+    assert z.grad.tolist() == [0.0, 1.0, 1.0, 1.0, 1.0, 0.0]
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_preset_output_is_the_uint8_map_the_device_sends(preset):
+    spec = PRESETS[preset]
+    enc = MiniConvEncoder(spec).eval()
+    x = torch.rand(2, 9, 84, 84)
+    out = enc.encode_uint8(x)
+    assert out.dtype == torch.uint8 and tuple(out.shape) == (2, *spec.output_shape)
+    # The stored values are exact multiples of 1/255.
+    stored = enc(x)
+    assert torch.equal(torch.round(stored * 255) / 255, stored)
+    head = MiniConvHead(spec.output_shape, 64)
+    assert torch.allclose(head(out), head(stored), atol=1e-6)
+
+
+def test_wrong_observation_shape_names_expected_and_given():
+    enc = MiniConvEncoder(PRESETS["miniconv-4"])
+    with pytest.raises(ValueError, match=r"expected \(batch, 9, 84, 84\), got \(1, 12, 84, 84\)"):
+        enc(torch.zeros(1, 12, 84, 84))
+
+
+def test_mismatched_weights_are_refused_before_anything_runs():
+    enc = MiniConvEncoder(PRESETS["miniconv-4"])
+    weights = enc.export_weights()
+    weights["layers.2.weight"] = np.zeros((8, 8, 3, 3), np.float32)
+    with pytest.raises(ValueError, match=r"layers.2.weight.*\(8, 8, 3, 3\).*needs \(4, 8, 3, 3\)"):
+        enc.load_weights(weights)
