@@ -38,10 +38,13 @@ def conv_layer(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, layer: ConvL
     bottom = max((oh - 1) * s + k - h - top, 0)
     right = max((ow - 1) * s + k - w - left, 0)
     xp = np.pad(x, ((0, 0), (top, bottom), (left, right)))
-    windows = np.lib.stride_tricks.sliding_window_view(xp, (k, k), axis=(1, 2))
-    windows = windows[:, : (oh - 1) * s + 1 : s, : (ow - 1) * s + 1 : s]
-    y = np.tensordot(windows, weight, axes=([0, 3, 4], [1, 2, 3]))  # (oh, ow, O)
-    y = np.moveaxis(y, -1, 0) + bias[:, None, None]
+    # One (O x C) @ (C x H'W') product per tap: far cheaper than an im2col copy for small C.
+    y = np.zeros((weight.shape[0], oh * ow), dtype=np.float32)
+    for dy in range(k):
+        for dx in range(k):
+            tap = xp[:, dy: dy + (oh - 1) * s + 1: s, dx: dx + (ow - 1) * s + 1: s]
+            y += weight[:, :, dy, dx] @ tap.reshape(tap.shape[0], -1)
+    y = y.reshape(-1, oh, ow) + bias[:, None, None]
     z = np.float32(layer.scale) * y
     if layer.activation == "clamp":
         z = _HALF + z
