@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
     "device": ("device.cli", "edge-device commands: encode, bench"),
+    "serve": ("trainer.commands.serve", "serve policy heads to many devices over the bridge"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
 }
 

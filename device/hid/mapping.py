@@ -60,6 +60,32 @@ class RelativeNudgeMapping:
 
 
 @dataclass(frozen=True)
+class DiscreteKeyMapping:
+    """Discrete(n): action i taps key ``keys[i]`` (key down, then all keys up).
+
+    For tasks driven by single key presses, such as CartPole with Left/Right.
+    """
+
+    keys: tuple[int, ...] = (KEY_LEFT, KEY_RIGHT)
+
+    function = KEYBOARD
+
+    def __post_init__(self) -> None:
+        if not self.keys:
+            raise ValueError("keys: a discrete key mapping needs at least one key")
+        for i, k in enumerate(self.keys):
+            check_int(f"keys[{i}]", k, 0x04, 0xE7)
+
+    @property
+    def n(self) -> int:
+        return len(self.keys)
+
+    def __call__(self, action: object) -> list[KeyboardReport]:
+        a = _scalar("action", action, self.n)
+        return [KeyboardReport(keys=(self.keys[a],)), KeyboardReport()]
+
+
+@dataclass(frozen=True)
 class AbsolutePointerMapping:
     """Box(low, high, shape=(2,)) -> absolute pointer position; ``low`` is -1.0 or 0.0.
 

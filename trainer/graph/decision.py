@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 DecisionKind = Literal["act", "delegate", "return"]
@@ -56,4 +56,3 @@ class Context:
     can_return: bool
     can_delegate: bool
     refused: str | None = None
-    info: dict[str, Any] = field(default_factory=dict)

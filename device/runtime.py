@@ -1,0 +1,216 @@
+"""The device's run loop: capture -> encode -> DATA -> ACTION before a deadline -> actuate.
+
+A decision whose ACTION misses the deadline uses the local fallback and is counted; a lost
+server is reconnected in the background with exponential backoff while decisions go on with the
+fallback. Every DATA sent is answered by an ACTION or counted as a timeout: nothing is silently
+lost.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import statistics
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
+from device.capture.source import FrameSource, NoSignal
+from shaders.preprocess import CropWindow
+
+log = logging.getLogger(__name__)
+
+Connector = Callable[[], Awaitable[Any]]
+
+
+@dataclass
+class Fallback:
+    """What to do when no ACTION arrives in time: "hold" the last action, "noop" (a fixed
+    action), or "local" (a small policy on the device: features -> action)."""
+
+    kind: str = "hold"
+    noop_action: Any = 0
+    local_policy: Callable[[np.ndarray], Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("hold", "noop", "local"):
+            raise ValueError(f"fallback = {self.kind!r}: must be 'hold', 'noop' or 'local'")
+        if self.kind == "local" and self.local_policy is None:
+            raise ValueError("fallback = 'local' needs a local_policy")
+
+    def action(self, last: Any, features: np.ndarray | None) -> Any:
+        if self.kind == "local" and features is not None:
+            return self.local_policy(features)
+        if self.kind == "hold" and last is not None:
+            return last
+        return self.noop_action
+
+
+@dataclass
+class RunStats:
+    """Counters and latency samples of one run."""
+
+    decisions: int = 0
+    actions: int = 0
+    timeouts: int = 0
+    disconnected: int = 0
+    no_signal: int = 0
+    reconnects: int = 0
+    bytes_sent: int = 0
+    latency_ms: list[float] = field(default_factory=list)
+    encode_ms: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: list[float], q: float) -> float | None:
+            return float(np.percentile(values, q)) if values else None
+
+        return {
+            "decisions": self.decisions, "actions": self.actions, "timeouts": self.timeouts,
+            "disconnected": self.disconnected, "no_signal": self.no_signal,
+            "reconnects": self.reconnects,
+            "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
+            "latency_ms_p50": pct(self.latency_ms, 50), "latency_ms_p95": pct(self.latency_ms, 95),
+            "encode_ms_median": statistics.median(self.encode_ms) if self.encode_ms else None,
+        }
+
+
+class DeviceRuntime:
+    """One device: a frame source, an encoder (None in server-only mode) and an action sink.
+
+    `connect` opens a bridge connection (e.g. `functools.partial(bridge.connect_tcp, ...)`).
+    """
+
+    def __init__(self, source: FrameSource, encoder: Any | None,
+                 sink: Callable[[Any], None], connect: Connector, *,
+                 deadline_s: float = 0.1, fallback: Fallback | None = None,
+                 crop: CropWindow | None = None, stream_id: int = 0,
+                 backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
+                 on_decision: Callable[[dict], None] | None = None) -> None:
+        if deadline_s <= 0:
+            raise ValueError(f"deadline_s = {deadline_s}: must be > 0")
+        self.source = source
+        self.encoder = encoder
+        self.sink = sink
+        self.connect = connect
+        self.deadline_s = deadline_s
+        self.fallback = fallback or Fallback()
+        self.crop = crop
+        self.stream_id = stream_id
+        self.backoff = (backoff_initial_s, backoff_max_s)
+        self.on_decision = on_decision
+        self.stats = RunStats()
+        self._conn: Any = None
+        self._reconnect_task: asyncio.Task | None = None
+        self._last_action: Any = None
+        self._seq = 0
+        self._ever_connected = False
+
+    @property
+    def mode(self) -> str:
+        return "split" if self.encoder is not None else "server-only"
+
+    async def _reconnect(self) -> None:
+        delay = self.backoff[0]
+        while True:
+            try:
+                self._conn = await self.connect()
+                if self._ever_connected:
+                    self.stats.reconnects += 1
+                self._ever_connected = True
+                log.info("connected to the policy server")
+                return
+            except (OSError, ConnectionClosed, RemoteError, asyncio.TimeoutError) as exc:
+                log.warning("policy server unreachable (%s); retrying in %.2fs", exc, delay)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, self.backoff[1])
+
+    def _ensure_connection(self) -> None:
+        if (self._conn is None or self._conn.closed) and (
+                self._reconnect_task is None or self._reconnect_task.done()):
+            self._conn = None
+            self._reconnect_task = asyncio.ensure_future(self._reconnect())
+
+    async def connect_first(self, timeout: float = 10.0) -> None:
+        """Connect before the first decision (so a run does not start on the fallback)."""
+        self._ensure_connection()
+        await asyncio.wait_for(asyncio.shield(self._reconnect_task), timeout)
+
+    def _observation(self, pixels: np.ndarray) -> tuple[Any, np.ndarray | None]:
+        if self.encoder is not None:
+            features = self.encoder.push_frame(pixels, self.crop)
+            return FeatureMap(features, 1.0 / 255.0), features
+        if self.crop is not None:
+            c = self.crop
+            pixels = pixels[c.y:c.y + c.height, c.x:c.x + c.width]
+        fmt = PixelFormat.RGBA8 if pixels.shape[2] == 4 else PixelFormat.RGB8
+        return Frame(np.ascontiguousarray(pixels), fmt), None
+
+    async def step(self) -> dict | None:
+        """One decision; returns its record, or None when there was no signal."""
+        try:
+            frame = await self.source.next_frame()
+        except NoSignal as exc:
+            self.stats.no_signal += 1
+            log.debug("%s", exc)
+            return None
+        t0 = time.perf_counter()
+        body, features = self._observation(frame.pixels)
+        t_encoded = time.perf_counter()
+        self._ensure_connection()
+        self.stats.decisions += 1
+        self._seq += 1
+        record: dict[str, Any] = {"seq": self._seq, "frame": frame.index}
+        action = None
+        conn = self._conn
+        if conn is None:
+            self.stats.disconnected += 1
+            record["outcome"] = "disconnected"
+        else:
+            data = Data(self.stream_id, self._seq, body)
+            self.stats.bytes_sent += body.data.nbytes
+            try:
+                reply = await conn.request(data, timeout=self.deadline_s)
+                action = reply.value
+                self.stats.actions += 1
+                record["outcome"] = "action"
+            except (asyncio.TimeoutError, TimeoutError):
+                self.stats.timeouts += 1
+                record["outcome"] = "timeout"
+            except (ConnectionClosed, RemoteError, OSError) as exc:
+                log.warning("lost the policy server: %s", exc)
+                self.stats.disconnected += 1
+                self._conn = None
+                record["outcome"] = "disconnected"
+        if action is None:
+            action = self.fallback.action(self._last_action, features)
+        self.sink(action)
+        self._last_action = action
+        t_done = time.perf_counter()
+        self.stats.encode_ms.append((t_encoded - t0) * 1e3)
+        self.stats.latency_ms.append((t_done - t0) * 1e3)
+        record.update(latency_ms=(t_done - t0) * 1e3, action=action)
+        if self.on_decision:
+            self.on_decision(record)
+        return record
+
+    async def run(self, decisions: int | None = None,
+                  until: Callable[[], bool] | None = None) -> RunStats:
+        """Run `decisions` decisions (or until `until()` is true)."""
+        while decisions is None or self.stats.decisions < decisions:
+            if until is not None and until():
+                break
+            await self.step()
+        return self.stats
+
+    async def close(self) -> None:
+        if self._reconnect_task and not self._reconnect_task.done():
+            self._reconnect_task.cancel()
+        if self._conn is not None and not self._conn.closed:
+            await self._conn.close("device stopping")
+        close = getattr(self.sink, "close", None)
+        if close:
+            close()

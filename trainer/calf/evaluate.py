@@ -1,0 +1,200 @@
+"""Evaluation of trained CALF policies across deployment modes, and the statistics reported.
+
+Modes (thesis section 8.4.5, with emulated links standing in for the real ones):
+
+- ``sim-clean``: virtual clock, no network (Mode 1);
+- ``sim-net``: virtual clock with the Wi-Fi-normal model (Mode 2); ``sim-degraded`` the same
+  with Wi-Fi-degraded;
+- ``rt-ethernet``, ``rt-wifi-normal``, ``rt-wifi-degraded``: real time, environment and policy
+  in separate processes over the bridge (UDP), through a ``WallClockShim`` with the link's
+  model on loopback (Mode 3, emulated).
+
+Episode ``i`` of every mode starts from environment seed ``EVAL_SEED + i``, so the modes see
+the same initial states.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from trainer.calf.envs import EnvSpec, env_spec, make_env
+from trainer.calf.models import EdgeModel
+from trainer.calf.policy import PolicyRunner
+from trainer.calf.presets import preset, regime
+from trainer.calf.tracer import LatencyTracer
+from trainer.calf.training import load_config
+
+EVAL_SEED = 100_000
+SIM_MODES = {"sim-clean": "baseline", "sim-net": "wifi-normal", "sim-degraded": "wifi-degraded"}
+RT_MODES = {"rt-ethernet": "ethernet-clean", "rt-wifi-normal": "wifi-normal",
+            "rt-wifi-degraded": "wifi-degraded"}
+MODES = tuple(SIM_MODES) + tuple(RT_MODES)
+
+
+def mode_edge(mode: str) -> EdgeModel:
+    """The network model of a deployment mode."""
+    if mode == "sim-clean":
+        return regime("baseline")
+    if mode in SIM_MODES:
+        return preset(SIM_MODES[mode])
+    if mode in RT_MODES:
+        return preset(RT_MODES[mode])
+    raise ValueError(f"mode={mode!r} is not one of {', '.join(MODES)}")
+
+
+@dataclass
+class ModeResult:
+    """Per-episode outcomes of one policy in one mode."""
+
+    returns: list[float] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+    latencies_ms: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        return {"return": float(np.mean(self.returns)), "success": float(np.mean(self.successes)),
+                "episodes": len(self.returns), "latency_p50_ms": float(np.percentile(lat, 50)),
+                "latency_p95_ms": float(np.percentile(lat, 95))}
+
+
+def evaluate_sim(runner: PolicyRunner, spec: EnvSpec, edge: EdgeModel, episodes: int,
+                 max_steps: int | None = None) -> ModeResult:
+    """Episodes in virtual time; latency is observation age at decision plus action age."""
+    env = make_env(spec, edge)
+    out = ModeResult()
+    for ep in range(episodes):
+        obs, info = env.reset(seed=EVAL_SEED + ep)
+        runner.reset()
+        ages = [info["calf"]["obs_age_ms"]]  # per step k: age of the observation acted on
+        total, reward, k, done = 0.0, 0.0, 0, False
+        last_sent = None
+        while not done and (max_steps is None or k < max_steps):
+            obs, reward, terminated, truncated, info = env.step(runner.act(obs))
+            k += 1
+            total += float(reward)
+            done = terminated or truncated
+            calf = info["calf"]
+            if calf["act_age_ms"] is not None:
+                sent_step = round((k - 1) - calf["act_age_ms"] / spec.period_ms)
+                # decisions on the reset observation (age = time since reset) are not timed
+                on_reset_obs = abs(ages[sent_step] - sent_step * spec.period_ms) < 1e-6
+                if sent_step != last_sent and not on_reset_obs:
+                    last_sent = sent_step
+                    out.latencies_ms.append(calf["act_age_ms"] + ages[sent_step])
+            ages.append(calf["obs_age_ms"])
+        out.returns.append(total)
+        out.successes.append(spec.succeeded(total, float(reward)))
+    env.close()
+    return out
+
+
+class PolicyProcess:
+    """A policy server in a child process (``python -m trainer.calf.policy_server``)."""
+
+    def __init__(self, run_dir: Path, transport: str = "udp") -> None:
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "trainer.calf.policy_server", str(run_dir),
+             "--transport", transport],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        line = self._proc.stdout.readline() if self._proc.stdout else ""
+        if not line:
+            self.close()
+            raise RuntimeError(f"policy server for {run_dir} exited before listening")
+        info = json.loads(line)
+        self.address = (info["host"], int(info["port"]))
+
+    def close(self) -> None:
+        if self._proc.stdin:
+            self._proc.stdin.close()
+        try:
+            self._proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+    def __enter__(self) -> PolicyProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def evaluate_rt(server: tuple[str, int], spec: EnvSpec, edge: EdgeModel, episodes: int,
+                seed: int, max_steps: int | None = None, transport: str = "udp",
+                trace_dir: Path | None = None) -> ModeResult:
+    """Real-time episodes against a running policy server, through a wall-clock shim."""
+    from trainer.calf.realtime import run_episodes
+
+    tracer = LatencyTracer()
+    results = asyncio.run(run_episodes(spec, server, edge, episodes=episodes, seed=seed,
+                                       transport=transport, max_steps=max_steps,  # type: ignore[arg-type]
+                                       tracer=tracer))
+    if trace_dir is not None:
+        tracer.write(trace_dir)
+    out = ModeResult()
+    for r in results:
+        out.returns.append(r.episode_return)
+        out.successes.append(r.success)
+        out.latencies_ms.extend(r.latencies_ms)
+    return out
+
+
+def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
+                 rt_max_steps: int | None = None, transport: str = "udp",
+                 log=print) -> dict[str, dict[str, float]]:
+    """Every requested mode for one trained policy; also saved as ``run_dir/eval.json``."""
+    cfg = load_config(run_dir)
+    spec = env_spec(cfg.env)
+    runner = PolicyRunner(run_dir / "model.zip", spec)
+    summary: dict[str, dict[str, float]] = {}
+    for mode in (m for m in modes if m in SIM_MODES):
+        summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes).summary()
+        log(f"  {run_dir.name} {mode}: {summary[mode]}")
+    rt = [m for m in modes if m in RT_MODES]
+    if rt:
+        with PolicyProcess(run_dir, transport) as proc:
+            for mode in rt:
+                res = evaluate_rt(proc.address, spec, mode_edge(mode), rt_episodes,
+                                  EVAL_SEED, rt_max_steps, transport, run_dir / "traces" / mode)
+                summary[mode] = res.summary()
+                log(f"  {run_dir.name} {mode}: {summary[mode]}")
+    record = {"config": asdict(cfg), "modes": summary}
+    (run_dir / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
+    return summary
+
+
+def find_runs(root: Path) -> list[Path]:
+    """Every directory under ``root`` (itself included) holding a trained policy."""
+    return sorted(p.parent for p in root.rglob("config.json") if (p.parent / "model.zip").exists())
+
+
+def gap_stats(clean: list[float], mode: list[float]) -> dict[str, float]:
+    """Sim-to-real gap per seed, (clean - mode) / clean, its mean, and the paired t-test."""
+    from scipy.stats import ttest_rel
+
+    c, m = np.asarray(clean, float), np.asarray(mode, float)
+    safe = np.where(c == 0, 1.0, c)
+    gaps = np.where(c == 0, 0.0, (c - m) / safe)
+    out = {"gap_mean": float(np.mean(gaps)), "gap_std": float(np.std(gaps))}
+    if len(c) >= 2 and np.std(c - m) > 1e-9 * max(1.0, float(np.abs(c).max())):
+        t = ttest_rel(c, m)
+        out |= {"t": float(t.statistic), "p": float(t.pvalue)}
+    return out
+
+
+def compare_regimes(a: list[float], b: list[float]) -> dict[str, float]:
+    """Paired t-test of two regimes' per-seed numbers (same seeds)."""
+    from scipy.stats import ttest_rel
+
+    if len(a) < 2 or np.std(np.subtract(a, b)) == 0:
+        return {}
+    t = ttest_rel(a, b)
+    return {"t": float(t.statistic), "p": float(t.pvalue)}

@@ -1,0 +1,44 @@
+"""``python -m trainer.calf.policy_server RUN_DIR``: serve one trained policy over the bridge.
+
+Prints one JSON line ``{"host": ..., "port": ...}`` on stdout once it listens, then serves
+until stdin closes (its parent went away) or it is terminated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+
+
+async def _serve(run_dir: Path, transport: str) -> None:
+    from trainer.calf.envs import env_spec
+    from trainer.calf.policy import PolicyRunner
+    from trainer.calf.realtime import PolicyService, serve_policy
+    from trainer.calf.training import load_config
+
+    spec = env_spec(load_config(run_dir).env)
+    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec)
+    server = await serve_policy(service, transport)  # type: ignore[arg-type]
+    host, port = server.address[:2]
+    print(json.dumps({"host": host, "port": port}), flush=True)
+    loop = asyncio.get_running_loop()
+    # Serve until the parent closes our stdin.
+    await loop.run_in_executor(None, sys.stdin.read)
+    server.close()
+    await server.wait_closed()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--transport", choices=("udp", "tcp"), default="udp")
+    args = p.parse_args(argv)
+    asyncio.run(_serve(args.run_dir, args.transport))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""Real-time deployment: environment and policy as separate processes over the bridge.
+
+The **policy service** (``PolicyService``, run by ``python -m trainer.calf.policy_server``)
+answers bridge sessions. Each DATA stream is one episode: the first DATA of a new stream
+resets the policy's state (frame stack, actions sent, LSTM) and is answered at once; from
+then on the service decides once a control period, from the newest observation that has
+arrived (stale arrivals are dropped), and sends an ACTION echoing that observation's
+``(stream, seq, t_send_ns)`` -- the virtual clock's rule, in real time. A session that sends
+nothing for ``idle_s`` stops being ticked.
+
+The **environment loop** (``run_episodes``) runs on the edge side, behind a ``WallClockShim``
+that applies the link model to every packet: per episode it sends the initial observation
+until the policy's first ACTION comes back, then every control period applies the newest
+ACTION that has arrived (holding the last one otherwise), steps the environment and sends
+the new observation as DATA. End-to-end latency is measured per decision when it is first
+applied: edge clock now minus the echoed ``t_send_ns`` of the observation it was decided on.
+Like the virtual clock, the reset observation is delivered reliably before the episode's clock
+starts and counts as fresh (age 0) on arrival; decisions on it are not timed.
+
+The observation's age (a feature of the augmentation) is server clock minus ``t_send_ns``,
+which needs the two processes to share a clock (they do on one host).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from bridge import Action, Connection, Data, ServerSession, connect_tcp, connect_udp
+from trainer.calf.augment import Augmenter
+from trainer.calf.envs import EnvSpec, make_base_env
+from trainer.calf.models import EdgeModel
+from trainer.calf.policy import PolicyRunner
+from trainer.calf.tracer import LatencyTracer
+from trainer.calf.wallclock import WallClockShim
+from trainer.calf.wire import decode_state, encode_state
+
+Transport = Literal["udp", "tcp"]
+_NS = 1_000_000
+
+
+@dataclass
+class _Session:
+    runner: PolicyRunner
+    augmenter: Augmenter
+    stream: int = -1
+    latest: Data | None = None
+    latest_recv_ns: int = 0
+    age_origin_ns: int = 0
+    last_data_ns: int = 0
+    timer: asyncio.TimerHandle | None = None
+    next_tick: float = 0.0
+
+
+class PolicyService:
+    """The policy side: a bridge action handler that decides once per control period."""
+
+    def __init__(self, runner: PolicyRunner, spec: EnvSpec, idle_s: float = 1.0) -> None:
+        base = make_base_env(spec)
+        self._spaces = (base.observation_space, base.action_space)
+        base.close()
+        self._runner = runner
+        self._spec = spec
+        self._period_s = spec.period_ms / 1000.0
+        self._idle_ns = int(max(idle_s, 10 * self._period_s) * 1e9)
+        self._sessions: dict[ServerSession, _Session] = {}
+        self.decisions = 0
+
+    def _session(self, session: ServerSession) -> _Session:
+        st = self._sessions.get(session)
+        if st is None:
+            aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
+                            **self._spec.augmentation())
+            st = self._sessions[session] = _Session(self._runner.fork(), aug)
+        return st
+
+    def handle(self, session: ServerSession, data: Data) -> None:
+        """Bridge ``ActionHandler``: take the observation in; ACTIONs go out on the tick."""
+        now = time.monotonic_ns()
+        st = self._session(session)
+        st.last_data_ns = now
+        if data.stream_id < st.stream:
+            return None
+        obs = decode_state(data.body)
+        if data.stream_id > st.stream:
+            st.stream, st.latest, st.latest_recv_ns = data.stream_id, data, now
+            # The reset observation counts as fresh on arrival, as in the virtual clock.
+            st.age_origin_ns = now
+            st.runner.reset()
+            st.augmenter.reset(obs)
+            if st.timer is not None:
+                st.timer.cancel()
+            st.next_tick = asyncio.get_running_loop().time()
+            self._tick(session, st)
+            return None
+        if st.latest is not None and data.seq <= st.latest.seq:
+            return None
+        st.latest, st.latest_recv_ns, st.age_origin_ns = data, now, data.t_send_ns
+        st.augmenter.receive(obs)
+        return None
+
+    def _tick(self, session: ServerSession, st: _Session) -> None:
+        st.timer = None
+        now = time.monotonic_ns()
+        if session.closed or now - st.last_data_ns > self._idle_ns or st.latest is None:
+            self._sessions.pop(session, None)
+            return
+        latest = st.latest
+        obs = st.augmenter.observe((now - st.age_origin_ns) / _NS)
+        action = st.runner.act(obs)
+        st.augmenter.sent(action)
+        session.send(Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,
+                            time.monotonic_ns()))
+        self.decisions += 1
+        st.next_tick += self._period_s
+        st.timer = asyncio.get_running_loop().call_at(st.next_tick, self._tick, session, st)
+
+
+async def serve_policy(service: PolicyService, transport: Transport, host: str = "127.0.0.1",
+                       port: int = 0) -> Any:
+    """Start an open (keyless) bridge server for ``service``; returns the server."""
+    from bridge import serve_tcp, serve_udp
+
+    serve = serve_udp if transport == "udp" else serve_tcp
+    return await serve(host, port, service.handle, keys=None)
+
+
+@dataclass
+class EpisodeResult:
+    """One real-time episode as the environment saw it."""
+
+    episode_return: float
+    steps: int
+    success: bool
+    latencies_ms: list[float] = field(default_factory=list)
+    late_ticks: int = 0
+
+
+class _Inbox:
+    """Newest ACTION per episode stream, ordered by (echoed seq, reply time)."""
+
+    def __init__(self, tracer: LatencyTracer | None) -> None:
+        self.stream = -1
+        self.newest: Action | None = None
+        self.arrived = asyncio.Event()
+        self._tracer = tracer
+
+    def start(self, stream: int) -> None:
+        self.stream, self.newest = stream, None
+        self.arrived.clear()
+
+    async def pump(self, conn: Connection) -> None:
+        while True:
+            packet = await conn.recv()
+            if not isinstance(packet, Action):
+                continue
+            if self._tracer is not None:
+                self._tracer.action_received(packet, time.monotonic_ns())
+            if packet.stream_id != self.stream:
+                continue
+            best = self.newest
+            if best is None or (packet.seq, packet.t_reply_ns) > (best.seq, best.t_reply_ns):
+                self.newest = packet
+                self.arrived.set()
+
+
+async def _connect(transport: Transport, address: tuple[str, int]) -> Connection:
+    if transport == "udp":
+        return await connect_udp(*address, device_id="calf-env", key=None, timeout=0.5,
+                                 attempts=20)
+    return await connect_tcp(*address, device_id="calf-env", key=None)
+
+
+async def run_episodes(
+    spec: EnvSpec,
+    server: tuple[str, int],
+    edge: EdgeModel,
+    *,
+    episodes: int,
+    seed: int,
+    transport: Transport = "udp",
+    max_steps: int | None = None,
+    tracer: LatencyTracer | None = None,
+    handshake_s: float = 10.0,
+) -> list[EpisodeResult]:
+    """Run ``episodes`` real-time episodes against the policy at ``server`` through ``edge``."""
+    env = make_base_env(spec)
+    period = spec.period_ms / 1000.0
+    loop = asyncio.get_running_loop()
+    results = []
+    async with WallClockShim(server, edge, protocol=transport, seed=seed) as shim:
+        conn = await _connect(transport, shim.address)
+        inbox = _Inbox(tracer)
+        pump = asyncio.ensure_future(inbox.pump(conn))
+
+        async def send(stream: int, seq: int, obs: Any) -> None:
+            data = Data(stream, seq, encode_state(obs))
+            if tracer is not None:
+                tracer.data_sent(data)
+            await conn.send(data)
+
+        try:
+            for ep in range(episodes):
+                stream = ep + 1
+                inbox.start(stream)
+                obs, _ = env.reset(seed=seed + ep)
+                give_up = loop.time() + handshake_s
+                while inbox.newest is None:
+                    if loop.time() > give_up:
+                        raise TimeoutError(f"no ACTION for episode {stream} in {handshake_s} s")
+                    await send(stream, 0, obs)
+                    try:
+                        await asyncio.wait_for(inbox.arrived.wait(), 4 * period)
+                    except TimeoutError:
+                        pass
+                results.append(await _episode(env, spec, inbox, send, stream, period,
+                                              max_steps))
+        finally:
+            pump.cancel()
+            await asyncio.gather(pump, return_exceptions=True)
+            await conn.close()
+    env.close()
+    return results
+
+
+async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period: float,
+                   max_steps: int | None) -> EpisodeResult:
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    applied: Action | None = None
+    result = EpisodeResult(0.0, 0, False)
+    reward = 0.0
+    k = 0
+    while max_steps is None or k < max_steps:
+        delay = t0 + k * period - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        elif delay < -period:
+            result.late_ticks += 1
+        newest = inbox.newest
+        if newest is not applied:
+            applied = newest
+            if newest.seq > 0:  # decisions on the reset observation are not timed
+                result.latencies_ms.append((time.monotonic_ns() - newest.t_send_ns) / _NS)
+        obs, reward, terminated, truncated, _ = env.step(applied.value)
+        k += 1
+        result.episode_return += float(reward)
+        if terminated or truncated:
+            break
+        await send(stream, k, obs)
+    result.steps = k
+    result.success = spec.succeeded(result.episode_return, float(reward))
+    return result

@@ -1,0 +1,151 @@
+"""Network-aware training: one regime, one environment, one seed per call.
+
+A regime only chooses the links the training environments run behind (the augmentation is
+the environment's, the same in every regime). The thesis's regimes (sections 8.4.2, 8.6.2):
+
+- ``baseline``: no network; ``delay-only`` / ``latency-only``: constant 50 ms;
+  ``stochastic``: max(0, N(0, 40^2)) ms; ``loss-only``: 10% loss, no delay.
+- ``full``: the whole network model (latency, jitter and loss). Where the thesis fits it to
+  Wi-Fi-normal, here the vectorised environments cycle through a mixture of links, half
+  Wi-Fi-degraded and a quarter each Wi-Fi-normal and Ethernet-clean, so one policy covers
+  the range it is deployed on.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from trainer.calf.envs import EnvSpec, env_spec, make_env
+from trainer.calf.models import EdgeModel
+from trainer.calf.presets import preset, regime
+
+TRAIN_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
+_FULL_MIXTURE = ("wifi-degraded", "wifi-normal", "wifi-degraded", "ethernet-clean")
+MAX_STEPS = 10_000_000
+MAX_SEEDS = 64
+
+
+def training_edges(name: str, n_envs: int) -> list[EdgeModel]:
+    """The link of each of ``n_envs`` training environments under regime ``name``."""
+    if name not in TRAIN_REGIMES:
+        raise ValueError(f"regime={name!r} is not one of {', '.join(TRAIN_REGIMES)}")
+    if name == "full":
+        return [preset(_FULL_MIXTURE[i % len(_FULL_MIXTURE)]) for i in range(n_envs)]
+    return [regime(name)] * n_envs
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines one training run; saved beside the model."""
+
+    env: str
+    regime: str
+    seed: int
+    steps: int
+    n_envs: int = 8
+    hyperparameters: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        env_spec(self.env)
+        training_edges(self.regime, 1)
+        if not 1 <= self.steps <= MAX_STEPS:
+            raise ValueError(f"steps={self.steps} is outside the allowed range [1, {MAX_STEPS}]")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"seed={self.seed} is outside the allowed range [0, 2^31)")
+        if not 1 <= self.n_envs <= 64:
+            raise ValueError(f"n_envs={self.n_envs} is outside the allowed range [1, 64]")
+
+
+def _linear(start: float) -> Callable[[float], float]:
+    return lambda progress: progress * start
+
+
+def hyperparameters(spec: EnvSpec) -> dict[str, Any]:
+    """PPO settings per environment (CartPole: close to the RL Zoo's tuned ones)."""
+    if spec.recurrent:
+        return {"n_steps": 128, "batch_size": 256, "n_epochs": 4, "learning_rate": 3e-4,
+                "gamma": 0.99, "gae_lambda": 0.95, "ent_coef": 0.01, "clip_range": 0.2,
+                "policy_kwargs": {"lstm_hidden_size": 128, "net_arch": [64]}}
+    return {"n_steps": 64, "batch_size": 256, "n_epochs": 10, "learning_rate": 1e-3,
+            "gamma": 0.98, "gae_lambda": 0.8, "ent_coef": 0.0, "clip_range": 0.2,
+            "policy_kwargs": {"net_arch": [64, 64]}}
+
+
+def _progress_callback(total: int, label: str, every_s: float = 5.0):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Progress(BaseCallback):
+        """One line on stderr every few seconds: steps done and recent mean return."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self._next = 0.0
+            self._t0 = time.monotonic()
+
+        def _on_step(self) -> bool:
+            now = time.monotonic()
+            if now >= self._next or self.num_timesteps >= total:
+                self._next = now + every_s
+                buf = self.model.ep_info_buffer
+                ret = sum(e["r"] for e in buf) / len(buf) if buf else float("nan")
+                rate = self.num_timesteps / max(now - self._t0, 1e-9)
+                print(f"  {label}: {self.num_timesteps}/{total} steps, "
+                      f"return {ret:.1f}, {rate:.0f} steps/s", file=sys.stderr, flush=True)
+            return True
+
+    return Progress()
+
+
+def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
+    """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    torch.set_num_threads(1)
+    spec = env_spec(cfg.env)
+    edges = training_edges(cfg.regime, cfg.n_envs)
+    hp = hyperparameters(spec) | cfg.hyperparameters
+
+    def factory(i: int):
+        return lambda: Monitor(make_env(spec, edges[i]))
+
+    venv = DummyVecEnv([factory(i) for i in range(cfg.n_envs)])
+    venv.seed(cfg.seed)
+    kwargs = dict(hp)
+    kwargs["batch_size"] = min(kwargs["batch_size"], kwargs["n_steps"] * cfg.n_envs)
+    kwargs["learning_rate"] = _linear(kwargs["learning_rate"])
+    kwargs["clip_range"] = _linear(kwargs["clip_range"])
+    if spec.recurrent:
+        from sb3_contrib import RecurrentPPO
+
+        model = RecurrentPPO("MlpLstmPolicy", venv, seed=cfg.seed, device="cpu", verbose=0,
+                             **kwargs)
+    else:
+        model = PPO("MlpPolicy", venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+    label = f"{cfg.env}/{cfg.regime}/seed{cfg.seed}"
+    callback = _progress_callback(cfg.steps, label) if progress else None
+    t0 = time.monotonic()
+    model.learn(cfg.steps, callback=callback)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.zip")
+    record = asdict(cfg) | {"hyperparameters": hp, "algo": "RecurrentPPO" if spec.recurrent
+                            else "PPO", "augmentation": spec.augmentation(),
+                            "period_ms": spec.period_ms, "train_seconds": time.monotonic() - t0}
+    (out / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    venv.close()
+    return out
+
+
+def load_config(run_dir: Path) -> TrainConfig:
+    """The training config saved in ``run_dir/config.json``."""
+    raw = json.loads((run_dir / "config.json").read_text())
+    return TrainConfig(env=raw["env"], regime=raw["regime"], seed=raw["seed"],
+                       steps=raw["steps"], n_envs=raw.get("n_envs", 8))

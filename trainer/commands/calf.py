@@ -1,0 +1,104 @@
+"""`pinfactory calf`: network-aware training and evaluation across deployment modes.
+
+    pinfactory calf train --regime full --env cartpole --seeds 0 1 2 --steps 150000 --out runs/full
+    pinfactory calf eval runs --episodes 50 --rt-episodes 3
+
+``train`` writes ``OUT/seed<N>/model.zip`` and ``config.json`` per seed. ``eval`` finds every
+trained run under DIR, evaluates it in each mode (virtual-clock episodes: ``--episodes``;
+real-time episodes, which take up to 10 s each on CartPole: ``--rt-episodes``), writes
+``eval.json`` per run and ``DIR/eval_summary.json``, and prints a table with the sim-to-real
+gap and its paired t-test across seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
+_ENVS = ("cartpole", "doorkey", "doorkey-5x5")
+_MODES = ("sim-clean", "sim-net", "sim-degraded", "rt-ethernet", "rt-wifi-normal",
+          "rt-wifi-degraded")
+MAX_EPISODES = 10_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``train`` and ``eval`` subcommands."""
+    sub = parser.add_subparsers(dest="calf_command", required=True)
+    t = sub.add_parser("train", help="train policies under a network regime")
+    t.add_argument("--regime", required=True, help=f"one of {', '.join(_REGIMES)}")
+    t.add_argument("--env", default="cartpole", help=f"one of {', '.join(_ENVS)}")
+    t.add_argument("--seeds", type=int, nargs="+", default=[0])
+    t.add_argument("--steps", type=int, default=150_000, help="environment steps per seed")
+    t.add_argument("--n-envs", type=int, default=8, help="vectorised environments")
+    t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    e = sub.add_parser("eval", help="evaluate trained policies across deployment modes")
+    e.add_argument("dir", help="directory holding trained runs (searched recursively)")
+    e.add_argument("--episodes", type=int, default=50, help="virtual-clock episodes per mode")
+    e.add_argument("--rt-episodes", type=int, default=3, help="real-time episodes per link")
+    e.add_argument("--rt-max-steps", type=int, default=None,
+                   help="cap on real-time episode length (default: the environment's own)")
+    e.add_argument("--modes", nargs="+", default=list(_MODES), help=f"of {', '.join(_MODES)}")
+    e.add_argument("--transport", default="udp", help="bridge transport: udp or tcp")
+
+
+def _check_choice(field: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{field}={value!r} is not one of {', '.join(allowed)}")
+
+
+def _check_range(field: str, value: int, low: int, high: int) -> None:
+    if not low <= value <= high:
+        raise ValueError(f"{field}={value} is outside the allowed range [{low}, {high}]")
+
+
+def validate(args: argparse.Namespace) -> None:
+    """Raise ValueError naming the field, the value and the limit for any bad argument."""
+    if args.calf_command == "train":
+        _check_choice("--regime", args.regime, _REGIMES)
+        _check_choice("--env", args.env, _ENVS)
+        _check_range("--steps", args.steps, 1, 10_000_000)
+        _check_range("--n-envs", args.n_envs, 1, 64)
+        if len(set(args.seeds)) != len(args.seeds):
+            raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
+        for s in args.seeds:
+            _check_range("--seeds", s, 0, 2**31 - 1)
+        return
+    _check_range("--episodes", args.episodes, 1, MAX_EPISODES)
+    _check_range("--rt-episodes", args.rt_episodes, 0, MAX_EPISODES)
+    if args.rt_max_steps is not None:
+        _check_range("--rt-max-steps", args.rt_max_steps, 1, 100_000)
+    for m in args.modes:
+        _check_choice("--modes", m, _MODES)
+    _check_choice("--transport", args.transport, ("udp", "tcp"))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``calf train`` or ``calf eval``; returns the exit status."""
+    validate(args)
+    from pathlib import Path
+
+    if args.calf_command == "train":
+        from trainer.calf.training import TrainConfig, train
+
+        out = Path(args.out)
+        for seed in args.seeds:
+            cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
+                              n_envs=args.n_envs)
+            print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
+                  flush=True)
+            path = train(cfg, out / f"seed{seed}", progress=not args.quiet)
+            print(f"  saved {path / 'model.zip'}", flush=True)
+        return 0
+
+    from trainer.calf.report import evaluate_tree
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise ValueError(f"dir={str(root)!r} is not a directory")
+    modes = tuple(m for m in args.modes if args.rt_episodes > 0 or not m.startswith("rt-"))
+    table = evaluate_tree(root, modes, args.episodes, args.rt_episodes, args.rt_max_steps,
+                          args.transport)
+    print(table)
+    return 0

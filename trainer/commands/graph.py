@@ -1,0 +1,75 @@
+"""`pinfactory graph`: run policy graphs and read their call traces.
+
+    pinfactory graph trace FILE [--png OUT]
+    pinfactory graph run CONFIG [--mode local|split] [--episodes N] [--seed S] [--trace OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="graph_command", required=True)
+    t = sub.add_parser("trace", help="print a call trace's call sequences; optionally plot it")
+    t.add_argument("file", help="JSON-lines call trace")
+    t.add_argument("--png", help="write a timeline of the active unit per step here")
+    t.add_argument("--max-calls", type=int, default=40, help="calls shown per episode")
+    r = sub.add_parser("run", help="run a graph config locally or split across device/desktop")
+    r.add_argument("config", help="graph TOML config (needs an [env] id)")
+    r.add_argument("--mode", choices=("local", "split"), default="local",
+                   help="split: desktop units in a server process behind the emulated link")
+    r.add_argument("--episodes", type=int, default=5)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--trace", help="write the call trace here (JSON lines)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.graph_command == "trace":
+        return _trace(args)
+    return _run(args)
+
+
+def _trace(args: argparse.Namespace) -> int:
+    from trainer.graph.trace import format_trace, plot_timeline, read_trace
+
+    events = read_trace(args.file)
+    print(format_trace(events, max_calls=args.max_calls))
+    if args.png:
+        print(f"timeline: {plot_timeline(events, args.png, title=args.file)}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from trainer.graph.config import load_config
+    from trainer.graph.deploy import deploy
+    from trainer.graph.trace import TraceWriter
+
+    cfg = load_config(args.config)
+    env_id = cfg.env.get("id")
+    if not env_id:
+        raise ValueError(f"{args.config}: [env] id is missing (needed by graph run)")
+    import gymnasium as gym
+
+    if str(env_id).startswith("MiniGrid"):
+        import minigrid  # noqa: F401  (registers the environments)
+    env = gym.make(env_id)
+    if cfg.env.get("image_only"):
+        from minigrid.wrappers import ImgObsWrapper
+
+        env = ImgObsWrapper(env)
+    with TraceWriter(args.trace, keep=False) as trace, \
+            deploy(cfg, args.config, mode=args.mode, trace=trace, seed=args.seed) as dep:
+        lat: list[float] = []
+        for ep in range(args.episodes):
+            res = dep.graph.run_episode(env, seed=args.seed + ep)
+            lat += res.latencies_s
+            print(f"episode {ep}: return {res.ret:.2f}, {res.steps} steps, "
+                  f"{res.fallbacks} fallbacks, {res.held_steps} held steps", flush=True)
+        ms = 1e3 * np.asarray(lat)
+        print(f"decision latency p50 {np.percentile(ms, 50):.1f} ms, "
+              f"p95 {np.percentile(ms, 95):.1f} ms over {ms.size} decisions")
+    env.close()
+    return 0

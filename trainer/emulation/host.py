@@ -1,0 +1,70 @@
+"""A Gymnasium environment as the host computer: its render is the screen the device captures,
+and the HID reports the device's gadget writes are its only input."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from device.hid.emulated import EmulatedGadgetEndpoint
+from device.hid.host import EmulatedHost
+from device.hid.mapping import KEY_LEFT, KEY_RIGHT
+
+
+@dataclass
+class GymHost:
+    """Steps `env` once per key press it receives; `key_actions` maps HID key codes to actions.
+
+    The host reads the gadget's FIFO (`endpoint`), exactly the bytes a real host's HID driver
+    would get, and never sees the device's actions directly.
+    """
+
+    env: gym.Env
+    fifo: Path
+    key_actions: dict[int, int] = field(default_factory=lambda: {KEY_LEFT: 0, KEY_RIGHT: 1})
+    seed: int = 0
+    returns: list[float] = field(default_factory=list)
+    steps: int = 0
+
+    def __post_init__(self) -> None:
+        from device.hid.descriptors import KEYBOARD
+
+        self.hid = EmulatedHost()
+        self.endpoint = EmulatedGadgetEndpoint(self.fifo, KEYBOARD, self.hid)
+        self.env.reset(seed=self.seed)
+        self._episode_return = 0.0
+        self._seen_events = 0
+
+    def render(self) -> np.ndarray:
+        return np.asarray(self.env.render())
+
+    def pump(self) -> int:
+        """Read the reports waiting in the gadget FIFO and apply each key press; returns steps."""
+        self.endpoint.poll()
+        stepped = 0
+        events = self.hid.events[self._seen_events:]
+        self._seen_events = len(self.hid.events)
+        for event in events:
+            if event.kind != "key_down" or event.code not in self.key_actions:
+                continue
+            _, reward, terminated, truncated, _ = self.env.step(self.key_actions[event.code])
+            self._episode_return += float(reward)
+            self.steps += 1
+            stepped += 1
+            if terminated or truncated:
+                self.returns.append(self._episode_return)
+                self._episode_return = 0.0
+                self.env.reset()
+        return stepped
+
+    def close(self) -> None:
+        self.endpoint.close()
+        self.env.close()
+
+
+def cartpole_host(fifo: Path, seed: int = 0, **kwargs: Any) -> GymHost:
+    return GymHost(gym.make("CartPole-v1", render_mode="rgb_array"), fifo, seed=seed, **kwargs)

@@ -1,0 +1,122 @@
+"""The whole split policy on one machine: a policy server process, an emulated device (capture,
+GL encoder, bridge client, HID gadget) and an emulated host, wired by real sockets and FIFOs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bridge import KeyStore, connect_tcp, generate_key
+from device.capture.source import DisplayMode, EmulatedDisplayPort
+from device.hid.descriptors import KEYBOARD
+from device.hid.gadget import HidGadgetWriter, open_node
+from device.hid.mapping import DiscreteKeyMapping
+from device.runtime import DeviceRuntime, Fallback
+from trainer.emulation.host import cartpole_host
+
+DEVICE_ID = "demo-device"
+
+
+@contextmanager
+def policy_server(run_dir: Path, mode: str, keys_file: Path | None = None,
+                  extra: list[str] | None = None, timeout_s: float = 60.0):
+    """Start `pinfactory serve` in its own process; yields its TCP port."""
+    with tempfile.TemporaryDirectory() as tmp:
+        ready = Path(tmp) / "port"
+        cmd = [sys.executable, "-m", "trainer.cli", "serve", str(run_dir), "--mode", mode,
+               "--port", "0", "--ready-file", str(ready), *(extra or [])]
+        if keys_file:
+            cmd += ["--keys", str(keys_file)]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            t_end = time.monotonic() + timeout_s
+            while not ready.exists() or not ready.read_text():
+                if proc.poll() is not None:
+                    raise RuntimeError(f"policy server exited: {proc.stderr.read().strip()}")
+                if time.monotonic() > t_end:
+                    raise RuntimeError("policy server did not start in time")
+                time.sleep(0.05)
+            yield int(ready.read_text())
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@dataclass
+class LoopResult:
+    mode: str
+    decisions: int
+    episodes: int
+    mean_return: float
+    latency_ms_p50: float
+    latency_ms_p95: float
+    bytes_per_decision: float
+    timeouts: int
+    stats: dict[str, Any]
+
+
+def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
+                        decisions: int, seed: int = 0, deadline_s: float = 0.1,
+                        display: DisplayMode | None = None,
+                        window_at: tuple[int, int] = (64, 48)) -> LoopResult:
+    """Play pixel CartPole through capture -> encoder -> bridge -> HID gadget -> host."""
+    from device.executors import open_bundle_executor
+
+    with tempfile.TemporaryDirectory() as tmp:
+        host = cartpole_host(Path(tmp) / "hidg0", seed=seed)
+        source = EmulatedDisplayPort(host.render, display or DisplayMode(1280, 720, 60.0),
+                                     window_at=window_at, realtime=False)
+        frame_h, frame_w = host.render().shape[:2]
+        crop = source.window_crop(frame_h, frame_w)
+        writer = HidGadgetWriter(KEYBOARD, open_node(host.fifo))
+        mapping = DiscreteKeyMapping()
+
+        def sink(action: Any) -> None:
+            for report in mapping(action):
+                writer.send(report)
+            host.pump()  # the host polls its HID endpoint
+
+        encoder = open_bundle_executor(bundle, "gl") if mode == "split" else None
+        connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID, key=key)
+        runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=deadline_s,
+                                fallback=Fallback("hold"), crop=crop)
+
+        async def main() -> None:
+            await runtime.connect_first()
+            await runtime.run(decisions)
+            await runtime.close()
+
+        try:
+            asyncio.run(main())
+        finally:
+            if encoder is not None:
+                encoder.close()
+            host.close()
+        s = runtime.stats.summary()
+        returns = host.returns or [float("nan")]
+        return LoopResult(mode, s["decisions"], len(host.returns),
+                          float(sum(returns) / len(returns)), s["latency_ms_p50"],
+                          s["latency_ms_p95"], s["bytes_per_decision"], s["timeouts"], s)
+
+
+def write_keys(directory: Path) -> tuple[Path, bytes]:
+    """A key store with one device key, as an operator provisions it."""
+    key = generate_key()
+    path = directory / "keys.json"
+    KeyStore({DEVICE_ID: key}).save(path)
+    os.chmod(path, 0o600)
+    return path, key

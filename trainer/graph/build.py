@@ -1,0 +1,73 @@
+"""Build local units from their UnitSpec: rule callables, SB3 models, torch modules."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any
+
+from trainer.graph.spec import UnitSpec
+from trainer.graph.units import RuleUnit, SB3Unit, TorchUnit, Unit
+
+
+def load_entry(entry: str) -> Any:
+    """Import ``"package.module:attribute"``."""
+    module_name, sep, attr = entry.partition(":")
+    if not sep or not attr:
+        raise ValueError(f"entry={entry!r} is not 'module:attribute'")
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"entry={entry!r} cannot be loaded ({exc})") from None
+
+
+def build_unit(spec: UnitSpec, base_dir: str | Path = ".") -> Unit:
+    """The local unit ``spec`` describes; paths in options are relative to ``base_dir``.
+
+    rule: ``entry`` is ``fn(obs, ctx)``, or a factory called with ``params`` (a table) that
+    returns one. sb3: ``path`` to a saved model and ``algo`` (PPO by default; sb3_contrib
+    algorithms by their name). torch: ``entry`` is a module factory called with ``params``,
+    ``weights`` an optional safetensors file. Any kind may name ``termination``, an entry
+    ``beta(obs) -> float`` used as the unit's learned termination.
+    """
+    unit = _build(spec, Path(base_dir))
+    if "termination" in spec.options:
+        unit.termination = load_entry(spec.options["termination"])
+    return unit
+
+
+def _build(spec: UnitSpec, base: Path) -> Unit:
+    opts = spec.options
+    if spec.kind == "rule":
+        fn = load_entry(_required(spec, "entry"))
+        if "params" in opts:
+            fn = fn(**opts["params"])
+        return RuleUnit(spec.name, fn)
+    if spec.kind == "sb3":
+        algo = _sb3_class(str(opts.get("algo", "PPO")))
+        model = algo.load(str(base / _required(spec, "path")), device="cpu")
+        return SB3Unit(spec.name, model, deterministic=bool(opts.get("deterministic", True)))
+    if spec.kind == "torch":
+        module = load_entry(_required(spec, "entry"))(**opts.get("params", {}))
+        if "weights" in opts:
+            from safetensors.torch import load_file
+
+            module.load_state_dict(load_file(str(base / opts["weights"])))
+        return TorchUnit(spec.name, module, deterministic=bool(opts.get("deterministic", True)))
+    raise ValueError(f"unit {spec.name!r}: kind={spec.kind!r} cannot be built locally")
+
+
+def _required(spec: UnitSpec, key: str) -> Any:
+    if key not in spec.options:
+        raise ValueError(f"unit {spec.name!r} (kind {spec.kind}) needs {key!r}")
+    return spec.options[key]
+
+
+def _sb3_class(name: str) -> Any:
+    import sb3_contrib
+    import stable_baselines3
+
+    for module in (stable_baselines3, sb3_contrib):
+        if hasattr(module, name):
+            return getattr(module, name)
+    raise ValueError(f"algo={name!r} is not a Stable-Baselines3 or sb3-contrib algorithm")

@@ -1,0 +1,111 @@
+"""Run a graph config locally or split across device and desktop.
+
+Split mode treats this process as the device: it runs the environment, the engine and every
+``placement = "device"`` unit. Desktop units run in a separate server process; each edge to
+them crosses real TCP on loopback through a CALF ``WallClockShim`` with the config's network
+preset. Local mode builds every unit in-process (no network).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from trainer.graph.build import build_unit
+from trainer.graph.config import GraphConfig
+from trainer.graph.engine import PolicyGraph
+from trainer.graph.remote import LoopThread, RemoteUnit
+from trainer.graph.trace import TraceWriter
+from trainer.graph.units import Unit
+
+Mode = Literal["local", "split"]
+
+
+@dataclass
+class Deployment:
+    """A running graph and what it holds open (server process, shim, connections)."""
+
+    graph: PolicyGraph
+    remotes: dict[str, RemoteUnit] = field(default_factory=dict)
+    shim: Any = None
+    _stack: ExitStack = field(default_factory=ExitStack)
+
+    def close(self) -> None:
+        """Close connections, the shim and the server process."""
+        self._stack.close()
+
+    def __enter__(self) -> Deployment:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def deploy(cfg: GraphConfig, config_path: str, *, mode: Mode = "local",
+           trace: TraceWriter | None = None, seed: int = 0) -> Deployment:
+    """Build the graph for ``mode``; use as a context manager so everything is torn down."""
+    if mode not in ("local", "split"):
+        raise ValueError(f"mode={mode!r} is not one of local, split")
+    spec = cfg.spec
+    desktop = [n for n, u in spec.units.items() if u.placement == "desktop"] if mode == "split" \
+        else []
+    units: dict[str, Unit] = {n: build_unit(u, cfg.base_dir) for n, u in spec.units.items()
+                              if n not in desktop}
+    dep = Deployment(graph=None)  # type: ignore[arg-type]
+    try:
+        if desktop:
+            _start_remote(dep, cfg, config_path, desktop, units, seed)
+        period = cfg.env.get("control_period_ms")
+        dep.graph = PolicyGraph(spec, units, trace=trace, seed=seed,
+                                control_period_s=None if period is None else period / 1e3,
+                                hold_action=cfg.env.get("hold", "last"))
+    except BaseException:
+        dep.close()
+        raise
+    return dep
+
+
+def _start_remote(dep: Deployment, cfg: GraphConfig, config_path: str, names: list[str],
+                  units: dict[str, Unit], seed: int) -> None:
+    from trainer.calf import WallClockShim, preset
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trainer.graph.serve", os.fspath(config_path),
+         "--units", ",".join(names)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    dep._stack.callback(_stop, proc)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if not line.startswith("PORT "):
+        raise RuntimeError(f"unit server for {', '.join(names)} did not start (said {line!r})")
+    port = int(line.split()[1])
+    loop = LoopThread()
+    dep._stack.callback(loop.close)
+    edge = preset(cfg.network.get("preset", "wifi-normal"))
+    shim = WallClockShim(("127.0.0.1", port), edge, seed=cfg.network.get("seed", seed))
+    host, shim_port = loop.call(shim.start(), 10.0)
+    dep._stack.callback(lambda: loop.call(shim.close(), 10.0))
+    dep.shim = shim
+    for name in names:
+        deadline = cfg.spec.units[name].deadline_ms
+        remote = RemoteUnit(name, cfg.spec, loop,
+                            deadline_s=None if deadline is None else deadline / 1e3)
+        remote.connect(host, shim_port)
+        dep._stack.callback(remote.close)
+        dep.remotes[name] = remote
+        units[name] = remote
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.stdin:
+        proc.stdin.close()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        proc.wait(5)

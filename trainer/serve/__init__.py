@@ -1,0 +1,1 @@
+"""The policy server: exported policy heads answering many devices at once."""
