@@ -22,8 +22,8 @@ from trainer.miniconv import MiniConvEncoder
 
 
 def throughput(repeats: int) -> list[dict]:
-    from stable_baselines3.common.torch_layers import NatureCNN
     import gymnasium as gym
+    from stable_baselines3.common.torch_layers import NatureCNN
 
     rows = []
     rng = np.random.default_rng(0)
@@ -37,15 +37,15 @@ def throughput(repeats: int) -> list[dict]:
             enc.load_weights(weights)
             ref = NumpyExecutor(spec, weights)
             with torch.no_grad():
-                t_torch = median_seconds(lambda: enc.encode_uint8(x), repeats)
-            t_numpy = median_seconds(lambda: ref.encode_stack(obs), repeats)
+                t_torch = median_seconds(lambda e=enc, v=x: e.encode_uint8(v), repeats)
+            t_numpy = median_seconds(lambda r=ref, o=obs: r.encode_stack(o), repeats)
             rows.append({"encoder": preset, "input": f"{size}x{size}x9", "macs": spec.macs,
                          "torch_fps": 1 / t_torch, "numpy_fps": 1 / t_numpy,
                          "numpy_over_torch": t_torch / t_numpy})
         space = gym.spaces.Box(0, 255, (9, size, size), np.uint8)
         cnn = NatureCNN(space, features_dim=512).eval()
         with torch.no_grad():
-            t_cnn = median_seconds(lambda: cnn(x), repeats)
+            t_cnn = median_seconds(lambda c=cnn, v=x: c(v), repeats)
         rows.append({"encoder": "nature-cnn (torch, +linear)", "input": f"{size}x{size}x9",
                      "macs": nature_cnn_macs((9, size, size)), "torch_fps": 1 / t_cnn,
                      "numpy_fps": None, "numpy_over_torch": None})

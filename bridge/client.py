@@ -32,12 +32,16 @@ logger = logging.getLogger(__name__)
 _CLOSED = object()
 
 
+_MAX_ABANDONED = 4096
+
+
 class Connection:
     """One authenticated link to a server, whatever the transport.
 
     ``request`` sends a DATA packet and returns the matching ACTION; many requests may be
     in flight at once (they are matched by stream id and sequence number). Every other
-    packet, and ACTIONs nobody is waiting for, are returned by ``recv``. Heartbeat probes
+    packet, and ACTIONs nobody is waiting for, are returned by ``recv`` (except late ACTIONs
+    of requests that timed out: those are dropped and counted in ``late_actions``). Heartbeat probes
     from the server are answered automatically.
     """
 
@@ -55,6 +59,9 @@ class Connection:
         self._loop = asyncio.get_running_loop()
         self._inbox: asyncio.Queue = asyncio.Queue()
         self._pending: dict[tuple[int, int], asyncio.Future[Action]] = {}
+        # Requests that timed out, oldest first: their late ACTIONs are counted and dropped.
+        self._abandoned: dict[tuple[int, int], bool] = {}
+        self.late_actions = 0
         self._closed = False
         self._lost: asyncio.Future[None] = self._loop.create_future()
         self._writable: asyncio.Future[None] | None = None
@@ -99,6 +106,10 @@ class Connection:
         finally:
             if self._pending.get(key) is reply:
                 del self._pending[key]
+                if reply.cancelled() or not reply.done():  # timed out or cancelled
+                    self._abandoned[key] = True
+                    if len(self._abandoned) > _MAX_ABANDONED:
+                        del self._abandoned[next(iter(self._abandoned))]
 
     async def close(self, reason: str = "") -> None:
         """Say BYE, close the transport and wait until it is gone."""
@@ -124,6 +135,10 @@ class Connection:
             if reply is not None:
                 if not reply.done():
                     reply.set_result(packet)
+                return
+            if self._abandoned.pop((packet.stream_id, packet.seq), False):
+                # Its request gave up (deadline passed): count it, never queue it unread.
+                self.late_actions += 1
                 return
         elif kind is Heartbeat and not packet.echo:
             self._write(encode(Heartbeat(packet.t_ns, echo=True)))

@@ -57,11 +57,16 @@ class ModeResult:
     successes: list[bool] = field(default_factory=list)
     latencies_ms: list[float] = field(default_factory=list)
 
-    def summary(self) -> dict[str, float]:
-        lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+    def summary(self) -> dict[str, float | None]:
+        """Mean return and success; latency percentiles (None if no decision was timed)."""
+        lat = np.asarray(self.latencies_ms)
+
+        def pct(q: float) -> float | None:
+            return float(np.percentile(lat, q)) if lat.size else None
+
         return {"return": float(np.mean(self.returns)), "success": float(np.mean(self.successes)),
-                "episodes": len(self.returns), "latency_p50_ms": float(np.percentile(lat, 50)),
-                "latency_p95_ms": float(np.percentile(lat, 95))}
+                "episodes": len(self.returns), "latency_p50_ms": pct(50),
+                "latency_p95_ms": pct(95), "decisions_timed": int(lat.size)}
 
 
 def evaluate_sim(runner: PolicyRunner, spec: EnvSpec, edge: EdgeModel, episodes: int,

@@ -16,6 +16,11 @@ MODE_LABELS = {"sim-clean": "Sim-Clean", "sim-net": "Sim+Net", "sim-degraded": "
                "rt-wifi-degraded": "Wi-Fi-D"}
 
 
+def _median(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.median(known)) if known else None
+
+
 def summarise(evals: list[dict[str, Any]], metric: str = "return") -> dict[str, Any]:
     """Group per-run evaluations (``{"config", "modes"}``) by env and regime, seeds paired."""
     groups: dict[tuple[str, str], dict[int, dict]] = defaultdict(dict)
@@ -32,8 +37,8 @@ def summarise(evals: list[dict[str, Any]], metric: str = "return") -> dict[str, 
             p50 = [by_seed[s][mode]["latency_p50_ms"] for s in seeds if mode in by_seed[s]]
             p95 = [by_seed[s][mode]["latency_p95_ms"] for s in seeds if mode in by_seed[s]]
             entry = {"mean": float(np.mean(vals)), "std": float(np.std(vals)),
-                     "per_seed": vals, "latency_p50_ms": float(np.median(p50)),
-                     "latency_p95_ms": float(np.median(p95)),
+                     "per_seed": vals, "latency_p50_ms": _median(p50),
+                     "latency_p95_ms": _median(p95),
                      "episodes": [by_seed[s][mode]["episodes"] for s in seeds
                                   if mode in by_seed[s]]}
             if mode != "sim-clean" and "sim-clean" in modes:
@@ -72,7 +77,7 @@ def latency_table(summary: dict[str, Any], modes: list[str]) -> str:
         row = [key.split("/", 1)[1]]
         for m in modes:
             e = cell["modes"].get(m)
-            row.append("-" if e is None else
+            row.append("-" if e is None or e["latency_p50_ms"] is None else
                        f"{e['latency_p50_ms']:.0f} / {e['latency_p95_ms']:.0f} ms")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)

@@ -1,0 +1,136 @@
+"""Flashing to a file-backed target, and the refusals on fake /proc/mounts and /sys trees."""
+
+import json
+import os
+
+import pytest
+
+from firmware import flash
+from firmware.image import manifest_path, sha256_file
+
+MiB = 1 << 20
+
+
+@pytest.fixture
+def image(tmp_path):
+    path = tmp_path / "pf.img"
+    path.write_bytes(os.urandom(MiB) + bytes(MiB // 2 + 123))
+    return path
+
+
+def fake_sys(root, disk, parts=(), removable="1", devnum="8:16"):
+    d = root / "block" / disk
+    d.mkdir(parents=True)
+    (d / "removable").write_text(removable + "\n")
+    for p in parts:
+        (d / p).mkdir()
+        (d / p / "partition").write_text("1\n")
+    (root / "dev/block").mkdir(parents=True, exist_ok=True)
+    os.symlink(d, root / "dev/block" / devnum)
+    return root
+
+
+def test_flash_to_file_target_writes_and_verifies(tmp_path, image):
+    target = tmp_path / "card.bin"
+    seen = []
+    digest = flash.flash(
+        image, target, allow_file=True, chunk_size=256 * 1024, progress=seen.append
+    )
+    assert digest == sha256_file(image) and target.read_bytes() == image.read_bytes()
+    assert sum(seen) == image.stat().st_size and len(seen) == 7
+
+
+def test_existing_larger_file_target_is_truncated_to_the_image(tmp_path, image):
+    target = tmp_path / "card.bin"
+    target.write_bytes(b"x" * (3 * MiB))
+    flash.flash(image, target, allow_file=True, progress=lambda n: None)
+    assert target.read_bytes() == image.read_bytes()
+
+
+def test_regular_file_needs_file_target(tmp_path, image):
+    target = tmp_path / "card.bin"
+    target.write_bytes(b"keep")
+    with pytest.raises(ValueError, match="not a block device.*--file-target"):
+        flash.flash(image, target, progress=lambda n: None)
+    assert target.read_bytes() == b"keep"
+    with pytest.raises(ValueError, match="the image itself"):
+        flash.flash(image, image, allow_file=True)
+    with pytest.raises(ValueError, match="not a block device"):
+        flash.flash(image, tmp_path, allow_file=True)
+
+
+def test_manifest_mismatch_is_refused(tmp_path, image):
+    mpath = manifest_path(image)
+    assert mpath.name == "pf.img.manifest.json"
+    mpath.write_text(json.dumps({"image": {"sha256": "0" * 64}}))
+    target = tmp_path / "card.bin"
+    with pytest.raises(ValueError, match="does not match"):
+        flash.flash(image, target, allow_file=True)
+    assert not target.exists()
+    mpath.write_text(json.dumps({"image": {"sha256": sha256_file(image)}}))
+    flash.flash(image, target, allow_file=True, progress=lambda n: None)
+
+
+def test_missing_image(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        flash.flash(tmp_path / "none.img", tmp_path / "t", allow_file=True)
+
+
+def test_mounted_partition_is_refused(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "sdx", parts=["sdx1", "sdx2"])
+    mounts = tmp_path / "mounts"
+    mounts.write_text("/dev/sda1 / ext4 rw 0 0\n/dev/sdx2 /media/my\\040card vfat rw 0 0\n")
+    problems = flash.target_problems("sdx", sys_root=sys_root, proc_mounts=mounts, system_paths=())
+    assert problems == ["sdx2 is mounted on /media/my card"]
+    mounts.write_text("/dev/sda1 / ext4 rw 0 0\n")
+    assert (
+        flash.target_problems("sdx", sys_root=sys_root, proc_mounts=mounts, system_paths=()) == []
+    )
+
+
+def test_system_disk_by_mount_and_by_st_dev(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "sdy", parts=["sdy1", "sdy2"])
+    dev = os.stat(tmp_path).st_dev
+    os.unlink(sys_root / "dev/block/8:16")
+    os.symlink(sys_root / "block/sdy/sdy2", sys_root / f"dev/block/{os.major(dev)}:{os.minor(dev)}")
+    assert flash.system_disks([tmp_path], sys_root) == {"sdy"}
+    mounts = tmp_path / "mounts"
+    mounts.write_text("/dev/sdy1 /boot/firmware vfat rw 0 0\n")
+    problems = flash.target_problems(
+        "sdy", sys_root=sys_root, proc_mounts=mounts, system_paths=[tmp_path]
+    )
+    assert problems[0] == "system disk: sdy1 is mounted on /boot/firmware"
+    assert problems[1].startswith("sdy holds the running system")
+
+
+def test_non_removable_disk_is_refused(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "nvme0n1", removable="0")
+    mounts = tmp_path / "mounts"
+    mounts.write_text("")
+    (problem,) = flash.target_problems(
+        "nvme0n1", sys_root=sys_root, proc_mounts=mounts, system_paths=()
+    )
+    assert "not removable" in problem
+
+
+def test_disk_of_devnum_maps_partitions_to_their_disk(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "mmcblk0", parts=["mmcblk0p1"], devnum="179:0")
+    os.symlink(sys_root / "block/mmcblk0/mmcblk0p1", sys_root / "dev/block/179:1")
+    assert flash.disk_of_devnum(179, 0, sys_root) == "mmcblk0"
+    assert flash.disk_of_devnum(179, 1, sys_root) == "mmcblk0"
+    assert flash.partitions("mmcblk0", sys_root) == ["mmcblk0p1"]
+    with pytest.raises(RuntimeError, match="179:9"):
+        flash.disk_of_devnum(179, 9, sys_root)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="creating a block device node needs root")
+def test_block_device_node_is_checked_unless_forced(tmp_path, image):
+    sys_root = fake_sys(tmp_path / "sys", "sdz", parts=["sdz1"], devnum="7:200")
+    node = tmp_path / "sdz"
+    os.mknod(node, 0o600 | 0o060000, os.makedev(7, 200))  # S_IFBLK; never opened
+    mounts = tmp_path / "mounts"
+    mounts.write_text("/dev/sdz1 /mnt vfat rw 0 0\n")
+    kw = dict(sys_root=sys_root, proc_mounts=mounts, system_paths=())
+    with pytest.raises(ValueError, match=r"sdz1 is mounted on /mnt \(--force to override\)"):
+        flash.check_target(node, image, **kw)
+    flash.check_target(node, image, force=True, **kw)

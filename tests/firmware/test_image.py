@@ -1,0 +1,195 @@
+"""Image build parts that need no Debian mirror: overlay, layout, sfdisk, manifest, wheel."""
+
+import json
+import shutil
+import subprocess
+import tarfile
+import zipfile
+
+import pytest
+
+from firmware import image
+from firmware.image import MIB, SECTOR, compute_layout, sfdisk_script
+
+UNITS = ["pinfactory-device.service", "pinfactory-firstboot.service", "pinfactory-gadget.service"]
+
+
+def test_overlay_tarball_contents_and_reproducibility(tmp_path):
+    a = image.write_overlay_tarball(tmp_path / "a.tar.gz")
+    b = image.write_overlay_tarball(tmp_path / "b.tar.gz")
+    assert a.read_bytes() == b.read_bytes()
+    with tarfile.open(a) as tar:
+        members = {m.name: m for m in tar.getmembers()}
+        assert {
+            "boot/firmware/pinfactory-config.txt",
+            "boot/firmware/pinfactory-firstboot.example.toml",
+            "etc/pinfactory/device.toml",
+            "etc/modules-load.d/pinfactory.conf",
+            "etc/udev/rules.d/90-pinfactory.rules",
+            *(f"etc/systemd/system/{u}" for u in UNITS),
+        } <= set(members)
+        wants = members["etc/systemd/system/sysinit.target.wants/pinfactory-gadget.service"]
+        assert wants.issym() and wants.linkname == "/etc/systemd/system/pinfactory-gadget.service"
+        assert members["etc/systemd/system/multi-user.target.wants/pinfactory-device.service"]
+        assert all(m.uid == 0 and m.mtime == 0 for m in members.values())
+        snippet = tar.extractfile("boot/firmware/pinfactory-config.txt").read().decode()
+        assert "dtoverlay=dwc2,dr_mode=peripheral" in snippet
+        unit = tar.extractfile("etc/systemd/system/pinfactory-firstboot.service").read().decode()
+        assert "-m firmware.firstboot" in unit
+
+
+def test_apply_overlay_into_a_root_dir(tmp_path):
+    image.apply_overlay(tmp_path)
+    image.apply_overlay(tmp_path)  # idempotent: existing links and files replaced
+    link = tmp_path / "etc/systemd/system/sysinit.target.wants/pinfactory-firstboot.service"
+    assert link.is_symlink()
+    assert (tmp_path / "etc/pinfactory/device.toml").read_bytes() == (
+        image.DATA / "device.example.toml"
+    ).read_bytes()
+
+
+def test_layout_is_aligned_and_sized():
+    layout = compute_layout(root_bytes=1000 * MIB + 1, disk_id=0xDEADBEEF)
+    assert layout.boot.start * SECTOR == 4 * MIB and layout.boot.nbytes == 256 * MIB
+    assert layout.boot.type == 0x0C and layout.boot.bootable
+    assert layout.root.start == layout.boot.start + layout.boot.size
+    assert layout.root.nbytes == 1004 * MIB  # rounded up to 4 MiB
+    assert layout.image_size == (4 + 256 + 1004) * MIB
+    assert layout.partuuid(2) == "deadbeef-02"
+    with pytest.raises(ValueError, match="boot_bytes"):
+        compute_layout(10 * MIB, boot_bytes=MIB)
+
+
+def test_sfdisk_script_text():
+    layout = compute_layout(root_bytes=64 * MIB, boot_bytes=64 * MIB, disk_id=0x1234)
+    assert sfdisk_script(layout) == (
+        "label: dos\nlabel-id: 0x00001234\nunit: sectors\nsector-size: 512\n\n"
+        "start=8192, size=131072, type=c, bootable\n"
+        "start=139264, size=131072, type=83\n"
+    )
+
+
+def test_boot_files_name_the_root_partition():
+    layout = compute_layout(64 * MIB, disk_id=0xA1B2C3D4)
+    assert "root=PARTUUID=a1b2c3d4-02 " in image.cmdline(layout)
+    assert image.fstab(layout).splitlines()[1].startswith("PARTUUID=a1b2c3d4-01 /boot/firmware")
+    cfg = image.boot_config("vmlinuz-6.1.0-1-arm64", "initrd.img-6.1.0-1-arm64")
+    assert "kernel=vmlinuz-6.1.0-1-arm64\n" in cfg and "arm_64bit=1" in cfg
+    assert "initramfs initrd.img-6.1.0-1-arm64 followkernel" in cfg and "dtoverlay=dwc2" in cfg
+
+
+def test_manifest_records_hashes_and_packages(tmp_path):
+    img = tmp_path / "x.img"
+    img.write_bytes(b"abc")
+    text = "python3\t3.11.2-1+b1\nraspi-firmware\t1:1.20230405-1\n\n"
+    packages = image.parse_dpkg_query(text)
+    assert packages == {"python3": "3.11.2-1+b1", "raspi-firmware": "1:1.20230405-1"}
+    layout = compute_layout(MIB, disk_id=1)
+    path = image.write_manifest(img, packages, layout, files={"boot/a": "00"}, extra={"k": 1})
+    doc = json.loads(path.read_text())
+    assert path.name == "x.img.manifest.json"
+    assert doc["image"] == {
+        "file": "x.img",
+        "size": 3,
+        "sha256": "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad",
+    }
+    assert doc["packages"]["python3"] == "3.11.2-1+b1" and doc["k"] == 1
+    assert [p["partuuid"] for p in doc["partitions"]] == ["00000001-01", "00000001-02"]
+
+
+def test_install_wheel_lays_out_dist_packages_and_script(tmp_path):
+    whl = tmp_path / "pinfactory-0.1.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as zf:
+        zf.writestr("firmware/__init__.py", "")
+        zf.writestr("pinfactory-0.1.0.dist-info/RECORD", "")
+    root = tmp_path / "root"
+    for v in ("3.9", "3.11"):
+        (root / f"usr/lib/python{v}").mkdir(parents=True)
+    py = image.python_version(root)
+    assert py == "3.11"
+    image.install_wheel(whl, root, py)
+    site = root / "usr/local/lib/python3.11/dist-packages"
+    assert (site / "firmware/__init__.py").exists()
+    assert (site / "pinfactory-0.1.0.dist-info/INSTALLER").exists()
+    script = (root / "usr/local/bin/pinfactory").read_text()
+    assert script.startswith("#!/usr/bin/python3\n") and "from trainer.cli import main" in script
+
+
+def test_missing_tools_are_named(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(RuntimeError, match=r"mmdebstrap \(mmdebstrap\)"):
+        image.check_tools(tmp_path)
+
+
+@pytest.mark.skipif(
+    not all(shutil.which(t) for t in ("sfdisk", "mkfs.vfat", "mcopy", "mke2fs")),
+    reason="needs fdisk, dosfstools, mtools, e2fsprogs",
+)
+def test_assemble_a_small_image_without_loop_mounts(tmp_path):
+    boot_dir, root_dir = tmp_path / "boot", tmp_path / "root"
+    boot_dir.mkdir()
+    (boot_dir / "config.txt").write_text("arm_64bit=1\n")
+    (root_dir / "etc").mkdir(parents=True)
+    (root_dir / "etc/hostname").write_text("pf\n")
+    layout = compute_layout(root_bytes=8 * MIB, boot_bytes=40 * MIB, disk_id=0xCAFE)
+    boot_fs, root_fs, img = tmp_path / "b.vfat", tmp_path / "r.ext4", tmp_path / "pf.img"
+    image.make_vfat(boot_fs, layout.boot.nbytes, boot_dir)
+    image.make_ext4(root_fs, layout.root.nbytes, root_dir)
+    image.assemble(img, layout, boot_fs, root_fs)
+    dump = subprocess.run(["sfdisk", "--json", str(img)], capture_output=True, text=True)
+    table = json.loads(dump.stdout)["partitiontable"]
+    assert table["id"] == "0x0000cafe"
+    assert [(p["start"], p["size"], p["type"]) for p in table["partitions"]] == [
+        (layout.boot.start, layout.boot.size, "c"),
+        (layout.root.start, layout.root.size, "83"),
+    ]
+    # mtools reads the FAT partition straight out of the image at its offset.
+    out = subprocess.run(
+        ["mtype", "-i", f"{img}@@{layout.boot.offset}", "::config.txt"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert out.stdout == "arm_64bit=1\n"
+    with open(img, "rb") as fh:
+        fh.seek(layout.root.offset + 1024 + 0x38)
+        assert fh.read(2) == b"\x53\xef"  # ext4 superblock magic at its place in partition 2
+
+
+def fake_rootfs(root, dtbs=("bcm2837-rpi-zero-2-w.dtb", "bcm2837-rpi-3-b.dtb")):
+    v = "6.1.0-9-arm64"
+    for rel in ("usr/lib/raspi-firmware/start.elf", f"boot/vmlinuz-{v}", f"boot/initrd.img-{v}"):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(rel.encode())
+    broadcom = root / f"usr/lib/linux-image-{v}/broadcom"
+    broadcom.mkdir(parents=True)
+    for d in dtbs:
+        (broadcom / d).write_bytes(b"dtb")
+    return root
+
+
+def test_populate_boot_from_a_rootfs(tmp_path):
+    rootfs, boot = fake_rootfs(tmp_path / "root"), tmp_path / "boot"
+    layout = compute_layout(64 * MIB, disk_id=0xABCDEF01)
+    dtbs = image.populate_boot(rootfs, boot, layout)
+    assert dtbs == ["bcm2837-rpi-3-b.dtb", "bcm2837-rpi-zero-2-w.dtb"]
+    assert {p.name for p in boot.iterdir()} >= {
+        "start.elf", "vmlinuz-6.1.0-9-arm64", "initrd.img-6.1.0-9-arm64", "config.txt",
+        "cmdline.txt", "pinfactory-config.txt", "pinfactory-firstboot.example.toml", *dtbs,
+    }  # fmt: skip
+    assert "kernel=vmlinuz-6.1.0-9-arm64" in (boot / "config.txt").read_text()
+    assert "PARTUUID=abcdef01-02" in (boot / "cmdline.txt").read_text()
+    other = fake_rootfs(tmp_path / "other", dtbs=("bcm2837-rpi-3-b.dtb",))
+    with pytest.raises(RuntimeError, match="bcm2837-rpi-zero-2-w.dtb not in"):
+        image.populate_boot(other, tmp_path / "boot2", layout)
+
+
+def test_initramfs_hook_is_installed_by_mmdebstrap(tmp_path):
+    hook = image.DATA / "initramfs/pinfactory"
+    assert hook.stat().st_mode & 0o111
+    assert subprocess.run(["sh", "-n", str(hook)]).returncode == 0
+    assert subprocess.run(["sh", str(hook), "prereqs"], capture_output=True).returncode == 0
+    mkdir, copy = image.mmdebstrap_hooks()
+    assert copy == f"--essential-hook=copy-in {hook} /etc/initramfs-tools/hooks"
+    # The first hook is shell that mmdebstrap runs with the rootfs as $1.
+    subprocess.run(["sh", "-c", mkdir.removeprefix("--essential-hook="), "sh", str(tmp_path)],
+                   check=True)  # fmt: skip
+    assert (tmp_path / "etc/initramfs-tools/conf.d/pinfactory.conf").read_text() == "MODULES=list\n"

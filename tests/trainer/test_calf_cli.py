@@ -1,0 +1,66 @@
+"""`pinfactory calf` argument handling: parsing, validation messages, a light import."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from trainer.commands import calf
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    calf.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_train_defaults_parse() -> None:
+    args = parse(["train", "--regime", "full", "--out", "x", "--seeds", "0", "1", "2"])
+    assert (args.regime, args.env, args.seeds, args.steps) == ("full", "cartpole", [0, 1, 2],
+                                                                150_000)
+    calf.validate(args)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["train", "--regime", "wifi", "--out", "x"], "--regime='wifi' is not one of"),
+        (["train", "--regime", "full", "--env", "pong", "--out", "x"], "--env='pong'"),
+        (["train", "--regime", "full", "--steps", "0", "--out", "x"],
+         "--steps=0 is outside the allowed range [1, 10000000]"),
+        (["train", "--regime", "full", "--seeds", "1", "1", "--out", "x"], "repeats a seed"),
+        (["train", "--regime", "full", "--seeds", "-3", "--out", "x"], "--seeds=-3"),
+        (["eval", "d", "--episodes", "0"], "--episodes=0 is outside the allowed range"),
+        (["eval", "d", "--rt-max-steps", "0"], "--rt-max-steps=0"),
+        (["eval", "d", "--modes", "sim-mars"], "--modes='sim-mars' is not one of"),
+        (["eval", "d", "--transport", "quic"], "--transport='quic'"),
+    ],
+)
+def test_bad_arguments_name_field_value_and_limit(argv: list[str], needle: str) -> None:
+    with pytest.raises(ValueError) as err:
+        calf.run(parse(argv))
+    assert needle in str(err.value)
+
+
+def test_eval_of_a_missing_directory_is_a_value_error(tmp_path) -> None:
+    with pytest.raises(ValueError, match="is not a directory"):
+        calf.run(parse(["eval", str(tmp_path / "nope")]))
+    with pytest.raises(ValueError, match="holds no trained runs"):
+        calf.run(parse(["eval", str(tmp_path), "--rt-episodes", "0"]))
+
+
+def test_subcommand_is_required() -> None:
+    with pytest.raises(SystemExit):
+        parse([])
+
+
+def test_module_import_is_light() -> None:
+    code = ("import sys, argparse; from trainer.commands import calf; "
+            "calf.add_arguments(argparse.ArgumentParser()); "
+            "print(any(m in sys.modules for m in ('torch', 'stable_baselines3', 'gymnasium')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

@@ -1,0 +1,66 @@
+"""Training regimes, environment specs and the state codec on the bridge."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bridge import Data, FeatureMap, decode_payload, encode
+from trainer.calf import ConstantDelay, NoLoss, NormalDelay, preset
+from trainer.calf.envs import ENV_SPECS, env_spec, make_env
+from trainer.calf.training import TRAIN_REGIMES, TrainConfig, training_edges
+from trainer.calf.wire import decode_state, encode_state
+
+
+def test_each_regime_builds_its_links() -> None:
+    for name in TRAIN_REGIMES:
+        edges = training_edges(name, 4)
+        assert len(edges) == 4
+    base = training_edges("baseline", 1)[0].uplink
+    assert isinstance(base.delay, ConstantDelay) and base.delay.ms == 0
+    assert isinstance(base.loss, NoLoss)
+    assert training_edges("delay-only", 1)[0].uplink.delay == ConstantDelay(50.0)
+    assert training_edges("stochastic", 1)[0].uplink.delay == NormalDelay(0.0, 40.0)
+    assert training_edges("loss-only", 1)[0].uplink.loss.loss_rate == pytest.approx(0.10)
+
+
+def test_full_regime_mixes_links_with_degraded_wifi_most() -> None:
+    edges = training_edges("full", 8)
+    degraded = preset("wifi-degraded")
+    assert sum(e == degraded for e in edges) == 4
+    assert preset("wifi-normal") in edges and preset("ethernet-clean") in edges
+
+
+def test_unknown_regime_and_bad_config_are_rejected() -> None:
+    with pytest.raises(ValueError, match="regime='wifi'"):
+        training_edges("wifi", 1)
+    with pytest.raises(ValueError, match="steps=0"):
+        TrainConfig(env="cartpole", regime="full", seed=0, steps=0)
+    with pytest.raises(ValueError, match="env='pong'"):
+        TrainConfig(env="pong", regime="full", seed=0, steps=10)
+
+
+@pytest.mark.parametrize("name", sorted(ENV_SPECS))
+def test_env_observation_carries_the_augmentation(name: str) -> None:
+    spec = env_spec(name)
+    env = make_env(spec, preset("wifi-degraded"))
+    obs, _ = env.reset(seed=3)
+    base = int(np.prod(env.env.observation_space.shape))
+    n_act = int(env.env.action_space.n)
+    expected = base * spec.frame_stack + n_act * spec.action_history + int(spec.age_feature)
+    assert obs.shape == (expected,) and env.observation_space.contains(obs)
+    obs, *_ = env.step(1)
+    assert obs[base * spec.frame_stack:][:n_act * spec.action_history].sum() == 1.0
+
+
+def test_state_codec_is_lossless_through_a_packet() -> None:
+    state = np.array([0.1, -2.5, 3e-8, 1e6], dtype=np.float32)
+    packet = Data(7, 3, encode_state(state))
+    wire = bytes(encode(packet))
+    decoded = decode_payload(wire[0], memoryview(wire)[5:])
+    np.testing.assert_array_equal(decode_state(decoded.body), state)
+
+
+def test_state_codec_rejects_quantised_features() -> None:
+    with pytest.raises(ValueError, match="not a raw float32 state"):
+        decode_state(FeatureMap(np.zeros((1, 2, 2), np.uint8), 0.5))
