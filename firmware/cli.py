@@ -1,7 +1,12 @@
-"""``python -m firmware {setup,teardown,rebind} --config device.toml``: the gadget service.
+"""``pinfactory firmware {setup,teardown,rebind,build,flash}``: the edge image and its gadget.
 
-Exits non-zero with one clear line on error. The systemd unit ``pinfactory-gadget.service``
-runs ``setup`` on start and ``teardown`` on stop.
+``setup``/``teardown``/``rebind`` manage the configfs USB gadget (the systemd unit
+``pinfactory-gadget.service`` runs ``python -m firmware setup`` on start and ``teardown`` on
+stop); ``build`` makes the SD-card image (or, with ``--overlay-only``, a tarball of the
+pinfactory files for Raspberry Pi OS); ``flash`` writes an image to a removable disk.
+
+This module imports only the standard library at top level: the project CLI imports it when
+it builds its parser.
 """
 
 from __future__ import annotations
@@ -10,29 +15,121 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from device.usb.identity import GadgetConfigError, load_gadget_config
-from firmware import gadget
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the firmware actions as sub-parsers of ``parser``."""
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    for name, help_text in [
+        ("setup", "create and bind the USB gadget"),
+        ("teardown", "unbind and remove the USB gadget"),
+        ("rebind", "unbind and bind the gadget again"),
+    ]:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--config", required=True, help="device TOML file with a [gadget] table")
+        p.add_argument("--root", help="configfs mount point (default /sys/kernel/config)")
+        if name != "teardown":
+            p.add_argument("--udc-dir", help="UDC class dir (default /sys/class/udc)")
+
+    b = sub.add_parser("build", help="build the SD-card image for the Pi Zero 2 W")
+    b.add_argument("--out", default="build/pinfactory.img", help="image (or tarball) to write")
+    b.add_argument(
+        "--overlay-only",
+        action="store_true",
+        help="only write a tarball of the pinfactory overlay (for Raspberry Pi OS)",
+    )
+    b.add_argument("--work-dir", default=None, help="scratch directory (default: next to --out)")
+    b.add_argument("--suite", default="bookworm", help="Debian suite")
+    b.add_argument("--mirror", default="http://deb.debian.org/debian", help="Debian mirror")
+    b.add_argument("--wheel", default=None, help="pinfactory wheel (default: build from source)")
+    b.add_argument("--source", default=".", help="project source tree for the wheel")
+    b.add_argument("--keep-work", action="store_true", help="keep the rootfs after the build")
+    b.add_argument(
+        "--reuse-rootfs", action="store_true", help="reuse a kept rootfs instead of mmdebstrap"
+    )
+
+    f = sub.add_parser("flash", help="write an image to an SD card, then verify it")
+    f.add_argument("image", help="image file (IMAGE.manifest.json next to it is checked)")
+    f.add_argument("--device", required=True, help="target block device, e.g. /dev/sdb")
+    f.add_argument(
+        "--force",
+        action="store_true",
+        help="write even to a mounted, system or non-removable disk",
+    )
+    f.add_argument(
+        "--file-target",
+        action="store_true",
+        help="allow a regular file as the target (for tests and image copies)",
+    )
+    f.add_argument("--chunk-mib", type=int, default=4, help="write size in MiB")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the chosen firmware action; errors are ValueError, FileNotFoundError, RuntimeError."""
+    if args.action in ("setup", "teardown", "rebind"):
+        return _gadget(args)
+    if args.action == "build":
+        from firmware import image
+
+        if args.overlay_only:
+            path = image.write_overlay_tarball(args.out)
+        else:
+            path = image.build_image(
+                args.out,
+                work_dir=args.work_dir,
+                suite=args.suite,
+                mirror=args.mirror,
+                wheel=args.wheel,
+                source=args.source,
+                keep_work=args.keep_work,
+                reuse_rootfs=args.reuse_rootfs,
+            )
+        print(path)
+        return 0
+    if args.action == "flash":
+        from firmware import flash
+
+        flash.flash(
+            args.image,
+            args.device,
+            force=args.force,
+            allow_file=args.file_target,
+            chunk_size=args.chunk_mib << 20,
+        )
+        return 0
+    raise ValueError(f"unknown firmware action {args.action!r}")
+
+
+def _gadget(args: argparse.Namespace) -> int:
+    from device.usb.identity import load_gadget_config
+    from firmware import gadget
+
+    config = load_gadget_config(args.config)
+    root = args.root or gadget.CONFIGFS_ROOT
+    udc_dir = getattr(args, "udc_dir", None) or gadget.UDC_CLASS_DIR
+    try:
+        if args.action == "setup":
+            gadget.setup(config, root, udc_dir)
+        elif args.action == "teardown":
+            gadget.teardown(config, root)
+        else:
+            gadget.rebind(config, root, udc_dir)
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        raise RuntimeError(str(e)) from e
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="pinfactory firmware", description=__doc__)
-    p.add_argument("action", choices=["setup", "teardown", "rebind"])
-    p.add_argument("--config", required=True, help="device TOML file with a [gadget] table")
-    p.add_argument("--root", default=str(gadget.CONFIGFS_ROOT), help="configfs mount point")
-    p.add_argument("--udc-dir", default=str(gadget.UDC_CLASS_DIR), help="UDC class dir")
-    args = p.parse_args(argv)
+    """``python -m firmware``: same actions; one clear line and exit status 1 on error."""
+    parser = argparse.ArgumentParser(prog="python -m firmware", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
     try:
-        config = load_gadget_config(args.config)
-        if args.action == "setup":
-            gadget.setup(config, args.root, args.udc_dir)
-        elif args.action == "teardown":
-            gadget.teardown(config, args.root)
-        else:
-            gadget.rebind(config, args.root, args.udc_dir)
-    except (GadgetConfigError, OSError) as e:
+        return run(args)
+    except (ValueError, OSError, RuntimeError) as e:
         print(f"pinfactory firmware {args.action}: {e}", file=sys.stderr)
         return 1
-    return 0
 
 
 if __name__ == "__main__":

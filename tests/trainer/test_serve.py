@@ -5,8 +5,16 @@ import asyncio
 import numpy as np
 import pytest
 
-from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
-from bridge import connect_tcp, serve_tcp
+from bridge import (
+    ConnectionClosed,
+    Data,
+    FeatureMap,
+    Frame,
+    PixelFormat,
+    RemoteError,
+    connect_tcp,
+    serve_tcp,
+)
 from shaders.preprocess import preprocess_frame
 from trainer.serve.heads import PolicyHead
 from trainer.serve.server import PolicyServer
