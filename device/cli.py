@@ -2,6 +2,7 @@
 
     pinfactory device encode BUNDLE IMAGE... [--out DIR] [--executor gl|numpy]
     pinfactory device bench BUNDLE [--frames N] [--frame-size H W]
+    pinfactory device run --config device.toml
 """
 
 from __future__ import annotations
@@ -35,9 +36,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     bench.add_argument("--json", help="also write the figures to this JSON file")
 
 
+    run = sub.add_parser("run", help="the edge runtime: capture, encode, ask, actuate")
+    run.add_argument("--config", required=True, help="device TOML (see device.config)")
+    run.add_argument("--decisions", type=int, help="stop after N decisions (default: config)")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.device_command == "encode":
         return _encode(args)
+    if args.device_command == "run":
+        from device.run_command import run_device
+
+        return run_device(args.config, args.decisions)
     return _bench(args)
 
 

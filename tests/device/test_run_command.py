@@ -1,0 +1,99 @@
+"""`pinfactory device run` from a TOML config, against a real server on loopback."""
+
+import asyncio
+import json
+import socket
+import threading
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bridge import serve_tcp
+from device.config import load_device_config
+from shaders.compiler import compile_encoder
+from shaders.spec import get_preset
+from shaders.weights import random_weights
+from trainer.cli import main
+
+
+class ServerThread:
+    """A bridge server on its own event loop thread, answering every DATA with action 1."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.shapes: list[tuple] = []
+        started = threading.Event()
+
+        def handler(session, data):
+            self.shapes.append(tuple(data.body.data.shape))
+            return 1
+
+        async def start():
+            self.server = await serve_tcp("127.0.0.1", 0, handler, keys=None)
+            started.set()
+
+        self.thread = threading.Thread(target=lambda: (self.loop.run_until_complete(start()),
+                                                       self.loop.run_forever()), daemon=True)
+        self.thread.start()
+        started.wait(10)
+        self.port = self.server.port
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.server.close)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+
+
+def test_device_run_from_config_sends_features_and_notifies_systemd(tmp_path, monkeypatch,
+                                                                     capsys):
+    spec = get_preset("miniconv-4")
+    compile_encoder(spec, random_weights(spec, np.random.default_rng(0)),
+                    "llvmpipe").write(tmp_path / "bundle")
+    Image.new("RGB", (160, 120), (30, 60, 90)).save(tmp_path / "screen.png")
+    notify_path = tmp_path / "notify.sock"
+    sd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sd.bind(str(notify_path))
+    monkeypatch.setenv("NOTIFY_SOCKET", str(notify_path))
+    server = ServerThread()
+    try:
+        (tmp_path / "device.toml").write_text(f"""
+[gadget]
+name = "ignored here"
+[server]
+port = {server.port}
+device_id = "pi-01"
+[encoder]
+bundle = "{tmp_path / 'bundle'}"
+executor = "gl"
+[capture]
+source = "images"
+paths = ["{tmp_path / 'screen.png'}"]
+fps = 200
+[control]
+deadline_ms = 2000
+[actuator]
+kind = "log"
+""")
+        assert main(["device", "run", "--config", str(tmp_path / "device.toml"),
+                     "--decisions", "5"]) == 0
+    finally:
+        server.stop()
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["actions"] == 5 and summary["bytes_per_decision"] == 484
+    assert server.shapes == [(4, 11, 11)] * 5
+    messages = [sd.recv(64) for _ in range(6)]
+    assert messages[0] == b"READY=1" and messages[1:] == [b"WATCHDOG=1"] * 5
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[encoder]\nexecutor = 'cuda'", r"\[encoder\] executor = 'cuda': must be one of gl, numpy"),
+    ("[control]\ndeadline_ms = -5", r"deadline_ms = -5"),
+    ("[server]\nprot = 1", r"\[server\] has unknown keys \['prot'\]"),
+    ("[server", r"not valid TOML"),
+])
+def test_bad_device_configs_name_the_field(tmp_path, text, message):
+    path = tmp_path / "d.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_device_config(path)
