@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from shaders.preprocess import CropWindow, source_indices
 from shaders.spec import ConvLayer, EncoderSpec, PoolLayer
 from shaders.weights import check_weights, weight_names
 
@@ -21,6 +22,21 @@ def store_rgba8(z: torch.Tensor) -> torch.Tensor:
     zc = torch.clamp(z, 0.0, 1.0)
     q = torch.floor(zc * 255.0 + 0.5) / 255.0
     return zc + (q - zc).detach()
+
+
+def preprocess_frames(frames: torch.Tensor, out_height: int, out_width: int,
+                      crop: CropWindow | None = None) -> torch.Tensor:
+    """The device's preprocess step in torch: (B, H, W, 3|4) uint8 -> (B, out_h, out_w, 3) uint8.
+
+    It gathers exactly the source pixels `shaders.preprocess` defines (the GLSL pass and the
+    numpy reference read the same ones).
+    """
+    _, h, w, _ = frames.shape
+    crop = crop or CropWindow.full(h, w)
+    crop.validate(h, w)
+    rows = torch.from_numpy(source_indices(crop.height, crop.y, out_height))
+    cols = torch.from_numpy(source_indices(crop.width, crop.x, out_width))
+    return frames.index_select(1, rows).index_select(2, cols)[..., :3]
 
 
 def pad_rgb_to_rgba(x: torch.Tensor, frame_stack: int) -> torch.Tensor:

@@ -57,7 +57,14 @@ class GLExecutor:
         self._ring = list(range(self.spec.frame_stack))  # ring[j] = slot holding frame j
         self._filled = False
         self._frame_size: tuple[int, int, int] | None = None
-        self._setup(m)
+        self.passes: list[_Pass] = []
+        self.textures: dict[str, int] = {}
+        self.fbos: dict[str, int] = {}
+        try:
+            self._setup(m)
+        except Exception:
+            self.close()  # release what was created before the failure
+            raise
 
     # --- setup ------------------------------------------------------------------------------
     def _compile(self, kind: int, source: str, pass_name: str) -> int:
@@ -123,8 +130,6 @@ class GLExecutor:
         gl.glEnableVertexAttribArray(0)
         gl.glVertexAttribPointer(0, 2, gl.GL_FLOAT, gl.GL_FALSE, 0, ctypes.c_void_p(0))
 
-        self.textures: dict[str, int] = {}
-        self.fbos: dict[str, int] = {}
         for name, size in m["textures"].items():
             self.textures[name] = self._texture(size["width"], size["height"])
             self.fbos[name] = self._framebuffer(self.textures[name])
@@ -133,7 +138,6 @@ class GLExecutor:
         vertex = self._compile(gl.GL_VERTEX_SHADER, self.bundle.text(m["vertex_shader"]),
                                "vertex")
         self._vertex = vertex
-        self.passes: list[_Pass] = []
         for p in m["passes"]:
             source = self.bundle.text(p["shader"])
             if self._null and p["layer"] is not None:
@@ -310,10 +314,14 @@ class GLExecutor:
         gl = self.gl
         for p in self.passes:
             gl.glDeleteProgram(p.program)
-        gl.glDeleteShader(self._vertex)
-        gl.glDeleteFramebuffers(len(self.fbos), list(self.fbos.values()))
-        gl.glDeleteTextures(len(self.textures), list(self.textures.values()))
-        gl.glDeleteBuffers(1, [self._vbo])
+        if getattr(self, "_vertex", None):
+            gl.glDeleteShader(self._vertex)
+        if self.fbos:
+            gl.glDeleteFramebuffers(len(self.fbos), list(self.fbos.values()))
+        if self.textures:
+            gl.glDeleteTextures(len(self.textures), list(self.textures.values()))
+        if getattr(self, "_vbo", None):
+            gl.glDeleteBuffers(1, [self._vbo])
         if self._own_context:
             self.context.close()
         self.context = None

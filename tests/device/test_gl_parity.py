@@ -101,3 +101,17 @@ def test_wrong_frames_are_refused_naming_both(egl_context):
             gl.encode_stack(np.zeros((84, 84, 9), np.float32))
         with pytest.raises(ValueError, match=r"frame: expected uint8.*\(10, 10, 2\)"):
             gl.push_frame(np.zeros((10, 10, 2), np.uint8))
+
+
+def test_a_shader_the_driver_refuses_names_the_pass_and_the_log(egl_context):
+    from device.gl.executor import ShaderError
+    from shaders.bundle import Bundle
+
+    spec = PRESETS["miniconv-4"]
+    good = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "llvmpipe")
+    files = dict(good.files)
+    files["layer1_conv_out1.glsl"] = b"#version 100\nvoid main() { gl_FragColor = oops; }\n"
+    manifest = {k: v for k, v in good.manifest.items() if k not in ("files", "content_hash")}
+    broken = Bundle.create(manifest, files)
+    with pytest.raises(ShaderError, match=r"pass layer1_conv_out1: shader did not compile.*oops"):
+        GLExecutor(broken, context=egl_context)

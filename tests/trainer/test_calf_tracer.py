@@ -87,7 +87,7 @@ async def _through_shim(edge: EdgeModel, n: int, spacing_s: float) -> LatencyTra
                 tracer.data_sent(data)
                 await conn.send(data)
                 await asyncio.sleep(spacing_s)
-            await asyncio.sleep(0.15)
+            await asyncio.sleep(0.6)
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
             await conn.close()
@@ -97,23 +97,23 @@ async def _through_shim(edge: EdgeModel, n: int, spacing_s: float) -> LatencyTra
 
 
 def test_wall_clock_shim_delivers_the_delays_of_its_model() -> None:
-    # The event loop adds its own scheduling latency (about 2 ms on a loaded 2-core host):
+    # The event loop adds its own scheduling latency (2-10 ms on a loaded 2-core host):
     # measure it through an unimpaired shim first and compare against the shifted model.
     calib = asyncio.run(_through_shim(EdgeModel(), 80, 0.004))
     overhead = float(np.median([r.latency_ms for r in calib.uplink_records() if not r.lost]))
     assert 0 <= overhead < 10
-    up_link = LinkModel(NormalDelay(40.0, 12.0), BernoulliLoss(0.1))
-    down_link = LinkModel(NormalDelay(35.0, 12.0))
+    up_link = LinkModel(NormalDelay(100.0, 30.0), BernoulliLoss(0.1))
+    down_link = LinkModel(NormalDelay(80.0, 25.0))
     tracer = asyncio.run(_through_shim(EdgeModel(up_link, down_link), 250, 0.004))
     up = tracer.uplink_records()
     lat_up = np.array([r.latency_ms for r in up if not r.lost]) - overhead
     lat_down = np.array([r.latency_ms for r in tracer.downlink_records()]) - overhead
     # Loss is drawn from the seeded model; loopback UDP adds none of its own.
     assert 0.05 < np.mean([r.lost for r in up]) < 0.16
-    ks_up = stats.kstest(lat_up, stats.norm(40.0, 12.0).cdf)
-    ks_down = stats.kstest(lat_down, stats.norm(35.0, 12.0).cdf)
+    ks_up = stats.kstest(lat_up, stats.norm(100.0, 30.0).cdf)
+    ks_down = stats.kstest(lat_down, stats.norm(80.0, 25.0).cdf)
     # Tolerant: the loop's extra latency varies by a millisecond or two with host load.
     assert ks_up.statistic < 0.2, ks_up
     assert ks_down.statistic < 0.2, ks_down
-    # and the check can fail: a model 15 ms off is rejected
-    assert stats.kstest(lat_up, stats.norm(55.0, 12.0).cdf).statistic > 0.3
+    # and the check can fail: a model 40 ms off is rejected
+    assert stats.kstest(lat_up, stats.norm(140.0, 30.0).cdf).statistic > 0.35

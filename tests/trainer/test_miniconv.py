@@ -59,3 +59,16 @@ def test_mismatched_weights_are_refused_before_anything_runs():
     weights["layers.2.weight"] = np.zeros((8, 8, 3, 3), np.float32)
     with pytest.raises(ValueError, match=r"layers.2.weight.*\(8, 8, 3, 3\).*needs \(4, 8, 3, 3\)"):
         enc.load_weights(weights)
+
+
+@settings(max_examples=30, deadline=None)
+@given(h=st.integers(4, 200), w=st.integers(4, 200), out=st.integers(2, 90), data=st.data())
+def test_torch_preprocess_reads_the_same_pixels_as_the_reference(h, w, out, data):
+    from shaders.preprocess import CropWindow, preprocess_frame
+    from trainer.miniconv import preprocess_frames
+
+    cw, ch = data.draw(st.integers(1, w)), data.draw(st.integers(1, h))
+    crop = CropWindow(data.draw(st.integers(0, w - cw)), data.draw(st.integers(0, h - ch)), cw, ch)
+    frame = np.random.default_rng(h + w).integers(0, 256, (h, w, 4), np.uint8)
+    ours = preprocess_frames(torch.from_numpy(frame)[None], out, out, crop)[0].numpy()
+    np.testing.assert_array_equal(ours, preprocess_frame(frame, out, out, crop)[..., :3])
