@@ -15,8 +15,10 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
-    "device": ("device.cli", "edge-device commands: encode, bench"),
+    "device": ("device.cli", "edge-device commands: encode, bench, run"),
     "serve": ("trainer.commands.serve", "serve policy heads to many devices over the bridge"),
+    "firmware": ("firmware.cli", "edge image: gadget setup, image build, flash"),
+    "devices": ("device.usb.cli", "list attached edge devices (host side, USB)"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
 }
 

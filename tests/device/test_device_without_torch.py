@@ -22,6 +22,8 @@ def test_device_modules_import_and_encode_with_desktop_libraries_blocked():
         from shaders.weights import random_weights
         spec = get_preset("miniconv-4")
         ex = open_executor("numpy", spec, random_weights(spec, np.random.default_rng(0)))
+        from trainer.cli import build_parser
+        build_parser()  # every subcommand registers without importing torch
         print(ex.push_frame(np.zeros((100, 100, 4), np.uint8)).shape)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -1,0 +1,598 @@
+"""The SD-card image for the Pi Zero 2 W (arm64), and the overlay tarball for Raspberry Pi OS.
+
+:func:`build_image` runs these steps, each a small function here:
+
+1. ``pip wheel --no-deps`` of the project; the device dependencies come from Debian packages
+   (``python3-numpy``, ``python3-usb``, ``python3-can``, ...), so nothing is pip-installed under
+   emulation and the image needs no PyPI access.
+2. ``mmdebstrap --arch=arm64`` of Debian with ``linux-image-arm64`` and ``raspi-firmware``
+   (maintainer scripts run under qemu-user-static through binfmt_misc).
+3. The pinfactory overlay (units, udev rules, modules-load, device config, first-boot unit and
+   the boot config snippet), the wheel unpacked into ``/usr/local``, ``fstab``.
+4. The boot partition tree: GPU firmware, device trees, kernel, initrd, ``config.txt`` and
+   ``cmdline.txt``.
+5. The image, without loop mounts: ``mkfs.vfat`` + ``mcopy`` for the FAT partition,
+   ``mke2fs -d`` for the root partition, each copied into place, and ``sfdisk`` for the MBR.
+6. ``IMAGE.manifest.json``: package versions (``dpkg-query`` on the rootfs) and hashes.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import time
+import zipfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+DATA = Path(__file__).parent
+SECTOR = 512
+MIB = 1 << 20
+ALIGN = 4 * MIB  # SD cards erase in 4 MiB units; partitions start on them
+BOOT_SIZE = 256 * MIB
+BOOT_MOUNT = "boot/firmware"
+PACKAGES = (
+    "linux-image-arm64", "raspi-firmware", "firmware-brcm80211", "systemd-sysv", "udev",
+    "kmod", "dbus", "iproute2", "wpasupplicant", "python3", "python3-numpy", "python3-usb",
+    "python3-can", "python3-pil", "python3-opengl", "libegl1", "libgles2", "ca-certificates",
+)  # fmt: skip
+ZERO_2_W_DTB = "bcm2837-rpi-zero-2-w.dtb"  # upstream name, what upstream_kernel=1 loads
+CONSOLE_SCRIPTS = {"pinfactory": "trainer.cli:main"}  # pyproject's [project.scripts]
+
+
+@dataclass(frozen=True)
+class OverlayEntry:
+    """One file (``data``) or symlink (``link``) of the overlay, ``path`` relative to /."""
+
+    path: str
+    data: bytes = b""
+    mode: int = 0o644
+    link: str | None = None
+
+
+def _units_wanted() -> list[tuple[str, str]]:
+    return [
+        ("pinfactory-gadget.service", "sysinit.target"),
+        ("pinfactory-firstboot.service", "sysinit.target"),
+        ("pinfactory-device.service", "multi-user.target"),
+    ]
+
+
+def overlay_entries() -> list[OverlayEntry]:
+    """The pinfactory files that go on top of a Debian or Raspberry Pi OS system."""
+    out = [
+        OverlayEntry(
+            f"{BOOT_MOUNT}/pinfactory-config.txt", (DATA / "boot/config.txt").read_bytes()
+        ),
+        OverlayEntry(
+            f"{BOOT_MOUNT}/pinfactory-firstboot.example.toml",
+            (DATA / "pinfactory-firstboot.example.toml").read_bytes(),
+        ),
+        OverlayEntry("etc/pinfactory/device.toml", (DATA / "device.example.toml").read_bytes()),
+        OverlayEntry(
+            "etc/modules-load.d/pinfactory.conf",
+            (DATA / "modules-load.d/pinfactory.conf").read_bytes(),
+        ),
+        OverlayEntry(
+            "etc/udev/rules.d/90-pinfactory.rules", (DATA / "udev/90-pinfactory.rules").read_bytes()
+        ),
+    ]
+    for unit, target in _units_wanted():
+        out.append(
+            OverlayEntry(f"etc/systemd/system/{unit}", (DATA / "systemd" / unit).read_bytes())
+        )
+        out.append(
+            OverlayEntry(
+                f"etc/systemd/system/{target}.wants/{unit}", link=f"/etc/systemd/system/{unit}"
+            )
+        )
+    return out
+
+
+def write_overlay_tarball(out: str | Path, entries: Sequence[OverlayEntry] | None = None) -> Path:
+    """A reproducible ``.tar.gz`` of the overlay, to extract at / of Raspberry Pi OS.
+
+    After extracting, append ``/boot/firmware/pinfactory-config.txt`` to ``config.txt``.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    entries = overlay_entries() if entries is None else entries
+    with open(out, "wb") as raw:
+        # No name and mtime=0 in the gzip header and members: same overlay, same bytes.
+        with gzip.GzipFile(filename="", fileobj=raw, mode="wb", mtime=0) as gz:
+            with tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar:
+                for e in sorted(entries, key=lambda e: e.path):
+                    info = tarfile.TarInfo(e.path)
+                    info.uid = info.gid = 0
+                    info.uname = info.gname = "root"
+                    info.mtime = 0
+                    if e.link is not None:
+                        info.type, info.linkname, info.mode = tarfile.SYMTYPE, e.link, 0o777
+                        tar.addfile(info)
+                    else:
+                        info.size, info.mode = len(e.data), e.mode
+                        tar.addfile(info, io.BytesIO(e.data))
+    return out
+
+
+def apply_overlay(rootfs: str | Path, entries: Iterable[OverlayEntry] | None = None) -> None:
+    """Write the overlay into a root directory."""
+    root = Path(rootfs)
+    for e in overlay_entries() if entries is None else entries:
+        p = root / e.path
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if p.is_symlink() or p.exists():
+            p.unlink()
+        if e.link is not None:
+            p.symlink_to(e.link)
+        else:
+            p.write_bytes(e.data)
+            p.chmod(e.mode)
+
+
+# --- partition layout -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Partition:
+    """A partition in 512-byte sectors; ``type`` is the MBR type byte."""
+
+    start: int
+    size: int
+    type: int
+    bootable: bool = False
+
+    @property
+    def offset(self) -> int:
+        return self.start * SECTOR
+
+    @property
+    def nbytes(self) -> int:
+        return self.size * SECTOR
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The image: a FAT32 boot partition then an ext4 root partition, both 4 MiB aligned."""
+
+    boot: Partition
+    root: Partition
+    disk_id: int
+
+    @property
+    def image_size(self) -> int:
+        return self.root.offset + self.root.nbytes
+
+    def partuuid(self, number: int) -> str:
+        """PARTUUID of partition ``number`` (1-based) as the kernel names MBR partitions."""
+        return f"{self.disk_id:08x}-{number:02d}"
+
+
+def _align_up(n: int, to: int = ALIGN) -> int:
+    return -(-n // to) * to
+
+
+def compute_layout(root_bytes: int, boot_bytes: int = BOOT_SIZE, disk_id: int = 0) -> Layout:
+    """Layout for a root filesystem of ``root_bytes`` (rounded up to the alignment)."""
+    if root_bytes <= 0 or boot_bytes < 32 * MIB:
+        raise ValueError(f"root_bytes={root_bytes} must be > 0 and boot_bytes >= 32 MiB")
+    if not 0 <= disk_id <= 0xFFFFFFFF:
+        raise ValueError(f"disk_id=0x{disk_id:x} out of range 0..0xffffffff")
+    boot = Partition(ALIGN // SECTOR, _align_up(boot_bytes) // SECTOR, 0x0C, bootable=True)
+    root_start = boot.start + boot.size
+    root = Partition(root_start, _align_up(root_bytes) // SECTOR, 0x83)
+    return Layout(boot, root, disk_id)
+
+
+def sfdisk_script(layout: Layout) -> str:
+    """The ``sfdisk`` input that writes ``layout``'s MBR."""
+    lines = [
+        "label: dos",
+        f"label-id: 0x{layout.disk_id:08x}",
+        "unit: sectors",
+        f"sector-size: {SECTOR}",
+        "",
+    ]
+    for p in (layout.boot, layout.root):
+        lines.append(
+            f"start={p.start}, size={p.size}, type={p.type:x}"
+            + (", bootable" if p.bootable else "")
+        )
+    return "\n".join(lines) + "\n"
+
+
+def root_size_for(tree_bytes: int) -> int:
+    """Root partition size for a tree of ``tree_bytes``: 30% + 256 MiB of ext4 headroom."""
+    return _align_up(int(tree_bytes * 1.3) + 256 * MIB)
+
+
+def tree_size(path: str | Path) -> int:
+    """Bytes used by the files below ``path`` (symlinks counted as links)."""
+    total = 0
+    for dirpath, _, files in os.walk(path):
+        for n in files:
+            total += os.lstat(os.path.join(dirpath, n)).st_size
+    return total
+
+
+# --- boot partition -------------------------------------------------------------------------
+
+
+def boot_config(kernel: str, initrd: str) -> str:
+    """``config.txt``: 64-bit, upstream kernel and device trees, serial console, pinfactory."""
+    return (
+        "# Generated by pinfactory firmware build.\n"
+        "arm_64bit=1\n"
+        "upstream_kernel=1\n"
+        "enable_uart=1\n"
+        f"kernel={kernel}\n"
+        f"initramfs {initrd} followkernel\n\n" + (DATA / "boot/config.txt").read_text()
+    )
+
+
+def cmdline(layout: Layout) -> str:
+    """``cmdline.txt`` with the root partition by PARTUUID."""
+    return (
+        f"console=serial0,115200 console=tty1 root=PARTUUID={layout.partuuid(2)} "
+        "rootfstype=ext4 rw rootwait fsck.repair=yes net.ifnames=0\n"
+    )
+
+
+def fstab(layout: Layout) -> str:
+    """``/etc/fstab`` for the two partitions."""
+    return (
+        f"PARTUUID={layout.partuuid(2)} / ext4 rw,noatime 0 1\n"
+        f"PARTUUID={layout.partuuid(1)} /{BOOT_MOUNT} vfat rw,noatime,umask=0077 0 2\n"
+    )
+
+
+def _newest(paths: Iterable[Path]) -> Path:
+    found = sorted(paths)
+    if not found:
+        raise RuntimeError("no kernel in the rootfs /boot: did linux-image-arm64 install?")
+    return found[-1]
+
+
+def populate_boot(rootfs: Path, boot_dir: Path, layout: Layout) -> list[str]:
+    """Fill ``boot_dir`` from the rootfs; returns the device trees that were found."""
+    boot_dir.mkdir(parents=True, exist_ok=True)
+    fw = rootfs / "usr/lib/raspi-firmware"
+    for f in sorted(fw.glob("*")):
+        if f.is_file():
+            shutil.copy2(f, boot_dir / f.name)
+    kernel = _newest((rootfs / "boot").glob("vmlinuz-*"))
+    version = kernel.name.removeprefix("vmlinuz-")
+    initrd = rootfs / "boot" / f"initrd.img-{version}"
+    shutil.copy2(kernel, boot_dir / kernel.name)
+    if not initrd.exists():
+        raise RuntimeError(f"{initrd} missing: initramfs-tools did not run")
+    shutil.copy2(initrd, boot_dir / initrd.name)
+    # All Broadcom device trees, as Debian's raspi-firmware hook does: the firmware picks one.
+    dtbs = []
+    for src in sorted((rootfs / "usr/lib" / f"linux-image-{version}/broadcom").glob("bcm*.dtb")):
+        shutil.copy2(src, boot_dir / src.name)
+        dtbs.append(src.name)
+    if ZERO_2_W_DTB not in dtbs:
+        raise RuntimeError(f"{ZERO_2_W_DTB} not in the kernel package {version}")
+    overlays = fw / "overlays"
+    if overlays.is_dir():
+        shutil.copytree(overlays, boot_dir / "overlays", dirs_exist_ok=True)
+    (boot_dir / "config.txt").write_text(boot_config(kernel.name, initrd.name))
+    (boot_dir / "cmdline.txt").write_text(cmdline(layout))
+    for e in overlay_entries():
+        if e.path.startswith(BOOT_MOUNT + "/"):
+            (boot_dir / e.path.removeprefix(BOOT_MOUNT + "/")).write_bytes(e.data)
+    return dtbs
+
+
+# --- wheel ----------------------------------------------------------------------------------
+
+
+def build_wheel(source: str | Path, out_dir: str | Path) -> Path:
+    """``pip wheel --no-deps`` of the project; returns the wheel."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out_dir), str(source)])
+    return _newest(out_dir.glob("pinfactory-*.whl"))
+
+
+def python_version(rootfs: str | Path) -> str:
+    """The ``3.N`` of the rootfs's system Python."""
+    versions = sorted(
+        (p.name.removeprefix("python") for p in Path(rootfs).glob("usr/lib/python3.*")),
+        key=lambda v: int(v.split(".")[1]),
+    )
+    if not versions:
+        raise RuntimeError(f"no python3 in {rootfs}")
+    return versions[-1]
+
+
+def install_wheel(wheel: str | Path, rootfs: str | Path, py: str) -> list[str]:
+    """Unpack a pure wheel into the rootfs's ``/usr/local`` the way pip lays it out.
+
+    Done from the build host: a pure-Python wheel is a zip of the site-packages tree, so
+    there is nothing to run under emulation. Returns the files written, relative to rootfs.
+    """
+    site = Path(rootfs) / f"usr/local/lib/python{py}/dist-packages"
+    written = []
+    with zipfile.ZipFile(wheel) as zf:
+        for name in zf.namelist():
+            if name.split("/", 1)[0].endswith(".data"):
+                raise RuntimeError(f"{wheel}: data files ({name}) are not supported")
+            zf.extract(name, site)
+            written.append(f"usr/local/lib/python{py}/dist-packages/{name}")
+        dist_info = next(n.split("/")[0] for n in zf.namelist() if n.endswith(".dist-info/RECORD"))
+    (site / dist_info / "INSTALLER").write_text("pinfactory-image\n")
+    bin_dir = Path(rootfs) / "usr/local/bin"
+    bin_dir.mkdir(parents=True, exist_ok=True)
+    for script, target in CONSOLE_SCRIPTS.items():
+        module, func = target.split(":")
+        path = bin_dir / script
+        path.write_text(
+            f"#!/usr/bin/python3\nimport sys\nfrom {module} import {func}\nsys.exit({func}())\n"
+        )
+        path.chmod(0o755)
+        written.append(f"usr/local/bin/{script}")
+    return written
+
+
+# --- manifest -------------------------------------------------------------------------------
+
+
+def parse_dpkg_query(text: str) -> dict[str, str]:
+    """``dpkg-query -W -f '${Package}\\t${Version}\\n'`` output -> {package: version}."""
+    out = {}
+    for row in csv.reader(io.StringIO(text), delimiter="\t"):
+        if len(row) == 2 and row[0]:
+            out[row[0]] = row[1]
+    return out
+
+
+def installed_packages(rootfs: str | Path) -> dict[str, str]:
+    """Package versions of the rootfs, read by the host's dpkg-query from its admindir."""
+    text = _run(
+        ["dpkg-query", f"--admindir={Path(rootfs) / 'var/lib/dpkg'}", "-W",
+         "-f", "${Package}\t${Version}\n"],
+        capture=True,
+    )  # fmt: skip
+    return parse_dpkg_query(text)
+
+
+def sha256_file(path: str | Path, chunk: int = 4 * MIB) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def manifest_path(image: str | Path) -> Path:
+    """``IMAGE.manifest.json`` next to the image."""
+    image = Path(image)
+    return image.with_name(image.name + ".manifest.json")
+
+
+def write_manifest(
+    image: str | Path,
+    packages: dict[str, str],
+    layout: Layout,
+    *,
+    files: dict[str, str] | None = None,
+    extra: dict[str, object] | None = None,
+) -> Path:
+    """Write ``IMAGE.manifest.json``: image size and sha256, partitions, packages, file hashes."""
+    image = Path(image)
+    doc = {
+        "schema": 1,
+        "image": {"file": image.name, "size": image.stat().st_size, "sha256": sha256_file(image)},
+        "partitions": [
+            {
+                "number": n,
+                "start_sector": p.start,
+                "sectors": p.size,
+                "type": f"0x{p.type:02x}",
+                "partuuid": layout.partuuid(n),
+            }
+            for n, p in ((1, layout.boot), (2, layout.root))
+        ],  # fmt: skip
+        "packages": dict(sorted(packages.items())),
+        "files": dict(sorted((files or {}).items())),
+        **(extra or {}),
+    }
+    path = manifest_path(image)
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
+# --- filesystems and assembly ---------------------------------------------------------------
+
+
+def _run(cmd: Sequence[str], *, capture: bool = False, stdin: str | None = None) -> str:
+    log.info("$ %s", " ".join(cmd))
+    try:
+        pipe = subprocess.PIPE if capture else None
+        r = subprocess.run(list(cmd), check=True, text=True, input=stdin, stdout=pipe, stderr=pipe)
+    except FileNotFoundError:
+        raise RuntimeError(f"{cmd[0]} not found; see firmware.image.check_tools()") from None
+    except subprocess.CalledProcessError as e:
+        raise RuntimeError(
+            f"{cmd[0]} failed with status {e.returncode}: {e.stderr or ''}"
+        ) from None
+    return r.stdout or ""
+
+
+TOOLS = {
+    "mmdebstrap": "mmdebstrap",
+    "qemu-aarch64-static": "qemu-user-static",
+    "sfdisk": "fdisk",
+    "mkfs.vfat": "dosfstools",
+    "mcopy": "mtools",
+    "mke2fs": "e2fsprogs",
+    "dpkg-query": "dpkg",
+}
+
+
+def check_tools(binfmt_dir: str | Path = "/proc/sys/fs/binfmt_misc") -> None:
+    """Raise RuntimeError naming the missing tools (and their Debian packages)."""
+    missing = sorted(f"{t} ({pkg})" for t, pkg in TOOLS.items() if shutil.which(t) is None)
+    if missing:
+        raise RuntimeError(f"missing tools: {', '.join(missing)}; apt-get install them")
+    if not Path(binfmt_dir, "qemu-aarch64").exists():
+        raise RuntimeError(
+            f"no qemu-aarch64 in {binfmt_dir}: install binfmt-support and run "
+            "update-binfmts --enable qemu-aarch64"
+        )
+
+
+def mmdebstrap_hooks() -> list[str]:
+    """``--essential-hook`` options: initramfs-tools set up before the kernel is installed.
+
+    ``MODULES=list`` plus the ``initramfs/pinfactory`` hook (the root-device modules) instead
+    of the default ``MODULES=most``: mkinitramfs runs emulated, and copying most of the
+    kernel's modules is the slowest step of the build. Neither file belongs to a package, so
+    dpkg has no conffile to ask about.
+    """
+    d = "/etc/initramfs-tools"
+    return [
+        f'--essential-hook=mkdir -p "$1{d}/hooks" "$1{d}/conf.d" && '
+        f'echo MODULES=list > "$1{d}/conf.d/pinfactory.conf"',
+        f"--essential-hook=copy-in {DATA / 'initramfs/pinfactory'} {d}/hooks",
+    ]
+
+
+def mmdebstrap(rootfs: Path, suite: str, mirror: str, packages: Sequence[str] = PACKAGES) -> None:
+    """Debian arm64 root filesystem into ``rootfs``."""
+    _run([
+        "mmdebstrap", "--mode=root", "--arch=arm64", "--variant=apt",
+        "--components=main,non-free-firmware", f"--include={','.join(packages)}",
+        "--aptopt=APT::Install-Recommends \"false\"", *mmdebstrap_hooks(),
+        suite, str(rootfs), mirror,
+    ])  # fmt: skip
+
+
+def make_vfat(path: Path, size: int, tree: Path, label: str = "BOOT") -> None:
+    """A FAT32 filesystem image of ``size`` bytes holding ``tree``."""
+    path.unlink(missing_ok=True)
+    _run(["mkfs.vfat", "-F", "32", "-n", label, "-C", str(path), str(size // 1024)])
+    items = sorted(str(p) for p in tree.iterdir())
+    if items:
+        _run(["mcopy", "-i", str(path), "-s", "-p", "-m", *items, "::"])
+
+
+def make_ext4(path: Path, size: int, tree: Path, label: str = "rootfs") -> None:
+    """An ext4 filesystem image of ``size`` bytes populated from ``tree``."""
+    path.unlink(missing_ok=True)
+    _run(["mke2fs", "-q", "-t", "ext4", "-L", label, "-d", str(tree), "-F", str(path),
+          str(size // 1024) + "k"])  # fmt: skip
+
+
+def copy_into(src: Path, dst: Path, offset: int, chunk: int = 4 * MIB) -> None:
+    """Copy ``src`` into ``dst`` at byte ``offset`` without truncating ``dst`` (dd notrunc)."""
+    with open(src, "rb") as fi, open(dst, "r+b") as fo:
+        fo.seek(offset)
+        while block := fi.read(chunk):
+            fo.write(block)
+
+
+def assemble(image: Path, layout: Layout, boot_fs: Path, root_fs: Path) -> None:
+    """Write the partition table and both filesystems into ``image``."""
+    for fs, part in ((boot_fs, layout.boot), (root_fs, layout.root)):
+        if fs.stat().st_size > part.nbytes:
+            raise RuntimeError(f"{fs} is larger than its partition ({part.nbytes} bytes)")
+    with open(image, "wb") as fh:
+        fh.truncate(layout.image_size)
+    _run(["sfdisk", "--no-reread", "--no-tell-kernel", "-q", str(image)],
+         stdin=sfdisk_script(layout))  # fmt: skip
+    copy_into(boot_fs, image, layout.boot.offset)
+    copy_into(root_fs, image, layout.root.offset)
+
+
+def disk_id_for(seed: str) -> int:
+    """A stable MBR disk id (so PARTUUIDs) for a build."""
+    return int.from_bytes(hashlib.sha256(seed.encode()).digest()[:4], "big") or 1
+
+
+def build_image(
+    out: str | Path,
+    *,
+    work_dir: str | Path | None = None,
+    suite: str = "bookworm",
+    mirror: str = "http://deb.debian.org/debian",
+    wheel: str | Path | None = None,
+    source: str | Path = ".",
+    keep_work: bool = False,
+    reuse_rootfs: bool = False,
+) -> Path:
+    """Build the SD-card image at ``out`` (and its manifest); returns the image path.
+
+    ``reuse_rootfs`` skips mmdebstrap when the work dir holds a rootfs from an earlier build
+    (``keep_work``), for iterating on the later steps.
+    """
+    check_tools()
+    out = Path(out).resolve()
+    work = Path(work_dir or out.with_name(out.name + ".work")).resolve()
+    rootfs, boot_dir = work / "rootfs", work / "boot"
+    reuse = reuse_rootfs and (rootfs / "var/lib/dpkg/status").exists()
+    if rootfs.exists() and not reuse:
+        shutil.rmtree(rootfs)
+    shutil.rmtree(boot_dir, ignore_errors=True)
+    work.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+
+    def step(name: str, t0: float) -> None:
+        timings[name] = round(time.monotonic() - t0, 1)
+        log.info("%s done in %.1f s", name, timings[name])
+
+    t = time.monotonic()
+    wheel = Path(wheel) if wheel else build_wheel(source, work / "wheel")
+    step("wheel", t)
+    t = time.monotonic()
+    if not reuse:
+        mmdebstrap(rootfs, suite, mirror)
+        step("mmdebstrap", t)
+
+    t = time.monotonic()
+    layout_seed = f"{suite}:{sha256_file(wheel)}"
+    apply_overlay(rootfs)
+    install_wheel(wheel, rootfs, python_version(rootfs))
+    (rootfs / "etc/hostname").write_text("pinfactory\n")
+    probe = compute_layout(1, disk_id=disk_id_for(layout_seed))
+    (rootfs / "etc/fstab").write_text(fstab(probe))
+    (rootfs / BOOT_MOUNT).mkdir(parents=True, exist_ok=True)
+    dtbs = populate_boot(rootfs, boot_dir, probe)
+    packages = installed_packages(rootfs)
+    layout = compute_layout(root_size_for(tree_size(rootfs)), disk_id=probe.disk_id)
+    step("customize", t)
+
+    t = time.monotonic()
+    boot_fs, root_fs = work / "boot.vfat", work / "root.ext4"
+    make_vfat(boot_fs, layout.boot.nbytes, boot_dir)
+    make_ext4(root_fs, layout.root.nbytes, rootfs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    assemble(out, layout, boot_fs, root_fs)
+    step("assemble", t)
+    files = {f"boot/{p.name}": sha256_file(p) for p in sorted(boot_dir.iterdir()) if p.is_file()}
+    files[f"wheel/{wheel.name}"] = sha256_file(wheel)
+    write_manifest(
+        out, packages, layout, files=files,
+        extra={"suite": suite, "mirror": mirror, "arch": "arm64", "device_trees": dtbs,
+               "overlays_present": (boot_dir / "overlays").is_dir(), "timings_s": timings},
+    )  # fmt: skip
+    for p in (boot_fs, root_fs):
+        p.unlink()
+    if not keep_work:
+        shutil.rmtree(work)
+    return out
