@@ -90,7 +90,10 @@ class Server:
         return session
 
     def _forget(self, session: ServerSession) -> None:
-        self._sessions.discard(session)
+        if session in self._sessions:
+            self._sessions.discard(session)
+            if self.options.on_session_closed is not None:
+                self.options.on_session_closed(session)
 
 
 class _StreamServerProtocol(asyncio.Protocol):

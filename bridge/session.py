@@ -57,6 +57,8 @@ class ServerOptions:
     """Async handler calls outstanding per peer before the server stops reading from it."""
     control_handler: ControlHandler | None = None
     """Receives CONTROL packets; without one they are ignored."""
+    on_session_closed: Callable[[ServerSession], None] | None = None
+    """Called once when a session ends, so handlers can drop per-session state."""
 
 
 DEFAULT_OPTIONS = ServerOptions()

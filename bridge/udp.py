@@ -111,6 +111,8 @@ class UdpServer:
         def forget() -> None:
             if self._sessions.get(addr) is session:
                 del self._sessions[addr]
+                if self.options.on_session_closed is not None:
+                    self.options.on_session_closed(session)
 
         session = ServerSession(
             peer=peer_name(addr),

@@ -12,6 +12,7 @@ from bridge import (
     Frame,
     PixelFormat,
     RemoteError,
+    ServerOptions,
     connect_tcp,
     serve_tcp,
 )
@@ -29,7 +30,8 @@ def head(tmp_path_factory):
 
 
 async def _with_server(server: PolicyServer, body):
-    srv = await serve_tcp("127.0.0.1", 0, server.handle, keys=None)
+    srv = await serve_tcp("127.0.0.1", 0, server.handle, keys=None,
+                          options=ServerOptions(on_session_closed=server.forget))
     try:
         return await body(srv.port)
     finally:
@@ -94,6 +96,7 @@ def test_a_wrong_feature_shape_gets_an_error_and_others_keep_their_answers(head)
 
     metrics = asyncio.run(_with_server(server, body))
     assert metrics.rejected == 1 and metrics.requests == 5
+    assert server.sessions == {}  # closed sessions leave no state behind
 
 
 def test_bad_server_settings_name_the_field(head):

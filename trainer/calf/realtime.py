@@ -10,12 +10,12 @@ nothing for ``idle_s`` stops being ticked.
 
 The **environment loop** (``run_episodes``) runs on the edge side, behind a ``WallClockShim``
 that applies the link model to every packet: per episode it sends the initial observation
-until the policy's first ACTION comes back, then every control period applies the newest
-ACTION that has arrived (holding the last one otherwise), steps the environment and sends
-the new observation as DATA. End-to-end latency is measured per decision when it is first
-applied: edge clock now minus the echoed ``t_send_ns`` of the observation it was decided on.
-Like the virtual clock, the reset observation is delivered reliably before the episode's clock
-starts and counts as fresh (age 0) on arrival; decisions on it are not timed.
+and starts its clock; every control period it applies the newest ACTION that has arrived
+(holding the last one, and the default action before any has arrived, as the virtual clock
+does), steps the environment and sends the new observation as DATA. End-to-end latency is
+measured per decision when it is first applied: edge clock now minus the echoed
+``t_send_ns`` of the observation it was decided on.
+Decisions on the reset observation are not timed (nor are they in the virtual clock).
 
 The observation's age (a feature of the augmentation) is server clock minus ``t_send_ns``,
 which needs the two processes to share a clock (they do on one host).
@@ -34,6 +34,7 @@ from trainer.calf.envs import EnvSpec, make_base_env
 from trainer.calf.models import EdgeModel
 from trainer.calf.policy import PolicyRunner
 from trainer.calf.tracer import LatencyTracer
+from trainer.calf.virtual_clock import default_action_for
 from trainer.calf.wallclock import WallClockShim
 from trainer.calf.wire import decode_state, encode_state
 
@@ -86,8 +87,7 @@ class PolicyService:
         obs = decode_state(data.body)
         if data.stream_id > st.stream:
             st.stream, st.latest, st.latest_recv_ns = data.stream_id, data, now
-            # The reset observation counts as fresh on arrival, as in the virtual clock.
-            st.age_origin_ns = now
+            st.age_origin_ns = data.t_send_ns
             st.runner.reset()
             st.augmenter.reset(obs)
             if st.timer is not None:
@@ -183,12 +183,12 @@ async def run_episodes(
     transport: Transport = "udp",
     max_steps: int | None = None,
     tracer: LatencyTracer | None = None,
-    handshake_s: float = 10.0,
+    answer_timeout_s: float = 10.0,
+    drain_s: float = 1.0,
 ) -> list[EpisodeResult]:
     """Run ``episodes`` real-time episodes against the policy at ``server`` through ``edge``."""
     env = make_base_env(spec)
     period = spec.period_ms / 1000.0
-    loop = asyncio.get_running_loop()
     results = []
     async with WallClockShim(server, edge, protocol=transport, seed=seed) as shim:
         conn = await _connect(transport, shim.address)
@@ -206,17 +206,10 @@ async def run_episodes(
                 stream = ep + 1
                 inbox.start(stream)
                 obs, _ = env.reset(seed=seed + ep)
-                give_up = loop.time() + handshake_s
-                while inbox.newest is None:
-                    if loop.time() > give_up:
-                        raise TimeoutError(f"no ACTION for episode {stream} in {handshake_s} s")
-                    await send(stream, 0, obs)
-                    try:
-                        await asyncio.wait_for(inbox.arrived.wait(), 4 * period)
-                    except TimeoutError:
-                        pass
+                await send(stream, 0, obs)
                 results.append(await _episode(env, spec, inbox, send, stream, period,
-                                              max_steps))
+                                              max_steps, answer_timeout_s))
+            await asyncio.sleep(drain_s)  # let the tracer see answers still in flight
         finally:
             pump.cancel()
             await asyncio.gather(pump, return_exceptions=True)
@@ -226,10 +219,11 @@ async def run_episodes(
 
 
 async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period: float,
-                   max_steps: int | None) -> EpisodeResult:
+                   max_steps: int | None, answer_timeout_s: float) -> EpisodeResult:
     loop = asyncio.get_running_loop()
     t0 = loop.time()
     applied: Action | None = None
+    value = default_action_for(env.action_space)
     result = EpisodeResult(0.0, 0, False)
     reward = 0.0
     k = 0
@@ -241,10 +235,12 @@ async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period:
             result.late_ticks += 1
         newest = inbox.newest
         if newest is not applied:
-            applied = newest
+            applied, value = newest, newest.value
             if newest.seq > 0:  # decisions on the reset observation are not timed
                 result.latencies_ms.append((time.monotonic_ns() - newest.t_send_ns) / _NS)
-        obs, reward, terminated, truncated, _ = env.step(applied.value)
+        elif applied is None and loop.time() - t0 > answer_timeout_s:
+            raise TimeoutError(f"no ACTION for episode {stream} in {answer_timeout_s} s")
+        obs, reward, terminated, truncated, _ = env.step(value)
         k += 1
         result.episode_return += float(reward)
         if terminated or truncated:

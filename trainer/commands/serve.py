@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         server = PolicyServer(head, args.mode, args.max_batch, args.max_delay_ms / 1e3, out)
 
         async def main() -> None:
-            options = ServerOptions()
+            options = ServerOptions(on_session_closed=server.forget)
             if args.unix:
                 srv = await serve_unix(args.unix, server.handle, keys=keys, options=options,
                                        ssl_context=context)

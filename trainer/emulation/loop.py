@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,14 +30,20 @@ DEVICE_ID = "demo-device"
 
 @contextmanager
 def policy_server(run_dir: Path, mode: str, keys_file: Path | None = None,
-                  extra: list[str] | None = None, timeout_s: float = 60.0):
-    """Start `pinfactory serve` in its own process; yields its TCP port."""
+                  extra: list[str] | None = None, timeout_s: float = 60.0,
+                  wrap: Callable[[list[str]], list[str]] | None = None):
+    """Start `pinfactory serve` in its own process; yields its TCP port.
+
+    `wrap` rewrites the command line, for example to run it inside a network namespace.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         ready = Path(tmp) / "port"
         cmd = [sys.executable, "-m", "trainer.cli", "serve", str(run_dir), "--mode", mode,
                "--port", "0", "--ready-file", str(ready), *(extra or [])]
         if keys_file:
             cmd += ["--keys", str(keys_file)]
+        if wrap is not None:
+            cmd = wrap(cmd)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True)
         try:
@@ -54,6 +61,7 @@ def policy_server(run_dir: Path, mode: str, keys_file: Path | None = None,
                 proc.wait(10)
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.wait()
 
 
 @dataclass

@@ -68,7 +68,9 @@ class PolicyServer:
         self.head = head
         self.mode = mode
         self.metrics = ServerMetrics()
-        self.sessions: dict[int, SessionState] = {}
+        # Keyed by the session itself; `forget` (wired to ServerOptions.on_session_closed)
+        # drops a device's state when its connection ends.
+        self.sessions: dict[ServerSession, SessionState] = {}
         self._metrics_out = metrics_out
         self._metrics_interval = metrics_interval_s
         self._last_summary = time.monotonic()
@@ -77,10 +79,9 @@ class PolicyServer:
 
     # --- the bridge handler -------------------------------------------------------------
     async def handle(self, session: ServerSession, data: Data) -> Any:
-        state = self.sessions.get(id(session))
-        if state is None or state.device_id != session.device_id:
-            self._prune()
-            state = self.sessions[id(session)] = SessionState(session.device_id)
+        state = self.sessions.get(session)
+        if state is None:
+            state = self.sessions[session] = SessionState(session.device_id)
         try:
             item = self._input(state, data.body)
         except ValueError as exc:
@@ -124,12 +125,8 @@ class PolicyServer:
     def _run_observations(self, items: list[np.ndarray]) -> list[Any]:
         return list(self.head.act_observations(np.stack(items)))
 
-    def _prune(self) -> None:
-        if len(self.sessions) > 4096:
-            self.sessions.clear()  # ids of closed sessions; live ones re-register on next DATA
-
     def forget(self, session: ServerSession) -> None:
-        self.sessions.pop(id(session), None)
+        self.sessions.pop(session, None)
 
     # --- metrics --------------------------------------------------------------------------
     def _record_batch(self, rec: BatchRecord) -> None:

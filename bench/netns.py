@@ -1,0 +1,134 @@
+"""An emulated network link for benchmarks: two network namespaces joined by a veth pair, each
+end shaped with a token bucket filter (``tc ... tbf``), so the policy server and the device run
+in separate processes on opposite sides of a link of known bandwidth. Needs root (``ip``,
+``tc``). Loopback is never shaped; other processes on the machine are not affected.
+
+    from bench.netns import NetnsLink
+    with NetnsLink() as link:              # stale namespaces of an earlier run are removed
+        link.shape(10)                     # 10 Mb/s each way
+        subprocess.run(link.exec_in("server", ["python", "-m", "..."]))
+
+Check it by hand with ``.venv/bin/python -m bench.netns`` (creates, shapes, shows, removes).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Sequence
+
+PREFIX = "pfsplit"
+NAMESPACES = {"server": f"{PREFIX}-srv", "device": f"{PREFIX}-dev"}
+INTERFACES = {"server": f"{PREFIX}-s", "device": f"{PREFIX}-d"}
+ADDRESSES = {"server": "10.213.7.1", "device": "10.213.7.2"}
+PREFIX_LEN = 30
+BURST_MIN_BYTES = 4000  # 32 kbit
+QUEUE_LATENCY = "400ms"  # how long a packet may wait in the bucket's queue before a drop
+
+
+class NetnsUnavailable(RuntimeError):
+    """Network namespaces (or veth, or tc) cannot be used on this machine."""
+
+
+def _run(argv: Sequence[str], check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(list(argv), capture_output=True, text=True)
+    if check and proc.returncode != 0:
+        raise NetnsUnavailable(f"{' '.join(argv)}: {proc.stderr.strip() or proc.returncode}")
+    return proc
+
+
+def list_namespaces() -> list[str]:
+    out = _run(["ip", "netns", "list"], check=False).stdout
+    return [line.split()[0] for line in out.splitlines() if line.strip()]
+
+
+def remove_stale() -> list[str]:
+    """Delete namespaces and root-side interfaces left by an earlier (killed) run."""
+    removed = [ns for ns in list_namespaces() if ns.startswith(PREFIX)]
+    for ns in removed:
+        _run(["ip", "netns", "del", ns], check=False)
+    for iface in INTERFACES.values():
+        _run(["ip", "link", "del", iface], check=False)
+    return removed
+
+
+def burst_bytes(rate_mbit: float) -> int:
+    """Bucket size: 32 kbit, or 1 ms worth of tokens at high rates (timer granularity)."""
+    return max(BURST_MIN_BYTES, int(rate_mbit * 1e6 / 8 / 1000))
+
+
+class NetnsLink:
+    """The two namespaces and the veth pair; a context manager that always cleans up."""
+
+    def __init__(self) -> None:
+        self.rate_mbit: float | None = None
+        self._created = False
+
+    def __enter__(self) -> NetnsLink:
+        self.create()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def address(self, side: str) -> str:
+        return ADDRESSES[side]
+
+    def exec_in(self, side: str, argv: Sequence[str]) -> list[str]:
+        """``argv`` run inside the namespace of ``side`` ("server" or "device")."""
+        return ["ip", "netns", "exec", NAMESPACES[side], *argv]
+
+    def create(self) -> None:
+        remove_stale()
+        self._created = True
+        try:
+            for ns in NAMESPACES.values():
+                _run(["ip", "netns", "add", ns])
+            _run(["ip", "link", "add", INTERFACES["server"], "type", "veth",
+                  "peer", "name", INTERFACES["device"]])
+            for side, ns in NAMESPACES.items():
+                iface = INTERFACES[side]
+                _run(["ip", "link", "set", iface, "netns", ns])
+                _run(self.exec_in(side, ["ip", "addr", "add",
+                                         f"{ADDRESSES[side]}/{PREFIX_LEN}", "dev", iface]))
+                _run(self.exec_in(side, ["ip", "link", "set", iface, "up"]))
+                _run(self.exec_in(side, ["ip", "link", "set", "lo", "up"]))
+        except NetnsUnavailable:
+            self.close()
+            raise
+
+    def shape(self, rate_mbit: float) -> None:
+        """Limit both directions of the link to ``rate_mbit`` Mb/s (replaces an earlier rate)."""
+        for side in NAMESPACES:
+            _run(self.exec_in(side, [
+                "tc", "qdisc", "replace", "dev", INTERFACES[side], "root", "tbf",
+                "rate", f"{rate_mbit}mbit", "burst", str(burst_bytes(rate_mbit)),
+                "latency", QUEUE_LATENCY]))
+        self.rate_mbit = rate_mbit
+
+    def qdisc(self, side: str) -> str:
+        return _run(self.exec_in(side, ["tc", "qdisc", "show", "dev", INTERFACES[side]])).stdout
+
+    def close(self) -> None:
+        if not self._created:
+            return
+        for ns in NAMESPACES.values():
+            _run(["ip", "netns", "del", ns], check=False)
+        for iface in INTERFACES.values():
+            _run(["ip", "link", "del", iface], check=False)
+        self._created = False
+
+
+def main() -> int:
+    with NetnsLink() as link:
+        link.shape(10)
+        print(link.qdisc("device").strip())
+        for side in NAMESPACES:
+            print(_run(link.exec_in(side, ["ip", "-br", "addr"])).stdout.strip())
+    left = [ns for ns in list_namespaces() if ns.startswith(PREFIX)]
+    print("namespaces left:", left or "none")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
