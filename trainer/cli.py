@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("trainer.commands.serve", "serve policy heads to many devices over the bridge"),
     "firmware": ("firmware.cli", "edge image: gadget setup, image build, flash"),
     "devices": ("device.usb.cli", "list attached edge devices (host side, USB)"),
+    "calf": ("trainer.commands.calf", "network-aware training and evaluation across links"),
     "graph": ("trainer.commands.graph", "policy graphs: run locally or split, print traces"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
 }

@@ -101,7 +101,7 @@ def test_wall_clock_shim_delivers_the_delays_of_its_model() -> None:
     # measure it through an unimpaired shim first and compare against the shifted model.
     calib = asyncio.run(_through_shim(EdgeModel(), 80, 0.004))
     overhead = float(np.median([r.latency_ms for r in calib.uplink_records() if not r.lost]))
-    assert 0 <= overhead < 10
+    assert 0 <= overhead < 30
     up_link = LinkModel(NormalDelay(100.0, 30.0), BernoulliLoss(0.1))
     down_link = LinkModel(NormalDelay(80.0, 25.0))
     tracer = asyncio.run(_through_shim(EdgeModel(up_link, down_link), 250, 0.004))

@@ -6,6 +6,12 @@
 - ``channel``: per-direction runtime state (packet fate, newest-wins delivery).
 - ``virtual_clock``: ``VirtualClockShim``, a Gymnasium wrapper in simulated time.
 - ``wallclock``: ``WallClockShim``, an asyncio TCP/UDP forwarder in real time.
+- ``tracer``: ``LatencyTracer``, per-packet latency from bridge timestamps, as traces.
+- ``wire``: environment state vectors carried losslessly in bridge DATA packets.
+- ``envs``, ``training``: the experiments' environments and network-aware training regimes.
+- ``policy``, ``realtime``, ``policy_server``: a trained policy served over the bridge, once a
+  control period, and the real-time environment loop behind a wall-clock shim.
+- ``evaluate``, ``report``: deployment modes, per-seed statistics, tables and plots.
 """
 
 from trainer.calf.models import (
@@ -31,6 +37,7 @@ from trainer.calf.trace import (
     trace_link,
     write_trace,
 )
+from trainer.calf.tracer import LatencyTracer, trace_edge
 from trainer.calf.virtual_clock import VirtualClockShim
 from trainer.calf.wallclock import WallClockShim
 
@@ -42,6 +49,7 @@ __all__ = [
     "EdgeModel",
     "GilbertElliott",
     "LINK_PRESETS",
+    "LatencyTracer",
     "LinkModel",
     "LossModel",
     "NoLoss",
@@ -57,6 +65,7 @@ __all__ = [
     "load_trace",
     "preset",
     "regime",
+    "trace_edge",
     "trace_link",
     "write_trace",
 ]

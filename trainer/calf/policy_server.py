@@ -13,14 +13,14 @@ import sys
 from pathlib import Path
 
 
-async def _serve(run_dir: Path, transport: str) -> None:
+async def _serve(run_dir: Path, transport: str, tick_age: bool) -> None:
     from trainer.calf.envs import env_spec
     from trainer.calf.policy import PolicyRunner
     from trainer.calf.realtime import PolicyService, serve_policy
     from trainer.calf.training import load_config
 
     spec = env_spec(load_config(run_dir).env)
-    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec)
+    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec, tick_age=tick_age)
     server = await serve_policy(service, transport)  # type: ignore[arg-type]
     host, port = server.address[:2]
     print(json.dumps({"host": host, "port": port}), flush=True)
@@ -35,8 +35,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("run_dir", type=Path)
     p.add_argument("--transport", choices=("udp", "tcp"), default="udp")
+    p.add_argument("--raw-age", action="store_true",
+                   help="give the policy the continuous observation age, not whole periods")
     args = p.parse_args(argv)
-    asyncio.run(_serve(args.run_dir, args.transport))
+    asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age))
     return 0
 
 

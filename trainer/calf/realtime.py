@@ -18,12 +18,15 @@ measured per decision when it is first applied: edge clock now minus the echoed
 Decisions on the reset observation are not timed (nor are they in the virtual clock).
 
 The observation's age (a feature of the augmentation) is server clock minus ``t_send_ns``,
-which needs the two processes to share a clock (they do on one host).
+which needs the two processes to share a clock (they do on one host). By default it is
+rounded up to whole control periods, as the virtual clock counts it (``tick_age``): a policy
+trained on whole-period ages does markedly worse on the raw continuous ones.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -58,12 +61,14 @@ class _Session:
 class PolicyService:
     """The policy side: a bridge action handler that decides once per control period."""
 
-    def __init__(self, runner: PolicyRunner, spec: EnvSpec, idle_s: float = 1.0) -> None:
+    def __init__(self, runner: PolicyRunner, spec: EnvSpec, idle_s: float = 1.0,
+                 tick_age: bool = True) -> None:
         base = make_base_env(spec)
         self._spaces = (base.observation_space, base.action_space)
         base.close()
         self._runner = runner
         self._spec = spec
+        self._tick_age = tick_age
         self._period_s = spec.period_ms / 1000.0
         self._idle_ns = int(max(idle_s, 10 * self._period_s) * 1e9)
         self._sessions: dict[ServerSession, _Session] = {}
@@ -108,7 +113,12 @@ class PolicyService:
             self._sessions.pop(session, None)
             return
         latest = st.latest
-        obs = st.augmenter.observe((now - st.age_origin_ns) / _NS)
+        age_ms = (now - st.age_origin_ns) / _NS
+        if self._tick_age:
+            # As the virtual clock counts it: in whole periods, up to the next environment
+            # tick, the first at which this decision can be applied.
+            age_ms = math.ceil(age_ms / self._spec.period_ms - 1e-6) * self._spec.period_ms
+        obs = st.augmenter.observe(age_ms)
         action = st.runner.act(obs)
         st.augmenter.sent(action)
         session.send(Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,

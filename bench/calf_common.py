@@ -1,0 +1,97 @@
+"""Shared steps of the CALF table benchmarks: train missing runs, evaluate, write results."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=doc)
+    p.add_argument("--runs", default="/tmp/calf_runs", help="where trained policies live")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=steps, help="training steps per seed")
+    p.add_argument("--episodes", type=int, default=50, help="virtual-clock episodes per mode")
+    p.add_argument("--rt-episodes", type=int, default=rt_episodes,
+                   help="real-time episodes per link and seed")
+    p.add_argument("--reeval", action="store_true", help="evaluate again even if done")
+    p.add_argument("--wait", action="store_true",
+                   help="wait for runs trained elsewhere (e.g. by `calf train`) instead of "
+                        "training them here")
+    return p
+
+
+WAIT = {"enabled": False}
+
+
+def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: int) -> list[Path]:
+    """Train each seed not yet trained at this budget; returns the run directories."""
+    from trainer.calf.training import TrainConfig, train
+
+    dirs = []
+    for seed in seeds:
+        d = runs / env / regime / f"seed{seed}"
+        cfg_path = d / "config.json"
+        while WAIT["enabled"] and not (d / "model.zip").exists():
+            time.sleep(10)
+        if not (cfg_path.exists() and json.loads(cfg_path.read_text())["steps"] == steps):
+            print(f"training {env}/{regime}/seed{seed} for {steps} steps", flush=True)
+            train(TrainConfig(env=env, regime=regime, seed=seed, steps=steps), d)
+        dirs.append(d)
+    return dirs
+
+
+def ensure_evaluated(dirs: list[Path], modes: tuple[str, ...], episodes: int, rt_episodes: int,
+                     reeval: bool) -> list[dict[str, Any]]:
+    """Evaluate each run in the modes it lacks; returns the runs' eval records."""
+    from trainer.calf.evaluate import evaluate_run
+
+    out = []
+    for d in dirs:
+        path = d / "eval.json"
+        have = json.loads(path.read_text())["modes"] if path.exists() and not reeval else {}
+        missing = tuple(m for m in modes if m not in have)
+        if missing:
+            print(f"evaluating {d} in {', '.join(missing)}", flush=True)
+            new = evaluate_run(d, missing, episodes, rt_episodes)
+            have |= new
+            record = json.loads(path.read_text())
+            record["modes"] = have
+            path.write_text(json.dumps(record, indent=2) + "\n")
+        record = json.loads(path.read_text())
+        record["modes"] = {m: have[m] for m in modes}
+        out.append(record)
+    return out
+
+
+def episodes_note(summary: dict[str, Any]) -> str:
+    """Episodes per seed in each mode, as evaluated (e.g. real-time modes extended later)."""
+    from trainer.calf.report import MODE_LABELS
+
+    counts: dict[str, set[int]] = {}
+    for cell in summary.values():
+        for mode, entry in cell["modes"].items():
+            counts.setdefault(mode, set()).update(entry["episodes"])
+    parts = [f"{MODE_LABELS[m]} {'/'.join(map(str, sorted(c)))}" for m, c in counts.items()]
+    return "Episodes per seed: " + ", ".join(parts) + "."
+
+
+def machine() -> str:
+    import os
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), " \
+           f"Python {platform.python_version()}"
+
+
+def write(name: str, markdown: str, data: dict[str, Any]) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    data = data | {"machine": machine(), "written": time.strftime("%Y-%m-%d %H:%M:%S")}
+    (RESULTS / f"{name}.md").write_text(markdown + "\n")
+    (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    print(markdown)

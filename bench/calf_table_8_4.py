@@ -1,0 +1,68 @@
+"""Thesis Table 8.4: MiniGrid DoorKey-8x8 success rate per training regime and mode.
+
+    .venv/bin/python bench/calf_table_8_4.py [--steps 200000 --seeds 0 --rt-episodes 2]
+
+RecurrentPPO (LSTM) on the flat symbolic view. Writes bench/results/calf_table_8_4.{md,json,png}.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from calf_common import (  # noqa: E402
+    RESULTS,
+    WAIT,
+    ensure_evaluated,
+    ensure_trained,
+    episodes_note,
+    parser,
+    write,
+)
+
+from trainer.calf.evaluate import MODES  # noqa: E402
+from trainer.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
+
+THESIS = {"baseline": (94, 76, 73, 61, 44), "delay-only": (91, 87, 84, 77, 64),
+          "full": (89, 87, 85, 81, 74)}
+
+
+def main() -> int:
+    p = parser(__doc__, steps=200_000, rt_episodes=2)
+    p.add_argument("--regimes", nargs="+", default=["baseline", "full"])
+    p.add_argument("--env", default="doorkey", help="doorkey (8x8) or doorkey-5x5")
+    args = p.parse_args()
+    if args.seeds == [0, 1, 2]:
+        args.seeds = [0]
+    runs = Path(args.runs)
+    WAIT["enabled"] = args.wait
+    evals = []
+    for regime in args.regimes:
+        dirs = ensure_trained(runs, args.env, regime, args.seeds, args.steps)
+        evals += ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval)
+    success = summarise(evals, "success")
+    returns = summarise(evals, "return")
+    modes = list(MODES)
+    thesis = "\n".join(["| regime | Sim-Clean | Sim+Net | Real-Eth | Wi-Fi-N | Wi-Fi-D |",
+                        "|---|---|---|---|---|---|"]
+                       + [f"| {r} | " + " | ".join(f"{x}%" for x in v) + " |"
+                          for r, v in THESIS.items()])
+    md = "\n\n".join([
+        f"{args.env} success rate, mean ± std over seeds {args.seeds}; {args.steps} training "
+        f"steps per seed. {episodes_note(success)}",
+        markdown_table(success, modes, 100, "%"),
+        "Return:", markdown_table(returns, modes),
+        "End-to-end latency p50 / p95 (median over seeds):", latency_table(success, modes),
+        "Thesis Table 8.4 (10 seeds):", thesis])
+    plot(success, modes, RESULTS / "calf_table_8_4.png", "success rate (%)", scale=100,
+         title=f"{args.env}: success by training regime and deployment mode")
+    write("calf_table_8_4", md, {"success": success, "return": returns, "steps": args.steps,
+                                 "seeds": args.seeds})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
