@@ -87,6 +87,9 @@ def boot(image: Path, timeout: float, marker: str) -> dict:
                         print(seen[-1], file=sys.stderr)
                     if pattern.search(line):
                         ready_s = time.monotonic() - t0
+                # A prompt such as "login:" ends without a newline: look at the partial line too.
+                if ready_s is None and pattern.search(buf.decode(errors="replace")):
+                    ready_s = time.monotonic() - t0
         finally:
             proc.kill()
             proc.wait()
