@@ -48,7 +48,8 @@ class TrainConfig:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
 
 
-def _algo_class(algo: str) -> Any:
+def algo_class(algo: str) -> Any:
+    """The SB3 algorithm class for one of `ALGORITHMS`."""
     import stable_baselines3 as sb3
 
     return {"ppo": sb3.PPO, "a2c": sb3.A2C, "dqn": sb3.DQN, "sac": sb3.SAC,
@@ -86,7 +87,7 @@ def build_model(cfg: TrainConfig, env: Any = None) -> Any:
             kwargs["action_noise"] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
         if cfg.algo == "sac":
             kwargs.update(batch_size=64)
-    return _algo_class(cfg.algo)("CnnPolicy", env, **kwargs)
+    return algo_class(cfg.algo)("CnnPolicy", env, **kwargs)
 
 
 def find_extractor(model: Any) -> Any:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from trainer.extractor import MiniConvExtractor
-from trainer.training import _algo_class, find_extractor
+from trainer.training import algo_class, find_extractor
 
 
 class PolicyHead:
@@ -37,7 +37,7 @@ class PolicyHead:
         if not (d / "train.json").exists() or not (d / "model.zip").exists():
             raise FileNotFoundError(f"{d}: not a training run (needs train.json and model.zip)")
         algo = json.loads((d / "train.json").read_text())["algo"]
-        return cls(_algo_class(algo).load(d / "model.zip", device="cpu"))
+        return cls(algo_class(algo).load(d / "model.zip", device="cpu"))
 
     @torch.no_grad()
     def act_features(self, features: np.ndarray) -> np.ndarray:
