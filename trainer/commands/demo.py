@@ -96,4 +96,6 @@ def run(args: argparse.Namespace) -> int:
     split, baseline = results
     print(f"split sends {baseline.bytes_per_decision / split.bytes_per_decision:,.0f}x fewer "
           f"bytes per decision; run and bundle kept in {out}")
+    print("(loopback has no bandwidth limit, so latency here is compute; bench/split_latency.py "
+          "measures shaped links)")
     return 0
