@@ -21,6 +21,9 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
     p.add_argument("--rt-episodes", type=int, default=rt_episodes,
                    help="real-time episodes per link and seed")
     p.add_argument("--reeval", action="store_true", help="evaluate again even if done")
+    p.add_argument("--extra-full-steps", type=int, default=0,
+                   help="also train and evaluate the full regime at this budget, as an extra "
+                        "row 'full-<N>k' (runs under RUNS/steps<N>)")
     p.add_argument("--wait", action="store_true",
                    help="wait for runs trained elsewhere (e.g. by `calf train`) instead of "
                         "training them here")
@@ -68,6 +71,23 @@ def ensure_evaluated(dirs: list[Path], modes: tuple[str, ...], episodes: int, rt
         record["modes"] = {m: have[m] for m in modes}
         out.append(record)
     return out
+
+
+def extra_full_label(steps: int) -> str:
+    return f"full-{steps // 1000}k"
+
+
+def extra_full(runs: Path, args: argparse.Namespace,
+               modes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """The full regime at ``--extra-full-steps``, relabelled ``full-<N>k``; [] when not asked."""
+    steps = args.extra_full_steps
+    if not steps:
+        return []
+    dirs = ensure_trained(runs / f"steps{steps}", "cartpole", "full", args.seeds, steps)
+    evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
+    for ev in evals:
+        ev["config"]["regime"] = extra_full_label(steps)
+    return evals
 
 
 def episodes_note(summary: dict[str, Any]) -> str:

@@ -19,6 +19,8 @@ from calf_common import (  # noqa: E402
     ensure_evaluated,
     ensure_trained,
     episodes_note,
+    extra_full,
+    extra_full_label,
     parser,
     write,
 )
@@ -39,24 +41,29 @@ def main() -> int:
     for regime in REGIMES:
         dirs = ensure_trained(runs, "cartpole", regime, args.seeds, args.steps)
         evals += ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval)
+    evals += extra_full(runs, args, MODES)
     summary = summarise(evals, "return")
     modes = list(MODES)
+    fulls = ["full"] + ([extra_full_label(args.extra_full_steps)] if args.extra_full_steps else [])
     thesis = "\n".join(["| regime | Sim-Clean | Sim+Net | Real-Eth | Wi-Fi-N | Wi-Fi-D |",
                         "|---|---|---|---|---|---|"]
                        + [f"| {r} | " + " | ".join(map(str, v)) + " |" for r, v in THESIS.items()])
     findings = []
     for mode in ("sim-degraded", "rt-wifi-degraded"):
         base = summary["cartpole/baseline"]["modes"][mode]
-        full = summary["cartpole/full"]["modes"][mode]
-        t = compare_regimes(full["per_seed"], base["per_seed"])
-        ratio = base["gap_mean"] / full["gap_mean"] if full["gap_mean"] > 0 else float("inf")
-        test = f"paired t={t['t']:.2f}, p={t['p']:.3g}" if t else "no paired test"
-        findings.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs full "
-                        f"{100 * full['gap_mean']:.0f}% (reduction {ratio:.2f}x); full vs "
-                        f"baseline return {full['mean']:.0f} vs {base['mean']:.0f}, {test}")
+        for name in fulls:
+            full = summary[f"cartpole/{name}"]["modes"][mode]
+            t = compare_regimes(full["per_seed"], base["per_seed"])
+            ratio = base["gap_mean"] / full["gap_mean"] if full["gap_mean"] > 0 else float("inf")
+            test = f"paired t={t['t']:.2f}, p={t['p']:.3g}" if t else "no paired test"
+            findings.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs {name} "
+                            f"{100 * full['gap_mean']:.0f}% (reduction {ratio:.2f}x); {name} vs "
+                            f"baseline return {full['mean']:.0f} vs {base['mean']:.0f}, {test}")
+    extra = (f" ({fulls[-1]}: full at {args.extra_full_steps} steps)"
+             if args.extra_full_steps else "")
     md = "\n\n".join([
         f"CartPole return, mean ± std over seeds {args.seeds}; {args.steps} training steps per "
-        f"seed. {episodes_note(summary)} Gap = (Sim-Clean - Wi-Fi-D) / Sim-Clean.",
+        f"seed{extra}. {episodes_note(summary)} Gap = (Sim-Clean - Wi-Fi-D) / Sim-Clean.",
         markdown_table(summary, modes, gap_mode="rt-wifi-degraded"),
         "\n".join(findings),
         "End-to-end latency p50 / p95 (median over seeds):", latency_table(summary, modes),
@@ -64,7 +71,8 @@ def main() -> int:
     plot(summary, modes, RESULTS / "calf_table_8_3.png", "episode return",
          title="CartPole: return by training regime and deployment mode")
     write("calf_table_8_3", md, {"summary": summary, "steps": args.steps, "seeds": args.seeds,
-                                 "episodes": args.episodes, "rt_episodes": args.rt_episodes})
+                                 "episodes": args.episodes, "rt_episodes": args.rt_episodes,
+                                 "extra_full_steps": args.extra_full_steps})
     return 0
 
 

@@ -21,6 +21,8 @@ from calf_common import (  # noqa: E402
     ensure_evaluated,
     ensure_trained,
     episodes_note,
+    extra_full,
+    extra_full_label,
     parser,
     write,
 )
@@ -46,34 +48,44 @@ def main() -> int:
         for ev in ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval):
             ev["config"]["regime"] = label
             evals.append(ev)
+    evals += extra_full(runs, args, MODES)
+    rows = list(ROWS)
+    thesis = dict(THESIS)
+    if args.extra_full_steps:
+        label = extra_full_label(args.extra_full_steps)
+        rows.append((label, label))
+        thesis[label] = THESIS["full"]
     summary = summarise(evals, "return")
-    summary = {f"cartpole/{label}": summary[f"cartpole/{label}"] for label, _ in ROWS}
+    summary = {f"cartpole/{label}": summary[f"cartpole/{label}"] for label, _ in rows}
     def per_seed(label: str, mode: str) -> list[float]:
         return summary[f"cartpole/{label}"]["modes"][mode]["per_seed"]
 
     tests = {mode: {label: compare_regimes(per_seed("full", mode), per_seed(label, mode))
-                    for label, _ in ROWS if label != "full"}
+                    for label, _ in rows if label != "full"}
              for mode in ("sim-degraded", "rt-wifi-degraded")}
     table = markdown_table(summary, list(MODES), gap_mode="rt-wifi-degraded")
     lines = table.splitlines()
     lines[0] += " thesis (Wi-Fi-D) | full vs row, Sim+Net-D | full vs row, Wi-Fi-D |"
     lines[1] += "---|---|---|"
-    for i, (label, _) in enumerate(ROWS):
+    for i, (label, _) in enumerate(rows):
         cells = []
         for mode in ("sim-degraded", "rt-wifi-degraded"):
             t = tests[mode].get(label, {})
             cells.append(f"t={t['t']:.2f}, p={t['p']:.3f}" if t else "-")
-        lines[i + 2] += f" {THESIS[label]} | {cells[0]} | {cells[1]} |"
+        lines[i + 2] += f" {thesis[label]} | {cells[0]} | {cells[1]} |"
+    extra = (f" ({rows[-1][0]}: full at {args.extra_full_steps} steps)"
+             if args.extra_full_steps else "")
     md = "\n\n".join([
         f"CartPole ablation: return, mean ± std over seeds {args.seeds}; {args.steps} steps "
-        f"per seed. {episodes_note(summary)} Paired t-tests across seeds. "
+        f"per seed{extra}. {episodes_note(summary)} Paired t-tests across seeds. "
         "Sim+Net-D: virtual clock with the "
         "Wi-Fi-degraded model; Wi-Fi-D: real time over the bridge through the wall-clock shim.",
         "\n".join(lines)])
     plot(summary, list(MODES), RESULTS / "calf_table_8_5.png", "episode return",
          title="CartPole ablation under Wi-Fi-degraded")
     write("calf_table_8_5", md, {"summary": summary, "tests_full_vs": tests,
-                                 "steps": args.steps, "seeds": args.seeds})
+                                 "steps": args.steps, "seeds": args.seeds,
+                                 "extra_full_steps": args.extra_full_steps})
     return 0
 
 

@@ -173,7 +173,16 @@ def test_link_rejects_non_models() -> None:
         LinkModel(loss=0.1)  # type: ignore[arg-type]
 
 
-def test_presets_match_thesis() -> None:
+def _round_trip_figures(edge: EdgeModel) -> tuple[float, float, float]:
+    """Mean, std (of the unclipped delays) and loss of uplink followed by downlink."""
+    up, down = edge.uplink, edge.downlink
+    mean = up.delay.mean_ms + down.delay.mean_ms
+    std = math.hypot(up.delay.std_ms, down.delay.std_ms)
+    loss = 1 - (1 - up.loss.loss_rate) * (1 - down.loss.loss_rate)
+    return mean, std, loss
+
+
+def test_presets_describe_the_thesis_round_trip() -> None:
     for name, (mean, std, loss) in {
         "ethernet-clean": (2.0, 0.5, 0.0),
         "wifi-normal": (30.0, 10.0, 0.02),
@@ -181,8 +190,35 @@ def test_presets_match_thesis() -> None:
     }.items():
         edge = preset(name)
         assert isinstance(edge, EdgeModel)
-        for link in (edge.uplink, edge.downlink):
-            assert (link.delay.mean_ms, link.delay.std_ms, link.loss.loss_rate) == (mean, std, loss)
+        assert edge.uplink == edge.downlink
+        assert _round_trip_figures(edge) == pytest.approx((mean, std, loss))
+    link = preset("wifi-degraded").uplink
+    assert (link.delay.mean_ms, link.delay.std_ms) == pytest.approx((40.0, 40 / math.sqrt(2)))
+    assert link.loss.loss_rate == pytest.approx(1 - math.sqrt(0.9))
+
+
+def test_round_trip_constructor_splits_evenly_and_validates() -> None:
+    edge = EdgeModel.round_trip(50.0)
+    assert edge.uplink.delay == ConstantDelay(25.0) and isinstance(edge.uplink.loss, NoLoss)
+    assert EdgeModel.round_trip(0.0, 0.0, 1.0).uplink.loss.loss_rate == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="round_trip.loss"):
+        EdgeModel.round_trip(10.0, 1.0, 1.5)
+    with pytest.raises(ValueError, match="round_trip.mean_ms"):
+        EdgeModel.round_trip(-1.0)
+
+
+def test_wifi_degraded_decision_sees_the_stated_latency_and_loss() -> None:
+    edge = preset("wifi-degraded")
+    rng = np.random.default_rng(0)
+    n = 60_000
+    delays = [edge.uplink.delay.sampler(rng), edge.downlink.delay.sampler(rng)]
+    losses = [edge.uplink.loss.sampler(rng), edge.downlink.loss.sampler(rng)]
+    rtt = np.array([delays[0]() + delays[1]() for _ in range(n)])
+    lost = np.array([losses[0]() | losses[1]() for _ in range(n)])
+    # The clip at 0 (8% of draws per direction) lifts the mean a little above 80 ms.
+    assert 80.0 <= rtt.mean() <= 84.0 and 35.0 <= rtt.std() <= 40.0
+    assert abs(np.median(rtt) - 80.0) < 2.0
+    assert lost.mean() == pytest.approx(0.10, abs=0.006)
 
 
 def test_unknown_preset_lists_known_names() -> None:
@@ -197,12 +233,12 @@ def test_unknown_preset_lists_known_names() -> None:
 
 def test_regimes_match_chapter_8() -> None:
     def summary(name: str) -> tuple[float, float, float]:
-        link = regime(name).uplink
-        return link.delay.mean_ms, link.delay.std_ms, link.loss.loss_rate
+        return _round_trip_figures(regime(name))
 
     assert summary("baseline") == (0.0, 0.0, 0.0)
     assert summary("delay-only") == (50.0, 0.0, 0.0)
     assert summary("latency-only") == (50.0, 0.0, 0.0)
-    assert summary("full") == (30.0, 10.0, 0.02)
-    assert summary("stochastic") == (0.0, 40.0, 0.0)
-    assert summary("loss-only") == (0.0, 0.0, 0.10)
+    assert summary("full") == pytest.approx((30.0, 10.0, 0.02))
+    assert summary("stochastic") == pytest.approx((0.0, 40.0, 0.0))
+    assert summary("loss-only") == pytest.approx((0.0, 0.0, 0.10))
+    assert regime("delay-only").uplink.delay == ConstantDelay(25.0)

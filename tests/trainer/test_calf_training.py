@@ -19,9 +19,11 @@ def test_each_regime_builds_its_links() -> None:
     base = training_edges("baseline", 1)[0].uplink
     assert isinstance(base.delay, ConstantDelay) and base.delay.ms == 0
     assert isinstance(base.loss, NoLoss)
-    assert training_edges("delay-only", 1)[0].uplink.delay == ConstantDelay(50.0)
-    assert training_edges("stochastic", 1)[0].uplink.delay == NormalDelay(0.0, 40.0)
-    assert training_edges("loss-only", 1)[0].uplink.loss.loss_rate == pytest.approx(0.10)
+    # Regime figures are round trips, split evenly over uplink and downlink.
+    assert training_edges("delay-only", 1)[0].uplink.delay == ConstantDelay(25.0)
+    assert training_edges("stochastic", 1)[0].uplink.delay == NormalDelay(0.0, 40.0 / 2**0.5)
+    assert training_edges("loss-only", 1)[0].uplink.loss.loss_rate == pytest.approx(
+        1 - 0.9**0.5)
 
 
 def test_full_regime_mixes_links_with_degraded_wifi_most() -> None:

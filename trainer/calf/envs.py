@@ -5,8 +5,8 @@ sees (the same in every training regime and deployment mode, so regimes differ o
 link they train on), and how success is judged:
 
 - ``cartpole``: CartPole-v1 state observations, 20 ms period, a 4-frame stack of received
-  observations, the last 12 actions sent (about one Wi-Fi-degraded round trip), and the
-  observation's age; PPO with an MLP. Success is a return of at least 475.
+  observations, the last 12 actions sent (240 ms: beyond the Wi-Fi-degraded round trip's
+  p95), and the observation's age; PPO with an MLP. Success is a return of at least 475.
 - ``doorkey``: MiniGrid-DoorKey-8x8-v0 symbolic view (7x7x3 object/colour/state codes,
   flattened), 50 ms period, the last 4 actions sent and the age; RecurrentPPO with an LSTM.
   Success is reaching the goal (a positive reward).

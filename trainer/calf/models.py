@@ -13,7 +13,8 @@ bounded FIFO transmit queue plus serialisation delay), then a ``LossModel``, the
 queue drop; a packet that passes the queue is then lost with the loss model's probability;
 survivors arrive at ``departure + delay``. An ``EdgeModel`` pairs two links, one per direction:
 ``uplink`` carries observations from the edge device (environment side) to the desktop
-(policy side); ``downlink`` carries actions back.
+(policy side); ``downlink`` carries actions back. ``EdgeModel.round_trip`` builds an edge from
+end-to-end (round-trip) figures, the way thesis chapter 8 states its presets.
 
 Reordering rule: delays are drawn independently per packet, so a later packet can overtake an
 earlier one. Receivers keep only the newest: the item used is the one with the highest
@@ -382,3 +383,24 @@ class EdgeModel:
     def symmetric(cls, link: LinkModel) -> EdgeModel:
         """The same model, independently sampled, in both directions."""
         return cls(uplink=link, downlink=link)
+
+    @classmethod
+    def round_trip(cls, mean_ms: float, std_ms: float = 0.0, loss: float = 0.0,
+                   bandwidth: Bandwidth | None = None) -> EdgeModel:
+        """An edge whose round trip (uplink then downlink) has the given figures.
+
+        The round trip is split evenly into two independent directions: each has delay
+        max(0, N(mean_ms / 2, (std_ms / sqrt 2)^2)) (a constant ``mean_ms / 2`` when
+        ``std_ms`` is 0) and Bernoulli loss ``1 - sqrt(1 - loss)``, so the sum of the two
+        unclipped delays has mean ``mean_ms`` and standard deviation ``std_ms``, and a
+        decision's observation or action is lost with probability ``loss``. ``bandwidth``
+        applies to each direction.
+        """
+        check_range("EdgeModel.round_trip.mean_ms", mean_ms, 0.0)
+        check_range("EdgeModel.round_trip.std_ms", std_ms, 0.0)
+        check_range("EdgeModel.round_trip.loss", loss, 0.0, 1.0)
+        delay: DelayModel = (NormalDelay(mean_ms / 2, std_ms / math.sqrt(2)) if std_ms > 0
+                             else ConstantDelay(mean_ms / 2))
+        p_dir = 1.0 - math.sqrt(1.0 - loss)
+        link_loss: LossModel = BernoulliLoss(p_dir) if loss > 0 else NoLoss()
+        return cls.symmetric(LinkModel(delay, link_loss, bandwidth))

@@ -1,7 +1,8 @@
 """Network-aware training: one regime, one environment, one seed per call.
 
 A regime only chooses the links the training environments run behind (the augmentation is
-the environment's, the same in every regime). The thesis's regimes (sections 8.4.2, 8.6.2):
+the environment's, the same in every regime). The thesis's regimes (sections 8.4.2, 8.6.2),
+as round-trip figures split over uplink and downlink (``trainer.calf.presets``):
 
 - ``baseline``: no network; ``delay-only`` / ``latency-only``: constant 50 ms;
   ``stochastic``: max(0, N(0, 40^2)) ms; ``loss-only``: 10% loss, no delay.
