@@ -38,3 +38,31 @@ def encoder_specs(draw, profile: str = "llvmpipe") -> EncoderSpec:
         assume(False)
     assume(spec.fits(get_profile(profile)))
     return spec
+
+
+def random_spec(rng, profile: str = "llvmpipe", max_tries: int = 1000) -> EncoderSpec:
+    """A seeded random spec (valid and within `profile`), for deterministic aggregate checks."""
+    for _ in range(max_tries):
+        def conv() -> ConvLayer:
+            return ConvLayer(int(rng.choice([4, 8, 12])), int(rng.integers(1, 6)),
+                             int(rng.choice([1, 2])), str(rng.choice(["valid", "same"])),
+                             str(rng.choice(["relu", "clamp"])), float(rng.choice([0.5, 1, 2])))
+
+        body = [conv() if rng.random() < 0.5 else
+                PoolLayer(str(rng.choice(["max", "avg"])), int(rng.integers(2, 4)))
+                for _ in range(int(rng.integers(0, 3)))]
+        spec = EncoderSpec("random", int(rng.integers(6, 41)), int(rng.integers(6, 41)),
+                           int(rng.integers(1, 4)), (*body, conv()))
+        try:
+            spec.validate()
+        except ValueError:
+            continue
+        if spec.fits(get_profile(profile)):
+            return spec
+    raise RuntimeError("no valid random spec found")
+
+
+def tolerated_mismatches(elements: int) -> int:
+    """Bytes that may differ by one in a single small map while the aggregate stays >= 99.9%
+    exact: float summation order can flip a value lying exactly on a rounding boundary."""
+    return max(1, elements // 1000)

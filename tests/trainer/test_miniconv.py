@@ -9,9 +9,9 @@ from hypothesis import strategies as st
 from shaders.reference import NumpyExecutor
 from shaders.spec import PRESETS
 from shaders.weights import random_weights
-from tests.strategies import encoder_specs
+from tests.strategies import encoder_specs, random_spec, tolerated_mismatches
 from trainer.miniconv import MiniConvEncoder, MiniConvHead, store_rgba8
-from trainer.parity import torch_vs_executor
+from trainer.parity import compare, torch_encode, torch_vs_executor
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -21,8 +21,25 @@ def test_torch_eval_matches_numpy_reference_on_random_specs(spec, seed):
     encoder = MiniConvEncoder(spec)
     encoder.load_weights(random_weights(spec, rng))
     stacks = rng.integers(0, 256, (3, spec.height, spec.width, 3 * spec.frame_stack), np.uint8)
-    parity = torch_vs_executor(encoder, NumpyExecutor(spec, encoder.export_weights()), stacks)
-    assert parity.ok(), parity.line("torch vs numpy")
+    p = torch_vs_executor(encoder, NumpyExecutor(spec, encoder.export_weights()), stacks)
+    assert p.max_difference <= 1, p.line("torch vs numpy")
+    assert round((1 - p.exact_fraction) * p.elements) <= tolerated_mismatches(p.elements)
+
+
+def test_torch_and_numpy_agree_on_999_in_1000_bytes_over_random_specs():
+    rng = np.random.default_rng(7)
+    ours, theirs = [], []
+    for _ in range(40):
+        spec = random_spec(rng)
+        encoder = MiniConvEncoder(spec)
+        encoder.load_weights(random_weights(spec, rng))
+        stacks = rng.integers(0, 256, (2, spec.height, spec.width, 3 * spec.frame_stack),
+                              np.uint8)
+        ref = NumpyExecutor(spec, encoder.export_weights())
+        ours.append(torch_encode(encoder, stacks).ravel())
+        theirs.append(np.stack([ref.encode_stack(s) for s in stacks]).ravel())
+    p = compare(np.concatenate(ours), np.concatenate(theirs))
+    assert p.ok(), p.line("torch vs numpy over 40 random specs")
 
 
 def test_storage_rounds_like_rgba8_with_a_straight_through_gradient():
