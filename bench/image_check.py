@@ -27,7 +27,7 @@ from pathlib import Path
 
 from bench.common import write_result
 
-MARKER = r"Started .*pinfactory edge runtime"
+MARKER = r"Started pinfactory-device"  # the unit reached READY=1 (Type=notify)
 FIRSTBOOT = 'hostname = "pf-qemu"\ndevice_key = "' + "ab" * 32 + '"\n'
 WATCH = re.compile(r"pinfactory|pf-qemu|multi-user|Kernel panic|login:", re.IGNORECASE)
 

@@ -43,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--wheel", default=None, help="pinfactory wheel (default: build from source)")
     b.add_argument("--source", default=".", help="project source tree for the wheel")
     b.add_argument("--keep-work", action="store_true", help="keep the rootfs after the build")
+    b.add_argument("--bundle", help="encoder bundle to install at /opt/pinfactory/bundle")
+    b.add_argument("--device-config", help="device TOML to install as /etc/pinfactory/device.toml")
     b.add_argument(
         "--reuse-rootfs", action="store_true", help="reuse a kept rootfs instead of mmdebstrap"
     )
@@ -82,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
                 source=args.source,
                 keep_work=args.keep_work,
                 reuse_rootfs=args.reuse_rootfs,
+                bundle=args.bundle,
+                device_config=args.device_config,
             )
         print(path)
         return 0

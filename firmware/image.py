@@ -46,7 +46,9 @@ BOOT_MOUNT = "boot/firmware"
 PACKAGES = (
     "linux-image-arm64", "raspi-firmware", "firmware-brcm80211", "systemd-sysv", "udev",
     "kmod", "dbus", "iproute2", "wpasupplicant", "python3", "python3-numpy", "python3-usb",
-    "python3-can", "python3-pil", "python3-opengl", "libegl1", "libgles2", "ca-certificates",
+    "python3-can", "python3-pil", "python3-opengl", "libegl1", "libgles2",
+    # Mesa's EGL/GLES driver: vc4 on the Pi's VideoCore, llvmpipe where there is no GPU.
+    "libegl-mesa0", "libgl1-mesa-dri", "ca-certificates",
 )  # fmt: skip
 ZERO_2_W_DTB = "bcm2837-rpi-zero-2-w.dtb"  # upstream name, what upstream_kernel=1 loads
 CONSOLE_SCRIPTS = {"pinfactory": "trainer.cli:main"}  # pyproject's [project.scripts]
@@ -525,6 +527,23 @@ def disk_id_for(seed: str) -> int:
     return int.from_bytes(hashlib.sha256(seed.encode()).digest()[:4], "big") or 1
 
 
+def install_device_files(rootfs: str | Path, bundle: str | Path | None,
+                         device_config: str | Path | None) -> None:
+    """Put an encoder bundle and a device config into the rootfs (each optional)."""
+    rootfs = Path(rootfs)
+    if bundle is not None:
+        from shaders.bundle import Bundle
+
+        Bundle.load(bundle).write(rootfs / "opt/pinfactory/bundle")  # verified on the way
+    if device_config is not None:
+        from device.config import load_device_config
+
+        load_device_config(device_config)  # refuse a bad config before it reaches an image
+        target = rootfs / "etc/pinfactory/device.toml"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(device_config, target)
+
+
 def build_image(
     out: str | Path,
     *,
@@ -535,11 +554,15 @@ def build_image(
     source: str | Path = ".",
     keep_work: bool = False,
     reuse_rootfs: bool = False,
+    bundle: str | Path | None = None,
+    device_config: str | Path | None = None,
 ) -> Path:
     """Build the SD-card image at ``out`` (and its manifest); returns the image path.
 
     ``reuse_rootfs`` skips mmdebstrap when the work dir holds a rootfs from an earlier build
-    (``keep_work``), for iterating on the later steps.
+    (``keep_work``), for iterating on the later steps. ``bundle`` (a verified encoder bundle
+    directory) is installed at /opt/pinfactory/bundle and ``device_config`` replaces
+    /etc/pinfactory/device.toml, so the image starts the user's encoder on first boot.
     """
     check_tools()
     out = Path(out).resolve()
@@ -567,6 +590,7 @@ def build_image(
     t = time.monotonic()
     layout_seed = f"{suite}:{sha256_file(wheel)}"
     apply_overlay(rootfs)
+    install_device_files(rootfs, bundle, device_config)
     install_wheel(wheel, rootfs, python_version(rootfs))
     (rootfs / "etc/hostname").write_text("pinfactory\n")
     probe = compute_layout(1, disk_id=disk_id_for(layout_seed))

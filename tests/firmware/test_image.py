@@ -193,3 +193,29 @@ def test_initramfs_hook_is_installed_by_mmdebstrap(tmp_path):
     subprocess.run(["sh", "-c", mkdir.removeprefix("--essential-hook="), "sh", str(tmp_path)],
                    check=True)  # fmt: skip
     assert (tmp_path / "etc/initramfs-tools/conf.d/pinfactory.conf").read_text() == "MODULES=list\n"
+
+
+def test_device_files_install_a_verified_bundle_and_a_checked_config(tmp_path):
+    import numpy as np
+
+    from shaders.bundle import Bundle
+    from shaders.compiler import compile_encoder
+    from shaders.spec import get_preset
+    from shaders.weights import random_weights
+
+    spec = get_preset("miniconv-4")
+    bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "pi-zero-2w")
+    bundle.write(tmp_path / "bundle")
+    config = tmp_path / "device.toml"
+    config.write_text("[encoder]\nbundle = '/opt/pinfactory/bundle'\n[actuator]\nkind = 'log'\n")
+    rootfs = tmp_path / "rootfs"
+    image.install_device_files(rootfs, tmp_path / "bundle", config)
+    installed = Bundle.load(rootfs / "opt/pinfactory/bundle")
+    assert installed.manifest["content_hash"] == bundle.manifest["content_hash"]
+    assert (rootfs / "etc/pinfactory/device.toml").read_text() == config.read_text()
+    (tmp_path / "bundle" / "vertex.glsl").write_text("edited")
+    config.write_text("[encoder]\nexecutor = 'cuda'\n")
+    with pytest.raises(ValueError, match="vertex.glsl"):
+        image.install_device_files(tmp_path / "other", tmp_path / "bundle", None)
+    with pytest.raises(ValueError, match="executor = 'cuda'"):
+        image.install_device_files(tmp_path / "other", None, config)
