@@ -20,6 +20,8 @@ from shaders.weights import random_weights
 from trainer.extractor import nature_cnn_macs
 from trainer.miniconv import MiniConvEncoder
 
+LEARNING_ROWS = RESULTS / "encoders_learning.jsonl"
+
 
 def throughput(repeats: int) -> list[dict]:
     import gymnasium as gym
@@ -85,6 +87,8 @@ def learning(task: str, algo: str, steps: int, seed: int) -> list[dict]:
                      "episodes": len(cb.returns), "best": float(np.max(r)), "final": final,
                      "mean": float(np.mean(r)), "encoder_macs": macs, "seconds": elapsed})
         print(json.dumps(rows[-1]), flush=True)
+        with LEARNING_ROWS.open("a") as f:  # each finished run survives an interrupted bench
+            f.write(json.dumps(rows[-1]) + "\n")
     return rows
 
 
@@ -95,6 +99,10 @@ def main() -> None:
     p.add_argument("--cartpole-steps", type=int, default=40_000)
     p.add_argument("--pendulum-steps", type=int, default=8_000)
     p.add_argument("--pendulum-algo", default="sac")
+    p.add_argument("--tasks", nargs="+", default=["cartpole", "pendulum"],
+                   choices=["cartpole", "pendulum"], help="learning tasks to run")
+    p.add_argument("--report", action="store_true",
+                   help="no training: tabulate the runs recorded in encoders_learning.jsonl")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
@@ -108,8 +116,17 @@ def main() -> None:
                  for r in thr]))
     result: dict = {"throughput": thr, "torch_threads": args.threads}
     if not args.throughput_only:
-        learn = learning("cartpole", "ppo", args.cartpole_steps, args.seed)
-        learn += learning("pendulum", args.pendulum_algo, args.pendulum_steps, args.seed)
+        if not args.report:
+            if "cartpole" in args.tasks:
+                learning("cartpole", "ppo", args.cartpole_steps, args.seed)
+            if "pendulum" in args.tasks:
+                learning("pendulum", args.pendulum_algo, args.pendulum_steps, args.seed)
+        # The latest run of each (task, encoder) recorded so far.
+        latest = {}
+        for line in LEARNING_ROWS.read_text().splitlines():
+            row = json.loads(line)
+            latest[(row["task"], row["encoder"])] = row
+        learn = list(latest.values())
         result["learning"] = learn
         print(table(["task", "algo", "encoder", "steps", "episodes", "best", "final", "mean",
                      "encoder MACs", "minutes"],
