@@ -40,12 +40,14 @@ def main() -> int:
         path = run_dir / "eval.json"
         if not path.exists():
             continue
-        spec = env_spec(load_config(run_dir).env)
+        cfg = load_config(run_dir)
+        spec = env_spec(cfg.env)
         record = json.loads(path.read_text())
         with PolicyProcess(run_dir) as proc:
             for mode, episodes in zip(args.mode, args.episodes, strict=True):
                 res = evaluate_rt(proc.address, spec, mode_edge(mode), episodes, EVAL_SEED,
-                                  trace_dir=run_dir / "traces" / mode)
+                                  trace_dir=run_dir / "traces" / mode,
+                                  delivery=cfg.delivery())
                 record["modes"][mode] = res.summary()
                 print(f"{run_dir}: {mode} {res.summary()}", flush=True)
         path.write_text(json.dumps(record, indent=2) + "\n")

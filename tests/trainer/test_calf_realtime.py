@@ -41,3 +41,27 @@ def test_train_then_eval_through_bridge_and_shim(tmp_path, capsys) -> None:
     assert "Wi-Fi-D" in capsys.readouterr().out
     summary = json.loads((tmp_path / "runs" / "eval_summary.json").read_text())
     assert "cartpole/full" in summary["return"]
+
+
+def test_scheduled_plans_land_on_time_in_both_clocks(tmp_path) -> None:
+    out = tmp_path / "runs" / "sched"
+    assert run(["train", "--regime", "full", "--env", "cartpole", "--seeds", "0",
+                "--steps", "256", "--n-envs", "2", "--out", str(out), "--quiet",
+                "--action-schedule-ms", "100", "--plan-length", "3"]) == 0
+    cfg = json.loads((out / "seed0" / "config.json").read_text())
+    assert cfg["action_schedule_ms"] == 100 and cfg["plan_length"] == 3
+    assert run(["eval", str(out), "--episodes", "2", "--rt-episodes", "2",
+                "--rt-max-steps", "20", "--modes", "sim-net", "rt-ethernet"]) == 0
+    modes = json.loads((out / "seed0" / "eval.json").read_text())["modes"]
+    # every applied decision, virtual or real, acted on an observation sent 100 ms earlier
+    assert modes["sim-net"]["latency_p50_ms"] == 100.0
+    assert 99.0 <= modes["rt-ethernet"]["latency_p50_ms"] <= 125.0
+    assert modes["rt-ethernet"]["decisions_timed"] > 0
+
+
+def test_train_rejects_a_plan_without_a_schedule(tmp_path) -> None:
+    import pytest
+
+    with pytest.raises(ValueError, match=r"plan_length=2 .*without an action schedule"):
+        run(["train", "--regime", "full", "--seeds", "0", "--steps", "64", "--plan-length", "2",
+             "--out", str(tmp_path)])

@@ -28,9 +28,9 @@ P = 20.0  # control period, ms
 class CounterEnv(gym.Env):
     """Observation = number of steps taken; records every action it applies."""
 
-    def __init__(self, horizon: int = 1000) -> None:
+    def __init__(self, horizon: int = 1000, n_actions: int = 3) -> None:
         self.observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
-        self.action_space = spaces.Discrete(3)
+        self.action_space = spaces.Discrete(n_actions)
         self.horizon = horizon
         self.applied: list[int] = []
         self.k = 0
@@ -47,10 +47,11 @@ class CounterEnv(gym.Env):
         return np.array([float(self.k)], np.float32), 1.0, False, self.k >= self.horizon, {}
 
 
-def shim(uplink: LinkModel | None = None, downlink: LinkModel | None = None, **kw):
+def shim(uplink: LinkModel | None = None, downlink: LinkModel | None = None,
+         n_actions: int = 3, **kw):
     edge = EdgeModel(uplink or LinkModel(), downlink or LinkModel())
     kw.setdefault("period_ms", P)
-    return VirtualClockShim(CounterEnv(), edge, **kw)
+    return VirtualClockShim(CounterEnv(n_actions=n_actions), edge, **kw)
 
 
 def run(env: VirtualClockShim, actions: list[int]) -> tuple[list[float], list[dict]]:

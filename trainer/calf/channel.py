@@ -5,6 +5,7 @@ holds packets in flight in a heap ordered by arrival time and applies the reorde
 ``trainer.calf.models``: the receiver uses the newest item (highest sequence number) that has
 arrived; an arrival older than the newest already delivered is stale, dropped and counted.
 Ties in arrival time are broken by sequence number, so delivery is fully deterministic.
+``PlanReceiver`` is the receiving end of an action schedule (``trainer.calf.virtual_clock``).
 """
 
 from __future__ import annotations
@@ -95,3 +96,55 @@ class NewestReceiver:
     @property
     def in_flight(self) -> int:
         return len(self._heap)
+
+
+class PlanReceiver:
+    """Scheduled action plans in flight, and the entry that applies at each tick.
+
+    A plan decided on the observation of tick ``s`` covers ticks ``s + L .. s + L + H - 1``
+    (``L``: the schedule, ``H``: the plan's length). At tick ``k`` the receiver uses, among
+    the plans that have arrived by then and cover ``k``, the newest (highest key: observation
+    tick first, then decision), and applies its entry for ``k``. A plan that arrives after its
+    first tick has passed is counted ``late`` (its later entries still count).
+    """
+
+    __slots__ = ("_period", "_heap", "_arrived", "late", "started")
+
+    def __init__(self, period_ms: float) -> None:
+        self._period = period_ms
+        self._heap: list[tuple[float, int, int, float, tuple[Any, ...]]] = []
+        self._arrived: dict[int, tuple[int, float, tuple[Any, ...]]] = {}
+        self.late = 0
+        self.started = False
+
+    def reset(self) -> None:
+        """Forget every plan (a new episode); the late count continues."""
+        self._heap.clear()
+        self._arrived.clear()
+        self.started = False
+
+    def push(self, arrival_ms: float, key: int, first_tick: int, sent_ms: float,
+             entries: tuple[Any, ...]) -> None:
+        """Put a plan in flight: ``entries[i]`` is for tick ``first_tick + i``."""
+        heapq.heappush(self._heap, (arrival_ms, key, first_tick, sent_ms, entries))
+
+    def poll(self, tick: int, now_ms: float) -> tuple[Any, float] | None:
+        """The entry for ``tick`` and its plan's send time, or None (hold the last one)."""
+        heap, arrived = self._heap, self._arrived
+        while heap and heap[0][0] <= now_ms:
+            arrival, key, first, sent_ms, entries = heapq.heappop(heap)
+            if arrival > first * self._period:
+                self.late += 1
+            arrived[key] = (first, sent_ms, entries)
+        best = None
+        for key in list(arrived):
+            first, _, entries = arrived[key]
+            if first + len(entries) <= tick:
+                del arrived[key]
+            elif first <= tick and (best is None or key > best):
+                best = key
+        if best is None:
+            return None
+        first, sent_ms, entries = arrived[best]
+        self.started = True
+        return entries[tick - first], sent_ms

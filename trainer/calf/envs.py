@@ -87,7 +87,13 @@ def make_base_env(spec: EnvSpec) -> gym.Env:
     return gym.make(spec.gym_id)
 
 
-def make_env(spec: EnvSpec, edge: EdgeModel, seed: int | None = None) -> VirtualClockShim:
-    """The task behind a virtual-clock shim with ``edge`` and the spec's augmentation."""
+def make_env(spec: EnvSpec, edge: EdgeModel, seed: int | None = None,
+             action_schedule_ms: float = 0.0, plan_length: int = 1) -> VirtualClockShim:
+    """The task behind a virtual-clock shim with ``edge`` and the spec's augmentation.
+
+    ``action_schedule_ms`` and ``plan_length``: how actions are delivered (see
+    ``trainer.calf.virtual_clock``); the default is the newest-arrival rule.
+    """
     return VirtualClockShim(make_base_env(spec), edge, period_ms=spec.period_ms, seed=seed,
+                            action_schedule_ms=action_schedule_ms, plan_length=plan_length,
                             **spec.augmentation())

@@ -21,6 +21,7 @@ import subprocess
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,9 +71,13 @@ class ModeResult:
 
 
 def evaluate_sim(runner: PolicyRunner, spec: EnvSpec, edge: EdgeModel, episodes: int,
-                 max_steps: int | None = None) -> ModeResult:
-    """Episodes in virtual time; latency is observation age at decision plus action age."""
-    env = make_env(spec, edge)
+                 max_steps: int | None = None,
+                 delivery: dict[str, Any] | None = None) -> ModeResult:
+    """Episodes in virtual time; latency is observation age at decision plus action age.
+
+    ``delivery``: the training config's action delivery (``TrainConfig.delivery()``).
+    """
+    env = make_env(spec, edge, **(delivery or {}))
     out = ModeResult()
     for ep in range(episodes):
         obs, info = env.reset(seed=EVAL_SEED + ep)
@@ -134,14 +139,15 @@ class PolicyProcess:
 
 def evaluate_rt(server: tuple[str, int], spec: EnvSpec, edge: EdgeModel, episodes: int,
                 seed: int, max_steps: int | None = None, transport: str = "udp",
-                trace_dir: Path | None = None) -> ModeResult:
+                trace_dir: Path | None = None,
+                delivery: dict[str, Any] | None = None) -> ModeResult:
     """Real-time episodes against a running policy server, through a wall-clock shim."""
     from trainer.calf.realtime import run_episodes
 
     tracer = LatencyTracer()
     results = asyncio.run(run_episodes(spec, server, edge, episodes=episodes, seed=seed,
                                        transport=transport, max_steps=max_steps,  # type: ignore[arg-type]
-                                       tracer=tracer))
+                                       tracer=tracer, **(delivery or {})))
     if trace_dir is not None:
         tracer.write(trace_dir)
     out = ModeResult()
@@ -161,14 +167,16 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     runner = PolicyRunner(run_dir / "model.zip", spec)
     summary: dict[str, dict[str, float]] = {}
     for mode in (m for m in modes if m in SIM_MODES):
-        summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes).summary()
+        summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes,
+                                     delivery=cfg.delivery()).summary()
         log(f"  {run_dir.name} {mode}: {summary[mode]}")
     rt = [m for m in modes if m in RT_MODES]
     if rt:
         with PolicyProcess(run_dir, transport) as proc:
             for mode in rt:
                 res = evaluate_rt(proc.address, spec, mode_edge(mode), rt_episodes,
-                                  EVAL_SEED, rt_max_steps, transport, run_dir / "traces" / mode)
+                                  EVAL_SEED, rt_max_steps, transport, run_dir / "traces" / mode,
+                                  cfg.delivery())
                 summary[mode] = res.summary()
                 log(f"  {run_dir.name} {mode}: {summary[mode]}")
     record = {"config": asdict(cfg), "modes": summary}

@@ -45,13 +45,19 @@ class PolicyRunner:
         self._state = None
         self._start = np.ones((1,), dtype=bool)
 
-    def act(self, obs: np.ndarray) -> int:
-        """The action for the (augmented) observation ``obs``."""
+    def act(self, obs: np.ndarray) -> int | np.ndarray:
+        """The action (an int64 vector for a plan) for the (augmented) observation ``obs``."""
         if self.recurrent:
             action, self._state = self.model.predict(
                 obs[None], state=self._state, episode_start=self._start, deterministic=True
             )
             self._start = np.zeros((1,), dtype=bool)
-            return int(action[0])
+            return _as_action(action[0])
         action, _ = self.model.predict(obs, deterministic=True)
-        return int(action)
+        return _as_action(action)
+
+
+def _as_action(action: np.ndarray) -> int | np.ndarray:
+    """An int for one discrete action, an int64 vector for a plan of them."""
+    flat = np.asarray(action).reshape(-1)
+    return int(flat[0]) if flat.size == 1 else flat.astype(np.int64)

@@ -19,8 +19,10 @@ async def _serve(run_dir: Path, transport: str, tick_age: bool) -> None:
     from trainer.calf.realtime import PolicyService, serve_policy
     from trainer.calf.training import load_config
 
-    spec = env_spec(load_config(run_dir).env)
-    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec, tick_age=tick_age)
+    cfg = load_config(run_dir)
+    spec = env_spec(cfg.env)
+    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec, tick_age=tick_age,
+                            **cfg.delivery())
     server = await serve_policy(service, transport)  # type: ignore[arg-type]
     host, port = server.address[:2]
     print(json.dumps({"host": host, "port": port}), flush=True)

@@ -17,6 +17,14 @@ measured per decision when it is first applied: edge clock now minus the echoed
 ``t_send_ns`` of the observation it was decided on.
 Decisions on the reset observation are not timed (nor are they in the virtual clock).
 
+With an action schedule of ``L`` periods (``action_schedule_ms``, see
+``trainer.calf.virtual_clock``) the environment applies, at tick ``k``, the newest ACTION
+decided on the observation of tick ``k - L`` if it has arrived (with plans of ``H`` actions:
+the newest plan covering ``k``); one that arrives after its tick is counted late, a tick
+without its action holds the last one, and until the first scheduled action applies,
+actions apply as they arrive. The
+echoed observation ``seq`` is the environment's own tick count, so no shared clock is needed.
+
 The observation's age (a feature of the augmentation) is server clock minus ``t_send_ns``,
 which needs the two processes to share a clock (they do on one host). By default it is
 rounded up to whole control periods, as the virtual clock counts it (``tick_age``): a policy
@@ -37,7 +45,7 @@ from trainer.calf.envs import EnvSpec, make_base_env
 from trainer.calf.models import EdgeModel
 from trainer.calf.policy import PolicyRunner
 from trainer.calf.tracer import LatencyTracer
-from trainer.calf.virtual_clock import default_action_for
+from trainer.calf.virtual_clock import default_action_for, schedule_ticks
 from trainer.calf.wallclock import WallClockShim
 from trainer.calf.wire import decode_state, encode_state
 
@@ -62,7 +70,8 @@ class PolicyService:
     """The policy side: a bridge action handler that decides once per control period."""
 
     def __init__(self, runner: PolicyRunner, spec: EnvSpec, idle_s: float = 1.0,
-                 tick_age: bool = True) -> None:
+                 tick_age: bool = True, action_schedule_ms: float = 0.0,
+                 plan_length: int = 1) -> None:
         base = make_base_env(spec)
         self._spaces = (base.observation_space, base.action_space)
         base.close()
@@ -70,6 +79,8 @@ class PolicyService:
         self._spec = spec
         self._tick_age = tick_age
         self._period_s = spec.period_ms / 1000.0
+        self._schedule_ticks = schedule_ticks(action_schedule_ms, spec.period_ms)
+        self._plan_length = plan_length
         self._idle_ns = int(max(idle_s, 10 * self._period_s) * 1e9)
         self._sessions: dict[ServerSession, _Session] = {}
         self.decisions = 0
@@ -78,6 +89,7 @@ class PolicyService:
         st = self._sessions.get(session)
         if st is None:
             aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
+                            schedule_ticks=self._schedule_ticks, plan_length=self._plan_length,
                             **self._spec.augmentation())
             st = self._sessions[session] = _Session(self._runner.fork(), aug)
         return st
@@ -118,9 +130,9 @@ class PolicyService:
             # As the virtual clock counts it: in whole periods, up to the next environment
             # tick, the first at which this decision can be applied.
             age_ms = math.ceil(age_ms / self._spec.period_ms - 1e-6) * self._spec.period_ms
-        obs = st.augmenter.observe(age_ms)
+        obs = st.augmenter.observe(age_ms, latest.seq)
         action = st.runner.act(obs)
-        st.augmenter.sent(action)
+        st.augmenter.sent(action, latest.seq)
         session.send(Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,
                             time.monotonic_ns()))
         self.decisions += 1
@@ -146,20 +158,58 @@ class EpisodeResult:
     success: bool
     latencies_ms: list[float] = field(default_factory=list)
     late_ticks: int = 0
+    late_actions: int = 0
 
 
 class _Inbox:
-    """Newest ACTION per episode stream, ordered by (echoed seq, reply time)."""
+    """The ACTIONs of the current episode stream, and what to apply at each tick.
 
-    def __init__(self, tracer: LatencyTracer | None) -> None:
+    Without a schedule: the newest by (echoed seq, reply time). With a schedule of ``L``
+    ticks and plans of ``H``: the entry for the tick of the newest plan that covers it, a plan
+    decided on the observation of tick ``s`` covering ticks ``s + L .. s + L + H - 1``.
+    """
+
+    def __init__(self, tracer: LatencyTracer | None, schedule: int = 0, plan: int = 1) -> None:
         self.stream = -1
         self.newest: Action | None = None
         self.arrived = asyncio.Event()
+        self.late = 0
+        self._schedule = schedule
+        self._plan = plan
+        self._pending: dict[int, Action] = {}
+        self._scheduling = False
+        self._tick = -1
         self._tracer = tracer
 
     def start(self, stream: int) -> None:
         self.stream, self.newest = stream, None
+        self._pending.clear()
+        self._scheduling = False
+        self._tick = -1
         self.arrived.clear()
+
+    def _entry(self, packet: Action, index: int) -> Any:
+        return packet.value if self._plan == 1 else packet.value[index]
+
+    def due(self, tick: int) -> tuple[Action, Any] | None:
+        """The ACTION in force at ``tick`` and its value then (None: hold the last one)."""
+        self._tick = tick
+        if self._schedule:
+            first_due = tick - self._schedule
+            best = None
+            for seq in list(self._pending):
+                if seq + self._plan <= first_due:
+                    del self._pending[seq]
+                elif seq <= first_due and (best is None or seq > best):
+                    best = seq
+            if best is not None:
+                self._scheduling = True
+                packet = self._pending[best]
+                return packet, self._entry(packet, first_due - best)
+            if self._scheduling:
+                return None
+        newest = self.newest
+        return None if newest is None else (newest, self._entry(newest, 0))
 
     async def pump(self, conn: Connection) -> None:
         while True:
@@ -170,6 +220,12 @@ class _Inbox:
                 self._tracer.action_received(packet, time.monotonic_ns())
             if packet.stream_id != self.stream:
                 continue
+            if self._schedule:
+                if packet.seq + self._schedule <= self._tick:
+                    self.late += 1  # its first tick has passed
+                held = self._pending.get(packet.seq)
+                if held is None or packet.t_reply_ns > held.t_reply_ns:
+                    self._pending[packet.seq] = packet
             best = self.newest
             if best is None or (packet.seq, packet.t_reply_ns) > (best.seq, best.t_reply_ns):
                 self.newest = packet
@@ -195,14 +251,19 @@ async def run_episodes(
     tracer: LatencyTracer | None = None,
     answer_timeout_s: float = 10.0,
     drain_s: float = 1.0,
+    action_schedule_ms: float = 0.0,
+    plan_length: int = 1,
 ) -> list[EpisodeResult]:
-    """Run ``episodes`` real-time episodes against the policy at ``server`` through ``edge``."""
+    """Run ``episodes`` real-time episodes against the policy at ``server`` through ``edge``.
+
+    ``action_schedule_ms`` and ``plan_length`` must match the policy's (and its training's).
+    """
     env = make_base_env(spec)
     period = spec.period_ms / 1000.0
     results = []
     async with WallClockShim(server, edge, protocol=transport, seed=seed) as shim:
         conn = await _connect(transport, shim.address)
-        inbox = _Inbox(tracer)
+        inbox = _Inbox(tracer, schedule_ticks(action_schedule_ms, spec.period_ms), plan_length)
         pump = asyncio.ensure_future(inbox.pump(conn))
 
         async def send(stream: int, seq: int, obs: Any) -> None:
@@ -231,6 +292,7 @@ async def run_episodes(
 async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period: float,
                    max_steps: int | None, answer_timeout_s: float) -> EpisodeResult:
     loop = asyncio.get_running_loop()
+    late0 = inbox.late
     t0 = loop.time()
     applied: Action | None = None
     value = default_action_for(env.action_space)
@@ -243,11 +305,13 @@ async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period:
             await asyncio.sleep(delay)
         elif delay < -period:
             result.late_ticks += 1
-        newest = inbox.newest
-        if newest is not applied:
-            applied, value = newest, newest.value
-            if newest.seq > 0:  # decisions on the reset observation are not timed
-                result.latencies_ms.append((time.monotonic_ns() - newest.t_send_ns) / _NS)
+        due = inbox.due(k)
+        if due is not None:
+            packet, value = due
+            if packet is not applied:
+                applied = packet
+                if packet.seq > 0:  # decisions on the reset observation are not timed
+                    result.latencies_ms.append((time.monotonic_ns() - packet.t_send_ns) / _NS)
         elif applied is None and loop.time() - t0 > answer_timeout_s:
             raise TimeoutError(f"no ACTION for episode {stream} in {answer_timeout_s} s")
         obs, reward, terminated, truncated, _ = env.step(value)
@@ -257,5 +321,6 @@ async def _episode(env, spec: EnvSpec, inbox: _Inbox, send, stream: int, period:
             break
         await send(stream, k, obs)
     result.steps = k
+    result.late_actions = inbox.late - late0
     result.success = spec.succeeded(result.episode_return, float(reward))
     return result

@@ -25,11 +25,14 @@ from typing import Any
 from trainer.calf.envs import EnvSpec, env_spec, make_env
 from trainer.calf.models import EdgeModel
 from trainer.calf.presets import preset, regime
+from trainer.calf.virtual_clock import schedule_ticks
 
 TRAIN_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
 _FULL_MIXTURE = ("wifi-degraded", "wifi-normal", "wifi-degraded", "ethernet-clean")
 MAX_STEPS = 10_000_000
 MAX_SEEDS = 64
+MAX_SCHEDULE_MS = 10_000.0
+MAX_PLAN = 64
 
 
 def training_edges(name: str, n_envs: int) -> list[EdgeModel]:
@@ -51,9 +54,19 @@ class TrainConfig:
     steps: int
     n_envs: int = 8
     hyperparameters: dict[str, Any] = field(default_factory=dict)
+    action_schedule_ms: float = 0.0
+    plan_length: int = 1
 
     def __post_init__(self) -> None:
-        env_spec(self.env)
+        spec = env_spec(self.env)
+        if not 0 <= self.action_schedule_ms <= MAX_SCHEDULE_MS:
+            raise ValueError(f"action_schedule_ms={self.action_schedule_ms} is outside the "
+                             f"allowed range [0, {MAX_SCHEDULE_MS}]")
+        schedule_ticks(self.action_schedule_ms, spec.period_ms)
+        high = MAX_PLAN if self.action_schedule_ms else 1
+        if not 1 <= self.plan_length <= high:
+            raise ValueError(f"plan_length={self.plan_length} is outside the allowed range "
+                             f"[1, {high}]" + ("" if high > 1 else " without an action schedule"))
         training_edges(self.regime, 1)
         if not 1 <= self.steps <= MAX_STEPS:
             raise ValueError(f"steps={self.steps} is outside the allowed range [1, {MAX_STEPS}]")
@@ -61,6 +74,10 @@ class TrainConfig:
             raise ValueError(f"seed={self.seed} is outside the allowed range [0, 2^31)")
         if not 1 <= self.n_envs <= 64:
             raise ValueError(f"n_envs={self.n_envs} is outside the allowed range [1, 64]")
+
+    def delivery(self) -> dict[str, Any]:
+        """How actions reach the environment: keyword arguments for the shims and services."""
+        return {"action_schedule_ms": self.action_schedule_ms, "plan_length": self.plan_length}
 
 
 def _linear(start: float) -> Callable[[float], float]:
@@ -116,7 +133,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
     hp = hyperparameters(spec) | cfg.hyperparameters
 
     def factory(i: int):
-        return lambda: Monitor(make_env(spec, edges[i]))
+        return lambda: Monitor(make_env(spec, edges[i], **cfg.delivery()))
 
     venv = DummyVecEnv([factory(i) for i in range(cfg.n_envs)])
     venv.seed(cfg.seed)
@@ -149,4 +166,6 @@ def load_config(run_dir: Path) -> TrainConfig:
     """The training config saved in ``run_dir/config.json``."""
     raw = json.loads((run_dir / "config.json").read_text())
     return TrainConfig(env=raw["env"], regime=raw["regime"], seed=raw["seed"],
-                       steps=raw["steps"], n_envs=raw.get("n_envs", 8))
+                       steps=raw["steps"], n_envs=raw.get("n_envs", 8),
+                       action_schedule_ms=raw.get("action_schedule_ms", 0.0),
+                       plan_length=raw.get("plan_length", 1))

@@ -13,6 +13,22 @@ Time model (no sleeping): step ``k`` happens at ``t_k = k * period_ms``.
 4. The observation returned is the newest (highest sequence) one that has arrived by
    ``t_{k+1}``; stale late arrivals are dropped and counted (see ``trainer.calf.models``).
 
+Action schedule (optional, ``action_schedule_ms`` = D > 0): instead of step 2's "newest
+arrival", every action is applied exactly D after the observation it was decided on was sent
+(its tick plus D / period ticks): an earlier arrival waits, a later one is counted late
+(``act_late``) and missed its tick, and the environment holds the last applied action for a
+tick whose action is missing. Until the first scheduled action is due (the first D of an
+episode, when nothing can be due yet) actions apply as they arrive, by the rule above. This
+turns the downlink's jitter into a fixed, known delay (plus loss) that a policy can predict
+through; actions are tagged with their observation's tick, so on real hardware the device
+needs no clock shared with the policy. Among several actions decided on the same
+observation the one sent last wins. Zero (the default) is the rule above.
+
+Action plans (``plan_length`` = H > 1, with a schedule): the policy's action is a plan of H
+actions for the H ticks from its scheduled tick on (a ``MultiDiscrete`` / stacked ``Box``
+space); each tick applies the entry of the newest plan that has arrived and covers it, so a
+lost or late plan is covered by the one before it.
+
 Initial observation rule: the observation from ``reset`` is available to the policy
 immediately (age 0) and is not subject to loss, so the policy always has something to act on.
 
@@ -29,7 +45,7 @@ reproducible episode after episode, as under SB3's vectorised auto-reset.
 ``info["calf"]`` holds, per step: ``obs_age_ms`` (now minus the send time of the observation
 returned), ``act_age_ms`` (age of the applied action when it was applied; None for the
 default), and per-episode counts ``obs_lost``, ``obs_dropped`` (full queue), ``obs_stale``,
-``act_lost``, ``act_dropped``, ``act_stale``.
+``act_lost``, ``act_dropped``, ``act_stale``, ``act_late`` (action schedule only).
 """
 
 from __future__ import annotations
@@ -41,12 +57,14 @@ import numpy as np
 from gymnasium import spaces
 
 from trainer.calf.augment import Augmenter
-from trainer.calf.channel import NewestReceiver, Transmitter
+from trainer.calf.channel import NewestReceiver, PlanReceiver, Transmitter
 from trainer.calf.models import EdgeModel
 
 # Mixed into the seed so the shim's streams differ from the environment's own for one seed.
 _SEED_SALT = 0xCA1F
 _HEADER_BITS = 5 * 8  # the wire protocol's frame header
+# Scheduled actions are ordered by (observation tick, decision): one key, observation major.
+_DECISION_SPAN = 1 << 32
 
 
 def _body_bits(space: spaces.Space) -> int:
@@ -74,6 +92,35 @@ def default_action_for(space: spaces.Space) -> Any:
     raise ValueError(f"no default action for {space}; pass default_action=")
 
 
+def schedule_ticks(action_schedule_ms: float, period_ms: float) -> int:
+    """``action_schedule_ms`` in control periods; ValueError unless a whole number >= 0."""
+    ticks = round(action_schedule_ms / period_ms) if action_schedule_ms >= 0 else -1
+    if ticks < 0 or abs(ticks * period_ms - action_schedule_ms) > 1e-6 * period_ms:
+        raise ValueError(f"action_schedule_ms={action_schedule_ms!r} is not a whole number "
+                         f"(>= 0) of control periods of {period_ms} ms")
+    return ticks
+
+
+def plan_space(space: spaces.Space, length: int) -> spaces.Space:
+    """The policy's action space for plans of ``length`` actions of ``space``."""
+    if isinstance(space, spaces.Discrete):
+        return spaces.MultiDiscrete([int(space.n)] * length, start=[int(space.start)] * length)
+    if isinstance(space, spaces.Box):
+        return spaces.Box(np.stack([space.low] * length), np.stack([space.high] * length),
+                          dtype=space.dtype)
+    raise ValueError(f"action plans support Discrete and Box action spaces, got {space}")
+
+
+def plan_entries(action: Any, length: int, space: spaces.Space) -> tuple[Any, ...]:
+    """A plan (or, for ``length`` 1, one action) as its per-tick actions of ``space``."""
+    if length == 1:
+        return (action,)
+    if isinstance(space, spaces.Discrete):
+        flat = np.asarray(action, dtype=np.int64).reshape(length)
+        return tuple(np.int64(a) for a in flat)
+    return tuple(np.asarray(action, dtype=space.dtype).reshape((length, *space.shape)))
+
+
 def _snapshot(x: Any) -> Any:
     """Copy arrays that might be reused in place by whoever produced them."""
     if isinstance(x, np.ndarray):
@@ -96,6 +143,10 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         action_history: if > 0, appends the last ``action_history`` actions sent (one-hot for
             Discrete), oldest first; zeros stand for "none sent yet".
         age_feature: if True, appends the returned observation's age in control periods.
+        action_schedule_ms: if > 0, a whole number of periods: apply each action this long
+            after its observation was sent (see the module docstring); the augmentation then
+            also carries the actions scheduled between the observation and the new action.
+        plan_length: with a schedule, the number of consecutive ticks one action covers.
         obs_bits, action_bits: packet sizes for the bandwidth model (default from the spaces).
         seed: seeds the network streams until a ``reset(seed=...)`` reseeds them.
     """
@@ -110,6 +161,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         frame_stack: int = 1,
         action_history: int = 0,
         age_feature: bool = False,
+        action_schedule_ms: float = 0.0,
+        plan_length: int = 1,
         obs_bits: int | None = None,
         action_bits: int | None = None,
         seed: int | None = None,
@@ -117,7 +170,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(
             self, edge=edge, period_ms=period_ms, default_action=default_action,
             frame_stack=frame_stack, action_history=action_history, age_feature=age_feature,
-            obs_bits=obs_bits, action_bits=action_bits, seed=seed,
+            action_schedule_ms=action_schedule_ms, plan_length=plan_length, obs_bits=obs_bits,
+            action_bits=action_bits, seed=seed,
         )
         gym.Wrapper.__init__(self, env)
         if not isinstance(edge, EdgeModel):
@@ -126,6 +180,14 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"period_ms={period_ms!r} is outside the allowed range (0, inf)")
         self.edge = edge
         self.period_ms = float(period_ms)
+        self.schedule_ticks = schedule_ticks(action_schedule_ms, self.period_ms)
+        self.action_schedule_ms = self.schedule_ticks * self.period_ms
+        if plan_length < 1 or (plan_length > 1 and not self.schedule_ticks):
+            raise ValueError(f"plan_length={plan_length!r} is outside the allowed range "
+                             f"[1, {'inf' if self.schedule_ticks else 1}] (plans need a schedule)")
+        self.plan_length = plan_length
+        if plan_length > 1:
+            self.action_space = plan_space(env.action_space, plan_length)
         if default_action is None:
             default_action = default_action_for(env.action_space)
         elif not env.action_space.contains(default_action):
@@ -138,14 +200,15 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if frame_stack > 1 or action_history > 0 or age_feature:
             self._augment = Augmenter(
                 env.observation_space, env.action_space, frame_stack, action_history,
-                age_feature, self.period_ms,
+                age_feature, self.period_ms, self.schedule_ticks, plan_length,
             )
             self.observation_space = self._augment.space
 
         self._obs_rx = NewestReceiver(self._augment.receive if self._augment else None)
         self._act_rx = NewestReceiver()
+        self._plans = PlanReceiver(self.period_ms)
         self._seed(np.random.SeedSequence(seed) if seed is not None else np.random.SeedSequence())
-        self._counts0 = (0, 0, 0, 0, 0, 0)
+        self._counts0 = (0, 0, 0, 0, 0, 0, 0)
         self._k = 0
         self._seq = 0
         self._applied: Any = default_action
@@ -163,7 +226,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if seed is not None:
             self._seed(np.random.SeedSequence([seed, _SEED_SALT]))
         self._counts0 = (self._up.lost, self._up.queue_drops, self._down.lost,
-                         self._down.queue_drops, self._obs_rx.stale, self._act_rx.stale)
+                         self._down.queue_drops, self._obs_rx.stale, self._act_rx.stale,
+                         self._plans.late)
         self._up.clear()
         self._down.clear()
         self._k = 0
@@ -173,6 +237,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs = _snapshot(obs)
         self._obs_rx.reset(obs, 0, 0.0)
         self._act_rx.reset()
+        self._plans.reset()
         if self._augment is not None:
             self._augment.reset(obs)
             obs = self._augment.observe(0.0)
@@ -188,15 +253,24 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._seq += 1
         seq = self._seq
         action = _snapshot(action)
+        decided_on = self._obs_rx.latest_seq
         if self._augment is not None:
-            self._augment.sent(action)
+            self._augment.sent(action, decided_on)
+        entries = plan_entries(action, self.plan_length, self.env.action_space)
         arrival = self._down.send(now, self._act_bits)
         if arrival is not None:
-            self._act_rx.push(arrival, seq, now, action)
+            self._act_rx.push(arrival, seq, now, entries[0])
+            if self.schedule_ticks:
+                self._plans.push(arrival, decided_on * _DECISION_SPAN + seq,
+                                 decided_on + self.schedule_ticks, now, entries)
         act_rx = self._act_rx
-        if act_rx.poll(now):
+        if act_rx.poll(now) and not self._plans.started:
             self._applied = act_rx.latest
             self._applied_sent_ms = act_rx.latest_sent_ms
+        if self.schedule_ticks:
+            due = self._plans.poll(self._k, now)
+            if due is not None:
+                self._applied, self._applied_sent_ms = due
 
         obs, reward, terminated, truncated, info = self.env.step(self._applied)
 
@@ -209,7 +283,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs_rx.poll(now)
         age = now - obs_rx.latest_sent_ms
         # A copy: the same observation may be returned again while nothing newer arrives.
-        out = _snapshot(obs_rx.latest) if self._augment is None else self._augment.observe(age)
+        out = (_snapshot(obs_rx.latest) if self._augment is None
+               else self._augment.observe(age, obs_rx.latest_seq))
         info["calf"] = self._stats(age)
         return out, reward, terminated, truncated, info
 
@@ -226,6 +301,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "act_lost": self._down.lost - c[2],
             "act_dropped": self._down.queue_drops - c[3],
             "act_stale": self._act_rx.stale - c[5],
+            "act_late": self._plans.late - c[6],
         }
 
     @property

@@ -30,6 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--seeds", type=int, nargs="+", default=[0])
     t.add_argument("--steps", type=int, default=150_000, help="environment steps per seed")
     t.add_argument("--n-envs", type=int, default=8, help="vectorised environments")
+    t.add_argument("--action-schedule-ms", type=float, default=0.0,
+                   help="apply each action this long after its observation was sent (a whole "
+                        "number of control periods; 0: as it arrives, the thesis's rule)")
+    t.add_argument("--plan-length", type=int, default=1,
+                   help="with a schedule: actions per decision, for consecutive ticks")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -85,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         for seed in args.seeds:
             cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
-                              n_envs=args.n_envs)
+                              n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
+                              plan_length=args.plan_length)
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
             path = train(cfg, out / f"seed{seed}", progress=not args.quiet)

@@ -1,0 +1,131 @@
+"""Action schedule and plans in the virtual-clock shim: hand-checkable ticks, cover, lateness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.trainer.test_calf_shim import P, shim
+from trainer.calf import BernoulliLoss, ConstantDelay, LinkModel, TraceLoss, preset
+from trainer.calf.channel import PlanReceiver
+from trainer.calf.envs import env_spec, make_env
+
+OFFSET = 100  # actions name the observation they were decided on: OFFSET + its tick
+
+
+def play(env, steps: int, plan: int = 1):
+    """Decide on each observation's tick; returns the per-step ``info["calf"]``."""
+    obs, info = env.reset(seed=0)
+    infos = [info["calf"]]
+    for _ in range(steps):
+        tick = int(obs[0])
+        action = OFFSET + tick if plan == 1 else np.arange(plan) + OFFSET + tick
+        obs, _, _, _, info = env.step(action)
+        infos.append(info["calf"])
+    return infos
+
+
+def test_each_action_lands_exactly_the_schedule_after_its_observation() -> None:
+    env = shim(LinkModel(ConstantDelay(P)), LinkModel(ConstantDelay(P)), n_actions=1000,
+               action_schedule_ms=4 * P)
+    infos = play(env, 12)
+    applied = env.env.applied
+    # default, then arrivals as they come until the first scheduled tick (4), then exact
+    assert applied[:4] == [0, OFFSET, OFFSET, OFFSET + 1]
+    assert applied[4:] == [OFFSET + k - 4 for k in range(4, 12)]
+    # decided one period after its observation was sent, applied three periods later
+    assert all(i["act_age_ms"] == 3 * P for i in infos[5:])
+    assert infos[-1]["act_late"] == 0
+
+
+def test_plans_cover_lost_actions() -> None:
+    # decisions at ticks 3 and 4 are lost on the way down
+    lost = TraceLoss((False, False, False, True, True) + (False,) * 20, offset=0)
+    down = LinkModel(ConstantDelay(P), lost)
+    with_plans = shim(downlink=down, n_actions=1000, action_schedule_ms=2 * P, plan_length=3)
+    play(with_plans, 12, plan=3)
+    assert with_plans.env.applied[2:] == [OFFSET + k - 2 for k in range(2, 12)]
+    without = shim(downlink=down, n_actions=1000, action_schedule_ms=2 * P)
+    play(without, 12)
+    # ticks 5 and 6 lost their actions and held tick 4's
+    assert without.env.applied[4:8] == [OFFSET + 2] * 3 + [OFFSET + 5]
+
+
+def test_actions_after_their_tick_are_late() -> None:
+    env = shim(downlink=LinkModel(ConstantDelay(5 * P)), n_actions=1000,
+               action_schedule_ms=2 * P)
+    infos = play(env, 10)
+    # every action arrives five periods after it was sent, three after its tick
+    assert infos[-1]["act_late"] == 5
+    assert env.env.applied[5:] == [OFFSET + k - 5 for k in range(5, 10)]  # arrival rule
+
+
+def test_schedule_feature_lists_the_actions_due_before_the_new_one() -> None:
+    env = shim(n_actions=3, action_schedule_ms=2 * P, age_feature=True)
+    assert env.observation_space.shape == (1 + 2 * 3 + 1,)
+    obs, _ = env.reset(seed=0)
+    assert obs.tolist() == [0] + [0] * 6 + [0]
+    obs, *_ = env.step(2)  # decided on tick 0, due at tick 2
+    assert obs.tolist() == [1] + [0, 0, 0] + [0, 0, 1] + [0]
+    obs, *_ = env.step(1)  # decided on tick 1, due at 3; ticks 2 and 3 are now planned
+    assert obs.tolist() == [2] + [0, 0, 1] + [0, 1, 0] + [0]
+    assert env.observation_space.contains(obs)
+
+
+def test_plan_action_space_and_env_checker() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env(env_spec("cartpole"), preset("wifi-degraded"), action_schedule_ms=100,
+                   plan_length=4)
+    assert env.action_space.shape == (4,)
+    with pytest.warns(UserWarning):  # CartPole's Box bounds are infinite
+        check_env(env, skip_render_check=True)
+
+
+def test_same_seed_same_scheduled_run() -> None:
+    def rollout() -> list[int]:
+        env = make_env(env_spec("cartpole"), preset("wifi-degraded"), action_schedule_ms=100,
+                       plan_length=3)
+        env.reset(seed=3)
+        late = []
+        for k in range(200):
+            _, _, term, trunc, info = env.step(np.array([k % 2, 1, 0]))
+            late.append(info["calf"]["act_late"])
+            if term or trunc:
+                env.reset()
+        return late
+
+    a = rollout()
+    assert a == rollout() and max(a) > 0  # Wi-Fi-degraded makes some actions miss their tick
+
+
+def test_rejects_bad_schedules() -> None:
+    with pytest.raises(ValueError, match=r"action_schedule_ms=30.*20.0 ms"):
+        shim(action_schedule_ms=30.0)
+    with pytest.raises(ValueError, match="action_schedule_ms=-20"):
+        shim(action_schedule_ms=-20.0)
+    with pytest.raises(ValueError, match=r"plan_length=2 .*\[1, 1\]"):
+        shim(plan_length=2)
+    with pytest.raises(ValueError, match="plan_length=0"):
+        shim(action_schedule_ms=2 * P, plan_length=0)
+
+
+def test_plan_receiver_prefers_the_newest_covering_plan() -> None:
+    rx = PlanReceiver(P)
+    rx.push(10.0, key=1, first_tick=2, sent_ms=0.0, entries=("a0", "a1", "a2"))
+    rx.push(75.0, key=2, first_tick=3, sent_ms=20.0, entries=("b0", "b1", "b2"))
+    assert rx.poll(1, 1 * P) is None and not rx.started
+    assert rx.poll(2, 2 * P) == ("a0", 0.0)
+    assert rx.poll(3, 3 * P) == ("a1", 0.0)  # b has not arrived: it is late for tick 3
+    assert rx.poll(4, 4 * P) == ("b1", 20.0)
+    assert rx.late == 1
+    assert rx.poll(6, 6 * P) is None  # nothing covers tick 6
+
+
+def test_loss_only_link_with_plans_keeps_every_tick() -> None:
+    env = shim(downlink=LinkModel(loss=BernoulliLoss(0.3)), n_actions=1000,
+               action_schedule_ms=2 * P, plan_length=6)
+    infos = play(env, 200, plan=6)
+    assert infos[-1]["act_lost"] > 30
+    # six consecutive losses (p = 0.3^6 per tick) did not happen in this seeded run
+    assert env.env.applied[2:] == [OFFSET + k - 2 for k in range(2, 200)]
