@@ -24,6 +24,13 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
     p.add_argument("--extra-full-steps", type=int, default=0,
                    help="also train and evaluate the full regime at this budget, as an extra "
                         "row 'full-<N>k' (runs under RUNS/steps<N>)")
+    p.add_argument("--scheduled-steps", type=int, default=0,
+                   help="also train and evaluate the full regime with an action schedule and "
+                        "plans (see --schedule-ms, --plan-length) at this budget, as an extra "
+                        "row 'full-sched' (runs under RUNS/sched<MS>x<H>-steps<N>)")
+    p.add_argument("--schedule-ms", type=float, default=120.0,
+                   help="action schedule of the full-sched row")
+    p.add_argument("--plan-length", type=int, default=4, help="plan length of the full-sched row")
     p.add_argument("--wait", action="store_true",
                    help="wait for runs trained elsewhere (e.g. by `calf train`) instead of "
                         "training them here")
@@ -33,8 +40,10 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
 WAIT = {"enabled": False}
 
 
-def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: int) -> list[Path]:
-    """Train each seed not yet trained at this budget; returns the run directories."""
+def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: int,
+                   **config: Any) -> list[Path]:
+    """Train each seed not yet trained at this budget (and ``config``, more ``TrainConfig``
+    fields); returns the run directories."""
     from trainer.calf.training import TrainConfig, train
 
     dirs = []
@@ -43,9 +52,12 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
         cfg_path = d / "config.json"
         while WAIT["enabled"] and not (d / "model.zip").exists():
             time.sleep(10)
-        if not (cfg_path.exists() and json.loads(cfg_path.read_text())["steps"] == steps):
-            print(f"training {env}/{regime}/seed{seed} for {steps} steps", flush=True)
-            train(TrainConfig(env=env, regime=regime, seed=seed, steps=steps), d)
+        wanted = TrainConfig(env=env, regime=regime, seed=seed, steps=steps, **config)
+        have = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
+        if have.get("steps") != steps or any(have.get(k, v) != v
+                                             for k, v in wanted.delivery().items()):
+            print(f"training {env}/{regime}/seed{seed} for {steps} steps {config}", flush=True)
+            train(wanted, d)
         dirs.append(d)
     return dirs
 
@@ -87,6 +99,27 @@ def extra_full(runs: Path, args: argparse.Namespace,
     evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
     for ev in evals:
         ev["config"]["regime"] = extra_full_label(steps)
+    return evals
+
+
+SCHEDULED_LABEL = "full-sched"
+# The scheduled row learns a longer-horizon prediction: a wider net and a longer discount.
+SCHEDULED_HYPERPARAMETERS = {"gamma": 0.99, "policy_kwargs": {"net_arch": [256, 256]}}
+
+
+def scheduled_full(runs: Path, args: argparse.Namespace,
+                   modes: tuple[str, ...]) -> list[dict[str, Any]]:
+    """The full regime with an action schedule and plans, relabelled ``full-sched``."""
+    steps = args.scheduled_steps
+    if not steps:
+        return []
+    root = runs / f"sched{args.schedule_ms:g}x{args.plan_length}-steps{steps}"
+    dirs = ensure_trained(root, "cartpole", "full", args.seeds, steps,
+                          action_schedule_ms=args.schedule_ms, plan_length=args.plan_length,
+                          hyperparameters=SCHEDULED_HYPERPARAMETERS)
+    evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
+    for ev in evals:
+        ev["config"]["regime"] = SCHEDULED_LABEL
     return evals
 
 

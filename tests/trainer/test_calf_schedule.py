@@ -30,8 +30,8 @@ def test_each_action_lands_exactly_the_schedule_after_its_observation() -> None:
                action_schedule_ms=4 * P)
     infos = play(env, 12)
     applied = env.env.applied
-    # default, then arrivals as they come until the first scheduled tick (4), then exact
-    assert applied[:4] == [0, OFFSET, OFFSET, OFFSET + 1]
+    # the starter (decided on the reset observation) from tick 0, held until tick 4
+    assert applied[:4] == [OFFSET] * 4
     assert applied[4:] == [OFFSET + k - 4 for k in range(4, 12)]
     # decided one period after its observation was sent, applied three periods later
     assert all(i["act_age_ms"] == 3 * P for i in infos[5:])
@@ -39,25 +39,27 @@ def test_each_action_lands_exactly_the_schedule_after_its_observation() -> None:
 
 
 def test_plans_cover_lost_actions() -> None:
-    # decisions at ticks 3 and 4 are lost on the way down
+    # the decisions on ticks 4 and 5 (the starter is not sent) are lost on the way down
     lost = TraceLoss((False, False, False, True, True) + (False,) * 20, offset=0)
     down = LinkModel(ConstantDelay(P), lost)
     with_plans = shim(downlink=down, n_actions=1000, action_schedule_ms=2 * P, plan_length=3)
     play(with_plans, 12, plan=3)
-    assert with_plans.env.applied[2:] == [OFFSET + k - 2 for k in range(2, 12)]
+    assert with_plans.env.applied[:3] == [OFFSET, OFFSET + 1, OFFSET + 2]  # the starter plan
+    assert with_plans.env.applied[3:] == [OFFSET + k - 2 for k in range(3, 12)]
     without = shim(downlink=down, n_actions=1000, action_schedule_ms=2 * P)
     play(without, 12)
-    # ticks 5 and 6 lost their actions and held tick 4's
-    assert without.env.applied[4:8] == [OFFSET + 2] * 3 + [OFFSET + 5]
+    # ticks 6 and 7 lost their actions and held tick 5's
+    assert without.env.applied[5:9] == [OFFSET + 3] * 3 + [OFFSET + 6]
 
 
 def test_actions_after_their_tick_are_late() -> None:
     env = shim(downlink=LinkModel(ConstantDelay(5 * P)), n_actions=1000,
                action_schedule_ms=2 * P)
     infos = play(env, 10)
-    # every action arrives five periods after it was sent, three after its tick
-    assert infos[-1]["act_late"] == 5
-    assert env.env.applied[5:] == [OFFSET + k - 5 for k in range(5, 10)]  # arrival rule
+    # every action but the starter arrives five periods after it was sent, three after its
+    # tick: those sent on ticks 1-4 have arrived by tick 9, all late, so the starter holds
+    assert infos[-1]["act_late"] == 4
+    assert env.env.applied == [OFFSET] * 10
 
 
 def test_schedule_feature_lists_the_actions_due_before_the_new_one() -> None:
@@ -65,10 +67,12 @@ def test_schedule_feature_lists_the_actions_due_before_the_new_one() -> None:
     assert env.observation_space.shape == (1 + 2 * 3 + 1,)
     obs, _ = env.reset(seed=0)
     assert obs.tolist() == [0] + [0] * 6 + [0]
-    obs, *_ = env.step(2)  # decided on tick 0, due at tick 2
-    assert obs.tolist() == [1] + [0, 0, 0] + [0, 0, 1] + [0]
-    obs, *_ = env.step(1)  # decided on tick 1, due at 3; ticks 2 and 3 are now planned
-    assert obs.tolist() == [2] + [0, 0, 1] + [0, 1, 0] + [0]
+    obs, *_ = env.step(2)  # the starter, for tick 0: nothing is planned for ticks 1 and 2
+    assert obs.tolist() == [1] + [0] * 6 + [0]
+    obs, *_ = env.step(1)  # decided on tick 1, due at tick 3
+    assert obs.tolist() == [2] + [0, 0, 0] + [0, 1, 0] + [0]
+    obs, *_ = env.step(0)  # decided on tick 2, due at tick 4
+    assert obs.tolist() == [3] + [0, 1, 0] + [1, 0, 0] + [0]
     assert env.observation_space.contains(obs)
 
 
@@ -114,7 +118,7 @@ def test_plan_receiver_prefers_the_newest_covering_plan() -> None:
     rx = PlanReceiver(P)
     rx.push(10.0, key=1, first_tick=2, sent_ms=0.0, entries=("a0", "a1", "a2"))
     rx.push(75.0, key=2, first_tick=3, sent_ms=20.0, entries=("b0", "b1", "b2"))
-    assert rx.poll(1, 1 * P) is None and not rx.started
+    assert rx.poll(1, 1 * P) is None
     assert rx.poll(2, 2 * P) == ("a0", 0.0)
     assert rx.poll(3, 3 * P) == ("a1", 0.0)  # b has not arrived: it is late for tick 3
     assert rx.poll(4, 4 * P) == ("b1", 20.0)
@@ -128,4 +132,4 @@ def test_loss_only_link_with_plans_keeps_every_tick() -> None:
     infos = play(env, 200, plan=6)
     assert infos[-1]["act_lost"] > 30
     # six consecutive losses (p = 0.3^6 per tick) did not happen in this seeded run
-    assert env.env.applied[2:] == [OFFSET + k - 2 for k in range(2, 200)]
+    assert env.env.applied[3:] == [OFFSET + k - 2 for k in range(3, 200)]

@@ -101,8 +101,8 @@ class Augmenter:
             return eye[int(action) - start]
         return np.array(action, dtype=np.float32).ravel()
 
-    def sent(self, action: Any, obs_seq: int = 0) -> None:
-        """The policy sent ``action`` (a plan, if plans are on) decided on tick ``obs_seq``."""
+    def sent(self, action: Any, first_tick: int = 0) -> None:
+        """The policy sent ``action`` (a plan, if plans are on) to apply from ``first_tick``."""
         if not (self._m or self._schedule):
             return
         if self._plan > 1:
@@ -113,11 +113,10 @@ class Augmenter:
         if self._m:
             self._actions.append(vecs[0])
         if self._schedule:
-            first = obs_seq + self._schedule
             for i, vec in enumerate(vecs):
-                self._by_tick[first + i] = vec
+                self._by_tick[first_tick + i] = vec
             if len(self._by_tick) > 4 * (self._schedule + self._plan):
-                for tick in [t for t in self._by_tick if t < obs_seq]:
+                for tick in [t for t in self._by_tick if t < first_tick - self._schedule]:
                     del self._by_tick[tick]
 
     def observe(self, age_ms: float, obs_seq: int = 0) -> np.ndarray:

@@ -108,20 +108,18 @@ class PlanReceiver:
     first tick has passed is counted ``late`` (its later entries still count).
     """
 
-    __slots__ = ("_period", "_heap", "_arrived", "late", "started")
+    __slots__ = ("_period", "_heap", "_arrived", "late")
 
     def __init__(self, period_ms: float) -> None:
         self._period = period_ms
         self._heap: list[tuple[float, int, int, float, tuple[Any, ...]]] = []
         self._arrived: dict[int, tuple[int, float, tuple[Any, ...]]] = {}
         self.late = 0
-        self.started = False
 
     def reset(self) -> None:
         """Forget every plan (a new episode); the late count continues."""
         self._heap.clear()
         self._arrived.clear()
-        self.started = False
 
     def push(self, arrival_ms: float, key: int, first_tick: int, sent_ms: float,
              entries: tuple[Any, ...]) -> None:
@@ -146,5 +144,4 @@ class PlanReceiver:
         if best is None:
             return None
         first, sent_ms, entries = arrived[best]
-        self.started = True
         return entries[tick - first], sent_ms

@@ -17,12 +17,15 @@ Action schedule (optional, ``action_schedule_ms`` = D > 0): instead of step 2's 
 arrival", every action is applied exactly D after the observation it was decided on was sent
 (its tick plus D / period ticks): an earlier arrival waits, a later one is counted late
 (``act_late``) and missed its tick, and the environment holds the last applied action for a
-tick whose action is missing. Until the first scheduled action is due (the first D of an
-episode, when nothing can be due yet) actions apply as they arrive, by the rule above. This
-turns the downlink's jitter into a fixed, known delay (plus loss) that a policy can predict
-through; actions are tagged with their observation's tick, so on real hardware the device
-needs no clock shared with the policy. Among several actions decided on the same
-observation the one sent last wins. Zero (the default) is the rule above.
+tick whose action is missing. Episode start: the first action, decided on the reset
+observation, is the *starter*: it applies from tick 0 (the device starts the episode when it
+arrives, so like the reset observation it is subject to neither delay nor loss) and, being a
+plan, covers the ticks before the first scheduled one when ``plan_length`` >= D / period
+(uncovered ticks hold its last entry). This turns the downlink's jitter into a fixed, known
+delay (plus loss) that a policy can predict through; actions are tagged with their
+observation's tick, so on real hardware the device needs no clock shared with the policy.
+Among several actions decided on the same observation the one sent last wins. Zero (the
+default) is the rule above.
 
 Action plans (``plan_length`` = H > 1, with a schedule): the policy's action is a plan of H
 actions for the H ticks from its scheduled tick on (a ``MultiDiscrete`` / stacked ``Box``
@@ -254,23 +257,25 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         seq = self._seq
         action = _snapshot(action)
         decided_on = self._obs_rx.latest_seq
+        starter = self.schedule_ticks > 0 and self._k == 0
+        first_tick = 0 if starter else decided_on + self.schedule_ticks
         if self._augment is not None:
-            self._augment.sent(action, decided_on)
+            self._augment.sent(action, first_tick)
         entries = plan_entries(action, self.plan_length, self.env.action_space)
-        arrival = self._down.send(now, self._act_bits)
+        arrival = now if starter else self._down.send(now, self._act_bits)
         if arrival is not None:
-            self._act_rx.push(arrival, seq, now, entries[0])
             if self.schedule_ticks:
-                self._plans.push(arrival, decided_on * _DECISION_SPAN + seq,
-                                 decided_on + self.schedule_ticks, now, entries)
-        act_rx = self._act_rx
-        if act_rx.poll(now) and not self._plans.started:
-            self._applied = act_rx.latest
-            self._applied_sent_ms = act_rx.latest_sent_ms
+                self._plans.push(arrival, decided_on * _DECISION_SPAN + seq, first_tick, now,
+                                 entries)
+            else:
+                self._act_rx.push(arrival, seq, now, action)
         if self.schedule_ticks:
             due = self._plans.poll(self._k, now)
             if due is not None:
                 self._applied, self._applied_sent_ms = due
+        elif self._act_rx.poll(now):
+            self._applied = self._act_rx.latest
+            self._applied_sent_ms = self._act_rx.latest_sent_ms
 
         obs, reward, terminated, truncated, info = self.env.step(self._applied)
 
