@@ -30,11 +30,12 @@ def test_each_action_lands_exactly_the_schedule_after_its_observation() -> None:
                action_schedule_ms=4 * P)
     infos = play(env, 12)
     applied = env.env.applied
-    # the starter (decided on the reset observation) from tick 0, held until tick 4
-    assert applied[:4] == [OFFSET] * 4
-    assert applied[4:] == [OFFSET + k - 4 for k in range(4, 12)]
+    # the starter (the reset observation's only decision) from tick 0, held through tick 4
+    assert applied[:5] == [OFFSET] * 5
+    assert applied[5:] == [OFFSET + k - 4 for k in range(5, 12)]
+    assert infos[5]["act_age_ms"] == 4 * P
     # decided one period after its observation was sent, applied three periods later
-    assert all(i["act_age_ms"] == 3 * P for i in infos[5:])
+    assert all(i["act_age_ms"] == 3 * P for i in infos[6:])
     assert infos[-1]["act_late"] == 0
 
 

@@ -64,6 +64,7 @@ class _Session:
     last_data_ns: int = 0
     timer: asyncio.TimerHandle | None = None
     next_tick: float = 0.0
+    starter: Action | None = None
 
 
 class PolicyService:
@@ -107,12 +108,15 @@ class PolicyService:
             st.age_origin_ns = data.t_send_ns
             st.runner.reset()
             st.augmenter.reset(obs)
+            st.starter = None
             if st.timer is not None:
                 st.timer.cancel()
             st.next_tick = asyncio.get_running_loop().time()
             self._tick(session, st)
             return None
         if st.latest is not None and data.seq <= st.latest.seq:
+            if data.seq == 0 and st.starter is not None and st.latest.seq == 0:
+                session.send(st.starter)  # the environment is still waiting for it
             return None
         st.latest, st.latest_recv_ns, st.age_origin_ns = data, now, data.t_send_ns
         st.augmenter.receive(obs)
@@ -124,7 +128,12 @@ class PolicyService:
         if session.closed or now - st.last_data_ns > self._idle_ns or st.latest is None:
             self._sessions.pop(session, None)
             return
+        st.next_tick += self._period_s
+        st.timer = asyncio.get_running_loop().call_at(st.next_tick, self._tick, session, st)
         latest = st.latest
+        starter = bool(self._schedule_ticks) and latest.seq == 0
+        if starter and st.starter is not None:
+            return  # under a schedule the reset observation gets one decision, the starter
         age_ms = (now - st.age_origin_ns) / _NS
         if self._tick_age:
             # As the virtual clock counts it: in whole periods, up to the next environment
@@ -132,12 +141,13 @@ class PolicyService:
             age_ms = math.ceil(age_ms / self._spec.period_ms - 1e-6) * self._spec.period_ms
         obs = st.augmenter.observe(age_ms, latest.seq)
         action = st.runner.act(obs)
-        st.augmenter.sent(action, latest.seq)
-        session.send(Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,
-                            time.monotonic_ns()))
+        st.augmenter.sent(action, 0 if starter else latest.seq + self._schedule_ticks)
+        reply = Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,
+                       time.monotonic_ns())
+        if starter:
+            st.starter = reply
+        session.send(reply)
         self.decisions += 1
-        st.next_tick += self._period_s
-        st.timer = asyncio.get_running_loop().call_at(st.next_tick, self._tick, session, st)
 
 
 async def serve_policy(service: PolicyService, transport: Transport, host: str = "127.0.0.1",
@@ -166,25 +176,29 @@ class _Inbox:
 
     Without a schedule: the newest by (echoed seq, reply time). With a schedule of ``L``
     ticks and plans of ``H``: the entry for the tick of the newest plan that covers it, a plan
-    decided on the observation of tick ``s`` covering ticks ``s + L .. s + L + H - 1``.
+    decided on the observation of tick ``s`` covering ticks ``s + L .. s + L + H - 1``, and
+    the starter (the one decision on the reset observation, seq 0) ticks ``0 .. H - 1``.
     """
 
     def __init__(self, tracer: LatencyTracer | None, schedule: int = 0, plan: int = 1) -> None:
         self.stream = -1
         self.newest: Action | None = None
+        self.starter: Action | None = None
         self.arrived = asyncio.Event()
         self.late = 0
         self._schedule = schedule
         self._plan = plan
         self._pending: dict[int, Action] = {}
-        self._scheduling = False
         self._tick = -1
         self._tracer = tracer
 
+    @property
+    def scheduled(self) -> bool:
+        return self._schedule > 0
+
     def start(self, stream: int) -> None:
-        self.stream, self.newest = stream, None
+        self.stream, self.newest, self.starter = stream, None, None
         self._pending.clear()
-        self._scheduling = False
         self._tick = -1
         self.arrived.clear()
 
@@ -194,22 +208,35 @@ class _Inbox:
     def due(self, tick: int) -> tuple[Action, Any] | None:
         """The ACTION in force at ``tick`` and its value then (None: hold the last one)."""
         self._tick = tick
-        if self._schedule:
-            first_due = tick - self._schedule
-            best = None
-            for seq in list(self._pending):
-                if seq + self._plan <= first_due:
-                    del self._pending[seq]
-                elif seq <= first_due and (best is None or seq > best):
-                    best = seq
-            if best is not None:
-                self._scheduling = True
-                packet = self._pending[best]
-                return packet, self._entry(packet, first_due - best)
-            if self._scheduling:
-                return None
-        newest = self.newest
-        return None if newest is None else (newest, self._entry(newest, 0))
+        if not self._schedule:
+            newest = self.newest
+            return None if newest is None else (newest, newest.value)
+        first_due = tick - self._schedule
+        best = None
+        for seq in list(self._pending):
+            if seq + self._plan <= first_due:
+                del self._pending[seq]
+            elif seq <= first_due and (best is None or seq > best):
+                best = seq
+        if best is not None:
+            packet = self._pending[best]
+            return packet, self._entry(packet, first_due - best)
+        if self.starter is not None and tick < self._plan:
+            return self.starter, self._entry(self.starter, tick)
+        return None
+
+    async def wait_starter(self, resend, period_s: float, timeout_s: float) -> None:
+        """Wait for the starter, sending the reset observation again every period."""
+        loop = asyncio.get_running_loop()
+        give_up = loop.time() + timeout_s
+        while self.starter is None:
+            if loop.time() > give_up:
+                raise TimeoutError(f"no starter ACTION for episode {self.stream} in "
+                                   f"{timeout_s} s")
+            try:
+                await asyncio.wait_for(self.arrived.wait(), period_s)
+            except TimeoutError:
+                await resend()
 
     async def pump(self, conn: Connection) -> None:
         while True:
@@ -221,11 +248,17 @@ class _Inbox:
             if packet.stream_id != self.stream:
                 continue
             if self._schedule:
+                if packet.seq == 0:
+                    if self.starter is None:
+                        self.starter = packet
+                        self.arrived.set()
+                    continue
                 if packet.seq + self._schedule <= self._tick:
                     self.late += 1  # its first tick has passed
                 held = self._pending.get(packet.seq)
                 if held is None or packet.t_reply_ns > held.t_reply_ns:
                     self._pending[packet.seq] = packet
+                continue
             best = self.newest
             if best is None or (packet.seq, packet.t_reply_ns) > (best.seq, best.t_reply_ns):
                 self.newest = packet
@@ -278,6 +311,9 @@ async def run_episodes(
                 inbox.start(stream)
                 obs, _ = env.reset(seed=seed + ep)
                 await send(stream, 0, obs)
+                if inbox.scheduled:  # the episode starts when the starter arrives
+                    await inbox.wait_starter(lambda s=stream, o=obs: send(s, 0, o), period,
+                                             answer_timeout_s)
                 results.append(await _episode(env, spec, inbox, send, stream, period,
                                               max_steps, answer_timeout_s))
             await asyncio.sleep(drain_s)  # let the tracer see answers still in flight

@@ -20,12 +20,13 @@ arrival", every action is applied exactly D after the observation it was decided
 tick whose action is missing. Episode start: the first action, decided on the reset
 observation, is the *starter*: it applies from tick 0 (the device starts the episode when it
 arrives, so like the reset observation it is subject to neither delay nor loss) and, being a
-plan, covers the ticks before the first scheduled one when ``plan_length`` >= D / period
-(uncovered ticks hold its last entry). This turns the downlink's jitter into a fixed, known
-delay (plus loss) that a policy can predict through; actions are tagged with their
-observation's tick, so on real hardware the device needs no clock shared with the policy.
-Among several actions decided on the same observation the one sent last wins. Zero (the
-default) is the rule above.
+plan, covers the ticks before the first scheduled one when ``plan_length`` > D / period
+(uncovered ticks hold its last entry); later decisions on the reset observation are not
+sent, so a device knows any action for tick 0 as the starter. This turns the downlink's
+jitter into a fixed, known delay (plus loss) that a policy can predict through; actions are
+tagged with their observation's tick, so on real hardware the device needs no clock shared
+with the policy. Among several actions decided on the same observation the one sent last
+wins. Zero (the default) is the rule above.
 
 Action plans (``plan_length`` = H > 1, with a schedule): the policy's action is a plan of H
 actions for the H ticks from its scheduled tick on (a ``MultiDiscrete`` / stacked ``Box``
@@ -258,11 +259,19 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         action = _snapshot(action)
         decided_on = self._obs_rx.latest_seq
         starter = self.schedule_ticks > 0 and self._k == 0
+        # Under a schedule the reset observation gets one decision, the starter; later ones
+        # on it are not sent (so on the wire every decision on tick 0 is the starter).
+        silent = self.schedule_ticks > 0 and not starter and decided_on == 0
         first_tick = 0 if starter else decided_on + self.schedule_ticks
-        if self._augment is not None:
+        if self._augment is not None and not silent:
             self._augment.sent(action, first_tick)
         entries = plan_entries(action, self.plan_length, self.env.action_space)
-        arrival = now if starter else self._down.send(now, self._act_bits)
+        if silent:
+            arrival = None
+        elif starter:
+            arrival = now
+        else:
+            arrival = self._down.send(now, self._act_bits)
         if arrival is not None:
             if self.schedule_ticks:
                 self._plans.push(arrival, decided_on * _DECISION_SPAN + seq, first_tick, now,
