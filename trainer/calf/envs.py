@@ -44,9 +44,14 @@ class EnvSpec:
             return episode_return >= self.success_return
         return last_reward > 0
 
-    def augmentation(self) -> dict[str, object]:
-        """Keyword arguments for the shim's (and the policy server's) augmentation."""
-        return {"frame_stack": self.frame_stack, "action_history": self.action_history,
+    def augmentation(self, scheduled: bool = False) -> dict[str, object]:
+        """Keyword arguments for the shim's (and the policy server's) augmentation.
+
+        Under an action schedule the actions due before the new one are part of the input
+        (``trainer.calf.augment``), so the history of actions sent is left out.
+        """
+        return {"frame_stack": self.frame_stack,
+                "action_history": 0 if scheduled else self.action_history,
                 "age_feature": self.age_feature}
 
 
@@ -96,4 +101,4 @@ def make_env(spec: EnvSpec, edge: EdgeModel, seed: int | None = None,
     """
     return VirtualClockShim(make_base_env(spec), edge, period_ms=spec.period_ms, seed=seed,
                             action_schedule_ms=action_schedule_ms, plan_length=plan_length,
-                            **spec.augmentation())
+                            **spec.augmentation(scheduled=action_schedule_ms > 0))

@@ -91,7 +91,7 @@ class PolicyService:
         if st is None:
             aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
                             schedule_ticks=self._schedule_ticks, plan_length=self._plan_length,
-                            **self._spec.augmentation())
+                            **self._spec.augmentation(scheduled=self._schedule_ticks > 0))
             st = self._sessions[session] = _Session(self._runner.fork(), aug)
         return st
 

@@ -154,8 +154,9 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
     model.learn(cfg.steps, callback=callback)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
+    augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
     record = asdict(cfg) | {"hyperparameters": hp, "algo": "RecurrentPPO" if spec.recurrent
-                            else "PPO", "augmentation": spec.augmentation(),
+                            else "PPO", "augmentation": augmentation,
                             "period_ms": spec.period_ms, "train_seconds": time.monotonic() - t0}
     (out / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
     venv.close()
