@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import (  # noqa: E402
     RESULTS,
+    SCHEDULED_LABEL,
     WAIT,
     ensure_evaluated,
     ensure_trained,
@@ -24,6 +25,7 @@ from calf_common import (  # noqa: E402
     extra_full,
     extra_full_label,
     parser,
+    scheduled_full,
     write,
 )
 
@@ -49,12 +51,16 @@ def main() -> int:
             ev["config"]["regime"] = label
             evals.append(ev)
     evals += extra_full(runs, args, MODES)
+    evals += scheduled_full(runs, args, MODES)
     rows = list(ROWS)
     thesis = dict(THESIS)
     if args.extra_full_steps:
         label = extra_full_label(args.extra_full_steps)
         rows.append((label, label))
         thesis[label] = THESIS["full"]
+    if args.scheduled_steps:
+        rows.append((SCHEDULED_LABEL, SCHEDULED_LABEL))
+        thesis[SCHEDULED_LABEL] = "-"
     summary = summarise(evals, "return")
     summary = {f"cartpole/{label}": summary[f"cartpole/{label}"] for label, _ in rows}
     def per_seed(label: str, mode: str) -> list[float]:
@@ -73,8 +79,11 @@ def main() -> int:
             t = tests[mode].get(label, {})
             cells.append(f"t={t['t']:.2f}, p={t['p']:.3f}" if t else "-")
         lines[i + 2] += f" {thesis[label]} | {cells[0]} | {cells[1]} |"
-    extra = (f" ({rows[-1][0]}: full at {args.extra_full_steps} steps)"
-             if args.extra_full_steps else "")
+    extra = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
+             "steps)" if args.extra_full_steps else "")
+    if args.scheduled_steps:
+        extra += (f" ({SCHEDULED_LABEL}: full with a {args.schedule_ms:g} ms action schedule and "
+                  f"plans of {args.plan_length}, {args.scheduled_steps} steps)")
     md = "\n\n".join([
         f"CartPole ablation: return, mean ± std over seeds {args.seeds}; {args.steps} steps "
         f"per seed{extra}. {episodes_note(summary)} Paired t-tests across seeds. "
@@ -85,7 +94,10 @@ def main() -> int:
          title="CartPole ablation under Wi-Fi-degraded")
     write("calf_table_8_5", md, {"summary": summary, "tests_full_vs": tests,
                                  "steps": args.steps, "seeds": args.seeds,
-                                 "extra_full_steps": args.extra_full_steps})
+                                 "extra_full_steps": args.extra_full_steps,
+                                 "scheduled": {"steps": args.scheduled_steps,
+                                               "schedule_ms": args.schedule_ms,
+                                               "plan_length": args.plan_length}})
     return 0
 
 

@@ -65,3 +65,32 @@ def test_train_rejects_a_plan_without_a_schedule(tmp_path) -> None:
     with pytest.raises(ValueError, match=r"plan_length=2 .*without an action schedule"):
         run(["train", "--regime", "full", "--seeds", "0", "--steps", "64", "--plan-length", "2",
              "--out", str(tmp_path)])
+
+
+def _namespaces_work() -> bool:
+    from trainer.netns import NetnsLink, NetnsUnavailable
+
+    try:
+        with NetnsLink(prefix="pfcalftest"):
+            return True
+    except (NetnsUnavailable, FileNotFoundError):
+        return False
+
+
+def test_real_time_modes_across_network_namespaces(tmp_path) -> None:
+    import pytest
+
+    if not _namespaces_work():
+        pytest.skip("network namespaces need root and iproute2")
+    out = tmp_path / "runs" / "ns"
+    assert run(["train", "--regime", "baseline", "--seeds", "0", "--steps", "128", "--n-envs",
+                "2", "--out", str(out), "--quiet"]) == 0
+    assert run(["eval", str(out), "--episodes", "1", "--rt-episodes", "2", "--rt-max-steps", "5",
+                "--modes", "rt-wifi-normal", "--link", "netns"]) == 0
+    mode = json.loads((out / "seed0" / "eval.json").read_text())["modes"]["rt-wifi-normal"]
+    assert mode["link"] == "netns" and mode["episodes"] == 2 and mode["return"] == 5.0
+    # the environment ran in the device namespace and still wrote its traces here
+    assert (out / "seed0" / "traces" / "rt-wifi-normal" / "uplink.jsonl").stat().st_size > 0
+    from trainer.netns import list_namespaces
+
+    assert not [ns for ns in list_namespaces() if ns.startswith("pfcalf-")]

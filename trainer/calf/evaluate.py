@@ -105,13 +105,21 @@ def evaluate_sim(runner: PolicyRunner, spec: EnvSpec, edge: EdgeModel, episodes:
     return out
 
 
-class PolicyProcess:
-    """A policy server in a child process (``python -m trainer.calf.policy_server``)."""
+LINKS = ("auto", "netns", "loopback")
 
-    def __init__(self, run_dir: Path, transport: str = "udp") -> None:
+
+class PolicyProcess:
+    """A policy server in a child process (``python -m trainer.calf.policy_server``).
+
+    ``prefix`` runs it through a wrapper (e.g. ``ip netns exec NS``); ``host`` is the address
+    it listens on.
+    """
+
+    def __init__(self, run_dir: Path, transport: str = "udp", prefix: list[str] | None = None,
+                 host: str = "127.0.0.1") -> None:
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "trainer.calf.policy_server", str(run_dir),
-             "--transport", transport],
+            [*(prefix or []), sys.executable, "-m", "trainer.calf.policy_server", str(run_dir),
+             "--transport", transport, "--host", host],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         line = self._proc.stdout.readline() if self._proc.stdout else ""
@@ -158,10 +166,54 @@ def evaluate_rt(server: tuple[str, int], spec: EnvSpec, edge: EdgeModel, episode
     return out
 
 
+def evaluate_rt_process(run_dir: Path, server: tuple[str, int], mode: str, episodes: int,
+                        seed: int, max_steps: int | None, transport: str,
+                        trace_dir: Path | None, prefix: list[str]) -> ModeResult:
+    """``evaluate_rt`` in a child process (``trainer.calf.rt_client``) run through ``prefix``."""
+    argv = [*prefix, sys.executable, "-m", "trainer.calf.rt_client", str(run_dir), server[0],
+            str(server[1]), "--mode", mode, "--episodes", str(episodes), "--seed", str(seed),
+            "--transport", transport]
+    if max_steps is not None:
+        argv += ["--max-steps", str(max_steps)]
+    if trace_dir is not None:
+        argv += ["--trace-dir", str(trace_dir)]
+    proc = subprocess.run(argv, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"real-time episodes for {run_dir} ({mode}) failed: "
+                           f"{proc.stderr.strip().splitlines()[-1:]}")
+    raw = json.loads(proc.stdout.strip().splitlines()[-1])
+    return ModeResult(raw["returns"], raw["successes"], raw["latencies_ms"])
+
+
+def _open_link(link: str, log) -> Any:
+    """A ``NetnsLink`` for ``link`` "netns" (or "auto" where namespaces work), else None."""
+    if link not in LINKS:
+        raise ValueError(f"link={link!r} is not one of {', '.join(LINKS)}")
+    if link == "loopback":
+        return None
+    from trainer.netns import NetnsLink, NetnsUnavailable
+
+    ns = NetnsLink(prefix="pfcalf")
+    try:
+        ns.create()
+    except NetnsUnavailable as exc:
+        if link == "netns":
+            raise
+        log(f"  network namespaces unavailable ({exc}); real-time modes run on loopback")
+        return None
+    return ns
+
+
 def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                  rt_max_steps: int | None = None, transport: str = "udp",
-                 log=print) -> dict[str, dict[str, float]]:
-    """Every requested mode for one trained policy; also saved as ``run_dir/eval.json``."""
+                 log=print, link: str = "auto") -> dict[str, dict[str, float]]:
+    """Every requested mode for one trained policy; also saved as ``run_dir/eval.json``.
+
+    Real-time modes run the policy server and the environment as two processes: with
+    ``link`` "netns" (or "auto", where the machine allows) in two network namespaces joined
+    by a veth pair, the environment's wall-clock shim impairing the traffic between them;
+    with "loopback" (or "auto" elsewhere) the environment runs in this process, on loopback.
+    """
     cfg = load_config(run_dir)
     spec = env_spec(cfg.env)
     runner = PolicyRunner(run_dir / "model.zip", spec)
@@ -172,15 +224,37 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
         log(f"  {run_dir.name} {mode}: {summary[mode]}")
     rt = [m for m in modes if m in RT_MODES]
     if rt:
-        with PolicyProcess(run_dir, transport) as proc:
-            for mode in rt:
-                res = evaluate_rt(proc.address, spec, mode_edge(mode), rt_episodes,
-                                  EVAL_SEED, rt_max_steps, transport, run_dir / "traces" / mode,
-                                  cfg.delivery())
-                summary[mode] = res.summary()
-                log(f"  {run_dir.name} {mode}: {summary[mode]}")
+        summary |= _evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
+                                      transport, link, log)
     record = {"config": asdict(cfg), "modes": summary}
     (run_dir / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
+    return summary
+
+
+def _evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], episodes: int,
+                       max_steps: int | None, transport: str, link: str,
+                       log) -> dict[str, dict[str, Any]]:
+    """The real-time modes of ``evaluate_run``: one policy process, one link per mode."""
+    summary: dict[str, dict[str, Any]] = {}
+    ns = _open_link(link, log)
+    try:
+        server = ({"prefix": ns.exec_in("server", []), "host": ns.address("server")}
+                  if ns is not None else {})
+        with PolicyProcess(run_dir, transport, **server) as proc:
+            for mode in rt:
+                trace_dir = run_dir / "traces" / mode
+                if ns is not None:
+                    res = evaluate_rt_process(run_dir, proc.address, mode, episodes, EVAL_SEED,
+                                              max_steps, transport, trace_dir,
+                                              ns.exec_in("device", []))
+                else:
+                    res = evaluate_rt(proc.address, spec, mode_edge(mode), episodes, EVAL_SEED,
+                                      max_steps, transport, trace_dir, cfg.delivery())
+                summary[mode] = res.summary() | {"link": "netns" if ns else "loopback"}
+                log(f"  {run_dir.name} {mode}: {summary[mode]}")
+    finally:
+        if ns is not None:
+            ns.close()
     return summary
 
 

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 
-async def _serve(run_dir: Path, transport: str, tick_age: bool) -> None:
+async def _serve(run_dir: Path, transport: str, tick_age: bool, host: str) -> None:
     from trainer.calf.envs import env_spec
     from trainer.calf.policy import PolicyRunner
     from trainer.calf.realtime import PolicyService, serve_policy
@@ -23,7 +23,7 @@ async def _serve(run_dir: Path, transport: str, tick_age: bool) -> None:
     spec = env_spec(cfg.env)
     service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec, tick_age=tick_age,
                             **cfg.delivery())
-    server = await serve_policy(service, transport)  # type: ignore[arg-type]
+    server = await serve_policy(service, transport, host)  # type: ignore[arg-type]
     host, port = server.address[:2]
     print(json.dumps({"host": host, "port": port}), flush=True)
     loop = asyncio.get_running_loop()
@@ -37,10 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("run_dir", type=Path)
     p.add_argument("--transport", choices=("udp", "tcp"), default="udp")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--raw-age", action="store_true",
                    help="give the policy the continuous observation age, not whole periods")
     args = p.parse_args(argv)
-    asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age))
+    asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age, args.host))
     return 0
 
 

@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="cap on real-time episode length (default: the environment's own)")
     e.add_argument("--modes", nargs="+", default=list(_MODES), help=f"of {', '.join(_MODES)}")
     e.add_argument("--transport", default="udp", help="bridge transport: udp or tcp")
+    e.add_argument("--link", default="auto",
+                   help="where real-time modes run: netns (two network namespaces joined by a "
+                        "veth pair; needs root), loopback, or auto (netns where possible)")
 
 
 def _check_choice(field: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -77,6 +80,7 @@ def validate(args: argparse.Namespace) -> None:
     for m in args.modes:
         _check_choice("--modes", m, _MODES)
     _check_choice("--transport", args.transport, ("udp", "tcp"))
+    _check_choice("--link", args.link, ("auto", "netns", "loopback"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -105,6 +109,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"dir={str(root)!r} is not a directory")
     modes = tuple(m for m in args.modes if args.rt_episodes > 0 or not m.startswith("rt-"))
     table = evaluate_tree(root, modes, args.episodes, args.rt_episodes, args.rt_max_steps,
-                          args.transport)
+                          args.transport, args.link)
     print(table)
     return 0

@@ -1,14 +1,15 @@
-"""An emulated network link for benchmarks: two network namespaces joined by a veth pair, each
-end shaped with a token bucket filter (``tc ... tbf``), so the policy server and the device run
-in separate processes on opposite sides of a link of known bandwidth. Needs root (``ip``,
-``tc``). Loopback is never shaped; other processes on the machine are not affected.
+"""A private test network: two network namespaces joined by a veth pair, each end optionally
+shaped with a token bucket filter (``tc ... tbf``), so a policy server and a device (or an
+environment) run in separate processes on opposite sides of a real link. Needs root (``ip``,
+``tc``). Loopback is never shaped; other processes on the machine are not affected. Used by
+the split benchmarks (``bench/split_latency.py``) and ``pinfactory calf eval --link netns``.
 
-    from bench.netns import NetnsLink
+    from trainer.netns import NetnsLink
     with NetnsLink() as link:              # stale namespaces of an earlier run are removed
         link.shape(10)                     # 10 Mb/s each way
         subprocess.run(link.exec_in("server", ["python", "-m", "..."]))
 
-Check it by hand with ``.venv/bin/python -m bench.netns`` (creates, shapes, shows, removes).
+Check it by hand with ``.venv/bin/python -m trainer.netns`` (creates, shapes, shows, removes).
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ import sys
 from collections.abc import Sequence
 
 PREFIX = "pfsplit"
-NAMESPACES = {"server": f"{PREFIX}-srv", "device": f"{PREFIX}-dev"}
-INTERFACES = {"server": f"{PREFIX}-s", "device": f"{PREFIX}-d"}
+SIDES = ("server", "device")
 ADDRESSES = {"server": "10.213.7.1", "device": "10.213.7.2"}
 PREFIX_LEN = 30
 BURST_MIN_BYTES = 4000  # 32 kbit
@@ -37,17 +37,27 @@ def _run(argv: Sequence[str], check: bool = True) -> subprocess.CompletedProcess
     return proc
 
 
+def namespaces(prefix: str = PREFIX) -> dict[str, str]:
+    """The namespace of each side for ``prefix``."""
+    return {"server": f"{prefix}-srv", "device": f"{prefix}-dev"}
+
+
+def interfaces(prefix: str = PREFIX) -> dict[str, str]:
+    """The veth end of each side for ``prefix``."""
+    return {"server": f"{prefix}-s", "device": f"{prefix}-d"}
+
+
 def list_namespaces() -> list[str]:
     out = _run(["ip", "netns", "list"], check=False).stdout
     return [line.split()[0] for line in out.splitlines() if line.strip()]
 
 
-def remove_stale() -> list[str]:
+def remove_stale(prefix: str = PREFIX) -> list[str]:
     """Delete namespaces and root-side interfaces left by an earlier (killed) run."""
-    removed = [ns for ns in list_namespaces() if ns.startswith(PREFIX)]
+    removed = [ns for ns in list_namespaces() if ns.startswith(f"{prefix}-")]
     for ns in removed:
         _run(["ip", "netns", "del", ns], check=False)
-    for iface in INTERFACES.values():
+    for iface in interfaces(prefix).values():
         _run(["ip", "link", "del", iface], check=False)
     return removed
 
@@ -58,9 +68,15 @@ def burst_bytes(rate_mbit: float) -> int:
 
 
 class NetnsLink:
-    """The two namespaces and the veth pair; a context manager that always cleans up."""
+    """The two namespaces and the veth pair; a context manager that always cleans up.
 
-    def __init__(self) -> None:
+    ``prefix`` names the namespaces and interfaces, so links of different tools can coexist.
+    """
+
+    def __init__(self, prefix: str = PREFIX) -> None:
+        self.prefix = prefix
+        self._ns = namespaces(prefix)
+        self._if = interfaces(prefix)
         self.rate_mbit: float | None = None
         self._created = False
 
@@ -76,18 +92,18 @@ class NetnsLink:
 
     def exec_in(self, side: str, argv: Sequence[str]) -> list[str]:
         """``argv`` run inside the namespace of ``side`` ("server" or "device")."""
-        return ["ip", "netns", "exec", NAMESPACES[side], *argv]
+        return ["ip", "netns", "exec", self._ns[side], *argv]
 
     def create(self) -> None:
-        remove_stale()
+        remove_stale(self.prefix)
         self._created = True
         try:
-            for ns in NAMESPACES.values():
+            for ns in self._ns.values():
                 _run(["ip", "netns", "add", ns])
-            _run(["ip", "link", "add", INTERFACES["server"], "type", "veth",
-                  "peer", "name", INTERFACES["device"]])
-            for side, ns in NAMESPACES.items():
-                iface = INTERFACES[side]
+            _run(["ip", "link", "add", self._if["server"], "type", "veth",
+                  "peer", "name", self._if["device"]])
+            for side, ns in self._ns.items():
+                iface = self._if[side]
                 _run(["ip", "link", "set", iface, "netns", ns])
                 _run(self.exec_in(side, ["ip", "addr", "add",
                                          f"{ADDRESSES[side]}/{PREFIX_LEN}", "dev", iface]))
@@ -99,22 +115,22 @@ class NetnsLink:
 
     def shape(self, rate_mbit: float) -> None:
         """Limit both directions of the link to ``rate_mbit`` Mb/s (replaces an earlier rate)."""
-        for side in NAMESPACES:
+        for side in SIDES:
             _run(self.exec_in(side, [
-                "tc", "qdisc", "replace", "dev", INTERFACES[side], "root", "tbf",
+                "tc", "qdisc", "replace", "dev", self._if[side], "root", "tbf",
                 "rate", f"{rate_mbit}mbit", "burst", str(burst_bytes(rate_mbit)),
                 "latency", QUEUE_LATENCY]))
         self.rate_mbit = rate_mbit
 
     def qdisc(self, side: str) -> str:
-        return _run(self.exec_in(side, ["tc", "qdisc", "show", "dev", INTERFACES[side]])).stdout
+        return _run(self.exec_in(side, ["tc", "qdisc", "show", "dev", self._if[side]])).stdout
 
     def close(self) -> None:
         if not self._created:
             return
-        for ns in NAMESPACES.values():
+        for ns in self._ns.values():
             _run(["ip", "netns", "del", ns], check=False)
-        for iface in INTERFACES.values():
+        for iface in self._if.values():
             _run(["ip", "link", "del", iface], check=False)
         self._created = False
 
@@ -123,9 +139,9 @@ def main() -> int:
     with NetnsLink() as link:
         link.shape(10)
         print(link.qdisc("device").strip())
-        for side in NAMESPACES:
+        for side in SIDES:
             print(_run(link.exec_in(side, ["ip", "-br", "addr"])).stdout.strip())
-    left = [ns for ns in list_namespaces() if ns.startswith(PREFIX)]
+    left = [ns for ns in list_namespaces() if ns.startswith(f"{PREFIX}-")]
     print("namespaces left:", left or "none")
     return 0
 
