@@ -28,9 +28,10 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
                    help="also train and evaluate the full regime with an action schedule and "
                         "plans (see --schedule-ms, --plan-length) at this budget, as an extra "
                         "row 'full-sched' (runs under RUNS/sched<MS>x<H>-steps<N>)")
-    p.add_argument("--schedule-ms", type=float, default=120.0,
+    p.add_argument("--schedule-ms", type=float, default=160.0,
                    help="action schedule of the full-sched row")
-    p.add_argument("--plan-length", type=int, default=4, help="plan length of the full-sched row")
+    p.add_argument("--plan-length", type=int, default=10,
+                   help="plan length of the full-sched row")
     p.add_argument("--wait", action="store_true",
                    help="wait for runs trained elsewhere (e.g. by `calf train`) instead of "
                         "training them here")
@@ -103,8 +104,6 @@ def extra_full(runs: Path, args: argparse.Namespace,
 
 
 SCHEDULED_LABEL = "full-sched"
-# The scheduled row learns a longer-horizon prediction: a wider net and a longer discount.
-SCHEDULED_HYPERPARAMETERS = {"gamma": 0.99, "policy_kwargs": {"net_arch": [256, 256]}}
 
 
 def scheduled_full(runs: Path, args: argparse.Namespace,
@@ -115,8 +114,7 @@ def scheduled_full(runs: Path, args: argparse.Namespace,
         return []
     root = runs / f"sched{args.schedule_ms:g}x{args.plan_length}-steps{steps}"
     dirs = ensure_trained(root, "cartpole", "full", args.seeds, steps,
-                          action_schedule_ms=args.schedule_ms, plan_length=args.plan_length,
-                          hyperparameters=SCHEDULED_HYPERPARAMETERS)
+                          action_schedule_ms=args.schedule_ms, plan_length=args.plan_length)
     evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
     for ev in evals:
         ev["config"]["regime"] = SCHEDULED_LABEL

@@ -137,8 +137,8 @@ def mean_return(edge: EdgeModel, rule: str, episodes: int, schedule_ms: float,
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--episodes", type=int, default=30)
-    p.add_argument("--schedule-ms", type=float, default=120.0)
-    p.add_argument("--plan-length", type=int, default=4)
+    p.add_argument("--schedule-ms", type=float, default=160.0)
+    p.add_argument("--plan-length", type=int, default=10)
     args = p.parse_args()
     rules = ("newest", "schedule", "schedule+plans")
     table = {name: {rule: mean_return(edge, rule, args.episodes, args.schedule_ms,
