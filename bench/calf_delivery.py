@@ -2,12 +2,13 @@
 
 A model-predictive controller that knows CartPole's physics (it rolls the state it observed
 forward through the actions it expects to be applied, then pushes by a fixed linear rule)
-runs behind the virtual-clock shim on each link below, under three delivery rules:
+runs behind the virtual-clock shim on each link below, under two delivery rules:
 
 - ``newest``: the thesis's rule, the newest arrived action applies (the controller assumes
   the mean downlink delay);
-- ``schedule``: every action applies exactly ``--schedule-ms`` after its observation;
-- ``schedule+plans``: the same, each decision a plan of ``--plan-length`` actions.
+- ``schedule+plans``: every action applies exactly ``--schedule-ms`` after its observation,
+  each decision a plan of ``--plan-length`` actions (without plans, a schedule cannot open an
+  episode: the starter would be held for the whole schedule).
 
 No learning is involved, so the table isolates what the delivery rule leaves predictable.
 
@@ -118,10 +119,9 @@ def mean_return(edge: EdgeModel, rule: str, episodes: int, schedule_ms: float,
                                age_feature=True)
         decide = lambda obs: decide_newest(obs, 2)  # noqa: E731
     else:
-        plan = plan_length if rule == "schedule+plans" else 1
         env = VirtualClockShim(gym.make("CartPole-v1"), edge, age_feature=True,
-                               action_schedule_ms=schedule_ms, plan_length=plan)
-        decide = lambda obs: decide_scheduled(obs, ticks, plan)  # noqa: E731
+                               action_schedule_ms=schedule_ms, plan_length=plan_length)
+        decide = lambda obs: decide_scheduled(obs, ticks, plan_length)  # noqa: E731
     returns = []
     for ep in range(episodes):
         obs, _ = env.reset(seed=100_000 + ep)
@@ -140,7 +140,7 @@ def main() -> int:
     p.add_argument("--schedule-ms", type=float, default=160.0)
     p.add_argument("--plan-length", type=int, default=10)
     args = p.parse_args()
-    rules = ("newest", "schedule", "schedule+plans")
+    rules = ("newest", "schedule+plans")
     table = {name: {rule: mean_return(edge, rule, args.episodes, args.schedule_ms,
                                       args.plan_length) for rule in rules}
              for name, edge in links().items()}
@@ -167,11 +167,12 @@ def _plot(table: dict[str, dict[str, float]], rules: tuple[str, ...], path: Path
     fig, ax = plt.subplots(figsize=(9, 3.8))
     x = np.arange(len(table))
     for i, rule in enumerate(rules):
-        ax.bar(x + (i - 1) * 0.27, [row[rule] for row in table.values()], 0.27, label=rule)
+        ax.bar(x + (i - 0.5) * 0.38, [row[rule] for row in table.values()], 0.38, label=rule)
     ax.set_xticks(x, list(table), rotation=15, ha="right", fontsize=8)
     ax.set_ylabel("mean return (max 500)")
     ax.set_title("Predictive CartPole control by link and delivery rule")
-    ax.legend(fontsize=8)
+    ax.set_ylim(0, 580)
+    ax.legend(fontsize=8, loc="upper center", ncol=2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
