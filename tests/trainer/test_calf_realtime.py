@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 from trainer.commands import calf
 
@@ -93,4 +94,4 @@ def test_real_time_modes_across_network_namespaces(tmp_path) -> None:
     assert (out / "seed0" / "traces" / "rt-wifi-normal" / "uplink.jsonl").stat().st_size > 0
     from trainer.netns import list_namespaces
 
-    assert not [ns for ns in list_namespaces() if ns.startswith("pfcalf-")]
+    assert not [ns for ns in list_namespaces() if ns.startswith(f"pfcalf{os.getpid()}-")]

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
+import re
 import subprocess
 import sys
 from dataclasses import asdict, dataclass, field
@@ -185,18 +187,42 @@ def evaluate_rt_process(run_dir: Path, server: tuple[str, int], mode: str, episo
     return ModeResult(raw["returns"], raw["successes"], raw["latencies_ms"])
 
 
+_NETNS_PREFIX = "pfcalf"
+
+
+def _remove_orphaned_links() -> None:
+    """Delete the namespaces of evaluations whose process has gone (killed runs)."""
+    from trainer.netns import list_namespaces, remove_stale
+
+    for ns in list_namespaces():
+        match = re.fullmatch(rf"{_NETNS_PREFIX}(\d+)-(srv|dev)", ns)
+        if match is None:
+            continue
+        try:
+            os.kill(int(match[1]), 0)
+        except ProcessLookupError:
+            remove_stale(f"{_NETNS_PREFIX}{match[1]}")
+        except PermissionError:
+            pass  # alive, someone else's
+
+
 def _open_link(link: str, log) -> Any:
-    """A ``NetnsLink`` for ``link`` "netns" (or "auto" where namespaces work), else None."""
+    """A ``NetnsLink`` for ``link`` "netns" (or "auto" where namespaces work), else None.
+
+    Each evaluating process gets its own pair of namespaces (named after its pid), so
+    evaluations can run side by side.
+    """
     if link not in LINKS:
         raise ValueError(f"link={link!r} is not one of {', '.join(LINKS)}")
     if link == "loopback":
         return None
     from trainer.netns import NetnsLink, NetnsUnavailable
 
-    ns = NetnsLink(prefix="pfcalf")
+    ns = NetnsLink(prefix=f"{_NETNS_PREFIX}{os.getpid()}")
     try:
+        _remove_orphaned_links()
         ns.create()
-    except NetnsUnavailable as exc:
+    except (NetnsUnavailable, FileNotFoundError) as exc:
         if link == "netns":
             raise
         log(f"  network namespaces unavailable ({exc}); real-time modes run on loopback")
