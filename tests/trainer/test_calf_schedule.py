@@ -113,6 +113,10 @@ def test_rejects_bad_schedules() -> None:
         shim(plan_length=2)
     with pytest.raises(ValueError, match="plan_length=0"):
         shim(action_schedule_ms=2 * P, plan_length=0)
+    env = shim(action_schedule_ms=2 * P, plan_length=3)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2,\) is not a plan of 3 actions"):
+        env.step(np.array([1, 2]))
 
 
 def test_plan_receiver_prefers_the_newest_covering_plan() -> None:

@@ -119,10 +119,14 @@ def plan_entries(action: Any, length: int, space: spaces.Space) -> tuple[Any, ..
     """A plan (or, for ``length`` 1, one action) as its per-tick actions of ``space``."""
     if length == 1:
         return (action,)
+    flat = np.asarray(action)
+    per_action = int(np.prod(space.shape or ()))
+    if flat.size != length * per_action:
+        raise ValueError(f"action of shape {flat.shape} is not a plan of {length} actions of "
+                         f"{space}")
     if isinstance(space, spaces.Discrete):
-        flat = np.asarray(action, dtype=np.int64).reshape(length)
-        return tuple(np.int64(a) for a in flat)
-    return tuple(np.asarray(action, dtype=space.dtype).reshape((length, *space.shape)))
+        return tuple(np.int64(a) for a in flat.astype(np.int64).reshape(length))
+    return tuple(flat.astype(space.dtype).reshape((length, *space.shape)))
 
 
 def _snapshot(x: Any) -> Any:
@@ -263,9 +267,9 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # on it are not sent (so on the wire every decision on tick 0 is the starter).
         silent = self.schedule_ticks > 0 and not starter and decided_on == 0
         first_tick = 0 if starter else decided_on + self.schedule_ticks
+        entries = plan_entries(action, self.plan_length, self.env.action_space)
         if self._augment is not None and not silent:
             self._augment.sent(action, first_tick)
-        entries = plan_entries(action, self.plan_length, self.env.action_space)
         if silent:
             arrival = None
         elif starter:
