@@ -56,7 +56,7 @@ def test_scheduled_plans_land_on_time_in_both_clocks(tmp_path) -> None:
     modes = json.loads((out / "seed0" / "eval.json").read_text())["modes"]
     # every applied decision, virtual or real, acted on an observation sent 100 ms earlier
     assert modes["sim-net"]["latency_p50_ms"] == 100.0
-    assert 99.0 <= modes["rt-ethernet"]["latency_p50_ms"] <= 125.0
+    assert 99.0 <= modes["rt-ethernet"]["latency_p50_ms"] <= 112.0
     assert modes["rt-ethernet"]["decisions_timed"] > 0
 
 

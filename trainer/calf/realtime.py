@@ -10,9 +10,10 @@ nothing for ``idle_s`` stops being ticked.
 
 The **environment loop** (``run_episodes``) runs on the edge side, behind a ``WallClockShim``
 that applies the link model to every packet: per episode it sends the initial observation
-and starts its clock; every control period it applies the newest ACTION that has arrived
-(holding the last one, and the default action before any has arrived, as the virtual clock
-does), steps the environment and sends the new observation as DATA. End-to-end latency is
+and starts its clock; at every control tick it sends the observation of that tick as DATA,
+applies the newest ACTION that has arrived (holding the last one, and the default action
+before any has arrived, as the virtual clock does) and steps the environment, whose new
+state is held until the next tick, the time it describes. End-to-end latency is
 measured per decision when it is first applied: edge clock now minus the echoed
 ``t_send_ns`` of the observation it was decided on.
 Decisions on the reset observation are not timed (nor are they in the virtual clock).
@@ -242,12 +243,17 @@ async def _episode(env, spec: EnvSpec, inbox: ActionInbox, send, stream: int, pe
     result = EpisodeResult(0.0, 0, False)
     reward = 0.0
     k = 0
+    pending_obs: Any = None
     while max_steps is None or k < max_steps:
         delay = t0 + k * period - loop.time()
         if delay > 0:
             await asyncio.sleep(delay)
         elif delay < -period:
             result.late_ticks += 1
+        if pending_obs is not None:
+            # The state at tick k leaves at tick k, as in the virtual clock (stepping computes
+            # it a period ahead of its time).
+            await send(stream, k, pending_obs)
         due = inbox.due(k)
         if due is not None:
             packet, value = due
@@ -257,12 +263,11 @@ async def _episode(env, spec: EnvSpec, inbox: ActionInbox, send, stream: int, pe
                     result.latencies_ms.append((time.monotonic_ns() - packet.t_send_ns) / _NS)
         elif applied is None and loop.time() - t0 > answer_timeout_s:
             raise TimeoutError(f"no ACTION for episode {stream} in {answer_timeout_s} s")
-        obs, reward, terminated, truncated, _ = env.step(value)
+        pending_obs, reward, terminated, truncated, _ = env.step(value)
         k += 1
         result.episode_return += float(reward)
         if terminated or truncated:
             break
-        await send(stream, k, obs)
     result.steps = k
     result.late_actions = inbox.late - late0
     result.success = spec.succeeded(result.episode_return, float(reward))
