@@ -121,6 +121,30 @@ def scheduled_full(runs: Path, args: argparse.Namespace,
     return evals
 
 
+def extra_rows(runs: Path, args: argparse.Namespace,
+               modes: tuple[str, ...]) -> tuple[list[dict[str, Any]], list[str]]:
+    """The optional extra rows (``full-<N>k``, ``full-sched``): their evaluations and labels."""
+    evals = extra_full(runs, args, modes) + scheduled_full(runs, args, modes)
+    labels = [extra_full_label(args.extra_full_steps)] if args.extra_full_steps else []
+    return evals, labels + ([SCHEDULED_LABEL] if args.scheduled_steps else [])
+
+
+def extra_rows_note(args: argparse.Namespace) -> str:
+    """What the extra rows are, for a table's caption ("" without any)."""
+    note = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
+            "steps)" if args.extra_full_steps else "")
+    if args.scheduled_steps:
+        note += (f" ({SCHEDULED_LABEL}: full with a {args.schedule_ms:g} ms action schedule and "
+                 f"plans of {args.plan_length}, {args.scheduled_steps} steps)")
+    return note
+
+
+def extra_rows_record(args: argparse.Namespace) -> dict[str, Any]:
+    """The extra rows' budgets, for a table's JSON."""
+    return {"extra_full_steps": args.extra_full_steps,
+            "scheduled": {"steps": args.scheduled_steps, "schedule_ms": args.schedule_ms,
+                          "plan_length": args.plan_length}}
+
 def episodes_note(summary: dict[str, Any]) -> str:
     """Episodes per seed in each mode, as evaluated (e.g. real-time modes extended later)."""
     from trainer.calf.report import MODE_LABELS

@@ -15,15 +15,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import (  # noqa: E402
     RESULTS,
-    SCHEDULED_LABEL,
     WAIT,
     ensure_evaluated,
     ensure_trained,
     episodes_note,
-    extra_full,
-    extra_full_label,
+    extra_rows,
+    extra_rows_note,
+    extra_rows_record,
     parser,
-    scheduled_full,
     write,
 )
 
@@ -43,12 +42,11 @@ def main() -> int:
     for regime in REGIMES:
         dirs = ensure_trained(runs, "cartpole", regime, args.seeds, args.steps)
         evals += ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval)
-    evals += extra_full(runs, args, MODES)
-    evals += scheduled_full(runs, args, MODES)
+    more, extra_labels = extra_rows(runs, args, MODES)
+    evals += more
     summary = summarise(evals, "return")
     modes = list(MODES)
-    fulls = ["full"] + ([extra_full_label(args.extra_full_steps)] if args.extra_full_steps else [])
-    fulls += [SCHEDULED_LABEL] if args.scheduled_steps else []
+    fulls = ["full", *extra_labels]
     thesis = "\n".join(["| regime | Sim-Clean | Sim+Net | Real-Eth | Wi-Fi-N | Wi-Fi-D |",
                         "|---|---|---|---|---|---|"]
                        + [f"| {r} | " + " | ".join(map(str, v)) + " |" for r, v in THESIS.items()])
@@ -63,11 +61,7 @@ def main() -> int:
             findings.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs {name} "
                             f"{100 * full['gap_mean']:.0f}% (reduction {ratio:.2f}x); {name} vs "
                             f"baseline return {full['mean']:.0f} vs {base['mean']:.0f}, {test}")
-    extra = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
-             "steps)" if args.extra_full_steps else "")
-    if args.scheduled_steps:
-        extra += (f" ({SCHEDULED_LABEL}: full with a {args.schedule_ms:g} ms action schedule and "
-                  f"plans of {args.plan_length}, {args.scheduled_steps} steps)")
+    extra = extra_rows_note(args)
     md = "\n\n".join([
         f"CartPole return, mean ± std over seeds {args.seeds}; {args.steps} training steps per "
         f"seed{extra}. {episodes_note(summary)} Gap = (Sim-Clean - Wi-Fi-D) / Sim-Clean.",
@@ -78,11 +72,8 @@ def main() -> int:
     plot(summary, modes, RESULTS / "calf_table_8_3.png", "episode return",
          title="CartPole: return by training regime and deployment mode")
     write("calf_table_8_3", md, {"summary": summary, "steps": args.steps, "seeds": args.seeds,
-                                 "episodes": args.episodes, "rt_episodes": args.rt_episodes,
-                                 "extra_full_steps": args.extra_full_steps,
-                                 "scheduled": {"steps": args.scheduled_steps,
-                                               "schedule_ms": args.schedule_ms,
-                                               "plan_length": args.plan_length}})
+                                 "episodes": args.episodes, "rt_episodes": args.rt_episodes}
+          | extra_rows_record(args))
     return 0
 
 

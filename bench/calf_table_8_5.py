@@ -22,10 +22,10 @@ from calf_common import (  # noqa: E402
     ensure_evaluated,
     ensure_trained,
     episodes_note,
-    extra_full,
-    extra_full_label,
+    extra_rows,
+    extra_rows_note,
+    extra_rows_record,
     parser,
-    scheduled_full,
     write,
 )
 
@@ -50,17 +50,12 @@ def main() -> int:
         for ev in ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval):
             ev["config"]["regime"] = label
             evals.append(ev)
-    evals += extra_full(runs, args, MODES)
-    evals += scheduled_full(runs, args, MODES)
-    rows = list(ROWS)
+    more, extra_labels = extra_rows(runs, args, MODES)
+    evals += more
+    rows = list(ROWS) + [(label, label) for label in extra_labels]
     thesis = dict(THESIS)
-    if args.extra_full_steps:
-        label = extra_full_label(args.extra_full_steps)
-        rows.append((label, label))
-        thesis[label] = THESIS["full"]
-    if args.scheduled_steps:
-        rows.append((SCHEDULED_LABEL, SCHEDULED_LABEL))
-        thesis[SCHEDULED_LABEL] = "-"
+    for label in extra_labels:  # the thesis has no scheduled row
+        thesis[label] = "-" if label == SCHEDULED_LABEL else THESIS["full"]
     summary = summarise(evals, "return")
     summary = {f"cartpole/{label}": summary[f"cartpole/{label}"] for label, _ in rows}
     def per_seed(label: str, mode: str) -> list[float]:
@@ -79,11 +74,7 @@ def main() -> int:
             t = tests[mode].get(label, {})
             cells.append(f"t={t['t']:.2f}, p={t['p']:.3f}" if t else "-")
         lines[i + 2] += f" {thesis[label]} | {cells[0]} | {cells[1]} |"
-    extra = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
-             "steps)" if args.extra_full_steps else "")
-    if args.scheduled_steps:
-        extra += (f" ({SCHEDULED_LABEL}: full with a {args.schedule_ms:g} ms action schedule and "
-                  f"plans of {args.plan_length}, {args.scheduled_steps} steps)")
+    extra = extra_rows_note(args)
     md = "\n\n".join([
         f"CartPole ablation: return, mean ± std over seeds {args.seeds}; {args.steps} steps "
         f"per seed{extra}. {episodes_note(summary)} Paired t-tests across seeds. "
@@ -93,11 +84,8 @@ def main() -> int:
     plot(summary, list(MODES), RESULTS / "calf_table_8_5.png", "episode return",
          title="CartPole ablation under Wi-Fi-degraded")
     write("calf_table_8_5", md, {"summary": summary, "tests_full_vs": tests,
-                                 "steps": args.steps, "seeds": args.seeds,
-                                 "extra_full_steps": args.extra_full_steps,
-                                 "scheduled": {"steps": args.scheduled_steps,
-                                               "schedule_ms": args.schedule_ms,
-                                               "plan_length": args.plan_length}})
+                                 "steps": args.steps, "seeds": args.seeds}
+          | extra_rows_record(args))
     return 0
 
 

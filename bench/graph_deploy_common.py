@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REMOTE = {"placement": "desktop"}  # a unit served by the desktop process
 
 
 def train_ppo(env_fn: Callable[[], Any], steps: int, path: Path, seed: int,
@@ -61,6 +62,25 @@ def toml_config(units: dict[str, dict[str, Any]], root: str, *, max_depth: int =
     lines += ["[network]", f'preset = "{network}"', f"seed = {seed}", ""]
     return "\n".join(lines)
 
+
+def deployment_configs(work: Path, unit: dict[str, Any], hierarchy: dict[str, dict[str, Any]],
+                       seed: int, env: dict[str, Any]) -> dict[str, Path]:
+    """The three deployments compared (flat on the desktop, flat on the device, the
+    ``hierarchy`` rooted at its ``manager``), written as TOML configs into ``work``.
+
+    ``unit`` holds the flat policy's settings (it is loaded from ``flat.zip``).
+    """
+    flat = {"path": "flat.zip", **unit}
+    graphs = {
+        "Flat (desktop)": toml_config({"flat": {**flat, **REMOTE}}, "flat", seed=seed, env=env),
+        "Flat (device)": toml_config({"flat": flat}, "flat", seed=seed, env=env),
+        "Hierarchical (distributed)": toml_config(hierarchy, "manager", seed=seed, env=env),
+    }
+    paths = {}
+    for i, (name, text) in enumerate(graphs.items()):
+        paths[name] = work / f"config_{i}.toml"
+        paths[name].write_text(text)
+    return paths
 
 def evaluate(config: Path, env_fn: Callable[[], Any], episodes: int, seed: int,
              control_period_ms: float | None, trace_path: Path | None = None,

@@ -24,7 +24,14 @@ import gymnasium as gym
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_deploy_common import RESULTS, evaluate, toml_config, train_ppo, write_outputs  # noqa: E402
+from graph_deploy_common import (  # noqa: E402
+    REMOTE,
+    RESULTS,
+    deployment_configs,
+    evaluate,
+    train_ppo,
+    write_outputs,
+)
 
 WORK = RESULTS / "graph_table_8_6"
 PERIOD_MS = 20.0  # CartPole's tau
@@ -65,27 +72,16 @@ def recenter_env():
 def configs(seed: int) -> dict[str, Path]:
     env = {"id": "CartPole-v1", "control_period_ms": PERIOD_MS}
     unit = {"kind": "sb3", "algo": "PPO"}
-    remote = {"placement": "desktop"}
-    flat = {"path": "flat.zip", **unit}
-    graphs = {
-        "Flat (desktop)": toml_config({"flat": {**flat, **remote}}, "flat", seed=seed, env=env),
-        "Flat (device)": toml_config({"flat": flat}, "flat", seed=seed, env=env),
-        "Hierarchical (distributed)": toml_config({
-            "manager": {"kind": "rule", "entry": "trainer.graph.rules:cartpole_manager",
-                        "params": {"angle_deg": 5.0}, "edges": ["stabiliser", "recenter"]},
-            "stabiliser": {"path": "stabiliser.zip", "k_min": 1, "k_max": 25, **unit,
-                           "termination": "trainer.graph.rules:pole_upright"},
-            "recenter": {"path": "recenter.zip", "k_min": 1, "k_max": 25, **unit, **remote,
-                         "termination": "trainer.graph.rules:pole_tilted",
-                         "deadline_ms": 100.0, "fallback": "stabiliser"},
-        }, "manager", seed=seed, env=env),
+    hierarchy = {
+        "manager": {"kind": "rule", "entry": "trainer.graph.rules:cartpole_manager",
+                    "params": {"angle_deg": 5.0}, "edges": ["stabiliser", "recenter"]},
+        "stabiliser": {"path": "stabiliser.zip", "k_min": 1, "k_max": 25, **unit,
+                       "termination": "trainer.graph.rules:pole_upright"},
+        "recenter": {"path": "recenter.zip", "k_min": 1, "k_max": 25, **unit, **REMOTE,
+                     "termination": "trainer.graph.rules:pole_tilted",
+                     "deadline_ms": 100.0, "fallback": "stabiliser"},
     }
-    paths = {}
-    for i, (name, text) in enumerate(graphs.items()):
-        path = WORK / f"config_{i}.toml"
-        path.write_text(text)
-        paths[name] = path
-    return paths
+    return deployment_configs(WORK, unit, hierarchy, seed, env)
 
 
 THESIS = {"Flat (desktop)": ("448 ± 28", "38 / 62"), "Flat (device)": ("472 ± 21", "6 / 11"),

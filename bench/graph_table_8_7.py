@@ -26,7 +26,14 @@ import gymnasium as gym
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_deploy_common import RESULTS, evaluate, toml_config, train_ppo, write_outputs  # noqa: E402
+from graph_deploy_common import (  # noqa: E402
+    REMOTE,
+    RESULTS,
+    deployment_configs,
+    evaluate,
+    train_ppo,
+    write_outputs,
+)
 
 WORK = RESULTS / "graph_table_8_7"
 PERIOD_MS = 100.0
@@ -90,25 +97,15 @@ def configs(seed: int) -> dict[str, Path]:
     env = {"id": ENV_ID, "image_only": True, "control_period_ms": PERIOD_MS}
     # sampled actions: greedy MiniGrid policies at these budgets loop in place
     unit = {"kind": "sb3", "algo": "PPO", "deterministic": False}
-    remote = {"placement": "desktop"}
-    flat = {"path": "flat.zip", **unit}
-    graphs = {
-        "Flat (desktop)": toml_config({"flat": {**flat, **remote}}, "flat", seed=seed, env=env),
-        "Flat (device)": toml_config({"flat": flat}, "flat", seed=seed, env=env),
-        "Hierarchical (distributed)": toml_config({
-            "manager": {"kind": "rule", "entry": "trainer.graph.rules:doorkey_manager",
-                        "params": {}, "edges": ["key", "goal"]},
-            "key": {"path": "key.zip", "k_min": 1, "k_max": 16,
-                    "termination": "trainer.graph.rules:has_key_beta", **unit},
-            "goal": {"path": "goal.zip", "k_min": 1, "k_max": 16, **unit, **remote,
-                     "deadline_ms": 300.0, "fallback": "key"},
-        }, "manager", seed=seed, env=env),
+    hierarchy = {
+        "manager": {"kind": "rule", "entry": "trainer.graph.rules:doorkey_manager",
+                    "params": {}, "edges": ["key", "goal"]},
+        "key": {"path": "key.zip", "k_min": 1, "k_max": 16,
+                "termination": "trainer.graph.rules:has_key_beta", **unit},
+        "goal": {"path": "goal.zip", "k_min": 1, "k_max": 16, **unit, **REMOTE,
+                 "deadline_ms": 300.0, "fallback": "key"},
     }
-    paths = {}
-    for i, (name, text) in enumerate(graphs.items()):
-        paths[name] = WORK / f"config_{i}.toml"
-        paths[name].write_text(text)
-    return paths
+    return deployment_configs(WORK, unit, hierarchy, seed, env)
 
 
 def main() -> None:

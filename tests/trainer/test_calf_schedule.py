@@ -121,8 +121,8 @@ def test_rejects_bad_schedules() -> None:
 
 def test_plan_receiver_prefers_the_newest_covering_plan() -> None:
     rx = PlanReceiver(P)
-    rx.push(10.0, key=1, first_tick=2, sent_ms=0.0, entries=("a0", "a1", "a2"))
-    rx.push(75.0, key=2, first_tick=3, sent_ms=20.0, entries=("b0", "b1", "b2"))
+    rx.push(10.0, key=1, first_tick=2, entries=("a0", "a1", "a2"), tag=0.0)
+    rx.push(75.0, key=2, first_tick=3, entries=("b0", "b1", "b2"), tag=20.0)
     assert rx.poll(1, 1 * P) is None
     assert rx.poll(2, 2 * P) == ("a0", 0.0)
     assert rx.poll(3, 3 * P) == ("a1", 0.0)  # b has not arrived: it is late for tick 3

@@ -17,6 +17,7 @@ The augmented observation is one flat float32 vector, in this order:
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -35,7 +36,6 @@ class Augmenter:
         age_feature: bool,
         period_ms: float,
         schedule_ticks: int = 0,
-        plan_length: int = 1,
     ) -> None:
         if frame_stack < 1:
             raise ValueError(f"frame_stack={frame_stack!r} is outside the allowed range [1, inf)")
@@ -54,7 +54,6 @@ class Augmenter:
         self._age = age_feature
         self._period = period_ms
         self._schedule = schedule_ticks
-        self._plan = plan_length
         self._discrete: tuple[int, np.ndarray] | None = None
 
         lows = [np.tile(obs_space.low.ravel().astype(np.float32), frame_stack)]
@@ -101,21 +100,18 @@ class Augmenter:
             return eye[int(action) - start]
         return np.array(action, dtype=np.float32).ravel()
 
-    def sent(self, action: Any, first_tick: int = 0) -> None:
-        """The policy sent ``action`` (a plan, if plans are on) to apply from ``first_tick``."""
+    def sent(self, entries: Sequence[Any], first_tick: int = 0) -> None:
+        """The policy sent actions ``entries`` for consecutive ticks from ``first_tick`` (one
+        action, or a plan's; see ``trainer.calf.virtual_clock.plan_entries``)."""
         if not (self._m or self._schedule):
             return
-        if self._plan > 1:
-            plan = np.asarray(action).reshape(self._plan, -1)
-            vecs = [self._encode(a if a.size > 1 else a[0]) for a in plan]
-        else:
-            vecs = [self._encode(action)]
+        vecs = [self._encode(a) for a in entries]
         if self._m:
             self._actions.append(vecs[0])
         if self._schedule:
             for i, vec in enumerate(vecs):
                 self._by_tick[first_tick + i] = vec
-            if len(self._by_tick) > 4 * (self._schedule + self._plan):
+            if len(self._by_tick) > 4 * (self._schedule + len(vecs)):
                 for tick in [t for t in self._by_tick if t < first_tick - self._schedule]:
                     del self._by_tick[tick]
 

@@ -105,15 +105,18 @@ class PlanReceiver:
     (``L``: the schedule, ``H``: the plan's length). At tick ``k`` the receiver uses, among
     the plans that have arrived by then and cover ``k``, the newest (highest key: observation
     tick first, then decision), and applies its entry for ``k``. A plan that arrives after its
-    first tick has passed is counted ``late`` (its later entries still count).
+    first tick has passed is counted ``late`` (its later entries still count). Keys are any
+    mutually comparable values; ``tag`` rides along with a plan and is returned with its
+    entries. Used by the virtual clock (times in ms) and by the real-time inbox (times in
+    ticks, ``period_ms`` 1).
     """
 
     __slots__ = ("_period", "_heap", "_arrived", "late")
 
     def __init__(self, period_ms: float) -> None:
         self._period = period_ms
-        self._heap: list[tuple[float, int, int, float, tuple[Any, ...]]] = []
-        self._arrived: dict[int, tuple[int, float, tuple[Any, ...]]] = {}
+        self._heap: list[tuple[float, Any, int, tuple[Any, ...], Any]] = []
+        self._arrived: dict[Any, tuple[int, tuple[Any, ...], Any]] = {}
         self.late = 0
 
     def reset(self) -> None:
@@ -121,27 +124,27 @@ class PlanReceiver:
         self._heap.clear()
         self._arrived.clear()
 
-    def push(self, arrival_ms: float, key: int, first_tick: int, sent_ms: float,
-             entries: tuple[Any, ...]) -> None:
+    def push(self, arrival_ms: float, key: Any, first_tick: int, entries: tuple[Any, ...],
+             tag: Any = None) -> None:
         """Put a plan in flight: ``entries[i]`` is for tick ``first_tick + i``."""
-        heapq.heappush(self._heap, (arrival_ms, key, first_tick, sent_ms, entries))
+        heapq.heappush(self._heap, (arrival_ms, key, first_tick, entries, tag))
 
-    def poll(self, tick: int, now_ms: float) -> tuple[Any, float] | None:
-        """The entry for ``tick`` and its plan's send time, or None (hold the last one)."""
+    def poll(self, tick: int, now_ms: float) -> tuple[Any, Any] | None:
+        """The entry for ``tick`` and its plan's tag, or None (hold the last one)."""
         heap, arrived = self._heap, self._arrived
         while heap and heap[0][0] <= now_ms:
-            arrival, key, first, sent_ms, entries = heapq.heappop(heap)
+            arrival, key, first, entries, tag = heapq.heappop(heap)
             if arrival > first * self._period:
                 self.late += 1
-            arrived[key] = (first, sent_ms, entries)
+            arrived[key] = (first, entries, tag)
         best = None
         for key in list(arrived):
-            first, _, entries = arrived[key]
+            first, entries, _ = arrived[key]
             if first + len(entries) <= tick:
                 del arrived[key]
             elif first <= tick and (best is None or key > best):
                 best = key
         if best is None:
             return None
-        first, sent_ms, entries = arrived[best]
-        return entries[tick - first], sent_ms
+        first, entries, tag = arrived[best]
+        return entries[tick - first], tag

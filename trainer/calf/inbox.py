@@ -3,7 +3,7 @@
 ``ActionInbox`` takes every ACTION of the current episode stream off a bridge connection and
 answers, per environment tick, what to apply: the newest action (the thesis's rule), or under
 an action schedule the entry of the newest plan covering the tick, the starter opening the
-episode (the real-time twin of ``trainer.calf.channel.PlanReceiver``; see
+episode, chosen by the virtual clock's own ``trainer.calf.channel.PlanReceiver`` (see
 ``trainer.calf.realtime``).
 """
 
@@ -14,6 +14,7 @@ import time
 from typing import Any
 
 from bridge import Action, Connection
+from trainer.calf.channel import PlanReceiver
 from trainer.calf.tracer import LatencyTracer
 
 
@@ -23,7 +24,9 @@ class ActionInbox:
     Without a schedule: the newest by (echoed seq, reply time). With a schedule of ``L``
     ticks and plans of ``H``: the entry for the tick of the newest plan that covers it, a plan
     decided on the observation of tick ``s`` covering ticks ``s + L .. s + L + H - 1``, and
-    the starter (the one decision on the reset observation, seq 0) ticks ``0 .. H - 1``.
+    the starter (the one decision on the reset observation, seq 0) ticks ``0 .. H - 1``. The
+    choice is the virtual clock's own ``PlanReceiver``, run in ticks: a plan that arrives
+    while tick ``k`` is the last one applied counts as arriving at ``k + 1/2``.
     """
 
     def __init__(self, tracer: LatencyTracer | None, schedule: int = 0, plan: int = 1) -> None:
@@ -31,10 +34,9 @@ class ActionInbox:
         self.newest: Action | None = None
         self.starter: Action | None = None
         self.arrived = asyncio.Event()
-        self.late = 0
         self._schedule = schedule
         self._plan = plan
-        self._pending: dict[int, Action] = {}
+        self._plans = PlanReceiver(period_ms=1.0)
         self._tick = -1
         self._tracer = tracer
 
@@ -42,14 +44,16 @@ class ActionInbox:
     def scheduled(self) -> bool:
         return self._schedule > 0
 
+    @property
+    def late(self) -> int:
+        """Plans seen so far that arrived after their first tick."""
+        return self._plans.late
+
     def start(self, stream: int) -> None:
         self.stream, self.newest, self.starter = stream, None, None
-        self._pending.clear()
+        self._plans.reset()
         self._tick = -1
         self.arrived.clear()
-
-    def _entry(self, packet: Action, index: int) -> Any:
-        return packet.value if self._plan == 1 else packet.value[index]
 
     def due(self, tick: int) -> tuple[Action, Any] | None:
         """The ACTION in force at ``tick`` and its value then (None: hold the last one)."""
@@ -57,19 +61,8 @@ class ActionInbox:
         if not self._schedule:
             newest = self.newest
             return None if newest is None else (newest, newest.value)
-        first_due = tick - self._schedule
-        best = None
-        for seq in list(self._pending):
-            if seq + self._plan <= first_due:
-                del self._pending[seq]
-            elif seq <= first_due and (best is None or seq > best):
-                best = seq
-        if best is not None:
-            packet = self._pending[best]
-            return packet, self._entry(packet, first_due - best)
-        if self.starter is not None and tick < self._plan:
-            return self.starter, self._entry(self.starter, tick)
-        return None
+        got = self._plans.poll(tick, tick)
+        return None if got is None else (got[1], got[0])
 
     async def wait_starter(self, resend, period_s: float, timeout_s: float) -> None:
         """Wait for the starter, sending the reset observation again every period."""
@@ -84,6 +77,16 @@ class ActionInbox:
             except TimeoutError:
                 await resend()
 
+    def _take_plan(self, packet: Action) -> None:
+        entries = tuple(packet.value) if self._plan > 1 else (packet.value,)
+        if packet.seq == 0:  # the starter; repeats of it are resent copies
+            if self.starter is None:
+                self.starter = packet
+                self._plans.push(self._tick + 0.5, (0, -1), 0, entries, packet)
+            return
+        self._plans.push(self._tick + 0.5, (packet.seq, packet.t_reply_ns),
+                         packet.seq + self._schedule, entries, packet)
+
     async def pump(self, conn: Connection) -> None:
         while True:
             packet = await conn.recv()
@@ -94,17 +97,7 @@ class ActionInbox:
             if packet.stream_id != self.stream:
                 continue
             if self._schedule:
-                if packet.seq == 0:
-                    if self.starter is None:
-                        self.starter = packet
-                        self.arrived.set()
-                    continue
-                if packet.seq + self._schedule <= self._tick:
-                    self.late += 1  # its first tick has passed
-                held = self._pending.get(packet.seq)
-                if held is None or packet.t_reply_ns > held.t_reply_ns:
-                    self._pending[packet.seq] = packet
-                continue
+                self._take_plan(packet)
             best = self.newest
             if best is None or (packet.seq, packet.t_reply_ns) > (best.seq, best.t_reply_ns):
                 self.newest = packet

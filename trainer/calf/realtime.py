@@ -47,7 +47,7 @@ from trainer.calf.inbox import ActionInbox
 from trainer.calf.models import EdgeModel
 from trainer.calf.policy import PolicyRunner
 from trainer.calf.tracer import LatencyTracer
-from trainer.calf.virtual_clock import default_action_for, schedule_ticks
+from trainer.calf.virtual_clock import default_action_for, plan_entries, schedule_ticks
 from trainer.calf.wallclock import WallClockShim
 from trainer.calf.wire import decode_state, encode_state
 
@@ -92,7 +92,7 @@ class PolicyService:
         st = self._sessions.get(session)
         if st is None:
             aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
-                            schedule_ticks=self._schedule_ticks, plan_length=self._plan_length,
+                            schedule_ticks=self._schedule_ticks,
                             **self._spec.augmentation(scheduled=self._schedule_ticks > 0))
             st = self._sessions[session] = _Session(self._runner.fork(), aug)
         return st
@@ -143,7 +143,8 @@ class PolicyService:
             age_ms = math.ceil(age_ms / self._spec.period_ms - 1e-6) * self._spec.period_ms
         obs = st.augmenter.observe(age_ms, latest.seq)
         action = st.runner.act(obs)
-        st.augmenter.sent(action, 0 if starter else latest.seq + self._schedule_ticks)
+        entries = plan_entries(action, self._plan_length, self._spaces[1])
+        st.augmenter.sent(entries, 0 if starter else latest.seq + self._schedule_ticks)
         reply = Action(st.stream, latest.seq, action, latest.t_send_ns, st.latest_recv_ns,
                        time.monotonic_ns())
         if starter:

@@ -208,7 +208,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if frame_stack > 1 or action_history > 0 or age_feature:
             self._augment = Augmenter(
                 env.observation_space, env.action_space, frame_stack, action_history,
-                age_feature, self.period_ms, self.schedule_ticks, plan_length,
+                age_feature, self.period_ms, self.schedule_ticks,
             )
             self.observation_space = self._augment.space
 
@@ -269,7 +269,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         first_tick = 0 if starter else decided_on + self.schedule_ticks
         entries = plan_entries(action, self.plan_length, self.env.action_space)
         if self._augment is not None and not silent:
-            self._augment.sent(action, first_tick)
+            self._augment.sent(entries, first_tick)
         if silent:
             arrival = None
         elif starter:
@@ -278,8 +278,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
             arrival = self._down.send(now, self._act_bits)
         if arrival is not None:
             if self.schedule_ticks:
-                self._plans.push(arrival, decided_on * _DECISION_SPAN + seq, first_tick, now,
-                                 entries)
+                self._plans.push(arrival, decided_on * _DECISION_SPAN + seq, first_tick, entries,
+                                 tag=now)
             else:
                 self._act_rx.push(arrival, seq, now, action)
         if self.schedule_ticks:
