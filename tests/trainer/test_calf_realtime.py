@@ -51,6 +51,7 @@ def test_scheduled_plans_land_on_time_in_both_clocks(tmp_path) -> None:
                 "--action-schedule-ms", "100", "--plan-length", "3"]) == 0
     cfg = json.loads((out / "seed0" / "config.json").read_text())
     assert cfg["action_schedule_ms"] == 100 and cfg["plan_length"] == 3
+    assert cfg["plan_credit"] == "acted" and cfg["algo"] == "PlanPPO"
     assert run(["eval", str(out), "--episodes", "2", "--rt-episodes", "2",
                 "--rt-max-steps", "20", "--modes", "sim-net", "rt-ethernet"]) == 0
     modes = json.loads((out / "seed0" / "eval.json").read_text())["modes"]

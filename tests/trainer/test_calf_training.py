@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from bridge import Data, FeatureMap, decode_payload, encode
 from trainer.calf import ConstantDelay, NoLoss, NormalDelay, preset
 from trainer.calf.envs import ENV_SPECS, env_spec, make_env
-from trainer.calf.training import TRAIN_REGIMES, TrainConfig, training_edges
+from trainer.calf.training import TRAIN_REGIMES, TrainConfig, load_config, training_edges
 from trainer.calf.wire import decode_state, encode_state
 
 
@@ -66,3 +68,17 @@ def test_state_codec_is_lossless_through_a_packet() -> None:
 def test_state_codec_rejects_quantised_features() -> None:
     with pytest.raises(ValueError, match="not a raw float32 state"):
         decode_state(FeatureMap(np.zeros((1, 2, 2), np.uint8), 0.5))
+
+
+def test_plan_credit_is_checked_and_older_runs_credited_whole_plans(tmp_path) -> None:
+    with pytest.raises(ValueError, match="plan_credit='some' is not one of acted, whole"):
+        TrainConfig(env="cartpole", regime="full", seed=0, steps=10, action_schedule_ms=160,
+                    plan_length=10, plan_credit="some")
+    cfg = TrainConfig(env="cartpole", regime="full", seed=0, steps=10, action_schedule_ms=160,
+                      plan_length=10)
+    assert cfg.credits_acted_entries
+    assert not TrainConfig(env="cartpole", regime="full", seed=0, steps=10).credits_acted_entries
+    old = {"env": "cartpole", "regime": "full", "seed": 0, "steps": 10,
+           "action_schedule_ms": 160.0, "plan_length": 10}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert load_config(tmp_path).plan_credit == "whole"

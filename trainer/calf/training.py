@@ -33,6 +33,7 @@ MAX_STEPS = 10_000_000
 MAX_SEEDS = 64
 MAX_SCHEDULE_MS = 10_000.0
 MAX_PLAN = 64
+PLAN_CREDITS = ("acted", "whole")
 
 
 def training_edges(name: str, n_envs: int) -> list[EdgeModel]:
@@ -56,6 +57,7 @@ class TrainConfig:
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     action_schedule_ms: float = 0.0
     plan_length: int = 1
+    plan_credit: str = "acted"
 
     def __post_init__(self) -> None:
         spec = env_spec(self.env)
@@ -67,6 +69,9 @@ class TrainConfig:
         if not 1 <= self.plan_length <= high:
             raise ValueError(f"plan_length={self.plan_length} is outside the allowed range "
                              f"[1, {high}]" + ("" if high > 1 else " without an action schedule"))
+        if self.plan_credit not in PLAN_CREDITS:
+            raise ValueError(f"plan_credit={self.plan_credit!r} is not one of "
+                             f"{', '.join(PLAN_CREDITS)}")
         training_edges(self.regime, 1)
         if not 1 <= self.steps <= MAX_STEPS:
             raise ValueError(f"steps={self.steps} is outside the allowed range [1, {MAX_STEPS}]")
@@ -74,6 +79,12 @@ class TrainConfig:
             raise ValueError(f"seed={self.seed} is outside the allowed range [0, 2^31)")
         if not 1 <= self.n_envs <= 64:
             raise ValueError(f"n_envs={self.n_envs} is outside the allowed range [1, 64]")
+
+    @property
+    def credits_acted_entries(self) -> bool:
+        """Whether training credits only the plan entries that acted (``trainer.calf.plan_ppo``)."""
+        return self.plan_length > 1 and self.plan_credit == "acted" and not env_spec(
+            self.env).recurrent
 
     def delivery(self) -> dict[str, Any]:
         """How actions reach the environment: keyword arguments for the shims and services."""
@@ -141,6 +152,11 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
 
     venv = DummyVecEnv([factory(i) for i in range(cfg.n_envs)])
     venv.seed(cfg.seed)
+    if cfg.credits_acted_entries:
+        from trainer.calf.plan_ppo import ActedEntries, PlanPPO
+
+        venv = ActedEntries(venv, schedule_ticks(cfg.action_schedule_ms, spec.period_ms),
+                            spec.period_ms)
     kwargs = dict(hp)
     kwargs["batch_size"] = min(kwargs["batch_size"], kwargs["n_steps"] * cfg.n_envs)
     kwargs["learning_rate"] = _linear(kwargs["learning_rate"])
@@ -150,6 +166,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
 
         model = RecurrentPPO("MlpLstmPolicy", venv, seed=cfg.seed, device="cpu", verbose=0,
                              **kwargs)
+    elif cfg.credits_acted_entries:
+        model = PlanPPO(venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     else:
         model = PPO("MlpPolicy", venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     label = f"{cfg.env}/{cfg.regime}/seed{cfg.seed}"
@@ -159,8 +177,9 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
     augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
-    record = asdict(cfg) | {"hyperparameters": hp, "algo": "RecurrentPPO" if spec.recurrent
-                            else "PPO", "augmentation": augmentation,
+    algo = ("RecurrentPPO" if spec.recurrent else "PlanPPO" if cfg.credits_acted_entries
+            else "PPO")
+    record = asdict(cfg) | {"hyperparameters": hp, "algo": algo, "augmentation": augmentation,
                             "period_ms": spec.period_ms, "train_seconds": time.monotonic() - t0}
     (out / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
     venv.close()
@@ -173,4 +192,6 @@ def load_config(run_dir: Path) -> TrainConfig:
     return TrainConfig(env=raw["env"], regime=raw["regime"], seed=raw["seed"],
                        steps=raw["steps"], n_envs=raw.get("n_envs", 8),
                        action_schedule_ms=raw.get("action_schedule_ms", 0.0),
-                       plan_length=raw.get("plan_length", 1))
+                       plan_length=raw.get("plan_length", 1),
+                       # runs from before the choice existed credited whole plans
+                       plan_credit=raw.get("plan_credit", "whole"))

@@ -46,10 +46,13 @@ Seeding: the wrapper's random streams are derived from ``reset(seed=...)`` (or t
 constructor's ``seed``); a reset without a seed continues the streams, so a seeded run is
 reproducible episode after episode, as under SB3's vectorised auto-reset.
 
-``info["calf"]`` holds, per step: ``obs_age_ms`` (now minus the send time of the observation
+``info["calf"]`` holds, per step: ``obs_tick`` (the tick the returned observation describes,
+0 for the reset observation), ``obs_age_ms`` (now minus the send time of the observation
 returned), ``act_age_ms`` (age of the applied action when it was applied; None for the
-default), and per-episode counts ``obs_lost``, ``obs_dropped`` (full queue), ``obs_stale``,
-``act_lost``, ``act_dropped``, ``act_stale``, ``act_late`` (action schedule only).
+default), ``act_entry`` (under a schedule: which entry of its plan the applied action is; None
+when the last action is held or before any), and per-episode counts ``obs_lost``,
+``obs_dropped`` (full queue), ``obs_stale``, ``act_lost``, ``act_dropped``, ``act_stale``,
+``act_late`` (action schedule only).
 """
 
 from __future__ import annotations
@@ -221,6 +224,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._seq = 0
         self._applied: Any = default_action
         self._applied_sent_ms: float | None = None
+        self._applied_entry: int | None = None
 
     def _seed(self, seq: np.random.SeedSequence) -> None:
         up, down = seq.spawn(2)
@@ -242,6 +246,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._seq = 0
         self._applied = self.default_action
         self._applied_sent_ms = None
+        self._applied_entry = None
         obs = _snapshot(obs)
         self._obs_rx.reset(obs, 0, 0.0)
         self._act_rx.reset()
@@ -279,13 +284,15 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if arrival is not None:
             if self.schedule_ticks:
                 self._plans.push(arrival, decided_on * _DECISION_SPAN + seq, first_tick, entries,
-                                 tag=now)
+                                 tag=(now, first_tick))
             else:
                 self._act_rx.push(arrival, seq, now, action)
         if self.schedule_ticks:
             due = self._plans.poll(self._k, now)
+            self._applied_entry = None
             if due is not None:
-                self._applied, self._applied_sent_ms = due
+                self._applied, (self._applied_sent_ms, first) = due
+                self._applied_entry = self._k - first
         elif self._act_rx.poll(now):
             self._applied = self._act_rx.latest
             self._applied_sent_ms = self._act_rx.latest_sent_ms
@@ -311,8 +318,10 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sent = self._applied_sent_ms
         applied_at = (self._k - 1) * self.period_ms
         return {
+            "obs_tick": max(self._obs_rx.latest_seq, 0),
             "obs_age_ms": age_ms,
             "act_age_ms": None if sent is None else applied_at - sent,
+            "act_entry": self._applied_entry,
             "obs_lost": self._up.lost - c[0],
             "obs_dropped": self._up.queue_drops - c[1],
             "obs_stale": self._obs_rx.stale - c[4],

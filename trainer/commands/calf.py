@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "number of control periods; 0: as it arrives, the thesis's rule)")
     t.add_argument("--plan-length", type=int, default=1,
                    help="with a schedule: actions per decision, for consecutive ticks")
+    t.add_argument("--plan-credit", default="acted",
+                   help="with plans: credit only the entries that acted (acted) or the whole "
+                        "plan (whole)")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -68,6 +71,7 @@ def validate(args: argparse.Namespace) -> None:
         _check_choice("--env", args.env, _ENVS)
         _check_range("--steps", args.steps, 1, 10_000_000)
         _check_range("--n-envs", args.n_envs, 1, 64)
+        _check_choice("--plan-credit", args.plan_credit, ("acted", "whole"))
         if len(set(args.seeds)) != len(args.seeds):
             raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
         for s in args.seeds:
@@ -95,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         for seed in args.seeds:
             cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
                               n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
-                              plan_length=args.plan_length)
+                              plan_length=args.plan_length, plan_credit=args.plan_credit)
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
             path = train(cfg, out / f"seed{seed}", progress=not args.quiet)
