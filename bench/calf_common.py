@@ -26,8 +26,12 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
                         "row 'full-<N>k' (runs under RUNS/steps<N>)")
     p.add_argument("--scheduled-steps", type=int, default=0,
                    help="also train and evaluate the full regime with an action schedule and "
-                        "plans (see --schedule-ms, --plan-length) at this budget, as an extra "
-                        "row 'full-sched' (runs under RUNS/sched<MS>x<H>-steps<N>)")
+                        "plans (see --schedule-ms, --plan-length), crediting the entries that "
+                        "acted, at this budget, as an extra row 'full-sched' (runs under "
+                        "RUNS/acted<MS>x<H>-steps<N>)")
+    p.add_argument("--whole-plan-steps", type=int, default=0,
+                   help="the same, crediting whole plans (plain PPO), as an extra row "
+                        "'full-sched-whole' (runs under RUNS/sched<MS>x<H>-steps<N>)")
     p.add_argument("--schedule-ms", type=float, default=160.0,
                    help="action schedule of the full-sched row")
     p.add_argument("--plan-length", type=int, default=10,
@@ -55,8 +59,8 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
             time.sleep(10)
         wanted = TrainConfig(env=env, regime=regime, seed=seed, steps=steps, **config)
         have = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
-        if have.get("steps") != steps or any(have.get(k, v) != v
-                                             for k, v in wanted.delivery().items()):
+        fields = wanted.delivery() | {"plan_credit": wanted.plan_credit}
+        if have.get("steps") != steps or any(have.get(k, v) != v for k, v in fields.items()):
             print(f"training {env}/{regime}/seed{seed} for {steps} steps {config}", flush=True)
             train(wanted, d)
         dirs.append(d)
@@ -103,47 +107,62 @@ def extra_full(runs: Path, args: argparse.Namespace,
     return evals
 
 
-SCHEDULED_LABEL = "full-sched"
+SCHEDULED_ROWS = {  # plan credit: (row label, run folder prefix, budget argument)
+    "acted": ("full-sched", "acted", "scheduled_steps"),
+    "whole": ("full-sched-whole", "sched", "whole_plan_steps"),
+}
+
+
+def _scheduled_rows(args: argparse.Namespace) -> list[tuple[str, str, str, int]]:
+    """(plan credit, label, folder prefix, steps) of each scheduled row asked for."""
+    return [(credit, label, prefix, getattr(args, budget))
+            for credit, (label, prefix, budget) in SCHEDULED_ROWS.items() if getattr(args, budget)]
 
 
 def scheduled_full(runs: Path, args: argparse.Namespace,
                    modes: tuple[str, ...]) -> list[dict[str, Any]]:
-    """The full regime with an action schedule and plans, relabelled ``full-sched``."""
-    steps = args.scheduled_steps
-    if not steps:
-        return []
-    root = runs / f"sched{args.schedule_ms:g}x{args.plan_length}-steps{steps}"
-    dirs = ensure_trained(root, "cartpole", "full", args.seeds, steps,
-                          action_schedule_ms=args.schedule_ms, plan_length=args.plan_length)
-    evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
-    for ev in evals:
-        ev["config"]["regime"] = SCHEDULED_LABEL
+    """The full regime with an action schedule and plans, one relabelled row per credit."""
+    evals = []
+    for credit, label, prefix, steps in _scheduled_rows(args):
+        root = runs / f"{prefix}{args.schedule_ms:g}x{args.plan_length}-steps{steps}"
+        dirs = ensure_trained(root, "cartpole", "full", args.seeds, steps,
+                              action_schedule_ms=args.schedule_ms, plan_length=args.plan_length,
+                              plan_credit=credit)
+        row = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
+        for ev in row:
+            ev["config"]["regime"] = label
+        evals += row
     return evals
 
 
 def extra_rows(runs: Path, args: argparse.Namespace,
                modes: tuple[str, ...]) -> tuple[list[dict[str, Any]], list[str]]:
-    """The optional extra rows (``full-<N>k``, ``full-sched``): their evaluations and labels."""
+    """The optional extra rows (``full-<N>k``, ``full-sched``, ``full-sched-whole``): their
+    evaluations and labels."""
     evals = extra_full(runs, args, modes) + scheduled_full(runs, args, modes)
     labels = [extra_full_label(args.extra_full_steps)] if args.extra_full_steps else []
-    return evals, labels + ([SCHEDULED_LABEL] if args.scheduled_steps else [])
+    return evals, labels + [label for _, label, _, _ in _scheduled_rows(args)]
 
 
 def extra_rows_note(args: argparse.Namespace) -> str:
     """What the extra rows are, for a table's caption ("" without any)."""
     note = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
             "steps)" if args.extra_full_steps else "")
-    if args.scheduled_steps:
-        note += (f" ({SCHEDULED_LABEL}: full with a {args.schedule_ms:g} ms action schedule and "
-                 f"plans of {args.plan_length}, {args.scheduled_steps} steps)")
+    credit_words = {"acted": "crediting the entries that acted",
+                    "whole": "crediting whole plans"}
+    for credit, label, _, steps in _scheduled_rows(args):
+        note += (f" ({label}: full with a {args.schedule_ms:g} ms action schedule and plans of "
+                 f"{args.plan_length}, {credit_words[credit]}, {steps} steps)")
     return note
 
 
 def extra_rows_record(args: argparse.Namespace) -> dict[str, Any]:
     """The extra rows' budgets, for a table's JSON."""
     return {"extra_full_steps": args.extra_full_steps,
-            "scheduled": {"steps": args.scheduled_steps, "schedule_ms": args.schedule_ms,
+            "scheduled": {"steps": args.scheduled_steps, "whole_plan_steps":
+                          args.whole_plan_steps, "schedule_ms": args.schedule_ms,
                           "plan_length": args.plan_length}}
+
 
 def episodes_note(summary: dict[str, Any]) -> str:
     """Episodes per seed in each mode, as evaluated (e.g. real-time modes extended later)."""

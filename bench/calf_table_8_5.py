@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import (  # noqa: E402
     RESULTS,
-    SCHEDULED_LABEL,
+    SCHEDULED_ROWS,
     WAIT,
     ensure_evaluated,
     ensure_trained,
@@ -55,7 +55,8 @@ def main() -> int:
     rows = list(ROWS) + [(label, label) for label in extra_labels]
     thesis = dict(THESIS)
     for label in extra_labels:  # the thesis has no scheduled row
-        thesis[label] = "-" if label == SCHEDULED_LABEL else THESIS["full"]
+        scheduled = label in {row_label for row_label, _, _ in SCHEDULED_ROWS.values()}
+        thesis[label] = "-" if scheduled else THESIS["full"]
     summary = summarise(evals, "return")
     summary = {f"cartpole/{label}": summary[f"cartpole/{label}"] for label, _ in rows}
     def per_seed(label: str, mode: str) -> list[float]:

@@ -95,19 +95,23 @@ def _linear(start: float) -> Callable[[float], float]:
     return lambda progress: progress * start
 
 
-def hyperparameters(spec: EnvSpec, scheduled: bool = False) -> dict[str, Any]:
+def hyperparameters(spec: EnvSpec, scheduled: bool = False,
+                    acted_credit: bool = False) -> dict[str, Any]:
     """PPO settings per environment (CartPole: close to the RL Zoo's tuned ones).
 
     Under an action schedule the policy predicts several periods ahead and plans several
-    actions: it gets a wider network and a longer discount.
+    actions: it gets a wider network and a longer discount. Crediting the entries that acted
+    (``trainer.calf.plan_ppo``) gets longer rollouts, so that fewer of a rollout's decisions
+    are still waiting for their ticks when it ends.
     """
     if spec.recurrent:
         return {"n_steps": 128, "batch_size": 256, "n_epochs": 4, "learning_rate": 3e-4,
                 "gamma": 0.99, "gae_lambda": 0.95, "ent_coef": 0.01, "clip_range": 0.2,
                 "policy_kwargs": {"lstm_hidden_size": 128, "net_arch": [64]}}
-    return {"n_steps": 64, "batch_size": 256, "n_epochs": 10, "learning_rate": 1e-3,
-            "gamma": 0.99 if scheduled else 0.98, "gae_lambda": 0.8, "ent_coef": 0.0,
-            "clip_range": 0.2, "policy_kwargs": {"net_arch": [256, 256] if scheduled else [64, 64]}}
+    return {"n_steps": 256 if acted_credit else 64, "batch_size": 256, "n_epochs": 10,
+            "learning_rate": 1e-3, "gamma": 0.99 if scheduled else 0.98, "gae_lambda": 0.8,
+            "ent_coef": 0.0, "clip_range": 0.2,
+            "policy_kwargs": {"net_arch": [256, 256] if scheduled else [64, 64]}}
 
 
 def _progress_callback(total: int, label: str, every_s: float = 5.0):
@@ -145,7 +149,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
     edges = training_edges(cfg.regime, cfg.n_envs)
-    hp = hyperparameters(spec, scheduled=cfg.action_schedule_ms > 0) | cfg.hyperparameters
+    hp = hyperparameters(spec, scheduled=cfg.action_schedule_ms > 0,
+                         acted_credit=cfg.credits_acted_entries) | cfg.hyperparameters
 
     def factory(i: int):
         return lambda: Monitor(make_env(spec, edges[i], **cfg.delivery()))
