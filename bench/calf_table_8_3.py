@@ -56,10 +56,11 @@ def main() -> int:
         for name in fulls:
             full = summary[f"cartpole/{name}"]["modes"][mode]
             t = compare_regimes(full["per_seed"], base["per_seed"])
-            ratio = base["gap_mean"] / full["gap_mean"] if full["gap_mean"] > 0 else float("inf")
+            reduction = (f"reduction {base['gap_mean'] / full['gap_mean']:.2f}x"
+                         if full["gap_mean"] > 0 else "gap closed")
             test = f"paired t={t['t']:.2f}, p={t['p']:.3g}" if t else "no paired test"
             findings.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs {name} "
-                            f"{100 * full['gap_mean']:.0f}% (reduction {ratio:.2f}x); {name} vs "
+                            f"{100 * full['gap_mean']:.0f}% ({reduction}); {name} vs "
                             f"baseline return {full['mean']:.0f} vs {base['mean']:.0f}, {test}")
     extra = extra_rows_note(args)
     md = "\n\n".join([
