@@ -57,9 +57,11 @@ def main() -> int:
         "Return:", markdown_table(returns, modes),
         "End-to-end latency p50 / p95 (median over seeds):", latency_table(success, modes),
         "Thesis Table 8.4 (10 seeds):", thesis])
-    plot(success, modes, RESULTS / "calf_table_8_4.png", "success rate (%)", scale=100,
+    # one result set per map: the thesis's 8x8 keeps the plain name
+    name = "calf_table_8_4" if args.env == "doorkey" else f"calf_table_8_4_{args.env}"
+    plot(success, modes, RESULTS / f"{name}.png", "success rate (%)", scale=100,
          title=f"{args.env}: success by training regime and deployment mode")
-    write("calf_table_8_4", md, {"success": success, "return": returns, "steps": args.steps,
+    write(name, md, {"success": success, "return": returns, "steps": args.steps,
                                  "seeds": args.seeds})
     return 0
 
