@@ -82,6 +82,7 @@ def deployment_configs(work: Path, unit: dict[str, Any], hierarchy: dict[str, di
         paths[name].write_text(text)
     return paths
 
+
 def evaluate(config: Path, env_fn: Callable[[], Any], episodes: int, seed: int,
              control_period_ms: float | None, trace_path: Path | None = None,
              success: Callable[[float, dict], bool] | None = None) -> dict[str, Any]:

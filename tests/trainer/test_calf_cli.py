@@ -64,3 +64,10 @@ def test_module_import_is_light() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_cli_choices_match_the_training_module() -> None:
+    # the command keeps its own copies so that building the parser stays light
+    from trainer.calf.training import PLAN_CREDITS, TRAIN_REGIMES
+
+    assert calf._REGIMES == TRAIN_REGIMES and calf._PLAN_CREDITS == PLAN_CREDITS

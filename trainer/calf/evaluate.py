@@ -251,15 +251,15 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     rt = [m for m in modes if m in RT_MODES]
     if rt:
         summary |= evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
-                                      transport, link, log)
+                                     transport, link, log)
     record = {"config": asdict(cfg), "modes": summary}
     (run_dir / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
     return summary
 
 
 def evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], episodes: int,
-                       max_steps: int | None, transport: str, link: str,
-                       log) -> dict[str, dict[str, Any]]:
+                      max_steps: int | None, transport: str, link: str,
+                      log) -> dict[str, dict[str, Any]]:
     """Real-time modes of one run (``evaluate_run``'s): one policy process, one link each."""
     summary: dict[str, dict[str, Any]] = {}
     ns = _open_link(link, log)

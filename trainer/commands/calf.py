@@ -16,6 +16,7 @@ import argparse
 
 _REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
 _ENVS = ("cartpole", "doorkey", "doorkey-5x5")
+_PLAN_CREDITS = ("acted", "whole")  # trainer.calf.training.PLAN_CREDITS, without its imports
 _MODES = ("sim-clean", "sim-net", "sim-degraded", "rt-ethernet", "rt-wifi-normal",
           "rt-wifi-degraded")
 MAX_EPISODES = 10_000
@@ -36,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--plan-length", type=int, default=1,
                    help="with a schedule: actions per decision, for consecutive ticks")
     t.add_argument("--plan-credit", default="acted",
-                   help="with plans: credit only the entries that acted (acted) or the whole "
-                        "plan (whole)")
+                   help=f"with plans, one of {', '.join(_PLAN_CREDITS)}: credit only the "
+                        "entries that acted, or the whole plan (plain PPO)")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -71,7 +72,7 @@ def validate(args: argparse.Namespace) -> None:
         _check_choice("--env", args.env, _ENVS)
         _check_range("--steps", args.steps, 1, 10_000_000)
         _check_range("--n-envs", args.n_envs, 1, 64)
-        _check_choice("--plan-credit", args.plan_credit, ("acted", "whole"))
+        _check_choice("--plan-credit", args.plan_credit, _PLAN_CREDITS)
         if len(set(args.seeds)) != len(args.seeds):
             raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
         for s in args.seeds:
