@@ -82,3 +82,39 @@ def test_plan_credit_is_checked_and_older_runs_credited_whole_plans(tmp_path) ->
            "action_schedule_ms": 160.0, "plan_length": 10}
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert load_config(tmp_path).plan_credit == "whole"
+
+
+def test_doorkey_uses_the_thesis_five_actions() -> None:
+    env = make_env(env_spec("doorkey"), preset("ethernet-clean"))
+    assert env.action_space.n == 5
+    subset = env.env  # the base task under the shim
+    assert [subset.action(i) for i in range(5)] == [0, 1, 2, 3, 5]  # no drop, no done
+    with pytest.raises(ValueError, match=r"actions=\(0, 9\) must be a non-empty subset"):
+        type(subset)(subset.env, (0, 9))
+
+
+def test_doorkey_trains_every_map_behind_every_link_and_evaluates_on_8x8() -> None:
+    spec = env_spec("doorkey")
+    cfg = TrainConfig(env="doorkey", regime="full", seed=0, steps=10)
+    assert cfg.n_envs == 12 and TrainConfig(env="cartpole", regime="full", seed=0,
+                                            steps=10).n_envs == 8
+    edges = training_edges("full", cfg.n_envs)
+    pairs = {(spec.training_map(i), repr(edges[i])) for i in range(cfg.n_envs)}
+    assert len(pairs) == len(spec.training_maps) * len({repr(e) for e in edges}) == 9
+    assert make_env(spec, preset("ethernet-clean")).unwrapped.spec.id == spec.gym_id
+    assert spec.gym_id == "MiniGrid-DoorKey-8x8-v0"
+
+
+def test_checkpoints_are_runs_that_eval_finds_only_by_name(tmp_path) -> None:
+    from trainer.calf.evaluate import find_runs
+    from trainer.calf.training import train
+
+    cfg = TrainConfig(env="cartpole", regime="baseline", seed=0, steps=256, n_envs=2,
+                      hyperparameters={"n_steps": 32})
+    train(cfg, tmp_path / "run", progress=False, checkpoint_every=128)
+    saved = sorted((tmp_path / "run" / "checkpoints").iterdir())
+    assert [p.name for p in saved] == ["steps128", "steps256"]
+    assert [load_config(p).steps for p in saved] == [128, 256]
+    assert load_config(tmp_path / "run").steps == 256
+    assert find_runs(tmp_path) == [tmp_path / "run"]
+    assert find_runs(saved[0]) == [saved[0]]

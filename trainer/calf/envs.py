@@ -9,9 +9,13 @@ link they train on), and how success is judged:
   p95), and the observation's age; PPO with an MLP. Success is a return of at least 475.
 - ``doorkey``: MiniGrid-DoorKey-8x8-v0 symbolic view (7x7x3 object/colour/state codes,
   flattened), 50 ms period, the last 4 actions sent and the age; RecurrentPPO with an LSTM.
-  Success is reaching the goal (a positive reward).
-- ``doorkey-5x5``: the same on MiniGrid-DoorKey-5x5-v0, a smaller map that PPO solves in a
-  budget a shared CPU affords.
+  The thesis's five actions (turn left, turn right, forward, pick up, toggle: MiniGrid's
+  drop and done do nothing useful here). Success is reaching the goal (a positive reward).
+  Training draws its 12 environments from the 5x5, 6x6 and 8x8 maps in turn: the same view
+  and actions, and the small maps' reachable goal teaches the key-door-goal sequence that
+  random exploration of the 8x8 map alone does not find in a CPU's budget (800k steps on
+  8x8 alone found no goal). Evaluation runs on the 8x8 map only.
+- ``doorkey-5x5``: the same on MiniGrid-DoorKey-5x5-v0 alone.
 """
 
 from __future__ import annotations
@@ -37,6 +41,14 @@ class EnvSpec:
     age_feature: bool
     recurrent: bool
     success_return: float | None  # None: success is a positive final reward
+    actions: tuple[int, ...] = ()  # the base task's actions the policy uses; () = all
+    training_maps: tuple[str, ...] = ()  # gym ids training cycles through; () = gym_id
+    n_envs: int = 8  # training's vectorised environments unless a run asks otherwise
+
+    def training_map(self, index: int) -> str:
+        """The gym id training environment ``index`` runs on."""
+        return self.training_maps[index % len(self.training_maps)] if self.training_maps \
+            else self.gym_id
 
     def succeeded(self, episode_return: float, last_reward: float) -> bool:
         """Whether an episode with this return (and final reward) counts as a success."""
@@ -55,11 +67,17 @@ class EnvSpec:
                 "age_feature": self.age_feature}
 
 
+# MiniGrid's turn left, turn right, forward, pick up, toggle
+_DOORKEY_ACTIONS = (0, 1, 2, 3, 5)
+
 ENV_SPECS: dict[str, EnvSpec] = {
     "cartpole": EnvSpec("cartpole", "CartPole-v1", 20.0, 4, 12, True, False, 475.0),
-    "doorkey": EnvSpec("doorkey", "MiniGrid-DoorKey-8x8-v0", 50.0, 1, 4, True, True, None),
+    "doorkey": EnvSpec("doorkey", "MiniGrid-DoorKey-8x8-v0", 50.0, 1, 4, True, True, None,
+                       _DOORKEY_ACTIONS, ("MiniGrid-DoorKey-5x5-v0", "MiniGrid-DoorKey-6x6-v0",
+                                          "MiniGrid-DoorKey-8x8-v0"),
+                       n_envs=12),  # every map behind every link of the full mixture
     "doorkey-5x5": EnvSpec("doorkey-5x5", "MiniGrid-DoorKey-5x5-v0", 50.0, 1, 4, True, True,
-                           None),
+                           None, _DOORKEY_ACTIONS),
 }
 
 
@@ -83,22 +101,42 @@ class _FlatSymbolic(gym.ObservationWrapper):
         return np.asarray(observation["image"], dtype=np.float32).ravel()
 
 
-def make_base_env(spec: EnvSpec) -> gym.Env:
-    """The unwrapped task: what runs on the edge device."""
+class _ActionSubset(gym.ActionWrapper):
+    """A discrete task restricted to some of its actions: action i is ``actions[i]``."""
+
+    def __init__(self, env: gym.Env, actions: tuple[int, ...]) -> None:
+        super().__init__(env)
+        n = int(env.action_space.n)
+        if not actions or any(not 0 <= a < n for a in actions):
+            raise ValueError(f"actions={actions} must be a non-empty subset of range({n})")
+        self._actions = np.asarray(actions, dtype=np.int64)
+        self.action_space = gym.spaces.Discrete(len(actions))
+
+    def action(self, action: int) -> int:
+        return int(self._actions[int(action)])
+
+
+def make_base_env(spec: EnvSpec, gym_id: str | None = None) -> gym.Env:
+    """The unwrapped task (on ``gym_id``, default the spec's): what runs on the edge device."""
+    gym_id = gym_id or spec.gym_id
     if spec.name.startswith("doorkey"):
         import minigrid  # noqa: F401  (registers the MiniGrid environments)
 
-        return _FlatSymbolic(gym.make(spec.gym_id))
-    return gym.make(spec.gym_id)
+        env: gym.Env = _FlatSymbolic(gym.make(gym_id))
+    else:
+        env = gym.make(gym_id)
+    return _ActionSubset(env, spec.actions) if spec.actions else env
 
 
 def make_env(spec: EnvSpec, edge: EdgeModel, seed: int | None = None,
-             action_schedule_ms: float = 0.0, plan_length: int = 1) -> VirtualClockShim:
+             action_schedule_ms: float = 0.0, plan_length: int = 1,
+             gym_id: str | None = None) -> VirtualClockShim:
     """The task behind a virtual-clock shim with ``edge`` and the spec's augmentation.
 
     ``action_schedule_ms`` and ``plan_length``: how actions are delivered (see
-    ``trainer.calf.virtual_clock``); the default is the newest-arrival rule.
+    ``trainer.calf.virtual_clock``); the default is the newest-arrival rule. ``gym_id``: the
+    map to run (training's, ``EnvSpec.training_map``); default the spec's evaluation task.
     """
-    return VirtualClockShim(make_base_env(spec), edge, period_ms=spec.period_ms, seed=seed,
+    return VirtualClockShim(make_base_env(spec, gym_id), edge, period_ms=spec.period_ms, seed=seed,
                             action_schedule_ms=action_schedule_ms, plan_length=plan_length,
                             **spec.augmentation(scheduled=action_schedule_ms > 0))

@@ -285,8 +285,14 @@ def evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], epi
 
 
 def find_runs(root: Path) -> list[Path]:
-    """Every directory under ``root`` (itself included) holding a trained policy."""
-    return sorted(p.parent for p in root.rglob("config.json") if (p.parent / "model.zip").exists())
+    """Every directory under ``root`` (itself included) holding a trained policy.
+
+    A run's intermediate saves (``checkpoints/`` below ``root``) are left out: evaluate one by
+    naming it.
+    """
+    return sorted(p.parent for p in root.rglob("config.json")
+                  if (p.parent / "model.zip").exists()
+                  and "checkpoints" not in p.parent.relative_to(root).parts)
 
 
 def gap_stats(clean: list[float], mode: list[float]) -> dict[str, float]:

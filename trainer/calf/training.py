@@ -53,7 +53,7 @@ class TrainConfig:
     regime: str
     seed: int
     steps: int
-    n_envs: int = 8
+    n_envs: int = 0  # 0: the environment's (``EnvSpec.n_envs``)
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     action_schedule_ms: float = 0.0
     plan_length: int = 1
@@ -61,6 +61,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         spec = env_spec(self.env)
+        if self.n_envs == 0:
+            object.__setattr__(self, "n_envs", spec.n_envs)
         if not 0 <= self.action_schedule_ms <= MAX_SCHEDULE_MS:
             raise ValueError(f"action_schedule_ms={self.action_schedule_ms} is outside the "
                              f"allowed range [0, {MAX_SCHEDULE_MS}]")
@@ -139,10 +141,35 @@ def _progress_callback(total: int, label: str, every_s: float = 5.0):
     return Progress()
 
 
-def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
-    """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it."""
+def _checkpoint_callback(every: int, save: Callable[[Any, int], None]):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Checkpoint(BaseCallback):
+        """Saves a complete run (model and config) every ``every`` environment steps."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self._next = every
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self._next:
+                save(self.model, self.num_timesteps)
+                self._next += every
+            return True
+
+    return Checkpoint()
+
+
+def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: int = 0) -> Path:
+    """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it.
+
+    ``checkpoint_every`` > 0 also saves the run so far every that many environment steps, as
+    ``out/checkpoints/steps<N>`` (each a run directory ``calf eval`` takes, its config's
+    ``steps`` the steps trained).
+    """
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -153,7 +180,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
                          acted_credit=cfg.credits_acted_entries) | cfg.hyperparameters
 
     def factory(i: int):
-        return lambda: Monitor(make_env(spec, edges[i], **cfg.delivery()))
+        return lambda: Monitor(make_env(spec, edges[i], gym_id=spec.training_map(i),
+                                        **cfg.delivery()))
 
     venv = DummyVecEnv([factory(i) for i in range(cfg.n_envs)])
     venv.seed(cfg.seed)
@@ -175,18 +203,26 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> Path:
         model = PlanPPO(venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     else:
         model = PPO("MlpPolicy", venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
-    label = f"{cfg.env}/{cfg.regime}/seed{cfg.seed}"
-    callback = _progress_callback(cfg.steps, label) if progress else None
-    t0 = time.monotonic()
-    model.learn(cfg.steps, callback=callback)
-    out.mkdir(parents=True, exist_ok=True)
-    model.save(out / "model.zip")
     augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
     algo = ("RecurrentPPO" if spec.recurrent else "PlanPPO" if cfg.credits_acted_entries
             else "PPO")
-    record = asdict(cfg) | {"hyperparameters": hp, "algo": algo, "augmentation": augmentation,
-                            "period_ms": spec.period_ms, "train_seconds": time.monotonic() - t0}
-    (out / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    t0 = time.monotonic()
+
+    def save(trained: Any, steps: int, where: Path) -> None:
+        where.mkdir(parents=True, exist_ok=True)
+        trained.save(where / "model.zip")
+        record = asdict(cfg) | {"steps": steps, "hyperparameters": hp, "algo": algo,
+                                "augmentation": augmentation, "period_ms": spec.period_ms,
+                                "train_seconds": time.monotonic() - t0}
+        (where / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+
+    label = f"{cfg.env}/{cfg.regime}/seed{cfg.seed}"
+    callbacks = [_progress_callback(cfg.steps, label)] if progress else []
+    if checkpoint_every > 0:
+        callbacks.append(_checkpoint_callback(
+            checkpoint_every, lambda m, n: save(m, n, out / "checkpoints" / f"steps{n}")))
+    model.learn(cfg.steps, callback=CallbackList(callbacks))
+    save(model, cfg.steps, out)
     venv.close()
     return out
 

@@ -30,7 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--env", default="cartpole", help=f"one of {', '.join(_ENVS)}")
     t.add_argument("--seeds", type=int, nargs="+", default=[0])
     t.add_argument("--steps", type=int, default=150_000, help="environment steps per seed")
-    t.add_argument("--n-envs", type=int, default=8, help="vectorised environments")
+    t.add_argument("--n-envs", type=int, default=0,
+                   help="vectorised environments (default 0: the environment's, cartpole 8, "
+                        "doorkey 12)")
     t.add_argument("--action-schedule-ms", type=float, default=0.0,
                    help="apply each action this long after its observation was sent (a whole "
                         "number of control periods; 0: as it arrives, the thesis's rule)")
@@ -41,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "entries that acted, or the whole plan (plain PPO)")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
+    t.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="also save the run so far every N steps (OUT/seed<S>/checkpoints/)")
 
     e = sub.add_parser("eval", help="evaluate trained policies across deployment modes")
     e.add_argument("dir", help="directory holding trained runs (searched recursively)")
@@ -71,7 +75,8 @@ def validate(args: argparse.Namespace) -> None:
         _check_choice("--regime", args.regime, _REGIMES)
         _check_choice("--env", args.env, _ENVS)
         _check_range("--steps", args.steps, 1, 10_000_000)
-        _check_range("--n-envs", args.n_envs, 1, 64)
+        _check_range("--n-envs", args.n_envs, 0, 64)
+        _check_range("--checkpoint-every", args.checkpoint_every, 0, 10_000_000)
         _check_choice("--plan-credit", args.plan_credit, _PLAN_CREDITS)
         if len(set(args.seeds)) != len(args.seeds):
             raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
@@ -103,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
                               plan_length=args.plan_length, plan_credit=args.plan_credit)
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
-            path = train(cfg, out / f"seed{seed}", progress=not args.quiet)
+            path = train(cfg, out / f"seed{seed}", progress=not args.quiet,
+                         checkpoint_every=args.checkpoint_every)
             print(f"  saved {path / 'model.zip'}", flush=True)
         return 0
 
