@@ -61,6 +61,10 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
         have = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
         fields = wanted.delivery() | {"plan_credit": wanted.plan_credit}
         if have.get("steps") != steps or any(have.get(k, v) != v for k, v in fields.items()):
+            if WAIT["enabled"]:
+                raise SystemExit(f"{d} was trained for steps={have.get('steps')} "
+                                 f"{ {k: have.get(k) for k in fields} }, not the steps={steps} "
+                                 f"{fields} asked for; --wait only evaluates runs as asked")
             print(f"training {env}/{regime}/seed{seed} for {steps} steps {config}", flush=True)
             train(wanted, d)
         dirs.append(d)
@@ -94,13 +98,13 @@ def extra_full_label(steps: int) -> str:
     return f"full-{steps // 1000}k"
 
 
-def extra_full(runs: Path, args: argparse.Namespace,
-               modes: tuple[str, ...]) -> list[dict[str, Any]]:
+def extra_full(runs: Path, args: argparse.Namespace, modes: tuple[str, ...],
+               env: str = "cartpole") -> list[dict[str, Any]]:
     """The full regime at ``--extra-full-steps``, relabelled ``full-<N>k``; [] when not asked."""
     steps = args.extra_full_steps
     if not steps:
         return []
-    dirs = ensure_trained(runs / f"steps{steps}", "cartpole", "full", args.seeds, steps)
+    dirs = ensure_trained(runs / f"steps{steps}", env, "full", args.seeds, steps)
     evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
     for ev in evals:
         ev["config"]["regime"] = extra_full_label(steps)
@@ -119,13 +123,13 @@ def _scheduled_rows(args: argparse.Namespace) -> list[tuple[str, str, str, int]]
             for credit, (label, prefix, budget) in SCHEDULED_ROWS.items() if getattr(args, budget)]
 
 
-def scheduled_full(runs: Path, args: argparse.Namespace,
-                   modes: tuple[str, ...]) -> list[dict[str, Any]]:
+def scheduled_full(runs: Path, args: argparse.Namespace, modes: tuple[str, ...],
+                   env: str = "cartpole") -> list[dict[str, Any]]:
     """The full regime with an action schedule and plans, one relabelled row per credit."""
     evals = []
     for credit, label, prefix, steps in _scheduled_rows(args):
         root = runs / f"{prefix}{args.schedule_ms:g}x{args.plan_length}-steps{steps}"
-        dirs = ensure_trained(root, "cartpole", "full", args.seeds, steps,
+        dirs = ensure_trained(root, env, "full", args.seeds, steps,
                               action_schedule_ms=args.schedule_ms, plan_length=args.plan_length,
                               plan_credit=credit)
         row = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
@@ -135,11 +139,11 @@ def scheduled_full(runs: Path, args: argparse.Namespace,
     return evals
 
 
-def extra_rows(runs: Path, args: argparse.Namespace,
-               modes: tuple[str, ...]) -> tuple[list[dict[str, Any]], list[str]]:
-    """The optional extra rows (``full-<N>k``, ``full-sched``, ``full-sched-whole``): their
-    evaluations and labels."""
-    evals = extra_full(runs, args, modes) + scheduled_full(runs, args, modes)
+def extra_rows(runs: Path, args: argparse.Namespace, modes: tuple[str, ...],
+               env: str = "cartpole") -> tuple[list[dict[str, Any]], list[str]]:
+    """The optional extra rows (``full-<N>k``, ``full-sched``, ``full-sched-whole``) of
+    ``env``: their evaluations and labels."""
+    evals = extra_full(runs, args, modes, env) + scheduled_full(runs, args, modes, env)
     labels = [extra_full_label(args.extra_full_steps)] if args.extra_full_steps else []
     return evals, labels + [label for _, label, _, _ in _scheduled_rows(args)]
 

@@ -1,8 +1,10 @@
 """Thesis Table 8.4: MiniGrid DoorKey-8x8 success rate per training regime and mode.
 
     .venv/bin/python bench/calf_table_8_4.py [--steps 200000 --seeds 0 --rt-episodes 2]
+        [--whole-plan-steps N --schedule-ms 200 --plan-length 3]
 
-RecurrentPPO (LSTM) on the flat symbolic view. Writes bench/results/calf_table_8_4.{md,json,png}.
+RecurrentPPO (LSTM) on the flat symbolic view; the optional scheduled row credits whole plans
+(RecurrentPPO has no per-entry credit). Writes bench/results/calf_table_8_4.{md,json,png}.
 """
 
 from __future__ import annotations
@@ -19,6 +21,9 @@ from calf_common import (  # noqa: E402
     ensure_evaluated,
     ensure_trained,
     episodes_note,
+    extra_rows,
+    extra_rows_note,
+    extra_rows_record,
     parser,
     write,
 )
@@ -43,6 +48,7 @@ def main() -> int:
     for regime in args.regimes:
         dirs = ensure_trained(runs, args.env, regime, args.seeds, args.steps)
         evals += ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval)
+    evals += extra_rows(runs, args, MODES, args.env)[0]
     success = summarise(evals, "success")
     returns = summarise(evals, "return")
     modes = list(MODES)
@@ -52,7 +58,7 @@ def main() -> int:
                           for r, v in THESIS.items()])
     md = "\n\n".join([
         f"{args.env} success rate, mean ± std over seeds {args.seeds}; {args.steps} training "
-        f"steps per seed. {episodes_note(success)}",
+        f"steps per seed{extra_rows_note(args)}. {episodes_note(success)}",
         markdown_table(success, modes, 100, "%"),
         "Return:", markdown_table(returns, modes),
         "End-to-end latency p50 / p95 (median over seeds):", latency_table(success, modes),
@@ -62,7 +68,7 @@ def main() -> int:
     plot(success, modes, RESULTS / f"{name}.png", "success rate (%)", scale=100,
          title=f"{args.env}: success by training regime and deployment mode")
     write(name, md, {"success": success, "return": returns, "steps": args.steps,
-                                 "seeds": args.seeds})
+                     "seeds": args.seeds} | extra_rows_record(args))
     return 0
 
 

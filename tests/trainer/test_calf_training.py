@@ -84,6 +84,15 @@ def test_plan_credit_is_checked_and_older_runs_credited_whole_plans(tmp_path) ->
     assert load_config(tmp_path).plan_credit == "whole"
 
 
+def test_a_recurrent_policy_credits_whole_plans() -> None:
+    cfg = TrainConfig(env="doorkey", regime="full", seed=0, steps=10, action_schedule_ms=200,
+                      plan_length=3)
+    assert cfg.plan_credit == "whole" and not cfg.credits_acted_entries
+    with pytest.raises(ValueError, match="plan_credit='acted' needs a feed-forward policy"):
+        TrainConfig(env="doorkey", regime="full", seed=0, steps=10, action_schedule_ms=200,
+                    plan_length=3, plan_credit="acted")
+
+
 def test_doorkey_uses_the_thesis_five_actions() -> None:
     env = make_env(env_spec("doorkey"), preset("ethernet-clean"))
     assert env.action_space.n == 5

@@ -57,7 +57,7 @@ class TrainConfig:
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     action_schedule_ms: float = 0.0
     plan_length: int = 1
-    plan_credit: str = "acted"
+    plan_credit: str = ""  # "": "acted", or "whole" for a recurrent policy (the only one it has)
 
     def __post_init__(self) -> None:
         spec = env_spec(self.env)
@@ -71,9 +71,14 @@ class TrainConfig:
         if not 1 <= self.plan_length <= high:
             raise ValueError(f"plan_length={self.plan_length} is outside the allowed range "
                              f"[1, {high}]" + ("" if high > 1 else " without an action schedule"))
+        if not self.plan_credit:
+            object.__setattr__(self, "plan_credit", "whole" if spec.recurrent else "acted")
         if self.plan_credit not in PLAN_CREDITS:
             raise ValueError(f"plan_credit={self.plan_credit!r} is not one of "
                              f"{', '.join(PLAN_CREDITS)}")
+        if spec.recurrent and self.plan_length > 1 and self.plan_credit == "acted":
+            raise ValueError(f"plan_credit='acted' needs a feed-forward policy: env={self.env!r} "
+                             "trains RecurrentPPO, which credits whole plans ('whole')")
         training_edges(self.regime, 1)
         if not 1 <= self.steps <= MAX_STEPS:
             raise ValueError(f"steps={self.steps} is outside the allowed range [1, {MAX_STEPS}]")
@@ -85,8 +90,7 @@ class TrainConfig:
     @property
     def credits_acted_entries(self) -> bool:
         """Whether training credits only the plan entries that acted (``trainer.calf.plan_ppo``)."""
-        return self.plan_length > 1 and self.plan_credit == "acted" and not env_spec(
-            self.env).recurrent
+        return self.plan_length > 1 and self.plan_credit == "acted"
 
     def delivery(self) -> dict[str, Any]:
         """How actions reach the environment: keyword arguments for the shims and services."""

@@ -38,9 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "number of control periods; 0: as it arrives, the thesis's rule)")
     t.add_argument("--plan-length", type=int, default=1,
                    help="with a schedule: actions per decision, for consecutive ticks")
-    t.add_argument("--plan-credit", default="acted",
+    t.add_argument("--plan-credit", default="",
                    help=f"with plans, one of {', '.join(_PLAN_CREDITS)}: credit only the "
-                        "entries that acted, or the whole plan (plain PPO)")
+                        "entries that acted, or the whole plan (plain PPO); default acted, "
+                        "whole for doorkey's recurrent policy")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
@@ -77,7 +78,8 @@ def validate(args: argparse.Namespace) -> None:
         _check_range("--steps", args.steps, 1, 10_000_000)
         _check_range("--n-envs", args.n_envs, 0, 64)
         _check_range("--checkpoint-every", args.checkpoint_every, 0, 10_000_000)
-        _check_choice("--plan-credit", args.plan_credit, _PLAN_CREDITS)
+        if args.plan_credit:
+            _check_choice("--plan-credit", args.plan_credit, _PLAN_CREDITS)
         if len(set(args.seeds)) != len(args.seeds):
             raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
         for s in args.seeds:
