@@ -83,13 +83,9 @@ def ensure_evaluated(dirs: list[Path], modes: tuple[str, ...], episodes: int, rt
         missing = tuple(m for m in modes if m not in have)
         if missing:
             print(f"evaluating {d} in {', '.join(missing)}", flush=True)
-            new = evaluate_run(d, missing, episodes, rt_episodes)
-            have |= new
-            record = json.loads(path.read_text())
-            record["modes"] = have
-            path.write_text(json.dumps(record, indent=2) + "\n")
+            evaluate_run(d, missing, episodes, rt_episodes)  # adds them to eval.json
         record = json.loads(path.read_text())
-        record["modes"] = {m: have[m] for m in modes}
+        record["modes"] = {m: record["modes"][m] for m in modes}
         out.append(record)
     return out
 

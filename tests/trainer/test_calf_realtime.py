@@ -58,6 +58,11 @@ def test_scheduled_plans_land_on_time_in_both_clocks(tmp_path) -> None:
     # every applied decision, virtual or real, acted on an observation sent 100 ms earlier
     assert modes["sim-net"]["latency_p50_ms"] == 100.0
     assert 99.0 <= modes["rt-ethernet"]["latency_p50_ms"] <= 112.0
+    # a later evaluation in another mode keeps the modes already recorded
+    assert run(["eval", str(out), "--episodes", "2", "--modes", "sim-clean"]) == 0
+    after = json.loads((out / "seed0" / "eval.json").read_text())["modes"]
+    assert set(after) == {"sim-net", "rt-ethernet", "sim-clean"}
+    assert after["sim-net"] == modes["sim-net"]
     assert modes["rt-ethernet"]["decisions_timed"] > 0
 
 

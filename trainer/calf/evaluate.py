@@ -233,7 +233,8 @@ def _open_link(link: str, log) -> Any:
 def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                  rt_max_steps: int | None = None, transport: str = "udp",
                  log=print, link: str = "auto") -> dict[str, dict[str, float]]:
-    """Every requested mode for one trained policy; also saved as ``run_dir/eval.json``.
+    """Every requested mode for one trained policy; also saved in ``run_dir/eval.json``, beside
+    the other modes an earlier evaluation of the same training recorded there.
 
     Real-time modes run the policy server and the environment as two processes: with
     ``link`` "netns" (or "auto", where the machine allows) in two network namespaces joined
@@ -252,8 +253,11 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     if rt:
         summary |= evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
                                      transport, link, log)
-    record = {"config": asdict(cfg), "modes": summary}
-    (run_dir / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
+    path = run_dir / "eval.json"
+    earlier = json.loads(path.read_text()) if path.exists() else {}
+    kept = earlier.get("modes", {}) if earlier.get("config") == asdict(cfg) else {}
+    record = {"config": asdict(cfg), "modes": kept | summary}
+    path.write_text(json.dumps(record, indent=2) + "\n")
     return summary
 
 
