@@ -59,7 +59,8 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
             time.sleep(10)
         wanted = TrainConfig(env=env, regime=regime, seed=seed, steps=steps, **config)
         have = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
-        fields = wanted.delivery() | {"plan_credit": wanted.plan_credit}
+        fields = wanted.delivery() | ({"plan_credit": wanted.plan_credit}
+                                      if wanted.plan_length > 1 else {})
         if have.get("steps") != steps or any(have.get(k, v) != v for k, v in fields.items()):
             if WAIT["enabled"]:
                 raise SystemExit(f"{d} was trained for steps={have.get('steps')} "

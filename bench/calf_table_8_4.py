@@ -60,7 +60,8 @@ def main() -> int:
         f"{args.env} success rate, mean ± std over seeds {args.seeds}; {args.steps} training "
         f"steps per seed{extra_rows_note(args)}. {episodes_note(success)}",
         markdown_table(success, modes, 100, "%"),
-        "Return:", markdown_table(returns, modes),
+        "Return (MiniGrid's 1 - 0.9 x steps / limit on success, else 0):",
+        markdown_table(returns, modes, digits=2),
         "End-to-end latency p50 / p95 (median over seeds):", latency_table(success, modes),
         "Thesis Table 8.4 (10 seeds):", thesis])
     # one result set per map: the thesis's 8x8 keeps the plain name

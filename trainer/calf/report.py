@@ -50,8 +50,9 @@ def summarise(evals: list[dict[str, Any]], metric: str = "return") -> dict[str, 
 
 
 def markdown_table(summary: dict[str, Any], modes: list[str], scale: float = 1.0,
-                   unit: str = "", gap_mode: str | None = None) -> str:
-    """One row per env/regime, one column per mode: mean +- std (x ``scale``)."""
+                   unit: str = "", gap_mode: str | None = None, digits: int = 0) -> str:
+    """One row per env/regime, one column per mode: mean +- std (x ``scale``, ``digits``
+    decimals)."""
     head = ["regime"] + [MODE_LABELS[m] for m in modes]
     if gap_mode:
         head.append(f"gap {MODE_LABELS[gap_mode]}")
@@ -61,7 +62,7 @@ def markdown_table(summary: dict[str, Any], modes: list[str], scale: float = 1.0
         for m in modes:
             e = cell["modes"].get(m)
             row.append("-" if e is None else
-                       f"{e['mean'] * scale:.0f}{unit} ± {e['std'] * scale:.0f}")
+                       f"{e['mean'] * scale:.{digits}f}{unit} ± {e['std'] * scale:.{digits}f}")
         if gap_mode:
             e = cell["modes"].get(gap_mode, {})
             row.append(f"{100 * e['gap_mean']:.0f}%" if "gap_mean" in e else "-")
