@@ -57,7 +57,7 @@ class TrainConfig:
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     action_schedule_ms: float = 0.0
     plan_length: int = 1
-    plan_credit: str = ""  # "": "acted", or "whole" for a recurrent policy (the only one it has)
+    plan_credit: str = ""  # "": "acted", or "whole" for RecurrentPPO (no per-entry credit)
 
     def __post_init__(self) -> None:
         spec = env_spec(self.env)
