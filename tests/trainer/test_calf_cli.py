@@ -24,6 +24,23 @@ def test_train_defaults_parse() -> None:
     calf.validate(args)
 
 
+def test_set_overrides_ppo_settings_with_their_types() -> None:
+    args = parse(["train", "--regime", "full", "--out", "x", "--set", "n_epochs=10",
+                  "--set", "learning_rate=1e-4"])
+    calf.validate(args)
+    overrides = calf.parse_overrides(args.set)
+    assert overrides == {"n_epochs": 10, "learning_rate": 1e-4}
+    assert isinstance(overrides["n_epochs"], int)
+
+
+def test_tunable_settings_are_the_trainers() -> None:
+    from trainer.calf.envs import env_spec
+    from trainer.calf.training import hyperparameters
+
+    for name in ("cartpole", "doorkey"):
+        assert set(calf._TUNABLE) <= set(hyperparameters(env_spec(name)))
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
@@ -33,6 +50,12 @@ def test_train_defaults_parse() -> None:
          "--steps=0 is outside the allowed range [1, 10000000]"),
         (["train", "--regime", "full", "--seeds", "1", "1", "--out", "x"], "repeats a seed"),
         (["train", "--regime", "full", "--seeds", "-3", "--out", "x"], "--seeds=-3"),
+        (["train", "--regime", "full", "--set", "n_epoch=4", "--out", "x"],
+         "--set='n_epoch=4' must be KEY=VALUE with KEY one of"),
+        (["train", "--regime", "full", "--set", "n_epochs=4.5", "--out", "x"],
+         "--set n_epochs='4.5' is not an integer"),
+        (["train", "--regime", "full", "--set", "gamma=1.5", "--out", "x"],
+         "--set gamma=1.5 is outside the allowed range [0.0, 1.0]"),
         (["eval", "d", "--episodes", "0"], "--episodes=0 is outside the allowed range"),
         (["eval", "d", "--rt-max-steps", "0"], "--rt-max-steps=0"),
         (["eval", "d", "--modes", "sim-mars"], "--modes='sim-mars' is not one of"),

@@ -10,6 +10,7 @@ import pytest
 from bridge import Data, FeatureMap, decode_payload, encode
 from trainer.calf import ConstantDelay, NoLoss, NormalDelay, preset
 from trainer.calf.envs import ENV_SPECS, env_spec, make_env
+from trainer.calf.presets import regime
 from trainer.calf.training import TRAIN_REGIMES, TrainConfig, load_config, training_edges
 from trainer.calf.wire import decode_state, encode_state
 
@@ -107,7 +108,8 @@ def test_doorkey_trains_every_map_behind_every_link_and_evaluates_on_8x8() -> No
     cfg = TrainConfig(env="doorkey", regime="full", seed=0, steps=10)
     assert cfg.n_envs == 12 and TrainConfig(env="cartpole", regime="full", seed=0,
                                             steps=10).n_envs == 8
-    edges = training_edges("full", cfg.n_envs)
+    edges = training_edges("full", cfg.n_envs, spec.full_mixture)
+    assert regime("baseline") in edges and preset("ethernet-clean") not in edges
     pairs = {(spec.training_map(i), repr(edges[i])) for i in range(cfg.n_envs)}
     assert len(pairs) == len(spec.training_maps) * len({repr(e) for e in edges}) == 9
     assert make_env(spec, preset("ethernet-clean")).unwrapped.spec.id == spec.gym_id

@@ -14,7 +14,8 @@ link they train on), and how success is judged:
   Training draws its 12 environments from the 5x5, 6x6 and 8x8 maps in turn: the same view
   and actions, and the small maps' reachable goal teaches the key-door-goal sequence that
   random exploration of the 8x8 map alone does not find in a CPU's budget (800k steps on
-  8x8 alone found no goal). Evaluation runs on the 8x8 map only.
+  8x8 alone found no goal). Evaluation runs on the 8x8 map only. Its ``full`` mixture has a
+  link without network in place of Ethernet-clean (``trainer.calf.training``).
 - ``doorkey-5x5``: the same on MiniGrid-DoorKey-5x5-v0 alone.
 """
 
@@ -27,6 +28,11 @@ import numpy as np
 
 from trainer.calf.models import EdgeModel
 from trainer.calf.virtual_clock import VirtualClockShim
+
+# Links the ``full`` regime's environments cycle through (``trainer.calf.training``): link
+# presets, or "no-network" for none.
+FULL_MIXTURE = ("wifi-degraded", "wifi-normal", "wifi-degraded", "ethernet-clean")
+DOORKEY_MIXTURE = ("wifi-degraded", "wifi-normal", "wifi-degraded", "no-network")
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,8 @@ class EnvSpec:
     actions: tuple[int, ...] = ()  # the base task's actions the policy uses; () = all
     training_maps: tuple[str, ...] = ()  # gym ids training cycles through; () = gym_id
     n_envs: int = 8  # training's vectorised environments unless a run asks otherwise
+    full_mixture: tuple[str, ...] = FULL_MIXTURE  # the links the ``full`` regime cycles
+
 
     def training_map(self, index: int) -> str:
         """The gym id training environment ``index`` runs on."""
@@ -75,9 +83,10 @@ ENV_SPECS: dict[str, EnvSpec] = {
     "doorkey": EnvSpec("doorkey", "MiniGrid-DoorKey-8x8-v0", 50.0, 1, 4, True, True, None,
                        _DOORKEY_ACTIONS, ("MiniGrid-DoorKey-5x5-v0", "MiniGrid-DoorKey-6x6-v0",
                                           "MiniGrid-DoorKey-8x8-v0"),
-                       n_envs=12),  # every map behind every link of the full mixture
+                       n_envs=12,  # every map behind every link of the full mixture
+                       full_mixture=DOORKEY_MIXTURE),
     "doorkey-5x5": EnvSpec("doorkey-5x5", "MiniGrid-DoorKey-5x5-v0", 50.0, 1, 4, True, True,
-                           None, _DOORKEY_ACTIONS),
+                           None, _DOORKEY_ACTIONS, full_mixture=DOORKEY_MIXTURE),
 }
 
 

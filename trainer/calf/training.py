@@ -7,9 +7,12 @@ as round-trip figures split over uplink and downlink (``trainer.calf.presets``):
 - ``baseline``: no network; ``delay-only`` / ``latency-only``: constant 50 ms;
   ``stochastic``: max(0, N(0, 40^2)) ms; ``loss-only``: 10% loss, no delay.
 - ``full``: the whole network model (latency, jitter and loss). Where the thesis fits it to
-  Wi-Fi-normal, here the vectorised environments cycle through a mixture of links, half
-  Wi-Fi-degraded and a quarter each Wi-Fi-normal and Ethernet-clean, so one policy covers
-  the range it is deployed on.
+  Wi-Fi-normal, here the vectorised environments cycle through the environment's mixture of
+  links (``EnvSpec.full_mixture``), so one policy covers the range it is deployed on:
+  CartPole's is half Wi-Fi-degraded and a quarter each Wi-Fi-normal and Ethernet-clean;
+  DoorKey's swaps Ethernet-clean for no network at all (``no-network``), because at its
+  50 ms period Ethernet-clean and Wi-Fi-normal both deliver one period late each way, and
+  without a link on time the policy fails in Sim-Clean.
 """
 
 from __future__ import annotations
@@ -22,13 +25,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trainer.calf.envs import EnvSpec, env_spec, make_env
+from trainer.calf.envs import FULL_MIXTURE, EnvSpec, env_spec, make_env
 from trainer.calf.models import EdgeModel
 from trainer.calf.presets import preset, regime
 from trainer.calf.virtual_clock import schedule_ticks
 
 TRAIN_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
-_FULL_MIXTURE = ("wifi-degraded", "wifi-normal", "wifi-degraded", "ethernet-clean")
+NO_NETWORK = "no-network"  # a mixture entry for the baseline's transparent link
 MAX_STEPS = 10_000_000
 MAX_SEEDS = 64
 MAX_SCHEDULE_MS = 10_000.0
@@ -36,12 +39,19 @@ MAX_PLAN = 64
 PLAN_CREDITS = ("acted", "whole")
 
 
-def training_edges(name: str, n_envs: int) -> list[EdgeModel]:
-    """The link of each of ``n_envs`` training environments under regime ``name``."""
+def mixture_link(name: str) -> EdgeModel:
+    """One entry of a full mixture: a link preset, or ``no-network``."""
+    return regime("baseline") if name == NO_NETWORK else preset(name)
+
+
+def training_edges(name: str, n_envs: int,
+                   mixture: tuple[str, ...] = FULL_MIXTURE) -> list[EdgeModel]:
+    """The link of each of ``n_envs`` training environments under regime ``name``
+    (``full``: environment i runs behind ``mixture[i % len(mixture)]``)."""
     if name not in TRAIN_REGIMES:
         raise ValueError(f"regime={name!r} is not one of {', '.join(TRAIN_REGIMES)}")
     if name == "full":
-        return [preset(_FULL_MIXTURE[i % len(_FULL_MIXTURE)]) for i in range(n_envs)]
+        return [mixture_link(mixture[i % len(mixture)]) for i in range(n_envs)]
     return [regime(name)] * n_envs
 
 
@@ -179,7 +189,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
 
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
-    edges = training_edges(cfg.regime, cfg.n_envs)
+    edges = training_edges(cfg.regime, cfg.n_envs, spec.full_mixture)
     hp = hyperparameters(spec, scheduled=cfg.action_schedule_ms > 0,
                          acted_credit=cfg.credits_acted_entries) | cfg.hyperparameters
 

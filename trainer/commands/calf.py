@@ -20,6 +20,13 @@ _PLAN_CREDITS = ("acted", "whole")  # trainer.calf.training.PLAN_CREDITS, withou
 _MODES = ("sim-clean", "sim-net", "sim-degraded", "rt-ethernet", "rt-wifi-normal",
           "rt-wifi-degraded")
 MAX_EPISODES = 10_000
+# PPO settings `calf train --set` may override, with their allowed ranges
+_TUNABLE: dict[str, tuple[type, float, float]] = {
+    "n_steps": (int, 1, 100_000), "batch_size": (int, 1, 1_000_000), "n_epochs": (int, 1, 100),
+    "learning_rate": (float, 1e-8, 1.0), "gamma": (float, 0.0, 1.0),
+    "gae_lambda": (float, 0.0, 1.0), "ent_coef": (float, 0.0, 1.0),
+    "clip_range": (float, 1e-6, 10.0),
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"with plans, one of {', '.join(_PLAN_CREDITS)}: credit only the "
                         "entries that acted, or the whole plan (plain PPO); default acted, "
                         "whole for doorkey's recurrent policy")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"override a PPO setting, repeatable; one of {', '.join(_TUNABLE)}")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
@@ -70,6 +79,26 @@ def _check_range(field: str, value: int, low: int, high: int) -> None:
         raise ValueError(f"{field}={value} is outside the allowed range [{low}, {high}]")
 
 
+def parse_overrides(items: list[str]) -> dict[str, int | float]:
+    """``--set KEY=VALUE`` items as PPO settings; ValueError naming the bad item otherwise."""
+    out: dict[str, int | float] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in _TUNABLE:
+            raise ValueError(f"--set={item!r} must be KEY=VALUE with KEY one of "
+                             f"{', '.join(_TUNABLE)}")
+        kind, low, high = _TUNABLE[key]
+        try:
+            value = kind(text) if kind is float else int(text, 10)
+        except ValueError:
+            noun = "an integer" if kind is int else "a number"
+            raise ValueError(f"--set {key}={text!r} is not {noun}") from None
+        if not low <= value <= high:
+            raise ValueError(f"--set {key}={value} is outside the allowed range [{low}, {high}]")
+        out[key] = value
+    return out
+
+
 def validate(args: argparse.Namespace) -> None:
     """Raise ValueError naming the field, the value and the limit for any bad argument."""
     if args.calf_command == "train":
@@ -80,6 +109,7 @@ def validate(args: argparse.Namespace) -> None:
         _check_range("--checkpoint-every", args.checkpoint_every, 0, 10_000_000)
         if args.plan_credit:
             _check_choice("--plan-credit", args.plan_credit, _PLAN_CREDITS)
+        parse_overrides(args.set)
         if len(set(args.seeds)) != len(args.seeds):
             raise ValueError(f"--seeds={args.seeds} repeats a seed; each must be unique")
         for s in args.seeds:
@@ -107,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
         for seed in args.seeds:
             cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
                               n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
-                              plan_length=args.plan_length, plan_credit=args.plan_credit)
+                              plan_length=args.plan_length, plan_credit=args.plan_credit,
+                              hyperparameters=parse_overrides(args.set))
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
             path = train(cfg, out / f"seed{seed}", progress=not args.quiet,
