@@ -75,12 +75,16 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
 def ensure_evaluated(dirs: list[Path], modes: tuple[str, ...], episodes: int, rt_episodes: int,
                      reeval: bool) -> list[dict[str, Any]]:
     """Evaluate each run in the modes it lacks; returns the runs' eval records."""
-    from trainer.calf.evaluate import evaluate_run
+    from trainer.calf.envs import env_spec
+    from trainer.calf.evaluate import evaluate_run, recorded_actions
 
     out = []
     for d in dirs:
         path = d / "eval.json"
-        have = json.loads(path.read_text())["modes"] if path.exists() and not reeval else {}
+        record = json.loads(path.read_text()) if path.exists() and not reeval else {}
+        # an evaluation with other actions than the environment's is redone
+        actions = env_spec(record["config"]["env"]).eval_actions if record else ""
+        have = record["modes"] if record and recorded_actions(record) == actions else {}
         missing = tuple(m for m in modes if m not in have)
         if missing:
             print(f"evaluating {d} in {', '.join(missing)}", flush=True)

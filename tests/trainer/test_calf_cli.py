@@ -60,6 +60,7 @@ def test_tunable_settings_are_the_trainers() -> None:
         (["eval", "d", "--rt-max-steps", "0"], "--rt-max-steps=0"),
         (["eval", "d", "--modes", "sim-mars"], "--modes='sim-mars' is not one of"),
         (["eval", "d", "--transport", "quic"], "--transport='quic'"),
+        (["eval", "d", "--actions", "best"], "--actions='best' is not one of greedy, sampled"),
     ],
 )
 def test_bad_arguments_name_field_value_and_limit(argv: list[str], needle: str) -> None:
@@ -91,6 +92,8 @@ def test_module_import_is_light() -> None:
 
 def test_cli_choices_match_the_training_module() -> None:
     # the command keeps its own copies so that building the parser stays light
+    from trainer.calf.policy import ACTION_CHOICES
     from trainer.calf.training import PLAN_CREDITS, TRAIN_REGIMES
 
     assert calf._REGIMES == TRAIN_REGIMES and calf._PLAN_CREDITS == PLAN_CREDITS
+    assert calf._ACTIONS == ACTION_CHOICES

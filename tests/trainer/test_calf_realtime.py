@@ -64,6 +64,40 @@ def test_scheduled_plans_land_on_time_in_both_clocks(tmp_path) -> None:
     assert set(after) == {"sim-net", "rt-ethernet", "sim-clean"}
     assert after["sim-net"] == modes["sim-net"]
     assert modes["rt-ethernet"]["decisions_timed"] > 0
+    # an evaluation with other actions starts the record afresh instead of mixing the two
+    assert run(["eval", str(out), "--episodes", "2", "--modes", "sim-net",
+                "--actions", "sampled"]) == 0
+    sampled = json.loads((out / "seed0" / "eval.json").read_text())
+    assert sampled["actions"] == "sampled" and set(sampled["modes"]) == {"sim-net"}
+
+
+def test_sampled_actions_are_drawn_reproducibly_and_greedy_ones_are_fixed(tmp_path) -> None:
+    import numpy as np
+    import pytest
+
+    from trainer.calf.envs import env_spec
+    from trainer.calf.policy import PolicyRunner
+
+    out = tmp_path / "runs" / "tiny"
+    assert run(["train", "--regime", "baseline", "--seeds", "0", "--steps", "64", "--n-envs",
+                "1", "--set", "n_steps=64", "--out", str(out), "--quiet"]) == 0
+    spec = env_spec("cartpole")
+    assert spec.eval_actions == "greedy" and env_spec("doorkey").eval_actions == "sampled"
+    model = out / "seed0" / "model.zip"
+    obs = np.zeros(PolicyRunner(model, spec).model.observation_space.shape, np.float32)
+
+    def draws(runner: PolicyRunner, seed: int) -> list[int]:
+        runner.reset(seed=seed)
+        return [runner.act(obs) for _ in range(40)]
+
+    greedy = PolicyRunner(model, spec)
+    assert greedy.actions == "greedy" and len(set(draws(greedy, 0))) == 1
+    sampled = PolicyRunner(model, spec, "sampled")
+    first = draws(sampled, 7)
+    # an untrained policy is close to uniform: both actions show up
+    assert set(first) == {0, 1} and draws(sampled, 7) == first != draws(sampled, 8)
+    with pytest.raises(ValueError, match="actions='best' is not one of greedy, sampled"):
+        PolicyRunner(model, spec, "best")
 
 
 def test_train_rejects_a_plan_without_a_schedule(tmp_path) -> None:

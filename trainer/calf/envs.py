@@ -15,7 +15,8 @@ link they train on), and how success is judged:
   and actions, and the small maps' reachable goal teaches the key-door-goal sequence that
   random exploration of the 8x8 map alone does not find in a CPU's budget (800k steps on
   8x8 alone found no goal). Evaluation runs on the 8x8 map only. Its ``full`` mixture has a
-  link without network in place of Ethernet-clean (``trainer.calf.training``).
+  link without network in place of Ethernet-clean (``trainer.calf.training``). Evaluation
+  samples its actions from the policy (``trainer.calf.policy``).
 - ``doorkey-5x5``: the same on MiniGrid-DoorKey-5x5-v0 alone.
 """
 
@@ -51,6 +52,7 @@ class EnvSpec:
     training_maps: tuple[str, ...] = ()  # gym ids training cycles through; () = gym_id
     n_envs: int = 8  # training's vectorised environments unless a run asks otherwise
     full_mixture: tuple[str, ...] = FULL_MIXTURE  # the links the ``full`` regime cycles
+    eval_actions: str = "greedy"  # how evaluation picks actions (``trainer.calf.policy``)
 
 
     def training_map(self, index: int) -> str:
@@ -84,9 +86,10 @@ ENV_SPECS: dict[str, EnvSpec] = {
                        _DOORKEY_ACTIONS, ("MiniGrid-DoorKey-5x5-v0", "MiniGrid-DoorKey-6x6-v0",
                                           "MiniGrid-DoorKey-8x8-v0"),
                        n_envs=12,  # every map behind every link of the full mixture
-                       full_mixture=DOORKEY_MIXTURE),
+                       full_mixture=DOORKEY_MIXTURE, eval_actions="sampled"),
     "doorkey-5x5": EnvSpec("doorkey-5x5", "MiniGrid-DoorKey-5x5-v0", 50.0, 1, 4, True, True,
-                           None, _DOORKEY_ACTIONS, full_mixture=DOORKEY_MIXTURE),
+                           None, _DOORKEY_ACTIONS, full_mixture=DOORKEY_MIXTURE,
+                           eval_actions="sampled"),
 }
 
 

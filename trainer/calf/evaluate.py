@@ -83,7 +83,7 @@ def evaluate_sim(runner: PolicyRunner, spec: EnvSpec, edge: EdgeModel, episodes:
     out = ModeResult()
     for ep in range(episodes):
         obs, info = env.reset(seed=EVAL_SEED + ep)
-        runner.reset()
+        runner.reset(seed=EVAL_SEED + ep)
         ages = [info["calf"]["obs_age_ms"]]  # per step k: age of the observation acted on
         total, reward, k, done = 0.0, 0.0, 0, False
         last_sent = None
@@ -118,10 +118,11 @@ class PolicyProcess:
     """
 
     def __init__(self, run_dir: Path, transport: str = "udp", prefix: list[str] | None = None,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", actions: str = "") -> None:
         self._proc = subprocess.Popen(
             [*(prefix or []), sys.executable, "-m", "trainer.calf.policy_server", str(run_dir),
-             "--transport", transport, "--host", host],
+             "--transport", transport, "--host", host,
+             *(["--actions", actions] if actions else [])],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         line = self._proc.stdout.readline() if self._proc.stdout else ""
@@ -232,9 +233,11 @@ def _open_link(link: str, log) -> Any:
 
 def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                  rt_max_steps: int | None = None, transport: str = "udp",
-                 log=print, link: str = "auto") -> dict[str, dict[str, float]]:
+                 log=print, link: str = "auto",
+                 actions: str = "") -> dict[str, dict[str, float]]:
     """Every requested mode for one trained policy; also saved in ``run_dir/eval.json``, beside
-    the other modes an earlier evaluation of the same training recorded there.
+    the other modes an earlier evaluation of the same training, with the same ``actions``
+    ("greedy" or "sampled"; "": the environment's), recorded there.
 
     Real-time modes run the policy server and the environment as two processes: with
     ``link`` "netns" (or "auto", where the machine allows) in two network namespaces joined
@@ -243,7 +246,7 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     """
     cfg = load_config(run_dir)
     spec = env_spec(cfg.env)
-    runner = PolicyRunner(run_dir / "model.zip", spec)
+    runner = PolicyRunner(run_dir / "model.zip", spec, actions)
     summary: dict[str, dict[str, float]] = {}
     for mode in (m for m in modes if m in SIM_MODES):
         summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes,
@@ -252,25 +255,32 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     rt = [m for m in modes if m in RT_MODES]
     if rt:
         summary |= evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
-                                     transport, link, log)
+                                     transport, link, log, runner.actions)
     path = run_dir / "eval.json"
     earlier = json.loads(path.read_text()) if path.exists() else {}
-    kept = earlier.get("modes", {}) if earlier.get("config") == asdict(cfg) else {}
-    record = {"config": asdict(cfg), "modes": kept | summary}
+    same = (earlier.get("config") == asdict(cfg)
+            and recorded_actions(earlier) == runner.actions)
+    record = {"config": asdict(cfg), "actions": runner.actions,
+              "modes": (earlier.get("modes", {}) if same else {}) | summary}
     path.write_text(json.dumps(record, indent=2) + "\n")
     return summary
 
 
+def recorded_actions(record: dict[str, Any]) -> str:
+    """How the actions of an ``eval.json`` record were picked (greedy before the choice)."""
+    return record.get("actions", "greedy")
+
+
 def evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], episodes: int,
                       max_steps: int | None, transport: str, link: str,
-                      log) -> dict[str, dict[str, Any]]:
+                      log, actions: str = "") -> dict[str, dict[str, Any]]:
     """Real-time modes of one run (``evaluate_run``'s): one policy process, one link each."""
     summary: dict[str, dict[str, Any]] = {}
     ns = _open_link(link, log)
     try:
         server = ({"prefix": ns.exec_in("server", []), "host": ns.address("server")}
                   if ns is not None else {})
-        with PolicyProcess(run_dir, transport, **server) as proc:
+        with PolicyProcess(run_dir, transport, actions=actions, **server) as proc:
             for mode in rt:
                 trace_dir = run_dir / "traces" / mode
                 if ns is not None:

@@ -2,6 +2,11 @@
 
 Hides the difference between feed-forward PPO and RecurrentPPO (whose LSTM state is carried
 from one decision to the next and cleared at episode start).
+
+Actions are ``greedy`` (the most likely one) or ``sampled`` from the policy's distribution, the
+policy PPO trained. Greedy suits CartPole; a partially observed grid behind a network is
+another matter: there greedy decisions repeat themselves in loops that sampling leaves
+(``EnvSpec.eval_actions`` picks per environment; see docs/calf.md for the figures).
 """
 
 from __future__ import annotations
@@ -14,13 +19,24 @@ import numpy as np
 
 from trainer.calf.envs import EnvSpec
 
+ACTION_CHOICES = ("greedy", "sampled")
+
 
 class PolicyRunner:
-    """Deterministic actions from a saved SB3 model, one decision per control period."""
+    """Actions from a saved SB3 model, one decision per control period.
 
-    def __init__(self, model_path: str | Path, spec: EnvSpec) -> None:
+    ``actions``: "greedy" or "sampled" (``ACTION_CHOICES``); "" is the environment's
+    ``EnvSpec.eval_actions``.
+    """
+
+    def __init__(self, model_path: str | Path, spec: EnvSpec, actions: str = "") -> None:
         import torch
 
+        actions = actions or spec.eval_actions
+        if actions not in ACTION_CHOICES:
+            raise ValueError(f"actions={actions!r} is not one of {', '.join(ACTION_CHOICES)}")
+        self.actions = actions
+        self._deterministic = actions == "greedy"
         torch.set_num_threads(1)
         if spec.recurrent:
             from sb3_contrib import RecurrentPPO
@@ -40,20 +56,25 @@ class PolicyRunner:
         twin.reset()
         return twin
 
-    def reset(self) -> None:
-        """Forget the previous episode (LSTM state)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the previous episode (LSTM state); ``seed`` fixes sampled actions' draws."""
         self._state = None
         self._start = np.ones((1,), dtype=bool)
+        if seed is not None and not self._deterministic:
+            import torch
+
+            torch.manual_seed(seed)  # SB3 samples from torch's global generator
 
     def act(self, obs: np.ndarray) -> int | np.ndarray:
         """The action (an int64 vector for a plan) for the (augmented) observation ``obs``."""
         if self.recurrent:
             action, self._state = self.model.predict(
-                obs[None], state=self._state, episode_start=self._start, deterministic=True
+                obs[None], state=self._state, episode_start=self._start,
+                deterministic=self._deterministic
             )
             self._start = np.zeros((1,), dtype=bool)
             return _as_action(action[0])
-        action, _ = self.model.predict(obs, deterministic=True)
+        action, _ = self.model.predict(obs, deterministic=self._deterministic)
         return _as_action(action)
 
 

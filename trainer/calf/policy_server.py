@@ -13,7 +13,8 @@ import sys
 from pathlib import Path
 
 
-async def _serve(run_dir: Path, transport: str, tick_age: bool, host: str) -> None:
+async def _serve(run_dir: Path, transport: str, tick_age: bool, host: str,
+                 actions: str) -> None:
     from trainer.calf.envs import env_spec
     from trainer.calf.policy import PolicyRunner
     from trainer.calf.realtime import PolicyService, serve_policy
@@ -21,8 +22,8 @@ async def _serve(run_dir: Path, transport: str, tick_age: bool, host: str) -> No
 
     cfg = load_config(run_dir)
     spec = env_spec(cfg.env)
-    service = PolicyService(PolicyRunner(run_dir / "model.zip", spec), spec, tick_age=tick_age,
-                            **cfg.delivery())
+    runner = PolicyRunner(run_dir / "model.zip", spec, actions)
+    service = PolicyService(runner, spec, tick_age=tick_age, **cfg.delivery())
     server = await serve_policy(service, transport, host)  # type: ignore[arg-type]
     host, port = server.address[:2]
     print(json.dumps({"host": host, "port": port}), flush=True)
@@ -40,8 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--raw-age", action="store_true",
                    help="give the policy the continuous observation age, not whole periods")
+    p.add_argument("--actions", choices=("greedy", "sampled"), default=None,
+                   help="how actions are picked (default: the environment's)")
     args = p.parse_args(argv)
-    asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age, args.host))
+    asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age, args.host,
+                       args.actions or ""))
     return 0
 
 

@@ -114,7 +114,7 @@ def plot(summary: dict[str, Any], modes: list[str], path: Path, ylabel: str,
 
 def evaluate_tree(root: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                   rt_max_steps: int | None = None, transport: str = "udp",
-                  link: str = "auto") -> str:
+                  link: str = "auto", actions: str = "") -> str:
     """Evaluate every run under ``root``; writes ``eval_summary.json``; returns a table."""
     runs = find_runs(root)
     if not runs:
@@ -122,7 +122,8 @@ def evaluate_tree(root: Path, modes: tuple[str, ...], episodes: int, rt_episodes
     evals = []
     for i, run_dir in enumerate(runs, 1):
         print(f"[{i}/{len(runs)}] evaluating {run_dir}", flush=True)
-        evaluate_run(run_dir, modes, episodes, rt_episodes, rt_max_steps, transport, link=link)
+        evaluate_run(run_dir, modes, episodes, rt_episodes, rt_max_steps, transport, link=link,
+                     actions=actions)
         evals.append(json.loads((run_dir / "eval.json").read_text()))
     summary = summarise(evals, "return")
     success = summarise(evals, "success")

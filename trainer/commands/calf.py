@@ -17,6 +17,7 @@ import argparse
 _REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
 _ENVS = ("cartpole", "doorkey", "doorkey-5x5")
 _PLAN_CREDITS = ("acted", "whole")  # trainer.calf.training.PLAN_CREDITS, without its imports
+_ACTIONS = ("greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES
 _MODES = ("sim-clean", "sim-net", "sim-degraded", "rt-ethernet", "rt-wifi-normal",
           "rt-wifi-degraded")
 MAX_EPISODES = 10_000
@@ -64,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="cap on real-time episode length (default: the environment's own)")
     e.add_argument("--modes", nargs="+", default=list(_MODES), help=f"of {', '.join(_MODES)}")
     e.add_argument("--transport", default="udp", help="bridge transport: udp or tcp")
+    e.add_argument("--actions", default="",
+                   help="greedy (the most likely) or sampled from the policy; default the "
+                        "environment's: cartpole greedy, doorkey sampled")
     e.add_argument("--link", default="auto",
                    help="where real-time modes run: netns (two network namespaces joined by a "
                         "veth pair; needs root), loopback, or auto (netns where possible)")
@@ -123,6 +127,8 @@ def validate(args: argparse.Namespace) -> None:
         _check_choice("--modes", m, _MODES)
     _check_choice("--transport", args.transport, ("udp", "tcp"))
     _check_choice("--link", args.link, ("auto", "netns", "loopback"))
+    if args.actions:
+        _check_choice("--actions", args.actions, _ACTIONS)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -153,6 +159,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"dir={str(root)!r} is not a directory")
     modes = tuple(m for m in args.modes if args.rt_episodes > 0 or not m.startswith("rt-"))
     table = evaluate_tree(root, modes, args.episodes, args.rt_episodes, args.rt_max_steps,
-                          args.transport, args.link)
+                          args.transport, args.link, args.actions)
     print(table)
     return 0
