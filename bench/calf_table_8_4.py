@@ -28,7 +28,7 @@ from calf_common import (  # noqa: E402
     write,
 )
 
-from trainer.calf.evaluate import MODES  # noqa: E402
+from trainer.calf.evaluate import MODES, recorded_actions  # noqa: E402
 from trainer.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
 
 THESIS = {"baseline": (94, 76, 73, 61, 44), "delay-only": (91, 87, 84, 77, 64),
@@ -52,13 +52,14 @@ def main() -> int:
     success = summarise(evals, "success")
     returns = summarise(evals, "return")
     modes = list(MODES)
+    actions = ", ".join(sorted({recorded_actions(e) for e in evals}))
     thesis = "\n".join(["| regime | Sim-Clean | Sim+Net | Real-Eth | Wi-Fi-N | Wi-Fi-D |",
                         "|---|---|---|---|---|---|"]
                        + [f"| {r} | " + " | ".join(f"{x}%" for x in v) + " |"
                           for r, v in THESIS.items()])
     md = "\n\n".join([
         f"{args.env} success rate, mean ± std over seeds {args.seeds}; {args.steps} training "
-        f"steps per seed{extra_rows_note(args)}. {episodes_note(success)}",
+        f"steps per seed{extra_rows_note(args)}; actions {actions}. {episodes_note(success)}",
         markdown_table(success, modes, 100, "%"),
         "Return (MiniGrid's 1 - 0.9 x steps / limit on success, else 0):",
         markdown_table(returns, modes, digits=2),
@@ -69,7 +70,7 @@ def main() -> int:
     plot(success, modes, RESULTS / f"{name}.png", "success rate (%)", scale=100,
          title=f"{args.env}: success by training regime and deployment mode")
     write(name, md, {"success": success, "return": returns, "steps": args.steps,
-                     "seeds": args.seeds} | extra_rows_record(args))
+                     "seeds": args.seeds, "actions": actions} | extra_rows_record(args))
     return 0
 
 
