@@ -129,3 +129,43 @@ def test_checkpoints_are_runs_that_eval_finds_only_by_name(tmp_path) -> None:
     assert load_config(tmp_path / "run").steps == 256
     assert find_runs(tmp_path) == [tmp_path / "run"]
     assert find_runs(saved[0]) == [saved[0]]
+
+
+def test_training_continues_from_a_run_with_its_own_regime(tmp_path) -> None:
+    import torch
+
+    from trainer.calf.training import train
+
+    first = TrainConfig(env="cartpole", regime="baseline", seed=0, steps=64, n_envs=1,
+                        hyperparameters={"n_steps": 64})
+    train(first, tmp_path / "first", progress=False)
+    # two rollouts: the learning rate anneals to 0 by the last one's update
+    more = TrainConfig(env="cartpole", regime="full", seed=0, steps=128, n_envs=1,
+                       hyperparameters={"n_steps": 64}, init_from=str(tmp_path / "first"))
+    train(more, tmp_path / "more", progress=False)
+    saved = json.loads((tmp_path / "more" / "config.json").read_text())
+    assert saved["steps"] == 192 and saved["initial_steps"] == 64
+    assert load_config(tmp_path / "more").init_from == str(tmp_path / "first")
+
+    from stable_baselines3 import PPO
+
+    a, b = (PPO.load(tmp_path / d / "model.zip").policy.state_dict() for d in ("first", "more"))
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="trained env='cartpole', not env='doorkey'"):
+        train(TrainConfig(env="doorkey", regime="full", seed=0, steps=64,
+                          init_from=str(tmp_path / "first")), tmp_path / "bad", progress=False)
+    with pytest.raises(ValueError, match="is not a trained run"):
+        train(TrainConfig(env="cartpole", regime="full", seed=0, steps=64,
+                          init_from=str(tmp_path / "none")), tmp_path / "bad", progress=False)
+
+
+def test_plan_policies_continue_too(tmp_path) -> None:
+    from trainer.calf.training import train
+
+    cfg = TrainConfig(env="cartpole", regime="full", seed=0, steps=64, n_envs=1,
+                      action_schedule_ms=40, plan_length=3, hyperparameters={"n_steps": 64})
+    train(cfg, tmp_path / "first", progress=False)
+    train(TrainConfig(**(vars(cfg) | {"init_from": str(tmp_path / "first")})),
+          tmp_path / "more", progress=False)
+    saved = json.loads((tmp_path / "more" / "config.json").read_text())
+    assert saved["algo"] == "PlanPPO" and saved["steps"] == 128

@@ -142,6 +142,7 @@ class PlanPPO(PPO):
     def __init__(self, env: Any, **kwargs: Any) -> None:
         if not isinstance(env, ActedEntries):
             raise ValueError(f"env={type(env).__name__} is not wrapped in ActedEntries")
+        kwargs.pop("policy", None)  # ``load`` names the saved class: always PlanPolicy
         super().__init__(PlanPolicy, env, **kwargs)
         self._acted_env = env
 

@@ -68,6 +68,7 @@ class TrainConfig:
     action_schedule_ms: float = 0.0
     plan_length: int = 1
     plan_credit: str = ""  # "": "acted", or "whole" for RecurrentPPO (no per-entry credit)
+    init_from: str = ""  # a run directory whose policy training continues from ("": fresh)
 
     def __post_init__(self) -> None:
         spec = env_spec(self.env)
@@ -174,12 +175,30 @@ def _checkpoint_callback(every: int, save: Callable[[Any, int], None]):
     return Checkpoint()
 
 
+def _initial_steps(cfg: TrainConfig) -> int:
+    """Steps the policy of ``cfg.init_from`` was trained for (0 for a fresh run); ValueError
+    unless it is a run of the same environment."""
+    if not cfg.init_from:
+        return 0
+    init = Path(cfg.init_from)
+    if not (init / "model.zip").is_file() or not (init / "config.json").is_file():
+        raise ValueError(f"init_from={cfg.init_from!r} is not a trained run "
+                         "(config.json + model.zip)")
+    before = load_config(init)
+    if before.env != cfg.env:
+        raise ValueError(f"init_from={cfg.init_from!r} trained env={before.env!r}, "
+                         f"not env={cfg.env!r}")
+    return before.steps
+
+
 def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: int = 0) -> Path:
     """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it.
 
     ``checkpoint_every`` > 0 also saves the run so far every that many environment steps, as
     ``out/checkpoints/steps<N>`` (each a run directory ``calf eval`` takes, its config's
-    ``steps`` the steps trained).
+    ``steps`` the steps trained). With ``cfg.init_from`` training continues from that run's
+    policy for ``cfg.steps`` more steps, with this run's settings and a fresh learning-rate
+    schedule; the saved ``steps`` count both runs' steps.
     """
     import torch
     from stable_baselines3 import PPO
@@ -189,6 +208,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
 
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
+    initial_steps = _initial_steps(cfg)
     edges = training_edges(cfg.regime, cfg.n_envs, spec.full_mixture)
     hp = hyperparameters(spec, scheduled=cfg.action_schedule_ms > 0,
                          acted_credit=cfg.credits_acted_entries) | cfg.hyperparameters
@@ -211,12 +231,20 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
     if spec.recurrent:
         from sb3_contrib import RecurrentPPO
 
-        model = RecurrentPPO("MlpLstmPolicy", venv, seed=cfg.seed, device="cpu", verbose=0,
-                             **kwargs)
+        algo_class: Any = RecurrentPPO
+        args: tuple[Any, ...] = ("MlpLstmPolicy", venv)
     elif cfg.credits_acted_entries:
-        model = PlanPPO(venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+        algo_class, args = PlanPPO, (venv,)
     else:
-        model = PPO("MlpPolicy", venv, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+        algo_class, args = PPO, ("MlpPolicy", venv)
+    if cfg.init_from:
+        # the saved network, with this run's settings (the network's shape is the saved one)
+        settings = {k: v for k, v in kwargs.items() if k != "policy_kwargs"}
+        model = algo_class.load(Path(cfg.init_from) / "model.zip", env=venv, device="cpu",
+                                **settings)
+        model.set_random_seed(cfg.seed)
+    else:
+        model = algo_class(*args, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
     algo = ("RecurrentPPO" if spec.recurrent else "PlanPPO" if cfg.credits_acted_entries
             else "PPO")
@@ -225,7 +253,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
     def save(trained: Any, steps: int, where: Path) -> None:
         where.mkdir(parents=True, exist_ok=True)
         trained.save(where / "model.zip")
-        record = asdict(cfg) | {"steps": steps, "hyperparameters": hp, "algo": algo,
+        record = asdict(cfg) | {"steps": initial_steps + steps, "initial_steps": initial_steps,
+                                "hyperparameters": hp, "algo": algo,
                                 "augmentation": augmentation, "period_ms": spec.period_ms,
                                 "train_seconds": time.monotonic() - t0}
         (where / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
@@ -249,4 +278,5 @@ def load_config(run_dir: Path) -> TrainConfig:
                        action_schedule_ms=raw.get("action_schedule_ms", 0.0),
                        plan_length=raw.get("plan_length", 1),
                        # runs from before the choice existed credited whole plans
-                       plan_credit=raw.get("plan_credit", "whole"))
+                       plan_credit=raw.get("plan_credit", "whole"),
+                       init_from=raw.get("init_from", ""))

@@ -52,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "whole for doorkey's recurrent policy")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help=f"override a PPO setting, repeatable; one of {', '.join(_TUNABLE)}")
+    t.add_argument("--init-from", default="", metavar="RUN",
+                   help="continue training RUN's policy (same env) for --steps more steps, with "
+                        "this run's regime and settings and a fresh learning-rate schedule")
     t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
@@ -144,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
             cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
                               n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
                               plan_length=args.plan_length, plan_credit=args.plan_credit,
-                              hyperparameters=parse_overrides(args.set))
+                              hyperparameters=parse_overrides(args.set),
+                              init_from=args.init_from)
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
             path = train(cfg, out / f"seed{seed}", progress=not args.quiet,
