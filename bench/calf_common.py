@@ -21,9 +21,9 @@ def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
     p.add_argument("--rt-episodes", type=int, default=rt_episodes,
                    help="real-time episodes per link and seed")
     p.add_argument("--reeval", action="store_true", help="evaluate again even if done")
-    p.add_argument("--extra-full-steps", type=int, default=0,
-                   help="also train and evaluate the full regime at this budget, as an extra "
-                        "row 'full-<N>k' (runs under RUNS/steps<N>)")
+    p.add_argument("--extra-full-steps", type=int, nargs="+", default=[],
+                   help="also train and evaluate the full regime at these budgets, an extra "
+                        "row 'full-<N>k' each (runs under RUNS/steps<N>)")
     p.add_argument("--scheduled-steps", type=int, default=0,
                    help="also train and evaluate the full regime with an action schedule and "
                         "plans (see --schedule-ms, --plan-length), crediting the entries that "
@@ -101,15 +101,15 @@ def extra_full_label(steps: int) -> str:
 
 def extra_full(runs: Path, args: argparse.Namespace, modes: tuple[str, ...],
                env: str = "cartpole") -> list[dict[str, Any]]:
-    """The full regime at ``--extra-full-steps``, relabelled ``full-<N>k``; [] when not asked."""
-    steps = args.extra_full_steps
-    if not steps:
-        return []
-    dirs = ensure_trained(runs / f"steps{steps}", env, "full", args.seeds, steps)
-    evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
-    for ev in evals:
-        ev["config"]["regime"] = extra_full_label(steps)
-    return evals
+    """The full regime at each ``--extra-full-steps`` budget, relabelled ``full-<N>k``."""
+    out = []
+    for steps in args.extra_full_steps:
+        dirs = ensure_trained(runs / f"steps{steps}", env, "full", args.seeds, steps)
+        evals = ensure_evaluated(dirs, modes, args.episodes, args.rt_episodes, args.reeval)
+        for ev in evals:
+            ev["config"]["regime"] = extra_full_label(steps)
+        out += evals
+    return out
 
 
 SCHEDULED_ROWS = {  # plan credit: (row label, run folder prefix, budget argument)
@@ -145,14 +145,14 @@ def extra_rows(runs: Path, args: argparse.Namespace, modes: tuple[str, ...],
     """The optional extra rows (``full-<N>k``, ``full-sched``, ``full-sched-whole``) of
     ``env``: their evaluations and labels."""
     evals = extra_full(runs, args, modes, env) + scheduled_full(runs, args, modes, env)
-    labels = [extra_full_label(args.extra_full_steps)] if args.extra_full_steps else []
+    labels = [extra_full_label(steps) for steps in args.extra_full_steps]
     return evals, labels + [label for _, label, _, _ in _scheduled_rows(args)]
 
 
 def extra_rows_note(args: argparse.Namespace) -> str:
     """What the extra rows are, for a table's caption ("" without any)."""
-    note = (f" ({extra_full_label(args.extra_full_steps)}: full at {args.extra_full_steps} "
-            "steps)" if args.extra_full_steps else "")
+    note = "".join(f" ({extra_full_label(steps)}: full at {steps} steps)"
+                   for steps in args.extra_full_steps)
     credit_words = {"acted": "crediting the entries that acted",
                     "whole": "crediting whole plans"}
     for credit, label, _, steps in _scheduled_rows(args):
