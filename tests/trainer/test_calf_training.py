@@ -142,9 +142,12 @@ def test_training_continues_from_a_run_with_its_own_regime(tmp_path) -> None:
     # two rollouts: the learning rate anneals to 0 by the last one's update
     more = TrainConfig(env="cartpole", regime="full", seed=0, steps=128, n_envs=1,
                        hyperparameters={"n_steps": 64}, init_from=str(tmp_path / "first"))
-    train(more, tmp_path / "more", progress=False)
+    train(more, tmp_path / "more", progress=False, checkpoint_every=64)
     saved = json.loads((tmp_path / "more" / "config.json").read_text())
     assert saved["steps"] == 192 and saved["initial_steps"] == 64
+    # checkpoints are named, like the config, by the steps of both runs
+    assert sorted(p.name for p in (tmp_path / "more" / "checkpoints").iterdir()) == [
+        "steps128", "steps192"]
     assert load_config(tmp_path / "more").init_from == str(tmp_path / "first")
 
     from stable_baselines3 import PPO

@@ -263,7 +263,8 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
     callbacks = [_progress_callback(cfg.steps, label)] if progress else []
     if checkpoint_every > 0:
         callbacks.append(_checkpoint_callback(
-            checkpoint_every, lambda m, n: save(m, n, out / "checkpoints" / f"steps{n}")))
+            checkpoint_every,
+            lambda m, n: save(m, n, out / "checkpoints" / f"steps{initial_steps + n}")))
     model.learn(cfg.steps, callback=CallbackList(callbacks))
     save(model, cfg.steps, out)
     venv.close()
