@@ -38,6 +38,7 @@ def run_label(run: Path) -> str:
 
 def measure(run: Path, episodes: int) -> dict[str, dict[str, float]]:
     """Success rate and mean return per (actions, mode) for one run."""
+    label = run_label(run)
     cfg = load_config(run)
     spec = env_spec(cfg.env)
     out: dict[str, dict[str, float]] = {}
@@ -49,7 +50,7 @@ def measure(run: Path, episodes: int) -> dict[str, dict[str, float]]:
             summary = res.summary()
             out[f"{actions}/{mode}"] = {"success": summary["success"],
                                         "return": summary["return"]}
-            print(f"  {run_label(run)} {actions} {mode}: success {summary['success']:.2f} "
+            print(f"  {label} {actions} {mode}: success {summary['success']:.2f} "
                   f"({time.monotonic() - t0:.0f} s)", flush=True)
     return out
 

@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--raw-age", action="store_true",
                    help="give the policy the continuous observation age, not whole periods")
-    p.add_argument("--actions", choices=("greedy", "sampled"), default=None,
+    from trainer.calf.policy import ACTION_CHOICES
+
+    p.add_argument("--actions", choices=ACTION_CHOICES, default=None,
                    help="how actions are picked (default: the environment's)")
     args = p.parse_args(argv)
     asyncio.run(_serve(args.run_dir, args.transport, not args.raw_age, args.host,

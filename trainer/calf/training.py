@@ -246,8 +246,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
     else:
         model = algo_class(*args, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
-    algo = ("RecurrentPPO" if spec.recurrent else "PlanPPO" if cfg.credits_acted_entries
-            else "PPO")
+    algo = algo_class.__name__
     t0 = time.monotonic()
 
     def save(trained: Any, steps: int, where: Path) -> None:
