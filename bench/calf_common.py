@@ -169,6 +169,30 @@ def extra_rows_record(args: argparse.Namespace) -> dict[str, Any]:
                           "plan_length": args.plan_length}}
 
 
+def gap_findings(summary: dict[str, Any], env: str, rows: list[str], metric: str = "return",
+                 scale: float = 1.0, unit: str = "") -> list[str]:
+    """One line per Wi-Fi-degraded mode and row: its gap against the baseline's, how many times
+    smaller, and a paired t-test across seeds of ``metric`` (shown x ``scale``)."""
+    from trainer.calf.evaluate import compare_regimes
+
+    lines: list[str] = []
+    if f"{env}/baseline" not in summary:
+        return lines
+    for mode in ("sim-degraded", "rt-wifi-degraded"):
+        base = summary[f"{env}/baseline"]["modes"][mode]
+        for name in rows:
+            row = summary[f"{env}/{name}"]["modes"][mode]
+            t = compare_regimes(row["per_seed"], base["per_seed"])
+            reduction = (f"reduction {base['gap_mean'] / row['gap_mean']:.2f}x"
+                         if row["gap_mean"] > 0 else "gap closed")
+            test = f"paired t={t['t']:.2f}, p={t['p']:.3g}" if t else "no paired test"
+            lines.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs {name} "
+                         f"{100 * row['gap_mean']:.0f}% ({reduction}); {name} vs baseline {metric} "
+                         f"{row['mean'] * scale:.0f}{unit} vs {base['mean'] * scale:.0f}{unit}, "
+                         f"{test}")
+    return lines
+
+
 def episodes_note(summary: dict[str, Any]) -> str:
     """Episodes per seed in each mode, as evaluated (e.g. real-time modes extended later)."""
     from trainer.calf.report import MODE_LABELS

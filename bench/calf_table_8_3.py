@@ -22,11 +22,12 @@ from calf_common import (  # noqa: E402
     extra_rows,
     extra_rows_note,
     extra_rows_record,
+    gap_findings,
     parser,
     write,
 )
 
-from trainer.calf.evaluate import MODES, compare_regimes  # noqa: E402
+from trainer.calf.evaluate import MODES  # noqa: E402
 from trainer.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
 
 REGIMES = ("baseline", "delay-only", "full")
@@ -50,18 +51,7 @@ def main() -> int:
     thesis = "\n".join(["| regime | Sim-Clean | Sim+Net | Real-Eth | Wi-Fi-N | Wi-Fi-D |",
                         "|---|---|---|---|---|---|"]
                        + [f"| {r} | " + " | ".join(map(str, v)) + " |" for r, v in THESIS.items()])
-    findings = []
-    for mode in ("sim-degraded", "rt-wifi-degraded"):
-        base = summary["cartpole/baseline"]["modes"][mode]
-        for name in fulls:
-            full = summary[f"cartpole/{name}"]["modes"][mode]
-            t = compare_regimes(full["per_seed"], base["per_seed"])
-            reduction = (f"reduction {base['gap_mean'] / full['gap_mean']:.2f}x"
-                         if full["gap_mean"] > 0 else "gap closed")
-            test = f"paired t={t['t']:.2f}, p={t['p']:.3g}" if t else "no paired test"
-            findings.append(f"- {mode}: gap baseline {100 * base['gap_mean']:.0f}% vs {name} "
-                            f"{100 * full['gap_mean']:.0f}% ({reduction}); {name} vs "
-                            f"baseline return {full['mean']:.0f} vs {base['mean']:.0f}, {test}")
+    findings = gap_findings(summary, "cartpole", fulls)
     extra = extra_rows_note(args)
     md = "\n\n".join([
         f"CartPole return, mean ± std over seeds {args.seeds}; {args.steps} training steps per "

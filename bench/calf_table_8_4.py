@@ -24,6 +24,7 @@ from calf_common import (  # noqa: E402
     extra_rows,
     extra_rows_note,
     extra_rows_record,
+    gap_findings,
     parser,
     write,
 )
@@ -48,7 +49,8 @@ def main() -> int:
     for regime in args.regimes:
         dirs = ensure_trained(runs, args.env, regime, args.seeds, args.steps)
         evals += ensure_evaluated(dirs, MODES, args.episodes, args.rt_episodes, args.reeval)
-    evals += extra_rows(runs, args, MODES, args.env)[0]
+    more, extra_labels = extra_rows(runs, args, MODES, args.env)
+    evals += more
     success = summarise(evals, "success")
     returns = summarise(evals, "return")
     modes = list(MODES)
@@ -59,8 +61,11 @@ def main() -> int:
                           for r, v in THESIS.items()])
     md = "\n\n".join([
         f"{args.env} success rate, mean ± std over seeds {args.seeds}; {args.steps} training "
-        f"steps per seed{extra_rows_note(args)}; actions {actions}. {episodes_note(success)}",
-        markdown_table(success, modes, 100, "%"),
+        f"steps per seed{extra_rows_note(args)}; actions {actions}. {episodes_note(success)} "
+        "Gap = (Sim-Clean - Wi-Fi-D) / Sim-Clean.",
+        markdown_table(success, modes, 100, "%", gap_mode="rt-wifi-degraded"),
+        "\n".join(gap_findings(success, args.env, [r for r in args.regimes if r != "baseline"]
+                               + extra_labels, "success", 100, "%")),
         "Return (MiniGrid's 1 - 0.9 x steps / limit on success, else 0):",
         markdown_table(returns, modes, digits=2),
         "End-to-end latency p50 / p95 (median over seeds):", latency_table(success, modes),
