@@ -12,10 +12,11 @@ from typing import Any
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def parser(doc: str, steps: int, rt_episodes: int) -> argparse.ArgumentParser:
+def parser(doc: str, steps: int, rt_episodes: int,
+           seeds: tuple[int, ...] = (0, 1, 2)) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=doc)
     p.add_argument("--runs", default="/tmp/calf_runs", help="where trained policies live")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--seeds", type=int, nargs="+", default=list(seeds))
     p.add_argument("--steps", type=int, default=steps, help="training steps per seed")
     p.add_argument("--episodes", type=int, default=50, help="virtual-clock episodes per mode")
     p.add_argument("--rt-episodes", type=int, default=rt_episodes,

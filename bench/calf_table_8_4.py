@@ -37,12 +37,10 @@ THESIS = {"baseline": (94, 76, 73, 61, 44), "delay-only": (91, 87, 84, 77, 64),
 
 
 def main() -> int:
-    p = parser(__doc__, steps=200_000, rt_episodes=2)
+    p = parser(__doc__, steps=200_000, rt_episodes=2, seeds=(0,))
     p.add_argument("--regimes", nargs="+", default=["baseline", "full"])
     p.add_argument("--env", default="doorkey", help="doorkey (8x8) or doorkey-5x5")
     args = p.parse_args()
-    if args.seeds == [0, 1, 2]:
-        args.seeds = [0]
     runs = Path(args.runs)
     WAIT["enabled"] = args.wait
     evals = []

@@ -311,23 +311,22 @@ def find_runs(root: Path) -> list[Path]:
 
 def gap_stats(clean: list[float], mode: list[float]) -> dict[str, float]:
     """Sim-to-real gap per seed, (clean - mode) / clean, its mean, and the paired t-test."""
-    from scipy.stats import ttest_rel
-
     c, m = np.asarray(clean, float), np.asarray(mode, float)
     safe = np.where(c == 0, 1.0, c)
     gaps = np.where(c == 0, 0.0, (c - m) / safe)
-    out = {"gap_mean": float(np.mean(gaps)), "gap_std": float(np.std(gaps))}
-    if len(c) >= 2 and np.std(c - m) > 1e-9 * max(1.0, float(np.abs(c).max())):
-        t = ttest_rel(c, m)
-        out |= {"t": float(t.statistic), "p": float(t.pvalue)}
-    return out
+    return {"gap_mean": float(np.mean(gaps)), "gap_std": float(np.std(gaps))} | \
+        compare_regimes(clean, mode)
 
 
 def compare_regimes(a: list[float], b: list[float]) -> dict[str, float]:
-    """Paired t-test of two regimes' per-seed numbers (same seeds)."""
+    """Paired t-test of two regimes' per-seed numbers (same seeds): ``{"t", "p"}``, or ``{}``
+    with fewer than two seeds or when every seed differs by the same amount (t undefined)."""
     from scipy.stats import ttest_rel
 
-    if len(a) < 2 or np.std(np.subtract(a, b)) == 0:
+    diff = np.subtract(a, b, dtype=float)
+    # up to rounding: success rates such as 0.84 - 0.24 and 0.76 - 0.16 differ in the last bit
+    scale = max(1.0, float(np.abs(np.concatenate([a, b], dtype=float)).max()))
+    if len(diff) < 2 or np.ptp(diff) <= 1e-9 * scale:
         return {}
     t = ttest_rel(a, b)
     return {"t": float(t.statistic), "p": float(t.pvalue)}
