@@ -8,7 +8,16 @@ The byte layout is specified in docs/protocol.md.
 
 from .auth import Authenticator, KeyStore, auth_response, generate_key
 from .client import Connection, connect_tcp, connect_unix
-from .codecs import ActionKind, ActionValue, FeatureMap, Frame, Observation, PixelFormat
+from .codecs import (
+    ActionKind,
+    ActionValue,
+    FeatureMap,
+    Frame,
+    Observation,
+    ObservationKind,
+    PixelFormat,
+    Vector,
+)
 from .errors import ConnectionClosed, ErrorCode, ProtocolError, RemoteError
 from .framing import StreamDecoder, decode_datagram
 from .packets import (
@@ -53,6 +62,7 @@ __all__ = [
     "HelloStage",
     "KeyStore",
     "Observation",
+    "ObservationKind",
     "Packet",
     "PacketType",
     "PixelFormat",
@@ -63,6 +73,7 @@ __all__ = [
     "ServerSession",
     "StreamDecoder",
     "UdpServer",
+    "Vector",
     "auth_response",
     "connect_tcp",
     "connect_udp",

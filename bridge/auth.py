@@ -128,6 +128,10 @@ class Authenticator:
         expected = auth_response(key, nonce, device_id, version)
         return hmac.compare_digest(expected, response) and time.monotonic() <= deadline
 
+    def discard(self, nonce: bytes) -> None:
+        """Forget an unanswered nonce (its session ended before a valid response)."""
+        self._pending.pop(nonce, None)
+
     @property
     def pending(self) -> int:
         """Challenges issued and not yet answered."""

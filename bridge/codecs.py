@@ -1,4 +1,4 @@
-"""Payload codecs: observations (feature maps, raw frames) and actions.
+"""Payload codecs: observations (feature maps, raw frames, float vectors) and actions.
 
 Each codec turns a value into a small fixed head plus a flat byte view of its array,
 so a packet encoder can place both in one buffer with one copy. Decoding returns numpy
@@ -22,6 +22,7 @@ class ObservationKind(IntEnum):
 
     FEATURES = 1
     FRAME = 2
+    VECTOR = 3
 
 
 class PixelFormat(IntEnum):
@@ -68,7 +69,27 @@ class Frame:
     pixel_format: PixelFormat
 
 
-Observation = FeatureMap | Frame
+@dataclass(frozen=True, slots=True, eq=False)
+class Vector:
+    """A float vector (a state vector, a graph message): ``data`` is 1-D float32.
+
+    Any numeric input (bool, integer or floating point, any shape) is flattened in
+    C order and converted to float32 on construction, so ``Vector(x).data`` is always a
+    1-D float32 array; it is ``x`` itself when ``x`` already is one. Other dtypes
+    raise ProtocolError. The empty vector is allowed.
+    """
+
+    data: np.ndarray
+
+    def __post_init__(self) -> None:
+        array = np.asarray(self.data)
+        if array.dtype.kind not in "biuf":
+            raise ProtocolError(f"Vector dtype {array.dtype} is not numeric (bool, int, float)")
+        array = array.astype(np.float32, copy=False)
+        object.__setattr__(self, "data", array if array.ndim == 1 else array.reshape(-1))
+
+
+Observation = FeatureMap | Frame | Vector
 """What a DATA packet carries."""
 
 ActionValue = int | np.ndarray
@@ -80,6 +101,7 @@ _FRAME_HEAD = struct.Struct(">BHHB")  # kind, H, W, pixel format
 _DISCRETE = struct.Struct(">Bq")  # kind, value
 _VECTOR_HEAD = struct.Struct(">BI")  # kind, element count
 _U16_MAX = 0xFFFF
+_U32_MAX = 0xFFFFFFFF
 _INT64 = np.dtype(">i8")
 _FLOAT32 = np.dtype(">f4")
 
@@ -94,8 +116,20 @@ def _check_dims(what: str, names: str, shape: tuple[int, ...]) -> None:
             raise ProtocolError(f"{what} dimension {name}={size} exceeds {_U16_MAX}")
 
 
+def _encode_vector(body: Vector) -> tuple[bytes, memoryview]:
+    data = body.data
+    if data.dtype != np.float32 or data.ndim != 1:
+        raise ProtocolError(f"Vector data {data.dtype} {data.shape} is not a 1-D float32 array")
+    if data.size > _U32_MAX:
+        raise ProtocolError(f"Vector element count {data.size} exceeds {_U32_MAX}")
+    head = _VECTOR_HEAD.pack(ObservationKind.VECTOR, data.size)
+    return head, _flat_bytes(data.astype(_FLOAT32, copy=False))
+
+
 def encode_observation(body: Observation) -> tuple[bytes, memoryview]:
-    """Split an observation into its wire head and a flat view of its pixels."""
+    """Split an observation into its wire head and a flat view of its elements."""
+    if type(body) is Vector:
+        return _encode_vector(body)
     data = body.data
     if data.dtype != np.uint8:
         raise ProtocolError(f"{type(body).__name__} dtype {data.dtype} is not uint8")
@@ -116,7 +150,9 @@ def encode_observation(body: Observation) -> tuple[bytes, memoryview]:
         _check_dims("Frame", "HW", data.shape)
         head = _FRAME_HEAD.pack(ObservationKind.FRAME, data.shape[0], data.shape[1], fmt)
         return head, _flat_bytes(data)
-    raise ProtocolError(f"observation type {type(body).__name__} is not FeatureMap or Frame")
+    raise ProtocolError(
+        f"observation type {type(body).__name__} is not FeatureMap, Frame or Vector"
+    )
 
 
 def _require_exact(what: str, have: int, need: int) -> None:
@@ -130,7 +166,11 @@ def _require_head(what: str, have: int, head: struct.Struct) -> None:
 
 
 def decode_observation(buf: bytes | memoryview, offset: int) -> Observation:
-    """Decode the observation that fills ``buf[offset:]``; uint8 arrays view ``buf``."""
+    """Decode the observation that fills ``buf[offset:]``.
+
+    uint8 arrays (FEATURES, FRAME) view ``buf``; a VECTOR is copied into a native float32
+    array, bit for bit (NaN payloads and infinities included).
+    """
     remaining = len(buf) - offset
     _require_head("observation", remaining, _KIND)
     (kind,) = _KIND.unpack_from(buf, offset)
@@ -154,7 +194,13 @@ def decode_observation(buf: bytes | memoryview, offset: int) -> Observation:
         start = offset + _FRAME_HEAD.size
         data = np.frombuffer(buf, np.uint8, count, start).reshape(h, w, fmt.channels)
         return Frame(data, fmt)
-    raise ProtocolError(f"observation kind {kind} is not one of 1..2")
+    if kind == ObservationKind.VECTOR:
+        _require_head("VECTOR body", remaining, _VECTOR_HEAD)
+        count = _VECTOR_HEAD.unpack_from(buf, offset)[1]
+        _require_exact("VECTOR data", remaining - _VECTOR_HEAD.size, count * _FLOAT32.itemsize)
+        start = offset + _VECTOR_HEAD.size
+        return Vector(np.frombuffer(buf, _FLOAT32, count, start).astype(np.float32))
+    raise ProtocolError(f"observation kind {kind} is not one of 1..3")
 
 
 def encode_action(value: ActionValue) -> tuple[bytes, memoryview | bytes]:

@@ -148,6 +148,9 @@ _ERROR_HEAD = struct.Struct(">H")  # code
 _NO_FIELDS = struct.Struct(">")
 _SHORT_TEXT_MAX = 0xFF
 
+HELLO_MAX_PAYLOAD = _HELLO_HEAD.size + _SHORT_TEXT_MAX + _U8.size + _SHORT_TEXT_MAX
+"""Largest legal HELLO payload (515 bytes): a 255-byte device id and a 255-byte token."""
+
 
 def _allocate(ptype: PacketType, payload_len: int, max_payload: int) -> bytearray:
     if payload_len > max_payload:
@@ -348,15 +351,20 @@ _DECODERS: dict[int, Callable[[bytes | memoryview], Packet]] = {
 }
 
 
-def check_header(ptype: int, length: int, max_payload: int) -> None:
-    """Reject a header whose type is unknown or whose length exceeds ``max_payload``."""
+def check_header(
+    ptype: int, length: int, max_payload: int, limit_name: str = "max_payload"
+) -> None:
+    """Reject a header whose type is unknown or whose length exceeds ``max_payload``.
+
+    ``limit_name`` names the limit in the error message.
+    """
     if ptype not in _DECODERS:
         raise ProtocolError(
             f"packet type {ptype} is not one of 1..{len(_DECODERS)}", ErrorCode.UNKNOWN_TYPE
         )
     if length > max_payload:
         raise ProtocolError(
-            f"payload length {length} exceeds max_payload {max_payload}", ErrorCode.OVERSIZED
+            f"payload length {length} exceeds {limit_name} {max_payload}", ErrorCode.OVERSIZED
         )
 
 

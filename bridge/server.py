@@ -99,10 +99,18 @@ class Server:
 class _StreamServerProtocol(asyncio.Protocol):
     def __init__(self, server: Server) -> None:
         self._server = server
-        self._decoder = StreamDecoder(server.options.max_payload)
+        options = server.options
+        self._decoder = StreamDecoder(options.max_payload)
+        # Until ACCEPT only HELLOs are legal, so a small limit keeps unauthenticated peers
+        # from making the server buffer large payloads.
+        self._full_limit = options.handshake_payload_limit == options.max_payload
+        if not self._full_limit:
+            self._decoder.set_limit(options.max_handshake_payload, "max_handshake_payload")
         self._pause_reasons: set[str] = set()
         self._lingering = False
         self._linger_timer: asyncio.TimerHandle | None = None
+        self._stall_timer: asyncio.TimerHandle | None = None
+        self._last_byte_ns = 0
         self.transport: asyncio.Transport
         self._session: ServerSession
 
@@ -127,6 +135,34 @@ class _StreamServerProtocol(asyncio.Protocol):
             session.handle(packet, t_recv_ns)
             if session.closed:
                 return
+        if not self._full_limit and session.authenticated:
+            self._full_limit = True
+            self._decoder.set_limit(self._server.options.max_payload)
+        if self._decoder.pending:
+            self._last_byte_ns = t_recv_ns
+            timeout = self._server.options.packet_timeout
+            if self._stall_timer is None and timeout is not None:
+                loop = asyncio.get_running_loop()
+                self._stall_timer = loop.call_later(timeout, self._stall_check)
+
+    def _stall_check(self) -> None:
+        # One timer per stall, re-armed for the remainder instead of reset on every chunk.
+        self._stall_timer = None
+        pending = self._decoder.pending
+        if not pending or self._lingering or self._session.closed:
+            return
+        timeout = self._server.options.packet_timeout
+        assert timeout is not None
+        stalled = (time.monotonic_ns() - self._last_byte_ns) / 1e9
+        if stalled >= timeout:
+            self._session.fail(
+                ErrorCode.TIMEOUT,
+                f"partial packet ({pending} bytes) stalled {stalled:.1f} s, "
+                f"exceeds packet_timeout {timeout} s",
+            )
+        else:
+            loop = asyncio.get_running_loop()
+            self._stall_timer = loop.call_later(timeout - stalled, self._stall_check)
 
     def eof_received(self) -> bool:
         pending = self._decoder.pending
@@ -137,8 +173,9 @@ class _StreamServerProtocol(asyncio.Protocol):
         return False
 
     def connection_lost(self, exc: Exception | None) -> None:
-        if self._linger_timer is not None:
-            self._linger_timer.cancel()
+        for timer in (self._linger_timer, self._stall_timer):
+            if timer is not None:
+                timer.cancel()
         self._session.connection_lost()
         self._server._forget(self._session)
 

@@ -18,6 +18,7 @@ from .auth import Authenticator
 from .codecs import ActionValue
 from .errors import ErrorCode, ProtocolError
 from .packets import (
+    HELLO_MAX_PAYLOAD,
     MAX_PAYLOAD,
     PROTOCOL_VERSION,
     Action,
@@ -43,14 +44,27 @@ ControlHandler = Callable[["ServerSession", Control], "Packet | None | Awaitable
 """Handles one CONTROL packet and may return a packet to send back; may be async."""
 
 
+HANDSHAKE_MAX_PAYLOAD = 1024
+"""Default limit on any payload read before a session is authenticated."""
+
+
 @dataclass(frozen=True)
 class ServerOptions:
     """Per-session limits shared by every transport's server."""
 
     max_payload: int = MAX_PAYLOAD
     """Largest payload accepted from a peer (at most MAX_PAYLOAD)."""
+    max_handshake_payload: int = HANDSHAKE_MAX_PAYLOAD
+    """Largest payload accepted before ACCEPT (at least HELLO_MAX_PAYLOAD, 515 bytes).
+
+    A longer header is refused with ERROR(OVERSIZED) before any of its payload is read,
+    so an unauthenticated peer cannot make the server buffer more than this.
+    """
     handshake_timeout: float = 10.0
     """Seconds a peer has to complete authentication."""
+    packet_timeout: float | None = 10.0
+    """Seconds a stream may hold a partial packet without sending another byte (None: no
+    limit); then the peer gets ERROR(TIMEOUT)."""
     idle_timeout: float | None = None
     """Seconds without any packet from an authenticated peer before it is dropped."""
     max_inflight: int = 64
@@ -59,6 +73,26 @@ class ServerOptions:
     """Receives CONTROL packets; without one they are ignored."""
     on_session_closed: Callable[[ServerSession], None] | None = None
     """Called once when a session ends, so handlers can drop per-session state."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.max_payload <= MAX_PAYLOAD:
+            raise ValueError(f"max_payload {self.max_payload} is not in 1..{MAX_PAYLOAD}")
+        if not HELLO_MAX_PAYLOAD <= self.max_handshake_payload <= MAX_PAYLOAD:
+            raise ValueError(
+                f"max_handshake_payload {self.max_handshake_payload} is not in "
+                f"{HELLO_MAX_PAYLOAD}..{MAX_PAYLOAD}"
+            )
+        for name in ("handshake_timeout", "packet_timeout", "idle_timeout"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} {value} is not a positive number of seconds")
+        if self.max_inflight < 1:
+            raise ValueError(f"max_inflight {self.max_inflight} is less than 1")
+
+    @property
+    def handshake_payload_limit(self) -> int:
+        """The payload limit in force until a session is authenticated."""
+        return min(self.max_payload, self.max_handshake_payload)
 
 
 DEFAULT_OPTIONS = ServerOptions()
@@ -162,6 +196,13 @@ class ServerSession:
                 self._end()
             else:
                 self.fail(ErrorCode.UNEXPECTED_PACKET, f"{_describe(packet)} after authentication")
+        elif self._state == _State.CLOSED:
+            return
+        elif kind is not Hello:
+            self.fail(
+                ErrorCode.UNEXPECTED_PACKET,
+                f"{_describe(packet)} before authentication: only HELLO is allowed until ACCEPT",
+            )
         elif self._state == _State.AWAIT_HELLO:
             self._on_client_hello(packet)
         elif self._state == _State.AWAIT_RESPONSE:
@@ -172,11 +213,7 @@ class ServerSession:
             self.fail(ErrorCode.UNEXPECTED_PACKET, f"expected HELLO, got {_describe(packet)}")
             return
         if packet.version != PROTOCOL_VERSION:
-            self.fail(
-                ErrorCode.UNSUPPORTED_VERSION,
-                f"protocol version {packet.version} is not supported (server speaks "
-                f"{PROTOCOL_VERSION})",
-            )
+            self._unsupported_version(packet.version)
             return
         self.device_id = packet.device_id
         if self._authenticator is None:
@@ -186,6 +223,12 @@ class ServerSession:
         self._state = _State.AWAIT_RESPONSE
         self.send(Hello(HelloStage.CHALLENGE, packet.device_id, self._nonce))
 
+    def _unsupported_version(self, version: int) -> None:
+        self.fail(
+            ErrorCode.UNSUPPORTED_VERSION,
+            f"protocol version {version} is not supported (server speaks {PROTOCOL_VERSION})",
+        )
+
     def _on_response(self, packet: Packet) -> None:
         if type(packet) is not Hello or packet.stage != HelloStage.RESPONSE:
             self.fail(
@@ -193,6 +236,9 @@ class ServerSession:
             )
             return
         assert self._authenticator is not None and self.device_id is not None
+        if packet.version != PROTOCOL_VERSION:
+            self._unsupported_version(packet.version)
+            return
         if packet.device_id != self.device_id or not self._authenticator.verify(
             self._nonce, self.device_id, packet.version, packet.token
         ):
@@ -305,6 +351,8 @@ class ServerSession:
     def _end(self, close_transport: bool = True) -> None:
         if self._state == _State.CLOSED:
             return
+        if self._state == _State.AWAIT_RESPONSE and self._authenticator is not None:
+            self._authenticator.discard(self._nonce)
         self._state = _State.CLOSED
         self._cancel_timer()
         current = asyncio.current_task(self._loop)

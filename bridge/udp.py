@@ -87,8 +87,15 @@ class UdpServer:
     def _datagram_received(self, datagram: bytes, addr: Address) -> None:
         t_recv_ns = time.monotonic_ns()
         session = self._sessions.get(addr)
+        options = self.options
         try:
-            packet = decode_datagram(datagram, self.options.max_payload)
+            if session is not None and session.authenticated:
+                packet = decode_datagram(datagram, options.max_payload)
+            elif options.max_handshake_payload < options.max_payload:
+                limit = options.max_handshake_payload
+                packet = decode_datagram(datagram, limit, "max_handshake_payload")
+            else:
+                packet = decode_datagram(datagram, options.max_payload)
         except ProtocolError as exc:
             (session or self._open(addr)).fail(exc.code, str(exc))
             return

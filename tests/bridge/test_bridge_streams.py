@@ -205,7 +205,7 @@ def _header(ptype: int, length: int) -> bytes:
     ("handshake", "payload", "code", "message"),
     [
         (
-            False,
+            True,
             _header(2, 5000),
             ErrorCode.OVERSIZED,
             "payload length 5000 exceeds max_payload 4096",
