@@ -1,13 +1,19 @@
 """Device encoder benchmark: the GL executor on this machine's driver vs torch CPU vs the numpy
 reference, the executor's own overhead, and the cost model's Pi Zero 2 W prediction.
 
-    .venv/bin/python -m bench.device_encoder [--repeats N]
+    .venv/bin/python -m bench.device_encoder [--repeats N] [--before] [--sizes 84 400]
+
+With `--before`, each configuration also runs the earlier shader formulation (the byte scale of
+the per-sample rounding as a compile-time constant, `rounding="constant-scale"`), labelled
+"before", interleaved frame by frame with the current one so both see the same machine load.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -22,6 +28,9 @@ from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
 from trainer.miniconv import MiniConvEncoder
+from trainer.parity import compare, torch_encode
+
+FORMULATIONS = {"after": "uniform-scale", "before": "constant-scale"}
 
 
 def hand_loop(ex: GLExecutor):
@@ -33,6 +42,7 @@ def hand_loop(ex: GLExecutor):
     out_fbo = ex.fbos[ex._out_tex]
     h, w, _ = ex._atlas.shape
     buf = np.empty((h, w, 4), np.uint8)
+    ex.bind_quad()
 
     def frame() -> None:
         for fbo, (x, y, vw, vh), program, textures in draws:
@@ -49,81 +59,139 @@ def hand_loop(ex: GLExecutor):
     return frame
 
 
-def bench_config(ctx: EGLContext, preset: str, size: int, repeats: int) -> dict:
+def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int,
+                        warmup: int = 3) -> dict[str, float]:
+    """Median wall time of each function, calling them in turn so they share the load."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            samples[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(s) for name, s in samples.items()}
+
+
+def per_pass_ms(ex: GLExecutor, repeats: int) -> list[float]:
+    """Median GPU time of each layer pass (glFinish after each)."""
+    runs = []
+    for _ in range(repeats):
+        timings: list[float] = []
+        ex.run_layers(timings)
+        runs.append(timings)
+    return [statistics.median(c) * 1e3 for c in zip(*runs, strict=True)]
+
+
+def bench_config(ctx: EGLContext, preset: str, size: int, repeats: int,
+                 labels: list[str]) -> list[dict]:
     rng = np.random.default_rng(0)
     spec = get_preset(preset).with_input(size, size)
     weights = random_weights(spec, rng)
-    bundle = compile_encoder(spec, weights, "llvmpipe")
-    obs = rng.integers(0, 256, (size, size, 9), np.uint8)
+    bundles = {label: compile_encoder(spec, weights, "llvmpipe", FORMULATIONS[label])
+               for label in labels}
+    stacks = rng.integers(0, 256, (4, size, size, 9), np.uint8)
     frames = [rng.integers(0, 256, (size, size, 4), np.uint8) for _ in range(4)]
-    ex = GLExecutor(bundle, context=ctx)
+    executors = {label: GLExecutor(b, context=ctx) for label, b in bundles.items()}
     ref = NumpyExecutor(spec, weights)
     enc = MiniConvEncoder(spec).eval()
     enc.load_weights(weights)
-    x = torch.from_numpy(obs).permute(2, 0, 1)[None].float() / 255.0
+    x = torch.from_numpy(stacks[0]).permute(2, 0, 1)[None].float() / 255.0
 
-    i = [0]
+    # Parity on the same stacks: each formulation vs the numpy reference and vs torch.
+    want = np.stack([ref.encode_stack(s) for s in stacks])
+    with torch.no_grad():
+        want_torch = torch_encode(enc, stacks)
+    parity = {}
+    for label, ex in executors.items():
+        got = np.stack([ex.encode_stack(s) for s in stacks])
+        parity[label] = (compare(got, want), compare(got, want_torch))
 
-    def gl_frame() -> None:
-        i[0] += 1
-        ex.push_frame(frames[i[0] % 4])
+    counters = dict.fromkeys(executors, 0)
 
-    t_gl = median_seconds(gl_frame, repeats)
-    ex.upload_stack(obs)
-    t_exec_layers = median_seconds(lambda: (ex.run_layers(), ex.read_features()), repeats)
-    t_hand_layers = median_seconds(hand_loop(ex), repeats)
+    def frame_fn(label: str) -> Callable[[], object]:
+        ex = executors[label]
+
+        def push() -> None:
+            counters[label] += 1
+            ex.push_frame(frames[counters[label] % 4])
+        return push
+
+    t_gl = interleaved_medians({label: frame_fn(label) for label in executors}, repeats)
     with torch.no_grad():
         t_torch = median_seconds(lambda: enc.encode_uint8(x), repeats)
-    t_numpy = median_seconds(lambda: ref.encode_stack(obs), max(5, repeats // 4))
-    # Per-pass GPU time (glFinish after each pass) against the texel-samples it performs.
-    per_pass = []
-    for _ in range(max(5, repeats // 4)):
-        timings: list[float] = []
-        ex.run_layers(timings)
-        per_pass.append(timings)
-    pass_ms = [statistics.median(c) * 1e3 for c in zip(*per_pass, strict=True)]
-    texel_samples = [p["viewport"][2] * p["viewport"][3] * p["samples"]
-                     for p in bundle.passes[1:]]
-    ex.close()
-    # Executor overhead: the same pass structure with shaders that do nothing on 1x1 viewports.
-    null = GLExecutor(bundle, context=ctx, null_passes=True)
-    t_null = median_seconds(lambda: null.run_layers(), repeats)
-    null.close()
-    n_passes = len(bundle.passes) - 1
-    cost_pi = frame_cost(compile_encoder(spec, weights, "llvmpipe"), get_profile("pi-zero-2w"))
-    slope = float(np.polyfit(texel_samples, pass_ms, 1)[0]) * 1e6  # ns per texel-sample
-    return {
-        "encoder": preset, "input": f"{size}x{size}x9", "passes": n_passes, "macs": spec.macs,
-        "gl_fps": 1 / t_gl, "torch_fps": 1 / t_torch, "numpy_fps": 1 / t_numpy,
-        "gl_over_torch": t_torch / t_gl,
-        "executor_layers_ms": t_exec_layers * 1e3, "hand_loop_layers_ms": t_hand_layers * 1e3,
-        "executor_vs_hand_loop": t_hand_layers / t_exec_layers,
-        "python_overhead_ms": t_null * 1e3, "fixed_cost_per_pass_ms": t_null * 1e3 / n_passes,
-        "achieved_macs_per_s": spec.macs / t_gl,
-        "pass_ms": pass_ms, "pass_texel_samples": texel_samples,
-        "ns_per_texel_sample": slope,
-        "pi_zero_2w_predicted_ms": cost_pi.predicted_seconds * 1e3,
-        "pi_zero_2w_predicted_fps": 1 / cost_pi.predicted_seconds,
-    }
+    t_numpy = median_seconds(lambda: ref.encode_stack(stacks[0]), max(5, repeats // 4))
+    n_passes = len(bundles[labels[0]].passes) - 1
+    cost_pi = frame_cost(bundles[labels[0]], get_profile("pi-zero-2w"))
+    rows = []
+    for label, ex in executors.items():
+        ex.upload_stack(stacks[0])
+        t_layers = median_seconds(lambda ex=ex: (ex.run_layers(), ex.read_features()), repeats)
+        t_hand = median_seconds(hand_loop(ex), repeats)
+        pass_ms = per_pass_ms(ex, max(5, repeats // 4))
+        texel_samples = [p["viewport"][2] * p["viewport"][3] * p["samples"]
+                         for p in bundles[label].passes[1:]]
+        # Per texel-sample GPU time, fit over the passes (it includes the pass's MACs).
+        slope = float(np.polyfit(texel_samples, pass_ms, 1)[0]) * 1e6
+        ex.close()
+        # Executor overhead: the same passes with shaders that do nothing on 1x1 viewports.
+        null = GLExecutor(bundles[label], context=ctx, null_passes=True)
+        t_null = median_seconds(lambda null=null: null.run_layers(), repeats)
+        null.close()
+        vs_ref, vs_torch = parity[label]
+        rows.append({
+            "encoder": preset, "input": f"{size}x{size}x9", "shaders": label,
+            "rounding": FORMULATIONS[label], "passes": n_passes, "macs": spec.macs,
+            "gl_fps": 1 / t_gl[label], "torch_fps": 1 / t_torch, "numpy_fps": 1 / t_numpy,
+            "gl_over_torch": t_torch / t_gl[label],
+            "gl_over_before": t_gl["before"] / t_gl[label] if "before" in t_gl else None,
+            "exact_vs_numpy": vs_ref.exact_fraction, "max_diff_vs_numpy": vs_ref.max_difference,
+            "exact_vs_torch": vs_torch.exact_fraction, "max_diff_vs_torch": vs_torch.max_difference,
+            "parity_elements": vs_ref.elements,
+            "executor_layers_ms": t_layers * 1e3, "hand_loop_layers_ms": t_hand * 1e3,
+            "executor_vs_hand_loop": t_hand / t_layers,
+            "python_overhead_ms": t_null * 1e3, "fixed_cost_per_pass_ms": t_null * 1e3 / n_passes,
+            "achieved_macs_per_s": spec.macs / t_gl[label],
+            "pass_ms": pass_ms, "pass_texel_samples": texel_samples,
+            "ns_per_texel_sample": slope,
+            "pi_zero_2w_texel_samples": cost_pi.texel_samples,
+            "pi_zero_2w_sample_ns": cost_pi.sample_seconds * 1e9,
+            "pi_zero_2w_predicted_ms": cost_pi.predicted_seconds * 1e3,
+            "pi_zero_2w_predicted_fps": 1 / cost_pi.predicted_seconds,
+        })
+    return rows
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=40)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--sizes", type=int, nargs="+", default=[84, 400])
+    p.add_argument("--presets", nargs="+", default=["miniconv-4", "miniconv-16"])
+    p.add_argument("--before", action="store_true",
+                   help="also run the earlier shader formulation, labelled 'before'")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    labels = ["after", "before"] if args.before else ["after"]
     ctx = EGLContext(gles_major=2)
-    rows = [bench_config(ctx, preset, size, args.repeats)
-            for size in (84, 400) for preset in ("miniconv-4", "miniconv-16")]
+    rows = [row for size in args.sizes for preset in args.presets
+            for row in bench_config(ctx, preset, size, args.repeats, labels)]
     print(f"renderer: {ctx.describe()}")
-    print(table(["encoder", "input", "passes", "GL fps", "torch fps", "numpy fps", "GL/torch",
-                 "exec/hand loop", "overhead ms", "ms/pass fixed", "GMAC/s", "Pi 0 2W ms"],
-                [[r["encoder"], r["input"], r["passes"], r["gl_fps"], r["torch_fps"],
-                  r["numpy_fps"], f"{r['gl_over_torch']:.2f}",
-                  f"{r['executor_vs_hand_loop']:.2f}", f"{r['python_overhead_ms']:.3f}",
-                  f"{r['fixed_cost_per_pass_ms']:.3f}", f"{r['achieved_macs_per_s'] / 1e9:.2f}",
-                  f"{r['pi_zero_2w_predicted_ms']:.1f}"] for r in rows]))
+
+    def speedup(r: dict) -> str:
+        return "-" if r["gl_over_before"] is None else f"{r['gl_over_before']:.2f}"
+
+    print(table(["encoder", "input", "shaders", "passes", "GL fps", "GL / before", "torch fps",
+                 "numpy fps", "GL/torch", "exact vs numpy %", "exact vs torch %", "max diff",
+                 "ns/texel-sample", "exec/hand loop", "overhead ms", "Pi 0 2W ms"],
+                [[r["encoder"], r["input"], r["shaders"], r["passes"], r["gl_fps"], speedup(r),
+                  r["torch_fps"], r["numpy_fps"], f"{r['gl_over_torch']:.2f}",
+                  f"{r['exact_vs_numpy'] * 100:.3f}", f"{r['exact_vs_torch'] * 100:.3f}",
+                  max(r["max_diff_vs_numpy"], r["max_diff_vs_torch"]),
+                  f"{r['ns_per_texel_sample']:.2f}", f"{r['executor_vs_hand_loop']:.2f}",
+                  f"{r['python_overhead_ms']:.3f}", f"{r['pi_zero_2w_predicted_ms']:.1f}"]
+                 for r in rows]))
     _plot(rows)
     ctx.close()
     print(f"wrote {write_result('device_encoder', {'renderer': ctx.describe(), 'rows': rows})}")
@@ -138,12 +206,13 @@ def _plot(rows: list[dict]) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for r in rows:
         ax.scatter(np.array(r["pass_texel_samples"]) / 1e3, r["pass_ms"],
-                   label=f"{r['encoder']} {r['input']}")
+                   marker="o" if r["shaders"] == "after" else "x",
+                   label=f"{r['encoder']} {r['input']} ({r['shaders']})")
     ax.set_xlabel("texel samples per pass (thousands)")
     ax.set_ylabel("GPU time per pass (ms, llvmpipe)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(RESULTS / "device_encoder.png", dpi=120)
 

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-BUNDLE_SCHEMA_VERSION = 1
+# 2: the manifest's `uniforms` must be set on every pass (an executor reading only 1 would
+# leave them zero); 1 is still read, its passes need no uniforms.
+BUNDLE_SCHEMA_VERSION = 2
+READABLE_SCHEMA_VERSIONS = (1, 2)
 MANIFEST = "manifest.json"
 
 
@@ -70,9 +73,10 @@ class Bundle:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from None
         version = manifest.get("schema_version")
-        if version != BUNDLE_SCHEMA_VERSION:
+        if version not in READABLE_SCHEMA_VERSIONS:
+            known = ", ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
             raise ValueError(f"{path}: schema_version {version!r} is unknown; this version "
-                             f"reads {BUNDLE_SCHEMA_VERSION}")
+                             f"reads {known}")
         if manifest.get("content_hash") != content_hash(manifest):
             raise ValueError(f"{path}: content_hash does not match the manifest (edited?)")
         files: dict[str, bytes] = {}

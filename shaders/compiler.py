@@ -36,16 +36,23 @@ def _tensor_bytes(weights: dict[str, np.ndarray]) -> bytes:
 
 
 def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
-                    profile: DeviceProfile | str) -> Bundle:
-    """Compile a checked spec and its weights for `profile` into a bundle."""
+                    profile: DeviceProfile | str, rounding: str = "uniform-scale") -> Bundle:
+    """Compile a checked spec and its weights for `profile` into a bundle.
+
+    `rounding` picks how a sampled texel is rounded back to its byte (see `glsl.texel_bytes`):
+    "uniform-scale" (the default) or "constant-scale", the earlier and on llvmpipe slower
+    formulation of the same arithmetic, kept for side-by-side benchmarks.
+    """
     if isinstance(profile, str):
         profile = get_profile(profile)
+    glsl.check_rounding(rounding)
     spec.check_budget(profile)
     weights = check_weights(spec, weights)
     dialect = glsl.Dialect(profile.glsl_version)
     files: dict[str, bytes] = {
         VERTEX_SHADER: dialect.vertex_shader().encode(),
-        PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width).encode(),
+        PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width,
+                                                rounding).encode(),
         WEIGHTS_FILE: _tensor_bytes(weights),
     }
     stack = [f"stack{i}" for i in range(spec.frame_stack)]
@@ -69,11 +76,11 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
             x_offset = t * g.out_width if last else 0
             if isinstance(g.layer, ConvLayer):
                 w, b = (weights[n] for n in weight_names(g.index))
-                source = glsl.conv_pass(dialect, g, t, w, b, x_offset)
+                source = glsl.conv_pass(dialect, g, t, w, b, x_offset, rounding)
                 pass_inputs = inputs
                 macs = g.macs // g.out_textures
             else:
-                source = glsl.pool_pass(dialect, g, x_offset)
+                source = glsl.pool_pass(dialect, g, x_offset, rounding)
                 pass_inputs = [inputs[t]]
                 macs = 0
             name = f"layer{g.index}_{g.layer.type}_out{t}"
@@ -100,6 +107,9 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
         "input": {"height": spec.height, "width": spec.width, "frame_stack": spec.frame_stack,
                   "channels_per_frame": spec.channels_per_frame, "frame_format": "RGBA8",
                   "preprocess": "nearest resize of a crop window (shaders.preprocess)"},
+        "rounding": rounding,
+        # Set by the executor on every pass's program that declares them.
+        "uniforms": glsl.uniforms(rounding),
         "vertex_shader": VERTEX_SHADER,
         "weights": WEIGHTS_FILE,
         "textures": textures,

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from shaders.bundle import Bundle
+from shaders.glsl import SAMPLE_OPS
 from shaders.profiles import DeviceProfile, get_profile
 
 BYTES_PER_TEXEL = 4
@@ -21,8 +22,12 @@ class PassCost:
     macs: int
 
     @property
+    def texel_samples(self) -> int:
+        return self.texels * self.samples
+
+    @property
     def bytes_read(self) -> int:
-        return self.texels * self.samples * BYTES_PER_TEXEL
+        return self.texel_samples * BYTES_PER_TEXEL
 
     @property
     def bytes_written(self) -> int:
@@ -42,6 +47,10 @@ class FrameCost:
         return sum(p.macs for p in self.passes)
 
     @property
+    def texel_samples(self) -> int:
+        return sum(p.texel_samples for p in self.passes)
+
+    @property
     def bytes_read(self) -> int:
         return sum(p.bytes_read for p in self.passes)
 
@@ -54,9 +63,17 @@ class FrameCost:
         return self.frame_height * self.frame_width * BYTES_PER_TEXEL
 
     @property
+    def sample_seconds(self) -> float:
+        """Assumed cost of one texel sample beyond its MACs: the shaders' byte recovery
+        (`glsl.SAMPLE_OPS` scalar operations) at the profile's MAC rate."""
+        return SAMPLE_OPS / self.profile.macs_per_second
+
+    @property
     def predicted_seconds(self) -> float:
-        """Assumed MAC rate plus a fixed cost per pass; an estimate, not a measurement."""
+        """MACs and per-sample work at the assumed rate plus a fixed cost per pass; an
+        estimate, not a measurement."""
         return self.macs / self.profile.macs_per_second \
+            + self.texel_samples * self.sample_seconds \
             + len(self.passes) * self.profile.pass_overhead_s
 
     def report(self) -> str:
@@ -73,8 +90,9 @@ class FrameCost:
             f"sent: {self.feature_bytes:,} feature-map bytes vs {self.raw_frame_bytes:,} for a raw "
             f"{self.frame_width}x{self.frame_height} RGBA frame ({ratio:.1f}x less)",
             f"predicted on {p.name}: {self.predicted_seconds * 1e3:.2f} ms/frame "
-            f"(assuming {p.macs_per_second / 1e6:.0f} M MAC/s and "
-            f"{p.pass_overhead_s * 1e3:.2f} ms per pass)",
+            f"(assuming {p.macs_per_second / 1e6:.0f} M MAC/s, "
+            f"{self.sample_seconds * 1e9:.1f} ns per texel sample for "
+            f"{self.texel_samples:,} samples and {p.pass_overhead_s * 1e3:.2f} ms per pass)",
         ]
         return "\n".join(lines)
 

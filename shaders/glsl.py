@@ -52,14 +52,42 @@ class Dialect:
                 "void main() {\n    gl_Position = vec4(a_position, 0.0, 1.0);\n}\n")
 
 
-def texel_bytes(d: Dialect) -> str:
+BYTE_SCALE_UNIFORM = "u_byte_scale"
+ROUNDINGS = ("uniform-scale", "constant-scale")
+# Scalar operations per texel sample spent recovering its byte: a vec4 multiply-add and a vec4
+# floor (the cost model's per-sample term).
+SAMPLE_OPS = 8
+
+
+def check_rounding(rounding: str) -> str:
+    """Return `rounding` if it names a known sample-rounding formulation, else raise."""
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"rounding = {rounding!r}: must be one of {', '.join(ROUNDINGS)}")
+    return rounding
+
+
+def texel_bytes(d: Dialect, rounding: str = "uniform-scale") -> str:
     """GLSL helper returning the exact bytes 0..255 of a texel.
 
-    Texture units may return unorm8 values with a few bits of error (llvmpipe's fixed-point
-    paths do); rounding recovers the stored byte exactly, so sampling precision never matters.
+    Texture units may return unorm8 values with a few bits of error (llvmpipe returns byte q
+    as 257q truncated to 11 significant bits, over 65536: up to 1/8 of a byte low); rounding
+    recovers the stored byte exactly, so sampling precision never matters. With
+    "uniform-scale" the 255 is the uniform `u_byte_scale` (the manifest's `uniforms` give its
+    value): the arithmetic, and so every byte, is the same as with the literal
+    ("constant-scale", the earlier formulation), but llvmpipe compiles a rounding fed by a
+    texel through compile-time-constant arithmetic into code about 6x slower per pass.
     """
-    return (f"vec4 texel_bytes(sampler2D s, vec2 uv) {{\n"
-            f"    return floor({d.texture}(s, uv) * 255.0 + 0.5);\n}}\n")
+    if check_rounding(rounding) == "uniform-scale":
+        decl, scale = f"uniform float {BYTE_SCALE_UNIFORM};\n", BYTE_SCALE_UNIFORM
+    else:
+        decl, scale = "", "255.0"
+    return (f"{decl}vec4 texel_bytes(sampler2D s, vec2 uv) {{\n"
+            f"    return floor({d.texture}(s, uv) * {scale} + 0.5);\n}}\n")
+
+
+def uniforms(rounding: str) -> dict[str, float]:
+    """Uniforms (name: value) the executor sets on every pass compiled with `rounding`."""
+    return {BYTE_SCALE_UNIFORM: 255.0} if check_rounding(rounding) == "uniform-scale" else {}
 
 
 STORE_RGBA8 = """vec4 store_rgba8(vec4 z) {
@@ -83,7 +111,7 @@ def _axis_masks(size: int, out_size: int, stride: int, pad: int, kernel: int) ->
 
 
 def conv_pass(d: Dialect, g: LayerGeometry, out_texture: int, weight: np.ndarray,
-              bias: np.ndarray, x_offset: int = 0) -> str:
+              bias: np.ndarray, x_offset: int = 0, rounding: str = "uniform-scale") -> str:
     """Fragment shader for output texture `out_texture` (channels 4t..4t+3) of a conv layer."""
     layer = g.layer
     assert isinstance(layer, ConvLayer)
@@ -96,7 +124,7 @@ def conv_pass(d: Dialect, g: LayerGeometry, out_texture: int, weight: np.ndarray
     lines += [f"uniform sampler2D u_in{j};\n" for j in range(g.in_textures)]
     lines.append(f"const vec2 IN_SIZE = {_vec2(g.in_width, g.in_height)};\n")
     lines.append(STORE_RGBA8)
-    lines.append(texel_bytes(d))
+    lines.append(texel_bytes(d, rounding))
     lines.append("float inside(float p, float size) {\n"
                  "    return step(0.0, p) * step(p, size - 1.0);\n}\n")
     lines.append("void main() {\n")
@@ -136,12 +164,14 @@ def conv_pass(d: Dialect, g: LayerGeometry, out_texture: int, weight: np.ndarray
     return "".join(lines)
 
 
-def pool_pass(d: Dialect, g: LayerGeometry, x_offset: int = 0) -> str:
+def pool_pass(d: Dialect, g: LayerGeometry, x_offset: int = 0,
+              rounding: str = "uniform-scale") -> str:
     """Fragment shader pooling one RGBA8 texture (bound as u_in0) with a k x k, stride-k window."""
     layer = g.layer
     assert isinstance(layer, PoolLayer)
     k, n = layer.kernel, layer.kernel * layer.kernel
-    lines = [d.header(), d.fragment_prologue(), "uniform sampler2D u_in0;\n", texel_bytes(d),
+    lines = [d.header(), d.fragment_prologue(), "uniform sampler2D u_in0;\n",
+             texel_bytes(d, rounding),
              f"const vec2 IN_SIZE = {_vec2(g.in_width, g.in_height)};\n", "void main() {\n",
              f"    vec2 o = floor(gl_FragCoord.xy) - {_vec2(x_offset, 0)};\n",
              f"    vec2 base = o * {float_literal(k)};\n"]
@@ -160,7 +190,8 @@ def pool_pass(d: Dialect, g: LayerGeometry, x_offset: int = 0) -> str:
     return "".join(lines)
 
 
-def preprocess_pass(d: Dialect, out_height: int, out_width: int) -> str:
+def preprocess_pass(d: Dialect, out_height: int, out_width: int,
+                    rounding: str = "uniform-scale") -> str:
     """Fragment shader of the preprocess step (see `shaders.preprocess` for the formula).
 
     Uniforms: u_frame (the captured frame), u_src_size (its width, height), u_crop (x, y, width,
@@ -170,7 +201,7 @@ def preprocess_pass(d: Dialect, out_height: int, out_width: int) -> str:
     return "".join([
         d.header(), d.fragment_prologue(),
         "uniform sampler2D u_frame;\nuniform vec2 u_src_size;\nuniform vec4 u_crop;\n",
-        texel_bytes(d),
+        texel_bytes(d, rounding),
         f"const vec2 OUT_SIZE = {out};\n",
         "void main() {\n",
         "    vec2 o = floor(gl_FragCoord.xy);\n",

@@ -127,8 +127,7 @@ class GLExecutor:
         self._vbo = gl.glGenBuffers(1)
         gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._vbo)
         gl.glBufferData(gl.GL_ARRAY_BUFFER, _QUAD.nbytes, _QUAD, gl.GL_STATIC_DRAW)
-        gl.glEnableVertexAttribArray(0)
-        gl.glVertexAttribPointer(0, 2, gl.GL_FLOAT, gl.GL_FALSE, 0, ctypes.c_void_p(0))
+        self.bind_quad()
 
         for name, size in m["textures"].items():
             self.textures[name] = self._texture(size["width"], size["height"])
@@ -144,6 +143,10 @@ class GLExecutor:
                 source = glsl.null_pass(self._dialect)
             program = self._link(vertex, source, p["name"])
             gl.glUseProgram(program)
+            for name, value in m.get("uniforms", {}).items():
+                loc = gl.glGetUniformLocation(program, name)
+                if loc >= 0:
+                    gl.glUniform1f(loc, float(value))
             for j in range(len(p["inputs"])):
                 loc = gl.glGetUniformLocation(program, f"u_in{j}")
                 if loc >= 0:
@@ -166,6 +169,14 @@ class GLExecutor:
         self._atlas = np.empty((h, w * (k // 4), 4), dtype=np.uint8)
         self._rgba = np.zeros((self.spec.height, self.spec.width, 4), dtype=np.uint8)
         self._check_error("setup")
+
+    def bind_quad(self) -> None:
+        """Point attribute 0 at this executor's quad. GLES 2 keeps it in the context, so
+        another executor on the same context (or its `close`) may have moved it."""
+        gl = self.gl
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._vbo)
+        gl.glEnableVertexAttribArray(0)
+        gl.glVertexAttribPointer(0, 2, gl.GL_FLOAT, gl.GL_FALSE, 0, ctypes.c_void_p(0))
 
     def _check_error(self, where: str) -> None:
         err = self.gl.glGetError()
@@ -206,6 +217,7 @@ class GLExecutor:
     def run_layers(self, timings: list[float] | None = None) -> None:
         """Draw every layer pass on the current stack; with `timings`, time each (glFinish)."""
         gl = self.gl
+        self.bind_quad()
         for p in self._layer_passes:
             t0 = time.perf_counter() if timings is not None else 0.0
             self._draw(p, self._texture_ids(p.inputs))
@@ -274,6 +286,7 @@ class GLExecutor:
         crop = crop or CropWindow.full(h, w)
         crop.validate(h, w)
         p = self._preprocess
+        self.bind_quad()
         gl.glUseProgram(p.program)
         gl.glUniform2f(self._u_src_size, float(w), float(h))
         gl.glUniform4f(self._u_crop, float(crop.x), float(crop.y), float(crop.width),

@@ -95,5 +95,53 @@ def test_cost_model_counts_the_passes():
     first = cost.passes[1]
     assert first.texels == 42 * 42 and first.bytes_read == 42 * 42 * 27 * 4
     report = cost.report()
-    assert "670 M MAC/s" in report and "layer0_conv_out0" in report
-    assert cost.predicted_seconds == pytest.approx(spec.macs / 670e6 + 6 * 0.5e-3)
+    assert "670 M MAC/s" in report and "layer0_conv_out0" in report and "11.9 ns" in report
+    # 84x84 preprocess (1 sample), 2 x 42x42 x 27, 2 x 21x21 x 18, 11x11 x 18 texel samples.
+    samples = 84 * 84 + 2 * 42 * 42 * 27 + 2 * 21 * 21 * 18 + 11 * 11 * 18
+    assert cost.texel_samples == samples
+    assert cost.sample_seconds == pytest.approx(8 / 670e6)
+    assert cost.predicted_seconds == pytest.approx(
+        spec.macs / 670e6 + samples * 8 / 670e6 + 6 * 0.5e-3)
+
+
+@pytest.mark.parametrize("profile", ["pi-zero-2w", "jetson-nano", "llvmpipe"])
+def test_every_sampling_pass_reads_the_byte_scale_from_the_manifest_uniform(profile):
+    bundle = bundle_for(profile=profile)
+    m = bundle.manifest
+    assert m["schema_version"] == 2 and m["rounding"] == "uniform-scale"
+    assert m["uniforms"] == {"u_byte_scale": 255.0}
+    for p in m["passes"]:
+        text = bundle.text(p["shader"])
+        helper = text[text.index("vec4 texel_bytes("):]
+        helper = helper[:helper.index("}")]
+        assert "uniform float u_byte_scale;" in text, p["name"]
+        assert "* u_byte_scale + 0.5)" in helper and "255.0" not in helper, p["name"]
+    # The budgets are the same as before: one sample per tap and texture.
+    assert all(p["samples"] <= 64 and p["textures"] <= 8
+               for p in bundle_for(profile="pi-zero-2w").manifest["passes"])
+
+
+def test_the_constant_scale_formulation_is_still_available():
+    spec = PRESETS["miniconv-4"]
+    b = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "pi-zero-2w",
+                        rounding="constant-scale")
+    assert b.manifest["uniforms"] == {} and b.manifest["rounding"] == "constant-scale"
+    assert "floor(texture2D(s, uv) * 255.0 + 0.5)" in b.text("layer0_conv_out0.glsl")
+    assert "u_byte_scale" not in b.text("layer0_conv_out0.glsl")
+
+
+def test_an_unknown_rounding_is_refused_naming_the_choices():
+    spec = PRESETS["miniconv-4"]
+    weights = random_weights(spec, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"rounding = 'fast': must be one of uniform-scale, "
+                                         r"constant-scale"):
+        compile_encoder(spec, weights, "llvmpipe", rounding="fast")
+
+
+def test_schema_1_bundles_still_load(tmp_path):
+    old = bundle_for()
+    manifest = {k: v for k, v in old.manifest.items()
+                if k not in ("files", "content_hash", "rounding", "uniforms")}
+    manifest["schema_version"] = 1
+    d = Bundle.create(manifest, old.files).write(tmp_path / "v1")
+    assert Bundle.load(d).manifest["schema_version"] == 1
