@@ -1,24 +1,28 @@
 """Composite USB gadget (3 HID functions + NCM) on Linux configfs.
 
 :func:`plan` turns a :class:`~device.usb.identity.GadgetConfig` into an ordered list of
-operations; :func:`setup` applies them and :func:`teardown` undoes them in exact reverse
-order (unbind UDC, remove symlinks, remove strings dirs, functions, configs, gadget dir).
-Nothing is written until the config has validated and the plan is complete.
+operations and :func:`setup` applies them. :func:`teardown` removes the gadget as it exists
+in configfs, not as a config describes it, in the kernel's order (unbind, links, configs'
+strings, configs, functions, strings, gadget), so it recovers a gadget that is bound,
+unbound, half-built or built from an older config; :func:`rebind` leaves the gadget bound
+from any of those states. Nothing is written until the config has validated and the plan is
+complete.
 
-The same code runs on a real configfs and on a plain directory standing in for it: on
-configfs, ``mkdir`` creates the attribute files and default groups (``strings``, ``configs``,
-``functions``) and ``rmdir`` removes them; in a stand-in directory this module creates and
-removes them itself. Operations marked ``implicit`` are the ones configfs does on its own.
+All of it goes through :class:`~firmware.configfs.ConfigFs`: the kernel's configfs on the
+device, or a stand-in directory that applies the kernel's rules. Operations marked
+``implicit`` are the ones configfs does on its own (default groups made by a parent's mkdir).
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from device.usb.identity import GadgetConfig, GadgetConfigError, ncm_macs
+from firmware.configfs import ConfigFs, open_configfs
 
 log = logging.getLogger(__name__)
 
@@ -115,10 +119,7 @@ def plan(config: GadgetConfig, udc: str) -> list[Op]:
 
 def find_udc(class_dir: str | Path = UDC_CLASS_DIR, wanted: str | None = None) -> str:
     """The UDC to bind: ``wanted`` if present, else the first one (sorted) in ``class_dir``."""
-    try:
-        names = sorted(os.listdir(class_dir))
-    except FileNotFoundError:
-        names = []
+    names = _udcs(class_dir)
     if not names:
         raise GadgetConfigError(
             f"no USB device controller in {class_dir}; is dwc2 loaded with dr_mode=peripheral?"
@@ -128,65 +129,114 @@ def find_udc(class_dir: str | Path = UDC_CLASS_DIR, wanted: str | None = None) -
     return wanted or names[0]
 
 
-def is_configfs(root: str | Path) -> bool:
-    """True if ``root`` is a configfs mount point (per /proc/self/mounts)."""
-    target = os.path.realpath(root)
+def _udcs(class_dir: str | Path) -> list[str]:
     try:
-        with open("/proc/self/mounts") as fh:
-            return any(line.split()[1] == target and line.split()[2] == "configfs" for line in fh)
+        return sorted(os.listdir(class_dir))
+    except FileNotFoundError:
+        return []
+
+
+def apply(fs: ConfigFs, op: Op) -> None:
+    """Perform one plan operation."""
+    if isinstance(op, MkDir):
+        if op.implicit:
+            if not fs.is_dir(op.path):
+                raise GadgetConfigError(f"{fs.root / op.path} missing: is libcomposite loaded?")
+            return
+        fs.mkdir(op.path)
+    elif isinstance(op, WriteAttr):
+        fs.write(op.path, op.data)
+    elif isinstance(op, Symlink):
+        fs.symlink(op.target, op.path)
+    else:
+        fs.write(op.path, f"{op.udc}\n".encode())
+
+
+@dataclass(frozen=True)
+class Unbind:
+    """Write an empty line to the gadget's ``UDC`` attribute at ``path``."""
+
+    path: str
+
+
+@dataclass(frozen=True)
+class Unlink:
+    """Remove a config -> function or os_desc -> config symlink."""
+
+    path: str
+
+
+@dataclass(frozen=True)
+class RmDir:
+    """Remove a directory configfs made on mkdir (with its attributes and default groups)."""
+
+    path: str
+
+
+Step = Unbind | Unlink | RmDir
+
+
+def removal_steps(fs: ConfigFs, name: str) -> list[Step]:
+    """How to remove the gadget ``name`` as it exists in ``fs`` now, in the kernel's order.
+
+    Read from configfs, not from any config: unbind, remove the os_desc and config ->
+    function links, the configs' strings, the configs, the functions, the gadget's strings,
+    then the gadget (Documentation/usb/gadget_configfs.rst, "Cleaning up").
+    """
+    g = f"usb_gadget/{name}"
+    if not fs.is_dir(g):
+        return []
+
+    def children(d: str, *, links: bool = False) -> list[str]:
+        if not fs.is_dir(d):
+            return []
+        names = [n for n in fs.listdir(d) if (fs.is_link if links else fs.is_dir)(f"{d}/{n}")]
+        return [f"{d}/{n}" for n in reversed(names)]
+
+    configs = children(f"{g}/configs")
+    steps: list[Step] = [Unbind(f"{g}/UDC")] if fs.exists(f"{g}/UDC") else []
+    steps += [Unlink(p) for p in children(f"{g}/os_desc", links=True)]
+    steps += [Unlink(p) for c in configs for p in children(c, links=True)]
+    steps += [RmDir(p) for c in configs for p in children(f"{c}/strings")]
+    steps += [RmDir(c) for c in configs]
+    steps += [RmDir(p) for p in children(f"{g}/functions")]
+    steps += [RmDir(p) for p in children(f"{g}/strings")]
+    steps.append(RmDir(g))
+    return steps
+
+
+def remove(fs: ConfigFs, step: Step) -> None:
+    """Perform one removal step; an unbound gadget's ENODEV on unbind means done."""
+    if isinstance(step, Unbind):
+        try:
+            fs.write(step.path, b"\n")
+        except OSError as e:
+            if e.errno != errno.ENODEV:
+                raise
+    elif isinstance(step, Unlink):
+        fs.unlink(step.path)
+    else:
+        fs.rmdir(step.path)
+
+
+def is_built(fs: ConfigFs, name: str, ops: list[Op]) -> bool:
+    """True if configfs holds exactly what ``ops`` builds as gadget ``name``, bound or not."""
+    have = {s.path for s in removal_steps(fs, name) if not isinstance(s, Unbind)}
+    want = {
+        op.path for op in ops
+        if isinstance(op, Symlink) or (isinstance(op, MkDir) and not op.implicit)
+    }  # fmt: skip
+    if have != want:
+        return False
+    try:
+        for op in ops:
+            if isinstance(op, WriteAttr) and fs.read(op.path) != op.data:
+                return False
+            if isinstance(op, Symlink) and fs.readlink(op.path) != op.target:
+                return False
     except OSError:
         return False
-
-
-class GadgetFs:
-    """Applies and reverts plan operations below ``root``."""
-
-    def __init__(self, root: str | Path = CONFIGFS_ROOT, *, stand_in: bool | None = None):
-        self.root = Path(root)
-        self.stand_in = (not is_configfs(self.root)) if stand_in is None else stand_in
-
-    def do(self, op: Op) -> None:
-        p = self.root / op.path
-        if isinstance(op, MkDir):
-            if op.implicit and not self.stand_in:
-                if not p.is_dir():
-                    raise GadgetConfigError(f"{p} missing: is libcomposite loaded?")
-                return
-            p.mkdir(exist_ok=op.implicit)
-        elif isinstance(op, WriteAttr):
-            _write_once(p, op.data)
-        elif isinstance(op, Symlink):
-            p.symlink_to(self.root / op.target)
-        else:
-            _write_once(p, f"{op.udc}\n".encode())
-
-    def undo(self, op: Op) -> None:
-        p = self.root / op.path
-        if isinstance(op, BindUdc):
-            if p.exists():
-                _write_once(p, b"\n")
-            if self.stand_in:
-                p.unlink(missing_ok=True)
-        elif isinstance(op, Symlink):
-            if p.is_symlink():
-                p.unlink()
-        elif isinstance(op, WriteAttr):
-            if self.stand_in:
-                p.unlink(missing_ok=True)
-        elif (not op.implicit or self.stand_in) and p.is_dir():
-            if op.implicit and any(p.iterdir()):
-                return  # a default group still shared with something we did not create
-            p.rmdir()
-
-
-def _write_once(path: Path, data: bytes) -> None:
-    # One write() per attribute, as configfs stores expect (report_desc depends on it).
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        if os.write(fd, data) != len(data):
-            raise OSError(f"short write to {path}")
-    finally:
-        os.close(fd)
+    return True
 
 
 def setup(
@@ -194,48 +244,90 @@ def setup(
     root: str | Path = CONFIGFS_ROOT,
     udc_dir: str | Path = UDC_CLASS_DIR,
     *,
-    stand_in: bool | None = None,
+    fs: ConfigFs | None = None,
+    replace: bool = True,
 ) -> list[Op]:
-    """Create and bind the gadget; on failure undo what was done and re-raise."""
-    ops = plan(config, find_udc(udc_dir, config.udc))
-    fs = GadgetFs(root, stand_in=stand_in)
-    if (fs.root / f"usb_gadget/{config.name}").exists():
-        raise GadgetConfigError(f"gadget {config.name!r} already exists under {fs.root}")
-    done: list[Op] = []
+    """Create and bind the gadget and return the operations done.
+
+    A gadget of the same name that already exists (bound, unbound, half-built or built from
+    another config) is first removed as it stands, unless ``replace`` is false. On failure
+    whatever was built is removed again and the error re-raised.
+    """
+    udc = find_udc(udc_dir, config.udc)
+    ops = plan(config, udc)
+    fs = fs or open_configfs(root, _udcs(udc_dir))
+    _check_udc_free(fs, config.name, udc)
+    if fs.exists(f"usb_gadget/{config.name}"):
+        if not replace:
+            raise GadgetConfigError(f"gadget {config.name!r} already exists under {fs.root}")
+        log.info("gadget %s exists; removing it before setup", config.name)
+        _teardown(fs, config.name)
     try:
         for op in ops:
-            fs.do(op)
-            done.append(op)
+            apply(fs, op)
     except BaseException:
-        for op in reversed(done):
-            fs.undo(op)
+        try:
+            _teardown(fs, config.name)
+        except OSError as e:
+            log.error("could not remove the half-built gadget %s: %s", config.name, e)
         raise
     log.info("gadget %s bound to %s", config.name, ops[-1].udc)  # type: ignore[union-attr]
     return ops
+
+
+def _check_udc_free(fs: ConfigFs, name: str, udc: str) -> None:
+    for other in fs.listdir("usb_gadget") if fs.is_dir("usb_gadget") else []:
+        path = f"usb_gadget/{other}/UDC"
+        if other != name and fs.exists(path) and fs.read(path).strip() == udc.encode():
+            raise GadgetConfigError(
+                f"udc={udc!r} is bound to another gadget, {other!r}; tear that one down first"
+            )
 
 
 def teardown(
     config: GadgetConfig,
     root: str | Path = CONFIGFS_ROOT,
     *,
-    stand_in: bool | None = None,
-) -> None:
-    """Unbind and remove the gadget, in exact reverse order of :func:`setup`."""
-    fs = GadgetFs(root, stand_in=stand_in)
-    for op in reversed(plan(config, udc="")):
-        fs.undo(op)
+    fs: ConfigFs | None = None,
+) -> list[Step]:
+    """Unbind and remove the gadget called ``config.name``, whatever it holds now.
+
+    Only the name comes from ``config``: what is removed is what exists in configfs, so a
+    gadget built from an older config, or left half-built, goes too. Nothing there: no-op.
+    """
+    return _teardown(fs or open_configfs(root), config.name)
+
+
+def _teardown(fs: ConfigFs, name: str) -> list[Step]:
+    steps = removal_steps(fs, name)
+    for step in steps:
+        remove(fs, step)
+    if steps:
+        log.info("gadget %s unbound and removed", name)
+    return steps
 
 
 def rebind(
     config: GadgetConfig,
     root: str | Path = CONFIGFS_ROOT,
     udc_dir: str | Path = UDC_CLASS_DIR,
+    *,
+    fs: ConfigFs | None = None,
 ) -> str:
-    """Unbind and bind again (after a host reset left the gadget unconfigured)."""
-    path = Path(root) / f"usb_gadget/{config.name}/UDC"
-    if not path.exists():
-        raise GadgetConfigError(f"gadget {config.name!r} is not set up under {root}")
+    """Leave the gadget of ``config`` bound afresh, from any state; return the UDC.
+
+    A gadget that matches ``config`` is unbound (if bound) and bound again, which makes the
+    host enumerate it anew after a reset left it unconfigured. One that is missing,
+    half-built or built from another config is rebuilt by :func:`setup`.
+    """
     udc = find_udc(udc_dir, config.udc)
-    _write_once(path, b"\n")
-    _write_once(path, f"{udc}\n".encode())
+    ops = plan(config, udc)
+    fs = fs or open_configfs(root, _udcs(udc_dir))
+    if not is_built(fs, config.name, ops):
+        log.warning("gadget %s is missing or differs from its config; rebuilding", config.name)
+        setup(config, root, udc_dir, fs=fs)
+        return udc
+    udc_path = f"usb_gadget/{config.name}/UDC"
+    remove(fs, Unbind(udc_path))
+    fs.write(udc_path, f"{udc}\n".encode())
     return udc

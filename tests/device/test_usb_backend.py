@@ -1,5 +1,7 @@
 """pyusb's real core against the emulated gadget backend."""
 
+import errno
+
 import pytest
 import usb.core
 import usb.util
@@ -97,10 +99,16 @@ def test_interrupt_in_reads_queued_reports(backend):
         dev.read(0x81, 8, timeout=1)
 
 
-def test_unsupported_request_stalls(backend):
+def test_unsupported_request_stalls_with_epipe(backend):
     dev = usb.core.find(backend=backend)
-    with pytest.raises(usb.core.USBError):
+    with pytest.raises(usb.core.USBError) as e:
         dev.ctrl_transfer(0x40, 0x01, 0, 0, b"x")  # vendor OUT
+    assert (e.value.errno, e.value.backend_error_code, e.value.strerror) == (
+        errno.EPIPE, -9, "Pipe error"
+    )
+    with pytest.raises(usb.core.USBError) as e:
+        dev.ctrl_transfer(0x81, 0x06, 0x2200, 4, 64)  # report descriptor of a CDC interface
+    assert e.value.errno == errno.EPIPE
 
 
 def test_list_edge_devices(backend):

@@ -1,4 +1,4 @@
-"""configfs gadget setup/teardown in a stand-in directory; config validation; package data."""
+"""configfs gadget setup/teardown on the configfs stand-in; config validation; package data."""
 
 import os
 from dataclasses import replace
@@ -17,7 +17,7 @@ from device.usb.identity import (
     load_gadget_config,
     ncm_macs,
 )
-from firmware import gadget
+from firmware import configfs, gadget
 from firmware.cli import main
 
 DATA = Path(firmware.__file__).parent
@@ -43,6 +43,21 @@ def tree(root: Path) -> dict[str, bytes | str]:
             elif p.is_file():
                 out[rel] = p.read_bytes()
     return out
+
+
+def no_gadget_left(root: Path) -> bool:
+    """Only the (empty) usb_gadget subsystem directory remains, as on a fresh configfs."""
+    return os.listdir(root) == ["usb_gadget"] and os.listdir(root / "usb_gadget") == []
+
+
+#: Attribute files the kernel makes on mkdir that the gadget leaves at their defaults.
+KERNEL_DEFAULTS = {
+    "bDeviceClass", "bDeviceSubClass", "bDeviceProtocol", "bMaxPacketSize0", "max_speed",
+    "os_desc/use", "os_desc/b_vendor_code", "os_desc/qw_sign", "configs/c.1/bmAttributes",
+    "functions/ncm.usb0/qmult", "functions/ncm.usb0/ifname",
+    "functions/ncm.usb0/max_segment_size", "functions/hid.usb0/no_out_endpoint",
+    *(f"functions/hid.usb{i}/dev" for i in range(3)),
+}  # fmt: skip
 
 
 def test_setup_writes_exactly_the_expected_files(sysfs):
@@ -76,9 +91,11 @@ def test_setup_writes_exactly_the_expected_files(sysfs):
         }
         if f is not KEYBOARD:
             expected[f"{d}/no_out_endpoint"] = b"1\n"
-    assert tree(root) == expected
+    got = tree(root)
+    assert {k: got[k] for k in expected if k in got} == expected
+    assert set(got) - set(expected) == {f"{g}/{a}" for a in KERNEL_DEFAULTS}
     gadget.teardown(CONFIG, root)
-    assert list(root.iterdir()) == []
+    assert no_gadget_left(root)
 
 
 def test_macs_are_stable_local_unicast_and_distinct():
@@ -89,57 +106,41 @@ def test_macs_are_stable_local_unicast_and_distinct():
         assert int(mac[:2], 16) & 0x03 == 0x02
 
 
-def test_teardown_is_exact_reverse_of_setup(sysfs):
+def test_teardown_follows_the_kernels_order(sysfs):
     root, udc = sysfs
-    ops = gadget.setup(CONFIG, root, udc)
-    log = []
-
-    class Recording(gadget.GadgetFs):
-        def undo(self, op):
-            log.append(op.path)
-            super().undo(op)
-
-    orig = gadget.GadgetFs
-    gadget.GadgetFs = Recording
-    try:
-        gadget.teardown(CONFIG, root)
-    finally:
-        gadget.GadgetFs = orig
-    assert log == [op.path for op in reversed(ops)]
-    kinds = [type(op).__name__ for op in reversed(ops)]
-    assert kinds[0] == "BindUdc" and kinds[1:5] == ["Symlink"] * 4
+    gadget.setup(CONFIG, root, udc)
+    steps = gadget.teardown(CONFIG, root)
     g = "usb_gadget/pinfactory"
-    rmdirs = [op.path for op in reversed(ops) if isinstance(op, gadget.MkDir)]
-    assert rmdirs == [
-        f"{g}/configs/c.1/strings/0x409",
-        f"{g}/strings/0x409",
-        f"{g}/functions/ncm.usb0",
-        f"{g}/functions/hid.usb2",
-        f"{g}/functions/hid.usb1",
-        f"{g}/functions/hid.usb0",
-        f"{g}/configs/c.1/strings",
-        f"{g}/configs/c.1",
-        f"{g}/functions",
-        f"{g}/configs",
-        f"{g}/strings",
-        g,
-        "usb_gadget",
+    assert [(type(s).__name__, s.path) for s in steps] == [
+        ("Unbind", f"{g}/UDC"),
+        ("Unlink", f"{g}/configs/c.1/ncm.usb0"),
+        ("Unlink", f"{g}/configs/c.1/hid.usb2"),
+        ("Unlink", f"{g}/configs/c.1/hid.usb1"),
+        ("Unlink", f"{g}/configs/c.1/hid.usb0"),
+        ("RmDir", f"{g}/configs/c.1/strings/0x409"),
+        ("RmDir", f"{g}/configs/c.1"),
+        ("RmDir", f"{g}/functions/ncm.usb0"),
+        ("RmDir", f"{g}/functions/hid.usb2"),
+        ("RmDir", f"{g}/functions/hid.usb1"),
+        ("RmDir", f"{g}/functions/hid.usb0"),
+        ("RmDir", f"{g}/strings/0x409"),
+        ("RmDir", g),
     ]
+    assert no_gadget_left(root)
 
 
-def test_setup_failure_rolls_back(sysfs, monkeypatch):
+def test_setup_failure_rolls_back(sysfs):
     root, udc = sysfs
-    real = gadget._write_once
 
-    def boom(path, data):
-        if path.name == "report_desc" and "hid.usb1" in str(path):
-            raise OSError(28, "No space left on device")
-        real(path, data)
+    class Full(configfs.StandInConfigFs):
+        def write(self, path, data):
+            if path.endswith("hid.usb1/report_desc"):
+                raise OSError(28, "No space left on device")
+            super().write(path, data)
 
-    monkeypatch.setattr(gadget, "_write_once", boom)
-    with pytest.raises(OSError):
-        gadget.setup(CONFIG, root, udc)
-    assert list(root.iterdir()) == []
+    with pytest.raises(OSError, match="No space left"):
+        gadget.setup(CONFIG, root, udc, fs=Full(root))
+    assert no_gadget_left(root)
 
 
 def test_rebind_after_host_reset(sysfs):
@@ -149,8 +150,8 @@ def test_rebind_after_host_reset(sysfs):
     assert gadget.rebind(CONFIG, root, udc) == "3f980000.usb"
     assert (root / "usb_gadget/pinfactory/UDC").read_text() == "3f980000.usb\n"
     gadget.teardown(CONFIG, root)
-    with pytest.raises(GadgetConfigError, match="not set up"):
-        gadget.rebind(CONFIG, root, udc)
+    assert gadget.rebind(CONFIG, root, udc) == "3f980000.usb"  # a missing gadget is built
+    assert (root / "usb_gadget/pinfactory/UDC").read_text() == "3f980000.usb\n"
 
 
 def test_no_udc_or_wrong_udc_writes_nothing(sysfs, tmp_path):
@@ -162,12 +163,12 @@ def test_no_udc_or_wrong_udc_writes_nothing(sysfs, tmp_path):
     assert list(root.iterdir()) == []
 
 
-def test_existing_gadget_is_not_clobbered(sysfs):
+def test_existing_gadget_is_kept_when_replace_is_off(sysfs):
     root, udc = sysfs
     gadget.setup(CONFIG, root, udc)
     before = tree(root)
     with pytest.raises(GadgetConfigError, match="already exists"):
-        gadget.setup(CONFIG, root, udc)
+        gadget.setup(CONFIG, root, udc, replace=False)
     assert tree(root) == before
 
 
@@ -182,26 +183,27 @@ def test_hid_only_gadget_has_no_ncm(sysfs):
 
 
 def test_temp_dir_is_a_stand_in(tmp_path):
-    assert gadget.GadgetFs(tmp_path).stand_in
-    assert not gadget.is_configfs(tmp_path)
+    assert isinstance(configfs.open_configfs(tmp_path), configfs.StandInConfigFs)
+    assert not configfs.is_configfs(tmp_path)
 
 
 @pytest.mark.parametrize(
     "table,match",
     [
-        ({"functions": ["keyboard", "joystick"]}, "unknown HID function 'joystick'"),
+        ({"functions": ["keyboard", "joystick"]},
+         r"\[gadget\] functions\[1\] = 'joystick': expected one of 'keyboard', 'abs-mouse'"),
         ({"functions": ["ncm", "ncm"]}, "lists a name twice"),
         ({"functions": []}, "functions is empty"),
-        ({"functions": "keyboard"}, "must be a list"),
-        ({"vendor_id": 0x10000}, r"vendor_id=65536 out of range 0x0001\.\.0xffff"),
-        ({"product_id": 0}, "product_id=0 out of range"),
-        ({"vendor_id": "0x1d6b"}, "vendor_id='0x1d6b'"),
+        ({"functions": "keyboard"}, "expected a list of strings"),
+        ({"vendor_id": 0x10000}, r"vendor_id = 65536: expected an integer 0x0001\.\.0xffff"),
+        ({"product_id": 0}, "product_id = 0: expected an integer"),
+        ({"vendor_id": "0x1d6b"}, "vendor_id = '0x1d6b': expected an integer"),
         ({"bcd_device": 0x010A}, "not binary-coded decimal"),
-        ({"serial": ""}, "serial=''"),
-        ({"manufacturer": "x" * 127}, "1..126 chars"),
-        ({"max_power_ma": 900}, "max_power_ma=900"),
-        ({"name": "../evil"}, "name='../evil'"),
-        ({"colour": "red"}, r"unknown gadget keys \['colour'\]"),
+        ({"serial": ""}, "serial = '': expected a string 1..126 characters"),
+        ({"manufacturer": "x" * 127}, "1..126 characters"),
+        ({"max_power_ma": 900}, r"max_power_ma = 900: expected an integer 0\.\.500"),
+        ({"name": "../evil"}, "name = '../evil': expected a name of 1..64"),
+        ({"colour": "red"}, r"\[gadget\] colour: unknown key; known: name, vendor_id"),
     ],
 )
 def test_bad_config_is_rejected_and_nothing_written(sysfs, tmp_path, table, match):
@@ -238,7 +240,7 @@ def test_cli_setup_and_teardown_with_example_config(sysfs, capsys):
     assert main(["setup", *args, "--udc-dir", str(udc)]) == 0
     assert (root / "usb_gadget/pinfactory/UDC").read_text() == "3f980000.usb\n"
     assert main(["teardown", *args]) == 0
-    assert list(root.iterdir()) == []
+    assert no_gadget_left(root)
     assert main(["setup", "--config", str(root / "none.toml"), "--root", str(root)]) == 1
     assert "none.toml" in capsys.readouterr().err
 
