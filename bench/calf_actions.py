@@ -27,19 +27,19 @@ from trainer.calf.envs import env_spec  # noqa: E402
 from trainer.calf.evaluate import SIM_MODES, evaluate_sim, mode_edge  # noqa: E402
 from trainer.calf.policy import ACTION_CHOICES, PolicyRunner  # noqa: E402
 from trainer.calf.report import MODE_LABELS  # noqa: E402
-from trainer.calf.training import load_config  # noqa: E402
+from trainer.calf.training import load_run_config  # noqa: E402
 
 
 def run_label(run: Path) -> str:
     """``regime@steps`` from a run's config, e.g. ``full@1200000``."""
-    cfg = load_config(run)
+    cfg = load_run_config(run)
     return f"{cfg.env}/{cfg.regime}@{cfg.steps}"
 
 
 def measure(run: Path, episodes: int) -> dict[str, dict[str, float]]:
     """Success rate and mean return per (actions, mode) for one run."""
     label = run_label(run)
-    cfg = load_config(run)
+    cfg = load_run_config(run)
     spec = env_spec(cfg.env)
     out: dict[str, dict[str, float]] = {}
     for actions in ACTION_CHOICES:

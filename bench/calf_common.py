@@ -48,9 +48,9 @@ WAIT = {"enabled": False}
 
 def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: int,
                    **config: Any) -> list[Path]:
-    """Train each seed not yet trained at this budget (and ``config``, more ``TrainConfig``
+    """Train each seed not yet trained at this budget (and ``config``, more ``CalfTrainConfig``
     fields); returns the run directories."""
-    from trainer.calf.training import TrainConfig, train
+    from trainer.calf.training import CalfTrainConfig, train_calf
 
     dirs = []
     for seed in seeds:
@@ -58,7 +58,7 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
         cfg_path = d / "config.json"
         while WAIT["enabled"] and not (d / "model.zip").exists():
             time.sleep(10)
-        wanted = TrainConfig(env=env, regime=regime, seed=seed, steps=steps, **config)
+        wanted = CalfTrainConfig(env=env, regime=regime, seed=seed, steps=steps, **config)
         have = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
         fields = wanted.delivery() | ({"plan_credit": wanted.plan_credit}
                                       if wanted.plan_length > 1 else {})
@@ -68,7 +68,7 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
                                  f"{ {k: have.get(k) for k in fields} }, not the steps={steps} "
                                  f"{fields} asked for; --wait only evaluates runs as asked")
             print(f"training {env}/{regime}/seed{seed} for {steps} steps {config}", flush=True)
-            train(wanted, d)
+            train_calf(wanted, d)
         dirs.append(d)
     return dirs
 

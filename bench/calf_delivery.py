@@ -31,14 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import RESULTS, write  # noqa: E402
 
-from trainer.calf import (  # noqa: E402
+from trainer.calf.virtual_clock import virtual_clock  # noqa: E402
+from trainer.net import (  # noqa: E402
     BernoulliLoss,
     ConstantDelay,
     EdgeModel,
     LinkModel,
     NoLoss,
     NormalDelay,
-    VirtualClockShim,
     preset,
 )
 
@@ -115,12 +115,12 @@ def mean_return(edge: EdgeModel, rule: str, episodes: int, schedule_ms: float,
                 plan_length: int) -> float:
     ticks = round(schedule_ms / PERIOD)
     if rule == "newest":
-        env = VirtualClockShim(gym.make("CartPole-v1"), edge, action_history=HISTORY,
-                               age_feature=True)
+        env = virtual_clock(gym.make("CartPole-v1"), edge, action_history=HISTORY,
+                            age_feature=True)
         decide = lambda obs: decide_newest(obs, 2)  # noqa: E731
     else:
-        env = VirtualClockShim(gym.make("CartPole-v1"), edge, age_feature=True,
-                               action_schedule_ms=schedule_ms, plan_length=plan_length)
+        env = virtual_clock(gym.make("CartPole-v1"), edge, age_feature=True,
+                            action_schedule_ms=schedule_ms, plan_length=plan_length)
         decide = lambda obs: decide_scheduled(obs, ticks, plan_length)  # noqa: E731
     returns = []
     for ep in range(episodes):

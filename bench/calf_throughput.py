@@ -24,8 +24,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from trainer.calf import EdgeModel, VirtualClockShim, preset
-from trainer.calf.wallclock import WallClockShim
+from trainer.calf.virtual_clock import virtual_clock
+from trainer.net import EdgeModel, WallClockShim, preset
 
 RESULTS = Path(__file__).resolve().parent / "results" / "calf_throughput.json"
 PRESET = "wifi-degraded"
@@ -36,7 +36,7 @@ def make_bare() -> gym.Env:
 
 
 def make_shimmed() -> gym.Env:
-    return VirtualClockShim(gym.make("CartPole-v1"), preset(PRESET))
+    return virtual_clock(gym.make("CartPole-v1"), preset(PRESET))
 
 
 def env_steps_per_s(make: Callable[[], gym.Env], steps: int) -> float:
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, make in (("bare", make_bare), ("shim", make_shimmed)):
         rows[f"env_{name}"] = median_of(lambda m=make: env_steps_per_s(m, args.steps), args.repeats)
     if args.ppo_repeats > 0:
-        for name, wrapper in (("bare", None), ("shim", VirtualClockShim)):
+        for name, wrapper in (("bare", None), ("shim", virtual_clock)):
             rows[f"ppo_{name}"] = median_of(
                 lambda w=wrapper: ppo_steps_per_s(w, args.ppo_steps), args.ppo_repeats
             )

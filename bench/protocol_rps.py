@@ -1,21 +1,23 @@
-"""Round trips per second of the bridge protocol vs gRPC (grpc.aio) on loopback.
+"""Round trips per second of `pinfactory serve`, batching on and off, and of the bridge vs gRPC.
 
-Each request carries a uint8 feature map like the device sends (4x11x11 = 484 bytes and
-16x11x11 = 1936 bytes); each reply is one discrete action. Clients run sequentially (one
-request in flight each, like a real device), 1 to 128 of them at once, each on its own TCP
-connection. Servers and clients live in separate processes: one server process per stack
-(bridge, gRPC) and one load process per protocol (bridge, gRPC unary, gRPC bidirectional
-streaming), all long-lived; runs are interleaved so that background load hits every protocol
-alike. Reports medians over repeats of round trips/s in a fixed window after warm-up, latency
-p50/p95 and CPU time per round trip on each side. Writes ``bench/results/protocol_rps.json``
-and ``bench/results/protocol_rps.png``.
+Default: the CLI server users run. A tiny training run (``pinfactory train --steps 256``, or
+the one given by ``--run``) is served by two ``pinfactory serve`` processes started through
+``trainer.serve.launcher``: one with the default batching (``--max-batch 64 --max-delay-ms
+2``) and one with batching off (``--max-batch 1 --max-delay-ms 0``). Devices send the head's
+feature map (4x11x11 uint8, 484 bytes) and wait for each action (one request in flight each),
+1 and 128 of them at once, each on its own TCP connection, from a separate load process;
+runs of both servers are interleaved. Reports medians over repeats of round trips/s, latency
+p50/p95, server CPU time per round trip, and the batch sizes and queueing the server's own
+metrics recorded in each window. Writes ``bench/results/protocol_rps.json`` and ``.png``.
 
-    .venv/bin/python -m bench.protocol_rps [--repeats 3] [--window 2] [--warmup 0.5]
-        [--clients 1 8 32 128] [--profile]
+    .venv/bin/python -m bench.protocol_rps [--run RUN] [--repeats 5] [--clients 1 128]
 
-``--profile`` instead compares an async with a sync bridge handler, then runs the bridge
-under cProfile (server and load process, 32 clients, 484 bytes) and writes both to
-``bench/results/protocol_rps.profile.txt``.
+``--grpc`` instead compares the protocols alone: the bridge (``serve_tcp`` with a handler
+that returns a constant) against gRPC (``grpc.aio``, unary and bidirectional streaming)
+carrying the same bytes, 484 and 1936 bytes, 1 to 128 clients; it writes
+``bench/results/protocol_rps_grpc.json`` and ``.png``. ``--profile`` compares an async with
+a sync bridge handler, then runs that bridge under cProfile (server and load process, 32
+clients, 484 bytes) and writes both to ``bench/results/protocol_rps.profile.txt``.
 """
 
 from __future__ import annotations
@@ -25,12 +27,17 @@ import asyncio
 import cProfile
 import io
 import itertools
+import json
 import multiprocessing as mp
 import os
 import pstats
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection as Pipe
 from pathlib import Path
@@ -63,20 +70,22 @@ GRPC_CHANNEL_OPTIONS = [("grpc.use_local_subchannel_pool", 1)]  # one TCP connec
 CONNECT_BATCH = 32  # connections opened at once, below the listen backlog
 CLOCK_TICK = 1.0 / os.sysconf("SC_CLK_TCK")
 PROFILE_TXT = RESULTS / "protocol_rps.profile.txt"
+BATCHING = {"on": [], "off": ["--max-batch", "1", "--max-delay-ms", "0"]}
+"""`pinfactory serve` flags of each server compared: the defaults, and batching off."""
 
 
 # Payloads: gRPC carries the bridge's own DATA and ACTION payload bytes.
 
 
-def feature_map(nbytes: int) -> FeatureMap:
-    """A deterministic uint8 feature map of ``nbytes`` bytes."""
-    rng = np.random.default_rng(nbytes)
-    return FeatureMap(rng.integers(0, 256, SHAPES[nbytes], dtype=np.uint8), 1.0 / 64)
+def feature_map(shape: tuple[int, ...]) -> FeatureMap:
+    """A deterministic uint8 feature map of ``shape`` (C, H, W)."""
+    rng = np.random.default_rng(int(np.prod(shape)))
+    return FeatureMap(rng.integers(0, 256, tuple(shape), dtype=np.uint8), 1.0 / 64)
 
 
-def grpc_request(nbytes: int) -> bytes:
+def grpc_request(shape: tuple[int, ...]) -> bytes:
     """The DATA payload the bridge would send for this feature map (header stripped)."""
-    return bytes(encode(Data(0, 1, feature_map(nbytes)))[HEADER_SIZE:])
+    return bytes(encode(Data(0, 1, feature_map(shape)))[HEADER_SIZE:])
 
 
 def grpc_reply() -> bytes:
@@ -160,17 +169,21 @@ class Client(Protocol):
 
 
 class BridgeClient:
-    """One device: a bridge connection sending DATA and awaiting each ACTION."""
+    """One device: a bridge connection sending DATA and awaiting each ACTION.
 
-    def __init__(self, port: int, index: int, nbytes: int) -> None:
-        self.port, self.index, self.body = port, index, feature_map(nbytes)
+    ``check``: the first reply must be the constant handler's action (protocol runs).
+    """
+
+    def __init__(self, port: int, index: int, shape: tuple[int, ...], check: bool = True) -> None:
+        self.port, self.index, self.body = port, index, feature_map(shape)
+        self.check = check
         self.seq = 0
 
     async def open(self) -> None:
         self.conn = await connect_tcp(HOST, self.port, device_id=f"bench-{self.index}", key=None)
         self.seq += 1
         reply = await self.conn.request(Data(self.index, self.seq, self.body))
-        assert reply.value == ACTION
+        assert reply.value == ACTION or not self.check
 
     async def call(self) -> None:
         self.seq += 1
@@ -183,8 +196,8 @@ class BridgeClient:
 class GrpcUnaryClient:
     """One device: its own gRPC channel making a unary call per decision."""
 
-    def __init__(self, port: int, index: int, nbytes: int) -> None:
-        self.target, self.request = f"{HOST}:{port}", grpc_request(nbytes)
+    def __init__(self, port: int, index: int, shape: tuple[int, ...], check: bool = True) -> None:
+        self.target, self.request = f"{HOST}:{port}", grpc_request(shape)
 
     async def open(self) -> None:
         self.channel = grpc.aio.insecure_channel(self.target, options=GRPC_CHANNEL_OPTIONS)
@@ -204,8 +217,8 @@ class GrpcUnaryClient:
 class GrpcStreamClient:
     """One device: its own gRPC channel with one bidirectional stream, ping-pong."""
 
-    def __init__(self, port: int, index: int, nbytes: int) -> None:
-        self.target, self.request = f"{HOST}:{port}", grpc_request(nbytes)
+    def __init__(self, port: int, index: int, shape: tuple[int, ...], check: bool = True) -> None:
+        self.target, self.request = f"{HOST}:{port}", grpc_request(shape)
 
     async def open(self) -> None:
         self.channel = grpc.aio.insecure_channel(self.target, options=GRPC_CHANNEL_OPTIONS)
@@ -269,21 +282,23 @@ async def open_all(clients: list[Client]) -> None:
 async def measure(spec: dict[str, Any]) -> dict[str, Any]:
     """One measurement: open the clients, warm up, count round trips in the window."""
     make = CLIENTS[spec["protocol"]]
-    clients = [make(spec["port"], i, spec["nbytes"]) for i in range(spec["clients"])]
+    clients = [make(spec["port"], i, spec["shape"], spec.get("check", True))
+               for i in range(spec["clients"])]
     await open_all(clients)
     window = Window()
     loops = [asyncio.create_task(client_loop(c, window)) for c in clients]
     await asyncio.sleep(spec["warmup"])
     server_cpu0, load_cpu0 = cpu_seconds(spec["server_pid"]), time.process_time()
-    window.measuring, t0 = True, time.perf_counter()
+    window.measuring, t0, wall0 = True, time.perf_counter(), time.time()
     await asyncio.sleep(spec["window"])
-    window.measuring, elapsed = False, time.perf_counter() - t0
+    window.measuring, elapsed, wall1 = False, time.perf_counter() - t0, time.time()
     server_cpu = cpu_seconds(spec["server_pid"]) - server_cpu0
     load_cpu = time.process_time() - load_cpu0
     window.stop = True
     await asyncio.gather(*loops)
     await asyncio.gather(*(c.close() for c in clients))
-    return summarize_window(window.latencies_ns, elapsed, server_cpu, load_cpu)
+    return {**summarize_window(window.latencies_ns, elapsed, server_cpu, load_cpu),
+            "t_start": wall0, "t_end": wall1}
 
 
 def summarize_window(
@@ -373,7 +388,7 @@ def run_all(args: argparse.Namespace) -> list[dict[str, Any]]:
             range(args.repeats), SHAPES, args.clients, PROTOCOLS
         ):
             worker, port = servers[SERVER_OF[protocol]]
-            spec = {"protocol": protocol, "port": port, "nbytes": nbytes, "clients": clients,
+            spec = {"protocol": protocol, "port": port, "shape": SHAPES[nbytes], "clients": clients,
                     "warmup": args.warmup, "window": args.window,
                     "server_pid": worker.process.pid}
             loads[protocol].pipe.send(spec)
@@ -467,7 +482,7 @@ def handler_comparison(args: argparse.Namespace, clients: int) -> str:
     load = spawn(load_main, False)
     runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in servers}
     for _, kind in itertools.product(range(args.repeats), servers):
-        load.pipe.send({"protocol": "bridge", "port": ports[kind], "nbytes": 484,
+        load.pipe.send({"protocol": "bridge", "port": ports[kind], "shape": SHAPES[484],
                         "clients": clients, "warmup": args.warmup, "window": args.window,
                         "server_pid": servers[kind].process.pid})
         runs[kind].append(load.pipe.recv())
@@ -488,7 +503,7 @@ def profile_bridge(args: argparse.Namespace) -> None:
     server = spawn(server_main, "bridge", True)
     port = server.pipe.recv()
     load = spawn(load_main, True)
-    spec = {"protocol": "bridge", "port": port, "nbytes": 484, "clients": 32,
+    spec = {"protocol": "bridge", "port": port, "shape": SHAPES[484], "clients": 32,
             "warmup": args.warmup, "window": max(args.window, 3.0),
             "server_pid": server.process.pid}
     load.pipe.send(spec)
@@ -502,17 +517,133 @@ def profile_bridge(args: argparse.Namespace) -> None:
     print(f"wrote {PROFILE_TXT}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--window", type=float, default=2.0, help="seconds measured per run")
-    parser.add_argument("--warmup", type=float, default=0.5, help="seconds before the window")
-    parser.add_argument("--clients", type=int, nargs="+", default=[1, 8, 32, 128])
-    parser.add_argument("--profile", action="store_true", help="profile the bridge instead")
-    args = parser.parse_args()
-    if args.profile:
-        profile_bridge(args)
-        return
+# `pinfactory serve`, batching on and off.
+
+
+def trained_run(args: argparse.Namespace, tmp: Path) -> Path:
+    """``--run``, or a tiny training run made now with ``pinfactory train``."""
+    if args.run:
+        return Path(args.run)
+    out = tmp / "run"
+    print(f"training a {args.train_steps}-step run to serve ...", flush=True)
+    subprocess.run([sys.executable, "-m", "trainer.cli", "train", "--steps",
+                    str(args.train_steps), "--n-envs", "2", "--no-progress", "--out", str(out)],
+                   check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def batch_stats(metrics: Path, t_start: float, t_end: float) -> dict[str, float | None]:
+    """Mean batch size and median queueing of the batches the server ran in a window."""
+    batches = [r for r in map(json.loads, metrics.read_text().splitlines())
+               if r["type"] == "batch" and t_start <= r["t"] <= t_end]
+    if not batches:
+        return {"batch_size_mean": None, "queue_ms_p50": None}
+    return {"batch_size_mean": statistics.fmean(b["size"] for b in batches),
+            "queue_ms_p50": statistics.median(b["queue_ms"] for b in batches)}
+
+
+def serve_all(args: argparse.Namespace) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every (repeat, clients, batching) measurement against the two CLI servers."""
+    from trainer.serve.launcher import ServerProcess, serve_command
+
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
+        run = trained_run(args, Path(tmp))
+        servers = {}
+        for name, flags in BATCHING.items():
+            metrics = Path(tmp) / f"metrics-{name}.jsonl"
+            cmd = serve_command("heads", run, "--port", "0", "--metrics", str(metrics), *flags)
+            server = stack.enter_context(ServerProcess(cmd, timeout_s=120,
+                                                       name=f"pinfactory serve ({name})"))
+            servers[name] = (server, metrics)
+        shape = tuple(servers["on"][0].ready["feature_shape"])
+        load = spawn(load_main, False)
+        stack.callback(load.stop)
+        for repeat, clients, batching in itertools.product(range(args.repeats), args.clients,
+                                                           BATCHING):
+            server, metrics = servers[batching]
+            load.pipe.send({"protocol": "bridge", "port": server.port, "shape": shape,
+                            "check": False, "clients": clients, "warmup": args.warmup,
+                            "window": args.window, "server_pid": server.pid})
+            result = load.pipe.recv()
+            result |= batch_stats(metrics, result["t_start"], result["t_end"])
+            runs.append({"repeat": repeat, "batching": batching, "clients": clients, **result})
+            print(f"  batching {batching:3s} {clients:4d} clients: {result['rps']:9,.0f} rt/s, "
+                  f"batch {result['batch_size_mean'] or 0:5.1f}", flush=True)
+    config = {"run": str(args.run or f"pinfactory train --steps {args.train_steps}"),
+              "feature_shape": list(shape), "payload_bytes": int(np.prod(shape)),
+              "batching": {k: v or ["--max-batch", "64", "--max-delay-ms", "2"]
+                           for k, v in BATCHING.items()}}
+    return runs, config
+
+
+def serve_summary(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Medians over repeats per (clients, batching), with on/off ratios."""
+    metrics = ("rps", "p50_us", "p95_us", "server_cpu_us", "batch_size_mean", "queue_ms_p50")
+    out = []
+    for clients in sorted({r["clients"] for r in runs}):
+        row: dict[str, Any] = {"clients": clients}
+        for batching in BATCHING:
+            group = [r for r in runs if r["clients"] == clients and r["batching"] == batching]
+            row["repeats"] = len(group)
+            for m in metrics:
+                values = [r[m] for r in group if r[m] is not None]
+                row[f"{batching}_{m}"] = statistics.median(values) if values else None
+        row["on_over_off"] = row["on_rps"] / row["off_rps"]
+        out.append(row)
+    return out
+
+
+def serve_table(rows: list[dict[str, Any]]) -> str:
+    headers = ["clients", "batching on rt/s", "batching off rt/s", "on / off", "on p50 µs",
+               "off p50 µs", "on p95 µs", "off p95 µs", "on server CPU µs/rt",
+               "off server CPU µs/rt", "on mean batch", "on queue ms p50"]
+    return table(headers, [
+        [r["clients"], f"{r['on_rps']:,.0f}", f"{r['off_rps']:,.0f}", f"{r['on_over_off']:.2f}",
+         r["on_p50_us"], r["off_p50_us"], r["on_p95_us"], r["off_p95_us"],
+         r["on_server_cpu_us"], r["off_server_cpu_us"], f"{r['on_batch_size_mean']:.1f}",
+         f"{r['on_queue_ms_p50']:.3f}"]
+        for r in rows
+    ])
+
+
+def serve_plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = np.arange(len(rows))
+    for offset, batching in ((-0.2, "on"), (0.2, "off")):
+        ax.bar(x + offset, [r[f"{batching}_rps"] for r in rows], 0.4,
+               label=f"batching {batching}")
+    ax.set_xticks(x, [f"{r['clients']} clients" for r in rows])
+    ax.set_ylabel("round trips/s (median)")
+    ax.set_title("pinfactory serve, trained head, loopback TCP")
+    ax.legend()
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main_serve(args: argparse.Namespace) -> None:
+    t0 = time.monotonic()
+    runs, config = serve_all(args)
+    rows = serve_summary(runs)
+    print("\n" + serve_table(rows))
+    for r in rows:
+        print(f"{r['clients']} clients: batching on / off = {r['on_over_off']:.2f}")
+    png = RESULTS / "protocol_rps.png"
+    serve_plot(rows, png)
+    config |= {"repeats": args.repeats, "window_s": args.window, "warmup_s": args.warmup,
+               "clients": args.clients, "seconds": round(time.monotonic() - t0, 1)}
+    path = write_result("protocol_rps", {"config": config, "summary": rows, "runs": runs})
+    print(f"wrote {path} and {png} in {config['seconds']:.0f} s")
+
+
+def main_grpc(args: argparse.Namespace) -> None:
     print(f"machine: {machine()}, grpcio {grpc.__version__}", flush=True)
     runs = run_all(args)
     summary = summarize(runs)
@@ -521,14 +652,38 @@ def main() -> None:
     unary = [r["bridge_over_unary"] for r in by_config]
     print(f"\nbridge / gRPC unary: median {statistics.median(unary):.2f}x, "
           f"min {min(unary):.2f}x, max {max(unary):.2f}x")
-    png = RESULTS / "protocol_rps.png"
+    png = RESULTS / "protocol_rps_grpc.png"
     plot(summary, png)
     config = {"repeats": args.repeats, "window_s": args.window, "warmup_s": args.warmup,
               "clients": args.clients, "payload_shapes": {str(k): v for k, v in SHAPES.items()},
               "grpc": grpc.__version__}
-    path = write_result("protocol_rps", {"config": config, "ratios": by_config,
-                                         "summary": summary, "runs": runs})
+    path = write_result("protocol_rps_grpc", {"config": config, "ratios": by_config,
+                                              "summary": summary, "runs": runs})
     print(f"wrote {path} and {png}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", help="training run to serve (default: train a tiny one)")
+    parser.add_argument("--train-steps", type=int, default=256,
+                        help="steps of the run trained when --run is not given (default 256)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--window", type=float, default=2.0, help="seconds measured per run")
+    parser.add_argument("--warmup", type=float, default=0.5, help="seconds before the window")
+    parser.add_argument("--clients", type=int, nargs="+", default=None,
+                        help="concurrent clients (default 1 128; --grpc: 1 8 32 128)")
+    parser.add_argument("--grpc", action="store_true",
+                        help="compare the bridge and gRPC protocols on a constant handler")
+    parser.add_argument("--profile", action="store_true", help="profile the bridge instead")
+    args = parser.parse_args()
+    if args.profile:
+        profile_bridge(args)
+    elif args.grpc:
+        args.clients = args.clients or [1, 8, 32, 128]
+        main_grpc(args)
+    else:
+        args.clients = args.clients or [1, 128]
+        main_serve(args)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Decision latency vs link bandwidth, split policy vs server-only (thesis Table 7.5).
 
 The policy server (`pinfactory serve`) runs in one network namespace and the device in another,
-joined by a veth pair shaped with tbf to 10, 25, 50 and 100 Mb/s (`trainer.netns`). The device is
+joined by a veth pair shaped with tbf to 10, 25, 50 and 100 Mb/s (`trainer.net`). The device is
 `device.runtime.DeviceRuntime` fed by an in-memory capture source; decision latency is its
 latency: observation available on the device -> ACTION received. In split mode that includes
 the device encoder (`push_frame`: upload, preprocess, MiniConv passes, readback), the transfer
@@ -37,7 +37,7 @@ import numpy as np
 
 from bench.common import RESULTS, machine, table, write_result
 from trainer.emulation.loop import policy_server
-from trainer.netns import NetnsLink, burst_bytes
+from trainer.net.netns import NetnsLink, burst_bytes
 
 RUNS = Path(tempfile.gettempdir()) / "pinfactory-split-bench-runs"
 SIZES = (84, 400)

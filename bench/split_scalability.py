@@ -214,22 +214,6 @@ class LoadPool:
                 proc.terminate()
 
 
-def _server_pid() -> int | None:
-    """The `pinfactory serve` child of this process (for its CPU time)."""
-    me = os.getpid()
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            if ppid == me and b"serve" in (d / "cmdline").read_bytes():
-                return int(d.name)
-        except (OSError, ValueError, IndexError):
-            continue
-    return None
-
-
 def _cpu_s(pid: int | None) -> float:
     if pid is None:
         return float("nan")
@@ -316,7 +300,7 @@ def search(pool: LoadPool, port: int, mode: str, start: int, cap: int, server_pi
 
 def measure(args: argparse.Namespace) -> tuple[dict[str, int], list[dict[str, Any]]]:
     from bench.split_latency import run_dir
-    from trainer.emulation.loop import policy_server
+    from trainer.emulation.loop import start_policy_server
 
     run = run_dir(84)
     best: dict[str, int] = {}
@@ -328,8 +312,8 @@ def measure(args: argparse.Namespace) -> tuple[dict[str, int], list[dict[str, An
                 metrics = Path(tmp) / "metrics.jsonl"
                 extra = ["--max-batch", str(args.max_batch), "--max-delay-ms",
                          str(args.max_delay_ms), "--metrics", str(metrics)]
-                with policy_server(run, mode, extra=extra) as port:
-                    pid = _server_pid()
+                with start_policy_server(run, mode, extra=extra) as server:
+                    port, pid = server.port, server.pid
                     best[mode] = search(pool, port, mode, args.start, args.cap, pid, metrics,
                                         trials)
                     print(f"{mode}: {best[mode]} clients", flush=True)

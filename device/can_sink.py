@@ -20,11 +20,11 @@ values to signals packed into frames:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
 import struct
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -34,10 +34,19 @@ from typing import Any
 
 import can
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from device.schema import (
+    AnyTable,
+    Bool,
+    ConfigError,
+    Either,
+    Float,
+    Int,
+    Str,
+    TableArray,
+    check_object,
+    setting,
+    table_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -88,19 +97,21 @@ class SignalSpec:
     by default the signal's ``name`` as a key.
     """
 
-    name: str
-    format: str | None = None
-    byte_offset: int = 0
-    start_bit: int | None = None
-    length: int | None = None
-    byte_order: str = "little"
-    signed: bool = False
-    scale: float = 1.0
-    offset: float = 0.0
-    minimum: float | None = None
-    maximum: float | None = None
-    action: str | int | None = None
-    initial: float = 0.0
+    name: str = setting(kind=Str(min_len=1), doc="signal name (the action key by default)")
+    format: str | None = setting(None, Str(), "struct code such as \"<h\" (a struct field)")
+    byte_offset: int = setting(0, Int(0), "first byte of a struct field")
+    start_bit: int | None = setting(None, Int(0), "DBC start bit of a bit field")
+    length: int | None = setting(None, Int(), "bits of a bit field, 1..64")
+    byte_order: str = setting("little", Str(("little", "big")),
+                              "bit field order: Intel (little) or Motorola (big)")
+    signed: bool = setting(False, Bool(), "bit field holds a signed value")
+    scale: float = setting(1.0, Float(), "raw = round((value - offset) / scale); not 0")
+    offset: float = setting(0.0, Float(), "see scale")
+    minimum: float | None = setting(None, Float(), "clamp values below to this")
+    maximum: float | None = setting(None, Float(), "clamp values above to this")
+    action: str | int | None = setting(None, Either((Str(min_len=1), Int(0))),
+                                       "key of a mapping action or index into a sequence one")
+    initial: float = setting(0.0, Float(), "value sent before an action sets it")
 
     def validate(self, where: str, frame_len: int) -> None:
         _check(isinstance(self.name, str) and bool(self.name), f"{where}.name", "must be set")
@@ -224,6 +235,9 @@ class SignalSpec:
                 buf[byte] &= ~(1 << bit)
 
 
+SIGNAL_TABLE = table_of(SignalSpec, "One signal of the frame: a struct field or a bit field.")
+
+
 def _hex(value: object) -> str:
     return f"0x{value:X}" if isinstance(value, int) else repr(value)
 
@@ -243,14 +257,17 @@ def _bit_positions(start: int, length: int, order: str) -> list[int]:
 class FrameSpec:
     """One CAN frame: id, length, signals, rate limit and safe (neutral) values."""
 
-    name: str
-    arbitration_id: int
-    signals: tuple[SignalSpec, ...]
-    extended: bool = False
-    length: int = 8
-    min_interval_s: float = 0.0
-    safe: Mapping[str, float] | None = None
-    fd: bool = False
+    name: str = setting(kind=Str(min_len=1), doc="frame name")
+    arbitration_id: int = setting(kind=Int(0, hex=True),
+                                  doc="CAN id: 0..0x7FF, or 0..0x1FFFFFFF when extended")
+    signals: tuple[SignalSpec, ...] = setting(kind=TableArray(SIGNAL_TABLE))
+    extended: bool = setting(False, Bool(), "29-bit id")
+    length: int = setting(8, Int(), "data bytes: 0..8, or 0..64 with fd")
+    min_interval_s: float = setting(0.0, Float(), "least time between sends (>= 0); sooner "
+                                    "actions are coalesced")
+    safe: Mapping[str, float] | None = setting(None, AnyTable(),
+                                               "signal values sent at close (neutral command)")
+    fd: bool = setting(False, Bool(), "a CAN FD frame (needs fd = true on the bus)")
 
     def validate(self, where: str) -> None:
         max_id = EXT_ID_MAX if self.extended else STD_ID_MAX
@@ -299,17 +316,21 @@ class FrameSpec:
         return bytes(buf), saturated
 
 
+FRAME_TABLE = table_of(FrameSpec, "One CAN frame: id, length, signals, rate limit, safe values.")
+
+
 @dataclass(frozen=True)
 class CanSinkConfig:
     """The bus to open and the frames to send."""
 
-    frames: tuple[FrameSpec, ...]
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int | None = None
-    fd: bool = False
+    frames: tuple[FrameSpec, ...] = setting(kind=TableArray(FRAME_TABLE))
+    interface: str = setting("socketcan", Str(min_len=1), "python-can interface")
+    channel: str = setting("can0", Str(min_len=1), "python-can channel")
+    bitrate: int | None = setting(None, Int(10_000, 1_000_000), "bus bitrate; unset: as set up")
+    fd: bool = setting(False, Bool(), "open the bus for CAN FD")
 
     def __post_init__(self) -> None:
+        check_object(CAN_TABLE, self, ["can"])
         _check(bool(self.frames), "can.frames", "is empty")
         seen: dict[tuple[int, bool], str] = {}
         for i, f in enumerate(self.frames):
@@ -323,50 +344,28 @@ class CanSinkConfig:
                 f"= 0x{f.arbitration_id:X} is also used by frame {seen.get(key)!r}",
             )
             seen[key] = f.name
-        if self.bitrate is not None:
-            _check(
-                isinstance(self.bitrate, int) and 10_000 <= self.bitrate <= 1_000_000,
-                "can.bitrate",
-                f"= {self.bitrate!r} out of range 10000..1000000",
-            )
 
 
-def _build(cls: type, table: Mapping[str, Any], where: str, **override: Any) -> Any:
-    known = set(cls.__dataclass_fields__)
-    unknown = sorted(set(table) - known)
-    _check(not unknown, where, f"has unknown keys {unknown}; known: {sorted(known)}")
-    try:
-        return cls(**{**table, **override})
-    except TypeError as e:
-        raise ValueError(f"{where}: {e}") from None
+#: The ``[can]`` table of device.toml; its own checks name their place (``can.frames[0]``).
+CAN_TABLE = dataclasses.replace(
+    table_of(CanSinkConfig, "The CAN sink (`device.can_sink`): the bus and the frames sent."),
+    located=True,
+)
 
 
 def can_config_from_mapping(table: Mapping[str, Any]) -> CanSinkConfig:
     """Build a config from a ``[can]`` table with ``[[can.frames]]`` and their ``signals``."""
-    frames = []
-    for i, ft in enumerate(table.get("frames", [])):
-        where = f"can.frames[{i}]"
-        signals = tuple(
-            _build(SignalSpec, st, f"{where}.signals[{j}]")
-            for j, st in enumerate(ft.get("signals", []))
-        )
-        frames.append(_build(FrameSpec, ft, where, signals=signals))
-    return _build(CanSinkConfig, table, "can", frames=tuple(frames))
+    return CAN_TABLE.check(table, ["can"])
 
 
 def load_can_config(path: str | Path) -> CanSinkConfig:
-    """Read the ``[can]`` table of a device TOML file."""
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: {e}") from None
-    if not isinstance(doc.get("can"), dict):
-        raise ValueError(f"{path}: no [can] table")
-    try:
-        return can_config_from_mapping(doc["can"])
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    """The ``[can]`` table of a device TOML file; the whole file is checked."""
+    from device.config import load_device_config
+
+    config = load_device_config(path).can
+    if config is None:
+        raise ConfigError(f"{path}: no [can] table")
+    return config
 
 
 def frames_from_dbc(path: str | Path, messages: Sequence[str]) -> tuple[FrameSpec, ...]:

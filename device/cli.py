@@ -2,7 +2,11 @@
 
     pinfactory device encode BUNDLE IMAGE... [--out DIR] [--executor gl|numpy]
     pinfactory device bench BUNDLE [--frames N] [--frame-size H W]
-    pinfactory device run --config device.toml
+    pinfactory device run --config device.toml [--decisions N]
+    pinfactory device init-config [--out device.toml] [--bundle DIR] [--images PNG...] ...
+    pinfactory device screenshot --source emulated|files|x11|v4l2 ... [--out screenshot.png]
+
+No command replaces a file that exists unless given ``--force``.
 """
 
 from __future__ import annotations
@@ -13,6 +17,10 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+from device.options import host_port, non_negative_int, positive_int, refuse_overwrite
+
+CAPTURE_CHOICES = ("emulated", "files", "x11", "v4l2")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,16 +37,50 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="crop window of each image, in pixels")
     bench = sub.add_parser("bench", help="frames/s, per-pass time and readback time")
     bench.add_argument("bundle", help="bundle directory")
-    bench.add_argument("--frames", type=int, default=200, help="timed frames (default 200)")
+    bench.add_argument("--frames", type=positive_int, default=200, help="timed frames")
     bench.add_argument("--frame-size", type=int, nargs=2, metavar=("H", "W"),
                        help="captured frame size (default: the encoder input size)")
     bench.add_argument("--executor", default="gl", choices=("gl", "numpy"))
     bench.add_argument("--json", help="also write the figures to this JSON file")
 
-
     run = sub.add_parser("run", help="the edge runtime: capture, encode, ask, actuate")
-    run.add_argument("--config", required=True, help="device TOML (see device.config)")
-    run.add_argument("--decisions", type=int, help="stop after N decisions (default: config)")
+    run.add_argument("--config", required=True,
+                     help="device TOML (`pinfactory device init-config` writes one)")
+    run.add_argument("--decisions", type=non_negative_int,
+                     help="stop after N decisions (default: the config's [control] decisions)")
+
+    init = sub.add_parser("init-config", help="write a commented run-loop device.toml")
+    init.add_argument("--out", default="device.toml", help="file to write")
+    init.add_argument("--force", action="store_true", help="replace the file if it exists")
+    init.add_argument("--server", type=host_port, metavar="HOST:PORT",
+                      help="the policy server (default: [server] host and port's defaults)")
+    init.add_argument("--device-id", default="pi-01", help="this device's id in the key store")
+    init.add_argument("--key-file", default="/etc/pinfactory/device.key",
+                      help="the device's hex key file (`pinfactory keys new` writes one)")
+    init.add_argument("--bundle", help="encoder bundle directory (`pinfactory export` writes "
+                                       "one; default: [encoder] bundle's default)")
+    init.add_argument("--executor", choices=("gl", "numpy"),
+                      help="encoder executor (default: [encoder] executor's default)")
+    init.add_argument("--images", nargs="+", metavar="IMAGE",
+                      help="capture from these image files (default: [capture] source's "
+                           "default)")
+    init.add_argument("--actuator", choices=("hid", "log"),
+                      help="hid: the USB gadget; log: print the actions (default: [actuator] "
+                           "kind's default)")
+    init.add_argument("--decisions", type=non_negative_int, default=0,
+                      help="stop after N decisions (0: run forever)")
+
+    shot = sub.add_parser("screenshot", help="capture one frame from a capture source")
+    shot.add_argument("--source", required=True, choices=CAPTURE_CHOICES,
+                      help="emulated: a test pattern; files: image files; x11: an X display; "
+                           "v4l2: a capture device")
+    shot.add_argument("--out", default="screenshot.png", help="image to write (PNG by suffix)")
+    shot.add_argument("--force", action="store_true", help="replace the file if it exists")
+    shot.add_argument("--mode", help="WIDTHxHEIGHT[@HZ]: the emulated display (default "
+                                     "640x480@60) or the mode to ask a V4L2 device for")
+    shot.add_argument("--images", nargs="+", metavar="IMAGE", help="files source: the images")
+    shot.add_argument("--display", default=":0", help="x11 source: the display")
+    shot.add_argument("--device", default="/dev/video0", help="v4l2 source: the device node")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,7 +90,49 @@ def run(args: argparse.Namespace) -> int:
         from device.run_command import run_device
 
         return run_device(args.config, args.decisions)
+    if args.device_command == "init-config":
+        return _init_config(args)
+    if args.device_command == "screenshot":
+        return _screenshot(args)
     return _bench(args)
+
+
+def _init_config(args: argparse.Namespace) -> int:
+    from device.config import load_device_config
+    from device.run_command import device_toml
+
+    settings: dict[str, dict[str, object]] = {
+        "server": {"device_id": args.device_id, "key_file": args.key_file},
+        "encoder": {}, "capture": {}, "control": {"decisions": args.decisions},
+        "actuator": {}}
+    if args.server:
+        settings["server"].update(host=args.server[0], port=args.server[1])
+    for table, key, given in (("encoder", "bundle", args.bundle),
+                              ("encoder", "executor", args.executor),
+                              ("capture", "paths", args.images),
+                              ("actuator", "kind", args.actuator)):
+        if given is not None:
+            settings[table][key] = given
+    refuse_overwrite(args.out, args.force)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(device_toml(settings))
+    cfg = load_device_config(out)
+    print(f"wrote {out}: server {cfg.server.host}:{cfg.server.port}, device "
+          f"{cfg.server.device_id!r}, bundle {cfg.encoder.bundle}, capture {cfg.capture.source}, "
+          f"actuator {cfg.actuator.kind}")
+    return 0
+
+
+def _screenshot(args: argparse.Namespace) -> int:
+    from device.run_command import capture_screenshot, open_capture
+
+    refuse_overwrite(args.out, args.force)
+    source = open_capture(args.source, images=args.images, display=args.display,
+                          capture_device=args.device, mode=args.mode)
+    width, height = capture_screenshot(source, args.out)
+    print(f"wrote {args.out}: one {width}x{height} frame from the {args.source} source")
+    return 0
 
 
 def _load_image(path: str):
@@ -128,8 +212,6 @@ def bench_executor(executor, frames: int, frame_size: tuple[int, int]) -> dict:
 def _bench(args: argparse.Namespace) -> int:
     from device.executors import open_bundle_executor
 
-    if args.frames < 1:
-        raise ValueError(f"--frames = {args.frames}: must be >= 1")
     executor = open_bundle_executor(args.bundle, args.executor)
     size = tuple(args.frame_size) if args.frame_size else (executor.spec.height,
                                                            executor.spec.width)
@@ -146,5 +228,6 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"  renderer: {result['renderer']}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
     sys.stdout.flush()
     return 0

@@ -1,104 +1,122 @@
-"""The device's TOML config: one file (/etc/pinfactory/device.toml) for the run loop.
+"""The device's TOML config: one file (/etc/pinfactory/device.toml) for the run loop, the USB
+gadget and the CAN sink.
 
-    [server]   host, port, device_id, key_file (hex key), tls, server_hostname
+    [server]   the policy server: host, port, device_id, key_file (hex key), tls
     [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only")
     [capture]  source ("v4l2" | "x11" | "images"), device, display, paths, mode, fps, crop
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
     [actuator] kind ("hid" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"), node
+    [gadget]   the USB identity and functions (device.usb.identity), read by the firmware
+    [can]      the CAN sink's bus and frames (device.can_sink)
 
-Other tables (such as [gadget], read by the firmware) are ignored here.
+Every table and key is declared once, with :func:`device.schema.setting` (the run loop's here,
+[gadget] and [can] beside their code); docs/config.md is generated from these declarations.
+The whole file is checked whichever part reads it, so a typo'd table or key anywhere is refused.
 """
 
 from __future__ import annotations
 
-import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from device.schema import (
+    Bool,
+    Deferred,
+    Float,
+    Int,
+    List,
+    Schema,
+    Str,
+    check_object,
+    load,
+    setting,
+    table_of,
+)
+from device.usb.identity import GADGET_TABLE, GadgetConfig
 
 
 @dataclass
 class ServerSection:
-    host: str = "127.0.0.1"
-    port: int = 7600
-    device_id: str = "device"
-    key_file: str | None = None
-    tls: bool = False
-    server_hostname: str | None = None
+    """The policy server the device connects to."""
+
+    host: str = setting("127.0.0.1", Str(min_len=1), "host name or address of the server")
+    port: int = setting(7600, Int(1, 65535), "TCP port of the server")
+    device_id: str = setting("device", Str(min_len=1), "the name this device gives in HELLO")
+    key_file: str | None = setting(None, Str(min_len=1),
+                                   "file holding this device's key as hex; unset: no auth")
+    tls: bool = setting(False, Bool(), "connect with TLS")
+    server_hostname: str | None = setting(None, Str(min_len=1),
+                                          "name to check the TLS certificate against")
 
 
 @dataclass
 class EncoderSection:
-    bundle: str = "/opt/pinfactory/bundle"
-    executor: str = "gl"
-    mode: str = "split"
+    """The MiniConv encoder run on the device."""
+
+    bundle: str = setting("/opt/pinfactory/bundle", Str(min_len=1), "encoder bundle directory")
+    executor: str = setting("gl", Str(("gl", "numpy")), "GLES shaders or the numpy reference")
+    mode: str = setting("split", Str(("split", "server-only")),
+                        "split: send features; server-only: send frames to the server")
 
 
 @dataclass
 class CaptureSection:
-    source: str = "v4l2"
-    device: str = "/dev/pinfactory/capture"
-    display: str = ":0"
-    paths: list[str] = field(default_factory=list)
-    mode: str | None = None
-    fps: float = 30.0
-    crop: list[int] | None = None
+    """Where frames come from."""
+
+    source: str = setting("v4l2", Str(("v4l2", "x11", "images")), "capture source")
+    device: str = setting("/dev/pinfactory/capture", Str(min_len=1), "V4L2 device node")
+    display: str = setting(":0", Str(min_len=1), "X display (source = \"x11\")")
+    paths: list[str] = setting([], List(Str(min_len=1)), "image files (source = \"images\")")
+    mode: str | None = setting(None, Str(min_len=1),
+                               "V4L2 mode as WIDTHxHEIGHT[@FPS]; unset: the device's")
+    fps: float = setting(30.0, Float(0, 1000, lo_open=True), "frames per second")
+    crop: list[int] | None = setting(None, List(Int(0), 4),
+                                     "[x, y, width, height] of the screen to encode")
 
 
 @dataclass
 class ControlSection:
-    deadline_ms: float = 100.0
-    fallback: str = "hold"
-    noop_action: int = 0
-    decisions: int = 0
+    """Deadlines and the local fallback."""
+
+    deadline_ms: float = setting(100.0, Float(0, 60_000, lo_open=True),
+                                 "how long to wait for the server's action")
+    fallback: str = setting("hold", Str(("hold", "noop")),
+                            "on a missed deadline: hold the last action or send noop_action")
+    noop_action: int = setting(0, Int(0), "the action sent by fallback = \"noop\"")
+    decisions: int = setting(0, Int(0), "stop after this many decisions; 0: run forever")
 
 
 @dataclass
 class ActuatorSection:
-    kind: str = "hid"
-    mapping: str = "keys"
-    node: str = "/dev/hidg0"
+    """Where actions go."""
+
+    kind: str = setting("hid", Str(("hid", "log")), "HID gadget reports, or log lines only")
+    mapping: str = setting("keys", Str(("keys", "nudge", "absolute", "chord")),
+                           "action to HID report mapping")
+    node: str = setting("/dev/hidg0", Str(min_len=1), "HID gadget device node")
 
 
-CHOICES = {
-    ("encoder", "executor"): ("gl", "numpy"),
-    ("encoder", "mode"): ("split", "server-only"),
-    ("capture", "source"): ("v4l2", "x11", "images"),
-    ("control", "fallback"): ("hold", "noop"),
-    ("actuator", "kind"): ("hid", "log"),
-    ("actuator", "mapping"): ("keys", "nudge", "absolute", "chord"),
-}
+_SECTIONS = {"server": ServerSection, "encoder": EncoderSection, "capture": CaptureSection,
+             "control": ControlSection, "actuator": ActuatorSection}
 
 
 @dataclass
 class DeviceConfig:
-    server: ServerSection = field(default_factory=ServerSection)
-    encoder: EncoderSection = field(default_factory=EncoderSection)
-    capture: CaptureSection = field(default_factory=CaptureSection)
-    control: ControlSection = field(default_factory=ControlSection)
-    actuator: ActuatorSection = field(default_factory=ActuatorSection)
+    """The whole device.toml: run-loop sections, and the optional [gadget] and [can]."""
+
+    server: ServerSection = setting(kind=table_of(ServerSection), factory=ServerSection)
+    encoder: EncoderSection = setting(kind=table_of(EncoderSection), factory=EncoderSection)
+    capture: CaptureSection = setting(kind=table_of(CaptureSection), factory=CaptureSection)
+    control: ControlSection = setting(kind=table_of(ControlSection), factory=ControlSection)
+    actuator: ActuatorSection = setting(kind=table_of(ActuatorSection), factory=ActuatorSection)
+    gadget: GadgetConfig | None = setting(None, GADGET_TABLE)
+    can: Any = setting(None, Deferred("device.can_sink:CAN_TABLE"))  # a CanSinkConfig
 
     def validate(self) -> None:
-        for (section, name), allowed in CHOICES.items():
-            value = getattr(getattr(self, section), name)
-            if value not in allowed:
-                raise ValueError(f"[{section}] {name} = {value!r}: must be one of "
-                                 f"{', '.join(allowed)}")
-        if not 1 <= self.server.port <= 65535:
-            raise ValueError(f"[server] port = {self.server.port}: must be in 1..65535")
-        if not 0 < self.control.deadline_ms <= 60_000:
-            raise ValueError(f"[control] deadline_ms = {self.control.deadline_ms}: must be in "
-                             "(0, 60000]")
-        if self.control.decisions < 0:
-            raise ValueError(f"[control] decisions = {self.control.decisions}: must be >= 0")
-        if self.capture.crop is not None and len(self.capture.crop) != 4:
-            raise ValueError(f"[capture] crop = {self.capture.crop}: must be [x, y, width, "
-                             "height]")
+        """Check a config built in code as loading checks a file (ConfigError otherwise)."""
+        for name in _SECTIONS:
+            check_object(_TABLE.key(name).kind, getattr(self, name), [name])  # type: ignore[arg-type]
 
     def key(self) -> bytes | None:
         """The device key from `key_file` (hex), or None for an open server."""
@@ -113,25 +131,16 @@ class DeviceConfig:
             raise ValueError(f"[server] key_file = {path}: must hold the key as hex") from None
 
 
+_TABLE = table_of(DeviceConfig)
+
+DEVICE_SCHEMA = Schema(
+    "device", _TABLE,
+    "The edge device's `/etc/pinfactory/device.toml`: the run loop (`pinfactory device run`), "
+    "the USB gadget (`pinfactory firmware setup`) and the CAN sink read their tables of this "
+    "one file. Every table is optional; a table or key not listed here is an error."
+)
+
+
 def load_device_config(path: str | Path) -> DeviceConfig:
-    """Read and validate a device TOML file; unknown keys in known tables are refused."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: device config not found")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{p}: not valid TOML ({exc})") from None
-    cfg = DeviceConfig()
-    for f in fields(DeviceConfig):
-        table: dict[str, Any] = data.get(f.name, {})
-        section = getattr(cfg, f.name)
-        known = {x.name for x in fields(section)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ValueError(f"{p}: [{f.name}] has unknown keys {unknown}; known: "
-                             f"{sorted(known)}")
-        for k, v in table.items():
-            setattr(section, k, v)
-    cfg.validate()
-    return cfg
+    """Read and check a device TOML file; ConfigError naming the file, table.key and value."""
+    return load(DEVICE_SCHEMA, path)

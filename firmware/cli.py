@@ -15,6 +15,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from device.options import int_range
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the firmware actions as sub-parsers of ``parser``."""
@@ -62,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="allow a regular file as the target (for tests and image copies)",
     )
-    f.add_argument("--chunk-mib", type=int, default=4, help="write size in MiB")
+    f.add_argument("--chunk-mib", type=int_range(1, 1024), default=4, help="write size in MiB")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,20 +89,32 @@ def run(args: argparse.Namespace) -> int:
                 bundle=args.bundle,
                 device_config=args.device_config,
             )
-        print(path)
+        what = "overlay tarball" if args.overlay_only else "image"
+        print(f"wrote {path}: {what}, {_size(path)}")
         return 0
     if args.action == "flash":
+        import os
+
         from firmware import flash
 
-        flash.flash(
+        digest = flash.flash(
             args.image,
             args.device,
             force=args.force,
             allow_file=args.file_target,
             chunk_size=args.chunk_mib << 20,
         )
+        size = os.path.getsize(args.image)
+        print(f"wrote {args.image} to {args.device}: {size:,} bytes, read back and verified "
+              f"(sha256 {digest[:16]}...)")
         return 0
     raise ValueError(f"unknown firmware action {args.action!r}")
+
+
+def _size(path: object) -> str:
+    import os
+
+    return f"{os.path.getsize(path):,} bytes"
 
 
 def _gadget(args: argparse.Namespace) -> int:
@@ -121,6 +135,9 @@ def _gadget(args: argparse.Namespace) -> int:
         raise
     except OSError as e:
         raise RuntimeError(str(e)) from e
+    done = {"setup": "set up and bound", "teardown": "unbound and removed",
+            "rebind": "rebound"}[args.action]
+    print(f"gadget {config.name!r} {done} (configfs {root})")
     return 0
 
 

@@ -19,10 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from device.schema import Key, Schema, Str, Table, check_object, load, setting, table_of
 
 KEY_MIN_BYTES, KEY_MAX_BYTES = 16, 64  # bridge.auth accepts keys of 16 bytes and more
 DEVICE_KEY_PATH = "etc/pinfactory/device.key"
@@ -31,7 +28,7 @@ NETWORKD_PATH = "etc/systemd/network/20-wlan0.network"
 WPA_UNIT = "lib/systemd/system/wpa_supplicant@.service"
 WPA_WANTS = "etc/systemd/system/multi-user.target.wants/wpa_supplicant@wlan0.service"
 _HOSTNAME_RE = re.compile(r"^[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?$")
-_COUNTRY_RE = re.compile(r"^[A-Z]{2}$")
+_COUNTRY_RE = re.compile(r"[A-Z]{2}")
 _HEX64_RE = re.compile(r"^[0-9a-fA-F]{64}$")
 
 
@@ -39,20 +36,22 @@ _HEX64_RE = re.compile(r"^[0-9a-fA-F]{64}$")
 class WifiConfig:
     """One WPA2-PSK network. ``psk`` is a passphrase (8..63 ASCII) or a 64-hex-digit PSK."""
 
-    ssid: str
-    psk: str
-    country: str
+    ssid: str = setting(kind=Str(min_len=1), doc="network name, 1..32 bytes")
+    psk: str = setting(kind=Str(secret=True), doc="passphrase (8..63 printable ASCII) or 64 "
+                       "hex digits; stored only as its WPA PSK hash")
+    country: str = setting(kind=Str(pattern=_COUNTRY_RE.pattern,
+                                    hint="an ISO 3166 country code like 'GB'"),
+                           doc="regulatory domain")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.ssid, str) or not 1 <= len(self.ssid.encode()) <= 32:
+        check_object(WIFI_TABLE, self, ["wifi"])
+        if not 1 <= len(self.ssid.encode()) <= 32:
             raise ValueError(f"wifi.ssid={self.ssid!r} must be 1..32 bytes")
-        if not isinstance(self.psk, str) or not (
+        if not (
             _HEX64_RE.match(self.psk)
             or (8 <= len(self.psk) <= 63 and all(32 <= ord(c) < 127 for c in self.psk))
         ):
             raise ValueError("wifi.psk must be 8..63 printable ASCII characters or 64 hex digits")
-        if not isinstance(self.country, str) or not _COUNTRY_RE.match(self.country):
-            raise ValueError(f"wifi.country={self.country!r} must be an ISO 3166 code like 'GB'")
 
     def psk_hex(self) -> str:
         """The 256-bit PSK wpa_supplicant derives from the passphrase (IEEE 802.11i H.4)."""
@@ -84,34 +83,39 @@ class FirstBootConfig:
             )
 
 
+WIFI_TABLE = table_of(WifiConfig, "One WPA2-PSK network; omit the table for no Wi-Fi.")
+
+
+def _from_values(hostname: str, device_key: str | None, wifi: WifiConfig | None
+                 ) -> FirstBootConfig:
+    key = bytes.fromhex(device_key) if device_key is not None else None
+    return FirstBootConfig(hostname=hostname, device_key=key, wifi=wifi)
+
+
+FIRSTBOOT_SCHEMA = Schema(
+    "firstboot",
+    Table((
+        Key("hostname", Str(pattern=_HOSTNAME_RE.pattern,
+                            hint="a host name of 1..63 a-z, 0-9, '-' (not first or last)"),
+            doc="the device's host name"),
+        Key("device_key", Str(pattern=r"([0-9a-fA-F]{2})+", secret=True,
+                              hint="an even number of hex digits (16..64 bytes)"),
+            None, "per-device key for the HELLO challenge-response; unset: keep the image's"),
+        Key("wifi", WIFI_TABLE, None),
+    ), make=_from_values),
+    "`pinfactory-firstboot.toml` on the boot (FAT) partition: applied once by "
+    "`pinfactory-firstboot.service`, then deleted."
+)
+
+
 def config_from_mapping(doc: Mapping[str, Any]) -> FirstBootConfig:
     """Build a config from the parsed TOML document; unknown keys are errors."""
-    unknown = sorted(set(doc) - {"hostname", "device_key", "wifi"})
-    if unknown:
-        raise ValueError(f"unknown keys {unknown}; known: ['device_key', 'hostname', 'wifi']")
-    if "hostname" not in doc:
-        raise ValueError("hostname is required")
-    key = doc.get("device_key")
-    if key is not None:
-        try:
-            key = bytes.fromhex(key)
-        except (TypeError, ValueError):
-            raise ValueError("device_key must be a hex string") from None
-    wifi = doc.get("wifi")
-    if wifi is not None:
-        if not isinstance(wifi, Mapping) or set(wifi) != {"ssid", "psk", "country"}:
-            raise ValueError("[wifi] needs exactly ssid, psk and country")
-        wifi = WifiConfig(**wifi)
-    return FirstBootConfig(hostname=doc["hostname"], device_key=key, wifi=wifi)
+    return FIRSTBOOT_SCHEMA.table.check(doc)
 
 
 def load_config(path: str | Path) -> FirstBootConfig:
     """Read and validate ``pinfactory-firstboot.toml``; errors name the file."""
-    try:
-        with open(path, "rb") as fh:
-            return config_from_mapping(tomllib.load(fh))
-    except (tomllib.TOMLDecodeError, ValueError) as e:
-        raise ValueError(f"{path}: {e}") from None
+    return load(FIRSTBOOT_SCHEMA, path)
 
 
 def wpa_supplicant_conf(wifi: WifiConfig) -> str:

@@ -2,33 +2,103 @@
 
 Every subcommand module is imported only when it runs, so the device's subcommands work on an
 edge image that has no torch installed.
+
+A mistake in what the user gave (a bad flag, a missing file, a port in use, an unknown
+environment id, an interrupted run) ends in one line on stderr, ``pinfactory CMD: error: ...``,
+and exit status 2 (130 when interrupted); ``-v`` adds the traceback. Any other exception is a
+bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import re
 import sys
+import traceback
+from importlib import metadata
 
 # subcommand -> (module, help). Each module exposes `add_arguments(parser)` and `run(args)`.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
-    "device": ("device.cli", "edge-device commands: encode, bench, run"),
+    "device": ("device.cli", "edge-device commands: encode, bench, run, init-config, "
+                             "screenshot"),
     "serve": ("trainer.commands.serve", "serve policy heads to many devices over the bridge"),
+    "keys": ("trainer.commands.keys", "make device keys for the server and the device"),
     "firmware": ("firmware.cli", "edge image: gadget setup, image build, flash"),
     "devices": ("device.usb.cli", "list attached edge devices (host side, USB)"),
     "calf": ("trainer.commands.calf", "network-aware training and evaluation across links"),
     "graph": ("trainer.commands.graph", "policy graphs: run locally or split, print traces"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
+    "config": ("trainer.commands.config", "check a config file against its schema; print the "
+                                          "reference of every config file"),
 }
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+# Exceptions that report a mistake in what the user gave (or the machine lacks), not a bug;
+# ConfigError and FileExistsError are among them as ValueError and OSError subclasses.
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, RuntimeError, OSError,
+                                                OverflowError)
+# ... except these subclasses, which are bugs
+BUGS: tuple[type[BaseException], ...] = (NotImplementedError, RecursionError)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends "(default: X)" to every option help that has a meaningful, unstated default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or not action.option_strings or default is None
+                or isinstance(default, bool) or default is argparse.SUPPRESS):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else str(default)
+        if not shown:
+            return text
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with the project's help formatter and one-line usage errors.
+
+    Sub-parsers inherit the class, so every subcommand's mistakes read the same way, and each
+    takes ``-v`` wherever it is put (``pinfactory -v train ...`` or ``pinfactory train ... -v``).
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        # SUPPRESS: a sub-parser that was not given -v leaves an earlier -v in place
+        self.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                          help="debug logging, and a traceback with any error")
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        namespace, extras = super().parse_known_args(args, namespace)
+        if not hasattr(namespace, "_prog"):  # the innermost parser's: "pinfactory device run"
+            namespace._prog = self.prog
+        return namespace, extras
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def version() -> str:
+    """The installed package's version, or "unknown" when it is not installed."""
+    try:
+        return metadata.version("pinfactory")
+    except metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(prog="pinfactory", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser = ArgumentParser(prog="pinfactory", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"pinfactory {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -38,19 +108,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def describe_error(exc: BaseException, args: argparse.Namespace) -> str | None:
+    """One line for a user mistake, or None when ``exc`` is a bug (keeps its traceback)."""
+    if _is_gymnasium_error(exc):
+        return f"environment id: {exc}"
+    if isinstance(exc, OSError) and exc.errno == errno.EADDRINUSE:
+        host, port = _address(exc, args)
+        return f"port {port} is already in use on {host}"
+    if isinstance(exc, BUGS) or not isinstance(exc, USER_ERRORS):
+        return None
+    if isinstance(exc, OSError) and exc.strerror:  # raised by the OS, not with a message of ours
+        return f"{exc.filename}: {exc.strerror}" if exc.filename is not None else exc.strerror
+    return str(exc) or type(exc).__name__
+
+
+def _is_gymnasium_error(exc: BaseException) -> bool:
+    # matched by module, so this file need not import gymnasium (absent on the device image)
+    return any(c.__module__ == "gymnasium.error" for c in type(exc).__mro__)
+
+
+def _address(exc: OSError, args: argparse.Namespace) -> tuple[str, object]:
+    """The (host, port) a failed bind was for: from the message when it names one."""
+    m = re.search(r"\('([^']*)', (\d+)\)", str(exc))
+    if m:
+        return m[1], m[2]
+    return getattr(args, "host", "this machine"), getattr(args, "port", "?")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the process exit status."""
     args = build_parser().parse_args(argv)
+    verbose = getattr(args, "verbose", False)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    module = importlib.import_module(args._module)
+    prefix = getattr(args, "_prog", f"pinfactory {args.command}")
     try:
+        module = importlib.import_module(args._module)
         return int(module.run(args) or 0)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"pinfactory {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if verbose:
+            traceback.print_exc()
+        print(f"{prefix}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        line = describe_error(exc, args)
+        if line is None:
+            raise
+        if verbose:
+            traceback.print_exc()
+        print(f"{prefix}: error: {line}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

@@ -1,45 +1,52 @@
-"""TOML configs for subcommands: a file's keys fill a dataclass, flags given override them."""
+"""TOML configs for subcommands: a file's keys fill a dataclass, flags given override them.
+
+The keys of each command's file are declared once (with :mod:`device.schema`), so a file is
+checked — unknown keys, types, ranges — before anything runs, and docs/config.md is generated
+from the same declaration.
+"""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import sys
-from pathlib import Path
-from typing import Any, TypeVar
+from typing import TypeVar
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from device.schema import Bool, Float, Int, Schema, Str, Table, load_with_args, table_of
+from trainer.training import ALGORITHMS, TrainConfig
 
 T = TypeVar("T")
 
+TRAIN_SCHEMA = Schema(
+    "train",
+    table_of(
+        TrainConfig,
+        "Every key is also a flag of `pinfactory train` (`n_envs` is `--n-envs`); a flag "
+        "given overrides the file.",
+        kinds={
+            "algo": Str(ALGORITHMS), "task": Str(min_len=1), "encoder": Str(min_len=1),
+            "steps": Int(1), "seed": Int(0, 2**32 - 1), "out": Str(min_len=1),
+            "features_dim": Int(1), "n_envs": Int(1), "buffer_size": Int(1),
+            "learning_rate": Float(0, lo_open=True), "progress": Bool(), "tensorboard": Bool(),
+        },
+        docs={
+            "algo": "Stable-Baselines3 algorithm",
+            "task": "pixel task: cartpole, pendulum, minigrid-empty, minigrid-doorkey",
+            "encoder": "miniconv-4, miniconv-16 or nature-cnn",
+            "steps": "environment steps", "seed": "random seed",
+            "out": "output directory", "features_dim": "encoder output features",
+            "n_envs": "parallel environments (on-policy algorithms)",
+            "buffer_size": "replay buffer size (off-policy algorithms)",
+            "learning_rate": "unset: the algorithm's default", "progress": "show a progress bar",
+            "tensorboard": "write TensorBoard logs to OUT/tb",
+        },
+    ),
+    "`pinfactory train --config FILE`: one training run."
+)
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: config file not found")
-    try:
-        return tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{p}: not valid TOML ({exc})") from None
+# the dataclass each command builds -> its table
+_TABLES: dict[type, Table] = {TrainConfig: TRAIN_SCHEMA.table}
 
 
-def config_from(cls: type[T], args: argparse.Namespace, section: str | None = None) -> T:
-    """Build `cls` from `args.config` (optional TOML) overlaid with non-None flags of `args`."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    values: dict[str, Any] = {}
-    if getattr(args, "config", None):
-        data = load_toml(args.config)
-        if section:
-            data = data.get(section, {})
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"{args.config}: unknown keys {unknown}; known: {sorted(names)}")
-        values.update(data)
-    for name in names:
-        v = getattr(args, name, None)
-        if v is not None:
-            values[name] = v
-    return cls(**values)
+def config_from(cls: type[T], args: argparse.Namespace) -> T:
+    """Build `cls` from `args.config` (optional TOML, checked against its schema) overlaid with
+    the flags of `args` that were given (not None); ConfigError naming the file or key."""
+    return load_with_args(_TABLES[cls], getattr(args, "config", None), args)

@@ -14,6 +14,18 @@ log = logging.getLogger(__name__)
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "sac", "ddpg", "td3")
 ON_POLICY = ("ppo", "a2c")
+# the action spaces each algorithm handles (SB3 asserts on any other)
+ACTION_SPACES = {"ppo": ("discrete", "continuous"), "a2c": ("discrete", "continuous"),
+                 "dqn": ("discrete",), "sac": ("continuous",), "ddpg": ("continuous",),
+                 "td3": ("continuous",)}
+# each pixel task's action space, as (kind, gymnasium space class)
+TASK_ACTIONS = {"cartpole": ("discrete", "Discrete"), "pendulum": ("continuous", "Box"),
+                "minigrid-empty": ("discrete", "Discrete"),
+                "minigrid-doorkey": ("discrete", "Discrete")}
+# the best return an episode can score: CartPole's time limit, Pendulum's zero cost, MiniGrid's
+# goal reward 1 - 0.9 * steps / max_steps (below 1 by a little)
+MAX_RETURN = {"cartpole": 500.0, "pendulum": 0.0, "minigrid-empty": 1.0,
+              "minigrid-doorkey": 1.0}
 
 
 @dataclass
@@ -46,6 +58,13 @@ class TrainConfig:
         for name in ("steps", "n_envs", "buffer_size", "features_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+        kind, space = TASK_ACTIONS[self.task]
+        if kind not in ACTION_SPACES[self.algo]:
+            fits = [a for a in ALGORITHMS if kind in ACTION_SPACES[a]]
+            fits = sorted(fits, key=lambda a: a in ON_POLICY)  # the specialists first
+            raise ValueError(f"{self.algo} needs a {ACTION_SPACES[self.algo][0]} action space; "
+                             f"{self.task}'s is {kind} ({space}); use "
+                             f"{', '.join(fits[:-1])} or {fits[-1]}")
 
 
 def algo_class(algo: str) -> Any:
@@ -116,10 +135,71 @@ def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None) 
     return out
 
 
-def train(cfg: TrainConfig) -> tuple[Any, Path]:
-    """Train and save; returns the model and the output directory."""
+def check_out_dir(out: str | Path, force: bool = False) -> None:
+    """Refuse an output directory that holds files already, unless ``force``."""
+    from device.options import refuse_earlier_output
+
+    refuse_earlier_output(out, force, "run")
+
+
+def train(cfg: TrainConfig, force: bool = True) -> tuple[Any, Path]:
+    """Train and save; returns the model and the output directory.
+
+    With ``force`` False an output directory that holds files already is refused before any
+    training (see ``check_out_dir``).
+    """
+    cfg.validate()
+    check_out_dir(cfg.out, force)
     model = build_model(cfg)
     log.info("training %s with %s on pixel %s for %d steps (seed %d)",
              cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed)
     model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
     return model, save_run(model, cfg)
+
+
+def random_return(task: str, episodes: int = 10, seed: int = 0) -> float:
+    """Mean return of uniformly random actions over ``episodes`` seeded episodes of ``task``
+    (on the state environment: the return does not depend on how it is observed)."""
+    import gymnasium as gym
+    import numpy as np
+
+    from trainer.envs import PIXEL_TASKS
+
+    env_id = PIXEL_TASKS[task]
+    if env_id.startswith("MiniGrid"):
+        import minigrid  # noqa: F401  (registers the MiniGrid ids)
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns))
+
+
+def final_returns(model: Any, last: int = 10) -> list[float]:
+    """Returns of the last ``last`` training episodes (SB3's Monitor records them)."""
+    return [float(info["r"]) for info in list(model.ep_info_buffer or [])[-last:]]
+
+
+def summary_line(model: Any, cfg: TrainConfig) -> str:
+    """The final training return beside random play and the task's maximum."""
+    returns = final_returns(model)
+    rand = random_return(cfg.task)
+    scale = (f"random play ~{_number(rand)} over 10 seeded episodes, "
+             f"max {MAX_RETURN[cfg.task]:g}")
+    if not returns:
+        return f"no training episode finished in {cfg.steps} steps ({scale})"
+    mean = sum(returns) / len(returns)
+    return (f"final return {_number(mean)} (mean of the last {len(returns)} training episodes; "
+            f"{scale})")
+
+
+def _number(x: float) -> str:
+    return f"{x:.3g}" if abs(x) < 10 else f"{x:.1f}"

@@ -14,19 +14,13 @@ Limits enforced (all checked before anything is written anywhere):
 from __future__ import annotations
 
 import hashlib
-import re
-import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from device.hid.descriptors import HidFunction, hid_function
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from device.hid.descriptors import HID_FUNCTIONS, HidFunction, hid_function
+from device.schema import ConfigError, Int, List, Str, check_object, setting, table_of
 
 REPORT_DESC_MAX = 4096
 REPORT_LENGTH_MAX = 64
@@ -35,10 +29,11 @@ MAX_POWER_MA_MAX = 500
 NCM = "ncm"
 #: Linux Foundation / "Multifunction Composite Gadget", the usual id pair for configfs gadgets.
 DEFAULT_VENDOR_ID, DEFAULT_PRODUCT_ID = 0x1D6B, 0x0104
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_ID, _BCD = Int(0x0001, 0xFFFF, hex=True), Int(0, 0xFFFF, hex=True)
+_USB_STRING = Str(min_len=1, max_len=STRING_MAX)
 
 
-class GadgetConfigError(ValueError):
+class GadgetConfigError(ConfigError):
     """A gadget config that must not be applied."""
 
 
@@ -51,18 +46,26 @@ class GadgetConfig:
     ``bcd_device`` is the firmware version in BCD (0x0102 is "1.02").
     """
 
-    name: str = "pinfactory"
-    vendor_id: int = DEFAULT_VENDOR_ID
-    product_id: int = DEFAULT_PRODUCT_ID
-    bcd_device: int = 0x0100
-    bcd_usb: int = 0x0200
-    manufacturer: str = "pinfactory"
-    product: str = "pinfactory edge device"
-    serial: str = "0000000000000001"
-    configuration: str = "pinfactory HID+NCM"
-    max_power_ma: int = 250
-    functions: tuple[str, ...] = ("keyboard", "abs-mouse", "rel-mouse", NCM)
-    udc: str | None = None
+    name: str = setting("pinfactory", Str(pattern=r"[A-Za-z0-9_.-]{1,64}",
+                                            hint="a name of 1..64 A-Z, a-z, 0-9, '_', '.', '-'"),
+                        "configfs gadget directory name")
+    vendor_id: int = setting(DEFAULT_VENDOR_ID, _ID, "USB idVendor")
+    product_id: int = setting(DEFAULT_PRODUCT_ID, _ID, "USB idProduct")
+    bcd_device: int = setting(0x0100, _BCD, "firmware version in BCD (0x0102 is 1.02)")
+    bcd_usb: int = setting(0x0200, _BCD, "USB version in BCD")
+    manufacturer: str = setting("pinfactory", _USB_STRING, "manufacturer string (one line)")
+    product: str = setting("pinfactory edge device", _USB_STRING, "product string (one line)")
+    serial: str = setting("0000000000000001", _USB_STRING, "serial number string (one line)")
+    configuration: str = setting("pinfactory HID+NCM", _USB_STRING,
+                                 "configuration string (one line)")
+    max_power_ma: int = setting(250, Int(0, MAX_POWER_MA_MAX), "bMaxPower in mA")
+    functions: tuple[str, ...] = setting(
+        ("keyboard", "abs-mouse", "rel-mouse", NCM),
+        List(Str(tuple(f.name for f in HID_FUNCTIONS) + (NCM,))),
+        "functions in order; HID ones become /dev/hidg0, /dev/hidg1, ...",
+    )
+    udc: str | None = setting(None, Str(pattern=r"[^/]+"),
+                              "USB device controller; unset: the first in /sys/class/udc")
 
     def __post_init__(self) -> None:
         if isinstance(self.functions, str) or not hasattr(self.functions, "__iter__"):
@@ -85,21 +88,14 @@ class GadgetConfig:
         return NCM in self.functions
 
     def _validate(self) -> None:
-        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
-            raise GadgetConfigError(f"name={self.name!r} must match {_NAME_RE.pattern}")
-        for f in ("vendor_id", "product_id"):
-            _int_field(f, getattr(self, f), 0x0001, 0xFFFF)
+        check_object(GADGET_TABLE, self, ["gadget"])
         for f in ("bcd_device", "bcd_usb"):
-            v = _int_field(f, getattr(self, f), 0, 0xFFFF)
+            v = getattr(self, f)
             if any((v >> s) & 0xF > 9 for s in (0, 4, 8, 12)):
                 raise GadgetConfigError(f"{f}=0x{v:04x} is not binary-coded decimal")
-        _int_field("max_power_ma", self.max_power_ma, 0, MAX_POWER_MA_MAX)
         for f in ("manufacturer", "product", "serial", "configuration"):
-            v = getattr(self, f)
-            if not isinstance(v, str) or not 1 <= len(v) <= STRING_MAX or "\n" in v:
-                raise GadgetConfigError(f"{f}={v!r} must be one line of 1..{STRING_MAX} chars")
-        if self.udc is not None and (not isinstance(self.udc, str) or "/" in self.udc):
-            raise GadgetConfigError(f"udc={self.udc!r} must be a UDC name such as 3f980000.usb")
+            if "\n" in getattr(self, f):
+                raise GadgetConfigError(f"{f}={getattr(self, f)!r} must be one line")
         if not self.functions:
             raise GadgetConfigError("functions is empty; name at least one function")
         if len(set(self.functions)) != len(self.functions):
@@ -125,12 +121,6 @@ def check_hid_function(f: HidFunction) -> None:
         )
 
 
-def _int_field(name: str, value: object, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise GadgetConfigError(f"{name}={value!r} out of range 0x{lo:04x}..0x{hi:04x}")
-    return value
-
-
 def bcd_version(bcd: int) -> str:
     """0x0102 -> "1.02"."""
     return f"{bcd >> 8:x}.{bcd & 0xFF:02x}"
@@ -151,26 +141,33 @@ def ncm_macs(serial: str) -> tuple[str, str]:
     return mac("host"), mac("dev")
 
 
+#: The ``[gadget]`` table of device.toml.
+GADGET_TABLE = table_of(
+    GadgetConfig, "The composite USB gadget: identity, strings and functions "
+    "(read by `pinfactory firmware setup` and the emulated USB backend)."
+)
+
+
 def gadget_config_from_mapping(table: Mapping[str, Any]) -> GadgetConfig:
     """Build a config from a TOML ``[gadget]`` table; unknown keys are errors."""
-    known = {f.name for f in fields(GadgetConfig)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise GadgetConfigError(f"unknown gadget keys {unknown}; known: {sorted(known)}")
-    return GadgetConfig(**table)
+    try:
+        return GADGET_TABLE.check(table, ["gadget"])
+    except GadgetConfigError:
+        raise
+    except ConfigError as e:
+        raise GadgetConfigError(str(e)) from None
 
 
 def load_gadget_config(path: str | Path) -> GadgetConfig:
-    """Read the ``[gadget]`` table of a device TOML file (other tables are ignored here)."""
+    """The ``[gadget]`` table of a device TOML file; the whole file is checked."""
+    from device.config import load_device_config
+
     try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as e:
-        raise GadgetConfigError(f"{path}: {e}") from None
-    table = doc.get("gadget")
-    if not isinstance(table, dict):
+        gadget = load_device_config(path).gadget
+    except GadgetConfigError:
+        raise
+    except ConfigError as e:
+        raise GadgetConfigError(str(e)) from None
+    if gadget is None:
         raise GadgetConfigError(f"{path}: no [gadget] table")
-    try:
-        return gadget_config_from_mapping(table)
-    except GadgetConfigError as e:
-        raise GadgetConfigError(f"{path}: {e}") from None
+    return gadget

@@ -235,7 +235,7 @@ def test_close_when_bus_off_skips_the_safe_frame(channel, peer):
             r"0x20000000 out of range 0x0\.\.0x1FFFFFFF",
         ),
         (dict(length=9), r"frames\[0\]\.length = 9 out of range 0\.\.8"),
-        (dict(min_interval_s=-1), r"min_interval_s = -1 must be >= 0"),
+        (dict(min_interval_s=-1), r"min_interval_s = -1\.0 must be >= 0"),
         (dict(safe={"nope": 0}), r"safe names 'nope'"),
         (
             dict(signals=[{"name": "x", "format": "<h", "byte_offset": 7}]),
@@ -247,7 +247,7 @@ def test_close_when_bus_off_skips_the_safe_frame(channel, peer):
         (dict(signals=[{"name": "x", "format": "B", "scale": 0}]), r"scale must not be 0"),
         (
             dict(signals=[{"name": "x", "format": "B", "minimum": 2, "maximum": 1}]),
-            r"minimum = 2 is above maximum = 1",
+            r"minimum = 2\.0 is above maximum = 1\.0",
         ),
         (
             dict(
@@ -256,7 +256,10 @@ def test_close_when_bus_off_skips_the_safe_frame(channel, peer):
             r"signals\[1\] \('y'\) overlaps 'x' at bit 7",
         ),
         (dict(signals=[{"name": "x"}]), r"exactly one of format"),
-        (dict(signals=[{"name": "x", "format": "B", "bits": 3}]), r"unknown keys \['bits'\]"),
+        (
+            dict(signals=[{"name": "x", "format": "B", "bits": 3}]),
+            r"\[can\.frames\[0\]\.signals\[0\]\] bits: unknown key; known: name, format",
+        ),
     ],
 )
 def test_bad_config_names_field_and_value(frame, match):
@@ -273,7 +276,7 @@ def test_duplicate_ids_and_bitrate_are_checked():
     f = {"arbitration_id": 0x10, "signals": [{"name": "x", "format": "B"}]}
     with pytest.raises(ValueError, match=r"frames\[1\]\.arbitration_id = 0x10 is also used by"):
         can_config_from_mapping({"frames": [{"name": "a", **f}, {"name": "b", **f}]})
-    with pytest.raises(ValueError, match=r"can\.bitrate = 5 out of range"):
+    with pytest.raises(ValueError, match=r"\[can\] bitrate = 5: expected an integer 10000\.\."):
         can_config_from_mapping({"bitrate": 5, "frames": [{"name": "a", **f}]})
 
 

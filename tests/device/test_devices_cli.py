@@ -67,7 +67,7 @@ def test_missing_libusb_is_one_clear_error(monkeypatch):
 def test_bad_config_is_a_value_error(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[gadget]\nvendor_id = 0\n")
-    with pytest.raises(ValueError, match="vendor_id=0 out of range"):
+    with pytest.raises(ValueError, match=r"\[gadget\] vendor_id = 0: expected an integer 0x0001"):
         cli.run(parse("--emulated", str(bad)))
 
 

@@ -59,7 +59,7 @@ def test_device_run_from_config_sends_features_and_notifies_systemd(tmp_path, mo
     try:
         (tmp_path / "device.toml").write_text(f"""
 [gadget]
-name = "ignored here"
+name = "read-by-the-firmware"
 [server]
 port = {server.port}
 device_id = "pi-01"
@@ -87,9 +87,10 @@ kind = "log"
 
 
 @pytest.mark.parametrize("text, message", [
-    ("[encoder]\nexecutor = 'cuda'", r"\[encoder\] executor = 'cuda': must be one of gl, numpy"),
+    ("[encoder]\nexecutor = 'cuda'",
+     r"d\.toml: \[encoder\] executor = 'cuda': expected one of 'gl', 'numpy'"),
     ("[control]\ndeadline_ms = -5", r"deadline_ms = -5"),
-    ("[server]\nprot = 1", r"\[server\] has unknown keys \['prot'\]"),
+    ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id"),
     ("[server", r"not valid TOML"),
 ])
 def test_bad_device_configs_name_the_field(tmp_path, text, message):

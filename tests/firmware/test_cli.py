@@ -27,19 +27,26 @@ def test_every_action_has_a_parser():
     assert parse("build", "--overlay-only").overlay_only
     with pytest.raises(SystemExit):
         parse("teardown", "--config", "d.toml", "--udc-dir", "/x")
+    for bad in ("0", "2048", "four"):
+        with pytest.raises(SystemExit):
+            parse("flash", "img", "--device", "/dev/sdz", "--chunk-mib", bad)
 
 
 def test_build_overlay_only(tmp_path, capsys):
     out = tmp_path / "overlay.tar.gz"
     assert cli.run(parse("build", "--overlay-only", "--out", str(out))) == 0
-    assert capsys.readouterr().out.strip() == str(out) and out.stat().st_size > 0
+    size = out.stat().st_size
+    assert size > 0
+    assert capsys.readouterr().out.strip() == f"wrote {out}: overlay tarball, {size:,} bytes"
 
 
-def test_flash_file_target_and_refusal(tmp_path):
+def test_flash_file_target_and_refusal(tmp_path, capsys):
     img, target = tmp_path / "a.img", tmp_path / "card.bin"
     img.write_bytes(b"\x01" * 4096)
     assert cli.run(parse("flash", str(img), "--device", str(target), "--file-target")) == 0
     assert target.read_bytes() == img.read_bytes()
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"wrote {img} to {target}: 4,096 bytes, read back and verified")
     with pytest.raises(ValueError, match="not a block device"):
         cli.run(parse("flash", str(img), "--device", str(target)))
     manifest_path(img).write_text('{"image": {"sha256": "00"}}')

@@ -22,20 +22,21 @@ def test_example_file_is_valid():
 @pytest.mark.parametrize(
     "doc, match",
     [
-        ({}, "hostname is required"),
-        ({"hostname": "Bad_Name"}, "hostname='Bad_Name'"),
-        ({"hostname": "-x"}, "hostname='-x'"),
-        ({"hostname": "a" * 64}, "must be 1..63"),
-        ({"hostname": "ok", "device_key": "zz"}, "device_key must be a hex string"),
+        ({}, "hostname: missing; expected a host name of 1..63"),
+        ({"hostname": "Bad_Name"}, "hostname = 'Bad_Name': expected a host name of 1..63"),
+        ({"hostname": "-x"}, "hostname = '-x'"),
+        ({"hostname": "a" * 64}, "a host name of 1..63 a-z"),
+        ({"hostname": "ok", "device_key": "zz"},
+         r"device_key = \(not shown\): expected an even number of hex digits"),
         ({"hostname": "ok", "device_key": "00" * 8}, "device_key is 8 bytes, must be 16..64"),
-        ({"hostname": "ok", "wifi": {"ssid": "x"}}, r"\[wifi\] needs exactly"),
+        ({"hostname": "ok", "wifi": {"ssid": "x"}}, r"\[wifi\] psk: missing; expected a string"),
         ({"hostname": "ok", "wifi": {"ssid": "x", "psk": "short", "country": "GB"}}, "wifi.psk"),
         ({"hostname": "ok", "wifi": {"ssid": "", "psk": "longenough", "country": "GB"}}, "ssid"),
         (
             {"hostname": "ok", "wifi": {"ssid": "x", "psk": "longenough", "country": "gb"}},
-            "wifi.country='gb'",
+            r"\[wifi\] country = 'gb': expected an ISO 3166 country code",
         ),
-        ({"hostname": "ok", "extra": 1}, r"unknown keys \['extra'\]"),
+        ({"hostname": "ok", "extra": 1}, r"extra: unknown key; known: hostname, device_key, wifi"),
     ],
 )
 def test_bad_config_is_refused(doc, match):

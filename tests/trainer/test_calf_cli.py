@@ -93,7 +93,8 @@ def test_module_import_is_light() -> None:
 def test_cli_choices_match_the_training_module() -> None:
     # the command keeps its own copies so that building the parser stays light
     from trainer.calf.policy import ACTION_CHOICES
-    from trainer.calf.training import PLAN_CREDITS, TRAIN_REGIMES
+    from trainer.calf.training import PLAN_CREDITS
+    from trainer.net.names import REGIMES as TRAIN_REGIMES
 
     assert calf._REGIMES == TRAIN_REGIMES and calf._PLAN_CREDITS == PLAN_CREDITS
     assert calf._ACTIONS == ACTION_CHOICES

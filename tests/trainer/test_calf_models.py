@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from trainer.calf import (
+from trainer.net import (
     Bandwidth,
     BernoulliLoss,
     ConstantDelay,
@@ -21,7 +21,7 @@ from trainer.calf import (
     preset,
     regime,
 )
-from trainer.calf.channel import NewestReceiver, Transmitter
+from trainer.net.channel import NewestReceiver, Transmitter
 
 N = 50_000
 

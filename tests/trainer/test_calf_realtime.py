@@ -109,7 +109,7 @@ def test_train_rejects_a_plan_without_a_schedule(tmp_path) -> None:
 
 
 def _namespaces_work() -> bool:
-    from trainer.netns import NetnsLink, NetnsUnavailable
+    from trainer.net.netns import NetnsLink, NetnsUnavailable
 
     try:
         with NetnsLink(prefix="pfcalftest"):
@@ -132,6 +132,6 @@ def test_real_time_modes_across_network_namespaces(tmp_path) -> None:
     assert mode["link"] == "netns" and mode["episodes"] == 2 and mode["return"] == 5.0
     # the environment ran in the device namespace and still wrote its traces here
     assert (out / "seed0" / "traces" / "rt-wifi-normal" / "uplink.jsonl").stat().st_size > 0
-    from trainer.netns import list_namespaces
+    from trainer.net.netns import list_namespaces
 
     assert not [ns for ns in list_namespaces() if ns.startswith(f"pfcalf{os.getpid()}-")]

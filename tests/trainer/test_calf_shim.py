@@ -1,4 +1,5 @@
-"""Virtual-clock shim: hand-checkable timing, loss, reordering, seeding and SB3 compatibility."""
+"""Virtual-clock wrappers: hand-checkable timing, loss, reordering, seeding, SB3 compatibility,
+and the composed stack against the recorded behaviour of the single-wrapper shim it replaced."""
 
 from __future__ import annotations
 
@@ -9,7 +10,10 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from trainer.calf import (
+from tests.trainer.calf_reference import CASES, REFERENCE, record
+from trainer.calf.augment import ActionHistory, FrameStack, ObservationAge, ScheduledActions
+from trainer.calf.virtual_clock import NetworkDelay, virtual_clock
+from trainer.net import (
     Bandwidth,
     BernoulliLoss,
     ConstantDelay,
@@ -17,7 +21,6 @@ from trainer.calf import (
     LinkModel,
     TraceDelay,
     TraceLoss,
-    VirtualClockShim,
     preset,
     regime,
 )
@@ -51,10 +54,10 @@ def shim(uplink: LinkModel | None = None, downlink: LinkModel | None = None,
          n_actions: int = 3, **kw):
     edge = EdgeModel(uplink or LinkModel(), downlink or LinkModel())
     kw.setdefault("period_ms", P)
-    return VirtualClockShim(CounterEnv(n_actions=n_actions), edge, **kw)
+    return virtual_clock(CounterEnv(n_actions=n_actions), edge, **kw)
 
 
-def run(env: VirtualClockShim, actions: list[int]) -> tuple[list[float], list[dict]]:
+def run(env: gym.Env, actions: list[int]) -> tuple[list[float], list[dict]]:
     obs, info = env.reset(seed=0)
     seen, infos = [float(obs[0])], [info["calf"]]
     for a in actions:
@@ -73,7 +76,7 @@ def test_constant_uplink_delay_of_two_periods() -> None:
 def test_action_arrives_after_the_expected_steps() -> None:
     env = shim(downlink=LinkModel(ConstantDelay(2 * P)))
     _, infos = run(env, [1, 2, 1, 2, 1])
-    assert env.env.applied == [0, 0, 1, 2, 1]  # default action until the first arrival
+    assert env.unwrapped.applied == [0, 0, 1, 2, 1]  # default action until the first arrival
     assert [i["act_age_ms"] for i in infos[1:]] == [None, None, 2 * P, 2 * P, 2 * P]
 
 
@@ -81,14 +84,14 @@ def test_lost_action_holds_the_last_one() -> None:
     loss = TraceLoss((False, True, True, False), offset=0)
     env = shim(downlink=LinkModel(loss=loss))
     _, infos = run(env, [1, 2, 0, 2, 1])
-    assert env.env.applied == [1, 1, 1, 2, 1]
+    assert env.unwrapped.applied == [1, 1, 1, 2, 1]
     assert infos[-1]["act_lost"] == 2
 
 
 def test_configured_default_action() -> None:
     env = shim(downlink=LinkModel(ConstantDelay(P)), default_action=2)
     run(env, [1, 1])
-    assert env.env.applied == [2, 1]
+    assert env.unwrapped.applied == [2, 1]
     with pytest.raises(ValueError, match="default_action"):
         shim(default_action=7)
 
@@ -97,7 +100,7 @@ def test_late_action_is_stale_and_dropped() -> None:
     # a0 sent at 0 arrives at 60; a1 sent at 20 arrives at 20; a3 sent at 60 arrives at 60.
     env = shim(downlink=LinkModel(TraceDelay((60.0, 0.0), offset=0)))
     _, infos = run(env, [1, 2, 0, 1])
-    assert env.env.applied == [0, 2, 2, 1]
+    assert env.unwrapped.applied == [0, 2, 2, 1]
     assert infos[-1]["act_stale"] == 1
 
 
@@ -126,7 +129,7 @@ def test_counts_are_per_episode() -> None:
 
 def test_baseline_regime_is_transparent() -> None:
     bare = gym.make("CartPole-v1")
-    wrapped = VirtualClockShim(gym.make("CartPole-v1"), regime("baseline"))
+    wrapped = virtual_clock(gym.make("CartPole-v1"), regime("baseline"))
     o1, _ = bare.reset(seed=3)
     o2, _ = wrapped.reset(seed=3)
     rng = np.random.default_rng(0)
@@ -142,7 +145,7 @@ def test_baseline_regime_is_transparent() -> None:
 
 
 def rollout(seed: int, steps: int = 300) -> tuple[np.ndarray, list]:
-    env = VirtualClockShim(gym.make("CartPole-v1"), preset("wifi-degraded"), frame_stack=2)
+    env = virtual_clock(gym.make("CartPole-v1"), preset("wifi-degraded"), frame_stack=2)
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     out, infos = [obs], []
@@ -179,7 +182,7 @@ def test_frame_stack_action_history_and_age() -> None:
 
 def test_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError, match="EdgeModel"):
-        VirtualClockShim(CounterEnv(), "wifi-normal")  # type: ignore[arg-type]
+        virtual_clock(CounterEnv(), "wifi-normal")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="period_ms"):
         shim(period_ms=0.0)
     with pytest.raises(ValueError, match="frame_stack"):
@@ -197,7 +200,7 @@ def test_sb3_ppo_learns_through_the_shim() -> None:
 
     def make():
         return make_vec_env("CartPole-v1", n_envs=2, seed=0, vec_env_cls=DummyVecEnv,
-                            wrapper_class=VirtualClockShim, wrapper_kwargs=kwargs)
+                            wrapper_class=virtual_clock, wrapper_kwargs=kwargs)
 
     venv = make()
     model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
@@ -218,7 +221,49 @@ def test_passes_gymnasium_and_sb3_env_checkers(kw: dict) -> None:
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    env = VirtualClockShim(gym.make("CartPole-v1"), preset("wifi-normal"), **kw)
+    env = virtual_clock(gym.make("CartPole-v1"), preset("wifi-normal"), **kw)
     with pytest.warns(UserWarning):  # CartPole's Box bounds are infinite
         check_env(env, skip_render_check=True)
     sb3_check_env(env, warn=False)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_composed_wrappers_reproduce_the_recorded_shim(name: str) -> None:
+    """Observations, rewards, flags, counters and spaces, bit for bit, on fixed seeds."""
+    expected = np.load(REFERENCE)
+    for key, got in record(virtual_clock, name).items():
+        want = expected[key]
+        assert got.shape == want.shape, key
+        np.testing.assert_array_equal(got, want, err_msg=key)
+
+
+def test_the_stack_is_one_wrapper_per_concern() -> None:
+    env = virtual_clock(CounterEnv(), EdgeModel(), period_ms=P, frame_stack=2,
+                        action_history=1, age_feature=True, action_schedule_ms=2 * P)
+    layers = []
+    while isinstance(env, gym.Wrapper):
+        layers.append(type(env))
+        env = env.env
+    assert layers == [ObservationAge, ScheduledActions, ActionHistory, FrameStack, NetworkDelay]
+    assert type(virtual_clock(CounterEnv(), EdgeModel())) is NetworkDelay
+
+
+def test_frame_stack_receives_every_arrival_of_a_burst() -> None:
+    # observations 1 and 2 are held until 60 ms and arrive together, then one a step
+    up = LinkModel(TraceDelay((40.0, 20.0, 0.0), offset=0))
+    env = FrameStack(NetworkDelay(CounterEnv(), EdgeModel(uplink=up), period_ms=P), 3)
+    obs, _ = env.reset(seed=0)
+    assert obs.tolist() == [0, 0, 0]
+    seen = [env.step(1)[0].tolist() for _ in range(3)]
+    assert seen == [[0, 0, 0], [0, 0, 0], [1, 2, 3]]
+
+
+def test_augmentations_also_wrap_a_plain_environment() -> None:
+    env = ObservationAge(ActionHistory(FrameStack(CounterEnv(), 2), 2), period_ms=P)
+    obs, _ = env.reset(seed=0)
+    assert obs.tolist() == [0, 0] + [0, 0, 0] * 2 + [0]
+    obs, *_ = env.step(2)
+    assert obs.tolist() == [0, 1] + [0, 0, 0] + [0, 0, 1] + [0]
+    assert env.observation_space.contains(obs)
+    with pytest.raises(ValueError, match="needs a NetworkDelay"):
+        ScheduledActions(CounterEnv(), 2)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.calf import (
+from trainer.net import (
     ConstantDelay,
     TraceDelay,
     TraceFormatError,

@@ -8,12 +8,11 @@ import time
 import numpy as np
 from scipy import stats
 
-from bridge import Action, Data, connect_udp, serve_udp
-from trainer.calf import BernoulliLoss, EdgeModel, LinkModel, NormalDelay, TraceDelay
-from trainer.calf.tracer import LatencyTracer, trace_edge
-from trainer.calf.virtual_clock import VirtualClockShim
-from trainer.calf.wallclock import WallClockShim
-from trainer.calf.wire import encode_state
+from bridge import Action, Data, Vector, connect_udp, serve_udp
+from trainer.calf.virtual_clock import virtual_clock
+from trainer.net import BernoulliLoss, EdgeModel, LinkModel, NormalDelay, TraceDelay
+from trainer.net.tracer import LatencyTracer, trace_edge
+from trainer.net.wallclock import WallClockShim
 
 MS = 1_000_000
 
@@ -21,7 +20,7 @@ MS = 1_000_000
 def synthetic_tracer() -> LatencyTracer:
     """Five DATA; the third is never answered; latencies known exactly."""
     tr = LatencyTracer()
-    body = encode_state([0.0])
+    body = Vector([0.0])
     for seq in range(5):
         t_send = 1_000 * MS + seq * 20 * MS
         tr.data_sent(Data(1, seq, body, t_send))
@@ -45,7 +44,7 @@ def test_records_use_each_timestamp() -> None:
 
 def test_without_a_shared_clock_one_way_is_half_the_round_trip() -> None:
     tr = LatencyTracer(shared_clock=False)
-    tr.data_sent(Data(1, 0, encode_state([0.0]), 0))
+    tr.data_sent(Data(1, 0, Vector([0.0]), 0))
     tr.action_received(Action(1, 0, 0, 0, 5_000 * MS, 5_002 * MS), 50 * MS)  # other clock
     assert tr.uplink_records()[0].latency_ms == tr.downlink_records()[0].latency_ms == 24.0
 
@@ -59,7 +58,7 @@ def test_trace_round_trip_replays_in_the_virtual_clock_shim(tmp_path) -> None:
     assert edge.uplink.delay.latencies_ms == (10.0, 11.0, 13.0, 14.0)
     assert edge.uplink.loss.lost == (False, False, True, False, False)
     assert edge.downlink.delay.latencies_ms == (30.0, 31.0, 33.0, 34.0)
-    env = VirtualClockShim(gym.make("CartPole-v1"), edge, period_ms=20.0)
+    env = virtual_clock(gym.make("CartPole-v1"), edge, period_ms=20.0)
     env.reset(seed=0)
     ages = [env.step(0)[4]["calf"]["obs_age_ms"] for _ in range(8)]
     assert max(ages) > 0 and min(ages) >= 0  # trace delays are applied
@@ -81,7 +80,7 @@ async def _through_shim(edge: EdgeModel, n: int, spacing_s: float) -> LatencyTra
                         tracer.action_received(packet, time.monotonic_ns())
 
             task = asyncio.ensure_future(pump())
-            body = encode_state([1.0, 2.0])
+            body = Vector([1.0, 2.0])
             for seq in range(n):
                 data = Data(1, seq, body)
                 tracer.data_sent(data)

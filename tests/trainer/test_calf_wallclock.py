@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 import time
 
-from trainer.calf import BernoulliLoss, ConstantDelay, EdgeModel, LinkModel
-from trainer.calf.wallclock import WallClockShim
+from trainer.net import BernoulliLoss, ConstantDelay, EdgeModel, LinkModel
+from trainer.net.wallclock import WallClockShim
 
 
 class EchoServer:

@@ -66,13 +66,26 @@ def test_good_config_loads_from_file(tmp_path):
     (units(m={"edges": ["a"]}, a={"edges": ["m"], "k_max": 4}, graph={"max_depth": 3}),
      r"cycle m -> a -> m has no bound: unit 'm' has k_max unset"),
     (units(m={"edges": ["a"]}, a={"placement": "cloud"}),
-     r"unit 'a': placement='cloud' is not one of device, desktop"),
+     r"\[units\.a\] placement = 'cloud': expected one of 'device', 'desktop'"),
     (units(m={"edges": ["a"]}, a={"fallback": "nobody"}), r"fallback='nobody' is not a unit"),
-    (units(m={"edges": ["a"]}, a={"deadline_ms": 20}), r"deadline_ms=20 needs a fallback"),
-    (units(m={"kind": "magic"}), r"unit 'm': kind='magic' is not one of"),
-    (units(m={"k_max": "ten"}), r"unit 'm': k_max='ten' is not an integer"),
+    (units(m={"edges": ["a"]}, a={"deadline_ms": 20}), r"deadline_ms=20\.0 needs a fallback"),
+    (units(m={"kind": "magic"}),
+     r"\[units\.m\] kind = 'magic': expected one of 'rule', 'sb3', 'torch'"),
+    (units(m={"k_max": "ten"}), r"\[units\.m\] k_max = 'ten': expected an integer >= 1"),
     ({"graph": {"root": "x"}, "units": {"m": {}}}, r"root='x' is not a unit"),
-    ({"units": {"m": {}}}, r"\[graph\] root is missing"),
+    ({"units": {"m": {}}}, r"\[graph\]: missing; expected a table"),
+    ({"graph": {}, "units": {"m": {}}}, r"\[graph\] root: missing; expected a non-empty string"),
+    ({"graph": {"root": "m"}, "units": {}}, r"\[units\] is empty"),
+    (units(m={"kmax": 25}), r"\[units\.m\] kmax: unknown key; known: kind, edges, k_min, k_max,"),
+    (units(m={}, graph={"maxdepth": 2}),
+     r"\[graph\] maxdepth: unknown key; known: root, max_depth"),
+    ({**units(m={}), "enviro": {}},
+     r"\[enviro\]: unknown table; known: graph, units, env, network"),
+    ({**units(m={}), "network": {"preset": "wifi"}},
+     r"\[network\] preset = 'wifi': expected one of 'ethernet-clean', 'wifi-normal'"),
+    (units(m={"edges": "a"}), r"\[units\.m\] edges = 'a': expected a list of strings"),
+    (units(m={"k_max": True}), r"\[units\.m\] k_max = True: expected an integer >= 1"),
+    (units(m={"entry": "nocolon"}), r"entry = 'nocolon': expected an entry 'package\.module:"),
 ])
 def test_bad_configs_are_refused_naming_the_problem(raw, message):
     with pytest.raises(ValueError, match=message):
@@ -90,3 +103,28 @@ def test_invalid_toml_names_the_file(tmp_path):
     path.write_text("[graph\nroot=")
     with pytest.raises(ValueError, match="bad.toml: not valid TOML"):
         load_config(path)
+
+
+def test_kmax_typo_is_an_error_naming_the_file_and_the_known_keys(tmp_path):
+    path = tmp_path / "graph.toml"
+    path.write_text('[graph]\nroot = "m"\n[units.m]\nentry = "a.b:c"\nkmax = 25\n')
+    with pytest.raises(ValueError, match=r"graph\.toml: \[units\.m\] kmax: unknown key; known: "
+                                         r"kind, edges, k_min, k_max"):
+        load_config(path)
+    path.write_text('[graph]\nroot = "m"\n[units.m]\nentry = "a.b:c"\nk_max = 25\n')
+    assert load_config(path).spec.units["m"].k_max == 25
+
+
+def test_options_hold_only_the_keys_given_and_env_keeps_its_keys():
+    cfg = parse_config({**units(m={"entry": "a.b:c", "params": {"x": 1}}),
+                        "env": {"id": "CartPole-v1"}, "network": {"seed": 3}})
+    assert cfg.spec.units["m"].options == {"entry": "a.b:c", "params": {"x": 1}}
+    assert cfg.env == {"id": "CartPole-v1"} and cfg.network == {"seed": 3}
+    assert parse_config(units(m={})).env == {}
+
+
+def test_example_graph_config_is_valid(tmp_path):
+    from trainer.graph.example import write_example
+
+    cfg = load_config(write_example(tmp_path))
+    assert cfg.spec.root == "manager" and cfg.network["preset"] == "wifi-normal"

@@ -1,4 +1,4 @@
-"""Remote units over a real loopback bridge connection, the wire codecs, and fallback."""
+"""Remote units over a real loopback bridge connection, the wire bodies, and fallback."""
 
 from __future__ import annotations
 
@@ -7,17 +7,37 @@ import time
 import numpy as np
 import pytest
 
+from bridge import Data, FeatureMap, Vector, decode_payload, encode
 from tests.trainer.graph_helpers import CountEnv, first_successor, rule, spec
 from trainer.graph import Decision, PolicyGraph, TraceWriter
-from trainer.graph.remote import LoopThread, RemoteUnit, serve_units
-from trainer.graph.wire import decode_decision, decode_obs, encode_decision, encode_obs
+from trainer.graph.remote import (
+    LoopThread,
+    RemoteUnit,
+    UnitHandler,
+    decode_decision,
+    encode_decision,
+    observation_body,
+    observation_of,
+)
+from trainer.serve.server import PolicyServer
 
 
-def test_observation_codecs_are_lossless():
+def _over_the_wire(body):
+    wire = bytes(encode(Data(0, 1, body)))
+    return decode_payload(wire[0], memoryview(wire)[5:]).body
+
+
+def test_observations_cross_the_wire_losslessly_as_bridge_bodies():
     vec = np.array([0.1, -2.5, 3e-7, 1e5], np.float64)
-    assert np.array_equal(decode_obs(encode_obs(vec)), vec.astype(np.float32))
-    img = np.random.default_rng(0).integers(0, 255, (7, 7, 3), dtype=np.uint8)
-    assert np.array_equal(decode_obs(encode_obs(img)), img)
+    body = observation_body(vec)
+    assert isinstance(body, Vector)
+    assert np.array_equal(observation_of(_over_the_wire(body)), vec.astype(np.float32))
+    img = np.random.default_rng(0).integers(0, 255, (7, 5, 3), dtype=np.uint8)
+    body = observation_body(img)
+    assert isinstance(body, FeatureMap) and body.data.shape == (3, 7, 5) and body.scale == 1.0
+    assert np.array_equal(observation_of(_over_the_wire(body)), img)
+    with pytest.raises(ValueError, match="dtype=<U1"):
+        observation_body(np.array(["a"]))
 
 
 def test_decision_codec_round_trip_and_errors():
@@ -39,7 +59,7 @@ def loops():
 
 
 def _serve(server_loop, s, units):
-    return server_loop.call(serve_units(s, units), 10)
+    return server_loop.call(PolicyServer(UnitHandler(s, units)).listen("tcp", "127.0.0.1", 0), 10)
 
 
 def _stop(server_loop, server):

@@ -1,4 +1,5 @@
-"""The policy server on real loopback sockets: batching, both modes, bad peers."""
+"""The policy server serving a trained head on real loopback sockets: batching, both modes,
+bad peers."""
 
 import asyncio
 
@@ -12,12 +13,10 @@ from bridge import (
     Frame,
     PixelFormat,
     RemoteError,
-    ServerOptions,
     connect_tcp,
-    serve_tcp,
 )
 from shaders.preprocess import preprocess_frame
-from trainer.serve.heads import PolicyHead
+from trainer.serve.heads import HeadHandler, PolicyHead
 from trainer.serve.server import PolicyServer
 from trainer.training import TrainConfig, train
 
@@ -30,8 +29,7 @@ def head(tmp_path_factory):
 
 
 async def _with_server(server: PolicyServer, body):
-    srv = await serve_tcp("127.0.0.1", 0, server.handle, keys=None,
-                          options=ServerOptions(on_session_closed=server.forget))
+    srv = await server.listen("tcp", "127.0.0.1", 0)
     try:
         return await body(srv.port)
     finally:
@@ -43,11 +41,13 @@ def test_split_mode_batches_devices_and_answers_what_the_head_computes(head):
     rng = np.random.default_rng(0)
     maps = rng.integers(0, 256, (24, *head.feature_shape), np.uint8)
     expected = head.act_features(maps)
-    server = PolicyServer(head, "split", max_batch=8, max_delay_s=0.02)
+    server = PolicyServer(HeadHandler(head, "split"), max_batch=8, max_delay_s=0.5)
 
     async def body(port):
         conns = [await connect_tcp("127.0.0.1", port, device_id=f"d{i}", key=None)
                  for i in range(24)]
+        for c in conns:  # one request each, alone: every device is now known to be active
+            await c.request(Data(0, 0, FeatureMap(maps[0], 1 / 255)))
         replies = await asyncio.gather(*[c.request(Data(0, 1, FeatureMap(maps[i], 1 / 255)))
                                          for i, c in enumerate(conns)])
         for c in conns:
@@ -56,14 +56,16 @@ def test_split_mode_batches_devices_and_answers_what_the_head_computes(head):
 
     got = asyncio.run(_with_server(server, body))
     assert got == [int(a) for a in expected]
-    assert max(server.metrics.batch_sizes) > 1 and max(server.metrics.batch_sizes) <= 8
-    assert server.metrics.requests == 24
+    sizes = list(server.metrics.batch_sizes)
+    assert sizes[:24] == [1] * 24  # a lone request is answered alone
+    assert sizes[24:] == [8, 8, 8]  # together, they wait for each other up to max_batch
+    assert server.metrics.requests == 48
 
 
 def test_server_only_mode_stacks_raw_frames_per_session(head):
     rng = np.random.default_rng(1)
     frames = rng.integers(0, 256, (3, 120, 90, 4), np.uint8)
-    server = PolicyServer(head, "server-only")
+    server = PolicyServer(HeadHandler(head, "server-only"))
     spec = head.spec
     small = [preprocess_frame(f, spec.height, spec.width)[..., :3] for f in frames]
     stacks = [np.concatenate([small[0]] * 3, -1),
@@ -80,7 +82,7 @@ def test_server_only_mode_stacks_raw_frames_per_session(head):
 
 
 def test_a_wrong_feature_shape_gets_an_error_and_others_keep_their_answers(head):
-    server = PolicyServer(head, "split")
+    server = PolicyServer(HeadHandler(head, "split"))
     good = np.zeros(head.feature_shape, np.uint8)
 
     async def body(port):
@@ -101,6 +103,6 @@ def test_a_wrong_feature_shape_gets_an_error_and_others_keep_their_answers(head)
 
 def test_bad_server_settings_name_the_field(head):
     with pytest.raises(ValueError, match="mode = 'edge'"):
-        PolicyServer(head, "edge")
+        HeadHandler(head, "edge")
     with pytest.raises(ValueError, match="max_batch = 0"):
-        PolicyServer(head, "split", max_batch=0)
+        PolicyServer(HeadHandler(head, "split"), max_batch=0)

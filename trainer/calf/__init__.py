@@ -1,71 +1,22 @@
-"""CALF: network models and shims that put latency, jitter, loss and bandwidth on graph edges.
+"""CALF: the experiments that put network links between environments and policies.
 
-- ``models``: delay, loss and bandwidth models composed into ``LinkModel`` and ``EdgeModel``.
-- ``trace``: JSON-lines latency traces and the models that replay them.
-- ``presets``: the thesis's named links (``preset``) and training regimes (``regime``).
-- ``channel``: per-direction runtime state (packet fate, newest-wins delivery).
-- ``virtual_clock``: ``VirtualClockShim``, a Gymnasium wrapper in simulated time.
-- ``wallclock``: ``WallClockShim``, an asyncio TCP/UDP forwarder in real time.
-- ``tracer``: ``LatencyTracer``, per-packet latency from bridge timestamps, as traces.
-- ``wire``: environment state vectors carried losslessly in bridge DATA packets.
-- ``envs``, ``training``: the experiments' environments and network-aware training regimes.
-- ``policy``, ``realtime``, ``policy_server``: a trained policy served over the bridge, once a
-  control period, and the real-time environment loop behind a wall-clock shim.
+The links themselves (delay, loss, bandwidth and reordering toxics, presets and regimes,
+traces, the tracer, the wall-clock forwarder, namespace shaping) are the link library,
+``trainer.net``. Here:
+
+- ``virtual_clock``: ``NetworkDelay``, a Gymnasium wrapper running an ``EdgeModel`` in
+  simulated time (with the action schedule and plans), and ``virtual_clock``, which stacks it
+  with the augmentations.
+- ``augment``: the augmentation wrappers, one concern each (``FrameStack``,
+  ``ActionHistory``, ``ScheduledActions``, ``ObservationAge``), and ``Augmenter``, the same
+  vector built on the policy side.
+- ``modes``: the one list of deployment modes and their labels.
+- ``envs``, ``training``: the experiments' environments and network-aware training regimes
+  (``CalfTrainConfig``, ``train_calf``, ``load_run_config``); ``plan_ppo``: PPO crediting the
+  plan entries that acted.
+- ``policy``, ``realtime``, ``inbox``, ``rt_client``: a trained policy served over the
+  bridge, once a control period, and the real-time environment loop behind a wall-clock shim.
 - ``evaluate``, ``report``: deployment modes, per-seed statistics, tables and plots.
+
+Importing the package loads nothing; import the module you need.
 """
-
-from trainer.calf.models import (
-    Bandwidth,
-    BernoulliLoss,
-    ConstantDelay,
-    DelayModel,
-    EdgeModel,
-    GilbertElliott,
-    LinkModel,
-    LossModel,
-    NoLoss,
-    NormalDelay,
-    UniformJitter,
-)
-from trainer.calf.presets import LINK_PRESETS, REGIME_LINKS, preset, regime
-from trainer.calf.trace import (
-    TraceDelay,
-    TraceFormatError,
-    TraceLoss,
-    TraceRecord,
-    load_trace,
-    trace_link,
-    write_trace,
-)
-from trainer.calf.tracer import LatencyTracer, trace_edge
-from trainer.calf.virtual_clock import VirtualClockShim
-from trainer.calf.wallclock import WallClockShim
-
-__all__ = [
-    "Bandwidth",
-    "BernoulliLoss",
-    "ConstantDelay",
-    "DelayModel",
-    "EdgeModel",
-    "GilbertElliott",
-    "LINK_PRESETS",
-    "LatencyTracer",
-    "LinkModel",
-    "LossModel",
-    "NoLoss",
-    "NormalDelay",
-    "REGIME_LINKS",
-    "TraceDelay",
-    "TraceFormatError",
-    "TraceLoss",
-    "TraceRecord",
-    "UniformJitter",
-    "VirtualClockShim",
-    "WallClockShim",
-    "load_trace",
-    "preset",
-    "regime",
-    "trace_edge",
-    "trace_link",
-    "write_trace",
-]

@@ -1,4 +1,4 @@
-"""The environments of the CALF experiments, wrapped in the virtual-clock shim.
+"""The environments of the CALF experiments, behind the virtual-clock wrappers.
 
 ``ENV_SPECS`` fixes, per environment, the control period, the state augmentation the policy
 sees (the same in every training regime and deployment mode, so regimes differ only in the
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from trainer.calf.models import EdgeModel
-from trainer.calf.virtual_clock import VirtualClockShim
+from trainer.calf.virtual_clock import virtual_clock
+from trainer.net.models import EdgeModel
 
 # Links the ``full`` regime's environments cycle through (``trainer.calf.training``): link
 # presets, or "no-network" for none.
@@ -67,7 +67,7 @@ class EnvSpec:
         return last_reward > 0
 
     def augmentation(self, scheduled: bool = False) -> dict[str, object]:
-        """Keyword arguments for the shim's (and the policy server's) augmentation.
+        """Keyword arguments for the augmentation wrappers (and the policy server's).
 
         Under an action schedule the actions due before the new one are part of the input
         (``trainer.calf.augment``), so the history of actions sent is left out.
@@ -142,13 +142,13 @@ def make_base_env(spec: EnvSpec, gym_id: str | None = None) -> gym.Env:
 
 def make_env(spec: EnvSpec, edge: EdgeModel, seed: int | None = None,
              action_schedule_ms: float = 0.0, plan_length: int = 1,
-             gym_id: str | None = None) -> VirtualClockShim:
-    """The task behind a virtual-clock shim with ``edge`` and the spec's augmentation.
+             gym_id: str | None = None) -> gym.Env:
+    """The task behind ``edge`` in virtual time, with the spec's augmentation.
 
     ``action_schedule_ms`` and ``plan_length``: how actions are delivered (see
     ``trainer.calf.virtual_clock``); the default is the newest-arrival rule. ``gym_id``: the
     map to run (training's, ``EnvSpec.training_map``); default the spec's evaluation task.
     """
-    return VirtualClockShim(make_base_env(spec, gym_id), edge, period_ms=spec.period_ms, seed=seed,
-                            action_schedule_ms=action_schedule_ms, plan_length=plan_length,
-                            **spec.augmentation(scheduled=action_schedule_ms > 0))
+    return virtual_clock(make_base_env(spec, gym_id), edge, period_ms=spec.period_ms, seed=seed,
+                         action_schedule_ms=action_schedule_ms, plan_length=plan_length,
+                         **spec.augmentation(scheduled=action_schedule_ms > 0))

@@ -28,17 +28,14 @@ from typing import Any
 import numpy as np
 
 from trainer.calf.envs import EnvSpec, env_spec, make_env
-from trainer.calf.models import EdgeModel
+from trainer.calf.modes import MODES, RT_MODES, SIM_MODES
 from trainer.calf.policy import PolicyRunner
-from trainer.calf.presets import preset, regime
-from trainer.calf.tracer import LatencyTracer
-from trainer.calf.training import load_config
+from trainer.calf.training import load_run_config
+from trainer.net.models import EdgeModel
+from trainer.net.presets import preset, regime
+from trainer.net.tracer import LatencyTracer
 
 EVAL_SEED = 100_000
-SIM_MODES = {"sim-clean": "baseline", "sim-net": "wifi-normal", "sim-degraded": "wifi-degraded"}
-RT_MODES = {"rt-ethernet": "ethernet-clean", "rt-wifi-normal": "wifi-normal",
-            "rt-wifi-degraded": "wifi-degraded"}
-MODES = tuple(SIM_MODES) + tuple(RT_MODES)
 
 
 def mode_edge(mode: str) -> EdgeModel:
@@ -111,7 +108,7 @@ LINKS = ("auto", "netns", "loopback")
 
 
 class PolicyProcess:
-    """A policy server in a child process (``python -m trainer.calf.policy_server``).
+    """A policy server in a child process (``pinfactory serve RUN --handler calf``).
 
     ``prefix`` runs it through a wrapper (e.g. ``ip netns exec NS``); ``host`` is the address
     it listens on.
@@ -119,27 +116,16 @@ class PolicyProcess:
 
     def __init__(self, run_dir: Path, transport: str = "udp", prefix: list[str] | None = None,
                  host: str = "127.0.0.1", actions: str = "") -> None:
-        self._proc = subprocess.Popen(
-            [*(prefix or []), sys.executable, "-m", "trainer.calf.policy_server", str(run_dir),
-             "--transport", transport, "--host", host,
-             *(["--actions", actions] if actions else [])],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )
-        line = self._proc.stdout.readline() if self._proc.stdout else ""
-        if not line:
-            self.close()
-            raise RuntimeError(f"policy server for {run_dir} exited before listening")
-        info = json.loads(line)
-        self.address = (info["host"], int(info["port"]))
+        from trainer.serve.launcher import ServerProcess, serve_command
+
+        argv = serve_command("calf", run_dir, "--transport", transport, "--host", host,
+                             "--port", "0", *(["--actions", actions] if actions else []))
+        self._proc = ServerProcess([*(prefix or []), *argv],
+                                   name=f"policy server for {run_dir}").start()
+        self.address = self._proc.address
 
     def close(self) -> None:
-        if self._proc.stdin:
-            self._proc.stdin.close()
-        try:
-            self._proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
+        self._proc.close()
 
     def __enter__(self) -> PolicyProcess:
         return self
@@ -193,7 +179,7 @@ _NETNS_PREFIX = "pfcalf"
 
 def _remove_orphaned_links() -> None:
     """Delete the namespaces of evaluations whose process has gone (killed runs)."""
-    from trainer.netns import list_namespaces, remove_stale
+    from trainer.net.netns import list_namespaces, remove_stale
 
     for ns in list_namespaces():
         match = re.fullmatch(rf"{_NETNS_PREFIX}(\d+)-(srv|dev)", ns)
@@ -217,7 +203,7 @@ def _open_link(link: str, log) -> Any:
         raise ValueError(f"link={link!r} is not one of {', '.join(LINKS)}")
     if link == "loopback":
         return None
-    from trainer.netns import NetnsLink, NetnsUnavailable
+    from trainer.net.netns import NetnsLink, NetnsUnavailable
 
     ns = NetnsLink(prefix=f"{_NETNS_PREFIX}{os.getpid()}")
     try:
@@ -244,14 +230,14 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     by a veth pair, the environment's wall-clock shim impairing the traffic between them;
     with "loopback" (or "auto" elsewhere) the environment runs in this process, on loopback.
     """
-    cfg = load_config(run_dir)
+    cfg = load_run_config(run_dir)
     spec = env_spec(cfg.env)
     runner = PolicyRunner(run_dir / "model.zip", spec, actions)
     summary: dict[str, dict[str, float]] = {}
     for mode in (m for m in modes if m in SIM_MODES):
         summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes,
                                      delivery=cfg.delivery()).summary()
-        log(f"  {run_dir.name} {mode}: {summary[mode]}")
+        log(f"  {run_dir.name} {mode}: {format_mode_summary(summary[mode])}")
     rt = [m for m in modes if m in RT_MODES]
     if rt:
         summary |= evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
@@ -264,6 +250,18 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
               "modes": (earlier.get("modes", {}) if same else {}) | summary}
     path.write_text(json.dumps(record, indent=2) + "\n")
     return summary
+
+
+def format_mode_summary(summary: dict[str, Any]) -> str:
+    """One mode's summary as a line a person reads: success, return, latency, episodes."""
+    parts = [f"success {100 * summary['success']:.0f}%", f"return {summary['return']:.1f}",
+             f"{summary['episodes']} episodes"]
+    p50, p95 = summary.get("latency_p50_ms"), summary.get("latency_p95_ms")
+    if p50 is not None and p95 is not None:
+        parts.append(f"latency p50 {p50:.1f} ms / p95 {p95:.1f} ms")
+    if "link" in summary:
+        parts.append(f"link {summary['link']}")
+    return ", ".join(parts)
 
 
 def recorded_actions(record: dict[str, Any]) -> str:
@@ -291,7 +289,7 @@ def evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], epi
                     res = evaluate_rt(proc.address, spec, mode_edge(mode), episodes, EVAL_SEED,
                                       max_steps, transport, trace_dir, cfg.delivery())
                 summary[mode] = res.summary() | {"link": "netns" if ns else "loopback"}
-                log(f"  {run_dir.name} {mode}: {summary[mode]}")
+                log(f"  {run_dir.name} {mode}: {format_mode_summary(summary[mode])}")
     finally:
         if ns is not None:
             ns.close()

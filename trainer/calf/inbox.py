@@ -3,7 +3,7 @@
 ``ActionInbox`` takes every ACTION of the current episode stream off a bridge connection and
 answers, per environment tick, what to apply: the newest action (the thesis's rule), or under
 an action schedule the entry of the newest plan covering the tick, the starter opening the
-episode, chosen by the virtual clock's own ``trainer.calf.channel.PlanReceiver`` (see
+episode, chosen by the virtual clock's own ``trainer.net.channel.PlanReceiver`` (see
 ``trainer.calf.realtime``).
 """
 
@@ -14,8 +14,8 @@ import time
 from typing import Any
 
 from bridge import Action, Connection
-from trainer.calf.channel import PlanReceiver
-from trainer.calf.tracer import LatencyTracer
+from trainer.net.channel import PlanReceiver
+from trainer.net.tracer import LatencyTracer
 
 
 class ActionInbox:

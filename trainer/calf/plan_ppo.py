@@ -35,7 +35,8 @@ class ActedEntries(VecEnvWrapper):
     """Records which entries of each decision's plan acted, for the rollout being collected.
 
     Args:
-        venv: environments wrapped in ``VirtualClockShim`` with an action schedule and plans.
+        venv: environments built by ``trainer.calf.virtual_clock.virtual_clock`` with an action
+            schedule and plans.
         schedule_ticks: the schedule ``L`` in control periods.
         period_ms: the control period.
     """
@@ -82,7 +83,7 @@ class ActedEntries(VecEnvWrapper):
             calf = info.get("calf")
             if calf is None or "act_entry" not in calf:
                 raise ValueError(f"env {env}: info has no calf.act_entry; plan training needs "
-                                 "environments wrapped in VirtualClockShim")
+                                 "environments built by trainer.calf.virtual_clock.virtual_clock")
             entry = calf["act_entry"]
             if entry is not None:
                 back = round(calf["act_age_ms"] / self.period_ms)

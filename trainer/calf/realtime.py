@@ -1,12 +1,12 @@
 """Real-time deployment: environment and policy as separate processes over the bridge.
 
-The **policy service** (``PolicyService``, run by ``python -m trainer.calf.policy_server``)
-answers bridge sessions. Each DATA stream is one episode: the first DATA of a new stream
-resets the policy's state (frame stack, actions sent, LSTM) and is answered at once; from
-then on the service decides once a control period, from the newest observation that has
-arrived (stale arrivals are dropped), and sends an ACTION echoing that observation's
+The **policy service** (``TickedPolicy``, a ``trainer.serve`` handler run by ``pinfactory serve
+RUN --handler calf``) answers bridge sessions. Each DATA stream is one episode: the first DATA
+of a new stream resets the policy's state (frame stack, actions sent, LSTM) and is answered at
+once; from then on the service decides once a control period, from the newest observation
+that has arrived (stale arrivals are dropped), and sends an ACTION echoing that observation's
 ``(stream, seq, t_send_ns)`` -- the virtual clock's rule, in real time. A session that sends
-nothing for ``idle_s`` stops being ticked.
+nothing for ``idle_s`` stops being ticked (its next DATA starts afresh).
 
 The **environment loop** (``run_episodes``) runs on the edge side, behind a ``WallClockShim``
 that applies the link model to every packet: per episode it sends the initial observation
@@ -38,18 +38,19 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
-from bridge import Action, Connection, Data, ServerSession, connect_tcp, connect_udp
+from bridge import Action, Connection, Data, Vector, connect_tcp, connect_udp
 from trainer.calf.augment import Augmenter
 from trainer.calf.envs import EnvSpec, make_base_env
 from trainer.calf.inbox import ActionInbox
-from trainer.calf.models import EdgeModel
 from trainer.calf.policy import PolicyRunner
-from trainer.calf.tracer import LatencyTracer
 from trainer.calf.virtual_clock import default_action_for, plan_entries, schedule_ticks
-from trainer.calf.wallclock import WallClockShim
-from trainer.calf.wire import decode_state, encode_state
+from trainer.net.models import EdgeModel
+from trainer.net.tracer import LatencyTracer
+from trainer.net.wallclock import WallClockShim
+from trainer.serve.handler import Handler, Session
 
 Transport = Literal["udp", "tcp"]
 _NS = 1_000_000
@@ -67,10 +68,13 @@ class _Session:
     timer: asyncio.TimerHandle | None = None
     next_tick: float = 0.0
     starter: Action | None = None
+    expired: bool = False
 
 
-class PolicyService:
-    """The policy side: a bridge action handler that decides once per control period."""
+class TickedPolicy(Handler):
+    """The policy side: a server handler that decides once per control period."""
+
+    kind = "calf"
 
     def __init__(self, runner: PolicyRunner, spec: EnvSpec, idle_s: float = 1.0,
                  tick_age: bool = True, action_schedule_ms: float = 0.0,
@@ -85,26 +89,49 @@ class PolicyService:
         self._schedule_ticks = schedule_ticks(action_schedule_ms, spec.period_ms)
         self._plan_length = plan_length
         self._idle_ns = int(max(idle_s, 10 * self._period_s) * 1e9)
-        self._sessions: dict[ServerSession, _Session] = {}
         self.decisions = 0
 
-    def _session(self, session: ServerSession) -> _Session:
-        st = self._sessions.get(session)
-        if st is None:
-            aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
-                            schedule_ticks=self._schedule_ticks,
-                            **self._spec.augmentation(scheduled=self._schedule_ticks > 0))
-            st = self._sessions[session] = _Session(self._runner.fork(), aug)
-        return st
+    @classmethod
+    def load(cls, run_dir: Path, tick_age: bool = True, actions: str = "") -> TickedPolicy:
+        """The policy of a CALF training run (``run_dir/model.zip`` and ``config.json``)."""
+        from trainer.calf.envs import env_spec
+        from trainer.calf.training import load_run_config
 
-    def handle(self, session: ServerSession, data: Data) -> None:
-        """Bridge ``ActionHandler``: take the observation in; ACTIONs go out on the tick."""
+        cfg = load_run_config(run_dir)
+        spec = env_spec(cfg.env)
+        runner = PolicyRunner(run_dir / "model.zip", spec, actions)
+        return cls(runner, spec, tick_age=tick_age, **cfg.delivery())
+
+    def open(self, session: Session) -> _Session:
+        aug = Augmenter(*self._spaces, period_ms=self._spec.period_ms,
+                        schedule_ticks=self._schedule_ticks,
+                        **self._spec.augmentation(scheduled=self._schedule_ticks > 0))
+        return _Session(self._runner.fork(), aug)
+
+    def close(self, session: Session) -> None:
+        st: _Session = session.state
+        if st.timer is not None:
+            st.timer.cancel()
+            st.timer = None
+
+    def describe(self) -> dict[str, Any]:
+        return {"env": self._spec.name, "period_ms": self._spec.period_ms}
+
+    def summary(self) -> dict[str, Any]:
+        return {"decisions": self.decisions}
+
+    def handle(self, session: Session, data: Data) -> None:
+        """Take the observation in; ACTIONs go out on the tick."""
         now = time.monotonic_ns()
-        st = self._session(session)
+        st: _Session = session.state
+        if st.expired:
+            st = session.state = self.open(session)
         st.last_data_ns = now
         if data.stream_id < st.stream:
             return None
-        obs = decode_state(data.body)
+        if not isinstance(data.body, Vector):
+            raise ValueError(f"DATA body {type(data.body).__name__} is not a state Vector")
+        obs = data.body.data
         if data.stream_id > st.stream:
             st.stream, st.latest, st.latest_recv_ns = data.stream_id, data, now
             st.age_origin_ns = data.t_send_ns
@@ -124,11 +151,11 @@ class PolicyService:
         st.augmenter.receive(obs)
         return None
 
-    def _tick(self, session: ServerSession, st: _Session) -> None:
+    def _tick(self, session: Session, st: _Session) -> None:
         st.timer = None
         now = time.monotonic_ns()
         if session.closed or now - st.last_data_ns > self._idle_ns or st.latest is None:
-            self._sessions.pop(session, None)
+            st.expired = True
             return
         st.next_tick += self._period_s
         st.timer = asyncio.get_running_loop().call_at(st.next_tick, self._tick, session, st)
@@ -153,17 +180,8 @@ class PolicyService:
         self.decisions += 1
 
 
-async def serve_policy(service: PolicyService, transport: Transport, host: str = "127.0.0.1",
-                       port: int = 0) -> Any:
-    """Start an open (keyless) bridge server for ``service``; returns the server."""
-    from bridge import serve_tcp, serve_udp
-
-    serve = serve_udp if transport == "udp" else serve_tcp
-    return await serve(host, port, service.handle, keys=None)
-
-
 @dataclass
-class EpisodeResult:
+class RealtimeEpisode:
     """One real-time episode as the environment saw it."""
 
     episode_return: float
@@ -195,7 +213,7 @@ async def run_episodes(
     drain_s: float = 1.0,
     action_schedule_ms: float = 0.0,
     plan_length: int = 1,
-) -> list[EpisodeResult]:
+) -> list[RealtimeEpisode]:
     """Run ``episodes`` real-time episodes against the policy at ``server`` through ``edge``.
 
     ``action_schedule_ms`` and ``plan_length`` must match the policy's (and its training's).
@@ -209,7 +227,7 @@ async def run_episodes(
         pump = asyncio.ensure_future(inbox.pump(conn))
 
         async def send(stream: int, seq: int, obs: Any) -> None:
-            data = Data(stream, seq, encode_state(obs))
+            data = Data(stream, seq, Vector(obs))
             if tracer is not None:
                 tracer.data_sent(data)
             await conn.send(data)
@@ -235,13 +253,13 @@ async def run_episodes(
 
 
 async def _episode(env, spec: EnvSpec, inbox: ActionInbox, send, stream: int, period: float,
-                   max_steps: int | None, answer_timeout_s: float) -> EpisodeResult:
+                   max_steps: int | None, answer_timeout_s: float) -> RealtimeEpisode:
     loop = asyncio.get_running_loop()
     late0 = inbox.late
     t0 = loop.time()
     applied: Action | None = None
     value = default_action_for(env.action_space)
-    result = EpisodeResult(0.0, 0, False)
+    result = RealtimeEpisode(0.0, 0, False)
     reward = 0.0
     k = 0
     pending_obs: Any = None

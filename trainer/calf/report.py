@@ -10,10 +10,7 @@ from typing import Any
 import numpy as np
 
 from trainer.calf.evaluate import evaluate_run, find_runs, gap_stats
-
-MODE_LABELS = {"sim-clean": "Sim-Clean", "sim-net": "Sim+Net", "sim-degraded": "Sim+Net-D",
-               "rt-ethernet": "Real-Eth", "rt-wifi-normal": "Wi-Fi-N",
-               "rt-wifi-degraded": "Wi-Fi-D"}
+from trainer.calf.modes import MODE_LABELS, MODES
 
 
 def _median(values: list[float | None]) -> float | None:
@@ -30,7 +27,7 @@ def summarise(evals: list[dict[str, Any]], metric: str = "return") -> dict[str, 
     out: dict[str, Any] = {}
     for (env, reg), by_seed in sorted(groups.items()):
         seeds = sorted(by_seed)
-        modes = sorted({m for s in seeds for m in by_seed[s]}, key=list(MODE_LABELS).index)
+        modes = sorted({m for s in seeds for m in by_seed[s]}, key=MODES.index)
         cell: dict[str, Any] = {"seeds": seeds, "modes": {}}
         for mode in modes:
             vals = [by_seed[s][mode][metric] for s in seeds if mode in by_seed[s]]

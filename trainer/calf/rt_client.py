@@ -17,7 +17,7 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     from trainer.calf.evaluate import RT_MODES, evaluate_rt, mode_edge
-    from trainer.calf.training import load_config
+    from trainer.calf.training import load_run_config
 
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("run_dir", type=Path)
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from trainer.calf.envs import env_spec
 
-    cfg = load_config(args.run_dir)
+    cfg = load_run_config(args.run_dir)
     res = evaluate_rt((args.host, args.port), env_spec(cfg.env), mode_edge(args.mode),
                       args.episodes, args.seed, args.max_steps, args.transport,
                       args.trace_dir, cfg.delivery())

@@ -2,7 +2,7 @@
 
 A regime only chooses the links the training environments run behind (the augmentation is
 the environment's, the same in every regime). The thesis's regimes (sections 8.4.2, 8.6.2),
-as round-trip figures split over uplink and downlink (``trainer.calf.presets``):
+as round-trip figures split over uplink and downlink (``trainer.net.presets``):
 
 - ``baseline``: no network; ``delay-only`` / ``latency-only``: constant 50 ms;
   ``stochastic``: max(0, N(0, 40^2)) ms; ``loss-only``: 10% loss, no delay.
@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any
 
 from trainer.calf.envs import FULL_MIXTURE, EnvSpec, env_spec, make_env
-from trainer.calf.models import EdgeModel
-from trainer.calf.presets import preset, regime
 from trainer.calf.virtual_clock import schedule_ticks
+from trainer.net.models import EdgeModel
+from trainer.net.names import REGIMES
+from trainer.net.presets import preset, regime
 
-TRAIN_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
 NO_NETWORK = "no-network"  # a mixture entry for the baseline's transparent link
 MAX_STEPS = 10_000_000
 MAX_SEEDS = 64
@@ -48,15 +48,15 @@ def training_edges(name: str, n_envs: int,
                    mixture: tuple[str, ...] = FULL_MIXTURE) -> list[EdgeModel]:
     """The link of each of ``n_envs`` training environments under regime ``name``
     (``full``: environment i runs behind ``mixture[i % len(mixture)]``)."""
-    if name not in TRAIN_REGIMES:
-        raise ValueError(f"regime={name!r} is not one of {', '.join(TRAIN_REGIMES)}")
+    if name not in REGIMES:
+        raise ValueError(f"regime={name!r} is not one of {', '.join(REGIMES)}")
     if name == "full":
         return [mixture_link(mixture[i % len(mixture)]) for i in range(n_envs)]
     return [regime(name)] * n_envs
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class CalfTrainConfig:
     """Everything that determines one training run; saved beside the model."""
 
     env: str
@@ -175,7 +175,7 @@ def _checkpoint_callback(every: int, save: Callable[[Any, int], None]):
     return Checkpoint()
 
 
-def _initial_steps(cfg: TrainConfig) -> int:
+def _initial_steps(cfg: CalfTrainConfig) -> int:
     """Steps the policy of ``cfg.init_from`` was trained for (0 for a fresh run); ValueError
     unless it is a run of the same environment."""
     if not cfg.init_from:
@@ -184,14 +184,15 @@ def _initial_steps(cfg: TrainConfig) -> int:
     if not (init / "model.zip").is_file() or not (init / "config.json").is_file():
         raise ValueError(f"init_from={cfg.init_from!r} is not a trained run "
                          "(config.json + model.zip)")
-    before = load_config(init)
+    before = load_run_config(init)
     if before.env != cfg.env:
         raise ValueError(f"init_from={cfg.init_from!r} trained env={before.env!r}, "
                          f"not env={cfg.env!r}")
     return before.steps
 
 
-def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: int = 0) -> Path:
+def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
+               checkpoint_every: int = 0) -> Path:
     """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it.
 
     ``checkpoint_every`` > 0 also saves the run so far every that many environment steps, as
@@ -270,13 +271,13 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True, checkpoint_every: 
     return out
 
 
-def load_config(run_dir: Path) -> TrainConfig:
+def load_run_config(run_dir: Path) -> CalfTrainConfig:
     """The training config saved in ``run_dir/config.json``."""
     raw = json.loads((run_dir / "config.json").read_text())
-    return TrainConfig(env=raw["env"], regime=raw["regime"], seed=raw["seed"],
-                       steps=raw["steps"], n_envs=raw.get("n_envs", 8),
-                       action_schedule_ms=raw.get("action_schedule_ms", 0.0),
-                       plan_length=raw.get("plan_length", 1),
-                       # runs from before the choice existed credited whole plans
-                       plan_credit=raw.get("plan_credit", "whole"),
-                       init_from=raw.get("init_from", ""))
+    return CalfTrainConfig(env=raw["env"], regime=raw["regime"], seed=raw["seed"],
+                           steps=raw["steps"], n_envs=raw.get("n_envs", 8),
+                           action_schedule_ms=raw.get("action_schedule_ms", 0.0),
+                           plan_length=raw.get("plan_length", 1),
+                           # runs from before the choice existed credited whole plans
+                           plan_credit=raw.get("plan_credit", "whole"),
+                           init_from=raw.get("init_from", ""))

@@ -1,4 +1,9 @@
-"""A Gymnasium wrapper that puts an ``EdgeModel`` between environment and policy, in simulated time.
+"""Gymnasium wrappers that put an ``EdgeModel`` between environment and policy, in simulated time.
+
+``NetworkDelay`` is the link: it delays, drops and reorders observations and actions; the
+augmentations (``trainer.calf.augment``: ``FrameStack``, ``ActionHistory``,
+``ScheduledActions``, ``ObservationAge``) wrap it, one concern each. ``virtual_clock`` builds
+the whole stack from one set of options.
 
 Time model (no sleeping): step ``k`` happens at ``t_k = k * period_ms``.
 
@@ -11,7 +16,7 @@ Time model (no sleeping): step ``k`` happens at ``t_k = k * period_ms``.
 3. The environment advances one period; the observation it emits describes ``t_{k+1}`` and
    is sent on the **uplink** at ``t_{k+1}``.
 4. The observation returned is the newest (highest sequence) one that has arrived by
-   ``t_{k+1}``; stale late arrivals are dropped and counted (see ``trainer.calf.models``).
+   ``t_{k+1}``; stale late arrivals are dropped and counted (see ``trainer.net.models``).
 
 Action schedule (optional, ``action_schedule_ms`` = D > 0): instead of step 2's "newest
 arrival", every action is applied exactly D after the observation it was decided on was sent
@@ -33,6 +38,10 @@ actions for the H ticks from its scheduled tick on (a ``MultiDiscrete`` / stacke
 space); each tick applies the entry of the newest plan that has arrived and covers it, so a
 lost or late plan is covered by the one before it.
 
+The schedule and plans are part of ``NetworkDelay``, not wrappers of their own: they are the
+downlink's receiving rule, and which action applies at a tick depends on when each packet
+arrives in the link's simulated time, which only the link knows.
+
 Initial observation rule: the observation from ``reset`` is available to the policy
 immediately (age 0) and is not subject to loss, so the policy always has something to act on.
 
@@ -42,7 +51,7 @@ action is the one just chosen and the observation is the one just emitted.
 Rewards, ``terminated`` and ``truncated`` pass through undelayed: they are training signals,
 not part of the control loop.
 
-Seeding: the wrapper's random streams are derived from ``reset(seed=...)`` (or the
+Seeding: the link's random streams are derived from ``reset(seed=...)`` (or the
 constructor's ``seed``); a reset without a seed continues the streams, so a seeded run is
 reproducible episode after episode, as under SB3's vectorised auto-reset.
 
@@ -52,7 +61,9 @@ returned), ``act_age_ms`` (age of the applied action when it was applied; None f
 default), ``act_entry`` (under a schedule: which entry of its plan the applied action is; None
 when the last action is held or before any), and per-episode counts ``obs_lost``,
 ``obs_dropped`` (full queue), ``obs_stale``, ``act_lost``, ``act_dropped``, ``act_stale``,
-``act_late`` (action schedule only).
+``act_late`` (action schedule only). ``info["net"]`` tells the augmentations what crossed the
+link this step: ``arrived`` (the observations delivered, in delivery order) and ``sent``
+(``(first_tick, entries)`` of the action sent, or None when none was).
 """
 
 from __future__ import annotations
@@ -63,9 +74,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from trainer.calf.augment import Augmenter
-from trainer.calf.channel import NewestReceiver, PlanReceiver, Transmitter
-from trainer.calf.models import EdgeModel
+from trainer.calf.augment import ActionHistory, FrameStack, ObservationAge, ScheduledActions
+from trainer.net.channel import NewestReceiver, PlanReceiver, Transmitter
+from trainer.net.models import EdgeModel
 
 # Mixed into the seed so the shim's streams differ from the environment's own for one seed.
 _SEED_SALT = 0xCA1F
@@ -141,7 +152,7 @@ def _snapshot(x: Any) -> Any:
     return x
 
 
-class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class NetworkDelay(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Delay, drop and reorder observations and actions with an ``EdgeModel`` in virtual time.
 
     Args:
@@ -149,17 +160,14 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         edge: the network model; uplink carries observations, downlink actions.
         period_ms: control period, the virtual time one ``step`` takes (CartPole: 20 ms).
         default_action: applied until the first action arrives in an episode.
-        frame_stack: if > 1, the observation is the last ``frame_stack`` received
-            observations, oldest first (flattened, float32; needs a Box observation space).
-        action_history: if > 0, appends the last ``action_history`` actions sent (one-hot for
-            Discrete), oldest first; zeros stand for "none sent yet".
-        age_feature: if True, appends the returned observation's age in control periods.
         action_schedule_ms: if > 0, a whole number of periods: apply each action this long
-            after its observation was sent (see the module docstring); the augmentation then
-            also carries the actions scheduled between the observation and the new action.
+            after its observation was sent (see the module docstring).
         plan_length: with a schedule, the number of consecutive ticks one action covers.
         obs_bits, action_bits: packet sizes for the bandwidth model (default from the spaces).
         seed: seeds the network streams until a ``reset(seed=...)`` reseeds them.
+
+    ``entry_space`` is the environment's own action space (one plan entry); ``action_space``
+    is the plan space when ``plan_length`` > 1.
     """
 
     def __init__(
@@ -169,9 +177,6 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         *,
         period_ms: float = 20.0,
         default_action: Any = None,
-        frame_stack: int = 1,
-        action_history: int = 0,
-        age_feature: bool = False,
         action_schedule_ms: float = 0.0,
         plan_length: int = 1,
         obs_bits: int | None = None,
@@ -180,13 +185,12 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, edge=edge, period_ms=period_ms, default_action=default_action,
-            frame_stack=frame_stack, action_history=action_history, age_feature=age_feature,
             action_schedule_ms=action_schedule_ms, plan_length=plan_length, obs_bits=obs_bits,
             action_bits=action_bits, seed=seed,
         )
         gym.Wrapper.__init__(self, env)
         if not isinstance(edge, EdgeModel):
-            raise ValueError(f"edge={edge!r} is not an EdgeModel (see trainer.calf.preset)")
+            raise ValueError(f"edge={edge!r} is not an EdgeModel (see trainer.net.preset)")
         if not period_ms > 0:
             raise ValueError(f"period_ms={period_ms!r} is outside the allowed range (0, inf)")
         self.edge = edge
@@ -197,6 +201,7 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"plan_length={plan_length!r} is outside the allowed range "
                              f"[1, {'inf' if self.schedule_ticks else 1}] (plans need a schedule)")
         self.plan_length = plan_length
+        self.entry_space = env.action_space
         if plan_length > 1:
             self.action_space = plan_space(env.action_space, plan_length)
         if default_action is None:
@@ -207,15 +212,8 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obs_bits = payload_bits(env.observation_space) if obs_bits is None else obs_bits
         self._act_bits = payload_bits(env.action_space) if action_bits is None else action_bits
 
-        self._augment: Augmenter | None = None
-        if frame_stack > 1 or action_history > 0 or age_feature:
-            self._augment = Augmenter(
-                env.observation_space, env.action_space, frame_stack, action_history,
-                age_feature, self.period_ms, self.schedule_ticks,
-            )
-            self.observation_space = self._augment.space
-
-        self._obs_rx = NewestReceiver(self._augment.receive if self._augment else None)
+        self._arrived: list[Any] = []
+        self._obs_rx = NewestReceiver(self._arrived.append)
         self._act_rx = NewestReceiver()
         self._plans = PlanReceiver(self.period_ms)
         self._seed(np.random.SeedSequence(seed) if seed is not None else np.random.SeedSequence())
@@ -251,14 +249,10 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obs_rx.reset(obs, 0, 0.0)
         self._act_rx.reset()
         self._plans.reset()
-        if self._augment is not None:
-            self._augment.reset(obs)
-            obs = self._augment.observe(0.0)
-        else:
-            obs = _snapshot(obs)
         info = dict(info)
         info["calf"] = self._stats(0.0)
-        return obs, info
+        info["net"] = {"arrived": (), "sent": None}
+        return _snapshot(obs), info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         period = self.period_ms
@@ -273,8 +267,6 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         silent = self.schedule_ticks > 0 and not starter and decided_on == 0
         first_tick = 0 if starter else decided_on + self.schedule_ticks
         entries = plan_entries(action, self.plan_length, self.env.action_space)
-        if self._augment is not None and not silent:
-            self._augment.sent(entries, first_tick)
         if silent:
             arrival = None
         elif starter:
@@ -305,13 +297,14 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if arrival is not None:
             self._obs_rx.push(arrival, seq, now, _snapshot(obs))
         obs_rx = self._obs_rx
+        self._arrived.clear()
         obs_rx.poll(now)
         age = now - obs_rx.latest_sent_ms
-        # A copy: the same observation may be returned again while nothing newer arrives.
-        out = (_snapshot(obs_rx.latest) if self._augment is None
-               else self._augment.observe(age, obs_rx.latest_seq))
         info["calf"] = self._stats(age)
-        return out, reward, terminated, truncated, info
+        info["net"] = {"arrived": tuple(self._arrived),
+                       "sent": None if silent else (first_tick, entries)}
+        # A copy: the same observation may be returned again while nothing newer arrives.
+        return _snapshot(obs_rx.latest), reward, terminated, truncated, info
 
     def _stats(self, age_ms: float) -> dict[str, Any]:
         c = self._counts0
@@ -336,3 +329,49 @@ class VirtualClockShim(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Virtual time since the last reset."""
         return self._k * self.period_ms
 
+
+def virtual_clock(
+    env: gym.Env,
+    edge: EdgeModel,
+    *,
+    period_ms: float = 20.0,
+    default_action: Any = None,
+    frame_stack: int = 1,
+    action_history: int = 0,
+    age_feature: bool = False,
+    action_schedule_ms: float = 0.0,
+    plan_length: int = 1,
+    obs_bits: int | None = None,
+    action_bits: int | None = None,
+    seed: int | None = None,
+) -> gym.Env:
+    """``env`` behind ``NetworkDelay`` with ``edge``, then the augmentations asked for.
+
+    The stack, innermost first: ``NetworkDelay`` (period, default action, schedule, plans,
+    packet sizes, seed), ``FrameStack`` (if ``frame_stack`` > 1), ``ActionHistory`` (if
+    ``action_history`` > 0), ``ScheduledActions`` (under a schedule, when any augmentation is
+    asked for), ``ObservationAge`` (if ``age_feature``). With any augmentation the
+    observation is one flat float32 vector in that order (``trainer.calf.augment``).
+    """
+    if frame_stack < 1:
+        raise ValueError(f"frame_stack={frame_stack!r} is outside the allowed range [1, inf)")
+    if action_history < 0:
+        raise ValueError(
+            f"action_history={action_history!r} is outside the allowed range [0, inf)")
+    out: gym.Env = NetworkDelay(
+        env, edge, period_ms=period_ms, default_action=default_action,
+        action_schedule_ms=action_schedule_ms, plan_length=plan_length, obs_bits=obs_bits,
+        action_bits=action_bits, seed=seed)
+    if not (frame_stack > 1 or action_history > 0 or age_feature):
+        return out
+    entries = env.action_space
+    if frame_stack > 1:
+        out = FrameStack(out, frame_stack)
+    if action_history:
+        out = ActionHistory(out, action_history, entries)
+    ticks = schedule_ticks(action_schedule_ms, float(period_ms))
+    if ticks:
+        out = ScheduledActions(out, ticks, entries)
+    if age_feature:
+        out = ObservationAge(out, float(period_ms))
+    return out

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 
-_REGIMES = ("baseline", "delay-only", "full", "latency-only", "stochastic", "loss-only")
+from device.schema import Bool, Float, Int, Key, List, Schema, Str, Table, flags_from_schema
+from trainer.calf.modes import MODES as _MODES
+from trainer.net.names import REGIMES as _REGIMES
+
 _ENVS = ("cartpole", "doorkey", "doorkey-5x5")
 _PLAN_CREDITS = ("acted", "whole")  # trainer.calf.training.PLAN_CREDITS, without its imports
 _ACTIONS = ("greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES
-_MODES = ("sim-clean", "sim-net", "sim-degraded", "rt-ethernet", "rt-wifi-normal",
-          "rt-wifi-degraded")
 MAX_EPISODES = 10_000
 # PPO settings `calf train --set` may override, with their allowed ranges
 _TUNABLE: dict[str, tuple[type, float, float]] = {
@@ -29,36 +30,63 @@ _TUNABLE: dict[str, tuple[type, float, float]] = {
     "clip_range": (float, 1e-6, 10.0),
 }
 
+# `calf train --config FILE`: the same options as the flags, typed here; the defaults are the
+# flags' too. Choices and ranges are checked by validate() for flags and file alike.
+TRAIN_SCHEMA = Schema("calf-train", Table((
+    Key("regime", Str(), doc=f"network regime: {', '.join(_REGIMES)}"),
+    Key("env", Str(), "cartpole", f"environment: {', '.join(_ENVS)}"),
+    Key("seeds", List(Int()), [0], "one run per seed"),
+    Key("steps", Int(), 150_000, "environment steps per seed"),
+    Key("n_envs", Int(), 0, "vectorised environments; 0: the environment's"),
+    Key("action_schedule_ms", Float(), 0.0, "apply each action this long after its "
+        "observation was sent; 0: as it arrives"),
+    Key("plan_length", Int(), 1, "with a schedule: actions per decision"),
+    Key("plan_credit", Str(), "", f"with plans: {' or '.join(_PLAN_CREDITS)}; empty: the "
+        "environment's default"),
+    Key("set", List(Str()), [], f"PPO settings as KEY=VALUE, KEY one of {', '.join(_TUNABLE)}"),
+    Key("init_from", Str(), "", "continue training this run's policy"),
+    Key("out", Str(), doc="output directory (one seed<N> folder each)"),
+    Key("quiet", Bool(), False, "no progress lines"),
+    Key("checkpoint_every", Int(), 0, "also save the run every N steps; 0: never"),
+), "Every key is also a flag of `pinfactory calf train` (`n_envs` is `--n-envs`); a flag "
+   "given overrides the file."),
+    "`pinfactory calf train --config FILE`: network-aware training runs.")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``train`` and ``eval`` subcommands."""
     sub = parser.add_subparsers(dest="calf_command", required=True)
     t = sub.add_parser("train", help="train policies under a network regime")
-    t.add_argument("--regime", required=True, help=f"one of {', '.join(_REGIMES)}")
-    t.add_argument("--env", default="cartpole", help=f"one of {', '.join(_ENVS)}")
-    t.add_argument("--seeds", type=int, nargs="+", default=[0])
-    t.add_argument("--steps", type=int, default=150_000, help="environment steps per seed")
-    t.add_argument("--n-envs", type=int, default=0,
+    t.add_argument("--config", help="TOML file with any of the options below (flags given "
+                                    "override it; keys: docs/config.md)")
+    t.add_argument("--regime", help=f"one of {', '.join(_REGIMES)}")
+    t.add_argument("--env", "--task", dest="env",
+                   help=f"one of {', '.join(_ENVS)}")
+    t.add_argument("--seeds", "--seed", dest="seeds", type=int, nargs="+",
+                   help="one run per seed")
+    t.add_argument("--steps", type=int, help="environment steps per seed")
+    t.add_argument("--n-envs", type=int,
                    help="vectorised environments (default 0: the environment's, cartpole 8, "
                         "doorkey 12)")
-    t.add_argument("--action-schedule-ms", type=float, default=0.0,
+    t.add_argument("--action-schedule-ms", type=float,
                    help="apply each action this long after its observation was sent (a whole "
                         "number of control periods; 0: as it arrives, the thesis's rule)")
-    t.add_argument("--plan-length", type=int, default=1,
+    t.add_argument("--plan-length", type=int,
                    help="with a schedule: actions per decision, for consecutive ticks")
-    t.add_argument("--plan-credit", default="",
+    t.add_argument("--plan-credit",
                    help=f"with plans, one of {', '.join(_PLAN_CREDITS)}: credit only the "
                         "entries that acted, or the whole plan (plain PPO); default acted, "
                         "whole for doorkey's recurrent policy")
-    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help=f"override a PPO setting, repeatable; one of {', '.join(_TUNABLE)}")
-    t.add_argument("--init-from", default="", metavar="RUN",
+    t.add_argument("--init-from", metavar="RUN",
                    help="continue training RUN's policy (same env) for --steps more steps, with "
                         "this run's regime and settings and a fresh learning-rate schedule")
-    t.add_argument("--out", required=True, help="output directory (one seed<N> folder each)")
+    t.add_argument("--out", help="output directory (one seed<N> folder each)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
-    t.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+    t.add_argument("--checkpoint-every", type=int, metavar="N",
                    help="also save the run so far every N steps (OUT/seed<S>/checkpoints/)")
+    flags_from_schema(t, TRAIN_SCHEMA.table)
 
     e = sub.add_parser("eval", help="evaluate trained policies across deployment modes")
     e.add_argument("dir", help="directory holding trained runs (searched recursively)")
@@ -136,24 +164,30 @@ def validate(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``calf train`` or ``calf eval``; returns the exit status."""
+    if args.calf_command == "train":
+        from device.schema import load_with_args
+
+        vars(args).update(load_with_args(TRAIN_SCHEMA.table, args.config, args))
     validate(args)
     from pathlib import Path
 
     if args.calf_command == "train":
-        from trainer.calf.training import TrainConfig, train
+        from trainer.calf.training import CalfTrainConfig, train_calf
 
         out = Path(args.out)
         for seed in args.seeds:
-            cfg = TrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
-                              n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
-                              plan_length=args.plan_length, plan_credit=args.plan_credit,
-                              hyperparameters=parse_overrides(args.set),
-                              init_from=args.init_from)
+            cfg = CalfTrainConfig(env=args.env, regime=args.regime, seed=seed, steps=args.steps,
+                                  n_envs=args.n_envs, action_schedule_ms=args.action_schedule_ms,
+                                  plan_length=args.plan_length, plan_credit=args.plan_credit,
+                                  hyperparameters=parse_overrides(args.set),
+                                  init_from=args.init_from)
             print(f"training {args.env} / {args.regime} / seed {seed}: {args.steps} steps",
                   flush=True)
-            path = train(cfg, out / f"seed{seed}", progress=not args.quiet,
-                         checkpoint_every=args.checkpoint_every)
-            print(f"  saved {path / 'model.zip'}", flush=True)
+            path = train_calf(cfg, out / f"seed{seed}", progress=not args.quiet,
+                              checkpoint_every=args.checkpoint_every)
+            print(f"  saved {path / 'model.zip'} and {path / 'config.json'}", flush=True)
+        print(f"trained {len(args.seeds)} run(s) in {out}; `pinfactory calf eval {out}` "
+              "evaluates them")
         return 0
 
     from trainer.calf.report import evaluate_tree
@@ -165,4 +199,33 @@ def run(args: argparse.Namespace) -> int:
     table = evaluate_tree(root, modes, args.episodes, args.rt_episodes, args.rt_max_steps,
                           args.transport, args.link, args.actions)
     print(table)
+    print()
+    print(_runs_table(root, modes))
+    print(f"wrote {root / 'eval_summary.json'} and eval.json in each run"
+          + (" (real-time traces in each run's traces/)"
+             if any(m.startswith("rt-") for m in modes) else ""))
     return 0
+
+
+def _runs_table(root, modes: tuple[str, ...]) -> str:
+    """Each run's figures per mode, from the eval.json files the evaluation wrote."""
+    import json
+
+    from trainer.calf.report import find_runs
+
+    rows = [f"{'run':<24}{'mode':<18}{'return':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}"
+            f"{'episodes':>10}"]
+    for run_dir in find_runs(root):
+        recorded = json.loads((run_dir / "eval.json").read_text())["modes"]
+        name = str(run_dir.relative_to(root)) if run_dir != root else run_dir.name
+        for mode in (m for m in modes if m in recorded):
+            r = recorded[mode]
+            rows.append(f"{name:<24}{mode:<18}{r['return']:>9.1f}{100 * r['success']:>8.0f}%"
+                        f"{_ms(r['latency_p50_ms']):>9}{_ms(r['latency_p95_ms']):>9}"
+                        f"{r['episodes']:>10}")
+    return "\n".join(rows)
+
+
+def _ms(value: float | None) -> str:
+    """A latency cell: "-" where no decision was timed."""
+    return "-" if value is None else f"{value:.1f}"

@@ -15,13 +15,17 @@ import argparse
 import tempfile
 from pathlib import Path
 
+from trainer.commands.options import non_negative_int, positive_int
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=int, default=8192, help="training steps (default 8192)")
-    p.add_argument("--encoder", default="miniconv-4", help="miniconv-4 or miniconv-16")
-    p.add_argument("--decisions", type=int, default=300, help="decisions per mode (default 300)")
+    p.add_argument("--steps", type=positive_int, default=8192, help="training steps")
+    p.add_argument("--encoder", default="miniconv-4", choices=("miniconv-4", "miniconv-16"),
+                   help="the MiniConv encoder")
+    p.add_argument("--decisions", type=positive_int, default=300, help="decisions per mode")
     p.add_argument("--out", help="keep the run here (default: a temporary directory)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="write over an earlier demo in --out")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
 
 
 def _parity(model, out: Path, seed: int) -> None:
@@ -66,8 +70,10 @@ def run(args: argparse.Namespace) -> int:
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
     from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
-    from trainer.training import TrainConfig, train
+    from trainer.training import TrainConfig, check_out_dir, train
 
+    if args.out:
+        check_out_dir(args.out, args.force)
     out = Path(args.out or tempfile.mkdtemp(prefix="pinfactory-demo-"))
     cfg = TrainConfig(algo="ppo", task="cartpole", encoder=args.encoder, steps=args.steps,
                       seed=args.seed, out=str(out / "run"), n_envs=4, tensorboard=False)

@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import argparse
 
+from trainer.commands.options import positive_int, refuse_earlier_output
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="a training run directory (with encoder.json) or encoder.json")
     p.add_argument("--profile", default="pi-zero-2w",
-                   help="pi-zero-2w, jetson-nano or llvmpipe (default pi-zero-2w)")
+                   help="pi-zero-2w, jetson-nano or llvmpipe")
     p.add_argument("--out", help="bundle directory to write")
+    p.add_argument("--force", action="store_true", help="write over an earlier bundle in --out")
     p.add_argument("--report", action="store_true", help="print the cost model")
-    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
+    p.add_argument("--input-size", type=positive_int, nargs=2, metavar=("H", "W"),
                    help="compile for another encoder input size (same layers and weights)")
-    p.add_argument("--frame-size", type=int, nargs=2, metavar=("H", "W"),
+    p.add_argument("--frame-size", type=positive_int, nargs=2, metavar=("H", "W"),
                    help="captured frame size for the report's raw-frame comparison")
 
 
@@ -25,6 +28,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.out and not args.report:
         raise ValueError("--out: give a bundle directory to write (or --report to only print "
                          "the cost model)")
+    if args.out:
+        refuse_earlier_output(args.out, args.force, "bundle")
     saved = EncoderFile.load(args.model)
     spec = saved.spec.with_input(*args.input_size) if args.input_size else saved.spec
     bundle = compile_encoder(spec, saved.weights, args.profile)

@@ -1,5 +1,6 @@
 """`pinfactory graph`: run policy graphs and read their call traces.
 
+    pinfactory graph example [--out DIR] [--force]
     pinfactory graph trace FILE [--png OUT]
     pinfactory graph run CONFIG [--mode local|split] [--episodes N] [--seed S] [--trace OUT]
 """
@@ -7,27 +8,46 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from trainer.commands.options import non_negative_int, positive_int, refuse_overwrite
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="graph_command", required=True)
+    x = sub.add_parser("example", help="write a ready-made CartPole graph.toml (rule units)")
+    x.add_argument("--out", default=".", help="directory for graph.toml")
+    x.add_argument("--force", action="store_true", help="replace a graph.toml there")
     t = sub.add_parser("trace", help="print a call trace's call sequences; optionally plot it")
     t.add_argument("file", help="JSON-lines call trace")
     t.add_argument("--png", help="write a timeline of the active unit per step here")
-    t.add_argument("--max-calls", type=int, default=40, help="calls shown per episode")
+    t.add_argument("--max-calls", type=positive_int, default=40, help="calls shown per episode")
     r = sub.add_parser("run", help="run a graph config locally or split across device/desktop")
     r.add_argument("config", help="graph TOML config (needs an [env] id)")
     r.add_argument("--mode", choices=("local", "split"), default="local",
                    help="split: desktop units in a server process behind the emulated link")
-    r.add_argument("--episodes", type=int, default=5)
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--episodes", type=positive_int, default=5, help="episodes to run")
+    r.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of the first episode (then seed + 1, ...)")
     r.add_argument("--trace", help="write the call trace here (JSON lines)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.graph_command == "example":
+        return _example(args)
     if args.graph_command == "trace":
         return _trace(args)
     return _run(args)
+
+
+def _example(args: argparse.Namespace) -> int:
+    from trainer.graph.example import write_example
+
+    refuse_overwrite(Path(args.out) / "graph.toml", args.force)
+    path = write_example(args.out)
+    print(f"wrote {path}: a CartPole graph of rule units (no model to train); run it with "
+          f"`pinfactory graph run {path}`")
+    return 0
 
 
 def _trace(args: argparse.Namespace) -> int:
@@ -55,11 +75,18 @@ def _run(args: argparse.Namespace) -> int:
 
     if str(env_id).startswith("MiniGrid"):
         import minigrid  # noqa: F401  (registers the environments)
-    env = gym.make(env_id)
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(f"{args.config}: [env] id = {env_id!r}: {exc}") from None
     if cfg.env.get("image_only"):
         from minigrid.wrappers import ImgObsWrapper
 
         env = ImgObsWrapper(env)
+    from trainer.graph.build import check_fits
+
+    for spec in cfg.spec.units.values():
+        check_fits(spec, cfg.base_dir, env, str(env_id))
     with TraceWriter(args.trace, keep=False) as trace, \
             deploy(cfg, args.config, mode=args.mode, trace=trace, seed=args.seed) as dep:
         lat: list[float] = []
@@ -72,4 +99,6 @@ def _run(args: argparse.Namespace) -> int:
         print(f"decision latency p50 {np.percentile(ms, 50):.1f} ms, "
               f"p95 {np.percentile(ms, 95):.1f} ms over {ms.size} decisions")
     env.close()
+    if args.trace:
+        print(f"call trace: {args.trace} (`pinfactory graph trace {args.trace}` prints it)")
     return 0

@@ -1,42 +1,160 @@
-"""`pinfactory serve RUN`: the policy server for many devices (split or server-only mode)."""
+"""`pinfactory serve TARGET`: the one policy server, for every kind of handler.
+
+- ``--handler heads`` (default): TARGET is a training run; its policy head answers many
+  devices in batches, in split mode (feature maps) or server-only mode (raw frames).
+- ``--handler calf``: TARGET is a CALF training run; each session is one real-time
+  environment, decided once a control period from its newest observation.
+- ``--handler graph``: TARGET is a graph config; ``--units`` names the units it hosts for
+  remote callers (DATA stream i goes to the unit at config position i).
+
+Whatever the handler, the server prints one JSON line ``{"event": "ready", ...}`` on stdout
+once it listens (see ``trainer.serve.launcher``), writes metrics as JSON lines with
+``--metrics``, and stops on SIGTERM or Ctrl-C (with ``--until-eof`` also when stdin closes).
+"""
 
 from __future__ import annotations
 
 import argparse
 
+from device.schema import Bool, Float, Int, Key, Schema, Str, Table, flags_from_schema
+from trainer.commands.options import non_negative_float, port_number, positive_int
+from trainer.serve import HEAD_MODES
+
+HANDLERS = ("heads", "calf", "graph")
+TRANSPORTS = ("tcp", "udp")
+ACTION_CHOICES = ("", "greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES and ""
+# Options that only one handler reads: given to another, they are a mistake.
+HANDLER_ONLY = {"mode": "heads", "raw_age": "calf", "actions": "calf", "units": "graph"}
+
+# `pinfactory serve --config FILE`: every option of the command as a key; a flag given
+# overrides the file. The defaults here are the flags' defaults too.
+SERVE_SCHEMA = Schema("serve", Table((
+    Key("target", Str(min_len=1), doc="training run directory (heads, calf) or graph config "
+        "(graph); the TARGET argument"),
+    Key("handler", Str(choices=HANDLERS), "heads", "what is served"),
+    Key("transport", Str(choices=TRANSPORTS), "tcp", "network transport"),
+    Key("host", Str(min_len=1), "127.0.0.1", "address to listen on"),
+    Key("port", Int(0, 65535), 7600, "port to listen on; 0 for any free one"),
+    Key("unix", Str(), "", "listen on this Unix socket path instead of TCP/UDP"),
+    Key("keys", Str(), "", "device key store (JSON/TOML); empty for an open server"),
+    Key("tls_cert", Str(), "", "PEM certificate for TLS (tcp, unix)"),
+    Key("tls_key", Str(), "", "PEM private key for TLS"),
+    Key("metrics", Str(), "", "JSON-lines metrics file ('-' for stdout)"),
+    Key("max_batch", Int(1, 4096), 64, "largest batch; 1 turns batching off"),
+    Key("max_delay_ms", Float(0.0, 1000.0), 2.0, "longest a forming batch waits for devices "
+        "known to be sending; a lone request never waits"),
+    Key("threads", Int(1, 256), 1, "torch threads"),
+    Key("until_eof", Bool(), False, "also stop when standard input closes"),
+    Key("mode", Str(choices=HEAD_MODES), "split", "heads: what devices send"),
+    Key("raw_age", Bool(), False, "calf: the continuous observation age, not whole periods"),
+    Key("actions", Str(choices=ACTION_CHOICES), "", "calf: how actions are picked; empty: "
+        "the environment's"),
+    Key("units", Str(), "", "graph: comma-separated unit names to host"),
+), "Every key is also an option of `pinfactory serve` (`max_batch` is `--max-batch`, "
+   "`target` the TARGET argument); an option given overrides the file."),
+    "`pinfactory serve --config FILE`: the policy server.")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="training run directory (model.zip, train.json, encoder.json)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=7600)
-    p.add_argument("--unix", help="listen on this Unix socket path instead of TCP")
-    p.add_argument("--mode", default="split", choices=("split", "server-only"))
-    p.add_argument("--max-batch", type=int, default=64, help="largest batch (default 64)")
-    p.add_argument("--max-delay-ms", type=float, default=2.0,
-                   help="longest a request waits for a batch to fill (default 2 ms)")
+    p.add_argument("target", metavar="TARGET", nargs="?",
+                   help="training run directory (heads, calf) or graph config (graph); "
+                        "required here or as `target` in --config")
+    p.add_argument("--config", help="TOML file with any of the options below (options given "
+                                    "override it; keys: docs/config.md)")
+    p.add_argument("--handler", choices=HANDLERS, default="heads",
+                   help="what is served (default heads)")
+    p.add_argument("--transport", choices=("tcp", "udp"), default="tcp",
+                   help="network transport (default tcp)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=port_number, default=7600,
+                   help="port to listen on, 0 for any free one (default 7600)")
+    p.add_argument("--unix", help="listen on this Unix socket path instead of TCP/UDP")
     p.add_argument("--keys", help="device key store (JSON/TOML); omit for an open server")
-    p.add_argument("--tls-cert", help="PEM certificate for TLS")
+    p.add_argument("--tls-cert", help="PEM certificate for TLS (tcp, unix)")
     p.add_argument("--tls-key", help="PEM private key for TLS")
     p.add_argument("--metrics", help="JSON-lines metrics file ('-' for stdout)")
-    p.add_argument("--ready-file", help="write the listening port here once serving")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--max-batch", type=positive_int, default=64,
+                   help="largest batch; 1 turns batching off (default 64)")
+    p.add_argument("--max-delay-ms", type=non_negative_float, default=2.0,
+                   help="longest a forming batch waits for devices known to be sending; a lone "
+                        "request never waits (default 2 ms)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--until-eof", action="store_true",
+                   help="also stop when standard input closes (for a parent process)")
+    p.add_argument("--mode", default="split", choices=HEAD_MODES,
+                   help="heads: what devices send (default split)")
+    p.add_argument("--raw-age", action="store_true",
+                   help="calf: give the policy the continuous observation age, not whole periods")
+    p.add_argument("--actions", choices=ACTION_CHOICES[1:],
+                   help="calf: how actions are picked, greedy or sampled (default: the "
+                        "environment's)")
+    p.add_argument("--units", help="graph: comma-separated unit names to host")
+    flags_from_schema(p, SERVE_SCHEMA.table)
+
+
+def resolve_config(args: argparse.Namespace) -> None:
+    """Fill ``args`` from ``--config`` (checked by SERVE_SCHEMA), options given winning."""
+    from device.schema import GIVEN, load_with_args
+
+    if args.target is not None:
+        setattr(args, GIVEN, {*getattr(args, GIVEN, ()), "target"})
+    values = load_with_args(SERVE_SCHEMA.table, args.config, args, flags={"target": "TARGET"})
+    vars(args).update(values)
+
+
+def check_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """ValueError naming the option for a combination that cannot work."""
+    for dest, owner in HANDLER_ONLY.items():
+        if owner != args.handler and getattr(args, dest) != p.get_default(dest):
+            flag = "--" + dest.replace("_", "-")
+            raise ValueError(f"{flag}: applies to --handler {owner}, not {args.handler}")
+    if args.handler == "graph" and not args.units:
+        raise ValueError("--handler graph needs --units (comma-separated unit names)")
+    if args.unix and args.transport == "udp":
+        raise ValueError("--unix: a Unix socket is a stream transport, not --transport udp")
+    if (args.tls_cert or args.tls_key) and args.transport == "udp":
+        raise ValueError("--tls-cert: TLS needs --transport tcp or --unix")
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise ValueError("--tls-cert and --tls-key go together")
+
+
+def build_handler(args: argparse.Namespace):
+    """The ``Handler`` that ``args`` describes."""
+    from pathlib import Path
+
+    if args.handler == "heads":
+        from trainer.serve.heads import HeadHandler, PolicyHead
+
+        return HeadHandler(PolicyHead.load(args.target), args.mode)
+    if args.handler == "calf":
+        from trainer.calf.realtime import TickedPolicy
+
+        return TickedPolicy.load(Path(args.target), tick_age=not args.raw_age,
+                                 actions=args.actions or "")
+    from trainer.graph.remote import UnitHandler
+
+    return UnitHandler.load(args.target, [n for n in args.units.split(",") if n])
 
 
 def run(args: argparse.Namespace) -> int:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    resolve_config(args)
+    check_arguments(parser, args)
+
     import asyncio
     import contextlib
     import ssl
     import sys
-    from pathlib import Path
 
     import torch
 
-    from bridge import KeyStore, ServerOptions, serve_tcp, serve_unix
-    from trainer.serve.heads import PolicyHead
+    from bridge import KeyStore
+    from trainer.serve.process import serve_until_stopped
     from trainer.serve.server import PolicyServer
 
     torch.set_num_threads(args.threads)
-    head = PolicyHead.load(args.run)
+    handler = build_handler(args)
     keys = KeyStore.load(args.keys) if args.keys else None
     context = None
     if args.tls_cert:
@@ -48,25 +166,10 @@ def run(args: argparse.Namespace) -> int:
             out = sys.stdout
         elif args.metrics:
             out = stack.enter_context(open(args.metrics, "a"))
-        server = PolicyServer(head, args.mode, args.max_batch, args.max_delay_ms / 1e3, out)
-
-        async def main() -> None:
-            options = ServerOptions(on_session_closed=server.forget)
-            if args.unix:
-                srv = await serve_unix(args.unix, server.handle, keys=keys, options=options,
-                                       ssl_context=context)
-                where = args.unix
-            else:
-                srv = await serve_tcp(args.host, args.port, server.handle, keys=keys,
-                                      options=options, ssl_context=context)
-                where = f"{args.host}:{srv.port}"
-            print(f"serving {args.mode} policy {args.run} on {where} "
-                  f"(features {head.feature_shape}, max batch {args.max_batch})", flush=True)
-            if args.ready_file:
-                Path(args.ready_file).write_text(str(srv.port if not args.unix else 0))
-            async with srv:
-                await asyncio.Event().wait()
-
-        with contextlib.suppress(KeyboardInterrupt):
-            asyncio.run(main())
+        server = PolicyServer(handler, max_batch=args.max_batch,
+                              max_delay_s=args.max_delay_ms / 1e3, metrics_out=out)
+        transport = "unix" if args.unix else args.transport
+        asyncio.run(serve_until_stopped(server, transport, args.host, args.port,
+                                        path=args.unix, keys=keys, ssl_context=context,
+                                        until_eof=args.until_eof))
     return 0

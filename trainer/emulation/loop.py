@@ -7,11 +7,8 @@ from __future__ import annotations
 import asyncio
 import functools
 import os
-import subprocess
-import sys
 import tempfile
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,44 +21,33 @@ from device.hid.gadget import HidGadgetWriter, open_node
 from device.hid.mapping import DiscreteKeyMapping
 from device.runtime import DeviceRuntime, Fallback
 from trainer.emulation.host import cartpole_host
+from trainer.serve.launcher import ServerProcess, serve_command
 
 DEVICE_ID = "demo-device"
+
+
+def start_policy_server(run_dir: Path, mode: str, keys_file: Path | None = None,
+                        extra: list[str] | None = None, timeout_s: float = 60.0,
+                        wrap: Callable[[list[str]], list[str]] | None = None) -> ServerProcess:
+    """`pinfactory serve` for `run_dir` in its own process, not yet started (use `with`).
+
+    `wrap` rewrites the command line, for example to run it inside a network namespace.
+    """
+    cmd = serve_command("heads", run_dir, "--mode", mode, "--port", "0", *(extra or []))
+    if keys_file:
+        cmd += ["--keys", str(keys_file)]
+    if wrap is not None:
+        cmd = wrap(cmd)
+    return ServerProcess(cmd, timeout_s=timeout_s, name=f"policy server ({mode})")
 
 
 @contextmanager
 def policy_server(run_dir: Path, mode: str, keys_file: Path | None = None,
                   extra: list[str] | None = None, timeout_s: float = 60.0,
-                  wrap: Callable[[list[str]], list[str]] | None = None):
-    """Start `pinfactory serve` in its own process; yields its TCP port.
-
-    `wrap` rewrites the command line, for example to run it inside a network namespace.
-    """
-    with tempfile.TemporaryDirectory() as tmp:
-        ready = Path(tmp) / "port"
-        cmd = [sys.executable, "-m", "trainer.cli", "serve", str(run_dir), "--mode", mode,
-               "--port", "0", "--ready-file", str(ready), *(extra or [])]
-        if keys_file:
-            cmd += ["--keys", str(keys_file)]
-        if wrap is not None:
-            cmd = wrap(cmd)
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                text=True)
-        try:
-            t_end = time.monotonic() + timeout_s
-            while not ready.exists() or not ready.read_text():
-                if proc.poll() is not None:
-                    raise RuntimeError(f"policy server exited: {proc.stderr.read().strip()}")
-                if time.monotonic() > t_end:
-                    raise RuntimeError("policy server did not start in time")
-                time.sleep(0.05)
-            yield int(ready.read_text())
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+                  wrap: Callable[[list[str]], list[str]] | None = None) -> Iterator[int]:
+    """`start_policy_server`, ready: yields its TCP port and stops it on exit."""
+    with start_policy_server(run_dir, mode, keys_file, extra, timeout_s, wrap) as server:
+        yield server.port
 
 
 @dataclass

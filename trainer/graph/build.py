@@ -57,6 +57,50 @@ def _build(spec: UnitSpec, base: Path) -> Unit:
     raise ValueError(f"unit {spec.name!r}: kind={spec.kind!r} cannot be built locally")
 
 
+def check_fits(spec: UnitSpec, base_dir: str | Path, env: Any, env_id: str) -> None:
+    """Refuse an sb3 unit whose saved model observes or acts in other spaces than ``env``.
+
+    Reads only the model's saved spaces (no weights), so a misfit is one ValueError naming the
+    unit, the model's shape and the environment's before any unit is built or served.
+    """
+    if spec.kind != "sb3":
+        return
+    path = Path(base_dir) / _required(spec, "path")
+    saved = _saved_spaces(path)
+    for what, verb in (("observation_space", "observes"), ("action_space", "acts in")):
+        mine, theirs = _describe(saved.get(what)), _describe(getattr(env, what))
+        if mine != theirs:
+            raise ValueError(f"unit {spec.name!r}: model {path} {verb} {mine}, but {env_id} "
+                             f"{'gives' if what == 'observation_space' else 'takes'} {theirs}")
+
+
+def _saved_spaces(path: Path) -> dict[str, Any]:
+    import zipfile
+
+    from stable_baselines3.common.save_util import json_to_data
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return json_to_data(archive.read("data").decode())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: model not found") from None
+    except (zipfile.BadZipFile, KeyError) as exc:
+        raise ValueError(f"{path}: not a Stable-Baselines3 model ({exc})") from None
+
+
+def _describe(space: Any) -> str:
+    """A space as its kind and shape: ``Box(84, 84, 9)``, ``Discrete(2)``, ``Dict(image: ...)``."""
+    import gymnasium as gym
+
+    if isinstance(space, gym.spaces.Dict):
+        return "Dict(" + ", ".join(f"{k}: {_describe(v)}" for k, v in space.spaces.items()) + ")"
+    if isinstance(space, gym.spaces.Discrete):
+        return f"Discrete({space.n})"
+    if isinstance(space, gym.spaces.Box):
+        return f"Box{tuple(space.shape)}"
+    return repr(space)
+
+
 def _required(spec: UnitSpec, key: str) -> Any:
     if key not in spec.options:
         raise ValueError(f"unit {spec.name!r} (kind {spec.kind}) needs {key!r}")

@@ -5,7 +5,7 @@
 root = "manager"
 max_depth = 2                  # calls below the root
 
-[units.manager]
+[units.manager]                # one table per unit; every key: docs/config.md
 kind = "rule"                  # rule | sb3 | torch
 entry = "trainer.graph.rules:cartpole_manager"
 edges = ["stabiliser", "recenter"]
@@ -37,12 +37,72 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
+from device.schema import (
+    AnyTable,
+    Bool,
+    ConfigError,
+    Either,
+    Float,
+    Int,
+    Key,
+    List,
+    Schema,
+    Str,
+    Table,
+    Tables,
+    check_file,
+    read_toml,
+)
+from trainer.graph.spec import PLACEMENTS, GraphSpec, UnitSpec
+from trainer.net.names import PRESETS
 
-from trainer.graph.spec import GraphSpec, UnitSpec
+_UNIT_FIELDS = ("kind", "edges", "k_min", "k_max", "placement", "deadline_ms", "fallback")
+_NAME = Str(min_len=1)
+_ENTRY = Str(pattern=r"[\w.]+:[\w.]+", hint="an entry 'package.module:attribute'")
 
-_UNIT_FIELDS = {"kind", "edges", "k_min", "k_max", "placement", "deadline_ms", "fallback"}
-_KINDS = ("rule", "sb3", "torch")
+UNIT_TABLE = Table((
+    Key("kind", Str(("rule", "sb3", "torch")), "rule",
+        "rule: a Python callable; sb3: a saved SB3 model; torch: a torch module"),
+    Key("edges", List(_NAME), [], "units this unit may call"),
+    Key("k_min", Int(0), 1, "least environment actions per call"),
+    Key("k_max", Int(1), None, "most environment actions per call; unset: unbounded"),
+    Key("placement", Str(PLACEMENTS), "device", "where the unit runs in split mode"),
+    Key("deadline_ms", Float(0, lo_open=True), None,
+        "a remote unit's answer time before `fallback` takes the step"),
+    Key("fallback", _NAME, None, "local unit that acts when the deadline is missed"),
+    Key("entry", _ENTRY, None, "rule: fn(obs, ctx) or a factory of one; torch: module factory"),
+    Key("params", AnyTable(), None, "keyword arguments for the entry's factory"),
+    Key("path", Str(min_len=1), None, "sb3: the saved model, relative to the config file"),
+    Key("algo", Str(min_len=1), "PPO", "sb3: the algorithm class (SB3 or sb3-contrib)"),
+    Key("weights", Str(min_len=1), None, "torch: a safetensors file, relative to the config"),
+    Key("deterministic", Bool(), True, "sb3, torch: act on the most likely action"),
+    Key("termination", _ENTRY, None, "beta(obs) -> float: the unit's learned termination"),
+), "One unit; NAME is the unit's name, used by `root`, `edges` and `fallback`.")
+
+GRAPH_SCHEMA = Schema(
+    "graph",
+    Table((
+        Key("graph", Table((
+            Key("root", _NAME, doc="the unit called first at every step"),
+            Key("max_depth", Int(1), None, "calls below the root; needed when units form a "
+                                           "cycle"),
+        ), "The graph's root and depth bound.")),
+        Key("units", Tables(UNIT_TABLE)),
+        Key("env", Table((
+            Key("id", Str(min_len=1), None, "Gymnasium id that `pinfactory graph run` steps"),
+            Key("control_period_ms", Float(0, lo_open=True), None,
+                "real-time control period; unset: wait for every decision"),
+            Key("hold", Either((Str(("last",)), Int(0), List(Float()))), "last",
+                "action held while waiting: \"last\" or an action"),
+            Key("image_only", Bool(), False, "observe only the image of a MiniGrid env"),
+        ), "What `pinfactory graph run` steps (optional)."), None),
+        Key("network", Table((
+            Key("preset", Str(PRESETS), "wifi-normal", "the emulated link of split runs"),
+            Key("seed", Int(0), None, "the link's seed; unset: the run's seed"),
+        ), "The emulated link for split runs (optional)."), None),
+    )),
+    "A policy graph (`pinfactory graph run FILE`, `pinfactory serve FILE --handler graph`)."
+)
 
 
 @dataclass
@@ -56,49 +116,36 @@ class GraphConfig:
 
 
 def load_config(path: str | Path) -> GraphConfig:
-    """Read and validate a graph config; ValueError naming the field, unit or edge."""
+    """Read and validate a graph config; ConfigError naming the file and the table.key."""
     path = Path(path)
-    with open(path, "rb") as f:
-        try:
-            raw = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML ({exc})") from None
-    return parse_config(raw, base_dir=path.parent)
+    raw = read_toml(path)
+    check_file(GRAPH_SCHEMA.table, raw, path)
+    try:
+        return parse_config(raw, base_dir=path.parent)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def parse_config(raw: dict[str, Any], *, base_dir: str | Path = ".") -> GraphConfig:
-    """Build a GraphConfig from already-parsed TOML."""
-    graph = raw.get("graph")
-    if not isinstance(graph, dict) or "root" not in graph:
-        raise ValueError("[graph] root is missing")
-    units_raw = raw.get("units")
-    if not isinstance(units_raw, dict) or not units_raw:
-        raise ValueError("[units] is missing or empty")
-    units = {name: _unit(name, body) for name, body in units_raw.items()}
-    max_depth = graph.get("max_depth")
-    if max_depth is not None and not isinstance(max_depth, int):
-        raise ValueError(f"[graph] max_depth={max_depth!r} is not an integer")
-    spec = GraphSpec(units, str(graph["root"]), max_depth).validate()
-    return GraphConfig(spec, dict(raw.get("env", {})), dict(raw.get("network", {})),
-                       Path(base_dir))
+    """Build a GraphConfig from already-parsed TOML (checked against GRAPH_SCHEMA)."""
+    values = GRAPH_SCHEMA.table.check(raw)
+    if not values["units"]:
+        raise ConfigError("[units] is empty; declare at least one [units.NAME]")
+    graph = values["graph"]
+    units = {name: _unit(name, body, raw["units"][name]) for name, body in values["units"].items()}
+    spec = GraphSpec(units, graph["root"], graph["max_depth"]).validate()
+    # env and network keep only the keys given, so callers' own fallbacks still apply
+    return GraphConfig(spec, _given(values["env"], raw.get("env")),
+                       _given(values["network"], raw.get("network")), Path(base_dir))
 
 
-def _unit(name: str, body: Any) -> UnitSpec:
-    if not isinstance(body, dict):
-        raise ValueError(f"[units.{name}] is not a table")
-    kind = body.get("kind", "rule")
-    if kind not in _KINDS:
-        raise ValueError(f"unit {name!r}: kind={kind!r} is not one of {', '.join(_KINDS)}")
-    edges = body.get("edges", [])
-    if not isinstance(edges, list) or not all(isinstance(e, str) for e in edges):
-        raise ValueError(f"unit {name!r}: edges={edges!r} is not a list of unit names")
-    for key in ("k_min", "k_max"):
-        value = body.get(key)
-        if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
-            raise ValueError(f"unit {name!r}: {key}={value!r} is not an integer")
+def _given(values: dict[str, Any] | None, raw: dict[str, Any] | None) -> dict[str, Any]:
+    return {k: values[k] for k in raw or {}} if values else {}
+
+
+def _unit(name: str, body: dict[str, Any], raw: dict[str, Any]) -> UnitSpec:
     return UnitSpec(
-        name=name, kind=kind, edges=tuple(edges), k_min=body.get("k_min", 1),
-        k_max=body.get("k_max"), placement=body.get("placement", "device"),
-        deadline_ms=body.get("deadline_ms"), fallback=body.get("fallback"),
-        options={k: v for k, v in body.items() if k not in _UNIT_FIELDS},
+        name=name, **{k: body[k] for k in _UNIT_FIELDS if k != "edges"},
+        edges=tuple(body["edges"]),
+        options={k: body[k] for k in raw if k not in _UNIT_FIELDS},
     )

@@ -1,16 +1,15 @@
 """Run a graph config locally or split across device and desktop.
 
 Split mode treats this process as the device: it runs the environment, the engine and every
-``placement = "device"`` unit. Desktop units run in a separate server process; each edge to
-them crosses real TCP on loopback through a CALF ``WallClockShim`` with the config's network
+``placement = "device"`` unit. Desktop units run in a separate server process
+(``pinfactory serve CONFIG --handler graph``, started by ``trainer.serve.launcher``); each edge
+to them crosses real TCP on loopback through a ``WallClockShim`` with the config's network
 preset. Local mode builds every unit in-process (no network).
 """
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -71,19 +70,15 @@ def deploy(cfg: GraphConfig, config_path: str, *, mode: Mode = "local",
 
 def _start_remote(dep: Deployment, cfg: GraphConfig, config_path: str, names: list[str],
                   units: dict[str, Unit], seed: int) -> None:
-    from trainer.calf import WallClockShim, preset
+    from trainer.net import WallClockShim, preset
+    from trainer.serve.launcher import ServerProcess, serve_command
 
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "trainer.graph.serve", os.fspath(config_path),
-         "--units", ",".join(names)],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    dep._stack.callback(_stop, proc)
-    line = proc.stdout.readline() if proc.stdout else ""
-    if not line.startswith("PORT "):
-        raise RuntimeError(f"unit server for {', '.join(names)} did not start (said {line!r})")
-    port = int(line.split()[1])
+    server = ServerProcess(serve_command("graph", config_path, "--units", ",".join(names),
+                                         "--port", "0"),
+                           env={**os.environ, "OMP_NUM_THREADS": "1"},
+                           name=f"unit server for {', '.join(names)}")
+    dep._stack.enter_context(server)
+    port = server.port
     loop = LoopThread()
     dep._stack.callback(loop.close)
     edge = preset(cfg.network.get("preset", "wifi-normal"))
@@ -100,12 +95,3 @@ def _start_remote(dep: Deployment, cfg: GraphConfig, config_path: str, names: li
         dep.remotes[name] = remote
         units[name] = remote
 
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.stdin:
-        proc.stdin.close()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.terminate()
-        proc.wait(5)

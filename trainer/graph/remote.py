@@ -1,8 +1,14 @@
-"""Remote units: a unit behind the bridge, and the server that hosts units for remote callers.
+"""Remote units: a unit behind the bridge, and the server handler hosting units for callers.
 
 The engine is synchronous; bridge connections are asyncio. ``LoopThread`` runs one event loop
 in a daemon thread and the engine waits on it with a deadline. DATA ``stream_id`` is the
-remote unit's config position, so one server can host several units.
+remote unit's config position, so one server can host several units
+(``pinfactory serve CONFIG --handler graph --units a,b`` runs ``UnitHandler``).
+
+On the wire an observation is a uint8 image (H, W, C) as a FeatureMap (C, H, W) with scale
+1.0, or any numeric vector as a ``bridge.Vector`` (float32). A decision is a MULTI_DISCRETE
+action ``[kind, arg]``: ``[0, a]`` act with discrete action ``a``, ``[1, i]`` delegate to the
+unit at config position ``i``, ``[2, 0]`` return.
 """
 
 from __future__ import annotations
@@ -14,14 +20,19 @@ import itertools
 import threading
 import time
 from collections.abc import Coroutine, Mapping
+from pathlib import Path
 from typing import Any
 
-from bridge import Action, Connection, Data, Server, connect_tcp, serve_tcp
+import numpy as np
+
+from bridge import Action, Connection, Data, FeatureMap, Observation, Vector, connect_tcp
 from trainer.graph.decision import Context, Decision
 from trainer.graph.errors import DeadlineMissed, GraphRuntimeError
 from trainer.graph.spec import GraphSpec
 from trainer.graph.units import Unit
-from trainer.graph.wire import decode_decision, decode_obs, encode_decision, encode_obs
+from trainer.serve.handler import Handler, Session
+
+ACT, DELEGATE, RETURN = 0, 1, 2
 
 NO_DEADLINE_LIMIT_S = 30.0
 """How long a remote unit without a deadline may take before the engine gives up."""
@@ -90,7 +101,7 @@ class RemoteUnit:
     def decide(self, obs: Any, ctx: Context) -> Decision:
         if self._conn is None:
             raise GraphRuntimeError(f"remote unit {self.name!r} is not connected")
-        data = Data(self.stream_id, next(self._seq), encode_obs(obs))
+        data = Data(self.stream_id, next(self._seq), observation_body(obs))
         timeout = self.deadline_s
         t0 = time.perf_counter()
         future = self._loop.submit(self._conn.request(data, timeout))
@@ -124,23 +135,97 @@ async def _discard_late(conn: Connection) -> None:
             await conn.recv()
 
 
-async def serve_units(spec: GraphSpec, units: Mapping[str, Unit], host: str = "127.0.0.1",
-                      port: int = 0) -> Server:
-    """Serve ``units`` over TCP: each DATA on stream ``i`` goes to the unit at position ``i``.
+class UnitHandler(Handler):
+    """Server handler: each DATA on stream ``i`` goes to the hosted unit at position ``i``.
 
     Remote units decide from the observation alone; the caller's engine keeps the call stack
     and the commitment bounds.
     """
-    by_stream = {spec.index(name): unit for name, unit in units.items()}
 
-    def handle(session: Any, data: Data) -> Any:
-        unit = by_stream.get(data.stream_id)
+    kind = "graph"
+
+    def __init__(self, spec: GraphSpec, units: Mapping[str, Unit]) -> None:
+        self.spec = spec
+        self._by_stream = {spec.index(name): unit for name, unit in units.items()}
+        self.decisions = 0
+
+    @classmethod
+    def load(cls, config: str | Path, names: list[str]) -> UnitHandler:
+        """Build the units ``names`` of the graph config at ``config``."""
+        from trainer.graph.build import build_unit
+        from trainer.graph.config import load_config
+
+        cfg = load_config(config)
+        for name in names:
+            if name not in cfg.spec.units:
+                raise ValueError(f"--units: {name!r} is not a unit of {config} "
+                                 f"(units: {', '.join(cfg.spec.units)})")
+        if not names:
+            raise ValueError("--units: name at least one unit to host")
+        return cls(cfg.spec, {n: build_unit(cfg.spec.units[n], cfg.base_dir) for n in names})
+
+    def handle(self, session: Session, data: Data) -> np.ndarray:
+        unit = self._by_stream.get(data.stream_id)
         if unit is None:
             raise ValueError(f"stream_id={data.stream_id} names no served unit "
-                             f"(served: {sorted(by_stream)})")
+                             f"(served: {sorted(self._by_stream)})")
         name = unit.name
         ctx = Context(unit=name, step=data.seq, k=0, depth=0, caller=None,
-                      successors=spec.units[name].edges, can_return=True, can_delegate=True)
-        return encode_decision(unit.decide(decode_obs(data.body), ctx), spec)
+                      successors=self.spec.units[name].edges, can_return=True,
+                      can_delegate=True)
+        decision = unit.decide(observation_of(data.body), ctx)
+        self.decisions += 1
+        return encode_decision(decision, self.spec)
 
-    return await serve_tcp(host, port, handle, keys=None)
+    def describe(self) -> dict[str, Any]:
+        return {"units": [u.name for u in self._by_stream.values()]}
+
+    def summary(self) -> dict[str, Any]:
+        return {"decisions": self.decisions}
+
+
+def observation_body(obs: Any) -> Observation:
+    """One observation as a DATA body: uint8 (H, W, C) images as FeatureMap, else Vector."""
+    arr = np.asarray(obs)
+    if arr.dtype == np.uint8 and arr.ndim == 3:
+        return FeatureMap(np.ascontiguousarray(arr.transpose(2, 0, 1)), 1.0)
+    if arr.dtype.kind in "biuf":
+        return Vector(arr)
+    raise ValueError(f"observation dtype={arr.dtype} shape={arr.shape} has no wire encoding "
+                     "(uint8 (H, W, C) images or numeric vectors)")
+
+
+def observation_of(body: Observation) -> np.ndarray:
+    """The observation ``observation_body`` wrapped (vectors come back 1-D float32)."""
+    if isinstance(body, Vector):
+        return body.data
+    if isinstance(body, FeatureMap):
+        return np.ascontiguousarray(body.data.transpose(1, 2, 0))
+    raise ValueError(f"observation body {type(body).__name__} is not a FeatureMap or Vector")
+
+
+def encode_decision(decision: Decision, spec: GraphSpec) -> np.ndarray:
+    """A Decision as the ``[kind, arg]`` int64 vector."""
+    if decision.kind == "act":
+        value = np.asarray(decision.action)
+        if value.size != 1 or value.dtype.kind not in "iu":
+            raise ValueError(f"action={decision.action!r} is not one discrete action")
+        return np.array([ACT, int(value.reshape(()))], dtype=np.int64)
+    if decision.kind == "delegate":
+        return np.array([DELEGATE, spec.index(decision.target)], dtype=np.int64)
+    return np.array([RETURN, 0], dtype=np.int64)
+
+
+def decode_decision(value: Any, spec: GraphSpec) -> Decision:
+    """Inverse of ``encode_decision``; ValueError naming the field for a malformed value."""
+    arr = np.asarray(value)
+    if arr.shape != (2,):
+        raise ValueError(f"decision shape={arr.shape} is not (2,) [kind, arg]")
+    kind, arg = int(arr[0]), int(arr[1])
+    if kind == ACT:
+        return Decision.act(arg)
+    if kind == DELEGATE:
+        return Decision.delegate(spec.name_at(arg))
+    if kind == RETURN:
+        return Decision.ret()
+    raise ValueError(f"decision kind={kind} is not one of 0 (act), 1 (delegate), 2 (return)")

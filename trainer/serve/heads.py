@@ -1,17 +1,27 @@
-"""Policy heads loaded from a training run: uint8 feature maps (split mode) or raw observations
-(server-only mode) -> deterministic actions, in batches.
+"""Policy heads loaded from a training run, and the batch handler that serves them.
+
+In split mode a DATA packet carries the device's uint8 feature map; in server-only mode (the
+baseline) it carries the raw captured window, which the handler preprocesses, stacks per
+session and runs through the whole network. Either way actions are deterministic and
+computed in batches.
 """
 
 from __future__ import annotations
 
 import json
+import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from bridge import Data, FeatureMap, Frame
+from shaders.preprocess import preprocess_frame
 from trainer.extractor import MiniConvExtractor
+from trainer.serve import HEAD_MODES
+from trainer.serve.handler import BatchHandler, Session
 from trainer.training import algo_class, find_extractor
 
 
@@ -64,3 +74,59 @@ class PolicyHead:
         else:
             scaled = actor.mu(features)
         return p.unscale_action(scaled.numpy())
+
+
+class HeadHandler(BatchHandler):
+    """Serves a ``PolicyHead``: feature maps (``split``) or raw frames (``server-only``)."""
+
+    kind = "heads"
+
+    def __init__(self, head: PolicyHead, mode: str = "split") -> None:
+        if mode not in HEAD_MODES:
+            raise ValueError(f"mode = {mode!r}: must be one of {', '.join(HEAD_MODES)}")
+        self.head = head
+        self.mode = mode
+        self.preprocess_ms: deque[float] = deque(maxlen=10_000)
+
+    def open(self, session: Session) -> deque:
+        """A session's state: its frame stack (server-only mode)."""
+        return deque()
+
+    def prepare(self, session: Session, data: Data) -> np.ndarray:
+        body = data.body
+        if self.mode == "split":
+            if not isinstance(body, FeatureMap):
+                raise ValueError(f"observation: split mode takes feature maps, got "
+                                 f"{type(body).__name__}")
+            if tuple(body.data.shape) != self.head.feature_shape:
+                raise ValueError(f"feature map shape {tuple(body.data.shape)} does not match "
+                                 f"the policy's {self.head.feature_shape}")
+            return body.data
+        if not isinstance(body, Frame):
+            raise ValueError(f"observation: server-only mode takes raw frames, got "
+                             f"{type(body).__name__}")
+        t0 = time.perf_counter()
+        spec = self.head.spec
+        rgb = preprocess_frame(body.data, spec.height, spec.width)[..., :3]
+        frames: deque = session.state
+        if not frames:
+            frames.extend([rgb] * spec.frame_stack)
+        else:
+            frames.append(rgb)
+            while len(frames) > spec.frame_stack:
+                frames.popleft()
+        self.preprocess_ms.append((time.perf_counter() - t0) * 1e3)
+        return np.concatenate(frames, axis=-1)
+
+    def run_batch(self, items: list[np.ndarray]) -> list[Any]:
+        batch = np.stack(items)
+        actions = (self.head.act_features(batch) if self.mode == "split"
+                   else self.head.act_observations(batch))
+        return [a if a.ndim else int(a) for a in actions]
+
+    def describe(self) -> dict[str, Any]:
+        return {"mode": self.mode, "feature_shape": list(self.head.feature_shape)}
+
+    def summary(self) -> dict[str, Any]:
+        p50 = float(np.median(self.preprocess_ms)) if self.preprocess_ms else None
+        return {"preprocess_ms_p50": None if p50 is None else round(p50, 4)}

@@ -1,132 +1,169 @@
-"""`PolicyServer`: one session per device, dynamic batching across devices, JSON-lines metrics.
+"""`PolicyServer`: sessions, batching, metrics and listening for any ``Handler``.
 
-In split mode a DATA packet carries the device's uint8 feature map; in server-only mode (the
-baseline) it carries the raw captured window, which the server preprocesses, stacks per session
-and runs through the whole network.
+The server is the bridge's action handler (``handle``) for every transport. It keeps one
+``Session`` per peer (opened on its first DATA, closed through ``on_session_closed``),
+feeds a ``BatchHandler``'s items to a ``DynamicBatcher`` and calls a plain ``Handler``
+directly, turns a handler's ``ValueError`` into ERROR MALFORMED for that peer only, and
+writes metrics as JSON lines: one ``batch`` record per batch and a ``summary`` record at most
+every ``metrics_interval_s`` and when it closes. ``listen`` starts a TCP, UDP or Unix
+server with or without device keys (challenge-response on HELLO) and TLS.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import ssl
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
 import numpy as np
 
-from bridge import ErrorCode, FeatureMap, Frame, ServerSession
-from bridge.packets import Data
-from shaders.preprocess import preprocess_frame
+from bridge import Data, ErrorCode, ServerOptions, ServerSession
 from trainer.serve.batcher import BatchRecord, DynamicBatcher
-from trainer.serve.heads import PolicyHead
+from trainer.serve.handler import BatchHandler, Handler, Session
 
 log = logging.getLogger(__name__)
-MODES = ("split", "server-only")
-
-
-@dataclass
-class SessionState:
-    """Per-device state kept between decisions."""
-
-    device_id: str | None
-    frames: deque = field(default_factory=deque)
-    decisions: int = 0
+TRANSPORTS = ("tcp", "udp", "unix")
+WINDOW = 10_000
+"""Latest batches kept for the percentiles of a summary."""
 
 
 @dataclass
 class ServerMetrics:
+    """Counters since start, and the latest ``WINDOW`` batches for percentiles."""
+
     requests: int = 0
     rejected: int = 0
+    failed: int = 0
+    sessions_opened: int = 0
     batches: int = 0
-    batch_sizes: list[int] = field(default_factory=list)
-    queue_ms: list[float] = field(default_factory=list)
-    compute_ms: list[float] = field(default_factory=list)
-    preprocess_ms: list[float] = field(default_factory=list)
+    batch_sizes: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    queue_ms: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    compute_ms: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
 
     def summary(self) -> dict[str, Any]:
-        def p(values: list[float], q: float) -> float | None:
+        """The counters and batch percentiles as one JSON-serialisable record."""
+        def p(values: deque, q: float) -> float | None:
             return round(float(np.percentile(values, q)), 4) if values else None
 
         return {"type": "summary", "requests": self.requests, "rejected": self.rejected,
+                "failed": self.failed, "sessions_opened": self.sessions_opened,
                 "batches": self.batches,
                 "batch_size_mean": float(np.mean(self.batch_sizes)) if self.batch_sizes else 0,
                 "queue_ms_p50": p(self.queue_ms, 50), "queue_ms_p95": p(self.queue_ms, 95),
-                "compute_ms_p50": p(self.compute_ms, 50), "compute_ms_p95": p(self.compute_ms, 95),
-                "preprocess_ms_p50": p(self.preprocess_ms, 50)}
+                "compute_ms_p50": p(self.compute_ms, 50), "compute_ms_p95": p(self.compute_ms, 95)}
 
 
 class PolicyServer:
-    """Answers DATA with ACTION for many devices at once; use `handle` as the bridge handler."""
+    """Serves ``handler`` to many peers; pass ``handle`` and ``options()`` to a bridge server.
 
-    def __init__(self, head: PolicyHead, mode: str = "split", max_batch: int = 64,
-                 max_delay_s: float = 0.002, metrics_out: TextIO | None = None,
-                 metrics_interval_s: float = 1.0) -> None:
-        if mode not in MODES:
-            raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
-        self.head = head
-        self.mode = mode
+    ``max_batch`` and ``max_delay_s`` configure the batcher of a ``BatchHandler`` (see
+    ``trainer.serve.batcher``); a plain ``Handler`` is called once per packet.
+    """
+
+    def __init__(self, handler: Handler, *, max_batch: int = 64, max_delay_s: float = 0.002,
+                 metrics_out: TextIO | None = None, metrics_interval_s: float = 1.0) -> None:
+        self.handler = handler
         self.metrics = ServerMetrics()
-        # Keyed by the session itself; `forget` (wired to ServerOptions.on_session_closed)
-        # drops a device's state when its connection ends.
-        self.sessions: dict[ServerSession, SessionState] = {}
+        self.sessions: dict[ServerSession, Session] = {}
+        self.batcher: DynamicBatcher | None = None
+        if isinstance(handler, BatchHandler):
+            self.batcher = DynamicBatcher(handler.run_batch, max_batch, max_delay_s,
+                                          on_batch=self._record_batch)
         self._metrics_out = metrics_out
         self._metrics_interval = metrics_interval_s
         self._last_summary = time.monotonic()
-        run = self._run_features if mode == "split" else self._run_observations
-        self.batcher = DynamicBatcher(run, max_batch, max_delay_s, on_batch=self._record_batch)
 
     # --- the bridge handler -------------------------------------------------------------
-    async def handle(self, session: ServerSession, data: Data) -> Any:
-        state = self.sessions.get(session)
-        if state is None:
-            state = self.sessions[session] = SessionState(session.device_id)
+    def handle(self, bridge: ServerSession, data: Data) -> Any:
+        """Bridge ``ActionHandler``: the action value, None, or an awaitable of one."""
+        session = self.sessions.get(bridge)
+        if session is None:
+            session = self._open(bridge)
+        session.requests += 1
         try:
-            item = self._input(state, data.body)
+            if self.batcher is not None:
+                item = self.handler.prepare(session, data)  # type: ignore[attr-defined]
+                self.metrics.requests += 1
+                return self._await(session, self.batcher.submit(item, bridge))
+            value = self.handler.handle(session, data)
         except ValueError as exc:
-            self.metrics.rejected += 1
-            log.warning("rejecting %s: %s", session.peer, exc)
-            session.fail(ErrorCode.MALFORMED, str(exc))
+            self._reject(session, exc)
+            return None
+        except Exception as exc:
+            self._failed(session, exc)
             return None
         self.metrics.requests += 1
-        state.decisions += 1
-        action = await self.batcher.submit(item)
-        return action if isinstance(action, np.ndarray) and action.ndim else int(action)
+        self._maybe_summary()
+        return value
 
-    def _input(self, state: SessionState, body: Any) -> np.ndarray:
-        if self.mode == "split":
-            if not isinstance(body, FeatureMap):
-                raise ValueError(f"observation: split mode takes feature maps, got "
-                                 f"{type(body).__name__}")
-            if tuple(body.data.shape) != self.head.feature_shape:
-                raise ValueError(f"feature map shape {tuple(body.data.shape)} does not match "
-                                 f"the policy's {self.head.feature_shape}")
-            return body.data
-        if not isinstance(body, Frame):
-            raise ValueError(f"observation: server-only mode takes raw frames, got "
-                             f"{type(body).__name__}")
-        t0 = time.perf_counter()
-        spec = self.head.spec
-        rgba = preprocess_frame(body.data, spec.height, spec.width)
-        frames = state.frames
-        if not frames:
-            frames.extend([rgba[..., :3]] * spec.frame_stack)
-        else:
-            frames.append(rgba[..., :3])
-            while len(frames) > spec.frame_stack:
-                frames.popleft()
-        self.metrics.preprocess_ms.append((time.perf_counter() - t0) * 1e3)
-        return np.concatenate(frames, axis=-1)
+    async def _await(self, session: Session, pending: Any) -> Any:
+        try:
+            return await pending
+        except Exception as exc:
+            self._failed(session, exc)
+            return None
 
-    def _run_features(self, items: list[np.ndarray]) -> list[Any]:
-        return list(self.head.act_features(np.stack(items)))
+    def _open(self, bridge: ServerSession) -> Session:
+        session = Session(bridge)
+        session.state = self.handler.open(session)
+        self.sessions[bridge] = session
+        self.metrics.sessions_opened += 1
+        return session
 
-    def _run_observations(self, items: list[np.ndarray]) -> list[Any]:
-        return list(self.head.act_observations(np.stack(items)))
+    def forget(self, bridge: ServerSession) -> None:
+        """The bridge session has ended (wire to ``ServerOptions.on_session_closed``)."""
+        session = self.sessions.pop(bridge, None)
+        if self.batcher is not None:
+            self.batcher.forget(bridge)
+        if session is not None:
+            self.handler.close(session)
 
-    def forget(self, session: ServerSession) -> None:
-        self.sessions.pop(session, None)
+    def options(self, base: ServerOptions | None = None) -> ServerOptions:
+        """``base`` (the transport's defaults if None) with this server's session hook."""
+        return replace(base or ServerOptions(), on_session_closed=self.forget)
+
+    def _reject(self, session: Session, exc: Exception) -> None:
+        self.metrics.rejected += 1
+        log.warning("rejecting %s (%s): %s", session.peer, session.device_id, exc)
+        session.fail(ErrorCode.MALFORMED, str(exc))
+
+    def _failed(self, session: Session, exc: Exception) -> None:
+        self.metrics.failed += 1
+        log.error("%s handler failed for %s (%s): %s: %s", self.handler.kind, session.peer,
+                  session.device_id, type(exc).__name__, exc)
+        session.fail(ErrorCode.INTERNAL,
+                     f"{self.handler.kind} handler failed: {type(exc).__name__}: {exc}"[:500])
+
+    # --- listening ------------------------------------------------------------------------
+    async def listen(self, transport: str = "tcp", host: str = "127.0.0.1", port: int = 0, *,
+                     path: str | None = None, keys: Mapping[str, bytes] | None = None,
+                     ssl_context: ssl.SSLContext | None = None) -> Any:
+        """Start a bridge server for this policy server; returns it (``close`` to stop).
+
+        ``transport`` is tcp, udp or unix (at ``path``); ``keys`` None accepts any device.
+        """
+        from bridge import serve_tcp, serve_udp, serve_unix
+        from bridge.udp import DEFAULT_UDP_OPTIONS
+
+        if transport not in TRANSPORTS:
+            raise ValueError(f"transport = {transport!r}: must be one of {', '.join(TRANSPORTS)}")
+        if transport == "udp":
+            if ssl_context is not None:
+                raise ValueError("transport = 'udp': TLS needs a stream transport (tcp, unix)")
+            return await serve_udp(host, port, self.handle, keys=keys,
+                                   options=self.options(DEFAULT_UDP_OPTIONS))
+        if transport == "unix":
+            if not path:
+                raise ValueError("transport = 'unix' needs a socket path")
+            return await serve_unix(path, self.handle, keys=keys, options=self.options(),
+                                    ssl_context=ssl_context)
+        return await serve_tcp(host, port, self.handle, keys=keys, options=self.options(),
+                               ssl_context=ssl_context)
 
     # --- metrics --------------------------------------------------------------------------
     def _record_batch(self, rec: BatchRecord) -> None:
@@ -135,19 +172,33 @@ class PolicyServer:
         m.batch_sizes.append(rec.size)
         m.queue_ms.append(rec.queue_ms)
         m.compute_ms.append(rec.compute_ms)
+        if self._metrics_out is not None:
+            self._emit({"type": "batch", "t": time.time(), "size": rec.size,
+                        "queue_ms": round(rec.queue_ms, 4),
+                        "compute_ms": round(rec.compute_ms, 4)})
+        self._maybe_summary()
+
+    def summary(self) -> dict[str, Any]:
+        """The metrics summary now, with the handler's own figures."""
+        return {**self.metrics.summary(), "handler": self.handler.kind,
+                **self.handler.summary(), "sessions": len(self.sessions), "t": time.time()}
+
+    def _maybe_summary(self) -> None:
         if self._metrics_out is None:
             return
-        self._emit({"type": "batch", "t": time.time(), "size": rec.size,
-                    "queue_ms": round(rec.queue_ms, 4), "compute_ms": round(rec.compute_ms, 4)})
         now = time.monotonic()
         if now - self._last_summary >= self._metrics_interval:
             self._last_summary = now
-            self._emit({**self.metrics.summary(), "t": time.time(),
-                        "sessions": len(self.sessions)})
+            self._emit(self.summary())
 
     def _emit(self, record: dict) -> None:
+        assert self._metrics_out is not None
         self._metrics_out.write(json.dumps(record) + "\n")
         self._metrics_out.flush()
 
     def close(self) -> None:
-        self.batcher.close()
+        """Stop batching; write a last summary."""
+        if self.batcher is not None:
+            self.batcher.close()
+        if self._metrics_out is not None:
+            self._emit(self.summary())

@@ -13,7 +13,7 @@ One-way latencies compare the two peers' monotonic clocks, which is exact when t
 each one-way latency is estimated as half the network round trip. Lost ACTIONs cannot be told
 from ones never sent, so downlink records are all deliveries.
 
-``write`` produces ``uplink.jsonl`` and ``downlink.jsonl`` in the ``trainer.calf.trace``
+``write`` produces ``uplink.jsonl`` and ``downlink.jsonl`` in the ``trainer.net.trace``
 format; ``trace_edge`` turns them back into an ``EdgeModel`` that either shim replays.
 """
 
@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from bridge import Action, Data
-from trainer.calf.models import EdgeModel
-from trainer.calf.trace import ReplayMode, TraceRecord, trace_link, write_trace
+from trainer.net.models import EdgeModel
+from trainer.net.trace import ReplayMode, TraceRecord, trace_link, write_trace
 
 _MS = 1e-6
 

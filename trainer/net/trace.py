@@ -28,7 +28,15 @@ from typing import Literal
 
 import numpy as np
 
-from trainer.calf.models import BLOCK_SIZE, Bandwidth, ConstantDelay, LinkModel, block_sampler
+from trainer.net.models import (
+    BLOCK_SIZE,
+    Bandwidth,
+    ConstantDelay,
+    DelayToxic,
+    LinkModel,
+    LossToxic,
+    block_sampler,
+)
 
 ReplayMode = Literal["replay", "empirical"]
 _MODES = ("replay", "empirical")
@@ -118,7 +126,7 @@ def _cycle_from(values: tuple, offset: int | None, rng: np.random.Generator) -> 
 
 
 @dataclass(frozen=True)
-class TraceDelay:
+class TraceDelay(DelayToxic):
     """Delay model replaying (or resampling) recorded latencies."""
 
     latencies_ms: tuple[float, ...]
@@ -149,7 +157,7 @@ class TraceDelay:
 
 
 @dataclass(frozen=True)
-class TraceLoss:
+class TraceLoss(LossToxic):
     """Loss model replaying (or resampling at the recorded rate) recorded lost flags."""
 
     lost: tuple[bool, ...]

@@ -28,35 +28,42 @@ Wi-Fi-degraded's observed 80 +- 40 ms, 10%, so its figures are read the same way
 
 - ``baseline``: no network (zero delay, no loss: the shim is then transparent).
 - ``delay-only``: fixed 50 ms round trip (25 ms each way), no jitter, no loss.
-- ``full``: the Wi-Fi-normal figures (30 +- 10 ms, 2%); also ``combined``. (Training under
-  ``full`` uses a mixture of the presets instead, see ``trainer.calf.training``.)
+- ``full``: the Wi-Fi-normal figures (30 +- 10 ms, 2%); ``combined`` is another name for it.
+  (Training under ``full`` uses a mixture of the presets instead, see
+  ``trainer.calf.training``.)
 - ``latency-only``: constant 50 ms (the ablation's name for delay-only).
 - ``stochastic``: added delay max(0, N(0, 40^2)) ms round trip: max(0, N(0, 28.3^2)) each way.
 - ``loss-only``: 10% of decisions lost (5.13% each way), zero delay.
+
+The names, in order, are ``trainer.net.names.PRESETS`` and ``REGIMES``, the one list of each
+(training, the command line and the benches read them).
 """
 
 from __future__ import annotations
 
-from trainer.calf.models import Bandwidth, EdgeModel
+from trainer.net.models import Bandwidth, EdgeModel
+from trainer.net.names import PRESETS, REGIMES
 
 _QUEUE = 1000
 
-LINK_PRESETS: dict[str, EdgeModel] = {
-    "ethernet-clean": EdgeModel.round_trip(2.0, 0.5, bandwidth=Bandwidth(1e9, _QUEUE)),
-    "wifi-normal": EdgeModel.round_trip(30.0, 10.0, 0.02, Bandwidth(50e6, _QUEUE)),
-    "wifi-degraded": EdgeModel.round_trip(80.0, 40.0, 0.10, Bandwidth(50e6, _QUEUE)),
-}
+LINK_PRESETS: dict[str, EdgeModel] = dict(zip(PRESETS, (
+    EdgeModel.round_trip(2.0, 0.5, bandwidth=Bandwidth(1e9, _QUEUE)),  # ethernet-clean
+    EdgeModel.round_trip(30.0, 10.0, 0.02, Bandwidth(50e6, _QUEUE)),  # wifi-normal
+    EdgeModel.round_trip(80.0, 40.0, 0.10, Bandwidth(50e6, _QUEUE)),  # wifi-degraded
+), strict=True))
 
 _FIXED_50 = EdgeModel.round_trip(50.0)
-REGIME_LINKS: dict[str, EdgeModel] = {
-    "baseline": EdgeModel(),
-    "delay-only": _FIXED_50,
-    "full": EdgeModel.round_trip(30.0, 10.0, 0.02),
-    "combined": EdgeModel.round_trip(30.0, 10.0, 0.02),
-    "latency-only": _FIXED_50,
-    "stochastic": EdgeModel.round_trip(0.0, 40.0),
-    "loss-only": EdgeModel.round_trip(0.0, 0.0, 0.10),
-}
+REGIME_LINKS: dict[str, EdgeModel] = dict(zip(REGIMES, (
+    EdgeModel(),  # baseline
+    _FIXED_50,  # delay-only
+    EdgeModel.round_trip(30.0, 10.0, 0.02),  # full
+    _FIXED_50,  # latency-only
+    EdgeModel.round_trip(0.0, 40.0),  # stochastic
+    EdgeModel.round_trip(0.0, 0.0, 0.10),  # loss-only
+), strict=True))
+_ALIASES = {"combined": "full"}
+
+__all__ = ["LINK_PRESETS", "PRESETS", "REGIMES", "REGIME_LINKS", "preset", "regime"]
 
 
 def _normalise(name: str) -> str:
@@ -65,6 +72,7 @@ def _normalise(name: str) -> str:
 
 def _lookup(kind: str, table: dict[str, EdgeModel], name: str) -> EdgeModel:
     key = _normalise(name)
+    key = _ALIASES.get(key, key)
     if key not in table:
         raise ValueError(f"unknown {kind} {name!r}; known: {', '.join(table)}")
     return table[key]

@@ -1,11 +1,12 @@
 """Runtime state of one link direction: packet fate on send, newest-wins delivery on receive.
 
-``Transmitter`` decides, per packet, when it arrives (or that it never does). ``NewestReceiver``
-holds packets in flight in a heap ordered by arrival time and applies the reordering rule of
-``trainer.calf.models``: the receiver uses the newest item (highest sequence number) that has
-arrived; an arrival older than the newest already delivered is stale, dropped and counted.
-Ties in arrival time are broken by sequence number, so delivery is fully deterministic.
-``PlanReceiver`` is the receiving end of an action schedule (``trainer.calf.virtual_clock``).
+``Transmitter`` runs a link's toxics (``trainer.net.models``) and decides, per packet, when it
+arrives (or that it never does). ``NewestReceiver`` holds packets in flight in a heap ordered
+by arrival time and applies the reordering rule of ``trainer.net.models``: the receiver uses
+the newest item (highest sequence number) that has arrived; an arrival older than the newest
+already delivered is stale, dropped and counted. Ties in arrival time are broken by sequence
+number, so delivery is fully deterministic. ``PlanReceiver`` is the receiving end of an
+action schedule (``trainer.calf.virtual_clock``).
 """
 
 from __future__ import annotations
@@ -16,19 +17,21 @@ from typing import Any
 
 import numpy as np
 
-from trainer.calf.models import LinkModel
+from trainer.net.models import LinkModel, TransmitQueue
 
 
 class Transmitter:
-    """Per-packet fate on one link: queue (maybe dropped), loss, then propagation delay."""
+    """Per-packet fate on one link: its toxics' stages in order (queue, loss, delay, extras).
 
-    __slots__ = ("_delay", "_lost", "queue", "sent", "lost", "queue_drops")
+    ``sent`` counts packets offered; ``queue_drops`` those a full transmit queue dropped and
+    ``lost`` those any other stage dropped.
+    """
+
+    __slots__ = ("_stages", "_is_queue", "sent", "lost", "queue_drops")
 
     def __init__(self, link: LinkModel, seed: np.random.SeedSequence) -> None:
-        delay_seed, loss_seed = seed.spawn(2)
-        self._delay = link.delay.sampler(np.random.default_rng(delay_seed))
-        self._lost = link.loss.sampler(np.random.default_rng(loss_seed))
-        self.queue = link.bandwidth.queue() if link.bandwidth is not None else None
+        self._stages = link.start(seed)
+        self._is_queue = [isinstance(s, TransmitQueue) for s in self._stages]
         self.sent = 0
         self.lost = 0
         self.queue_drops = 0
@@ -36,21 +39,21 @@ class Transmitter:
     def send(self, t_ms: float, bits: float = 0.0) -> float | None:
         """Offer a packet at ``t_ms``; its arrival time in ms, or None if dropped or lost."""
         self.sent += 1
-        if self.queue is not None:
-            departure = self.queue.admit(t_ms, bits)
-            if departure is None:
-                self.queue_drops += 1
+        t: float | None = t_ms
+        for i, stage in enumerate(self._stages):
+            t = stage(t, bits)
+            if t is None:
+                if self._is_queue[i]:
+                    self.queue_drops += 1
+                else:
+                    self.lost += 1
                 return None
-            t_ms = departure
-        if self._lost():
-            self.lost += 1
-            return None
-        return t_ms + self._delay()
+        return t
 
     def clear(self) -> None:
         """Forget any queue backlog (the clock restarts); random streams and counts continue."""
-        if self.queue is not None:
-            self.queue.clear()
+        for stage in self._stages:
+            stage.clear()
 
 
 class NewestReceiver:

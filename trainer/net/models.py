@@ -1,25 +1,33 @@
-"""Network link models: delay, loss and bandwidth, composed into links and edges.
+"""Network link models: each effect on a packet (delay, loss, a bandwidth queue, ...) is a toxic.
 
 Units: times in milliseconds (float), sizes in bits, rates in bits per second.
 
-Every model here is an immutable, validated configuration. The state a model needs while it
-runs (a Gilbert-Elliott chain's current state, a queue's backlog, a block of pre-drawn random
-numbers) lives in the callable or object that ``sampler(rng)`` / ``queue()`` returns, so one
-configuration can be shared by many environments and each gets its own, seeded, state.
+The interface, after toxiproxy's "toxics": a ``Toxic`` is an immutable, validated
+configuration of one effect; ``toxic.start(rng)`` returns its ``Stage``, the runtime state
+(a Gilbert-Elliott chain's current state, a queue's backlog, a block of pre-drawn random
+numbers) that decides, packet by packet, ``stage(t_ms, bits)``: the time the packet leaves the
+stage, or None if the stage drops it. A link runs its stages in order, each on the time the
+one before produced, so one configuration can be shared by many environments and each gets
+its own, seeded, state. A new effect (reordering: ``trainer.net.reorder``) is a new toxic,
+not an edit of the link.
 
-Composition: a ``LinkModel`` is one direction of a connection: an optional ``Bandwidth`` (a
-bounded FIFO transmit queue plus serialisation delay), then a ``LossModel``, then a
-``DelayModel`` for propagation. A packet that finds the queue full is dropped and counted as a
-queue drop; a packet that passes the queue is then lost with the loss model's probability;
-survivors arrive at ``departure + delay``. An ``EdgeModel`` pairs two links, one per direction:
-``uplink`` carries observations from the edge device (environment side) to the desktop
-(policy side); ``downlink`` carries actions back. ``EdgeModel.round_trip`` builds an edge from
-end-to-end (round-trip) figures, the way thesis chapter 8 states its presets.
+The effects here: delay models (``ConstantDelay``, ``NormalDelay``, ``UniformJitter``; trace
+replay in ``trainer.net.trace``), loss models (``NoLoss``, ``BernoulliLoss``,
+``GilbertElliott``) and ``Bandwidth`` (a bounded FIFO transmit queue plus serialisation delay).
+
+Composition: a ``LinkModel`` is one direction of a connection: an optional ``Bandwidth``,
+then a loss model, then a delay model for propagation, then any ``extra`` toxics in order. A
+packet that finds the queue full is dropped and counted as a queue drop; a packet that passes
+the queue is then lost with the loss model's probability; survivors arrive at
+``departure + delay``. An ``EdgeModel`` pairs two links, one per direction: ``uplink``
+carries observations from the edge device (environment side) to the desktop (policy side);
+``downlink`` carries actions back. ``EdgeModel.round_trip`` builds an edge from end-to-end
+(round-trip) figures, the way thesis chapter 8 states its presets.
 
 Reordering rule: delays are drawn independently per packet, so a later packet can overtake an
 earlier one. Receivers keep only the newest: the item used is the one with the highest
 sequence number that has arrived; an arrival whose sequence number is older than the newest
-already delivered is stale, dropped and counted (see ``trainer.calf.channel``).
+already delivered is stale, dropped and counted (see ``trainer.net.channel``).
 
 Validation: a negative delay, a probability outside [0, 1] or a bandwidth <= 0 raises
 ``ValueError`` naming the field, the value and the allowed range.
@@ -70,11 +78,76 @@ def block_sampler(draw: Callable[[], list]) -> Callable:
     return sample
 
 
+# ------------------------------------------------------------------------ the toxic interface
+
+
+@runtime_checkable
+class Stage(Protocol):
+    """The runtime state of one toxic on one link."""
+
+    def __call__(self, t_ms: float, bits: float) -> float | None:
+        """A packet reaches the stage at ``t_ms``: when it leaves it, or None if dropped."""
+        ...
+
+    def clear(self) -> None:
+        """Forget time-dependent state (the clock is about to restart); streams continue."""
+        ...
+
+
+@runtime_checkable
+class Toxic(Protocol):
+    """One effect on a link's packets (delay, loss, a queue, reordering ...)."""
+
+    def start(self, rng: np.random.Generator) -> Stage:
+        """A fresh stage drawing its randomness from ``rng``."""
+        ...
+
+
+class _DelayStage:
+    __slots__ = ("_draw",)
+
+    def __init__(self, draw: Callable[[], float]) -> None:
+        self._draw = draw
+
+    def __call__(self, t_ms: float, bits: float) -> float | None:
+        return t_ms + self._draw()
+
+    def clear(self) -> None:
+        pass
+
+
+class _LossStage:
+    __slots__ = ("_lost",)
+
+    def __init__(self, lost: Callable[[], bool]) -> None:
+        self._lost = lost
+
+    def __call__(self, t_ms: float, bits: float) -> float | None:
+        return None if self._lost() else t_ms
+
+    def clear(self) -> None:
+        pass
+
+
+class DelayToxic:
+    """Base of delay models: the toxic adds one ``sampler`` draw to every packet's time."""
+
+    def start(self, rng: np.random.Generator) -> Stage:
+        return _DelayStage(self.sampler(rng))  # type: ignore[attr-defined]
+
+
+class LossToxic:
+    """Base of loss models: the toxic drops the packets its ``sampler`` says are lost."""
+
+    def start(self, rng: np.random.Generator) -> Stage:
+        return _LossStage(self.sampler(rng))  # type: ignore[attr-defined]
+
+
 # ----------------------------------------------------------------------------- delay models
 
 
 @runtime_checkable
-class DelayModel(Protocol):
+class DelayModel(Toxic, Protocol):
     """One-way propagation delay of a packet, in milliseconds.
 
     ``mean_ms`` and ``std_ms`` are the model's nominal parameters (for ``NormalDelay``, those
@@ -93,7 +166,7 @@ class DelayModel(Protocol):
 
 
 @dataclass(frozen=True)
-class ConstantDelay:
+class ConstantDelay(DelayToxic):
     """Every packet is delayed by exactly ``ms``."""
 
     ms: float = 0.0
@@ -115,7 +188,7 @@ class ConstantDelay:
 
 
 @dataclass(frozen=True)
-class NormalDelay:
+class NormalDelay(DelayToxic):
     """Delay ~ max(0, N(mean_ms, std_ms^2)): the thesis's jittery-link model."""
 
     mean_ms: float
@@ -159,7 +232,7 @@ class NormalDelay:
 
 
 @dataclass(frozen=True)
-class UniformJitter:
+class UniformJitter(DelayToxic):
     """Delay ~ U[base_ms - jitter_ms, base_ms + jitter_ms]; needs jitter_ms <= base_ms."""
 
     base_ms: float
@@ -190,7 +263,7 @@ def _phi_cdf(x: float) -> float:
 
 
 @runtime_checkable
-class LossModel(Protocol):
+class LossModel(Toxic, Protocol):
     """Whether each packet is lost in transit."""
 
     @property
@@ -204,7 +277,7 @@ class LossModel(Protocol):
 
 
 @dataclass(frozen=True)
-class NoLoss:
+class NoLoss(LossToxic):
     """Nothing is lost."""
 
     @property
@@ -216,7 +289,7 @@ class NoLoss:
 
 
 @dataclass(frozen=True)
-class BernoulliLoss:
+class BernoulliLoss(LossToxic):
     """Each packet is lost independently with probability ``p``."""
 
     p: float
@@ -236,7 +309,7 @@ class BernoulliLoss:
 
 
 @dataclass(frozen=True)
-class GilbertElliott:
+class GilbertElliott(LossToxic):
     """Burst loss: a two-state (good/bad) Markov chain, each state with its own loss probability.
 
     Per packet: the packet is lost with the current state's probability, then the chain moves
@@ -319,6 +392,10 @@ class Bandwidth:
         """Return a fresh, empty queue for one link."""
         return TransmitQueue(self)
 
+    def start(self, rng: np.random.Generator) -> TransmitQueue:
+        """The toxic's stage: a fresh queue (a queue draws no random numbers)."""
+        return TransmitQueue(self)
+
 
 class TransmitQueue:
     """Runtime state of a ``Bandwidth``: departure times of the packets still in the system."""
@@ -344,6 +421,8 @@ class TransmitQueue:
         deps.append(departure)
         return departure
 
+    __call__ = admit
+
     def clear(self) -> None:
         """Forget the backlog (the clock is about to restart); drop counts are kept."""
         self._departures.clear()
@@ -357,11 +436,13 @@ class TransmitQueue:
 
 @dataclass(frozen=True)
 class LinkModel:
-    """One direction of a connection: optional bandwidth queue, then loss, then delay."""
+    """One direction of a connection: optional bandwidth queue, then loss, then delay, then
+    the ``extra`` toxics in order (e.g. ``trainer.net.reorder.Reorder``)."""
 
     delay: DelayModel = field(default_factory=ConstantDelay)
     loss: LossModel = field(default_factory=NoLoss)
     bandwidth: Bandwidth | None = None
+    extra: tuple[Toxic, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.delay, DelayModel):
@@ -370,6 +451,32 @@ class LinkModel:
             raise ValueError(f"LinkModel.loss={self.loss!r} is not a loss model")
         if self.bandwidth is not None and not isinstance(self.bandwidth, Bandwidth):
             raise ValueError(f"LinkModel.bandwidth={self.bandwidth!r} is not a Bandwidth")
+        object.__setattr__(self, "extra", tuple(self.extra))
+        for i, toxic in enumerate(self.extra):
+            if not isinstance(toxic, Toxic):
+                raise ValueError(f"LinkModel.extra[{i}]={toxic!r} is not a toxic (has no start)")
+
+    @property
+    def toxics(self) -> tuple[Toxic, ...]:
+        """The link's toxics in the order a packet meets them."""
+        first: tuple[Toxic, ...] = (self.bandwidth,) if self.bandwidth is not None else ()
+        return (*first, self.loss, self.delay, *self.extra)
+
+    def start(self, seed: np.random.SeedSequence) -> list[Stage]:
+        """Fresh stages in ``toxics`` order, each with its own generator from ``seed``.
+
+        Child seeds go by role (delay, loss, bandwidth, then the extras in order), so adding
+        a toxic leaves the streams of the others as they were.
+        """
+        delay_seed, loss_seed, queue_seed, *extra_seeds = seed.spawn(3 + len(self.extra))
+        stages = []
+        if self.bandwidth is not None:
+            stages.append(self.bandwidth.start(np.random.default_rng(queue_seed)))
+        stages.append(self.loss.start(np.random.default_rng(loss_seed)))
+        stages.append(self.delay.start(np.random.default_rng(delay_seed)))
+        stages.extend(t.start(np.random.default_rng(s))
+                      for t, s in zip(self.extra, extra_seeds, strict=True))
+        return stages
 
 
 @dataclass(frozen=True)

@@ -4,12 +4,12 @@ environment) run in separate processes on opposite sides of a real link. Needs r
 ``tc``). Loopback is never shaped; other processes on the machine are not affected. Used by
 the split benchmarks (``bench/split_latency.py``) and ``pinfactory calf eval --link netns``.
 
-    from trainer.netns import NetnsLink
+    from trainer.net.netns import NetnsLink
     with NetnsLink() as link:              # stale namespaces of an earlier run are removed
         link.shape(10)                     # 10 Mb/s each way
         subprocess.run(link.exec_in("server", ["python", "-m", "..."]))
 
-Check it by hand with ``.venv/bin/python -m trainer.netns`` (creates, shapes, shows, removes).
+Check it by hand with ``.venv/bin/python -m trainer.net.netns`` (creates, shapes, shows, removes).
 """
 
 from __future__ import annotations

@@ -32,8 +32,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from trainer.calf.channel import Transmitter
-from trainer.calf.models import EdgeModel, LinkModel
+from trainer.net.channel import Transmitter
+from trainer.net.models import EdgeModel, LinkModel
 
 log = logging.getLogger(__name__)
 
