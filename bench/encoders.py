@@ -1,14 +1,26 @@
-"""Encoder benchmark: forward throughput (torch CPU vs the numpy reference) and a small learning
-comparison of miniconv-4, miniconv-16 and NatureCNN (like the thesis's Tables 7.2-7.4).
+"""Encoder benchmark: forward throughput (torch CPU vs the numpy reference), a small learning
+comparison of miniconv-4, miniconv-16 and NatureCNN (like the thesis's Tables 7.2-7.4), and the
+training speed of each (forward+backward per sample, PPO steps/s on pixel CartPole) beside the
+implementation before training was made cheap.
 
     .venv/bin/python -m bench.encoders [--throughput-only] [--cartpole-steps N] [--pendulum-steps N]
+    .venv/bin/python -m bench.encoders --speed [--ppo-steps N] [--ppo-rounds N]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
 import json
+import statistics
+import subprocess
+import tempfile
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -21,6 +33,9 @@ from trainer.extractor import nature_cnn_macs
 from trainer.miniconv import MiniConvEncoder
 
 LEARNING_ROWS = RESULTS / "encoders_learning.jsonl"
+# The last commit whose trainer/miniconv.py is the unfused implementation (RGBA padding copy,
+# per-layer padding, detach-based storage) and whose pixel CartPole copies every full frame.
+BEFORE_COMMIT = "c7ca9f3afeb06e32918ae44235997dc927ec93b0"
 
 
 def throughput(repeats: int) -> list[dict]:
@@ -92,6 +107,241 @@ def learning(task: str, algo: str, steps: int, seed: int) -> list[dict]:
     return rows
 
 
+# --- training speed ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Variant:
+    """One encoder implementation under test: `module` None is the current code."""
+
+    label: str
+    encoder: str
+    module: ModuleType | None = None
+    direct_render: bool = True  # pixel CartPole drawn directly (False: render() then resize)
+
+    @property
+    def before(self) -> bool:
+        return self.module is not None
+
+
+def load_before() -> ModuleType | None:
+    """trainer/miniconv.py as of `BEFORE_COMMIT`, imported as its own module (None where git or
+    that commit is not available)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "show", f"{BEFORE_COMMIT}:trainer/miniconv.py"], cwd=root,
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "miniconv_before.py"
+        path.write_text(src)
+        spec = importlib.util.spec_from_file_location("miniconv_before", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return module
+
+
+@contextlib.contextmanager
+def encoder_module(module: ModuleType | None) -> Iterator[None]:
+    """Build `MiniConvExtractor`s from `module`'s encoder and head while inside."""
+    import trainer.extractor as extractor
+
+    if module is None:
+        yield
+        return
+    saved = extractor.MiniConvEncoder, extractor.MiniConvHead
+    extractor.MiniConvEncoder, extractor.MiniConvHead = module.MiniConvEncoder, module.MiniConvHead
+    try:
+        yield
+    finally:
+        extractor.MiniConvEncoder, extractor.MiniConvHead = saved
+
+
+def speed_variants(before: ModuleType | None) -> list[Variant]:
+    out = []
+    for enc in ("miniconv-4", "miniconv-16"):
+        if before is not None:
+            out.append(Variant(f"{enc} (before)", enc, before, direct_render=False))
+        out.append(Variant(enc, enc))
+    out.append(Variant("nature-cnn", "nature-cnn"))
+    return out
+
+
+def render_variant() -> Variant:
+    """The current miniconv-4 on the general render path: the encoder's share of the PPO gain."""
+    return Variant("miniconv-4 (render())", "miniconv-4", direct_render=False)
+
+
+def features_extractor(v: Variant, features_dim: int = 256) -> torch.nn.Module:
+    """The features extractor PPO's CnnPolicy builds for `v` (encoder and its linear layer)."""
+    import gymnasium as gym
+
+    from trainer.extractor import policy_kwargs_for
+
+    space = gym.spaces.Box(0, 255, (9, 84, 84), np.uint8)
+    kw = policy_kwargs_for(v.encoder, features_dim)
+    with encoder_module(v.module):
+        return kw["features_extractor_class"](space, **kw["features_extractor_kwargs"])
+
+
+def update_times(variants: list[Variant], batch: int, repeats: int, warmup: int = 3,
+                 seed: int = 0) -> dict[str, dict[str, float]]:
+    """Median forward+backward wall and CPU ms per sample, the variants taken in turn."""
+    torch.manual_seed(seed)
+    nets = {v.label: features_extractor(v) for v in variants}
+    x = torch.rand(batch, 9, 84, 84)
+    wall: dict[str, list[float]] = {k: [] for k in nets}
+    cpu: dict[str, list[float]] = {k: [] for k in nets}
+    for r in range(warmup + repeats):
+        for label, net in nets.items():
+            t0, c0 = time.perf_counter(), time.thread_time()
+            net(x).sum().backward()
+            t1, c1 = time.perf_counter(), time.thread_time()
+            if r >= warmup:
+                wall[label].append((t1 - t0) * 1e3 / batch)
+                cpu[label].append((c1 - c0) * 1e3 / batch)
+    return {k: {"wall_ms_per_sample": statistics.median(wall[k]),
+                "cpu_ms_per_sample": statistics.median(cpu[k])} for k in nets}
+
+
+def env_steps_per_second(steps: int, rounds: int, seed: int = 0) -> dict[str, float]:
+    """Pixel CartPole steps/s (random actions) on the direct and the general render path."""
+    from trainer.envs import make_pixel_env
+
+    rates: dict[str, list[float]] = {"direct": [], "general": []}
+    for r in range(rounds):
+        for path in rates:
+            env = make_pixel_env("cartpole", direct_render=path == "direct")
+            env.reset(seed=seed + r)
+            env.action_space.seed(seed + r)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    env.reset()
+            rates[path].append(steps / (time.perf_counter() - t0))
+            env.close()
+    return {k: statistics.median(v) for k, v in rates.items()}
+
+
+def ppo_steps_per_second(variants: list[Variant], steps: int, rounds: int,
+                         seed: int = 0) -> dict[str, list[float]]:
+    """SB3 PPO environment steps/s on pixel CartPole with the project's PPO settings
+    (`trainer.training.build_model`)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from trainer.envs import make_pixel_env
+    from trainer.training import TrainConfig, build_model
+
+    out: dict[str, list[float]] = {v.label: [] for v in variants}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(rounds):
+            for v in variants:
+                cfg = TrainConfig(algo="ppo", task="cartpole", encoder=v.encoder, steps=steps,
+                                  seed=seed, out=tmp, progress=False, tensorboard=False)
+                env = make_vec_env(lambda d=v.direct_render: make_pixel_env("cartpole",
+                                                                            direct_render=d),
+                                   n_envs=cfg.n_envs, seed=seed)
+                with encoder_module(v.module):
+                    model = build_model(cfg, env)
+                t0 = time.perf_counter()
+                model.learn(steps)
+                out[v.label].append(model.num_timesteps / (time.perf_counter() - t0))
+                env.close()
+                print(f"  PPO {v.label}: {out[v.label][-1]:.1f} steps/s", flush=True)
+    return out
+
+
+def speed(args: argparse.Namespace) -> dict:
+    before = load_before()
+    if before is None:
+        print(f"git show {BEFORE_COMMIT[:7]} failed: no 'before' rows")
+    variants = speed_variants(before)
+    result: dict = {"torch_threads": args.threads, "before_commit": BEFORE_COMMIT,
+                    "update": {}, "ppo": {}}
+    for batch, repeats in ((64, args.repeats), (256, max(5, args.repeats // 3))):
+        result["update"][str(batch)] = update_times(variants, batch, repeats)
+    result["env_steps_per_second"] = env_steps_per_second(args.env_steps, args.ppo_rounds)
+    ppo_variants = [*variants, render_variant()]
+    runs = ppo_steps_per_second(ppo_variants, args.ppo_steps, args.ppo_rounds, args.seed)
+    result["ppo"] = {k: {"steps_per_second": statistics.median(r), "runs": r}
+                     for k, r in runs.items()}
+    result["ppo_settings"] = {"task": "cartpole", "steps": args.ppo_steps,
+                              "rounds": args.ppo_rounds, "seed": args.seed}
+    result["ratios"] = _speed_ratios(result, before is not None)
+    _print_speed(result, variants)
+    _plot_speed(result, variants)
+    return result
+
+
+def _speed_ratios(result: dict, with_before: bool) -> dict[str, float]:
+    r: dict[str, float] = {}
+    for batch, rows in result["update"].items():
+        for clock in ("wall", "cpu"):
+            key = f"{clock}_ms_per_sample"
+            r[f"nature_over_miniconv4_update_b{batch}_{clock}"] = (
+                rows["nature-cnn"][key] / rows["miniconv-4"][key])
+            if with_before:
+                r[f"before_over_now_miniconv4_update_b{batch}_{clock}"] = (
+                    rows["miniconv-4 (before)"][key] / rows["miniconv-4"][key])
+    if with_before:
+        ppo = result["ppo"]
+        for enc in ("miniconv-4", "miniconv-16"):
+            r[f"ppo_now_over_before_{enc}"] = (ppo[enc]["steps_per_second"]
+                                               / ppo[f"{enc} (before)"]["steps_per_second"])
+        r["ppo_encoder_only_over_before_miniconv-4"] = (
+            ppo["miniconv-4 (render())"]["steps_per_second"]
+            / ppo["miniconv-4 (before)"]["steps_per_second"])
+    env = result["env_steps_per_second"]
+    r["env_direct_over_general"] = env["direct"] / env["general"]
+    return r
+
+
+def _print_speed(result: dict, variants: list[Variant]) -> None:
+    up, ppo = result["update"], result["ppo"]
+    print(table(["encoder", "fwd+bwd ms/sample b64 (wall / CPU)",
+                 "fwd+bwd ms/sample b256 (wall / CPU)", "PPO steps/s"],
+                [[v.label,
+                  f"{up['64'][v.label]['wall_ms_per_sample']:.3f} / "
+                  f"{up['64'][v.label]['cpu_ms_per_sample']:.3f}",
+                  f"{up['256'][v.label]['wall_ms_per_sample']:.3f} / "
+                  f"{up['256'][v.label]['cpu_ms_per_sample']:.3f}",
+                  ppo[v.label]["steps_per_second"]] for v in variants]))
+    render = render_variant().label
+    print(f"PPO with the current miniconv-4 on render(): {ppo[render]['steps_per_second']:.1f} "
+          "steps/s")
+    env = result["env_steps_per_second"]
+    print(f"pixel CartPole alone: {env['direct']:.0f} steps/s direct, "
+          f"{env['general']:.0f} general")
+    for k, v in result["ratios"].items():
+        print(f"{k}: {v:.2f}")
+
+
+def _plot_speed(result: dict, variants: list[Variant]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [v.label for v in variants]
+    colours = ["tab:gray" if v.before else "tab:blue" for v in variants]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    for ax, batch in zip(axes[:2], ("64", "256"), strict=True):
+        ax.bar(labels, [result["update"][batch][k]["wall_ms_per_sample"] for k in labels],
+               color=colours)
+        ax.set_title(f"forward+backward, batch {batch}, 1 thread")
+        ax.set_ylabel("ms per sample (median)")
+    ppo_labels = [*labels, render_variant().label]
+    axes[2].bar(ppo_labels, [result["ppo"][k]["steps_per_second"] for k in ppo_labels],
+                color=[*colours, "tab:cyan"])
+    axes[2].set_title(f"PPO on pixel CartPole ({result['ppo_settings']['steps']} steps)")
+    axes[2].set_ylabel("environment steps/s")
+    for ax in axes:
+        ax.tick_params(axis="x", rotation=30)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "encoders_speed.png", dpi=120)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--throughput-only", action="store_true")
@@ -105,8 +355,16 @@ def main() -> None:
                    help="no training: tabulate the runs recorded in encoders_learning.jsonl")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--speed", action="store_true",
+                   help="only the training-speed comparison (encoders_speed.json)")
+    p.add_argument("--ppo-steps", type=int, default=2048)
+    p.add_argument("--ppo-rounds", type=int, default=2)
+    p.add_argument("--env-steps", type=int, default=500)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.speed:
+        print(f"wrote {write_result('encoders_speed', speed(args))}")
+        return
 
     thr = throughput(args.repeats)
     print(table(["encoder", "input", "MACs", "torch fps", "numpy fps", "numpy/torch"],

@@ -13,7 +13,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shaders.preprocess import preprocess_frame
+from shaders.preprocess import preprocess_frame, source_indices
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -22,18 +22,92 @@ FRAME_STACK = 3
 
 
 class PixelObservation(gym.ObservationWrapper):
-    """Replace the observation by the rendered frame resized to (size, size, 3) uint8."""
+    """Replace the observation by the rendered frame resized to (size, size, 3) uint8.
 
-    def __init__(self, env: gym.Env, size: int = FRAME_SIZE) -> None:
+    CartPole (the pixel task trained most) is drawn by `CartPoleFrames`: the same pixels as
+    ``render()`` then `preprocess_frame`, at about a sixth of the cost. ``direct=False``
+    always takes the general path.
+    """
+
+    def __init__(self, env: gym.Env, size: int = FRAME_SIZE, direct: bool = True) -> None:
         super().__init__(env)
         if env.render_mode != "rgb_array":
             raise ValueError(f"render_mode = {env.render_mode!r}: PixelObservation needs "
                              "'rgb_array'")
         self.size = size
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+        self.frames = CartPoleFrames(env.unwrapped, size) if direct \
+            and CartPoleFrames.handles(env.unwrapped) else None
 
     def observation(self, observation: Any) -> np.ndarray:
+        if self.frames is not None:
+            return self.frames.frame()
         return preprocess_frame(np.asarray(self.env.render()), self.size, self.size)[..., :3]
+
+
+class CartPoleFrames:
+    """CartPole's picture, drawn as gymnasium's ``CartPoleEnv.render`` draws it, resized.
+
+    It draws on one reused surface and reads, straight from it, only the pixels the resize
+    keeps (flipping rows as render's vertical flip does), instead of allocating, flipping and
+    copying the whole 600x400 frame. Tests check it against ``render()`` pixel for pixel.
+    """
+
+    POLE_COLOUR = (202, 152, 101)
+    AXLE_COLOUR = (129, 132, 203)
+
+    def __init__(self, env: gym.Env, size: int) -> None:
+        import pygame
+
+        self.env = env
+        width, height = env.screen_width, env.screen_height
+        self.surface = pygame.Surface((width, height))
+        rows = height - 1 - source_indices(height, 0, size)  # render() flips vertically
+        self.index = (source_indices(width, 0, size)[None, :], rows[:, None])
+
+    @staticmethod
+    def handles(env: gym.Env) -> bool:
+        from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+        return type(env) is CartPoleEnv
+
+    def frame(self) -> np.ndarray:
+        """The current state's (size, size, 3) uint8 frame."""
+        import pygame
+        from pygame import gfxdraw
+
+        env, surf = self.env, self.surface
+        width = env.screen_width
+        scale = width / (env.x_threshold * 2)
+        pole_width, pole_length = 10.0, scale * (2 * env.length)
+        cart_width, cart_height = 50.0, 30.0
+        x = env.state
+        surf.fill((255, 255, 255))
+        cart_x, cart_y = x[0] * scale + width / 2.0, 100
+        axle_offset = cart_height / 4.0
+        cart = [(cx + cart_x, cy + cart_y)
+                for cx, cy in _corners(cart_width / 2, cart_height / 2, -cart_height / 2)]
+        gfxdraw.aapolygon(surf, cart, (0, 0, 0))
+        gfxdraw.filled_polygon(surf, cart, (0, 0, 0))
+        pole = []
+        for corner in _corners(pole_width / 2, pole_length - pole_width / 2, -pole_width / 2):
+            v = pygame.math.Vector2(corner).rotate_rad(-x[2])
+            pole.append((v[0] + cart_x, v[1] + cart_y + axle_offset))
+        gfxdraw.aapolygon(surf, pole, self.POLE_COLOUR)
+        gfxdraw.filled_polygon(surf, pole, self.POLE_COLOUR)
+        axle = (int(cart_x), int(cart_y + axle_offset), int(pole_width / 2))
+        gfxdraw.aacircle(surf, *axle, self.AXLE_COLOUR)
+        gfxdraw.filled_circle(surf, *axle, self.AXLE_COLOUR)
+        gfxdraw.hline(surf, 0, width, cart_y, (0, 0, 0))
+        view = pygame.surfarray.pixels3d(surf)  # (width, height, 3), no copy
+        pixels = view[self.index]
+        del view  # unlocks the surface
+        return pixels
+
+
+def _corners(half_width: float, top: float, bottom: float) -> list[tuple[float, float]]:
+    """A rectangle's corners in the order CartPole's render lists them."""
+    return [(-half_width, bottom), (-half_width, top), (half_width, top), (half_width, bottom)]
 
 
 class FrameStack(gym.Wrapper):
@@ -84,8 +158,12 @@ PIXEL_TASKS = {
 }
 
 
-def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, **kwargs: Any) -> gym.Env:
-    """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations."""
+def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
+                   **kwargs: Any) -> gym.Env:
+    """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations.
+
+    ``direct_render=False`` keeps `PixelObservation` on its general path (for comparisons).
+    """
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
     env_id = PIXEL_TASKS[task]
@@ -94,5 +172,6 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, **kwargs: Any) -> 
 
         env: gym.Env = MiniGridPixels(gym.make(env_id, **kwargs))
     else:
-        env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs))
+        env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs),
+                               direct=direct_render)
     return FrameStack(env, frame_stack)

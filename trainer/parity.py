@@ -35,7 +35,8 @@ def compare(a: np.ndarray, b: np.ndarray) -> Parity:
 
 def torch_encode(encoder: MiniConvEncoder, stacks: np.ndarray) -> np.ndarray:
     """(N, H, W, 3S) uint8 observations -> (N, K, H', W') uint8 through torch in eval mode."""
-    x = torch.from_numpy(np.ascontiguousarray(stacks)).permute(0, 3, 1, 2).float() / 255.0
+    # uint8 in: the encoder converts byte / 255 inside its first copy
+    x = torch.from_numpy(np.ascontiguousarray(stacks)).permute(0, 3, 1, 2)
     encoder.eval()
     return encoder.encode_uint8(x).numpy()
 
