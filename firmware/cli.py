@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
     f = sub.add_parser("flash", help="write an image to an SD card, then verify it")
-    f.add_argument("image", help="image file (IMAGE.manifest.json next to it is checked)")
+    f.add_argument("image", help="image file; IMAGE.manifest.json beside it must match")
     f.add_argument("--device", required=True, help="target block device, e.g. /dev/sdb")
     f.add_argument(
         "--force",
@@ -63,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--file-target",
         action="store_true",
         help="allow a regular file as the target (for tests and image copies)",
+    )
+    f.add_argument(
+        "--no-manifest",
+        action="store_true",
+        help="flash an image that has no IMAGE.manifest.json beside it (not built here)",
     )
     f.add_argument("--chunk-mib", type=int_range(1, 1024), default=4, help="write size in MiB")
 
@@ -75,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         from firmware import image
 
         if args.overlay_only:
-            path = image.write_overlay_tarball(args.out)
+            entries = image.overlay_entries(args.bundle, args.device_config)
+            path = image.write_overlay_tarball(args.out, entries)
         else:
             path = image.build_image(
                 args.out,
@@ -90,12 +96,12 @@ def run(args: argparse.Namespace) -> int:
                 device_config=args.device_config,
             )
         what = "overlay tarball" if args.overlay_only else "image"
-        print(f"wrote {path}: {what}, {_size(path)}")
+        print(f"wrote {path}: {what}, {_size(path)}{_device_files(args)}")
         return 0
     if args.action == "flash":
         import os
 
-        from firmware import flash
+        from firmware import flash, image
 
         digest = flash.flash(
             args.image,
@@ -103,12 +109,25 @@ def run(args: argparse.Namespace) -> int:
             force=args.force,
             allow_file=args.file_target,
             chunk_size=args.chunk_mib << 20,
+            require_manifest=not args.no_manifest,
         )
         size = os.path.getsize(args.image)
-        print(f"wrote {args.image} to {args.device}: {size:,} bytes, read back and verified "
-              f"(sha256 {digest[:16]}...)")
+        mpath = image.manifest_path(args.image)
+        checked = f"matches {mpath.name}" if mpath.exists() else "no manifest, --no-manifest"
+        print(f"wrote {args.image} to {args.device}: {size:,} bytes, read back and verified, "
+              f"sha256 {digest} ({checked})")
         return 0
     raise ValueError(f"unknown firmware action {args.action!r}")
+
+
+def _device_files(args: argparse.Namespace) -> str:
+    """What the build carries besides the pinfactory files, for its success line."""
+    parts = []
+    if args.bundle:
+        parts.append(f"bundle {args.bundle} at /opt/pinfactory/bundle")
+    if args.device_config:
+        parts.append(f"{args.device_config} as /etc/pinfactory/device.toml")
+    return f"; with {' and '.join(parts)}" if parts else ""
 
 
 def _size(path: object) -> str:

@@ -3,9 +3,12 @@
 Before anything is written the target is checked (see :func:`check_target`): a block device
 that is mounted (itself or any of its partitions), holds ``/`` or ``/boot``, or is not
 removable is refused unless ``force``; anything that is not a block device is refused unless
-``allow_file`` names it as a regular-file target. An image with an ``IMAGE.manifest.json``
-next to it must match the sha256 recorded there. The write goes in chunks with a progress bar,
-is fsynced, the page cache is dropped and the written bytes are read back and hashed.
+``allow_file`` names it as a regular-file target. The image must have an
+``IMAGE.manifest.json`` beside it (as ``firmware build`` writes) whose sha256 it matches; without
+``require_manifest`` (``--no-manifest``) an image with none is flashed unchecked. A compressed
+file or an archive (the overlay tarball) is refused either way: it is not a disk image. The
+write goes in chunks with a progress bar, is fsynced, the page cache is dropped and the written
+bytes are read back and hashed.
 """
 
 from __future__ import annotations
@@ -132,13 +135,43 @@ def check_target(
         raise ValueError(f"refusing {target}: it is the image itself")
 
 
-def check_image(image: str | Path) -> str:
-    """The image's sha256, checked against ``IMAGE.manifest.json`` when that exists."""
+# Leading bytes of files that are not raw disk images, and what they are.
+NOT_AN_IMAGE = {
+    b"\x1f\x8b": "gzip-compressed", b"\xfd7zXZ\x00": "xz-compressed",
+    b"\x28\xb5\x2f\xfd": "zstd-compressed", b"BZh": "bzip2-compressed",
+    b"PK\x03\x04": "a zip archive",
+}  # fmt: skip
+TAR_MAGIC_AT = 257  # "ustar" in a tar header
+
+
+def not_an_image(image: str | Path) -> str | None:
+    """What ``image`` is when it is a compressed file or an archive, else None."""
+    with open(image, "rb") as fh:
+        head = fh.read(TAR_MAGIC_AT + 5)
+    for magic, what in NOT_AN_IMAGE.items():
+        if head.startswith(magic):
+            return what
+    return "a tar archive" if head[TAR_MAGIC_AT:] == b"ustar" else None
+
+
+def check_image(image: str | Path, *, require_manifest: bool = True) -> str:
+    """The image's sha256, checked against ``IMAGE.manifest.json`` beside it.
+
+    Raises ValueError for a compressed file or an archive, for a missing manifest (unless
+    ``require_manifest`` is false) and for a manifest the image does not match.
+    """
     image = Path(image)
     if not image.is_file():
         raise FileNotFoundError(f"image {image} not found")
-    digest = sha256_file(image)
+    what = not_an_image(image)
+    if what:
+        raise ValueError(f"refusing {image}: it is {what}, not a disk image (decompress an "
+                         "image first; an overlay tarball is extracted onto a system, not flashed)")
     mpath = manifest_path(image)
+    if not mpath.exists() and require_manifest:
+        raise ValueError(f"refusing {image}: no manifest {mpath.name} beside it to check it "
+                         "against (--no-manifest to flash it unchecked)")
+    digest = sha256_file(image)
     if mpath.exists():
         try:
             want = json.loads(mpath.read_text())["image"]["sha256"]
@@ -217,11 +250,12 @@ def flash(
     proc_mounts: str | Path = "/proc/mounts",
     system_paths: Iterable[str | Path] = SYSTEM_MOUNTS,
     progress: Callable[[int], None] | None = None,
+    require_manifest: bool = True,
 ) -> str:
     """Check, write and verify; returns the verified sha256."""
     if chunk_size <= 0:
         raise ValueError(f"chunk_size={chunk_size} must be > 0")
-    digest = check_image(image)
+    digest = check_image(image, require_manifest=require_manifest)
     check_target(
         device, image, force=force, allow_file=allow_file, sys_root=sys_root,
         proc_mounts=proc_mounts, system_paths=system_paths,

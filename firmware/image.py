@@ -52,6 +52,8 @@ PACKAGES = (
 )  # fmt: skip
 ZERO_2_W_DTB = "bcm2837-rpi-zero-2-w.dtb"  # upstream name, what upstream_kernel=1 loads
 CONSOLE_SCRIPTS = {"pinfactory": "trainer.cli:main"}  # pyproject's [project.scripts]
+BUNDLE_DIR = "opt/pinfactory/bundle"  # the default of [encoder] bundle in device.toml
+DEVICE_CONFIG = "etc/pinfactory/device.toml"
 
 
 @dataclass(frozen=True)
@@ -72,8 +74,14 @@ def _units_wanted() -> list[tuple[str, str]]:
     ]
 
 
-def overlay_entries() -> list[OverlayEntry]:
-    """The pinfactory files that go on top of a Debian or Raspberry Pi OS system."""
+def overlay_entries(bundle: str | Path | None = None,
+                    device_config: str | Path | None = None) -> list[OverlayEntry]:
+    """The pinfactory files that go on top of a Debian or Raspberry Pi OS system.
+
+    With ``bundle`` and ``device_config`` the overlay carries them too (see
+    :func:`device_file_entries`); the given config replaces the example one.
+    """
+    given = {e.path: e for e in device_file_entries(bundle, device_config)}
     out = [
         OverlayEntry(
             f"{BOOT_MOUNT}/pinfactory-config.txt", (DATA / "boot/config.txt").read_bytes()
@@ -82,7 +90,7 @@ def overlay_entries() -> list[OverlayEntry]:
             f"{BOOT_MOUNT}/pinfactory-firstboot.example.toml",
             (DATA / "pinfactory-firstboot.example.toml").read_bytes(),
         ),
-        OverlayEntry("etc/pinfactory/device.toml", (DATA / "device.example.toml").read_bytes()),
+        OverlayEntry(DEVICE_CONFIG, (DATA / "device.example.toml").read_bytes()),
         OverlayEntry(
             "etc/modules-load.d/pinfactory.conf",
             (DATA / "modules-load.d/pinfactory.conf").read_bytes(),
@@ -100,6 +108,33 @@ def overlay_entries() -> list[OverlayEntry]:
                 f"etc/systemd/system/{target}.wants/{unit}", link=f"/etc/systemd/system/{unit}"
             )
         )
+    return [given.pop(e.path, e) for e in out] + list(given.values())
+
+
+def device_file_entries(bundle: str | Path | None,
+                        device_config: str | Path | None) -> list[OverlayEntry]:
+    """An encoder bundle (verified) and a device config (checked) as overlay entries.
+
+    The bundle's files go under ``/opt/pinfactory/bundle`` exactly as ``Bundle.write`` lays
+    them out; the config becomes ``/etc/pinfactory/device.toml``. A bundle that fails its hashes
+    or a config that fails the schema raises before anything reaches an image or a tarball.
+    """
+    out = []
+    if bundle is not None:
+        import tempfile
+
+        from shaders.bundle import Bundle
+
+        loaded = Bundle.load(bundle)  # verified on the way
+        with tempfile.TemporaryDirectory() as tmp:
+            written = loaded.write(tmp)
+            out += [OverlayEntry(f"{BUNDLE_DIR}/{f.name}", f.read_bytes())
+                    for f in sorted(written.iterdir())]
+    if device_config is not None:
+        from device.config import load_device_config
+
+        load_device_config(device_config)  # refuse a bad config before it reaches an image
+        out.append(OverlayEntry(DEVICE_CONFIG, Path(device_config).read_bytes()))
     return out
 
 
@@ -527,23 +562,6 @@ def disk_id_for(seed: str) -> int:
     return int.from_bytes(hashlib.sha256(seed.encode()).digest()[:4], "big") or 1
 
 
-def install_device_files(rootfs: str | Path, bundle: str | Path | None,
-                         device_config: str | Path | None) -> None:
-    """Put an encoder bundle and a device config into the rootfs (each optional)."""
-    rootfs = Path(rootfs)
-    if bundle is not None:
-        from shaders.bundle import Bundle
-
-        Bundle.load(bundle).write(rootfs / "opt/pinfactory/bundle")  # verified on the way
-    if device_config is not None:
-        from device.config import load_device_config
-
-        load_device_config(device_config)  # refuse a bad config before it reaches an image
-        target = rootfs / "etc/pinfactory/device.toml"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(device_config, target)
-
-
 def build_image(
     out: str | Path,
     *,
@@ -565,6 +583,7 @@ def build_image(
     /etc/pinfactory/device.toml, so the image starts the user's encoder on first boot.
     """
     check_tools()
+    entries = overlay_entries(bundle, device_config)  # a bad bundle or config fails here, early
     out = Path(out).resolve()
     work = Path(work_dir or out.with_name(out.name + ".work")).resolve()
     rootfs, boot_dir = work / "rootfs", work / "boot"
@@ -589,8 +608,7 @@ def build_image(
 
     t = time.monotonic()
     layout_seed = f"{suite}:{sha256_file(wheel)}"
-    apply_overlay(rootfs)
-    install_device_files(rootfs, bundle, device_config)
+    apply_overlay(rootfs, entries)
     install_wheel(wheel, rootfs, python_version(rootfs))
     (rootfs / "etc/hostname").write_text("pinfactory\n")
     probe = compute_layout(1, disk_id=disk_id_for(layout_seed))

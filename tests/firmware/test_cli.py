@@ -1,6 +1,9 @@
 """``pinfactory firmware`` hooks: parser shape, dispatch, and errors as exceptions."""
 
 import argparse
+import hashlib
+import json
+import tarfile
 
 import pytest
 
@@ -40,17 +43,64 @@ def test_build_overlay_only(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == f"wrote {out}: overlay tarball, {size:,} bytes"
 
 
+def test_build_overlay_only_carries_the_bundle_and_device_config(tmp_path, capsys):
+    import numpy as np
+
+    from shaders.bundle import Bundle
+    from shaders.compiler import compile_encoder
+    from shaders.spec import get_preset
+    from shaders.weights import random_weights
+
+    spec = get_preset("miniconv-4")
+    bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "pi-zero-2w")
+    bundle_dir = bundle.write(tmp_path / "bundle")
+    config = tmp_path / "my.toml"
+    config.write_text("[actuator]\nkind = 'log'\n")
+    out = tmp_path / "overlay.tar.gz"
+    argv = ["build", "--overlay-only", "--out", str(out), "--bundle", str(bundle_dir),
+            "--device-config", str(config)]
+    assert cli.run(parse(*argv)) == 0
+    assert capsys.readouterr().out.strip() == (
+        f"wrote {out}: overlay tarball, {out.stat().st_size:,} bytes; with bundle {bundle_dir} "
+        f"at /opt/pinfactory/bundle and {config} as /etc/pinfactory/device.toml"
+    )
+    root = tmp_path / "root"
+    with tarfile.open(out) as tar:
+        tar.extractall(root, filter="tar")
+    assert Bundle.load(root / "opt/pinfactory/bundle").manifest == bundle.manifest
+    assert (root / "etc/pinfactory/device.toml").read_text() == config.read_text()
+    config.write_text("[actuator]\nkind = 'teleport'\n")
+    out.unlink()
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "kind = 'teleport'" in err[0] and not out.exists()
+
+
 def test_flash_file_target_and_refusal(tmp_path, capsys):
     img, target = tmp_path / "a.img", tmp_path / "card.bin"
     img.write_bytes(b"\x01" * 4096)
-    assert cli.run(parse("flash", str(img), "--device", str(target), "--file-target")) == 0
+    digest = hashlib.sha256(img.read_bytes()).hexdigest()
+    argv = ["flash", str(img), "--device", str(target), "--file-target"]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == (f"pinfactory firmware flash: refusing {img}: no manifest a.img.manifest.json "
+                   "beside it to check it against (--no-manifest to flash it unchecked)")
+    assert not target.exists()
+    assert cli.run(parse(*argv, "--no-manifest")) == 0
     assert target.read_bytes() == img.read_bytes()
+    assert capsys.readouterr().out.strip() == (
+        f"wrote {img} to {target}: 4,096 bytes, read back and verified, sha256 {digest} "
+        "(no manifest, --no-manifest)"
+    )
+    manifest_path(img).write_text(json.dumps({"image": {"sha256": digest}}))
+    assert cli.run(parse(*argv)) == 0
     line = capsys.readouterr().out.strip()
-    assert line.startswith(f"wrote {img} to {target}: 4,096 bytes, read back and verified")
+    assert line.endswith(f"sha256 {digest} (matches a.img.manifest.json)")
     with pytest.raises(ValueError, match="not a block device"):
         cli.run(parse("flash", str(img), "--device", str(target)))
     manifest_path(img).write_text('{"image": {"sha256": "00"}}')
-    assert cli.main(["flash", str(img), "--device", str(target), "--file-target"]) == 1
+    assert cli.main(argv) == 1
+    assert cli.main([*argv, "--no-manifest"]) == 1  # a manifest that is there is still checked
 
 
 def test_gadget_errors_surface_as_value_errors(tmp_path):

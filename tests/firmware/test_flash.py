@@ -11,11 +11,17 @@ from firmware.image import manifest_path, sha256_file
 MiB = 1 << 20
 
 
+def write_image(path, data):
+    """An image and the manifest beside it, as ``firmware build`` leaves them."""
+    path.write_bytes(data)
+    manifest_path(path).write_text(json.dumps({"image": {"sha256": sha256_file(path)}}))
+    return path
+
+
 @pytest.fixture
 def image(tmp_path):
-    path = tmp_path / "pf.img"
-    path.write_bytes(os.urandom(MiB) + bytes(MiB // 2 + 123))
-    return path
+    # An MBR's boot code area is zero here, as in a built image; random bytes follow.
+    return write_image(tmp_path / "pf.img", bytes(512) + os.urandom(MiB) + bytes(MiB // 2 - 389))
 
 
 def fake_sys(root, disk, parts=(), removable="1", devnum="8:16"):
@@ -69,6 +75,47 @@ def test_manifest_mismatch_is_refused(tmp_path, image):
     assert not target.exists()
     mpath.write_text(json.dumps({"image": {"sha256": sha256_file(image)}}))
     flash.flash(image, target, allow_file=True, progress=lambda n: None)
+
+
+def test_an_image_without_a_manifest_needs_no_manifest(tmp_path, image):
+    manifest_path(image).unlink()
+    target = tmp_path / "card.bin"
+    with pytest.raises(ValueError, match=r"no manifest pf.img.manifest.json .*--no-manifest"):
+        flash.flash(image, target, allow_file=True, progress=lambda n: None)
+    assert not target.exists()
+    digest = flash.flash(image, target, allow_file=True, progress=lambda n: None,
+                         require_manifest=False)
+    assert digest == sha256_file(image) and target.read_bytes() == image.read_bytes()
+
+
+def test_a_manifest_without_the_image_hash_is_refused(tmp_path, image):
+    manifest_path(image).write_text(json.dumps({"image": {"size": 1}}))
+    with pytest.raises(ValueError, match="no image.sha256"):
+        flash.flash(image, tmp_path / "card.bin", allow_file=True, require_manifest=False)
+
+
+def test_the_overlay_tarball_and_compressed_images_are_not_images(tmp_path):
+    import gzip
+    import lzma
+    import tarfile
+
+    from firmware.image import write_overlay_tarball
+
+    overlay = write_overlay_tarball(tmp_path / "overlay.tar.gz")
+    with gzip.open(overlay) as gz:
+        plain_tar = tmp_path / "overlay.tar"
+        plain_tar.write_bytes(gz.read())
+    assert tarfile.is_tarfile(plain_tar)
+    xz = tmp_path / "pf.img.xz"
+    xz.write_bytes(lzma.compress(bytes(4096)))
+    target = tmp_path / "card.bin"
+    for path, what in ((overlay, "gzip-compressed"), (plain_tar, "a tar archive"),
+                       (xz, "xz-compressed")):
+        write_image(path, path.read_bytes())  # a matching manifest does not make it an image
+        for require in (True, False):
+            with pytest.raises(ValueError, match=f"it is {what}, not a disk image"):
+                flash.flash(path, target, allow_file=True, require_manifest=require)
+    assert not target.exists()
 
 
 def test_missing_image(tmp_path):

@@ -195,27 +195,48 @@ def test_initramfs_hook_is_installed_by_mmdebstrap(tmp_path):
     assert (tmp_path / "etc/initramfs-tools/conf.d/pinfactory.conf").read_text() == "MODULES=list\n"
 
 
-def test_device_files_install_a_verified_bundle_and_a_checked_config(tmp_path):
+@pytest.fixture
+def bundle_dir(tmp_path):
     import numpy as np
 
-    from shaders.bundle import Bundle
     from shaders.compiler import compile_encoder
     from shaders.spec import get_preset
     from shaders.weights import random_weights
 
     spec = get_preset("miniconv-4")
     bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "pi-zero-2w")
-    bundle.write(tmp_path / "bundle")
+    return bundle.write(tmp_path / "bundle")
+
+
+def test_device_files_install_a_verified_bundle_and_a_checked_config(tmp_path, bundle_dir):
+    from shaders.bundle import Bundle
+
     config = tmp_path / "device.toml"
     config.write_text("[encoder]\nbundle = '/opt/pinfactory/bundle'\n[actuator]\nkind = 'log'\n")
     rootfs = tmp_path / "rootfs"
-    image.install_device_files(rootfs, tmp_path / "bundle", config)
+    image.apply_overlay(rootfs, image.overlay_entries(bundle_dir, config))
     installed = Bundle.load(rootfs / "opt/pinfactory/bundle")
-    assert installed.manifest["content_hash"] == bundle.manifest["content_hash"]
+    assert installed.manifest["content_hash"] == Bundle.load(bundle_dir).manifest["content_hash"]
     assert (rootfs / "etc/pinfactory/device.toml").read_text() == config.read_text()
-    (tmp_path / "bundle" / "vertex.glsl").write_text("edited")
+    assert (rootfs / "etc/systemd/system/pinfactory-device.service").exists()
+    (bundle_dir / "vertex.glsl").write_text("edited")
     config.write_text("[encoder]\nexecutor = 'cuda'\n")
     with pytest.raises(ValueError, match="vertex.glsl"):
-        image.install_device_files(tmp_path / "other", tmp_path / "bundle", None)
+        image.device_file_entries(bundle_dir, None)
     with pytest.raises(ValueError, match="executor = 'cuda'"):
-        image.install_device_files(tmp_path / "other", None, config)
+        image.device_file_entries(None, config)
+
+
+def test_a_given_config_replaces_the_example_and_every_path_is_written_once(tmp_path, bundle_dir):
+    config = tmp_path / "device.toml"
+    config.write_text("[actuator]\nkind = 'log'\n")
+    entries = image.overlay_entries(bundle_dir, config)
+    paths = [e.path for e in entries]
+    assert len(paths) == len(set(paths))
+    (toml,) = [e for e in entries if e.path == image.DEVICE_CONFIG]
+    assert toml.data == config.read_bytes()
+    bundle_files = sorted(p for p in paths if p.startswith(image.BUNDLE_DIR + "/"))
+    assert bundle_files == sorted(f"{image.BUNDLE_DIR}/{f.name}" for f in bundle_dir.iterdir())
+    assert [e.path for e in image.overlay_entries()] == [
+        p for p in paths if not p.startswith(image.BUNDLE_DIR + "/")
+    ]
