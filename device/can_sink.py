@@ -16,6 +16,9 @@ values to signals packed into frames:
   :attr:`CanSink.state`; bus-off refuses sends with :class:`CanBusOffError` until
   :meth:`CanSink.recover` re-opens the bus;
 * :meth:`CanSink.close` sends each frame's ``safe`` values (the neutral command) first.
+
+:class:`CanActionSink` is the run loop's ``[actuator] kind = "can"`` plug-in around it: it
+re-opens the bus after bus-off instead of stopping the loop.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from typing import Any
 
 import can
 
+from device.actuate import ActionSink
 from device.schema import (
     AnyTable,
     Bool,
@@ -440,7 +444,7 @@ class CanSink:
         self.stats = SinkStats()
         self._clock = clock
         self._factory = bus_factory or self._open_configured
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entered by a stop signal handler (release_all)
         self._state = BusState.ACTIVE
         self._frames = {
             f.name: _FrameState({s.name: s.initial for s in f.signals}) for f in config.frames
@@ -574,6 +578,19 @@ class CanSink:
         self._notifier.stop(timeout=1.0)
         self._bus.shutdown()
 
+    def send_safe(self) -> list[can.Message]:
+        """Send every frame's safe values now, whatever its rate limit; they become the
+        frames' current values."""
+        self._check_sendable()
+        sent = []
+        for f in self.config.frames:
+            if f.safe is not None:
+                st = self._frames[f.name]
+                st.values.update(f.safe)
+                sent.append(self._transmit(f, st.values))
+                st.pending, st.last_sent = False, self._clock()
+        return sent
+
     def close(self) -> list[can.Message]:
         """Send every frame's safe values (unless bus-off), then shut the bus down."""
         sent: list[can.Message] = []
@@ -583,10 +600,7 @@ class CanSink:
             if self.state is BusState.BUS_OFF:
                 log.error("CAN bus-off at close: safe frames not sent")
             else:
-                for f in self.config.frames:
-                    if f.safe is not None:
-                        values = {**self._frames[f.name].values, **f.safe}
-                        sent.append(self._transmit(f, values))
+                sent = self.send_safe()
         finally:
             with self._lock:
                 self._state = BusState.CLOSED
@@ -598,3 +612,84 @@ class CanSink:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class CanActionSink(ActionSink):
+    """The ``can`` plug-in of the run loop: a :class:`CanSink` that never stops the loop.
+
+    Each decision sends its frames, then any held ones whose interval has passed (``sent``
+    counts the frames, ``safe_sent`` the neutral ones of ``release_all``). On bus-off
+    the action is not sent (counted in ``not_sent_bus_off``) and the bus is re-opened at most
+    once per ``recover_interval_s`` (counted in ``recoveries``), so a controller that comes
+    back is used again without a restart. ``release_all`` sends every frame's ``safe`` values
+    (the neutral command); ``close`` does that and shuts the bus down.
+    """
+
+    name = "can"
+
+    def __init__(self, sink: CanSink, *, recover_interval_s: float = 0.5,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.sink = sink
+        self.recover_interval_s = recover_interval_s
+        self._clock = clock
+        self._last_recover = -math.inf
+        self.sent = 0
+        self.safe_sent = 0
+        self.recoveries = 0
+        self.not_sent_bus_off = 0
+        self.errors = 0
+
+    def send(self, action: Any) -> None:
+        if self.sink.state is BusState.BUS_OFF and not self._try_recover():
+            self.not_sent_bus_off += 1
+            return
+        try:
+            self.sent += len(self.sink.send(self._as_action(action)))
+            self.sink.poll()
+        except CanBusOffError:
+            self.not_sent_bus_off += 1
+        except RuntimeError as exc:  # a failed bus write: counted, the loop goes on
+            log.warning("%s", exc)
+            self.errors += 1
+
+    def _try_recover(self) -> bool:
+        now = self._clock()
+        if now - self._last_recover < self.recover_interval_s:
+            return False
+        self._last_recover = now
+        try:
+            self.sink.recover()
+        except RuntimeError as exc:
+            log.warning("CAN bus-off recovery failed: %s", exc)
+            return False
+        self.recoveries += 1
+        log.info("CAN bus %s re-opened after bus-off", self.sink.config.channel)
+        return True
+
+    @staticmethod
+    def _as_action(action: Any) -> Action:
+        if isinstance(action, Mapping):
+            return action
+        values = getattr(action, "tolist", lambda: action)()
+        return [values] if isinstance(values, int | float) else list(values)
+
+    def release_all(self) -> None:
+        if self.sink.state in (BusState.BUS_OFF, BusState.CLOSED):
+            return
+        try:
+            self.safe_sent += len(self.sink.send_safe())
+        except (CanBusOffError, RuntimeError) as exc:
+            log.warning("CAN release: %s", exc)
+
+    def close(self) -> None:
+        self.sink.close()
+
+    def counters(self) -> dict[str, int]:
+        return {"sent": self.sent, "safe_sent": self.safe_sent, "recoveries": self.recoveries,
+                "not_sent_bus_off": self.not_sent_bus_off, "errors": self.errors,
+                "bus_off_events": self.sink.stats.bus_off_events}
+
+
+def open_can_action_sink(cfg: Any) -> CanActionSink:
+    """The ``can`` sink of a DeviceConfig: its ``[can]`` bus and frames."""
+    return CanActionSink(CanSink(cfg.can))

@@ -3,14 +3,18 @@ gadget and the CAN sink.
 
     [server]   the policy server: host, port, device_id, key_file (hex key), tls
     [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only")
-    [capture]  source ("v4l2" | "x11" | "images"), device, display, paths, mode, fps, crop
+    [capture]  source ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
+               fps, crop
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
-    [actuator] kind ("hid" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"), node
+    [actuator] kind ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
+               button, node
     [gadget]   the USB identity and functions (device.usb.identity), read by the firmware
     [can]      the CAN sink's bus and frames (device.can_sink)
 
 Every table and key is declared once, with :func:`device.schema.setting` (the run loop's here,
 [gadget] and [can] beside their code); docs/config.md is generated from these declarations.
+``[capture] source`` and ``[actuator] kind`` pick a plug-in from the registries in
+:mod:`device.capture.source` and :mod:`device.actuate`.
 The whole file is checked whichever part reads it, so a typo'd table or key anywhere is refused.
 """
 
@@ -64,12 +68,14 @@ class EncoderSection:
 class CaptureSection:
     """Where frames come from."""
 
-    source: str = setting("v4l2", Str(("v4l2", "x11", "images")), "capture source")
+    source: str = setting("v4l2", Str(("emulated", "v4l2", "x11", "files", "images")),
+                          "capture plug-in; \"images\" is the old name of \"files\"")
     device: str = setting("/dev/pinfactory/capture", Str(min_len=1), "V4L2 device node")
     display: str = setting(":0", Str(min_len=1), "X display (source = \"x11\")")
-    paths: list[str] = setting([], List(Str(min_len=1)), "image files (source = \"images\")")
+    paths: list[str] = setting([], List(Str(min_len=1)), "image files (source = \"files\")")
     mode: str | None = setting(None, Str(min_len=1),
-                               "V4L2 mode as WIDTHxHEIGHT[@FPS]; unset: the device's")
+                               "WIDTHxHEIGHT[@FPS]: the V4L2 mode (unset: the device's) or the "
+                               "emulated display (unset: 640x480@60)")
     fps: float = setting(30.0, Float(0, 1000, lo_open=True), "frames per second")
     crop: list[int] | None = setting(None, List(Int(0), 4),
                                      "[x, y, width, height] of the screen to encode")
@@ -91,10 +97,16 @@ class ControlSection:
 class ActuatorSection:
     """Where actions go."""
 
-    kind: str = setting("hid", Str(("hid", "log")), "HID gadget reports, or log lines only")
+    kind: str = setting("hid", Str(("hid", "can", "log")),
+                        "sink plug-in: HID gadget reports, CAN frames ([can]) or log lines")
     mapping: str = setting("keys", Str(("keys", "nudge", "absolute", "chord")),
                            "action to HID report mapping")
-    node: str = setting("/dev/hidg0", Str(min_len=1), "HID gadget device node")
+    button: str = setting("none", Str(("none", "click", "drag")),
+                          "mapping = \"absolute\": a third action value clicks the left button "
+                          "or holds it (drag)")
+    node: str | None = setting(None, Str(min_len=1),
+                               "HID gadget node; unset: the /dev/hidgN of the mapping's function "
+                               "in [gadget] functions order")
 
 
 _SECTIONS = {"server": ServerSection, "encoder": EncoderSection, "capture": CaptureSection,
@@ -112,6 +124,34 @@ class DeviceConfig:
     actuator: ActuatorSection = setting(kind=table_of(ActuatorSection), factory=ActuatorSection)
     gadget: GadgetConfig | None = setting(None, GADGET_TABLE)
     can: Any = setting(None, Deferred("device.can_sink:CAN_TABLE"))  # a CanSinkConfig
+
+    def __post_init__(self) -> None:
+        a = self.actuator
+        if a.kind == "can" and self.can is None:
+            raise ValueError("[actuator] kind = 'can' needs a [can] table (bus and frames)")
+        if a.button != "none" and a.mapping != "absolute":
+            raise ValueError(f"[actuator] button = {a.button!r}: only for mapping = 'absolute' "
+                             f"(mapping is {a.mapping!r})")
+        if a.kind == "hid" and a.node is None:
+            self.hid_node()  # the mapping's function must be in the gadget
+
+    def gadget_or_default(self) -> GadgetConfig:
+        """[gadget], or the default gadget when the file has none."""
+        return self.gadget if self.gadget is not None else GadgetConfig()
+
+    def hid_node(self) -> str:
+        """The node the HID sink writes: ``[actuator] node``, or the ``/dev/hidgN`` of the
+        mapping's function in the gadget's function order."""
+        if self.actuator.node is not None:
+            return self.actuator.node
+        from device.actuate import MAPPINGS
+        from device.hid.gadget import gadget_node
+
+        function = MAPPINGS[self.actuator.mapping].function
+        try:
+            return gadget_node(self.gadget_or_default(), function)
+        except ValueError as exc:
+            raise ValueError(f"[actuator] mapping = {self.actuator.mapping!r}: {exc}") from None
 
     def validate(self) -> None:
         """Check a config built in code as loading checks a file (ConfigError otherwise)."""

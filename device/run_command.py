@@ -1,4 +1,5 @@
-"""`pinfactory device run --config device.toml`: build the runtime from the config and run it.
+"""`pinfactory device run --config device.toml`: build the runtime from the config and run it,
+and release every key on the way out, whatever the way.
 
 Also the starter pieces of the device commands: a commented ``device.toml`` (``device_toml``)
 and one frame from any capture source (``open_capture``, ``capture_screenshot``).
@@ -10,13 +11,19 @@ import asyncio
 import functools
 import json
 import logging
+import os
+import signal
 import ssl
+import sys
+import threading
 from collections.abc import Mapping
 from pathlib import Path
+from types import FrameType
 
 from bridge import connect_tcp
-from device.actuate import HidActionSink, make_mapping
-from device.capture.source import FrameSource, NoSignal, parse_mode
+from device.actuate import ActionSink, open_sink
+from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal, open_emulated
+from device.capture.source import open_source as open_capture_source
 from device.config import DeviceConfig, load_device_config
 from device.runtime import DeviceRuntime, Fallback
 from device.systemd import notify
@@ -24,33 +31,37 @@ from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
 
+#: The signals after which `device run` releases every key before it goes: systemctl stop
+#: (SIGTERM), Ctrl-C (SIGINT) and the watchdog (SIGABRT). SIGKILL cannot be caught; the
+#: unit's ExecStopPost (`python3 -m device.hid.release`) writes the zero reports then.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGABRT)
+
 
 def open_source(cfg: DeviceConfig) -> FrameSource:
-    c = cfg.capture
-    if c.source == "images":
-        from device.capture.files import ImageFileSource
-
-        return ImageFileSource(c.paths, fps=c.fps)
-    if c.source == "x11":
-        from device.capture.xdisplay import XDisplaySource
-
-        return XDisplaySource(c.display, fps=c.fps)
-    from device.capture.v4l2 import V4L2Source
-
-    return V4L2Source(c.device, parse_mode(c.mode, "RGB8") if c.mode else None)
+    """The capture plug-in named by ``[capture] source``."""
+    return open_capture_source(cfg.capture)
 
 
-def open_sink(cfg: DeviceConfig):
-    a = cfg.actuator
-    if a.kind == "log":
-        return lambda action: log.info("action %s", action)
-    from device.hid.gadget import HidGadgetWriter, open_node
+def crop_rule(cfg: DeviceConfig):
+    """The crop for a frame of (height, width): ``[capture] crop`` where it fits the frame,
+    else (after a mode change to a smaller size) the whole frame."""
+    window = cfg.capture.crop
 
-    mapping = make_mapping(a.mapping)
-    return HidActionSink(mapping, HidGadgetWriter(mapping.function, open_node(a.node)))
+    def rule(height: int, width: int) -> CropWindow | None:
+        if window is None:
+            return None
+        x, y, w, h = window
+        if x + w <= width and y + h <= height:
+            return CropWindow(x, y, w, h)
+        log.warning("[capture] crop = %s does not fit a %dx%d frame; encoding the whole frame",
+                    window, width, height)
+        return None
+
+    return rule
 
 
 def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
+    """The run loop of a device config: its source, encoder, sink and server."""
     from device.executors import open_bundle_executor
 
     encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor)
@@ -61,34 +72,93 @@ def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
                                 key=cfg.key(), ssl_context=context,
                                 server_hostname=s.server_hostname)
     fallback = Fallback(cfg.control.fallback, noop_action=cfg.control.noop_action)
-    crop = CropWindow(*cfg.capture.crop) if cfg.capture.crop else None
-    return DeviceRuntime(open_source(cfg), encoder, open_sink(cfg), connect,
-                         deadline_s=cfg.control.deadline_ms / 1e3, fallback=fallback, crop=crop)
+    source = open_source(cfg)
+    try:
+        sink = open_sink(cfg)
+    except BaseException:
+        source.close()
+        raise
+    return DeviceRuntime(source, encoder, sink, connect,
+                         deadline_s=cfg.control.deadline_ms / 1e3, fallback=fallback,
+                         crop=crop_rule(cfg))
+
+
+class _Stopped(BaseException):
+    """A stop signal arrived; unwinds the run loop (not an error)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _ReleaseOnSignal:
+    """While installed: a stop signal releases every key at once (even with the event loop
+    busy), then unwinds the loop so the connection closes cleanly."""
+
+    def __init__(self, sink: ActionSink) -> None:
+        self.sink = sink
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> _ReleaseOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.sink.release_all()
+        if self.signum is None:  # a second signal while stopping only releases again
+            self.signum = signum
+            raise _Stopped(signum)
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+
+    def die_as_signalled(self) -> None:
+        """End the process by the signal that stopped it (what systemd and shells expect)."""
+        if self.signum is not None:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            signal.signal(self.signum, signal.SIG_DFL)
+            os.kill(os.getpid(), self.signum)
 
 
 def run_device(config_path: str, decisions: int | None = None) -> int:
+    """`pinfactory device run`: run the loop until ``decisions`` (or the config's) are made or
+    a stop signal; every key is released on every way out, an exception included."""
     cfg = load_device_config(config_path)
     runtime = build_runtime(cfg)
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
 
     async def main() -> None:
         try:
-            await runtime.connect_first(timeout=5.0)
-        except asyncio.TimeoutError:
-            log.warning("policy server not reachable yet; starting on the fallback")
-        notify("READY=1")
-        try:
+            try:
+                await runtime.connect_first(timeout=5.0)
+            except asyncio.TimeoutError:
+                log.warning("policy server not reachable yet; starting on the fallback")
+            notify("READY=1")
             while limit is None or runtime.stats.decisions < limit:
                 await runtime.step()
                 notify("WATCHDOG=1")
         finally:
             await runtime.close()
 
+    stop = _ReleaseOnSignal(runtime.sink)
     try:
-        asyncio.run(main())
-    except KeyboardInterrupt:
-        pass
-    print(json.dumps(runtime.stats.summary()))
+        with stop:
+            try:
+                asyncio.run(main())
+            except (KeyboardInterrupt, _Stopped):
+                pass
+    finally:
+        runtime.sink.release_all()  # also after an exception, and if close never ran
+        runtime.sink.close()
+        runtime.source.close()
+        notify("STOPPING=1")
+    print(json.dumps({**runtime.stats.summary(), "sink": runtime.sink.counters()}))
+    stop.die_as_signalled()
     return 0
 
 
@@ -117,7 +187,8 @@ executor = {encoder_executor}
 # "split" sends feature maps; "server-only" sends raw frames (the baseline).
 # mode = {encoder_mode}
 
-# Where frames come from: "v4l2" (an HDMI/DP-to-CSI bridge or UVC dongle), "x11" or "images".
+# Where frames come from: "v4l2" (an HDMI/DP-to-CSI bridge or UVC dongle), "x11", "files"
+# (image files; "images" is the old name) or "emulated" (a test pattern).
 [capture]
 source = {capture_source}
 {capture_lines}
@@ -133,12 +204,16 @@ source = {capture_source}
 # noop_action = {control_noop_action}
 decisions = {control_decisions}
 
-# Where actions go: "hid" (the USB gadget's report node) or "log" (print them).
+# Where actions go: "hid" (the USB gadget's report node), "can" (frames on the [can] bus)
+# or "log" (print them).
 [actuator]
 kind = {actuator_kind}
 # "keys", "nudge", "absolute" or "chord".
 # mapping = {actuator_mapping}
-# node = {actuator_node}
+# "absolute" only: "click" or "drag" the left button with a third action value.
+# button = {actuator_button}
+# The gadget node is the /dev/hidgN of the mapping's function in [gadget] functions order;
+# set node = "/dev/hidgN" (or an emulated node's path) to write elsewhere.
 
 # The USB gadget's [gadget] table, read by `pinfactory firmware setup`, may share this file;
 # see firmware/device.example.toml.
@@ -167,14 +242,17 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
     capture = tables["capture"]
     if (settings or {}).get("capture", {}).get("paths"):
         capture["source"] = "images"
-    if capture["source"] == "images" and not capture["paths"]:
-        raise ValueError("[capture] source = 'images' needs at least one image path")
+    if capture["source"] in ("files", "images") and not capture["paths"]:
+        raise ValueError(f"[capture] source = {capture['source']!r} needs at least one image "
+                         "path")
     lines = {"v4l2": f"device = {_toml(capture['device'])}\n"
                      "# The mode to ask the device for, WIDTHxHEIGHT@HZ.\n"
                      "# mode = \"1280x720@30\"",
              "x11": f"# The X display to grab.\ndisplay = {_toml(capture['display'])}",
              "images": f"# Image files, played in order, looping.\npaths = "
-                       f"{_toml(capture['paths'])}"}
+                       f"{_toml(capture['paths'])}",
+             "emulated": "# The emulated display, WIDTHxHEIGHT@HZ.\n# mode = \"640x480@60\""}
+    lines["files"] = lines["images"]
     if capture["source"] not in lines:
         raise ValueError(f"[capture] source = {capture['source']!r}: must be one of "
                          f"{', '.join(lines)}")
@@ -187,47 +265,22 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
                               key_file_line=key_file_line, **shown)
 
 
-class _TestPattern:
-    """Colour bars over a grey ramp: what the emulated capture shows with no host attached."""
-
-    BARS = ((192, 192, 192), (192, 192, 0), (0, 192, 192), (0, 192, 0), (192, 0, 192),
-            (192, 0, 0), (0, 0, 192))
-
-    def __init__(self, width: int, height: int) -> None:
-        import numpy as np
-
-        image = np.zeros((height, width, 3), np.uint8)
-        split = height * 3 // 4
-        columns = np.arange(width) * len(self.BARS) // width
-        image[:split] = np.asarray(self.BARS, np.uint8)[columns][None]
-        ramp = (np.arange(width) * 255 // max(width - 1, 1)).astype(np.uint8)
-        image[split:] = ramp[None, :, None]
-        self.image = image
-
-    def __call__(self):
-        return self.image
-
-
 def open_capture(source: str, *, images: list[str] | None = None, display: str = ":0",
                  capture_device: str = "/dev/video0", mode: str | None = None) -> FrameSource:
     """A capture source by name: ``emulated`` (a test pattern), ``files``/``images``, ``x11``
-    or ``v4l2``, as the run loop opens it."""
-    if source == "emulated":
-        from device.capture.source import EmulatedDisplayPort
-
-        display_mode = parse_mode(mode or "640x480@60")
-        return EmulatedDisplayPort(_TestPattern(display_mode.width, display_mode.height),
-                                   display_mode, realtime=False)
-    if source in ("files", "images") and not images:
+    or ``v4l2``, as the run loop opens it (the emulated one without waiting for refreshes)."""
+    if SOURCE_ALIASES.get(source, source) == "files" and not images:
         raise ValueError(f"--source {source} needs image files (--images PATH...)")
-    cfg = DeviceConfig()
-    cfg.capture.source = "images" if source == "files" else source
-    cfg.capture.paths = list(images or [])
-    cfg.capture.display = display
-    cfg.capture.device = capture_device
-    cfg.capture.mode = mode
+    capture = DeviceConfig().capture
+    capture.source = source
+    capture.paths = list(images or [])
+    capture.display = display
+    capture.device = capture_device
+    capture.mode = mode
     try:
-        return open_source(cfg)
+        if source == "emulated":
+            return open_emulated(capture, realtime=False)
+        return open_capture_source(capture)
     except NoSignal as exc:
         raise RuntimeError(str(exc)) from None
 

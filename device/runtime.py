@@ -4,6 +4,10 @@ A decision whose ACTION misses the deadline uses the local fallback and is count
 server is reconnected in the background with exponential backoff while decisions go on with the
 fallback. Every DATA sent is answered by an ACTION or counted as a timeout: nothing is silently
 lost.
+
+A frame whose shape differs from the last one is a capture mode change: the crop is derived
+again for the new size and the encoder's frame stack starts over, so no stacked observation
+mixes frames of two modes.
 """
 
 from __future__ import annotations
@@ -19,12 +23,14 @@ from typing import Any
 import numpy as np
 
 from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
+from device.actuate import ActionSink, as_sink
 from device.capture.source import FrameSource, NoSignal
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
 
 Connector = Callable[[], Awaitable[Any]]
+CropRule = Callable[[int, int], "CropWindow | None"]
 
 
 @dataclass
@@ -60,6 +66,7 @@ class RunStats:
     disconnected: int = 0
     no_signal: int = 0
     reconnects: int = 0
+    mode_changes: int = 0
     bytes_sent: int = 0
     latency_ms: list[float] = field(default_factory=list)
     encode_ms: list[float] = field(default_factory=list)
@@ -71,7 +78,7 @@ class RunStats:
         return {
             "decisions": self.decisions, "actions": self.actions, "timeouts": self.timeouts,
             "disconnected": self.disconnected, "no_signal": self.no_signal,
-            "reconnects": self.reconnects,
+            "reconnects": self.reconnects, "mode_changes": self.mode_changes,
             "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
             "latency_ms_p50": pct(self.latency_ms, 50), "latency_ms_p95": pct(self.latency_ms, 95),
             "encode_ms_median": statistics.median(self.encode_ms) if self.encode_ms else None,
@@ -82,23 +89,28 @@ class DeviceRuntime:
     """One device: a frame source, an encoder (None in server-only mode) and an action sink.
 
     `connect` opens a bridge connection (e.g. `functools.partial(bridge.connect_tcp, ...)`).
+    `sink` is an :class:`~device.actuate.ActionSink` (a plain callable is wrapped in one).
+    `crop` is a window, or a function of the frame's (height, width) giving one (or None for
+    the whole frame): it is called again whenever the frame size changes.
     """
 
     def __init__(self, source: FrameSource, encoder: Any | None,
-                 sink: Callable[[Any], None], connect: Connector, *,
+                 sink: ActionSink | Callable[[Any], Any], connect: Connector, *,
                  deadline_s: float = 0.1, fallback: Fallback | None = None,
-                 crop: CropWindow | None = None, stream_id: int = 0,
+                 crop: CropWindow | CropRule | None = None, stream_id: int = 0,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
                  on_decision: Callable[[dict], None] | None = None) -> None:
         if deadline_s <= 0:
             raise ValueError(f"deadline_s = {deadline_s}: must be > 0")
         self.source = source
         self.encoder = encoder
-        self.sink = sink
+        self.sink = as_sink(sink)
         self.connect = connect
         self.deadline_s = deadline_s
         self.fallback = fallback or Fallback()
-        self.crop = crop
+        self._crop_rule = crop if callable(crop) else None
+        self.crop: CropWindow | None = None if callable(crop) else crop
+        self._frame_shape: tuple[int, ...] | None = None
         self.stream_id = stream_id
         self.backoff = (backoff_initial_s, backoff_max_s)
         self.on_decision = on_decision
@@ -158,6 +170,7 @@ class DeviceRuntime:
             log.debug("%s", exc)
             return None
         t0 = time.perf_counter()
+        self._follow_mode(frame.pixels.shape)
         body, features = self._observation(frame.pixels)
         t_encoded = time.perf_counter()
         self._ensure_connection()
@@ -187,7 +200,7 @@ class DeviceRuntime:
                 record["outcome"] = "disconnected"
         if action is None:
             action = self.fallback.action(self._last_action, features)
-        self.sink(action)
+        self.sink.send(action)
         self._last_action = action
         t_done = time.perf_counter()
         self.stats.encode_ms.append((t_encoded - t0) * 1e3)
@@ -196,6 +209,20 @@ class DeviceRuntime:
         if self.on_decision:
             self.on_decision(record)
         return record
+
+    def _follow_mode(self, shape: tuple[int, ...]) -> None:
+        if shape == self._frame_shape:
+            return
+        if self._frame_shape is not None:
+            self.stats.mode_changes += 1
+            log.info("capture mode changed: %dx%d -> %dx%d", self._frame_shape[1],
+                     self._frame_shape[0], shape[1], shape[0])
+            reset = getattr(self.encoder, "reset", None)
+            if reset is not None:
+                reset()
+        self._frame_shape = shape
+        if self._crop_rule is not None:
+            self.crop = self._crop_rule(shape[0], shape[1])
 
     async def run(self, decisions: int | None = None,
                   until: Callable[[], bool] | None = None) -> RunStats:
@@ -207,10 +234,10 @@ class DeviceRuntime:
         return self.stats
 
     async def close(self) -> None:
+        """Release everything the sink holds, close the connection, then the sink."""
         if self._reconnect_task and not self._reconnect_task.done():
             self._reconnect_task.cancel()
+        self.sink.release_all()  # first: whatever happens to the connection, nothing stays held
         if self._conn is not None and not self._conn.closed:
             await self._conn.close("device stopping")
-        close = getattr(self.sink, "close", None)
-        if close:
-            close()
+        self.sink.close()

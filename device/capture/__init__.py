@@ -1,17 +1,21 @@
 """Frame sources: what the device sees of the host's screen.
 
 `EmulatedDisplayPort` stands in for the USB-C DisplayPort capture path in CI; file, X display
-and V4L2 sources read real pixels.
+and V4L2 sources read real pixels. Each is a `FrameSource` plug-in, opened by its
+``[capture] source`` name from `SOURCES` (`open_source`; `register_source` adds one).
 """
 
+from device.capture.emulated import EmulatedDisplayPort, SourceChange
 from device.capture.source import (
+    SOURCES,
     CapturedFrame,
     DisplayMode,
-    EmulatedDisplayPort,
     FrameSource,
     NoSignal,
+    open_source,
     parse_mode,
+    register_source,
 )
 
-__all__ = ["CapturedFrame", "DisplayMode", "EmulatedDisplayPort", "FrameSource", "NoSignal",
-           "parse_mode"]
+__all__ = ["SOURCES", "CapturedFrame", "DisplayMode", "EmulatedDisplayPort", "FrameSource",
+           "NoSignal", "SourceChange", "open_source", "parse_mode", "register_source"]

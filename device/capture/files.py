@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,14 @@ class ImageFileSource(FrameSource):
         self.realtime = realtime
         self._i = 0
         self._t0 = time.monotonic()
+
+    @classmethod
+    def from_config(cls, section: Any) -> ImageFileSource:
+        """The ``files`` plug-in: ``[capture] paths`` at ``fps``, looping."""
+        if not section.paths:
+            raise ValueError(f"[capture] source = {section.source!r} needs paths = [...], "
+                             "at least one image file")
+        return cls(section.paths, fps=section.fps)
 
     async def next_frame(self) -> CapturedFrame:
         if self._i >= len(self.frames) and not self.loop:

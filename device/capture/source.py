@@ -8,11 +8,9 @@ cable that is unplugged (or a host that blanks its output) gives `NoSignal` unti
 
 from __future__ import annotations
 
-import asyncio
 import re
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -73,7 +71,13 @@ class NoSignal(Exception):
 
 
 class FrameSource:
-    """What the run loop reads frames from."""
+    """What the run loop reads frames from.
+
+    A source reports a mode change (a new resolution, as V4L2's source-change event) simply by
+    delivering frames of the new shape: the run loop compares each frame's shape with the
+    last and, on a change, re-derives its crop and resets the encoder's frame stack. A source
+    needs nothing more than honest frame sizes for that.
+    """
 
     mode: DisplayMode
 
@@ -85,97 +89,64 @@ class FrameSource:
         pass
 
 
-@dataclass
-class CaptureStats:
-    frames: int = 0
-    dropped: int = 0
-    no_signal: int = 0
+#: ``[capture] source`` -> ``"module:factory"``; the factory takes the [capture] table
+#: (``device.config.CaptureSection``) and returns a FrameSource. Imported only when chosen,
+#: so a source's library (linuxpy, an X client) is needed only where it is used.
+SOURCES: dict[str, str] = {
+    "emulated": "device.capture.source:open_emulated",
+    "v4l2": "device.capture.v4l2:V4L2Source.from_config",
+    "x11": "device.capture.xdisplay:XDisplaySource.from_config",
+    "files": "device.capture.files:ImageFileSource.from_config",
+}
+#: Old names kept working: ``"images"`` is ``"files"``.
+SOURCE_ALIASES = {"images": "files"}
 
 
-@dataclass
-class EmulatedDisplayPort(FrameSource):
-    """Emulated USB-C DisplayPort capture of a host whose screen is drawn by `render`.
+def register_source(name: str, target: str) -> None:
+    """Add (or replace) the capture plug-in ``name``: ``target`` is ``"module:factory"``
+    (``"module:Class.from_config"`` names a classmethod)."""
+    SOURCES[name] = target
 
-    `render()` returns the host window's pixels (H, W, 3|4) uint8; it is placed at `window_at`
-    (x, y) on the mode's desktop. With `realtime`, `next_frame` waits for the next refresh and
-    counts the refreshes the consumer missed as dropped; without it every call returns the next
-    frame at once (for training-speed emulation). `drop_probability` drops frames on the link
-    at random (seeded), as a marginal cable or capture bridge does.
-    """
 
-    render: Callable[[], np.ndarray]
-    mode: DisplayMode = field(default_factory=lambda: DisplayMode(1920, 1080, 60.0))
-    window_at: tuple[int, int] = (0, 0)
-    realtime: bool = True
-    drop_probability: float = 0.0
-    seed: int = 0
-    stats: CaptureStats = field(default_factory=CaptureStats)
+def open_source(section: Any) -> FrameSource:
+    """The source named by ``section.source`` (a ``[capture]`` table), opened."""
+    import importlib
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.drop_probability < 1.0:
-            raise ValueError(f"drop_probability = {self.drop_probability}: must be in [0, 1)")
-        self._rng = np.random.default_rng(self.seed)
-        self._plugged = True
-        self._t0 = time.monotonic()
-        self._next_index = 0
-        self._desktop = np.zeros((self.mode.height, self.mode.width, self.mode.channels),
-                                 np.uint8)
-        if self.mode.channels == 4:
-            self._desktop[..., 3] = 255
+    name = SOURCE_ALIASES.get(section.source, section.source)
+    if name not in SOURCES:
+        raise ValueError(f"[capture] source = {section.source!r}: must be one of "
+                         f"{', '.join(SOURCES)}")
+    module, _, attr = SOURCES[name].partition(":")
+    factory: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        factory = getattr(factory, part)
+    return factory(section)
 
-    def unplug(self) -> None:
-        """Hot-unplug: no signal until `plug`."""
-        self._plugged = False
 
-    def plug(self) -> None:
-        """Hot-plug: the frame clock restarts, as a sink re-trains the link."""
-        self._plugged = True
-        self._t0 = time.monotonic()
-        self._next_index = 0
+class TestPattern:
+    """Colour bars over a grey ramp: what the emulated capture shows with no host attached."""
 
-    @property
-    def plugged(self) -> bool:
-        return self._plugged
+    __test__ = False  # not a pytest test class
+    BARS = ((192, 192, 192), (192, 192, 0), (0, 192, 192), (0, 192, 0), (192, 0, 192),
+            (192, 0, 0), (0, 0, 192))
 
-    def window_crop(self, height: int, width: int):
-        """The crop window covering the host window (for the preprocess pass)."""
-        from shaders.preprocess import CropWindow
+    def __init__(self, width: int, height: int) -> None:
+        image = np.zeros((height, width, 3), np.uint8)
+        split = height * 3 // 4
+        columns = np.arange(width) * len(self.BARS) // width
+        image[:split] = np.asarray(self.BARS, np.uint8)[columns][None]
+        ramp = (np.arange(width) * 255 // max(width - 1, 1)).astype(np.uint8)
+        image[split:] = ramp[None, :, None]
+        self.image = image
 
-        return CropWindow(self.window_at[0], self.window_at[1], width, height)
+    def __call__(self) -> np.ndarray:
+        return self.image
 
-    async def next_frame(self) -> CapturedFrame:
-        if not self._plugged:
-            self.stats.no_signal += 1
-            await asyncio.sleep(self.mode.period_s)
-            raise NoSignal(f"no signal on the emulated DisplayPort input ({self.mode})")
-        while True:
-            index = self._next_index
-            if self.realtime:
-                due = self._t0 + index * self.mode.period_s
-                now = time.monotonic()
-                if now < due:
-                    await asyncio.sleep(due - now)
-                else:
-                    late = int((now - due) / self.mode.period_s)
-                    if late:  # refreshes that went by while the consumer was busy
-                        self.stats.dropped += late
-                        index += late
-            self._next_index = index + 1
-            if self.drop_probability and self._rng.random() < self.drop_probability:
-                self.stats.dropped += 1
-                continue
-            self.stats.frames += 1
-            return CapturedFrame(self._compose(), index, time.monotonic())
 
-    def _compose(self) -> np.ndarray:
-        window = np.asarray(self.render())
-        if window.dtype != np.uint8 or window.ndim != 3 or window.shape[2] not in (3, 4):
-            raise ValueError(f"render(): expected uint8 (H, W, 3|4), got {window.dtype} "
-                             f"{window.shape}")
-        x, y = self.window_at
-        h = min(window.shape[0], self.mode.height - y)
-        w = min(window.shape[1], self.mode.width - x)
-        if h <= 0 or w <= 0:
-            raise ValueError(f"window_at = {self.window_at}: outside the {self.mode} desktop")
-        self._desktop[y:y + h, x:x + w, :3] = window[:h, :w, :3]
-        return self._desktop
+def open_emulated(section: Any, realtime: bool = True) -> FrameSource:
+    """The ``emulated`` source: the test pattern at ``section.mode`` (default 640x480@60),
+    delivered at the mode's refresh rate."""
+    from device.capture.emulated import EmulatedDisplayPort
+
+    mode = parse_mode(section.mode or "640x480@60")
+    return EmulatedDisplayPort(TestPattern(mode.width, mode.height), mode, realtime=realtime)

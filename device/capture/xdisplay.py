@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +20,11 @@ class XDisplaySource(FrameSource):
         self.mode = DisplayMode(first.shape[1], first.shape[0], fps)
         self._i = 0
         self._t0 = time.monotonic()
+
+    @classmethod
+    def from_config(cls, section: Any) -> XDisplaySource:
+        """The ``x11`` plug-in: ``[capture] display`` at ``fps``."""
+        return cls(section.display, fps=section.fps)
 
     def _grab(self) -> np.ndarray:
         from PIL import ImageGrab

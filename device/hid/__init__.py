@@ -5,7 +5,7 @@ in ``device.usb`` and ``firmware`` reads it.
 """
 
 from device.hid.descriptors import ABS_MOUSE, HID_FUNCTIONS, KEYBOARD, REL_MOUSE, HidFunction
-from device.hid.gadget import HidGadgetWriter, LinkState, SendResult, open_node
+from device.hid.gadget import HidGadgetWriter, LinkState, SendResult, gadget_node, open_node
 from device.hid.host import EmulatedHost
 from device.hid.mapping import AbsolutePointerMapping, KeyChordMapping, RelativeNudgeMapping
 from device.hid.reports import AbsMouseReport, KeyboardLeds, KeyboardReport, RelMouseReport
@@ -27,5 +27,6 @@ __all__ = [
     "RelMouseReport",
     "RelativeNudgeMapping",
     "SendResult",
+    "gadget_node",
     "open_node",
 ]

@@ -5,21 +5,33 @@ endpoint since the last report; the writer retries a bounded number of times wit
 backoff and then counts the report as dropped. ``ESHUTDOWN`` (what f_hid returns once the
 host has gone), ``EPIPE``, ``ENODEV`` and ``ENXIO`` mean unplugged: the writer closes the node,
 moves to :attr:`LinkState.DISCONNECTED` and tells the listener; later sends try to reopen at
-most once per ``reopen_interval_s``. On close the writer sends a release-all report.
+most once per ``reopen_interval_s``. :meth:`HidGadgetWriter.release_all` (and close) sends the
+release report of whatever is held.
+
+A function with an OUT report (the keyboard's LEDs) is opened read-write when its node is a
+character device (the real ``/dev/hidgN``, or a pty standing in for one); the host's LED
+report is read without blocking each time :attr:`HidGadgetWriter.leds` is asked for.
+
+Which node belongs to which function is read from the gadget config (:func:`gadget_node`):
+configfs creates ``hid.usb0``, ``hid.usb1``, ... in the order of ``[gadget] functions``, and
+f_hid numbers their nodes ``/dev/hidg0``, ``/dev/hidg1``, ... in that order.
 """
 
 from __future__ import annotations
 
 import errno
+import fcntl
 import logging
 import os
+import stat
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
-from device.hid.descriptors import HidFunction
-from device.hid.reports import Report
+from device.hid.descriptors import ABS_AXIS_MAX, ABS_MOUSE, HidFunction
+from device.hid.reports import REPORT_TYPES, AbsMouseReport, KeyboardLeds, Report
 
 log = logging.getLogger(__name__)
 
@@ -49,9 +61,36 @@ class WriterStats:
     not_sent_disconnected: int = 0
 
 
-def open_node(path: str | os.PathLike[str]) -> Callable[[], int]:
-    """An opener for a hidg node (or any writable path): ``O_WRONLY | O_NONBLOCK``."""
-    return lambda: os.open(path, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+def open_node(path: str | os.PathLike[str], read: bool = False) -> Callable[[], int]:
+    """An opener for a hidg node (or any writable path), non-blocking. With ``read`` a
+    character device is opened ``O_RDWR`` (to read OUT reports); anything else, such as the
+    FIFO of an emulated node, ``O_WRONLY``."""
+
+    def opener() -> int:
+        mode = os.O_WRONLY
+        if read and stat.S_ISCHR(os.stat(path).st_mode):
+            mode = os.O_RDWR
+        return os.open(path, mode | os.O_NONBLOCK | os.O_CLOEXEC)
+
+    return opener
+
+
+def gadget_node(gadget: Any, function: HidFunction, dev: str = "/dev") -> str:
+    """The ``/dev/hidgN`` node of ``function`` in a :class:`~device.usb.identity.GadgetConfig`
+    (N is its place among the config's HID functions); ValueError if the gadget lacks it."""
+    for i, (_, f) in enumerate(gadget.hid_functions):
+        if f == function:
+            return f"{dev}/hidg{i}"
+    listed = ", ".join(gadget.functions)
+    raise ValueError(f"the {function.name} function is not in [gadget] functions ({listed})")
+
+
+def released_report(function: HidFunction) -> Report:
+    """The report that holds nothing down, for a function whose last report is unknown: the
+    absolute pointer is parked at the centre of the screen."""
+    if function == ABS_MOUSE:
+        return AbsMouseReport(x=ABS_AXIS_MAX // 2, y=ABS_AXIS_MAX // 2)
+    return REPORT_TYPES[function.name]()
 
 
 class HidGadgetWriter:
@@ -88,6 +127,8 @@ class HidGadgetWriter:
         self._last_open_try = -float("inf")
         self._last: Report | None = None
         self._ever_connected = False
+        self._readable = False
+        self._leds: KeyboardLeds | None = None
 
     @property
     def state(self) -> LinkState:
@@ -108,6 +149,7 @@ class HidGadgetWriter:
         if self._ever_connected:
             self.stats.reconnects += 1
         self._ever_connected = True
+        self._readable = fcntl.fcntl(self._fd, fcntl.F_GETFL) & os.O_ACCMODE == os.O_RDWR
         self._last = None  # a re-enumerated host starts with nothing held
         self._notify(LinkState.CONNECTED)
         return True
@@ -126,12 +168,49 @@ class HidGadgetWriter:
             self._last = report
         return result
 
+    @property
+    def leds(self) -> KeyboardLeds | None:
+        """The host's last OUT report (keyboard LEDs), read now without blocking; None until
+        the host has sent one, or when the node is not open read-write."""
+        if self._fd is None or not self._readable or not self.function.output_report_length:
+            return self._leds
+        size = self.function.output_report_length
+        while True:
+            try:
+                data = os.read(self._fd, size)
+            except BlockingIOError:
+                break
+            except OSError as e:
+                if e.errno not in UNPLUGGED_ERRNOS | {errno.EIO}:
+                    raise
+                break
+            if len(data) != size:
+                break
+            self._leds = KeyboardLeds.from_bytes(data)
+        return self._leds
+
+    def release_all(self, force: bool = False) -> SendResult | None:
+        """Send the report that holds nothing down if anything may be held; ``force`` sends
+        it even when this writer has sent nothing (after a process that was killed). Returns
+        the send's result, or None when there was nothing to release."""
+        if force and self._last is None:
+            if self._fd is None and not self.open():
+                return SendResult.DISCONNECTED
+            self._last = released_report(self.function)
+            return self._write(self._last.to_bytes())
+        if self._fd is None or self._last is None:
+            return None
+        released = self._last.released()
+        if released == self._last:
+            return None
+        result = self._write(released.to_bytes())
+        if result is SendResult.SENT:
+            self._last = released
+        return result
+
     def close(self) -> None:
         """Send release-all (best effort) and close the node."""
-        if self._fd is not None and self._last is not None:
-            released = self._last.released()
-            if released != self._last:
-                self._write(released.to_bytes())
+        self.release_all()
         self._last = None
         self._close_fd()
 

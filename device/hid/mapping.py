@@ -5,7 +5,9 @@ Actions arrive as Python or numpy scalars/arrays; anything out of range or of th
 raises ValueError naming the field, the value and the allowed range.
 
 Key codes are Keyboard/Keypad page (0x07) usages from the HID Usage Tables 1.12, section 10:
-Right 0x4F, Left 0x50, Down 0x51, Up 0x52, ``a`` 0x04, ``b`` 0x05.
+Right 0x4F, Left 0x50, Down 0x51, Up 0x52, ``a`` 0x04, ``b`` 0x05. A mapping's keys are checked
+when it is built (:func:`check_keys`): each a key usage 0x04..0x65, none twice, no modifier
+usage (0xE0..0xE7 are bits of the modifier byte, not key slots).
 """
 
 from __future__ import annotations
@@ -16,12 +18,48 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from device.hid.descriptors import ABS_AXIS_MAX, ABS_MOUSE, KEYBOARD, REL_AXIS_MAX, REL_MOUSE
-from device.hid.reports import AbsMouseReport, KeyboardReport, RelMouseReport, check_int
+from device.hid.descriptors import (
+    ABS_AXIS_MAX,
+    ABS_MOUSE,
+    KEYBOARD,
+    KEYCODE_MAX,
+    REL_AXIS_MAX,
+    REL_MOUSE,
+)
+from device.hid.reports import (
+    FIRST_KEYCODE,
+    AbsMouseReport,
+    KeyboardReport,
+    RelMouseReport,
+    check_int,
+)
 
 KEY_A, KEY_B = 0x04, 0x05
 KEY_RIGHT, KEY_LEFT, KEY_DOWN, KEY_UP = 0x4F, 0x50, 0x51, 0x52
 BUTTON_LEFT = 0x01
+MODIFIER_FIRST, MODIFIER_LAST = 0xE0, 0xE7
+POINTER_BUTTONS = ("none", "click", "drag")
+
+
+def check_keys(mapping: str, keys: Sequence[tuple[str, object]]) -> None:
+    """Refuse, with one line naming the mapping, the key and the rule, a key that is a
+    modifier usage, not a key usage, or given twice. ``keys`` is (field, usage) pairs."""
+    seen: dict[int, str] = {}
+    for field, k in keys:
+        if isinstance(k, bool) or not isinstance(k, int):
+            raise ValueError(f"mapping {mapping!r}: {field} = {k!r} is not an integer key usage")
+        if MODIFIER_FIRST <= k <= MODIFIER_LAST:
+            raise ValueError(
+                f"mapping {mapping!r}: {field} = 0x{k:02X} is a modifier usage "
+                f"(0x{MODIFIER_FIRST:02X}..0x{MODIFIER_LAST:02X}); key slots take key usages "
+                f"0x{FIRST_KEYCODE:02X}..0x{KEYCODE_MAX:02X}")
+        if not FIRST_KEYCODE <= k <= KEYCODE_MAX:
+            raise ValueError(f"mapping {mapping!r}: {field} = 0x{k:02X} is not a key usage "
+                             f"(0x{FIRST_KEYCODE:02X}..0x{KEYCODE_MAX:02X})")
+        if k in seen:
+            raise ValueError(f"mapping {mapping!r}: {field} = 0x{k:02X} repeats {seen[k]}; "
+                             "each key may appear once")
+        seen[k] = field
 
 
 def _scalar(field: str, action: object, n: int) -> int:
@@ -43,6 +81,7 @@ class RelativeNudgeMapping:
 
     step: int = 10
 
+    name = "nudge"
     function = REL_MOUSE
     n = 6
     NAMES = ("none", "up", "down", "left", "right", "click")
@@ -68,13 +107,13 @@ class DiscreteKeyMapping:
 
     keys: tuple[int, ...] = (KEY_LEFT, KEY_RIGHT)
 
+    name = "keys"
     function = KEYBOARD
 
     def __post_init__(self) -> None:
         if not self.keys:
-            raise ValueError("keys: a discrete key mapping needs at least one key")
-        for i, k in enumerate(self.keys):
-            check_int(f"keys[{i}]", k, 0x04, 0xE7)
+            raise ValueError(f"mapping {self.name!r}: keys is empty; it needs at least one key")
+        check_keys(self.name, [(f"keys[{i}]", k) for i, k in enumerate(self.keys)])
 
     @property
     def n(self) -> int:
@@ -90,30 +129,47 @@ class AbsolutePointerMapping:
     """Box(low, high, shape=(2,)) -> absolute pointer position; ``low`` is -1.0 or 0.0.
 
     The ends of the box map to 0 and ABS_AXIS_MAX, rounding to the nearest logical unit.
+    ``button`` adds a third action value for the left button: ``"click"`` clicks (move, press,
+    release) where it is above the middle of the box; ``"drag"`` holds the button down while
+    it is above the middle, so the pointer drags until a step lets it go.
     """
 
     low: float = -1.0
     high: float = 1.0
+    button: str = "none"
 
+    name = "absolute"
     function = ABS_MOUSE
-    shape = (2,)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.low) and math.isfinite(self.high) and self.low < self.high):
             raise ValueError(
                 f"box bounds low={self.low}, high={self.high} must be finite with low<high"
             )
+        if self.button not in POINTER_BUTTONS:
+            raise ValueError(f"mapping 'absolute': button = {self.button!r}: must be one of "
+                             f"{', '.join(POINTER_BUTTONS)}")
+
+    @property
+    def shape(self) -> tuple[int]:
+        return (2,) if self.button == "none" else (3,)
 
     def __call__(self, action: object) -> list[AbsMouseReport]:
         arr = np.asarray(action, dtype=np.float64)
         if arr.shape != self.shape:
             raise ValueError(f"action has shape {arr.shape}, expected {self.shape}")
-        coords = []
-        for name, v in zip(("x", "y"), arr.tolist(), strict=True):
+        values = []
+        for name, v in zip(("x", "y", "button"), arr.tolist(), strict=False):
             if not (self.low <= v <= self.high):  # also rejects NaN
                 raise ValueError(f"action {name}={v} out of range {self.low}..{self.high}")
-            coords.append(round((v - self.low) / (self.high - self.low) * ABS_AXIS_MAX))
-        return [AbsMouseReport(x=coords[0], y=coords[1])]
+            values.append(v)
+        x, y = (round((v - self.low) / (self.high - self.low) * ABS_AXIS_MAX)
+                for v in values[:2])
+        pressed = len(values) == 3 and values[2] > (self.low + self.high) / 2
+        if self.button == "click" and pressed:
+            return [AbsMouseReport(x=x, y=y), AbsMouseReport(BUTTON_LEFT, x, y),
+                    AbsMouseReport(x=x, y=y)]
+        return [AbsMouseReport(BUTTON_LEFT if pressed else 0, x, y)]
 
 
 @dataclass(frozen=True)
@@ -127,10 +183,15 @@ class KeyChordMapping:
     key_a: int = KEY_A
     key_b: int = KEY_B
 
+    name = "chord"
     function = KEYBOARD
     nvec = (5, 2, 2)
     FIELDS = ("arrow", "key_a", "key_b")
     ARROWS = (0, KEY_UP, KEY_DOWN, KEY_LEFT, KEY_RIGHT)
+
+    def __post_init__(self) -> None:
+        arrows = [(f"arrow {i}", k) for i, k in enumerate(self.ARROWS) if k]
+        check_keys(self.name, [*arrows, ("key_a", self.key_a), ("key_b", self.key_b)])
 
     def __call__(self, action: Sequence[int] | np.ndarray) -> list[KeyboardReport]:
         arr = np.asarray(action)

@@ -60,7 +60,11 @@ def _check_length(function: HidFunction, data: bytes) -> None:
 
 @dataclass(frozen=True)
 class KeyboardReport:
-    """Boot keyboard input report: modifier bits (0xE0..0xE7 as bits 0..7) and up to 6 keys."""
+    """Boot keyboard input report: modifier bits (0xE0..0xE7 as bits 0..7) and up to 6 keys.
+
+    More than six keys down is the ErrorRollOver report (usage 0x01 in every slot, modifiers
+    kept), as a boot keyboard reports it; the host then keeps its previous keys.
+    """
 
     modifiers: int = 0
     keys: tuple[int, ...] = ()
@@ -70,12 +74,12 @@ class KeyboardReport:
     def __post_init__(self) -> None:
         check_int("modifiers", self.modifiers, 0, 0xFF)
         keys = tuple(self.keys)
-        if len(keys) > KEYBOARD_ROLLOVER:
-            raise ValueError(f"keys has {len(keys)} entries, range 0..{KEYBOARD_ROLLOVER}")
         if keys != (ERROR_ROLLOVER,) * KEYBOARD_ROLLOVER:
             for i, k in enumerate(keys):
                 # 0x01..0x03 are error codes, not keys; 0x01 only as the all-slots rollover.
                 check_int(f"keys[{i}]", k, FIRST_KEYCODE, KEYCODE_MAX)
+        if len(keys) > KEYBOARD_ROLLOVER:
+            keys = (ERROR_ROLLOVER,) * KEYBOARD_ROLLOVER
         object.__setattr__(self, "keys", tuple(int(k) for k in keys))
 
     def to_bytes(self) -> bytes:

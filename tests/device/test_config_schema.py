@@ -55,7 +55,8 @@ def write(tmp_path, text, name="device.toml"):
      r"\[capture\] crop = \[0, 0, 10\]: expected a list of 4 integers, each an integer >= 0$"),
     ('[capture]\npaths = ["a.png", 3]', r"\[capture\] paths\[1\] = 3: expected a non-empty "
                                         r"string$"),
-    ('[actuator]\nkind = "can"', r"\[actuator\] kind = 'can': expected one of 'hid', 'log'$"),
+    ('[actuator]\nkind = "serial"',
+     r"\[actuator\] kind = 'serial': expected one of 'hid', 'can', 'log'$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
                            r"key_file, tls, server_hostname$"),
     ("server = 5", r"\[server\] = 5: expected a table$"),

@@ -18,16 +18,17 @@ from trainer.cli import main
 
 
 class ServerThread:
-    """A bridge server on its own event loop thread, answering every DATA with action 1."""
+    """A bridge server on its own event loop thread, answering every DATA with
+    ``answer(seq)`` (default: action 1) and recording each body's shape."""
 
-    def __init__(self) -> None:
+    def __init__(self, answer=lambda seq: 1) -> None:
         self.loop = asyncio.new_event_loop()
         self.shapes: list[tuple] = []
         started = threading.Event()
 
         def handler(session, data):
             self.shapes.append(tuple(data.body.data.shape))
-            return 1
+            return answer(data.seq)
 
         async def start():
             self.server = await serve_tcp("127.0.0.1", 0, handler, keys=None)
@@ -98,3 +99,48 @@ def test_bad_device_configs_name_the_field(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         load_device_config(path)
+
+
+class _ModeSwitch:
+    """A capture plug-in whose host switches from 32x24 to 64x48 after three frames."""
+
+    def __init__(self, section):
+        self.i = 0
+
+    async def next_frame(self):
+        from device.capture.source import CapturedFrame
+
+        h, w = (24, 32) if self.i < 3 else (48, 64)
+        self.i += 1
+        return CapturedFrame(np.full((h, w, 4), self.i, np.uint8), self.i - 1, 0.0)
+
+    def close(self):
+        pass
+
+
+def test_device_run_follows_a_capture_mode_change(tmp_path, monkeypatch, capsys):
+    from device.capture import source as capture
+
+    monkeypatch.setattr(capture, "SOURCES", {**capture.SOURCES,
+                                             "x11": "tests.device.test_run_command:_ModeSwitch"})
+    server = ServerThread()
+    try:
+        (tmp_path / "device.toml").write_text(f"""
+[server]
+port = {server.port}
+[encoder]
+mode = "server-only"
+[capture]
+source = "x11"
+crop = [0, 0, 48, 40]
+[actuator]
+kind = "log"
+""")
+        assert main(["device", "run", "--config", str(tmp_path / "device.toml"),
+                     "--decisions", "6"]) == 0
+    finally:
+        server.stop()
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["mode_changes"] == 1
+    # the window does not fit the first mode (whole frame), and is the crop again in the second
+    assert server.shapes == [(24, 32, 4)] * 3 + [(40, 48, 4)] * 3

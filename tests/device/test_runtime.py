@@ -96,3 +96,65 @@ def test_no_signal_pauses_decisions_without_losing_any():
 
     stats = asyncio.run(main())
     assert stats.no_signal == 1 and stats.decisions == 4 and accounted(stats)
+
+
+class _Resizing:
+    """A capture whose host switches mode after `switch_after` frames (the frames change
+    size, as a V4L2 source reports a new resolution)."""
+
+    def __init__(self, switch_after):
+        self.switch_after = switch_after
+        self.i = 0
+
+    async def next_frame(self):
+        from device.capture.source import CapturedFrame
+
+        h, w = (48, 64) if self.i < self.switch_after else (96, 128)
+        rng = np.random.default_rng(self.i)
+        self.i += 1
+        return CapturedFrame(rng.integers(0, 256, (h, w, 4), np.uint8), self.i - 1, 0.0)
+
+    def close(self):
+        pass
+
+
+def test_a_mode_change_rederives_the_crop_and_restarts_the_frame_stack():
+    from shaders.preprocess import CropWindow
+
+    spec = get_preset("miniconv-4")
+    weights = random_weights(spec, np.random.default_rng(0))
+    sent = []
+    crops = []
+
+    async def handler(session, data):
+        sent.append(np.array(data.body.data))
+        return 0
+
+    def rule(height, width):
+        crops.append((height, width))
+        return CropWindow(0, 0, width // 2, height // 2)
+
+    async def main():
+        srv = await serve_tcp("127.0.0.1", 0, handler, keys=None)
+        connect = functools.partial(connect_tcp, "127.0.0.1", srv.port, device_id="dev",
+                                    key=None, timeout=1)
+        rt = DeviceRuntime(_Resizing(3), NumpyExecutor(spec, weights), lambda a: None, connect,
+                           deadline_s=1.0, crop=rule)
+        await rt.connect_first()
+        await rt.run(5)
+        await rt.close()
+        srv.close()
+        return rt
+
+    rt = asyncio.run(main())
+    assert rt.stats.mode_changes == 1 and crops == [(48, 64), (96, 128)]
+    assert rt.crop == CropWindow(0, 0, 64, 48)
+    # frame 3 is the first of the new mode: encoded as if the stack had just been started
+    fresh = NumpyExecutor(spec, weights)
+    src = _Resizing(3)
+    frames = [asyncio.run(src.next_frame()).pixels for _ in range(4)]
+    np.testing.assert_array_equal(sent[3], fresh.push_frame(frames[3], CropWindow(0, 0, 64, 48)))
+    stale = NumpyExecutor(spec, weights)
+    for f in frames[:3]:
+        stale.push_frame(f, CropWindow(0, 0, 32, 24))
+    assert not np.array_equal(sent[3], stale.push_frame(frames[3], CropWindow(0, 0, 64, 48)))

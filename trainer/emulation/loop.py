@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from bridge import KeyStore, connect_tcp, generate_key
-from device.capture.source import DisplayMode, EmulatedDisplayPort
+from device.capture import DisplayMode, EmulatedDisplayPort
 from device.hid.descriptors import KEYBOARD
 from device.hid.gadget import HidGadgetWriter, open_node
 from device.hid.mapping import DiscreteKeyMapping

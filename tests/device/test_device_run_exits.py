@@ -1,0 +1,140 @@
+"""`pinfactory device run` as a real process holding keys on an emulated /dev/hidg0: after every
+kind of exit (SIGTERM, SIGINT, SIGABRT, an unhandled exception, and SIGKILL followed by the
+unit's ExecStopPost) the emulated host sees every key up."""
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from device.hid.descriptors import KEYBOARD
+from device.hid.emulated import EmulatedGadgetEndpoint
+from device.hid.host import EmulatedHost
+from device.hid.mapping import KEY_A, KEY_B, KEY_UP
+from tests.device.test_run_command import ServerThread
+
+HELD = {KEY_UP, KEY_A, KEY_B}
+UNIT = Path(__file__).parents[2] / "firmware/systemd/pinfactory-device.service"
+BAD_AFTER = 40  # the exception case: the server's 40th action is out of the mapping's range
+
+
+def _config(tmp_path, port, node):
+    path = tmp_path / "device.toml"
+    path.write_text(f"""
+[server]
+port = {port}
+[encoder]
+mode = "server-only"
+[capture]
+source = "emulated"
+mode = "32x24@100"
+[control]
+deadline_ms = 2000
+[actuator]
+kind = "hid"
+mapping = "chord"
+node = "{node}"
+""")
+    return path
+
+
+def _unit_service():
+    lines = UNIT.read_text().split("[Service]", 1)[1].split("\n[", 1)[0].splitlines()
+    return dict(ln.split("=", 1) for ln in lines if "=" in ln and not ln.startswith("#"))
+
+
+def _wait(cond, ep, proc=None, timeout=20.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        ep.poll()
+        if cond():
+            return True
+        if proc is not None and proc.poll() is not None:
+            return cond()
+        time.sleep(0.005)
+    return False
+
+
+@pytest.fixture
+def rig(tmp_path):
+    host = EmulatedHost()
+    ep = EmulatedGadgetEndpoint(tmp_path / "hidg0", KEYBOARD, host)
+    procs = []
+
+    def start(answer):
+        server = ServerThread(answer)
+        procs.append(server)
+        config = _config(tmp_path, server.port, ep.path)
+        proc = subprocess.Popen([sys.executable, "-m", "trainer.cli", "device", "run",
+                                 "--config", str(config)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        procs.append(proc)
+        return proc, config
+
+    yield start, host, ep
+    for p in procs:
+        if isinstance(p, ServerThread):
+            p.stop()
+        elif p.poll() is None:
+            p.kill()
+            p.wait()
+    ep.close()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGABRT])
+def test_a_stop_signal_releases_every_key_and_ends_by_that_signal(rig, signum):
+    start, host, ep = rig
+    proc, _ = start(lambda seq: np.array([1, 1, 1]))  # up + A + B, held
+    assert _wait(lambda: host.keys == HELD, ep, proc), proc.communicate(timeout=5)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == -signum, err
+    _wait(lambda: not host.keys, ep)
+    assert host.keys == frozenset() and host.modifiers == 0
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["decisions"] >= 1 and summary["sink"]["SENT"] >= 2
+
+
+def test_an_unhandled_exception_releases_every_key_and_is_one_line(rig):
+    start, host, ep = rig
+    proc, _ = start(lambda seq: np.array([1, 1, 1]) if seq < BAD_AFTER else np.array([9, 0, 0]))
+    assert _wait(lambda: host.keys == HELD, ep, proc)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode not in (0, None) and proc.returncode > 0
+    assert err.strip().splitlines()[-1].endswith("action[0] (arrow)=9 out of range 0..4"), err
+    _wait(lambda: not host.keys, ep)
+    assert host.keys == frozenset()
+
+
+def test_after_sigkill_the_exec_stop_post_command_releases_every_key(rig):
+    start, host, ep = rig
+    proc, config = start(lambda seq: np.array([1, 1, 1]))
+    assert _wait(lambda: host.keys == HELD, ep, proc)
+    proc.kill()
+    proc.wait(10)
+    ep.poll()
+    assert host.keys == HELD  # nothing in the process could run: the host still holds them
+    # the device unit's ExecStopPost, as systemd runs it ($$ is systemd's literal $)
+    command = _unit_service()["ExecStopPost"].replace("$$", "$")
+    command = command.replace("/usr/bin/python3", sys.executable)
+    command = command.replace("/etc/pinfactory/device.toml", str(config))
+    argv = shlex.split(command)
+    clean = subprocess.run(argv, env={**os.environ, "SERVICE_RESULT": "success"},
+                           capture_output=True, text=True, timeout=30)
+    assert clean.returncode == 0 and clean.stdout == ""  # a clean stop released already
+    ep.poll()
+    assert host.keys == HELD
+    release = subprocess.run(argv, env={**os.environ, "SERVICE_RESULT": "signal"},
+                             capture_output=True, text=True, timeout=30)
+    assert release.returncode == 0, release.stderr
+    assert f"keyboard {ep.path} (sent)" in release.stdout
+    assert "abs-mouse /dev/hidg1" in release.stdout  # the gadget's other nodes, absent here
+    ep.poll()
+    assert host.keys == frozenset() and host.modifiers == 0
