@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from shaders.bundle import Bundle
+from shaders.preprocess import Preprocess, bundle_preprocess
 from shaders.reference import NumpyExecutor
 from shaders.spec import EncoderSpec
 from shaders.tensorfile import load_tensors
@@ -15,14 +16,18 @@ EXECUTORS = ("gl", "numpy")
 
 
 def open_executor(kind: str, spec: EncoderSpec, weights: dict[str, np.ndarray],
-                  profile: str = "llvmpipe"):
-    """An executor for a spec and weights; "gl" compiles a bundle for `profile` in memory."""
+                  profile: str = "llvmpipe", preprocess: Preprocess | None = None):
+    """An executor for a spec and weights; "gl" compiles a bundle for `profile` in memory.
+
+    `preprocess` is the training run's filter and crop (nearest, whole frame by default).
+    """
     if kind == "numpy":
-        return NumpyExecutor(spec, weights)
+        return NumpyExecutor(spec, weights, preprocess)
     if kind == "gl":
         from shaders.compiler import compile_encoder
 
-        return open_bundle_executor(compile_encoder(spec, weights, profile), "gl")
+        return open_bundle_executor(compile_encoder(spec, weights, profile,
+                                                    preprocess=preprocess), "gl")
     raise ValueError(f"executor = {kind!r}: must be one of {', '.join(EXECUTORS)}")
 
 
@@ -45,5 +50,5 @@ def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl"):
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "weights.safetensors"
             path.write_bytes(bundle.files[bundle.manifest["weights"]])
-            return NumpyExecutor(spec, load_tensors(path))
+            return NumpyExecutor(spec, load_tensors(path), bundle_preprocess(bundle.manifest)[0])
     raise ValueError(f"executor = {kind!r}: must be one of {', '.join(EXECUTORS)}")

@@ -84,7 +84,7 @@ def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
 
 
 class _Stopped(BaseException):
-    """A stop signal arrived; unwinds the run loop (not an error)."""
+    """A stop signal arrived where no run loop task can be cancelled; unwinds at once."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -93,12 +93,21 @@ class _Stopped(BaseException):
 
 class _ReleaseOnSignal:
     """While installed: a stop signal releases every key at once (even with the event loop
-    busy), then unwinds the loop so the connection closes cleanly."""
+    busy), then cancels the run loop's task (see `attach`), which stops at its next await:
+    the decision in progress is never torn between its send and its count, and the
+    connection closes cleanly. Before the task runs, or at a second signal while it still
+    runs (a loop that never reaches an await), it unwinds at once; once it is over, a signal
+    only releases."""
 
     def __init__(self, sink: ActionSink) -> None:
         self.sink = sink
         self.signum: int | None = None
         self._previous: dict[int, object] = {}
+        self._task: asyncio.Task | None = None
+
+    def attach(self, task: asyncio.Task) -> None:
+        """The task a stop signal cancels."""
+        self._task = task
 
     def __enter__(self) -> _ReleaseOnSignal:
         if threading.current_thread() is threading.main_thread():
@@ -108,9 +117,16 @@ class _ReleaseOnSignal:
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         self.sink.release_all()
-        if self.signum is None:  # a second signal while stopping only releases again
+        first = self.signum is None
+        if first:
             self.signum = signum
-            raise _Stopped(signum)
+        task = self._task
+        if task is not None and task.done():
+            return  # the loop is over; what is left is the release and close that follow
+        if first and task is not None:
+            task.get_loop().call_soon_threadsafe(task.cancel)
+            return
+        raise _Stopped(signum)
 
     def __exit__(self, *exc: object) -> None:
         for sig, handler in self._previous.items():
@@ -133,6 +149,7 @@ def run_device(config_path: str, decisions: int | None = None) -> int:
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
 
     async def main() -> None:
+        stop.attach(asyncio.current_task())
         try:
             try:
                 await runtime.connect_first(timeout=5.0)
@@ -152,6 +169,9 @@ def run_device(config_path: str, decisions: int | None = None) -> int:
                 asyncio.run(main())
             except (KeyboardInterrupt, _Stopped):
                 pass
+            except asyncio.CancelledError:
+                if stop.signum is None:
+                    raise
     finally:
         runtime.sink.release_all()  # also after an exception, and if close never ran
         runtime.sink.close()

@@ -2,8 +2,9 @@
 
 A decision whose ACTION misses the deadline uses the local fallback and is counted; a lost
 server is reconnected in the background with exponential backoff while decisions go on with the
-fallback. Every DATA sent is answered by an ACTION or counted as a timeout: nothing is silently
-lost.
+fallback. Every decision is counted once by its outcome: ``decisions = actions + timeouts +
+disconnected + interrupted`` (the last: a stop arrived while its DATA awaited an answer), so
+nothing is silently lost.
 
 A frame whose shape differs from the last one is a capture mode change: the crop is derived
 again for the new size and the encoder's frame stack starts over, so no stacked observation
@@ -64,6 +65,7 @@ class RunStats:
     actions: int = 0
     timeouts: int = 0
     disconnected: int = 0
+    interrupted: int = 0  # DATA sent, then the run was stopped before its answer came
     no_signal: int = 0
     reconnects: int = 0
     mode_changes: int = 0
@@ -77,7 +79,8 @@ class RunStats:
 
         return {
             "decisions": self.decisions, "actions": self.actions, "timeouts": self.timeouts,
-            "disconnected": self.disconnected, "no_signal": self.no_signal,
+            "disconnected": self.disconnected, "interrupted": self.interrupted,
+            "no_signal": self.no_signal,
             "reconnects": self.reconnects, "mode_changes": self.mode_changes,
             "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
             "latency_ms_p50": pct(self.latency_ms, 50), "latency_ms_p95": pct(self.latency_ms, 95),
@@ -198,6 +201,9 @@ class DeviceRuntime:
                 self.stats.disconnected += 1
                 self._conn = None
                 record["outcome"] = "disconnected"
+            except BaseException:  # a stop signal or a cancel: that decision never acts
+                self.stats.interrupted += 1
+                raise
         if action is None:
             action = self.fallback.action(self._last_action, features)
         self.sink.send(action)

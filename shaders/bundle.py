@@ -15,8 +15,10 @@ from typing import Any
 
 # 2: the manifest's `uniforms` must be set on every pass (an executor reading only 1 would
 # leave them zero); 1 is still read, its passes need no uniforms.
-BUNDLE_SCHEMA_VERSION = 2
-READABLE_SCHEMA_VERSIONS = (1, 2)
+# 3: the manifest's `preprocess` (filter, task crop window) must be applied (an executor
+# reading only 2 would resize nearest, whole frame); 1 and 2 mean exactly that.
+BUNDLE_SCHEMA_VERSION = 3
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 MANIFEST = "manifest.json"
 
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from shaders import glsl
 from shaders.bundle import BUNDLE_SCHEMA_VERSION, Bundle
+from shaders.preprocess import Preprocess
 from shaders.profiles import DeviceProfile, get_profile
 from shaders.spec import ConvLayer, EncoderSpec
 from shaders.tensorfile import save_tensors
@@ -35,24 +36,43 @@ def _tensor_bytes(weights: dict[str, np.ndarray]) -> bytes:
         return path.read_bytes()
 
 
+def preprocess_taps(preprocess: Preprocess, spec: EncoderSpec,
+                    profile: DeviceProfile) -> tuple[int, int]:
+    """The preprocess pass's taps per axis, refused when they exceed the profile's budget."""
+    rows, cols = preprocess.taps(spec.height, spec.width)
+    if rows * cols > profile.max_samples:
+        w = preprocess.window(*preprocess.frame_size) if preprocess.frame_size else None
+        source = f"a {w.width}x{w.height} window" if w else "the frame"
+        raise ValueError(f"preprocess: the area filter from {source} to {spec.width}x"
+                         f"{spec.height} needs {rows}x{cols} = {rows * cols} samples per texel; "
+                         f"profile {profile.name} allows {profile.max_samples} (crop a smaller "
+                         "window or use filter = 'nearest')")
+    return rows, cols
+
+
 def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
-                    profile: DeviceProfile | str, rounding: str = "uniform-scale") -> Bundle:
+                    profile: DeviceProfile | str, rounding: str = "uniform-scale",
+                    preprocess: Preprocess | None = None) -> Bundle:
     """Compile a checked spec and its weights for `profile` into a bundle.
 
     `rounding` picks how a sampled texel is rounded back to its byte (see `glsl.texel_bytes`):
     "uniform-scale" (the default) or "constant-scale", the earlier and on llvmpipe slower
-    formulation of the same arithmetic, kept for side-by-side benchmarks.
+    formulation of the same arithmetic, kept for side-by-side benchmarks. `preprocess` is the
+    training run's filter and crop window (nearest, whole frame by default); the manifest
+    records it, with the taps per axis the pass was compiled for.
     """
     if isinstance(profile, str):
         profile = get_profile(profile)
     glsl.check_rounding(rounding)
     spec.check_budget(profile)
+    preprocess = preprocess or Preprocess()
+    taps = preprocess_taps(preprocess, spec, profile)
     weights = check_weights(spec, weights)
     dialect = glsl.Dialect(profile.glsl_version)
     files: dict[str, bytes] = {
         VERTEX_SHADER: dialect.vertex_shader().encode(),
-        PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width,
-                                                rounding).encode(),
+        PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width, rounding,
+                                                preprocess.filter, taps).encode(),
         WEIGHTS_FILE: _tensor_bytes(weights),
     }
     stack = [f"stack{i}" for i in range(spec.frame_stack)]
@@ -62,7 +82,7 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
         "name": "preprocess", "shader": PREPROCESS_SHADER, "layer": None,
         "inputs": ["frame"], "output": "stack[newest]", "viewport": [0, 0, spec.width,
                                                                       spec.height],
-        "samples": 1, "textures": 1, "macs": 0,
+        "samples": taps[0] * taps[1], "textures": 1, "macs": 0,
     }]
     geometry = spec.geometry()
     inputs = stack
@@ -106,7 +126,10 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
         "encoder": spec.to_dict(),
         "input": {"height": spec.height, "width": spec.width, "frame_stack": spec.frame_stack,
                   "channels_per_frame": spec.channels_per_frame, "frame_format": "RGBA8",
-                  "preprocess": "nearest resize of a crop window (shaders.preprocess)"},
+                  "preprocess": f"{preprocess.filter} resize of a crop window "
+                                "(shaders.preprocess)"},
+        # Read by every executor; a bundle without it (schema 1, 2) is nearest, whole frame.
+        "preprocess": {**preprocess.to_dict(), "taps": list(taps)},
         "rounding": rounding,
         # Set by the executor on every pass's program that declares them.
         "uniforms": glsl.uniforms(rounding),

@@ -191,26 +191,54 @@ def pool_pass(d: Dialect, g: LayerGeometry, x_offset: int = 0,
 
 
 def preprocess_pass(d: Dialect, out_height: int, out_width: int,
-                    rounding: str = "uniform-scale") -> str:
-    """Fragment shader of the preprocess step (see `shaders.preprocess` for the formula).
+                    rounding: str = "uniform-scale", filter: str = "nearest",
+                    taps: tuple[int, int] = (1, 1)) -> str:
+    """Fragment shader of the preprocess step (see `shaders.preprocess` for the formulas).
 
     Uniforms: u_frame (the captured frame), u_src_size (its width, height), u_crop (x, y, width,
     height of the window in source pixels).
+
+    The area filter is one pass of ``taps`` = (rows, columns) box taps per output texel, a
+    constant loop (GLSL ES 1.00 has no loops of uniform length) whose taps beyond the texel's
+    box are masked out. One pass, not a mip level or a separable pair: GLES 2 gives mipmaps of
+    non-power-of-two frames only without their levels, and a row pass would store its means
+    in RGBA8, rounding twice; NEAREST sampling at texel centres reads exact texels as
+    texelFetch would. The caller keeps ``rows * columns`` within the profile's sample budget.
     """
     out = _vec2(out_width, out_height)
-    return "".join([
-        d.header(), d.fragment_prologue(),
-        "uniform sampler2D u_frame;\nuniform vec2 u_src_size;\nuniform vec4 u_crop;\n",
-        texel_bytes(d, rounding),
-        f"const vec2 OUT_SIZE = {out};\n",
-        "void main() {\n",
-        "    vec2 o = floor(gl_FragCoord.xy);\n",
-        "    // The guard 1/(4 * OUT_SIZE) absorbs float rounding, never moving the exact floor.\n",
-        "    vec2 q = floor((2.0 * o + 1.0) * u_crop.zw / (2.0 * OUT_SIZE)"
-        " + 1.0 / (4.0 * OUT_SIZE));\n",
-        "    vec4 c = texel_bytes(u_frame, (u_crop.xy + q + 0.5) / u_src_size);\n",
-        f"    {d.frag_color} = vec4(c.rgb / 255.0, 0.0);\n}}\n",
-    ])
+    head = [d.header(), d.fragment_prologue(),
+            "uniform sampler2D u_frame;\nuniform vec2 u_src_size;\nuniform vec4 u_crop;\n",
+            texel_bytes(d, rounding), f"const vec2 OUT_SIZE = {out};\n", "void main() {\n",
+            "    vec2 o = floor(gl_FragCoord.xy);\n"]
+    if filter == "nearest":
+        body = [
+            "    // The guard 1/(4 * OUT_SIZE) absorbs float rounding, never moving the exact "
+            "floor.\n",
+            "    vec2 q = floor((2.0 * o + 1.0) * u_crop.zw / (2.0 * OUT_SIZE)"
+            " + 1.0 / (4.0 * OUT_SIZE));\n",
+            "    vec4 c = texel_bytes(u_frame, (u_crop.xy + q + 0.5) / u_src_size);\n"]
+    elif filter == "area":
+        rows, cols = taps
+        body = [
+            "    // Box edges: exact quotients are multiples of 1/OUT_SIZE; the guard is half "
+            "that.\n",
+            "    vec2 guard = 1.0 / (2.0 * OUT_SIZE);\n",
+            "    vec2 lo = floor(o * u_crop.zw / OUT_SIZE + guard);\n",
+            "    vec2 n = max(floor((o + 1.0) * u_crop.zw / OUT_SIZE + guard) - lo, 1.0);\n",
+            "    vec4 total = vec4(0.0);\n",
+            f"    for (int j = 0; j < {rows}; j++) {{\n",
+            f"        for (int i = 0; i < {cols}; i++) {{\n",
+            "            vec2 t = vec2(float(i), float(j));\n",
+            "            vec2 inside = step(t + 0.5, n);\n",
+            "            total += inside.x * inside.y\n"
+            "                * texel_bytes(u_frame, (u_crop.xy + lo + t + 0.5) / u_src_size);\n",
+            "        }\n    }\n",
+            "    float count = n.x * n.y;\n",
+            "    // Integer mean rounded half up; + 0.5 keeps the quotient off every integer.\n",
+            "    vec4 c = floor((total + floor(count * 0.5) + 0.5) / count);\n"]
+    else:
+        raise ValueError(f"filter = {filter!r}: must be 'nearest' or 'area'")
+    return "".join(head + body + [f"    {d.frag_color} = vec4(c.rgb / 255.0, 0.0);\n}}\n"])
 
 
 def null_pass(d: Dialect) -> str:

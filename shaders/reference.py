@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 
-from shaders.preprocess import CropWindow, preprocess_frame
+from shaders.preprocess import CropWindow, Preprocess, check_frame, preprocess_frame
 from shaders.spec import CHANNELS_PER_TEXTURE, ConvLayer, EncoderSpec, PoolLayer
 from shaders.weights import check_weights, weight_names
 
@@ -78,13 +78,16 @@ class NumpyExecutor:
     `encode_stack` takes an already preprocessed observation (H, W, 3*S) uint8, as training sees
     it; `push_frame` takes one captured RGBA8 frame of any size, preprocesses it, keeps the last
     S frames (the first frame after `reset` fills the whole stack) and encodes the stack.
+    `preprocess` is the bundle's filter and task crop (nearest, whole frame by default).
     """
 
     name = "numpy"
 
-    def __init__(self, spec: EncoderSpec, weights: dict[str, np.ndarray]) -> None:
+    def __init__(self, spec: EncoderSpec, weights: dict[str, np.ndarray],
+                 preprocess: Preprocess | None = None) -> None:
         spec.validate()
         self.spec = spec
+        self.preprocess = preprocess or Preprocess()
         self.weights = check_weights(spec, weights)
         self._frames: deque[np.ndarray] = deque(maxlen=spec.frame_stack)
 
@@ -112,8 +115,14 @@ class NumpyExecutor:
         return self._run(stack_to_channels(stack, self.spec.frame_stack))
 
     def push_frame(self, frame: np.ndarray, crop: CropWindow | None = None) -> np.ndarray:
-        """Preprocess one captured frame, add it to the stack and encode the stack."""
-        rgba = preprocess_frame(frame, self.spec.height, self.spec.width, crop)
+        """Preprocess one captured frame, add it to the stack and encode the stack.
+
+        `crop` is the device's window of the frame; the task crop is placed inside it.
+        """
+        check_frame(frame)
+        window = self.preprocess.window(frame.shape[0], frame.shape[1], crop)
+        rgba = preprocess_frame(frame, self.spec.height, self.spec.width, window,
+                                self.preprocess.filter)
         if not self._frames:
             self._frames.extend([rgba] * self.spec.frame_stack)
         else:

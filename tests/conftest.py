@@ -23,8 +23,18 @@ def egl_context():
 
 @pytest.fixture(scope="session")
 def egl_context_es3():
+    """A GLES 3 context."""
     from device.gl.egl import EGLContext
 
     ctx = EGLContext(gles_major=3)
     yield ctx
     ctx.close()
+
+
+@pytest.fixture(autouse=True)
+def _shared_gl_context_current(request):
+    """The test's shared context, current again: an executor that closed its own context in
+    an earlier test leaves none current."""
+    for name in ("egl_context", "egl_context_es3"):
+        if name in request.fixturenames:
+            request.getfixturevalue(name).make_current()

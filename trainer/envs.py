@@ -1,7 +1,9 @@
 """Pixel tasks: classic-control and MiniGrid environments seen as 84x84 RGB frames, 3 deep.
 
 Frames are resized with `shaders.preprocess`, the same function the device's preprocess pass
-computes, so a policy trains on exactly the input the device will give it.
+computes, so a policy trains on exactly the input the device will give it. The filter and crop
+window are a `shaders.preprocess.Preprocess` (nearest, whole frame by default); `TASK_CROPS`
+holds each task's window, and `task_preprocess` builds one for a task.
 """
 
 from __future__ import annotations
@@ -13,7 +15,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shaders.preprocess import preprocess_frame, source_indices
+from shaders.preprocess import (
+    CropWindow,
+    Preprocess,
+    area_resize,
+    check_filter,
+    preprocess_frame,
+    source_indices,
+)
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -22,27 +31,33 @@ FRAME_STACK = 3
 
 
 class PixelObservation(gym.ObservationWrapper):
-    """Replace the observation by the rendered frame resized to (size, size, 3) uint8.
+    """Replace the observation by the rendered frame preprocessed to (size, size, 3) uint8.
 
     CartPole (the pixel task trained most) is drawn by `CartPoleFrames`: the same pixels as
     ``render()`` then `preprocess_frame`, at about a sixth of the cost. ``direct=False``
-    always takes the general path.
+    always takes the general path. `preprocess` is the filter and crop (nearest, whole frame
+    by default).
     """
 
-    def __init__(self, env: gym.Env, size: int = FRAME_SIZE, direct: bool = True) -> None:
+    def __init__(self, env: gym.Env, size: int = FRAME_SIZE, direct: bool = True,
+                 preprocess: Preprocess | None = None) -> None:
         super().__init__(env)
         if env.render_mode != "rgb_array":
             raise ValueError(f"render_mode = {env.render_mode!r}: PixelObservation needs "
                              "'rgb_array'")
         self.size = size
+        self.preprocess = preprocess or Preprocess()
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
-        self.frames = CartPoleFrames(env.unwrapped, size) if direct \
+        self.frames = CartPoleFrames(env.unwrapped, size, self.preprocess) if direct \
             and CartPoleFrames.handles(env.unwrapped) else None
 
     def observation(self, observation: Any) -> np.ndarray:
         if self.frames is not None:
             return self.frames.frame()
-        return preprocess_frame(np.asarray(self.env.render()), self.size, self.size)[..., :3]
+        frame = np.asarray(self.env.render())
+        window = self.preprocess.window(*frame.shape[:2])
+        return preprocess_frame(frame, self.size, self.size, window,
+                                self.preprocess.filter)[..., :3]
 
 
 class CartPoleFrames:
@@ -50,20 +65,25 @@ class CartPoleFrames:
 
     It draws on one reused surface and reads, straight from it, only the pixels the resize
     keeps (flipping rows as render's vertical flip does), instead of allocating, flipping and
-    copying the whole 600x400 frame. Tests check it against ``render()`` pixel for pixel.
+    copying the whole 600x400 frame; the area filter reads the crop window through a flipped
+    view. Tests check it against ``render()`` pixel for pixel.
     """
 
     POLE_COLOUR = (202, 152, 101)
     AXLE_COLOUR = (129, 132, 203)
 
-    def __init__(self, env: gym.Env, size: int) -> None:
+    def __init__(self, env: gym.Env, size: int, preprocess: Preprocess | None = None) -> None:
         import pygame
 
         self.env = env
+        self.size = size
         width, height = env.screen_width, env.screen_height
         self.surface = pygame.Surface((width, height))
-        rows = height - 1 - source_indices(height, 0, size)  # render() flips vertically
-        self.index = (source_indices(width, 0, size)[None, :], rows[:, None])
+        pre = preprocess or Preprocess()
+        self.area = pre.filter == "area"
+        self.window = w = pre.window(height, width)
+        rows = height - 1 - source_indices(w.height, w.y, size)  # render() flips vertically
+        self.index = (source_indices(w.width, w.x, size)[None, :], rows[:, None])
 
     @staticmethod
     def handles(env: gym.Env) -> bool:
@@ -100,7 +120,14 @@ class CartPoleFrames:
         gfxdraw.filled_circle(surf, *axle, self.AXLE_COLOUR)
         gfxdraw.hline(surf, 0, width, cart_y, (0, 0, 0))
         view = pygame.surfarray.pixels3d(surf)  # (width, height, 3), no copy
-        pixels = view[self.index]
+        if self.area:
+            w = self.window
+            image = view.transpose(1, 0, 2)[::-1]  # render()'s picture, still no copy
+            pixels = area_resize(image[w.y:w.y + w.height, w.x:w.x + w.width],
+                                 self.size, self.size)
+            del image
+        else:
+            pixels = view[self.index]
         del view  # unlocks the surface
         return pixels
 
@@ -157,12 +184,36 @@ PIXEL_TASKS = {
     "minigrid-doorkey": "MiniGrid-DoorKey-8x8-v0",
 }
 
+# Each rendered task's crop window, (frame height, width) and window in those pixels: where
+# the task happens. CartPole draws everything (track, cart, pole upright or at the
+# termination angle) in rows 172..314 of its 600x400 frame; the band is 168 rows, so the
+# rows shrink exactly 2:1.
+TASK_CROPS: dict[str, tuple[tuple[int, int], CropWindow]] = {
+    "cartpole": ((400, 600), CropWindow(0, 160, 600, 168)),
+}
+
+
+def task_preprocess(task: str, filter: str = "nearest", crop: bool = False) -> Preprocess:
+    """The preprocess of a task: `filter`, and with ``crop`` the task's `TASK_CROPS` window."""
+    check_filter(filter)
+    if task not in PIXEL_TASKS:
+        raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
+    if not crop:
+        return Preprocess(filter)
+    if task not in TASK_CROPS:
+        raise ValueError(f"crop: task {task!r} has no crop window; tasks with one: "
+                         f"{', '.join(TASK_CROPS)}")
+    size, window = TASK_CROPS[task]
+    return Preprocess(filter, window, size)
+
 
 def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
-                   **kwargs: Any) -> gym.Env:
+                   preprocess: Preprocess | None = None, **kwargs: Any) -> gym.Env:
     """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations.
 
     ``direct_render=False`` keeps `PixelObservation` on its general path (for comparisons).
+    `preprocess` (see `task_preprocess`) sets the filter and crop of rendered tasks; MiniGrid
+    draws its view at 84x84 already and takes none but the default.
     """
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
@@ -170,8 +221,11 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     if env_id.startswith("MiniGrid"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
 
+        if preprocess is not None and preprocess != Preprocess():
+            raise ValueError(f"preprocess: {task} draws its 84x84 view directly; it takes no "
+                             f"filter or crop (got {preprocess.to_dict()})")
         env: gym.Env = MiniGridPixels(gym.make(env_id, **kwargs))
     else:
         env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs),
-                               direct=direct_render)
+                               direct=direct_render, preprocess=preprocess)
     return FrameStack(env, frame_stack)

@@ -2,8 +2,22 @@
 dongle. Uses linuxpy (`pip install linuxpy`), imported only when this source is opened.
 
 The source reads a capture node through a `CaptureDevice` (`LinuxpyDevice` on a real node; any
-object with the same four methods in tests). Three things a real driver does are handled here:
+object with the same methods in tests). What a real driver needs, and does, is handled here:
 
+- **EDID.** An HDMI/DP-to-CSI bridge shows the host no display until it holds an EDID: the
+  source loads one (`VIDIOC_S_EDID`, :func:`device.capture.edid.build_edid` by default) that
+  advertises the modes the device encodes, once per source, as each load makes the host
+  re-detect the display. A node without an EDID (a UVC dongle) answers ENOTTY and is read as is.
+- **DV timings.** On every open the timings the receiver detects are queried
+  (`VIDIOC_QUERY_DV_TIMINGS`) and, when it reports a signal, set (`VIDIOC_S_DV_TIMINGS`), and the
+  buffers are sized to them (a bridge does not scale: the host's mode is the frame size). No
+  link, no lock or timings out of range (ENOLINK, ENOLCK, ERANGE) is `NoSignal`, retried with
+  the backoff below; an input without DV timings (ENOTTY, ENODATA) skips this step.
+- **Source change.** The source subscribes to `V4L2_EVENT_SOURCE_CHANGE` and, before each read,
+  dequeues a pending one (`VIDIOC_DQEVENT`); on a resolution change it stops streaming, frees
+  the buffers, queries and sets the new timings, allocates buffers at the new size and reports
+  the new mode: frames change shape, and the run loop re-derives its crop and resets its frame
+  stack.
 - **Stride.** A driver may pad every line (`bytesperline` larger than width x 3, as unicam
   aligns lines): frames are cut out of the buffer line by line, never reshaped from it whole.
 - **Frame rate.** The mode's refresh rate is the driver's: from the DV timings (pixel clock
@@ -18,7 +32,10 @@ object with the same four methods in tests). Three things a real driver does are
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
+import os
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +43,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from device.capture.edid import build_edid
+from device.capture.emulated import SRC_CH_RESOLUTION
 from device.capture.source import (
     CapturedFrame,
     DisplayMode,
@@ -40,6 +59,12 @@ log = logging.getLogger(__name__)
 PIXEL_FORMATS = {"RGB24": (0, 1, 2), "BGR24": (2, 1, 0)}
 FOURCC_NAMES = {"RGB3": "RGB24", "BGR3": "BGR24"}  # V4L2_PIX_FMT_RGB24, V4L2_PIX_FMT_BGR24
 CAN_REDUCE_FPS, REDUCED_FPS = 1 << 1, 1 << 2  # V4L2_DV_FL_* bits of v4l2_bt_timings.flags
+#: errno of an ioctl the node does not have: no EDID, DV timings or events on this input.
+UNSUPPORTED = {errno.ENOTTY, errno.ENODATA}
+#: errno of VIDIOC_QUERY_DV_TIMINGS without a usable signal: no link, no lock, out of range.
+NO_SIGNAL = {errno.ENOLINK, errno.ENOLCK, errno.ERANGE}
+#: The EDID loaded by default: the modes the device encodes, 1080p60 preferred.
+DEVICE_EDID = build_edid()
 
 
 @dataclass(frozen=True)
@@ -100,11 +125,37 @@ def time_per_frame_hz(numerator: int, denominator: int) -> float | None:
 
 
 class CaptureDevice(Protocol):
-    """What `V4L2Source` needs of a capture node."""
+    """What `V4L2Source` needs of a capture node. The ioctls raise OSError with the driver's
+    errno (ENOTTY where the node lacks them)."""
+
+    def open(self) -> None:
+        """Open the node."""
+
+    def set_edid(self, edid: bytes) -> None:
+        """Load `edid` (whole 128-byte blocks) into the receiver: VIDIOC_S_EDID."""
+
+    def query_dv_timings(self) -> Any:
+        """The timings the receiver detects (`struct v4l2_bt_timings` fields, as
+        :class:`~device.capture.edid.Timing` has them): VIDIOC_QUERY_DV_TIMINGS."""
+
+    def set_dv_timings(self, timings: Any) -> None:
+        """Use `timings` (as `query_dv_timings` returns them): VIDIOC_S_DV_TIMINGS."""
+
+    def subscribe_source_change(self) -> None:
+        """VIDIOC_SUBSCRIBE_EVENT for V4L2_EVENT_SOURCE_CHANGE."""
+
+    def dequeue_event(self) -> int | None:
+        """The `changes` bits of a pending source-change event (VIDIOC_DQEVENT), 0 for another
+        event, None when none is pending; never blocks."""
+
+    def stop(self) -> None:
+        """Stop streaming and free the buffers (a driver refuses new timings, EBUSY, while
+        buffers are allocated)."""
 
     def configure(self, mode: DisplayMode | None) -> BufferFormat:
-        """Open the node, ask for RGB24 at `mode` (None: the current size), and return the
-        format the driver settled on."""
+        """Ask for RGB24 at `mode`'s size (None: the current size), allocate buffers and start
+        streaming (stopping and freeing a stream already running first), and return the format
+        the driver settled on."""
 
     def frame_rate(self) -> float | None:
         """The driver's frames per second, None when it does not say."""
@@ -118,21 +169,71 @@ class CaptureDevice(Protocol):
 
 
 class LinuxpyDevice:
-    """A capture node read through linuxpy."""
+    """A capture node read through linuxpy.
 
-    def __init__(self, path: str) -> None:
+    `control` is the node that takes the EDID, DV-timings and event ioctls where the capture
+    node does not pass them on to the bridge (a media-controller driver such as upstream
+    bcm2835-unicam: the bridge's /dev/v4l-subdevN, whose ioctls have the same numbers);
+    None: the capture node itself.
+    """
+
+    def __init__(self, path: str, control: str | None = None) -> None:
         try:
             from linuxpy.video import device as v4l2
         except ImportError:
             raise RuntimeError("the V4L2 source needs linuxpy: pip install linuxpy") from None
         self._v4l2 = v4l2
         self.path = path
+        self.control = control
         self._device = v4l2.Device(path)
         self._frames: Any = None
+        self._control_fd: int | None = None
+
+    def open(self) -> None:
+        self._device.open()
+        if self.control is not None:
+            self._control_fd = os.open(self.control, os.O_RDWR | os.O_NONBLOCK | os.O_CLOEXEC)
+
+    def _ctl(self) -> int:
+        return self._control_fd if self._control_fd is not None else self._device.fileno()
+
+    def set_edid(self, edid: bytes) -> None:
+        self._v4l2.set_edid(self._ctl(), edid)
+
+    def query_dv_timings(self) -> Any:
+        v4l2 = self._v4l2
+        timings = v4l2.raw.v4l2_dv_timings()
+        v4l2.ioctl(self._ctl(), v4l2.IOC.QUERY_DV_TIMINGS, timings)
+        return timings.bt
+
+    def set_dv_timings(self, timings: Any) -> None:
+        v4l2 = self._v4l2
+        dv = v4l2.raw.v4l2_dv_timings()
+        dv.type = 0  # V4L2_DV_BT_656_1120, the only type there is
+        if isinstance(timings, type(dv.bt)):
+            dv.bt = timings
+        else:  # a Timing: the fields it names
+            for name in ("width", "height", "interlaced", "polarities", "pixelclock",
+                         "hfrontporch", "hsync", "hbackporch", "vfrontporch", "vsync",
+                         "vbackporch", "il_vfrontporch", "il_vsync", "il_vbackporch", "flags"):
+                setattr(dv.bt, name, getattr(timings, name))
+        v4l2.ioctl(self._ctl(), v4l2.IOC.S_DV_TIMINGS, dv)
+
+    def subscribe_source_change(self) -> None:
+        self._v4l2.subscribe_event(self._ctl(), self._v4l2.EventType.SOURCE_CHANGE)
+
+    def dequeue_event(self) -> int | None:
+        fd = self._ctl()
+        if not select.select([], [], [fd], 0)[2]:  # V4L2 signals a pending event as POLLPRI
+            return None
+        event = self._v4l2.deque_event(fd)
+        if event.type != self._v4l2.EventType.SOURCE_CHANGE:
+            return 0
+        return int(event.u.src_change.changes)
 
     def configure(self, mode: DisplayMode | None) -> BufferFormat:
         v4l2 = self._v4l2
-        self._device.open()
+        self.stop()  # a new size needs new buffers: stream off, free, allocate again
         capture = v4l2.BufferType.VIDEO_CAPTURE
         if mode is None:
             current = self._device.get_format(capture)
@@ -172,12 +273,18 @@ class LinuxpyDevice:
             raise OSError(f"{self.path}: {exc}") from None
         return frame.data, getattr(getattr(frame, "buff", None), "sequence", None)
 
-    def close(self) -> None:
+    def stop(self) -> None:
         frames, self._frames = self._frames, None
+        if frames is not None:
+            frames.close()  # leaves linuxpy's capture context: stream off, buffers freed
+
+    def close(self) -> None:
         try:
-            if frames is not None:
-                frames.close()  # leaves linuxpy's capture context: stream off, buffers freed
+            self.stop()
         finally:
+            control, self._control_fd = self._control_fd, None
+            if control is not None:
+                os.close(control)
             self._device.close()
 
 
@@ -190,33 +297,49 @@ class V4L2Stats:
     errors: int = 0  # driver errors that closed the device
     reopens: int = 0  # reopens that worked
     failed_reopens: int = 0
+    no_signal: int = 0  # opens, and source changes, that found no usable signal
+    source_changes: int = 0  # source-change events followed
 
 
 class V4L2Source(FrameSource):
     """Reads RGB frames from `device` (e.g. /dev/video0 or /dev/pinfactory/capture).
 
-    `mode` asks the driver for a size (and gives the rate when the driver reports none);
-    `opener` opens a `CaptureDevice` for a path (default `LinuxpyDevice`); `backoff` is the
-    first and the longest delay, in seconds, between reopen attempts. The first open's error
-    is raised; later ones give `NoSignal` until a reopen works.
+    `mode` asks the driver for a size where the input has no DV timings (and gives the rate
+    when the driver reports none); `edid` is loaded into the receiver once (None: leave the
+    receiver's own); `opener` opens a `CaptureDevice` for a path (default `LinuxpyDevice`);
+    `backoff` is the first and the longest delay, in seconds, between reopen attempts. The
+    first open's error is raised, except no signal (the host may be asleep when the device
+    boots); later ones, and no signal, give `NoSignal` until a reopen works.
     """
 
     def __init__(self, device: str = "/dev/video0", mode: DisplayMode | None = None, *,
                  opener: Callable[[str], CaptureDevice] | None = None,
-                 backoff: tuple[float, float] = (0.1, 5.0)) -> None:
+                 backoff: tuple[float, float] = (0.1, 5.0),
+                 edid: bytes | None = DEVICE_EDID) -> None:
         if not 0 < backoff[0] <= backoff[1]:
             raise ValueError(f"backoff = {backoff}: expected 0 < first <= longest seconds")
+        if edid is not None and (not edid or len(edid) % 128):
+            raise ValueError(f"edid: {len(edid)} bytes; must be whole 128-byte blocks")
         self.device = device
         self.requested = mode
         self.backoff = backoff
+        self.edid = edid
         self.stats = V4L2Stats()
+        self.timings: Any = None  # the DV timings in use, None without them
+        self.mode = mode or DisplayMode(1920, 1080, 60.0, "RGB8")  # until the first signal
         self._opener = opener or LinuxpyDevice
         self._dev: CaptureDevice | None = None
+        self._edid_loaded = False
+        self._events = False
         self._delay = backoff[0]
         self._retry_at = 0.0
         self._i = 0
         self._last_sequence: int | None = None
-        self._open()
+        try:
+            self._open()
+        except NoSignal as exc:
+            log.warning("%s", exc)
+            self._schedule_retry()
 
     @classmethod
     def from_config(cls, section: Any) -> V4L2Source:
@@ -230,19 +353,89 @@ class V4L2Source(FrameSource):
     def _open(self) -> None:
         dev = self._opener(self.device)
         try:
-            fmt = dev.configure(self.requested)
-            hz = dev.frame_rate()
+            dev.open()
+            self._load_edid(dev)
+            timings = self._lock_timings(dev)
+            self._events = self._subscribe(dev)
+            self._configure(dev, timings)
         except BaseException:
             dev.close()
             raise
+        self._dev = dev
+
+    def _load_edid(self, dev: CaptureDevice) -> None:
+        if self.edid is None or self._edid_loaded:
+            return  # once: every load makes the host re-detect the display
+        try:
+            dev.set_edid(self.edid)
+            log.info("V4L2 capture %s: EDID loaded (%d bytes)", self.device, len(self.edid))
+        except OSError as exc:
+            if exc.errno not in UNSUPPORTED:
+                raise
+            log.debug("V4L2 capture %s takes no EDID (%s)", self.device, exc)
+        self._edid_loaded = True
+
+    def _lock_timings(self, dev: CaptureDevice) -> Any:
+        """Query the receiver's timings and set them; None where the input has none."""
+        try:
+            timings = dev.query_dv_timings()
+        except OSError as exc:
+            if exc.errno in UNSUPPORTED:
+                return None
+            if exc.errno in NO_SIGNAL:
+                self.stats.no_signal += 1
+                raise NoSignal(f"V4L2 capture {self.device}: no signal ({exc})") from None
+            raise
+        if not (timings.width and timings.height and timings.pixelclock):
+            self.stats.no_signal += 1
+            raise NoSignal(f"V4L2 capture {self.device}: no signal (zero timings)")
+        dev.set_dv_timings(timings)
+        if self.requested and (self.requested.width, self.requested.height) != (
+                timings.width, timings.height):
+            log.warning("V4L2 capture %s: the host sends %dx%d, not the configured %s (a "
+                        "bridge does not scale)", self.device, timings.width, timings.height,
+                        self.requested)
+        return timings
+
+    def _subscribe(self, dev: CaptureDevice) -> bool:
+        try:
+            dev.subscribe_source_change()
+            return True
+        except OSError as exc:
+            if exc.errno not in UNSUPPORTED | {errno.EINVAL}:
+                raise
+            return False
+
+    def _configure(self, dev: CaptureDevice, timings: Any) -> None:
+        """Buffers at the timings' size (or the requested mode's), and the mode they give."""
+        ask = self.requested
+        if timings is not None:
+            ask = DisplayMode(timings.width, timings.height,
+                              self.requested.refresh_hz if self.requested else 60.0, "RGB8")
+        fmt = dev.configure(ask)
+        hz = dev.frame_rate()
         if hz is None or not 1.0 <= hz <= 240.0:
             hz = self.requested.refresh_hz if self.requested else 60.0
             log.warning("V4L2 capture %s reports no usable frame rate; assuming %g Hz",
                         self.device, hz)
+        self.timings = timings
         self._fmt = fmt
         self.mode = DisplayMode(fmt.width, fmt.height, hz, "RGB8")
-        self._dev = dev
         self._last_sequence = None
+
+    def _follow_source_change(self, dev: CaptureDevice) -> None:
+        """Re-query and set the timings, reallocate the buffers and take the new mode."""
+        self.stats.source_changes += 1
+        before = self.mode
+        dev.stop()
+        try:
+            timings = self._lock_timings(dev)
+            self._configure(dev, timings)
+        except NoSignal as exc:  # the host went dark: reopen once it is back
+            self._close_device()
+            self._schedule_retry()
+            raise NoSignal(f"{exc}; reopening in {self._wait:.2f} s") from None
+        log.info("V4L2 capture %s: source changed, %s -> %s", self.device, before, self.mode)
 
     def _lose(self, exc: BaseException) -> NoSignal:
         """Close after a driver error and schedule the reopen."""
@@ -260,6 +453,10 @@ class V4L2Source(FrameSource):
         await asyncio.sleep(max(0.0, self._retry_at - time.monotonic()))
         try:
             self._open()
+        except NoSignal as exc:
+            self.stats.failed_reopens += 1
+            self._schedule_retry()
+            raise NoSignal(f"{exc}; next try in {self._wait:.2f} s") from None
         except (OSError, ValueError) as exc:
             self.stats.failed_reopens += 1
             self._schedule_retry()
@@ -273,6 +470,9 @@ class V4L2Source(FrameSource):
             await self._reopen()
         assert self._dev is not None
         try:
+            changes = self._dev.dequeue_event() if self._events else None
+            if changes is not None and changes & SRC_CH_RESOLUTION:
+                self._follow_source_change(self._dev)
             data, sequence = self._dev.read()
         except OSError as exc:
             raise self._lose(exc) from None

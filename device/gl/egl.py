@@ -83,8 +83,7 @@ class EGLContext:
         if "EGL_KHR_surfaceless_context" not in extensions.split():
             pb = (EGL.EGLint * 5)(EGL.EGL_WIDTH, 1, EGL.EGL_HEIGHT, 1, EGL.EGL_NONE)
             self.surface = EGL.eglCreatePbufferSurface(self.display, config, pb)
-        if not EGL.eglMakeCurrent(self.display, self.surface, self.surface, self.context):
-            raise EGLUnavailable(f"eglMakeCurrent failed (EGL error 0x{EGL.eglGetError():x})")
+        self.make_current()
         from OpenGL import GLES2 as gl
 
         def text(name: int) -> str:
@@ -96,6 +95,14 @@ class EGLContext:
         self.glsl_version = text(gl.GL_SHADING_LANGUAGE_VERSION)
         log.debug("EGL %s via %s: %s / %s", self.egl_version, self.platform, self.renderer,
                   self.version)
+
+    def make_current(self) -> None:
+        """Make this context current on the calling thread (again, after another context's
+        close left none current)."""
+        from OpenGL import EGL
+
+        if not EGL.eglMakeCurrent(self.display, self.surface, self.surface, self.context):
+            raise EGLUnavailable(f"eglMakeCurrent failed (EGL error 0x{EGL.eglGetError():x})")
 
     @staticmethod
     def _open_display(EGL):

@@ -17,7 +17,7 @@ import numpy as np
 from device.gl.egl import EGLContext
 from shaders import glsl
 from shaders.bundle import Bundle
-from shaders.preprocess import CropWindow, check_frame
+from shaders.preprocess import CropWindow, bundle_preprocess, check_frame, check_taps
 from shaders.spec import EncoderSpec
 
 _QUAD = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype=np.float32)
@@ -46,6 +46,7 @@ class GLExecutor:
         m = bundle.manifest
         self.bundle = bundle
         self.spec = EncoderSpec.from_dict(m["encoder"])
+        self.preprocess_config, self._taps = bundle_preprocess(m)
         self._own_context = context is None
         self.context = context or EGLContext(m["gles_major"])
         from OpenGL import GLES2 as gl
@@ -280,11 +281,16 @@ class GLExecutor:
             gl.glTexSubImage2D(gl.GL_TEXTURE_2D, 0, 0, 0, w, h, fmt, gl.GL_UNSIGNED_BYTE, frame)
 
     def preprocess(self, crop: CropWindow | None) -> None:
-        """Run the preprocess pass from the uploaded frame into the stack (ring advance)."""
+        """Run the preprocess pass from the uploaded frame into the stack (ring advance).
+
+        `crop` is the device's window of the frame (the whole frame by default); the bundle's
+        task crop, if any, is placed inside it (`shaders.preprocess.Preprocess.window`).
+        """
         gl = self.gl
         h, w, _ = self._frame_size
-        crop = crop or CropWindow.full(h, w)
-        crop.validate(h, w)
+        crop = self.preprocess_config.window(h, w, crop)
+        if self.preprocess_config.filter == "area":
+            check_taps(crop, self.spec.height, self.spec.width, self._taps)
         p = self._preprocess
         self.bind_quad()
         gl.glUseProgram(p.program)

@@ -1,15 +1,19 @@
 """The V4L2 source without a kernel device: buffers with padded lines, the frame rate from DV
-timings and G_PARM, and reopening with backoff after driver errors, on a scripted node."""
+timings and G_PARM, reopening with backoff after driver errors, the EDID, DV timings set on open
+and source-change events followed, on a scripted node."""
 
 import asyncio
 import errno
 import logging
+import os
 import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from device.capture.edid import Timing, build_edid
+from device.capture.emulated import SRC_CH_RESOLUTION
 from device.capture.source import DisplayMode, NoSignal
 from device.capture.v4l2 import (
     BufferFormat,
@@ -74,23 +78,69 @@ def test_frame_rate_from_dv_timings_and_time_per_frame():
 
 
 class FakeNode:
-    """A capture node that plays a script: (data, sequence) pairs, or exceptions to raise."""
+    """A capture node that plays a script: (data, sequence) pairs, or exceptions to raise.
 
-    def __init__(self, fmt, script=(), rate=60.0):
+    ``timings`` is what VIDIOC_QUERY_DV_TIMINGS answers, in turn (a Timing, or an OSError;
+    the last one repeats; None: a node without DV timings, ENOTTY); ``events`` holds the
+    `changes` bits of source-change events pending before each read (by read number), and
+    ``formats`` the format each S_FMT size settles on (default: the asked size, unpadded)."""
+
+    def __init__(self, fmt, script=(), rate=60.0, timings=None, events=None, edid_errno=None):
         self.fmt, self.script, self.rate = fmt, list(script), rate
+        self.timings = list(timings) if timings is not None else None
+        self.events = dict(events or {})
+        self.edid_errno = edid_errno
         self.closed = 0
+        self.reads = 0
         self.asked = None
+        self.calls: list = []
+
+    def open(self):
+        self.calls.append("open")
+
+    def set_edid(self, edid):
+        self.edid = edid
+        self.calls.append(("S_EDID", len(edid)))
+        if self.edid_errno is not None:
+            raise OSError(self.edid_errno, os.strerror(self.edid_errno))
+
+    def query_dv_timings(self):
+        self.calls.append("QUERY_DV_TIMINGS")
+        if self.timings is None:
+            raise OSError(errno.ENOTTY, "Inappropriate ioctl for device")
+        t = self.timings.pop(0) if len(self.timings) > 1 else self.timings[0]
+        if isinstance(t, Exception):
+            raise t
+        return t
+
+    def set_dv_timings(self, timings):
+        self.calls.append(("S_DV_TIMINGS", timings.width, timings.height))
+
+    def subscribe_source_change(self):
+        if self.timings is None:
+            raise OSError(errno.ENOTTY, "Inappropriate ioctl for device")
+        self.calls.append("SUBSCRIBE_EVENT")
+
+    def dequeue_event(self):
+        return self.events.pop(self.reads, None)
+
+    def stop(self):
+        self.calls.append("stop")
 
     def configure(self, mode):
         self.asked = mode
+        self.calls.append(("configure", mode and (mode.width, mode.height)))
         if isinstance(self.fmt, Exception):
             raise self.fmt
+        if self.timings is not None:
+            return BufferFormat(mode.width, mode.height, mode.width * 3)
         return self.fmt
 
     def frame_rate(self):
         return self.rate
 
     def read(self):
+        self.reads += 1
         item = self.script.pop(0)
         if isinstance(item, Exception):
             raise item
@@ -202,3 +252,112 @@ def test_the_first_open_error_is_raised_and_a_bad_format_closes_the_node():
     src.close()
     src.close()
     assert node.closed == 1 and not src.is_open
+
+
+def small_timing(width, height, hz=60):
+    """Timings of a tiny mode (blanking of 6 pixels and 3 lines) at ``hz``."""
+    return Timing(width, 2, 2, 2, height, 1, 1, 1, (width + 6) * (height + 3) * hz)
+
+
+T8X6, T12X4 = small_timing(8, 6), small_timing(12, 4, 50)
+
+
+def fmt_of(t):
+    return BufferFormat(t.width, t.height, t.width * 3)
+
+
+def test_open_loads_the_edid_then_sets_the_queried_timings_and_sizes_the_buffers(caplog):
+    node = FakeNode(FMT, [frame(0, 7, fmt_of(T8X6))], rate=dv_timings_hz(T8X6), timings=[T8X6])
+    with caplog.at_level(logging.WARNING):
+        src = V4L2Source("/dev/video9", DisplayMode(4, 2, 30), opener=Opener(node))
+    assert node.calls == ["open", ("S_EDID", 128), "QUERY_DV_TIMINGS", ("S_DV_TIMINGS", 8, 6),
+                          "SUBSCRIBE_EVENT", ("configure", (8, 6))]
+    assert node.edid == build_edid()  # the modes the device encodes
+    assert src.timings is T8X6 and src.mode == DisplayMode(8, 6, 60, "RGB8")
+    assert "the host sends 8x6, not the configured 4x2@30" in caplog.text
+    assert grab(src).pixels.shape == (6, 8, 3)
+
+
+def test_no_signal_at_boot_is_retried_and_the_edid_is_loaded_only_once():
+    dark = FakeNode(FMT, timings=[OSError(errno.ENOLINK, "Link has been severed")])
+    zero = FakeNode(FMT, timings=[small_timing(8, 6, 0)])  # a receiver without lock: zeroes
+    lit = FakeNode(FMT, [frame(0, 5, fmt_of(T8X6))], timings=[T8X6])
+    opener = Opener(dark, zero, lit)
+    src = V4L2Source("/dev/video9", opener=opener, backoff=(0.02, 0.1))  # does not raise
+    assert not src.is_open and dark.closed == 1 and src.stats.no_signal == 1
+    with pytest.raises(NoSignal, match=r"no signal \(zero timings\); next try in 0.04 s"):
+        grab(src)
+    out = grab(src)
+    assert out.pixels.shape == (6, 8, 3) and (out.pixels == 5).all()
+    assert src.stats.no_signal == 2 and src.stats.reopens == 1
+    assert [c for n in (dark, zero, lit) for c in n.calls if c[0] == "S_EDID"] == [
+        ("S_EDID", 128)]  # a second load would make the host re-detect the display
+
+
+def test_a_source_change_requeries_the_timings_and_frames_take_the_new_size():
+    script = [frame(0, 1, fmt_of(T8X6)), frame(1, 2, fmt_of(T8X6)), frame(2, 3, fmt_of(T12X4))]
+    node = FakeNode(FMT, script, rate=60, timings=[T8X6, T12X4],
+                    events={2: SRC_CH_RESOLUTION})
+    src = V4L2Source("/dev/video9", opener=Opener(node))
+    assert [grab(src).pixels.shape for _ in range(3)] == [(6, 8, 3), (6, 8, 3), (4, 12, 3)]
+    assert src.mode.width == 12 and src.mode.height == 4 and src.timings is T12X4
+    assert src.stats.source_changes == 1 and src.stats.reopens == 0 and node.closed == 0
+    after = node.calls[node.calls.index(("configure", (8, 6))) + 1:]
+    assert after == ["stop", "QUERY_DV_TIMINGS", ("S_DV_TIMINGS", 12, 4), ("configure", (12, 4))]
+
+
+def test_a_source_change_to_no_signal_closes_and_reopens_at_the_new_mode():
+    first = FakeNode(FMT, [frame(0, 1, fmt_of(T8X6))], timings=[
+        T8X6, OSError(errno.ENOLCK, "No locks available")], events={1: SRC_CH_RESOLUTION})
+    second = FakeNode(FMT, [frame(0, 2, fmt_of(T12X4))], timings=[T12X4])
+    src = V4L2Source("/dev/video9", opener=Opener(first, second), backoff=(0.02, 0.1))
+    grab(src)
+    with pytest.raises(NoSignal, match=r"no signal .*No locks available.*; reopening in 0.02 s"):
+        grab(src)
+    assert first.closed == 1 and not src.is_open
+    assert grab(src).pixels.shape == (4, 12, 3) and src.mode.refresh_hz == 60
+
+
+def test_a_node_without_edid_dv_timings_or_events_is_read_as_before():
+    node = FakeNode(FMT, [frame(0)], edid_errno=errno.ENOTTY)  # a UVC dongle
+    src = V4L2Source("/dev/video9", opener=Opener(node))
+    assert node.calls == ["open", ("S_EDID", 128), "QUERY_DV_TIMINGS", ("configure", None)]
+    assert src.timings is None and grab(src).pixels.shape == (2, 4, 3)
+    bad = FakeNode(FMT, edid_errno=errno.EINVAL)  # a receiver that refuses the EDID
+    with pytest.raises(OSError, match="Invalid argument"):
+        V4L2Source("/dev/video9", opener=Opener(bad))
+    assert bad.closed == 1
+    with pytest.raises(ValueError, match=r"edid: 100 bytes; must be whole 128-byte blocks"):
+        V4L2Source("/dev/video9", opener=Opener(FakeNode(FMT)), edid=bytes(100))
+    plain = FakeNode(FMT, [frame(0)])
+    V4L2Source("/dev/video9", opener=Opener(plain), edid=None)
+    assert ("S_EDID", 128) not in plain.calls
+
+
+def test_the_run_loop_follows_a_v4l2_source_change():
+    import functools
+
+    from bridge import connect_tcp
+    from device.runtime import DeviceRuntime
+    from tests.device.run_support import ServerThread
+
+    script = [frame(i, i, fmt_of(T8X6 if i < 3 else T12X4)) for i in range(6)]
+    node = FakeNode(FMT, script, timings=[T8X6, T12X4], events={3: SRC_CH_RESOLUTION})
+    server = ServerThread()
+    try:
+        runtime = DeviceRuntime(V4L2Source("/dev/video9", opener=Opener(node)), None,
+                                lambda action: None,
+                                functools.partial(connect_tcp, "127.0.0.1", server.port,
+                                                  device_id="pi-01", key=None),
+                                deadline_s=5.0)
+
+        async def run():
+            await runtime.connect_first()
+            await runtime.run(decisions=6)
+            await runtime.close()
+
+        asyncio.run(run())
+    finally:
+        server.stop()
+    assert runtime.stats.mode_changes == 1 and runtime.stats.actions == 6
+    assert server.shapes == [(6, 8, 3)] * 3 + [(4, 12, 3)] * 3

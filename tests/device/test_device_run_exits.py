@@ -3,13 +3,7 @@ kind of exit (SIGTERM, SIGINT, SIGABRT, an unhandled exception, and SIGKILL foll
 unit's ExecStopPost) the emulated host sees every key up."""
 
 import json
-import os
-import shlex
 import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,48 +12,16 @@ from device.hid.descriptors import KEYBOARD
 from device.hid.emulated import EmulatedGadgetEndpoint
 from device.hid.host import EmulatedHost
 from device.hid.mapping import KEY_A, KEY_B, KEY_UP
-from tests.device.test_run_command import ServerThread
+from tests.device.run_support import (
+    ServerThread,
+    hid_device_toml,
+    run_exec_stop_post,
+    start_device,
+)
+from tests.device.run_support import wait_for as _wait
 
 HELD = {KEY_UP, KEY_A, KEY_B}
-UNIT = Path(__file__).parents[2] / "firmware/systemd/pinfactory-device.service"
 BAD_AFTER = 40  # the exception case: the server's 40th action is out of the mapping's range
-
-
-def _config(tmp_path, port, node):
-    path = tmp_path / "device.toml"
-    path.write_text(f"""
-[server]
-port = {port}
-[encoder]
-mode = "server-only"
-[capture]
-source = "emulated"
-mode = "32x24@100"
-[control]
-deadline_ms = 2000
-[actuator]
-kind = "hid"
-mapping = "chord"
-node = "{node}"
-""")
-    return path
-
-
-def _unit_service():
-    lines = UNIT.read_text().split("[Service]", 1)[1].split("\n[", 1)[0].splitlines()
-    return dict(ln.split("=", 1) for ln in lines if "=" in ln and not ln.startswith("#"))
-
-
-def _wait(cond, ep, proc=None, timeout=20.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        ep.poll()
-        if cond():
-            return True
-        if proc is not None and proc.poll() is not None:
-            return cond()
-        time.sleep(0.005)
-    return False
 
 
 @pytest.fixture
@@ -71,10 +33,8 @@ def rig(tmp_path):
     def start(answer):
         server = ServerThread(answer)
         procs.append(server)
-        config = _config(tmp_path, server.port, ep.path)
-        proc = subprocess.Popen([sys.executable, "-m", "trainer.cli", "device", "run",
-                                 "--config", str(config)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+        config = hid_device_toml(tmp_path, server.port, ep.path)
+        proc = start_device(config)
         procs.append(proc)
         return proc, config
 
@@ -121,18 +81,11 @@ def test_after_sigkill_the_exec_stop_post_command_releases_every_key(rig):
     proc.wait(10)
     ep.poll()
     assert host.keys == HELD  # nothing in the process could run: the host still holds them
-    # the device unit's ExecStopPost, as systemd runs it ($$ is systemd's literal $)
-    command = _unit_service()["ExecStopPost"].replace("$$", "$")
-    command = command.replace("/usr/bin/python3", sys.executable)
-    command = command.replace("/etc/pinfactory/device.toml", str(config))
-    argv = shlex.split(command)
-    clean = subprocess.run(argv, env={**os.environ, "SERVICE_RESULT": "success"},
-                           capture_output=True, text=True, timeout=30)
+    clean = run_exec_stop_post(config, "success")  # the device unit's ExecStopPost
     assert clean.returncode == 0 and clean.stdout == ""  # a clean stop released already
     ep.poll()
     assert host.keys == HELD
-    release = subprocess.run(argv, env={**os.environ, "SERVICE_RESULT": "signal"},
-                             capture_output=True, text=True, timeout=30)
+    release = run_exec_stop_post(config, "signal")
     assert release.returncode == 0, release.stderr
     assert f"keyboard {ep.path} (sent)" in release.stdout
     assert "abs-mouse /dev/hidg1" in release.stdout  # the gadget's other nodes, absent here

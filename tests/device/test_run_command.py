@@ -1,49 +1,18 @@
 """`pinfactory device run` from a TOML config, against a real server on loopback."""
 
-import asyncio
 import json
 import socket
-import threading
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from bridge import serve_tcp
 from device.config import load_device_config
 from shaders.compiler import compile_encoder
 from shaders.spec import get_preset
 from shaders.weights import random_weights
+from tests.device.run_support import ServerThread
 from trainer.cli import main
-
-
-class ServerThread:
-    """A bridge server on its own event loop thread, answering every DATA with
-    ``answer(seq)`` (default: action 1) and recording each body's shape."""
-
-    def __init__(self, answer=lambda seq: 1) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.shapes: list[tuple] = []
-        started = threading.Event()
-
-        def handler(session, data):
-            self.shapes.append(tuple(data.body.data.shape))
-            return answer(data.seq)
-
-        async def start():
-            self.server = await serve_tcp("127.0.0.1", 0, handler, keys=None)
-            started.set()
-
-        self.thread = threading.Thread(target=lambda: (self.loop.run_until_complete(start()),
-                                                       self.loop.run_forever()), daemon=True)
-        self.thread.start()
-        started.wait(10)
-        self.port = self.server.port
-
-    def stop(self) -> None:
-        self.loop.call_soon_threadsafe(self.server.close)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
 
 
 def test_device_run_from_config_sends_features_and_notifies_systemd(tmp_path, monkeypatch,

@@ -108,7 +108,7 @@ def test_cost_model_counts_the_passes():
 def test_every_sampling_pass_reads_the_byte_scale_from_the_manifest_uniform(profile):
     bundle = bundle_for(profile=profile)
     m = bundle.manifest
-    assert m["schema_version"] == 2 and m["rounding"] == "uniform-scale"
+    assert m["schema_version"] == 3 and m["rounding"] == "uniform-scale"
     assert m["uniforms"] == {"u_byte_scale": 255.0}
     for p in m["passes"]:
         text = bundle.text(p["shader"])

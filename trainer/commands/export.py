@@ -1,4 +1,9 @@
-"""`pinfactory export MODEL --profile P --out BUNDLE [--report]`: compile a trained encoder."""
+"""`pinfactory export MODEL --profile P --out BUNDLE [--report]`: compile a trained encoder.
+
+The run's preprocess (``metadata.preprocess`` of its encoder.json: filter and task crop window)
+goes into the bundle, so the device resizes frames as training did; a run without one was
+trained on nearest, whole-frame pixels and gets that.
+"""
 
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from shaders.compiler import compile_encoder
     from shaders.cost import frame_cost
     from shaders.encoder_file import EncoderFile
+    from shaders.preprocess import Preprocess
 
     if not args.out and not args.report:
         raise ValueError("--out: give a bundle directory to write (or --report to only print "
@@ -32,12 +38,18 @@ def run(args: argparse.Namespace) -> int:
         refuse_earlier_output(args.out, args.force, "bundle")
     saved = EncoderFile.load(args.model)
     spec = saved.spec.with_input(*args.input_size) if args.input_size else saved.spec
-    bundle = compile_encoder(spec, saved.weights, args.profile)
+    try:
+        preprocess = Preprocess.from_dict(saved.metadata.get("preprocess"))
+    except ValueError as exc:
+        raise ValueError(f"{args.model}: {exc}") from None
+    bundle = compile_encoder(spec, saved.weights, args.profile, preprocess=preprocess)
     if args.out:
         bundle.write(args.out)
         k, h, w = spec.output_shape
+        crop = "" if preprocess.crop is None else f", crop {preprocess.crop.as_list()}"
         print(f"wrote {args.out}: {len(bundle.passes)} passes for {args.profile}, "
-              f"features {k}x{h}x{w} uint8, content hash {bundle.manifest['content_hash'][:16]}")
+              f"{preprocess.filter} preprocess{crop}, features {k}x{h}x{w} uint8, "
+              f"content hash {bundle.manifest['content_hash'][:16]}")
     if args.report:
         print(frame_cost(bundle, frame_size=tuple(args.frame_size) if args.frame_size
                          else None).report())

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from bridge import Data, FeatureMap, Frame
-from shaders.preprocess import preprocess_frame
+from shaders.preprocess import Preprocess, preprocess_frame
 from trainer.extractor import MiniConvExtractor
 from trainer.serve import HEAD_MODES
 from trainer.serve.handler import BatchHandler, Session
@@ -39,6 +39,7 @@ class PolicyHead:
         self.spec = self.extractor.spec
         self.feature_shape = tuple(self.spec.output_shape)
         self.action_space = model.action_space
+        self.preprocess = Preprocess()  # the run's filter and crop (server-only frames)
 
     @classmethod
     def load(cls, run_dir: str | Path) -> PolicyHead:
@@ -47,7 +48,11 @@ class PolicyHead:
         if not (d / "train.json").exists() or not (d / "model.zip").exists():
             raise FileNotFoundError(f"{d}: not a training run (needs train.json and model.zip)")
         algo = json.loads((d / "train.json").read_text())["algo"]
-        return cls(algo_class(algo).load(d / "model.zip", device="cpu"))
+        head = cls(algo_class(algo).load(d / "model.zip", device="cpu"))
+        if (d / "encoder.json").exists():
+            meta = json.loads((d / "encoder.json").read_text()).get("metadata", {})
+            head.preprocess = Preprocess.from_dict(meta.get("preprocess"))
+        return head
 
     @torch.no_grad()
     def act_features(self, features: np.ndarray) -> np.ndarray:
@@ -107,7 +112,9 @@ class HeadHandler(BatchHandler):
                              f"{type(body).__name__}")
         t0 = time.perf_counter()
         spec = self.head.spec
-        rgb = preprocess_frame(body.data, spec.height, spec.width)[..., :3]
+        pre = self.head.preprocess
+        window = pre.window(*body.data.shape[:2])
+        rgb = preprocess_frame(body.data, spec.height, spec.width, window, pre.filter)[..., :3]
         frames: deque = session.state
         if not frames:
             frames.extend([rgb] * spec.frame_stack)
