@@ -118,6 +118,7 @@ class DeviceRuntime:
         self.backoff = (backoff_initial_s, backoff_max_s)
         self.on_decision = on_decision
         self.stats = RunStats()
+        self._released_without_signal = False
         self._conn: Any = None
         self._reconnect_task: asyncio.Task | None = None
         self._last_action: Any = None
@@ -171,7 +172,12 @@ class DeviceRuntime:
         except NoSignal as exc:
             self.stats.no_signal += 1
             log.debug("%s", exc)
+            if not self._released_without_signal:
+                # No picture, no decisions: the last action's keys must not stay held.
+                self.sink.release_all()
+                self._released_without_signal = True
             return None
+        self._released_without_signal = False
         t0 = time.perf_counter()
         self._follow_mode(frame.pixels.shape)
         body, features = self._observation(frame.pixels)

@@ -194,14 +194,18 @@ def _in_process_hid(tmp_path, host, capsys, monkeypatch, fault) -> tuple[Outcome
 
 
 def capture_unplug_replug(tmp_path, host, capsys, monkeypatch) -> Outcome:
+    h, _ = host
+
     def fault(display, server):
         display.unplug()
         time.sleep(0.1)  # the decision in progress at the unplug, if any, is over
         during = server.received
         time.sleep(0.25)
         gap = server.received - during
+        held = (h.keys, h.modifiers, h.buttons)  # no picture: nothing stays held meanwhile
         display.plug()
         assert gap == 0, f"{gap} decisions without a signal"
+        assert held == (frozenset(), 0, 0), f"held without a signal: {held}"
         return server.received
 
     outcome, _ = _in_process_hid(tmp_path, host, capsys, monkeypatch, fault)
