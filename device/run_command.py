@@ -156,7 +156,9 @@ def run_device(config_path: str, decisions: int | None = None) -> int:
             except asyncio.TimeoutError:
                 log.warning("policy server not reachable yet; starting on the fallback")
             notify("READY=1")
-            while limit is None or runtime.stats.decisions < limit:
+            # The signal's flag as well as its cancel: Python 3.11's wait_for can swallow a
+            # cancel that lands as its inner future finishes.
+            while stop.signum is None and (limit is None or runtime.stats.decisions < limit):
                 await runtime.step()
                 notify("WATCHDOG=1")
         finally:

@@ -14,6 +14,7 @@ mixes frames of two modes.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import statistics
 import time
@@ -29,6 +30,9 @@ from device.capture.source import FrameSource, NoSignal
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
+
+CLOSE_TIMEOUT_S = 2.0
+"""How long closing the server connection may take when the device stops."""
 
 Connector = Callable[[], Awaitable[Any]]
 CropRule = Callable[[int, int], "CropWindow | None"]
@@ -251,5 +255,7 @@ class DeviceRuntime:
             self._reconnect_task.cancel()
         self.sink.release_all()  # first: whatever happens to the connection, nothing stays held
         if self._conn is not None and not self._conn.closed:
-            await self._conn.close("device stopping")
+            # A server that stopped reading must not hold the device's exit.
+            with contextlib.suppress(asyncio.TimeoutError, TimeoutError):
+                await asyncio.wait_for(self._conn.close("device stopping"), CLOSE_TIMEOUT_S)
         self.sink.close()
