@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="only write a tarball of the pinfactory overlay (for Raspberry Pi OS)",
     )
     b.add_argument("--work-dir", default=None, help="scratch directory (default: next to --out)")
-    b.add_argument("--suite", default="bookworm", help="Debian suite")
+    b.add_argument("--suite", default="trixie", help="Debian suite")
     b.add_argument("--mirror", default="http://deb.debian.org/debian", help="Debian mirror")
     b.add_argument("--wheel", default=None, help="pinfactory wheel (default: build from source)")
     b.add_argument("--source", default=".", help="project source tree for the wheel")

@@ -2,18 +2,24 @@
 
 :func:`build_image` runs these steps, each a small function here:
 
-1. ``pip wheel --no-deps`` of the project; the device dependencies come from Debian packages
+1. ``pip wheel --no-deps`` of the project and ``pip download`` of linuxpy (V4L2 capture; not
+   packaged by Debian). The other device dependencies come from Debian packages
    (``python3-numpy``, ``python3-usb``, ``python3-can``, ...), so nothing is pip-installed under
-   emulation and the image needs no PyPI access.
-2. ``mmdebstrap --arch=arm64`` of Debian with ``linux-image-arm64`` and ``raspi-firmware``
-   (maintainer scripts run under qemu-user-static through binfmt_misc).
+   emulation and the image itself needs no PyPI access.
+2. ``mmdebstrap --arch=arm64`` of Debian (trixie: kernel 6.12) with ``linux-image-arm64`` and
+   ``raspi-firmware`` (maintainer scripts run under qemu-user-static through binfmt_misc);
+   then the capture drivers Debian's kernel lacks, built in the rootfs
+   (:func:`build_capture_modules`).
 3. The pinfactory overlay (units, udev rules, modules-load, device config, first-boot unit and
-   the boot config snippet), the wheel unpacked into ``/usr/local``, ``fstab``.
-4. The boot partition tree: GPU firmware, device trees, kernel, initrd, ``config.txt`` and
-   ``cmdline.txt``.
+   the boot config snippet), both wheels unpacked into ``/usr/local``, ``fstab``.
+4. The boot partition tree: GPU firmware, the kernel package's device trees, the pinfactory
+   device-tree overlays compiled with ``dtc`` (:mod:`firmware.overlays`), kernel, initrd,
+   ``config.txt`` and ``cmdline.txt``.
 5. The image, without loop mounts: ``mkfs.vfat`` + ``mcopy`` for the FAT partition,
    ``mke2fs -d`` for the root partition, each copied into place, and ``sfdisk`` for the MBR.
-6. ``IMAGE.manifest.json``: package versions (``dpkg-query`` on the rootfs) and hashes.
+6. ``IMAGE.manifest.json``: package versions (``dpkg-query`` on the rootfs), hashes, the
+   kernel modules the capture and gadget paths need (found or missing) and the Python imports
+   checked in the rootfs under emulation.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from firmware.overlays import compile_overlays
+
 log = logging.getLogger(__name__)
 
 DATA = Path(__file__).parent
@@ -51,6 +59,12 @@ PACKAGES = (
     "libegl-mesa0", "libgl1-mesa-dri", "ca-certificates",
 )  # fmt: skip
 ZERO_2_W_DTB = "bcm2837-rpi-zero-2-w.dtb"  # upstream name, what upstream_kernel=1 loads
+# Gadget (dwc2 UDC, configfs composite, HID and NCM functions) and capture (HDMI-to-CSI-2
+# bridge, CSI-2 receiver): the modules the device needs from the kernel package.
+REQUIRED_MODULES = ("dwc2", "libcomposite", "usb_f_hid", "usb_f_ncm", "tc358743",
+                    "bcm2835-unicam")  # fmt: skip
+LINUXPY = "linuxpy==0.25.0"  # the V4L2 binding of the device extra; pure Python
+IMPORT_CHECKS = ("linuxpy.video.device", "device.capture")  # run in the rootfs after install
 CONSOLE_SCRIPTS = {"pinfactory": "trainer.cli:main"}  # pyproject's [project.scripts]
 BUNDLE_DIR = "opt/pinfactory/bundle"  # the default of [encoder] bundle in device.toml
 DEVICE_CONFIG = "etc/pinfactory/device.toml"
@@ -267,6 +281,9 @@ def tree_size(path: str | Path) -> int:
 # --- boot partition -------------------------------------------------------------------------
 
 
+IMAGE_BOOT_SNIPPET = "boot/image-config.txt"  # names only the overlays the image ships
+
+
 def boot_config(kernel: str, initrd: str) -> str:
     """``config.txt``: 64-bit, upstream kernel and device trees, serial console, pinfactory."""
     return (
@@ -275,7 +292,7 @@ def boot_config(kernel: str, initrd: str) -> str:
         "upstream_kernel=1\n"
         "enable_uart=1\n"
         f"kernel={kernel}\n"
-        f"initramfs {initrd} followkernel\n\n" + (DATA / "boot/config.txt").read_text()
+        f"initramfs {initrd} followkernel\n\n" + (DATA / IMAGE_BOOT_SNIPPET).read_text()
     )
 
 
@@ -326,12 +343,117 @@ def populate_boot(rootfs: Path, boot_dir: Path, layout: Layout) -> list[str]:
     overlays = fw / "overlays"
     if overlays.is_dir():
         shutil.copytree(overlays, boot_dir / "overlays", dirs_exist_ok=True)
+    compile_overlays(boot_dir / "overlays")
     (boot_dir / "config.txt").write_text(boot_config(kernel.name, initrd.name))
     (boot_dir / "cmdline.txt").write_text(cmdline(layout))
     for e in overlay_entries():
         if e.path.startswith(BOOT_MOUNT + "/"):
             (boot_dir / e.path.removeprefix(BOOT_MOUNT + "/")).write_bytes(e.data)
+    # config.txt includes the image's snippet; this name is the Raspberry Pi OS one.
+    (boot_dir / "pinfactory-config.txt").write_bytes((DATA / IMAGE_BOOT_SNIPPET).read_bytes())
     return dtbs
+
+
+def kernel_modules(rootfs: str | Path, version: str,
+                   names: Sequence[str] = REQUIRED_MODULES) -> dict[str, str | None]:
+    """Where each of ``names`` lies under ``/usr/lib/modules/VERSION`` (None: not shipped).
+
+    Module names match with ``-`` and ``_`` alike, as modprobe matches them.
+    """
+    base = Path(rootfs) / "usr/lib/modules" / version
+    if not base.is_dir():
+        raise RuntimeError(f"no {base}: is kernel {version} installed in the rootfs?")
+    found = {}
+    for p in sorted(base.rglob("*.ko*")):
+        found.setdefault(p.name.split(".ko", 1)[0].replace("-", "_"), str(p.relative_to(base)))
+    return {n: found.get(n.replace("-", "_")) for n in names}
+
+
+# Debian's arm64 kernels (trixie's 6.12.117; 6.18.15 and 7.3.4 in trixie-backports) are
+# built without CONFIG_VIDEO_BCM2835_UNICAM and CONFIG_VIDEO_TC358743, so the two capture
+# drivers are built from the same version's linux-source, against its linux-headers.
+CAPTURE_SOURCES = {
+    "bcm2835-unicam": ("drivers/media/platform/broadcom/bcm2835-unicam.c",
+                       "drivers/media/platform/broadcom/bcm2835-unicam-regs.h"),
+    "tc358743": ("drivers/media/i2c/tc358743.c", "drivers/media/i2c/tc358743_regs.h"),
+}  # fmt: skip
+CAPTURE_MODULE_DIR = "updates/pinfactory"  # depmod ranks updates/ above kernel/
+
+
+def _chroot(rootfs: Path, *cmd: str) -> str:
+    env = ["DEBIAN_FRONTEND=noninteractive", "LC_ALL=C.UTF-8"]
+    return _run(["chroot", str(rootfs), "/usr/bin/env", *env, *cmd], capture=True)
+
+
+def build_capture_modules(rootfs: str | Path, version: str, kernel_package_version: str,
+                          names: Sequence[str] = tuple(CAPTURE_SOURCES)) -> list[str]:
+    """Build the capture drivers the kernel package lacks; returns the modules written.
+
+    Installs ``linux-headers-VERSION`` and the matching ``linux-source`` in the rootfs (apt,
+    emulated), extracts only the drivers' files with the host's tar, runs kbuild in the
+    rootfs, installs the modules under ``updates/pinfactory`` and runs depmod, then purges
+    the build packages it installed (and the compiler they pulled in). A module the kernel
+    already ships is not built.
+    """
+    root = Path(rootfs)
+    shipped = kernel_modules(root, version, names)
+    todo = [n for n in names if shipped[n] is None]
+    if not todo:
+        return []
+    source_pkg = "linux-source-" + ".".join(version.split(".")[:2])
+    had = installed_packages(root)
+    build_pkgs = [p for p in (f"linux-headers-{version}", f"{source_pkg}={kernel_package_version}",
+                              "make") if p.split("=")[0] not in had]  # fmt: skip
+    mounts = [(root / "proc", ["-t", "proc", "proc"]), (root / "dev", ["--bind", "/dev"])]
+    resolv = root / "etc/resolv.conf"
+    own_resolv = not resolv.exists() and not resolv.is_symlink()
+    if own_resolv:
+        shutil.copy2("/etc/resolv.conf", resolv)
+    done = []
+    try:
+        for target, how in mounts:
+            _run(["mount", *how, str(target)])
+            done.append(target)
+        _chroot(root, "apt-get", "update", "-q")
+        _chroot(root, "apt-get", "install", "-y", "-q", "--no-install-recommends", *build_pkgs)
+        work = root / "tmp/pinfactory-modules"
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+        tarball = _newest((root / "usr/src").glob(f"{source_pkg}.tar.*"))
+        members = [f"{source_pkg}/{f}" for n in todo for f in CAPTURE_SOURCES[n]]
+        _run(["tar", "-xf", str(tarball), "-C", str(work), "--strip-components=1", *members])
+        for f in list(work.rglob("*.[ch]")):
+            f.rename(work / f.name)
+        (work / "Kbuild").write_text("obj-m := " + " ".join(f"{n}.o" for n in todo) + "\n")
+        _chroot(root, "make", "-C", f"/usr/src/linux-headers-{version}",
+                "M=/tmp/pinfactory-modules", "modules")  # fmt: skip
+        dest = root / "usr/lib/modules" / version / CAPTURE_MODULE_DIR
+        dest.mkdir(parents=True, exist_ok=True)
+        # No debug info, as Debian ships its own modules; strip goes with the compiler below.
+        _chroot(root, "strip", "--strip-debug", *(f"/tmp/pinfactory-modules/{n}.ko" for n in todo))
+        for n in todo:
+            shutil.copy2(work / f"{n}.ko", dest / f"{n}.ko")
+        shutil.rmtree(work)
+        _chroot(root, "depmod", version)
+        _chroot(root, "apt-get", "purge", "-y", "-q", "--autoremove", *(
+            p.split("=")[0] for p in build_pkgs))  # fmt: skip
+        _chroot(root, "apt-get", "clean")
+        return todo
+    finally:
+        for target in reversed(done):
+            _run(["umount", "--lazy", str(target)])
+        if own_resolv:
+            resolv.unlink(missing_ok=True)
+
+
+def check_imports(rootfs: str | Path, modules: Sequence[str] = IMPORT_CHECKS) -> dict[str, str]:
+    """Import ``modules`` with the rootfs's own python3 (emulated); {module: "ok" or the error}."""
+    out = {}
+    for m in modules:
+        r = subprocess.run(["chroot", str(rootfs), "/usr/bin/python3", "-c", f"import {m}"],
+                           capture_output=True, text=True)  # fmt: skip
+        out[m] = "ok" if r.returncode == 0 else (r.stderr.strip().splitlines() or ["?"])[-1]
+    return out
 
 
 # --- wheel ----------------------------------------------------------------------------------
@@ -356,11 +478,23 @@ def python_version(rootfs: str | Path) -> str:
     return versions[-1]
 
 
-def install_wheel(wheel: str | Path, rootfs: str | Path, py: str) -> list[str]:
+def download_wheel(requirement: str, out_dir: str | Path) -> Path:
+    """``pip download --no-deps --only-binary`` of one pinned requirement; returns the wheel."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = requirement.split("==")[0]
+    _run([sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "-q",
+          "-d", str(out_dir), requirement])  # fmt: skip
+    return _newest(out_dir.glob(f"{name}-*.whl"))
+
+
+def install_wheel(wheel: str | Path, rootfs: str | Path, py: str,
+                  scripts: dict[str, str] | None = None) -> list[str]:
     """Unpack a pure wheel into the rootfs's ``/usr/local`` the way pip lays it out.
 
     Done from the build host: a pure-Python wheel is a zip of the site-packages tree, so
-    there is nothing to run under emulation. Returns the files written, relative to rootfs.
+    there is nothing to run under emulation. ``scripts`` are the console scripts to write
+    (default: pinfactory's). Returns the files written, relative to rootfs.
     """
     site = Path(rootfs) / f"usr/local/lib/python{py}/dist-packages"
     written = []
@@ -374,7 +508,7 @@ def install_wheel(wheel: str | Path, rootfs: str | Path, py: str) -> list[str]:
     (site / dist_info / "INSTALLER").write_text("pinfactory-image\n")
     bin_dir = Path(rootfs) / "usr/local/bin"
     bin_dir.mkdir(parents=True, exist_ok=True)
-    for script, target in CONSOLE_SCRIPTS.items():
+    for script, target in (CONSOLE_SCRIPTS if scripts is None else scripts).items():
         module, func = target.split(":")
         path = bin_dir / script
         path.write_text(
@@ -479,6 +613,7 @@ TOOLS = {
     "mcopy": "mtools",
     "mke2fs": "e2fsprogs",
     "dpkg-query": "dpkg",
+    "dtc": "device-tree-compiler",
 }
 
 
@@ -566,7 +701,7 @@ def build_image(
     out: str | Path,
     *,
     work_dir: str | Path | None = None,
-    suite: str = "bookworm",
+    suite: str = "trixie",
     mirror: str = "http://deb.debian.org/debian",
     wheel: str | Path | None = None,
     source: str | Path = ".",
@@ -600,6 +735,7 @@ def build_image(
 
     t = time.monotonic()
     wheel = Path(wheel) if wheel else build_wheel(source, work / "wheel")
+    linuxpy = download_wheel(LINUXPY, work / "wheel")
     step("wheel", t)
     t = time.monotonic()
     if not reuse:
@@ -607,15 +743,24 @@ def build_image(
         step("mmdebstrap", t)
 
     t = time.monotonic()
+    kernel = _newest((rootfs / "boot").glob("vmlinuz-*")).name.removeprefix("vmlinuz-")
+    build_capture_modules(rootfs, kernel, installed_packages(rootfs)[f"linux-image-{kernel}"])
+    step("capture_modules", t)
+
+    t = time.monotonic()
     layout_seed = f"{suite}:{sha256_file(wheel)}"
     apply_overlay(rootfs, entries)
-    install_wheel(wheel, rootfs, python_version(rootfs))
+    py = python_version(rootfs)
+    install_wheel(wheel, rootfs, py)
+    install_wheel(linuxpy, rootfs, py, scripts={})
     (rootfs / "etc/hostname").write_text("pinfactory\n")
     probe = compute_layout(1, disk_id=disk_id_for(layout_seed))
     (rootfs / "etc/fstab").write_text(fstab(probe))
     (rootfs / BOOT_MOUNT).mkdir(parents=True, exist_ok=True)
     dtbs = populate_boot(rootfs, boot_dir, probe)
     packages = installed_packages(rootfs)
+    modules = kernel_modules(rootfs, kernel)
+    imports = check_imports(rootfs)
     layout = compute_layout(root_size_for(tree_size(rootfs)), disk_id=probe.disk_id)
     step("customize", t)
 
@@ -627,11 +772,16 @@ def build_image(
     assemble(out, layout, boot_fs, root_fs)
     step("assemble", t)
     files = {f"boot/{p.name}": sha256_file(p) for p in sorted(boot_dir.iterdir()) if p.is_file()}
-    files[f"wheel/{wheel.name}"] = sha256_file(wheel)
+    files.update({f"wheel/{w.name}": sha256_file(w) for w in (wheel, linuxpy)})
     write_manifest(
         out, packages, layout, files=files,
         extra={"suite": suite, "mirror": mirror, "arch": "arm64", "device_trees": dtbs,
-               "overlays_present": (boot_dir / "overlays").is_dir(), "timings_s": timings},
+               "overlays": sorted(p.name for p in (boot_dir / "overlays").glob("*.dtbo")),
+               "kernel": {"version": kernel, "modules": modules, "built_from_source": sorted(
+                   n for n, rel in modules.items() if rel and rel.startswith(CAPTURE_MODULE_DIR))},
+               "imports": imports,
+               "python_site": f"/usr/local/lib/python{py}/dist-packages",
+               "timings_s": timings},
     )  # fmt: skip
     for p in (boot_fs, root_fs):
         p.unlink()

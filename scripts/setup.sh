@@ -10,8 +10,9 @@ have_lib 'libEGL.so.1' || need_apt+=(libegl1)
 have_lib 'libGLESv2.so.2' || need_apt+=(libgles2)
 [ -e /usr/share/glvnd/egl_vendor.d/50_mesa.json ] || need_apt+=(libegl-mesa0)
 ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1 || need_apt+=(libgl1-mesa-dri)
+command -v fdtoverlay >/dev/null 2>&1 || need_apt+=(device-tree-compiler)
 if [ ${#need_apt[@]} -gt 0 ]; then
-    echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders)"
+    echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders, dtc for overlays)"
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"

@@ -75,7 +75,8 @@ def test_boot_files_name_the_root_partition():
     assert image.fstab(layout).splitlines()[1].startswith("PARTUUID=a1b2c3d4-01 /boot/firmware")
     cfg = image.boot_config("vmlinuz-6.1.0-1-arm64", "initrd.img-6.1.0-1-arm64")
     assert "kernel=vmlinuz-6.1.0-1-arm64\n" in cfg and "arm_64bit=1" in cfg
-    assert "initramfs initrd.img-6.1.0-1-arm64 followkernel" in cfg and "dtoverlay=dwc2" in cfg
+    assert "initramfs initrd.img-6.1.0-1-arm64 followkernel" in cfg
+    assert "dtoverlay=pinfactory-dwc2\n" in cfg and "dtoverlay=pinfactory-tc358743\n" in cfg
 
 
 def test_manifest_records_hashes_and_packages(tmp_path):
@@ -113,6 +114,42 @@ def test_install_wheel_lays_out_dist_packages_and_script(tmp_path):
     assert (site / "pinfactory-0.1.0.dist-info/INSTALLER").exists()
     script = (root / "usr/local/bin/pinfactory").read_text()
     assert script.startswith("#!/usr/bin/python3\n") and "from trainer.cli import main" in script
+
+
+def test_install_wheel_without_scripts_writes_only_the_package(tmp_path):
+    whl = tmp_path / "linuxpy-0.25.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as zf:
+        zf.writestr("linuxpy/__init__.py", "")
+        zf.writestr("linuxpy-0.25.0.dist-info/RECORD", "")
+    written = image.install_wheel(whl, tmp_path, "3.13", scripts={})
+    assert written == ["usr/local/lib/python3.13/dist-packages/linuxpy/__init__.py",
+                       "usr/local/lib/python3.13/dist-packages/linuxpy-0.25.0.dist-info/RECORD"]
+    assert not (tmp_path / "usr/local/bin/pinfactory").exists()
+
+
+def test_kernel_modules_found_and_missing_by_either_spelling(tmp_path):
+    base = tmp_path / "usr/lib/modules/6.12.117+deb13-arm64/kernel/drivers"
+    for rel in ("usb/dwc2/dwc2.ko.xz", "usb/gadget/libcomposite.ko.xz",
+                "usb/gadget/function/usb_f_hid.ko.xz", "media/i2c/tc358743.ko.xz",
+                "media/platform/broadcom/bcm2835-unicam.ko.xz"):  # fmt: skip
+        (base / rel).parent.mkdir(parents=True, exist_ok=True)
+        (base / rel).write_bytes(b"")
+    found = image.kernel_modules(tmp_path, "6.12.117+deb13-arm64")
+    assert list(found) == list(image.REQUIRED_MODULES)
+    assert found["bcm2835-unicam"] == "kernel/drivers/media/platform/broadcom/bcm2835-unicam.ko.xz"
+    assert found["usb_f_ncm"] is None  # not shipped: named, not dropped
+    with pytest.raises(RuntimeError, match="6.1.0-9-arm64"):
+        image.kernel_modules(tmp_path, "6.1.0-9-arm64")
+
+
+def test_capture_modules_the_kernel_ships_are_not_built(tmp_path):
+    base = tmp_path / "usr/lib/modules/6.12.117+deb13-arm64/kernel/drivers/media"
+    for rel in ("i2c/tc358743.ko.xz", "platform/broadcom/bcm2835-unicam.ko.xz"):
+        (base / rel).parent.mkdir(parents=True, exist_ok=True)
+        (base / rel).write_bytes(b"")
+    # Nothing to build: no apt, no chroot, no mounts (this test runs unprivileged too).
+    assert image.build_capture_modules(tmp_path, "6.12.117+deb13-arm64", "6.12.117-1") == []
+    assert set(image.CAPTURE_SOURCES) <= set(image.REQUIRED_MODULES)
 
 
 def test_missing_tools_are_named(tmp_path, monkeypatch):
@@ -166,6 +203,8 @@ def fake_rootfs(root, dtbs=("bcm2837-rpi-zero-2-w.dtb", "bcm2837-rpi-3-b.dtb")):
     return root
 
 
+@pytest.mark.skipif(shutil.which("dtc") is None,
+                    reason="needs dtc (apt-get install device-tree-compiler)")  # fmt: skip
 def test_populate_boot_from_a_rootfs(tmp_path):
     rootfs, boot = fake_rootfs(tmp_path / "root"), tmp_path / "boot"
     layout = compute_layout(64 * MIB, disk_id=0xABCDEF01)
@@ -176,6 +215,13 @@ def test_populate_boot_from_a_rootfs(tmp_path):
         "cmdline.txt", "pinfactory-config.txt", "pinfactory-firstboot.example.toml", *dtbs,
     }  # fmt: skip
     assert "kernel=vmlinuz-6.1.0-9-arm64" in (boot / "config.txt").read_text()
+    assert sorted(p.name for p in (boot / "overlays").iterdir()) == [
+        "pinfactory-dwc2.dtbo", "pinfactory-tc358743.dtbo",
+    ]  # fmt: skip
+    assert (boot / "overlays/pinfactory-dwc2.dtbo").read_bytes()[:4] == b"\xd0\x0d\xfe\xed"
+    assert (boot / "pinfactory-config.txt").read_bytes() == (
+        image.DATA / image.IMAGE_BOOT_SNIPPET
+    ).read_bytes()
     assert "PARTUUID=abcdef01-02" in (boot / "cmdline.txt").read_text()
     other = fake_rootfs(tmp_path / "other", dtbs=("bcm2837-rpi-3-b.dtb",))
     with pytest.raises(RuntimeError, match="bcm2837-rpi-zero-2-w.dtb not in"):
