@@ -361,3 +361,25 @@ def test_the_run_loop_follows_a_v4l2_source_change():
         server.stop()
     assert runtime.stats.mode_changes == 1 and runtime.stats.actions == 6
     assert server.shapes == [(6, 8, 3)] * 3 + [(4, 12, 3)] * 3
+
+
+def test_the_linuxpy_calls_the_real_device_makes_exist_in_the_installed_linuxpy():
+    """No /dev/video here: at least every linuxpy name and signature LinuxpyDevice relies on
+    is checked against the linuxpy the device extra installs."""
+    import inspect
+
+    v4l2 = pytest.importorskip("linuxpy.video.device")
+    for name in ("set_edid", "ioctl", "subscribe_event", "deque_event", "get_raw_format",
+                 "human_pixel_format", "get_parm", "Device"):
+        assert hasattr(v4l2, name), name
+    assert list(inspect.signature(v4l2.set_edid).parameters) == ["fd", "edid"]
+    assert list(inspect.signature(v4l2.deque_event).parameters) == ["fd"]
+    assert list(inspect.signature(v4l2.get_raw_format).parameters) == ["fd", "buffer_type"]
+    assert hasattr(v4l2.EventType, "SOURCE_CHANGE")
+    assert hasattr(v4l2.BufferType, "VIDEO_CAPTURE") and hasattr(v4l2.PixelFormat, "RGB24")
+    for ioctl in ("QUERY_DV_TIMINGS", "S_DV_TIMINGS", "G_DV_TIMINGS"):
+        assert hasattr(v4l2.IOC, ioctl), ioctl
+    fields = {f[0] for f in v4l2.raw.v4l2_dv_timings().bt._fields_}
+    assert {"width", "height", "interlaced", "pixelclock", "hfrontporch", "hsync", "hbackporch",
+            "vfrontporch", "vsync", "vbackporch", "il_vfrontporch", "il_vsync", "il_vbackporch",
+            "flags"} <= fields  # what the frame-rate calculation reads
