@@ -118,8 +118,12 @@ def find_extractor(model: Any) -> Any:
     raise ValueError(f"{type(model).__name__}: no features extractor found")
 
 
-def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None) -> Path:
-    """Save the SB3 model (desktop only) and, for MiniConv, the device-facing encoder files."""
+def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None,
+             preprocess: Any = None) -> Path:
+    """Save the SB3 model (desktop only) and, for MiniConv, the device-facing encoder files.
+
+    `preprocess` (a `shaders.preprocess.Preprocess`) is the filter and crop the run trained on;
+    it goes into encoder.json's metadata, whence `export` and `serve` take it."""
     from trainer.extractor import MiniConvExtractor
 
     out = Path(cfg.out)
@@ -131,7 +135,9 @@ def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None) 
         head = {k: v.detach().cpu().numpy() for k, v in extractor.head.state_dict().items()}
         EncoderFile(extractor.spec, extractor.encoder.export_weights(), head,
                     metadata={"algo": cfg.algo, "task": cfg.task, "seed": cfg.seed,
-                              "steps": cfg.steps, "features_dim": cfg.features_dim}).save(out)
+                              "steps": cfg.steps, "features_dim": cfg.features_dim,
+                              **({} if preprocess is None
+                                 else {"preprocess": preprocess.to_dict()})}).save(out)
     return out
 
 

@@ -1,12 +1,14 @@
 """`pinfactory demo`: the main job on embedded defaults.
 
-1. trains a small MiniConv policy on pixel CartPole (PPO, briefly);
+1. distils a MiniConv policy for pixel CartPole from a privileged teacher: PPO on the true state
+   (seconds), then DAgger into the split policy on the pixel frames the device sees;
 2. compiles its encoder to GLSL and checks that the device encoder (numpy reference and GLSL on
    this machine's GL driver) computes the trained torch encoder's uint8 map;
 3. plays CartPole through the whole split policy on localhost: a policy server process, an
    emulated device (DisplayPort capture, GL encoder, bridge client, USB HID keyboard gadget) and
    an emulated host that only sees HID reports; then the server-only baseline (raw frames);
-4. prints return, decision latency p50/p95 and bytes per decision for both.
+4. prints return, decision latency p50/p95 and bytes per decision for both, what the returns
+   mean (CartPole's maximum is 500; random play scores about 22) and a one-line verdict.
 """
 
 from __future__ import annotations
@@ -14,21 +16,33 @@ from __future__ import annotations
 import argparse
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from trainer.commands.options import non_negative_int, positive_int
 
+if TYPE_CHECKING:
+    from trainer.emulation.loop import LoopResult
+
+DEMO_STEPS = 30_000
+DEMO_ROUNDS = 10
+# a policy "plays" CartPole when it averages this much of the maximum 500
+PLAYS = 475.0
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=positive_int, default=8192, help="training steps")
+    p.add_argument("--steps", type=positive_int, default=DEMO_STEPS,
+                   help="pixel frames labelled by the teacher over all DAgger rounds")
+    p.add_argument("--rounds", type=positive_int, default=DEMO_ROUNDS, help="DAgger rounds")
     p.add_argument("--encoder", default="miniconv-4", choices=("miniconv-4", "miniconv-16"),
                    help="the MiniConv encoder")
-    p.add_argument("--decisions", type=positive_int, default=300, help="decisions per mode")
+    p.add_argument("--decisions", type=positive_int, default=1100,
+                   help="decisions per mode (an episode that balances lasts 500)")
     p.add_argument("--out", help="keep the run here (default: a temporary directory)")
     p.add_argument("--force", action="store_true", help="write over an earlier demo in --out")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
 
 
-def _parity(model, out: Path, seed: int) -> None:
+def _parity(model, out: Path, seed: int, preprocess) -> None:
     import numpy as np
 
     from device.executors import open_executor
@@ -38,7 +52,7 @@ def _parity(model, out: Path, seed: int) -> None:
     from trainer.training import find_extractor
 
     encoder = find_extractor(model).encoder
-    env = make_pixel_env("cartpole")
+    env = make_pixel_env("cartpole", preprocess=preprocess)
     obs, _ = env.reset(seed=seed + 1)
     stacks = []
     for _ in range(200):
@@ -69,21 +83,30 @@ def _parity(model, out: Path, seed: int) -> None:
 def run(args: argparse.Namespace) -> int:
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
+    from trainer.distill import DistillConfig, distill, summary_line
     from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
-    from trainer.training import TrainConfig, check_out_dir, train
+    from trainer.training import TrainConfig, check_out_dir
 
     if args.out:
         check_out_dir(args.out, args.force)
     out = Path(args.out or tempfile.mkdtemp(prefix="pinfactory-demo-"))
     cfg = TrainConfig(algo="ppo", task="cartpole", encoder=args.encoder, steps=args.steps,
                       seed=args.seed, out=str(out / "run"), n_envs=4, tensorboard=False)
-    print(f"[1/4] training PPO + {cfg.encoder} on pixel CartPole for {cfg.steps} steps")
-    model, run_dir = train(cfg)
+    # the area filter on CartPole's crop window keeps the 1.4 px pole's position as grey levels
+    dcfg = DistillConfig(rounds=args.rounds, filter="area", crop=True)
+    pre = dcfg.preprocess(cfg.task)
+    print(f"[1/4] distilling PPO + {cfg.encoder} for pixel CartPole: a PPO teacher on the true "
+          f"state, then {dcfg.rounds} DAgger rounds over {cfg.steps} frames")
+    result = distill(cfg, dcfg)
+    model, run_dir = result.student, result.out
+    print("      " + summary_line(result, cfg, dcfg))
 
-    print("[2/4] compiling the encoder to GLSL (llvmpipe profile) and checking parity")
+    print(f"[2/4] compiling the encoder to GLSL (llvmpipe profile, {pre.filter} preprocess on "
+          "the task's crop window) and checking parity")
     saved = EncoderFile.load(run_dir)
-    bundle_dir = compile_encoder(saved.spec, saved.weights, "llvmpipe").write(out / "bundle")
-    _parity(model, run_dir, args.seed)
+    bundle_dir = compile_encoder(saved.spec, saved.weights, "llvmpipe",
+                                 preprocess=pre).write(out / "bundle")
+    _parity(model, run_dir, args.seed, pre)
 
     keys_file, key = write_keys(out)
     results = []
@@ -100,8 +123,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r.mode:<12}{r.episodes:>9}{r.mean_return:>9.1f}{r.latency_ms_p50:>9.2f}"
               f"{r.latency_ms_p95:>9.2f}{r.bytes_per_decision:>16,.0f}{r.timeouts:>10}")
     split, baseline = results
+    print("CartPole's return is the number of steps the pole stays up: 500 is the maximum (the "
+          "time limit), random play scores about 22.")
+    print(_verdict(results))
     print(f"split sends {baseline.bytes_per_decision / split.bytes_per_decision:,.0f}x fewer "
           f"bytes per decision; run and bundle kept in {out}")
     print("(loopback has no bandwidth limit, so latency here is compute; bench/split_latency.py "
           "measures shaped links)")
     return 0
+
+
+def _verdict(results: list[LoopResult]) -> str:
+    """One line: does the policy play (>= PLAYS on average) in every mode?"""
+    parts = ", ".join(f"{r.mode} {r.mean_return:.1f} over {r.episodes} episodes"
+                      for r in results)
+    if all(r.episodes and r.mean_return >= PLAYS for r in results):
+        return f"verdict: it plays — {parts}, each >= {PLAYS:g} of 500"
+    return f"verdict: it does not play yet — {parts}; the target is >= {PLAYS:g} of 500"

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from trainer.training import TrainConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -18,6 +22,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-envs", dest="n_envs", type=int, help="parallel envs for on-policy algos")
     p.add_argument("--no-progress", dest="progress", action="store_const", const=False)
     p.add_argument("--force", action="store_true", help="write over an earlier run in --out")
+    d = p.add_argument_group(
+        "learning from a privileged teacher",
+        "--teacher state trains an SB3 teacher on the task's true state (cartpole, pendulum), "
+        "then distils it into the pixel policy with DAgger (the student's own visited frames, "
+        "labelled with the teacher's actions); --steps is then the labelled pixel steps over "
+        "all rounds. The run files are those of a plain run, plus teacher.zip.")
+    d.add_argument("--teacher", help="state: a teacher that sees the environment's state")
+    d.add_argument("--teacher-steps", dest="teacher_steps", type=int,
+                   help="most steps to train the teacher; it stops at its task's target return "
+                        "(default 100000)")
+    d.add_argument("--dagger-rounds", dest="rounds", type=int,
+                   help="DAgger rounds; beta, the teacher's share of actions, is 1 in the first "
+                        "and halves each round (default 6)")
+    d.add_argument("--finetune-steps", dest="finetune_steps", type=int,
+                   help="RL steps (--algo) from the distilled weights afterwards (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,10 +45,32 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from(TrainConfig, args)
     cfg.validate()
+    if args.teacher is not None:
+        return _distill(cfg, args)
+    if args.teacher_steps is not None or args.rounds is not None \
+            or args.finetune_steps is not None:
+        raise ValueError("--teacher-steps, --dagger-rounds and --finetune-steps need --teacher "
+                         "state")
     model, out = train(cfg, force=args.force)
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))
     if cfg.tensorboard:
         print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
     print(summary_line(model, cfg))
+    return 0
+
+
+def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
+    from trainer.distill import DistillConfig, distill, summary_line
+
+    given = {k: getattr(args, k) for k in ("teacher_steps", "rounds", "finetune_steps")
+             if getattr(args, k) is not None}
+    dcfg = DistillConfig(teacher=args.teacher, **given)
+    dcfg.validate(cfg)
+    result = distill(cfg, dcfg, force=args.force)
+    out = result.out
+    print(f"saved {out}/model.zip, {out}/encoder.json and the teacher in {out}/teacher.zip")
+    if cfg.tensorboard:
+        print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
+    print(summary_line(result, cfg, dcfg))
     return 0

@@ -1,0 +1,157 @@
+"""Learning from a privileged teacher: a real SB3 teacher, DAgger into the real split policy,
+on a tiny budget; the run files it saves go through `export` and the policy server's loader."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from trainer.cli import main
+from trainer.distill import (
+    DistillConfig,
+    cartpole_state,
+    distill,
+    pendulum_state,
+    play,
+    summary_line,
+)
+from trainer.training import TrainConfig
+
+
+def one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def call(argv: list[str], capsys) -> tuple[int, str]:
+    try:
+        status = main(argv)
+    except SystemExit as exc:
+        status = exc.code
+    return status, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def distilled(tmp_path_factory):
+    out = tmp_path_factory.mktemp("distill") / "run"
+    cfg = TrainConfig(task="cartpole", steps=1200, seed=0, out=str(out), n_envs=1,
+                      progress=False, tensorboard=True)
+    dcfg = DistillConfig(teacher_steps=4000, rounds=3, epochs=16, batch_size=32, n_envs=4,
+                         learning_rate=1e-3, eval_episodes=2, finetune_steps=128)
+    return cfg, dcfg, distill(cfg, dcfg)
+
+
+def test_distillation_lowers_its_imitation_loss(distilled):
+    _, dcfg, result = distilled
+    assert [r.round for r in result.rounds] == [0, 1, 2]
+    assert [r.beta for r in result.rounds] == [1.0, 0.5, 0.25]
+    assert [r.samples for r in result.rounds] == [400, 800, 1200]
+    first, last = result.rounds[0], result.rounds[-1]
+    assert first.loss_first == pytest.approx(np.log(2), abs=0.05)  # an untrained student
+    assert last.loss < first.loss_first - 0.02
+    assert result.teacher_steps <= dcfg.teacher_steps + 4000
+    assert all(r.teacher_return >= 9 and r.student_return >= 8 for r in result.rounds)
+
+
+def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, tmp_path,
+                                                                    capsys):
+    from shaders.encoder_file import EncoderFile
+    from trainer.serve.heads import PolicyHead
+
+    cfg, _, result = distilled
+    out = result.out
+    for name in ("model.zip", "train.json", "encoder.json", "encoder.safetensors",
+                 "head.safetensors", "teacher.zip"):
+        assert (out / name).is_file(), name
+    run = json.loads((out / "train.json").read_text())
+    assert run["algo"] == "ppo" and run["distill"]["teacher"] == "state"
+    assert len(run["distill"]["rounds"]) == 3
+    assert list((out / "tb").rglob("events.out.tfevents.*")), "no TensorBoard scalars"
+
+    head = PolicyHead.load(out)
+    saved = EncoderFile.load(out)
+    assert saved.metadata["preprocess"]["filter"] == "nearest"
+    assert head.preprocess == DistillConfig().preprocess("cartpole")
+    feature = np.zeros((2, *saved.spec.output_shape), np.uint8)
+    actions = head.act_features(feature)
+    assert actions.shape == (2,) and set(actions.tolist()) <= {0, 1}
+
+    assert main(["export", str(out), "--profile", "llvmpipe", "--out",
+                 str(tmp_path / "bundle")]) == 0
+    assert (tmp_path / "bundle" / "manifest.json").is_file()
+    assert "student return" in summary_line(result, cfg, DistillConfig())
+
+
+def test_state_teachers_see_what_the_state_environment_returns():
+    for env_id, state in (("CartPole-v1", cartpole_state), ("Pendulum-v1", pendulum_state)):
+        env = gym.make(env_id)
+        obs, _ = env.reset(seed=3)
+        np.testing.assert_allclose(state(env.unwrapped), obs, rtol=1e-6)
+        obs, *_ = env.step(env.action_space.sample())
+        np.testing.assert_allclose(state(env.unwrapped), obs, rtol=1e-6)
+
+
+def test_play_runs_each_seeded_episode_once():
+    seen = []
+
+    def make():
+        env = gym.make("CartPole-v1")
+        reset = env.reset
+
+        def seeded(seed=None, **kw):
+            seen.append(seed)
+            return reset(seed=seed, **kw)
+
+        env.reset = seeded
+        return env
+
+    returns = play(make, lambda envs, obs: np.zeros(len(envs), np.int64), 7, seed=10, n_envs=3)
+    assert len(returns) == 7 and sorted(seen) == list(range(10, 17))
+    assert all(8 <= r <= 12 for r in returns)  # always pushing left: the pole falls in ~10
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--task", "minigrid-empty"], "task 'minigrid-empty' has no state teacher"),
+    (["--algo", "dqn"], "--teacher state: algo = 'dqn': the student must be ppo or a2c"),
+    (["--teacher", "oracle"], "teacher = 'oracle': must be one of state"),
+    (["--dagger-rounds", "0"], "rounds = 0: must be >= 1"),
+])
+def test_bad_teacher_input_is_one_line(argv, expected, tmp_path, capsys):
+    args = ["train", "--out", str(tmp_path / "run"), "--no-progress"]
+    if "--teacher" not in argv:
+        args += ["--teacher", "state"]
+    status, err = call(args + argv, capsys)
+    assert status == 2
+    assert expected in one_line(err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_teacher_options_need_the_teacher(tmp_path, capsys):
+    status, err = call(["train", "--finetune-steps", "100", "--out", str(tmp_path / "r")],
+                       capsys)
+    assert status == 2 and "need --teacher state" in one_line(err)
+
+
+def test_continuous_actions_regress_the_student_mean_onto_a_sac_teacher(tmp_path):
+    cfg = TrainConfig(task="pendulum", steps=200, seed=0, out=str(tmp_path / "run"), n_envs=1,
+                      progress=False, tensorboard=False)
+    dcfg = DistillConfig(teacher_steps=1000, rounds=2, epochs=8, batch_size=32, n_envs=2,
+                         eval_episodes=1)
+    result = distill(cfg, dcfg)
+    assert result.teacher_steps == 1000 and len(result.rounds) == 2
+    assert result.rounds[-1].loss < result.rounds[0].loss_first
+    assert -2000 < result.student_return <= 0
+    assert (tmp_path / "run" / "encoder.json").is_file()
+
+
+def test_the_student_preprocess_is_checked_before_anything_trains():
+    area = DistillConfig(filter="area", crop=True).preprocess("cartpole")
+    assert area.filter == "area" and area.crop is not None
+    with pytest.raises(ValueError, match="filter"):
+        DistillConfig(filter="bicubic").validate(TrainConfig())
+    with pytest.raises(ValueError, match="crop"):
+        DistillConfig(crop=True).validate(TrainConfig(task="pendulum"))

@@ -1,0 +1,456 @@
+"""Learning from a privileged teacher: a state policy trained with SB3, imitated from pixels.
+
+``pinfactory train --teacher state`` runs, for a task whose environment exposes its true state:
+
+1. **teacher**: an SB3 policy trained on the state observation (PPO for CartPole, SAC for
+   Pendulum), until its deterministic return reaches the task's target or its budget ends;
+2. **DAgger**: the pixel student — the very policy ``pinfactory train`` builds (MiniConv
+   encoder + SB3 actor-critic head), so ``export``, ``serve`` and ``demo`` take it unchanged —
+   is rolled out on the pixel task, each step acted by the teacher with probability beta (1 in
+   the first round, halved each round) and by the student otherwise; every visited pixel
+   observation is labelled with the teacher's action on the matching state, added to the
+   dataset, and the student is fitted to the whole dataset by cross-entropy (discrete actions)
+   or by regressing its Gaussian mean onto the teacher's action (continuous ones);
+3. **fine-tuning** (optional): PPO/A2C from the distilled weights.
+
+The student sees exactly the observations of ``trainer.envs.make_pixel_env``: the frames the
+device's preprocess pass computes, stacked as the device stacks them.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.training import MAX_RETURN, TrainConfig, build_model, check_out_dir, save_run
+
+log = logging.getLogger(__name__)
+
+TEACHERS = ("state",)
+# students are fitted through an actor-critic policy's action distribution
+STUDENT_ALGOS = ("ppo", "a2c")
+# seeds of evaluation episodes start here, far from the seeds training episodes use
+EVAL_SEED = 1_000_000
+
+
+def cartpole_state(env: Any) -> np.ndarray:
+    """CartPole's observation is its state: (x, x_dot, theta, theta_dot)."""
+    return np.asarray(env.state, dtype=np.float32)
+
+
+def pendulum_state(env: Any) -> np.ndarray:
+    """Pendulum's state (theta, theta_dot) as its observation (cos, sin, theta_dot)."""
+    theta, theta_dot = env.state
+    return np.array([np.cos(theta), np.sin(theta), theta_dot], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class StateTeacher:
+    """How to train a teacher on one task's state environment.
+
+    `state` maps the unwrapped environment to the state observation the teacher acts on; it
+    equals what the state environment itself returns, so the teacher trains on that.
+    """
+
+    env_id: str
+    state: Callable[[Any], np.ndarray]
+    algo: str
+    target: float  # deterministic mean return at which teacher training stops
+    chunk: int  # steps between evaluations
+    n_envs: int = 1
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+STATE_TEACHERS = {
+    # RL Baselines3 Zoo's CartPole-v1 PPO settings: 500 in about 30k steps
+    "cartpole": StateTeacher("CartPole-v1", cartpole_state, "ppo", 500.0, 10_000, n_envs=8,
+                             kwargs=dict(n_steps=32, batch_size=256, gae_lambda=0.8,
+                                         gamma=0.98, n_epochs=20, ent_coef=0.0,
+                                         learning_rate=1e-3, clip_range=0.2)),
+    "pendulum": StateTeacher("Pendulum-v1", pendulum_state, "sac", -200.0, 2_000,
+                             kwargs=dict(learning_starts=1000)),
+}
+
+
+@dataclass
+class DistillConfig:
+    """The teacher and DAgger settings (the student's are a `TrainConfig`, whose ``steps``
+    are the pixel steps labelled over all rounds)."""
+
+    teacher: str = "state"
+    teacher_steps: int = 100_000  # the most; training stops at the teacher's target return
+    rounds: int = 6
+    epochs: float = 6.0  # gradient passes per round, counted in that round's new samples
+    batch_size: int = 64
+    learning_rate: float = 3e-4
+    beta_decay: float = 0.5  # beta of round i = beta_decay ** i
+    n_envs: int = 8  # pixel environments rolled out side by side
+    soft_targets: bool = False  # discrete: the teacher's probabilities, not its choice
+    eval_episodes: int = 5  # student and teacher episodes evaluated per round
+    finetune_steps: int = 0
+    threads: int = 1
+    filter: str = "nearest"  # the preprocess filter: nearest or area (trainer.envs)
+    crop: bool = False  # the task's crop window (trainer.envs.TASK_CROPS)
+
+    def preprocess(self, task: str) -> Any:
+        """The `shaders.preprocess.Preprocess` the student's frames go through."""
+        from trainer.envs import task_preprocess
+
+        return task_preprocess(task, self.filter, self.crop)
+
+    def validate(self, student: TrainConfig) -> None:
+        """One line naming the field, the value and the limit for any bad setting."""
+        student.validate()
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher = {self.teacher!r}: must be one of {', '.join(TEACHERS)}")
+        if student.task not in STATE_TEACHERS:
+            raise ValueError(f"task {student.task!r} has no state teacher (tasks with one: "
+                             f"{', '.join(STATE_TEACHERS)})")
+        if student.algo not in STUDENT_ALGOS:
+            raise ValueError(f"--teacher state: algo = {student.algo!r}: the student must be "
+                             f"{' or '.join(STUDENT_ALGOS)} (an actor-critic policy)")
+        for name in ("teacher_steps", "rounds", "batch_size", "n_envs", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+        for name in ("finetune_steps", "eval_episodes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} = {getattr(self, name)}: must be >= 0")
+        for name in ("epochs", "learning_rate"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} = {getattr(self, name)}: must be > 0")
+        if not 0 <= self.beta_decay <= 1:
+            raise ValueError(f"beta_decay = {self.beta_decay}: must be in [0, 1]")
+        self.preprocess(student.task)  # a bad filter or crop, in one line
+        if student.steps < self.rounds:
+            raise ValueError(f"steps = {student.steps}: must be >= rounds ({self.rounds}), "
+                             "one labelled step per round at least")
+
+
+@dataclass
+class RoundStats:
+    """One DAgger round: what was gathered, the fit's loss, and both policies' returns."""
+
+    round: int
+    beta: float
+    samples: int  # dataset size after the round
+    loss_first: float  # mean loss of the round's first tenth of updates
+    loss: float  # mean loss of the round's last tenth of updates
+    student_return: float
+    teacher_return: float
+    seconds: float
+
+
+@dataclass
+class DistillResult:
+    """A finished distillation: the student (SB3 model), the teacher and the history."""
+
+    student: Any
+    teacher: Any
+    out: Path
+    teacher_return: float
+    teacher_steps: int
+    student_return: float
+    rounds: list[RoundStats]
+
+    def summary(self) -> dict[str, Any]:
+        return {"teacher_return": self.teacher_return,
+                "teacher_steps_trained": self.teacher_steps,
+                "student_return": self.student_return,
+                "rounds": [asdict(r) for r in self.rounds]}
+
+
+def play(make_env: Callable[[], Any], act: Callable[[list[Any], np.ndarray], np.ndarray],
+         episodes: int, seed: int, n_envs: int = 8) -> list[float]:
+    """Returns of ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), ``n_envs`` side by
+    side; ``act(envs, observations)`` gives one action per env."""
+    envs = [make_env() for _ in range(min(n_envs, episodes))]
+    returns: list[float] = []
+    live: list[tuple[Any, Any, float]] = []  # (env, observation, return so far)
+    for started, env in enumerate(envs):
+        live.append((env, env.reset(seed=seed + started)[0], 0.0))
+    started = len(envs)
+    try:
+        while live:
+            actions = act([env for env, _, _ in live], np.stack([obs for _, obs, _ in live]))
+            stepped = []
+            for (env, _, total), action in zip(live, actions, strict=True):
+                obs, reward, terminated, truncated, _ = env.step(_env_action(action))
+                total += float(reward)
+                if not (terminated or truncated):
+                    stepped.append((env, obs, total))
+                    continue
+                returns.append(total)
+                if started < episodes:
+                    stepped.append((env, env.reset(seed=seed + started)[0], 0.0))
+                    started += 1
+            live = stepped
+    finally:
+        for env in envs:
+            env.close()
+    return returns
+
+
+def _env_action(action: np.ndarray) -> Any:
+    return int(action) if np.ndim(action) == 0 else np.asarray(action, dtype=np.float32)
+
+
+def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = None,
+                  progress: bool = True, eval_episodes: int = 5) -> tuple[Any, float, int]:
+    """An SB3 policy on ``task``'s state environment, trained in chunks until its
+    deterministic mean return reaches the task's target; returns (model, return, steps)."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from tqdm import tqdm
+
+    from trainer.training import algo_class
+
+    recipe = STATE_TEACHERS[task]
+    env = make_vec_env(recipe.env_id, n_envs=recipe.n_envs, seed=seed)
+    model = algo_class(recipe.algo)("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
+                                    tensorboard_log=str(out) if out else None, **recipe.kwargs)
+    score, steps = float("-inf"), 0
+    with tqdm(total=max_steps, desc=f"teacher ({recipe.algo.upper()} on state)",
+              unit="step", disable=not progress, leave=False) as bar:
+        while steps < max_steps:
+            chunk = min(recipe.chunk, max_steps - steps)
+            model.learn(chunk, reset_num_timesteps=steps == 0, tb_log_name="teacher")
+            steps = model.num_timesteps
+            bar.update(steps - bar.n)
+            score = float(np.mean(teacher_returns(model, task, eval_episodes, seed)))
+            bar.set_postfix(ret=f"{score:.1f}")
+            if score >= recipe.target:
+                break
+    env.close()
+    log.info("teacher: %s on %s state, return %.1f after %d steps", recipe.algo.upper(),
+             task, score, steps)
+    return model, score, steps
+
+
+def teacher_returns(teacher: Any, task: str, episodes: int, seed: int = 0) -> list[float]:
+    """The teacher's deterministic returns on the state environment, evaluation seeds."""
+    import gymnasium as gym
+
+    recipe = STATE_TEACHERS[task]
+
+    def act(envs: list[Any], obs: np.ndarray) -> np.ndarray:
+        return teacher.predict(obs, deterministic=True)[0]
+
+    return play(lambda: gym.make(recipe.env_id), act, episodes, EVAL_SEED + seed)
+
+
+def student_returns(student: Any, task: str, episodes: int, seed: int = 0,
+                    preprocess: Any = None) -> list[float]:
+    """The student's deterministic returns on the pixel task, evaluation seeds."""
+    from trainer.envs import make_pixel_env
+
+    def act(envs: list[Any], obs: np.ndarray) -> np.ndarray:
+        return student.predict(obs.transpose(0, 3, 1, 2), deterministic=True)[0]
+
+    return play(lambda: make_pixel_env(task, preprocess=preprocess), act, episodes,
+                EVAL_SEED + seed)
+
+
+class Dataset:
+    """Aggregated pixel observations (uint8, channel-first) and the teacher's targets: its
+    choice one-hot or its probabilities (discrete actions), or its actions (continuous)."""
+
+    def __init__(self, capacity: int, obs_shape: Sequence[int], target_shape: Sequence[int]
+                 ) -> None:
+        self.obs = np.empty((capacity, *obs_shape), np.uint8)
+        self.targets = np.empty((capacity, *target_shape), np.float32)
+        self.size = 0
+
+    def add(self, obs: np.ndarray, targets: np.ndarray) -> None:
+        n = min(len(obs), len(self.obs) - self.size)
+        self.obs[self.size:self.size + n] = obs[:n]
+        self.targets[self.size:self.size + n] = targets[:n]
+        self.size += n
+
+
+def teacher_targets(teacher: Any, states: np.ndarray, n_actions: int | None,
+                    soft: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The teacher's (deterministic actions, imitation targets) on a batch of states: for
+    ``n_actions`` discrete actions its choice one-hot, or with ``soft`` its probabilities."""
+    import torch
+
+    actions = teacher.predict(states, deterministic=True)[0]
+    if n_actions is None:
+        return actions, np.asarray(actions, np.float32)
+    if not soft:
+        return actions, np.eye(n_actions, dtype=np.float32)[actions]
+    with torch.no_grad():
+        obs, _ = teacher.policy.obs_to_tensor(states)
+        probs = teacher.policy.get_distribution(obs).distribution.probs
+    return actions, probs.cpu().numpy().astype(np.float32)
+
+
+class DaggerRollout:
+    """``n_envs`` pixel environments whose state carries over from round to round."""
+
+    def __init__(self, task: str, n_envs: int, seed: int, soft: bool = False,
+                 preprocess: Any = None) -> None:
+        from trainer.envs import make_pixel_env
+
+        self.task = task
+        self.soft = soft
+        self.state = STATE_TEACHERS[task].state
+        self.envs = [make_pixel_env(task, preprocess=preprocess) for _ in range(n_envs)]
+        self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
+        self.rng = np.random.default_rng(seed)
+
+    def collect(self, steps: int, beta: float, teacher: Any,
+                student: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``steps`` visited observations (channel-first) with the teacher's targets on each
+        one's state; each step is acted by the teacher with probability ``beta``."""
+        n_actions = getattr(self.envs[0].action_space, "n", None)
+        observations, labels = [], []
+        while sum(len(o) for o in observations) < steps:
+            states = np.stack([self.state(env.unwrapped) for env in self.envs])
+            obs = self.obs.transpose(0, 3, 1, 2).copy()  # self.obs is overwritten below
+            expert, targets = teacher_targets(teacher, states, n_actions, self.soft)
+            observations.append(obs)
+            labels.append(targets)
+            acted = expert
+            if beta < 1:
+                own = student.predict(obs, deterministic=True)[0]
+                pick = self.rng.random(len(self.envs)) < beta
+                acted = np.where(pick.reshape(-1, *[1] * (own.ndim - 1)), expert, own)
+            for i, (env, action) in enumerate(zip(self.envs, acted, strict=True)):
+                obs_i, _, terminated, truncated, _ = env.step(_env_action(action))
+                if terminated or truncated:
+                    obs_i, _ = env.reset()
+                self.obs[i] = obs_i
+        return np.concatenate(observations)[:steps], np.concatenate(labels)[:steps]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def imitation_loss(policy: Any, obs: Any, targets: Any, discrete: bool) -> Any:
+    """Cross-entropy of the student's action distribution to the teacher's (discrete), or the
+    squared distance of the student's Gaussian mean to the teacher's action (continuous)."""
+    dist = policy.get_distribution(obs).distribution
+    if discrete:
+        return -(targets * dist.logits).sum(dim=1).mean()  # logits are log-probabilities
+    return ((dist.mean - targets) ** 2).sum(dim=1).mean()
+
+
+def fit(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: int,
+        discrete: bool, rng: np.random.Generator) -> list[float]:
+    """``updates`` Adam steps on minibatches drawn from the whole dataset; their losses."""
+    import torch
+
+    policy.set_training_mode(True)
+    losses = []
+    for _ in range(updates):
+        idx = rng.integers(0, data.size, min(batch_size, data.size))
+        obs = torch.from_numpy(data.obs[idx]).float()  # the policy divides by 255
+        targets = torch.from_numpy(data.targets[idx])
+        loss = imitation_loss(policy, obs, targets, discrete)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    policy.set_training_mode(False)
+    return losses
+
+
+def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> DistillResult:
+    """Train the teacher, distil it into the pixel student with DAgger, optionally fine-tune
+    with RL, and save the student as ``pinfactory train`` saves a run (plus teacher.zip)."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+    from tqdm import tqdm
+
+    from trainer.envs import make_pixel_env
+
+    dcfg.validate(cfg)
+    check_out_dir(cfg.out, force)
+    torch.set_num_threads(dcfg.threads)
+    out = Path(cfg.out)
+    writer = _tensorboard(out, cfg.tensorboard)
+    teacher, teacher_score, teacher_steps = train_teacher(
+        cfg.task, dcfg.teacher_steps, cfg.seed, out / "tb" if cfg.tensorboard else None,
+        cfg.progress, max(dcfg.eval_episodes, 1))
+    pre = dcfg.preprocess(cfg.task)
+    student = build_model(cfg, make_vec_env(lambda: make_pixel_env(cfg.task, preprocess=pre),
+                                            n_envs=cfg.n_envs, seed=cfg.seed))
+    policy = student.policy
+    discrete = hasattr(student.action_space, "n")
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate or dcfg.learning_rate)
+    per_round = cfg.steps // dcfg.rounds
+    updates = max(1, round(dcfg.epochs * per_round / dcfg.batch_size))
+    target_shape = (student.action_space.n,) if discrete else student.action_space.shape
+    data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape)
+    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre)
+    rng = np.random.default_rng(cfg.seed)
+    history: list[RoundStats] = []
+    log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
+             cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)
+    bar = tqdm(range(dcfg.rounds), desc="DAgger", unit="round", disable=not cfg.progress)
+    try:
+        for i in bar:
+            t0 = time.perf_counter()
+            beta = dcfg.beta_decay ** i
+            data.add(*rollout.collect(per_round, beta, teacher, student))
+            losses = fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng)
+            tenth = max(1, len(losses) // 10)
+            s_ret = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + i,
+                                          pre))
+            t_ret = _mean(teacher_returns(teacher, cfg.task, dcfg.eval_episodes, cfg.seed + i))
+            stats = RoundStats(i, beta, data.size, float(np.mean(losses[:tenth])),
+                               float(np.mean(losses[-tenth:])), s_ret, t_ret,
+                               time.perf_counter() - t0)
+            history.append(stats)
+            bar.set_postfix(loss=f"{stats.loss:.3f}", student=f"{s_ret:.1f}",
+                            teacher=f"{t_ret:.1f}")
+            log.debug("round %d: beta %.3f, %d samples, loss %.3f, student %.1f, teacher %.1f",
+                      i, beta, data.size, stats.loss, s_ret, t_ret)
+            if writer is not None:
+                for name in ("loss", "student_return", "teacher_return", "beta", "samples"):
+                    writer.add_scalar(f"distill/{name}", getattr(stats, name), i)
+    finally:
+        bar.close()
+        rollout.close()
+    if dcfg.finetune_steps:
+        log.info("fine-tuning the student with %s for %d steps", cfg.algo.upper(),
+                 dcfg.finetune_steps)
+        student.learn(dcfg.finetune_steps, progress_bar=cfg.progress, tb_log_name="finetune")
+    final = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + dcfg.rounds,
+                                  pre)) if dcfg.finetune_steps else history[-1].student_return
+    if writer is not None:
+        writer.close()
+    result = DistillResult(student, teacher, out, teacher_score, teacher_steps, final, history)
+    save_run(student, cfg, extra={"distill": {**asdict(dcfg), **result.summary()}},
+             preprocess=pre)
+    teacher.save(out / "teacher.zip")
+    return result
+
+
+def summary_line(result: DistillResult, cfg: TrainConfig, dcfg: DistillConfig) -> str:
+    """Student beside teacher, random play and the task's maximum."""
+    from trainer.training import _number, random_return
+
+    rand = random_return(cfg.task)
+    return (f"student return {_number(result.student_return)}, teacher "
+            f"{_number(result.teacher_return)} (deterministic, mean of {dcfg.eval_episodes} "
+            f"evaluation episodes; random play ~{_number(rand)} over 10 seeded episodes, "
+            f"max {MAX_RETURN[cfg.task]:g})")
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _tensorboard(out: Path, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(out / "tb" / "distill"))
