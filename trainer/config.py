@@ -26,6 +26,7 @@ TRAIN_SCHEMA = Schema(
             "steps": Int(1), "seed": Int(0, 2**32 - 1), "out": Str(min_len=1),
             "features_dim": Int(1), "n_envs": Int(1), "buffer_size": Int(1),
             "learning_rate": Float(0, lo_open=True), "progress": Bool(), "tensorboard": Bool(),
+            "filter": Str(("nearest", "area")), "crop": Bool(),
         },
         docs={
             "algo": "Stable-Baselines3 algorithm",
@@ -37,6 +38,10 @@ TRAIN_SCHEMA = Schema(
             "buffer_size": "replay buffer size (off-policy algorithms)",
             "learning_rate": "unset: the algorithm's default", "progress": "show a progress bar",
             "tensorboard": "write TensorBoard logs to OUT/tb",
+            "filter": "downscaling filter of the preprocess: nearest, or area (the mean of each "
+                      "output texel's box; keeps thin objects)",
+            "crop": "crop the task's window (trainer.envs.TASK_CROPS) before downscaling; "
+                    "recorded in the run, so export gives the device the same crop",
         },
     ),
     "`pinfactory train --config FILE`: one training run."

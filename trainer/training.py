@@ -44,6 +44,14 @@ class TrainConfig:
     learning_rate: float | None = None
     progress: bool = True
     tensorboard: bool = True
+    filter: str = "nearest"
+    crop: bool = False
+
+    def preprocess(self) -> Any:
+        """The `shaders.preprocess.Preprocess` (filter, task crop) the frames go through."""
+        from trainer.envs import task_preprocess
+
+        return task_preprocess(self.task, self.filter, self.crop)
 
     def validate(self) -> None:
         from trainer.envs import PIXEL_TASKS
@@ -58,6 +66,7 @@ class TrainConfig:
         for name in ("steps", "n_envs", "buffer_size", "features_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
+        self.preprocess()  # a bad filter, or a crop for a task without a window, in one line
         kind, space = TASK_ACTIONS[self.task]
         if kind not in ACTION_SPACES[self.algo]:
             fits = [a for a in ALGORITHMS if kind in ACTION_SPACES[a]]
@@ -87,8 +96,9 @@ def build_model(cfg: TrainConfig, env: Any = None) -> Any:
     cfg.validate()
     on_policy = cfg.algo in ON_POLICY
     if env is None:
-        env = make_vec_env(lambda: make_pixel_env(cfg.task), n_envs=cfg.n_envs if on_policy else 1,
-                           seed=cfg.seed)
+        preprocess = cfg.preprocess()
+        env = make_vec_env(lambda: make_pixel_env(cfg.task, preprocess=preprocess),
+                           n_envs=cfg.n_envs if on_policy else 1, seed=cfg.seed)
     kwargs: dict[str, Any] = dict(
         policy_kwargs=policy_kwargs_for(cfg.encoder, cfg.features_dim), seed=cfg.seed, verbose=0,
         tensorboard_log=str(Path(cfg.out) / "tb") if cfg.tensorboard else None,
@@ -160,7 +170,7 @@ def train(cfg: TrainConfig, force: bool = True) -> tuple[Any, Path]:
     log.info("training %s with %s on pixel %s for %d steps (seed %d)",
              cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed)
     model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
-    return model, save_run(model, cfg)
+    return model, save_run(model, cfg, preprocess=cfg.preprocess())
 
 
 def random_return(task: str, episodes: int = 10, seed: int = 0) -> float:

@@ -108,3 +108,22 @@ def test_bad_train_config_names_the_field():
         TrainConfig(encoder="resnet").validate()
     with pytest.raises(ValueError, match="steps = 0: must be >= 1"):
         TrainConfig(steps=0).validate()
+
+
+def test_train_with_the_area_filter_and_crop_records_them_for_the_device(tmp_path, capsys):
+    """`train --filter area --crop`: the run trains on those frames and export hands the same
+    preprocess to the device's bundle."""
+    from trainer.cli import main
+    from trainer.envs import task_preprocess
+
+    out = tmp_path / "run"
+    assert main(["train", "--steps", "128", "--n-envs", "2", "--filter", "area", "--crop",
+                 "--no-progress", "--out", str(out)]) == 0
+    saved = EncoderFile.load(out)
+    assert saved.metadata["preprocess"] == task_preprocess("cartpole", "area", True).to_dict()
+    assert main(["export", str(out), "--profile", "llvmpipe", "--out",
+                 str(tmp_path / "bundle")]) == 0
+    manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
+    assert manifest["preprocess"]["filter"] == "area" and manifest["preprocess"]["crop"]
+    with pytest.raises(ValueError, match="crop: task 'minigrid-empty' has no crop window"):
+        TrainConfig(task="minigrid-empty", algo="ppo", crop=True).validate()

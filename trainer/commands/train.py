@@ -22,6 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-envs", dest="n_envs", type=int, help="parallel envs for on-policy algos")
     p.add_argument("--no-progress", dest="progress", action="store_const", const=False)
     p.add_argument("--force", action="store_true", help="write over an earlier run in --out")
+    p.add_argument("--filter", choices=("nearest", "area"),
+                   help="downscaling filter of the preprocess (default nearest)")
+    p.add_argument("--crop", action="store_const", const=True,
+                   help="crop the task's window before downscaling (recorded for export)")
     d = p.add_argument_group(
         "learning from a privileged teacher",
         "--teacher state trains an SB3 teacher on the task's true state (cartpole, pendulum), "
@@ -65,7 +69,7 @@ def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
 
     given = {k: getattr(args, k) for k in ("teacher_steps", "rounds", "finetune_steps")
              if getattr(args, k) is not None}
-    dcfg = DistillConfig(teacher=args.teacher, **given)
+    dcfg = DistillConfig(teacher=args.teacher, filter=cfg.filter, crop=cfg.crop, **given)
     dcfg.validate(cfg)
     result = distill(cfg, dcfg, force=args.force)
     out = result.out
