@@ -2,7 +2,7 @@
 
 An :class:`ActionSink` takes actions (:meth:`~ActionSink.send`), lets go of everything it holds
 (:meth:`~ActionSink.release_all`: keys and buttons up, a neutral CAN command) and closes. The
-run loop opens one by the ``[actuator] kind`` of device.toml from :data:`SINKS`, the way PiKVM
+run loop opens one by the ``[actuator] type`` of device.toml from :data:`SINKS`, the way PiKVM
 picks its HID plug-in: ``hid`` (the USB gadget), ``can`` (a CAN bus, see
 :mod:`device.can_sink`) or ``log`` (log lines only). A plug-in is registered by name with
 :func:`register_sink` as ``"module:factory"``, imported only when chosen, so a sink's library
@@ -65,7 +65,7 @@ class CallbackSink(ActionSink):
 
 
 class LogSink(ActionSink):
-    """Logs each action, sends nothing (``kind = "log"``)."""
+    """Logs each action, sends nothing (``type = "log"``)."""
 
     name = "log"
 
@@ -142,7 +142,7 @@ def open_log_sink(cfg: DeviceConfig) -> LogSink:
     return LogSink()
 
 
-#: ``[actuator] kind`` -> ``"module:factory"``; the factory takes the DeviceConfig.
+#: ``[actuator] type`` -> ``"module:factory"``; the factory takes the DeviceConfig.
 SINKS: dict[str, str] = {
     "hid": "device.actuate:open_hid_sink",
     "can": "device.can_sink:open_can_action_sink",
@@ -150,9 +150,9 @@ SINKS: dict[str, str] = {
 }
 
 
-def register_sink(kind: str, target: str) -> None:
-    """Add (or replace) the sink plug-in ``kind``: ``target`` is ``"module:factory"``."""
-    SINKS[kind] = target
+def register_sink(name: str, target: str) -> None:
+    """Add (or replace) the sink plug-in ``name``: ``target`` is ``"module:factory"``."""
+    SINKS[name] = target
 
 
 def _resolve(registry: dict[str, str], what: str, name: str) -> Callable[..., Any]:
@@ -163,5 +163,5 @@ def _resolve(registry: dict[str, str], what: str, name: str) -> Callable[..., An
 
 
 def open_sink(cfg: DeviceConfig) -> ActionSink:
-    """The sink named by ``[actuator] kind``."""
-    return _resolve(SINKS, "[actuator] kind", cfg.actuator.kind)(cfg)
+    """The sink named by ``[actuator] type``."""
+    return _resolve(SINKS, "[actuator] type", cfg.actuator.type)(cfg)

@@ -17,7 +17,7 @@ values to signals packed into frames:
   :meth:`CanSink.recover` re-opens the bus;
 * :meth:`CanSink.close` sends each frame's ``safe`` values (the neutral command) first.
 
-:class:`CanActionSink` is the run loop's ``[actuator] kind = "can"`` plug-in around it: it
+:class:`CanActionSink` is the run loop's ``[actuator] type = "can"`` plug-in around it: it
 re-opens the bus after bus-off instead of stopping the loop.
 """
 

@@ -62,11 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     init.add_argument("--executor", choices=("gl", "numpy"),
                       help="encoder executor (default: [encoder] executor's default)")
     init.add_argument("--images", nargs="+", metavar="IMAGE",
-                      help="capture from these image files (default: [capture] source's "
+                      help="capture from these image files (default: [capture] type's "
                            "default)")
     init.add_argument("--actuator", choices=("hid", "log"),
                       help="hid: the USB gadget; log: print the actions (default: [actuator] "
-                           "kind's default)")
+                           "type's default)")
     init.add_argument("--decisions", type=non_negative_int, default=0,
                       help="stop after N decisions (0: run forever)")
 
@@ -110,7 +110,7 @@ def _init_config(args: argparse.Namespace) -> int:
     for table, key, given in (("encoder", "bundle", args.bundle),
                               ("encoder", "executor", args.executor),
                               ("capture", "paths", args.images),
-                              ("actuator", "kind", args.actuator)):
+                              ("actuator", "type", args.actuator)):
         if given is not None:
             settings[table][key] = given
     refuse_overwrite(args.out, args.force)
@@ -119,8 +119,8 @@ def _init_config(args: argparse.Namespace) -> int:
     out.write_text(device_toml(settings))
     cfg = load_device_config(out)
     print(f"wrote {out}: server {cfg.server.host}:{cfg.server.port}, device "
-          f"{cfg.server.device_id!r}, bundle {cfg.encoder.bundle}, capture {cfg.capture.source}, "
-          f"actuator {cfg.actuator.kind}")
+          f"{cfg.server.device_id!r}, bundle {cfg.encoder.bundle}, capture {cfg.capture.type}, "
+          f"actuator {cfg.actuator.type}")
     return 0
 
 

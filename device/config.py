@@ -3,17 +3,17 @@ gadget and the CAN sink.
 
     [server]   the policy server: host, port, device_id, key_file (hex key), tls
     [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only")
-    [capture]  source ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
+    [capture]  type ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
                fps, crop
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
-    [actuator] kind ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
+    [actuator] type ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
                button, node
     [gadget]   the USB identity and functions (device.usb.identity), read by the firmware
     [can]      the CAN sink's bus and frames (device.can_sink)
 
 Every table and key is declared once, with :func:`device.schema.setting` (the run loop's here,
 [gadget] and [can] beside their code); docs/config.md is generated from these declarations.
-``[capture] source`` and ``[actuator] kind`` pick a plug-in from the registries in
+``[capture] type`` and ``[actuator] type`` pick a plug-in from the registries in
 :mod:`device.capture.source` and :mod:`device.actuate`.
 The whole file is checked whichever part reads it, so a typo'd table or key anywhere is refused.
 """
@@ -68,11 +68,11 @@ class EncoderSection:
 class CaptureSection:
     """Where frames come from."""
 
-    source: str = setting("v4l2", Str(("emulated", "v4l2", "x11", "files", "images")),
-                          "capture plug-in; \"images\" is the old name of \"files\"")
+    type: str = setting("v4l2", Str(("emulated", "v4l2", "x11", "files", "images")),
+                        "capture plug-in; \"images\" is the old name of \"files\"")
     device: str = setting("/dev/pinfactory/capture", Str(min_len=1), "V4L2 device node")
-    display: str = setting(":0", Str(min_len=1), "X display (source = \"x11\")")
-    paths: list[str] = setting([], List(Str(min_len=1)), "image files (source = \"files\")")
+    display: str = setting(":0", Str(min_len=1), "X display (type = \"x11\")")
+    paths: list[str] = setting([], List(Str(min_len=1)), "image files (type = \"files\")")
     mode: str | None = setting(None, Str(min_len=1),
                                "WIDTHxHEIGHT[@FPS]: the V4L2 mode (unset: the device's) or the "
                                "emulated display (unset: 640x480@60)")
@@ -97,7 +97,7 @@ class ControlSection:
 class ActuatorSection:
     """Where actions go."""
 
-    kind: str = setting("hid", Str(("hid", "can", "log")),
+    type: str = setting("hid", Str(("hid", "can", "log")),
                         "sink plug-in: HID gadget reports, CAN frames ([can]) or log lines")
     mapping: str = setting("keys", Str(("keys", "nudge", "absolute", "chord")),
                            "action to HID report mapping")
@@ -127,12 +127,12 @@ class DeviceConfig:
 
     def __post_init__(self) -> None:
         a = self.actuator
-        if a.kind == "can" and self.can is None:
-            raise ValueError("[actuator] kind = 'can' needs a [can] table (bus and frames)")
+        if a.type == "can" and self.can is None:
+            raise ValueError("[actuator] type = 'can' needs a [can] table (bus and frames)")
         if a.button != "none" and a.mapping != "absolute":
             raise ValueError(f"[actuator] button = {a.button!r}: only for mapping = 'absolute' "
                              f"(mapping is {a.mapping!r})")
-        if a.kind == "hid" and a.node is None:
+        if a.type == "hid" and a.node is None:
             self.hid_node()  # the mapping's function must be in the gadget
 
     def gadget_or_default(self) -> GadgetConfig:

@@ -38,7 +38,7 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGABRT)
 
 
 def open_source(cfg: DeviceConfig) -> FrameSource:
-    """The capture plug-in named by ``[capture] source``."""
+    """The capture plug-in named by ``[capture] type``."""
     return open_capture_source(cfg.capture)
 
 
@@ -212,7 +212,7 @@ executor = {encoder_executor}
 # Where frames come from: "v4l2" (an HDMI/DP-to-CSI bridge or UVC dongle), "x11", "files"
 # (image files; "images" is the old name) or "emulated" (a test pattern).
 [capture]
-source = {capture_source}
+type = {capture_type}
 {capture_lines}
 # fps = {capture_fps}
 # The window to encode: x, y, width, height.
@@ -229,7 +229,7 @@ decisions = {control_decisions}
 # Where actions go: "hid" (the USB gadget's report node), "can" (frames on the [can] bus)
 # or "log" (print them).
 [actuator]
-kind = {actuator_kind}
+type = {actuator_type}
 # "keys", "nudge", "absolute" or "chord".
 # mapping = {actuator_mapping}
 # "absolute" only: "click" or "drag" the left button with a third action value.
@@ -251,7 +251,7 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
     """A commented run-loop ``device.toml``; ``load_device_config`` reads it as written.
 
     ``settings`` gives values by table and key (``{"server": {"port": 7700}}``); every other
-    key shows the schema's default. ``[capture] paths`` makes the source ``"images"``.
+    key shows the schema's default. ``[capture] paths`` makes the capture type ``"images"``.
     """
     defaults = DeviceConfig()
     tables = {name: dict(vars(getattr(defaults, name)))
@@ -263,9 +263,9 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
         tables[table].update(values)
     capture = tables["capture"]
     if (settings or {}).get("capture", {}).get("paths"):
-        capture["source"] = "images"
-    if capture["source"] in ("files", "images") and not capture["paths"]:
-        raise ValueError(f"[capture] source = {capture['source']!r} needs at least one image "
+        capture["type"] = "images"
+    if capture["type"] in ("files", "images") and not capture["paths"]:
+        raise ValueError(f"[capture] type = {capture['type']!r} needs at least one image "
                          "path")
     lines = {"v4l2": f"device = {_toml(capture['device'])}\n"
                      "# The mode to ask the device for, WIDTHxHEIGHT@HZ.\n"
@@ -275,15 +275,15 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
                        f"{_toml(capture['paths'])}",
              "emulated": "# The emulated display, WIDTHxHEIGHT@HZ.\n# mode = \"640x480@60\""}
     lines["files"] = lines["images"]
-    if capture["source"] not in lines:
-        raise ValueError(f"[capture] source = {capture['source']!r}: must be one of "
+    if capture["type"] not in lines:
+        raise ValueError(f"[capture] type = {capture['type']!r}: must be one of "
                          f"{', '.join(lines)}")
     shown = {f"{table}_{key}": _toml(value) for table, values in tables.items()
              for key, value in values.items()}
     key_file = tables["server"]["key_file"]
     key_file_line = (f"key_file = {_toml(key_file)}" if key_file is not None
                      else '# key_file = "/etc/pinfactory/device.key"')
-    return DEVICE_TOML.format(capture_lines=lines[str(capture["source"])],
+    return DEVICE_TOML.format(capture_lines=lines[str(capture["type"])],
                               key_file_line=key_file_line, **shown)
 
 
@@ -294,7 +294,7 @@ def open_capture(source: str, *, images: list[str] | None = None, display: str =
     if SOURCE_ALIASES.get(source, source) == "files" and not images:
         raise ValueError(f"--source {source} needs image files (--images PATH...)")
     capture = DeviceConfig().capture
-    capture.source = source
+    capture.type = source
     capture.paths = list(images or [])
     capture.display = display
     capture.device = capture_device

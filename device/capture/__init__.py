@@ -2,7 +2,7 @@
 
 `EmulatedDisplayPort` stands in for the USB-C DisplayPort capture path in CI; file, X display
 and V4L2 sources read real pixels. Each is a `FrameSource` plug-in, opened by its
-``[capture] source`` name from `SOURCES` (`open_source`; `register_source` adds one).
+``[capture] type`` name from `SOURCES` (`open_source`; `register_source` adds one).
 """
 
 from device.capture.emulated import EmulatedDisplayPort, SourceChange

@@ -52,7 +52,7 @@ class ImageFileSource(FrameSource):
     def from_config(cls, section: Any) -> ImageFileSource:
         """The ``files`` plug-in: ``[capture] paths`` at ``fps``, looping."""
         if not section.paths:
-            raise ValueError(f"[capture] source = {section.source!r} needs paths = [...], "
+            raise ValueError(f"[capture] type = {section.type!r} needs paths = [...], "
                              "at least one image file")
         return cls(section.paths, fps=section.fps)
 

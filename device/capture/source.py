@@ -89,7 +89,7 @@ class FrameSource:
         pass
 
 
-#: ``[capture] source`` -> ``"module:factory"``; the factory takes the [capture] table
+#: ``[capture] type`` -> ``"module:factory"``; the factory takes the [capture] table
 #: (``device.config.CaptureSection``) and returns a FrameSource. Imported only when chosen,
 #: so a source's library (linuxpy, an X client) is needed only where it is used.
 SOURCES: dict[str, str] = {
@@ -109,12 +109,12 @@ def register_source(name: str, target: str) -> None:
 
 
 def open_source(section: Any) -> FrameSource:
-    """The source named by ``section.source`` (a ``[capture]`` table), opened."""
+    """The source named by ``section.type`` (a ``[capture]`` table), opened."""
     import importlib
 
-    name = SOURCE_ALIASES.get(section.source, section.source)
+    name = SOURCE_ALIASES.get(section.type, section.type)
     if name not in SOURCES:
-        raise ValueError(f"[capture] source = {section.source!r}: must be one of "
+        raise ValueError(f"[capture] type = {section.type!r}: must be one of "
                          f"{', '.join(SOURCES)}")
     module, _, attr = SOURCES[name].partition(":")
     factory: Any = importlib.import_module(module)

@@ -28,7 +28,7 @@ def release_nodes(cfg) -> list[tuple[HidFunction, str, SendResult]]:
 
     gadget = cfg.gadget_or_default()
     nodes = {f: gadget_node(gadget, f) for _, f in gadget.hid_functions}
-    if cfg.actuator.kind == "hid" and cfg.actuator.node is not None:
+    if cfg.actuator.type == "hid" and cfg.actuator.node is not None:
         nodes[MAPPINGS[cfg.actuator.mapping].function] = cfg.actuator.node
     done = []
     for function, node in nodes.items():

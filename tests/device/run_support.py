@@ -157,13 +157,13 @@ port = {port}
 [encoder]
 mode = "server-only"
 [capture]
-source = "emulated"
+type = "emulated"
 mode = "{mode}"
 [control]
 deadline_ms = 2000
 decisions = {decisions}
 [actuator]
-kind = "hid"
+type = "hid"
 mapping = "chord"
 node = "{node}"
 """)

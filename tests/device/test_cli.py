@@ -76,7 +76,7 @@ def test_init_config_writes_a_commented_config_that_loads(tmp_path, capsys):
     default = tmp_path / "default.toml"
     assert main(["device", "init-config", "--out", str(default)]) == 0
     cfg = load_device_config(default)
-    assert (cfg.capture.source, cfg.actuator.kind, cfg.server.port) == ("v4l2", "hid", 7600)
+    assert (cfg.capture.type, cfg.actuator.type, cfg.server.port) == ("v4l2", "hid", 7600)
     assert default.read_text().count("\n#") > 10  # every table is explained
     local = tmp_path / "local.toml"
     assert main(["device", "init-config", "--out", str(local), "--server", "10.0.0.2:7700",
@@ -88,8 +88,8 @@ def test_init_config_writes_a_commented_config_that_loads(tmp_path, capsys):
     assert (cfg.server.host, cfg.server.port, cfg.server.device_id) == ("10.0.0.2", 7700, "pi-07")
     assert (cfg.server.key_file, cfg.encoder.bundle, cfg.encoder.executor) == (
         "device.key", "b/cp", "numpy")
-    assert (cfg.capture.source, cfg.capture.paths) == ("images", ["a.png", "b.png"])
-    assert (cfg.actuator.kind, cfg.control.decisions) == ("log", 20)
+    assert (cfg.capture.type, cfg.capture.paths) == ("images", ["a.png", "b.png"])
+    assert (cfg.actuator.type, cfg.control.decisions) == ("log", 20)
 
 
 def test_starter_files_are_not_overwritten_without_force(tmp_path, capsys):

@@ -55,8 +55,13 @@ def write(tmp_path, text, name="device.toml"):
      r"\[capture\] crop = \[0, 0, 10\]: expected a list of 4 integers, each an integer >= 0$"),
     ('[capture]\npaths = ["a.png", 3]', r"\[capture\] paths\[1\] = 3: expected a non-empty "
                                         r"string$"),
-    ('[actuator]\nkind = "serial"',
-     r"\[actuator\] kind = 'serial': expected one of 'hid', 'can', 'log'$"),
+    ('[actuator]\ntype = "serial"',
+     r"\[actuator\] type = 'serial': expected one of 'hid', 'can', 'log'$"),
+    ('[capture]\nsource = "emulated"',
+     r"device\.toml: \[capture\] source: unknown key; known: type, device, display, paths, "
+     r"mode, fps, crop$"),
+    ('[actuator]\nkind = "log"',
+     r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
                            r"key_file, tls, server_hostname$"),
     ("server = 5", r"\[server\] = 5: expected a table$"),

@@ -1,4 +1,4 @@
-"""`pinfactory device run` with `[actuator] kind = "can"`: the server's actions become CAN frames
+"""`pinfactory device run` with `[actuator] type = "can"`: the server's actions become CAN frames
 on a python-can virtual bus, a bus-off is recovered inside the run loop, and the neutral frame
 goes out at the end."""
 
@@ -27,12 +27,12 @@ port = {port}
 [encoder]
 mode = "server-only"
 [capture]
-source = "emulated"
+type = "emulated"
 mode = "32x24@200"
 [control]
 deadline_ms = 2000
 [actuator]
-kind = "can"
+type = "can"
 [can]
 interface = "virtual"
 channel = "{channel}"
@@ -108,9 +108,9 @@ def test_can_actions_through_device_run_survive_bus_off(tmp_path, capsys):
     assert len(peer.before) - 1 + len(peer.after) == sink["sent"] + sink["safe_sent"] + 1
 
 
-def test_kind_can_without_a_can_table_is_one_line(tmp_path):
+def test_type_can_without_a_can_table_is_one_line(tmp_path):
     path = tmp_path / "d.toml"
-    path.write_text('[actuator]\nkind = "can"\n')
-    with pytest.raises(ValueError, match=r"d\.toml: \[actuator\] kind = 'can' needs a \[can\] "
+    path.write_text('[actuator]\ntype = "can"\n')
+    with pytest.raises(ValueError, match=r"d\.toml: \[actuator\] type = 'can' needs a \[can\] "
                                          r"table \(bus and frames\)$"):
         load_device_config(path)

@@ -364,12 +364,12 @@ port = {server.port}
 [encoder]
 mode = "server-only"
 [capture]
-source = "emulated"
+type = "emulated"
 mode = "32x24@100"
 [control]
 deadline_ms = 2000
 [actuator]
-kind = "log"
+type = "log"
 """)
     try:
         proc = subprocess.run([sys.executable, "-c", STOP_MID_SEND, str(config)],
@@ -418,10 +418,10 @@ port = {server.port}
 [encoder]
 mode = "server-only"
 [capture]
-source = "emulated"
+type = "emulated"
 mode = "32x24@100"
 [actuator]
-kind = "log"
+type = "log"
 """)
     script = STOP_MID_SEND.replace("SignalMidSend", "HangOnThirdSend")
     proc = subprocess.Popen([sys.executable, "-c", script, str(config)],

@@ -29,7 +29,7 @@ def _cfg(tmp_path, text):
 
 def test_every_run_loop_sink_is_an_action_sink(tmp_path):
     assert set(actuate.SINKS) == {"hid", "can", "log"}
-    assert isinstance(open_sink(_cfg(tmp_path, '[actuator]\nkind = "log"')), LogSink)
+    assert isinstance(open_sink(_cfg(tmp_path, '[actuator]\ntype = "log"')), LogSink)
     seen = []
     wrapped = as_sink(seen.append)
     assert isinstance(wrapped, CallbackSink) and as_sink(wrapped) is wrapped
@@ -58,13 +58,13 @@ def test_the_hid_sink_sends_through_the_mapping_and_releases_all(tmp_path):
         ep.close()
 
 
-def test_the_can_sink_is_picked_by_kind_and_releases_to_the_safe_frame(tmp_path):
+def test_the_can_sink_is_picked_by_type_and_releases_to_the_safe_frame(tmp_path):
     channel = f"pf-plugin-{uuid.uuid4().hex}"
     peer = can.Bus(interface="virtual", channel=channel)
     try:
         cfg = _cfg(tmp_path, f"""
 [actuator]
-kind = "can"
+type = "can"
 [can]
 interface = "virtual"
 channel = "{channel}"
@@ -94,40 +94,40 @@ def test_a_registered_sink_plug_in_is_opened_by_its_name(monkeypatch):
     monkeypatch.setattr(actuate, "SINKS", dict(actuate.SINKS))
     actuate.register_sink("log", "tests.device.test_plugins:_custom_sink")
     cfg = DeviceConfig()
-    cfg.actuator.kind = "log"
+    cfg.actuator.type = "log"
     assert open_sink(cfg) == "custom log"
-    cfg.actuator.kind = "serial"
-    with pytest.raises(ValueError, match=r"\[actuator\] kind = 'serial': must be one of hid, "
+    cfg.actuator.type = "serial"
+    with pytest.raises(ValueError, match=r"\[actuator\] type = 'serial': must be one of hid, "
                                          r"can, log$"):
         open_sink(cfg)
 
 
 def _custom_sink(cfg):
-    return f"custom {cfg.actuator.kind}"
+    return f"custom {cfg.actuator.type}"
 
 
 def test_sources_are_picked_by_name_and_images_is_the_old_name_of_files(tmp_path):
     assert set(capture.SOURCES) == {"emulated", "v4l2", "x11", "files"}
     Image.new("RGB", (12, 10), (1, 2, 3)).save(tmp_path / "a.png")
     for name in ("files", "images"):
-        cfg = _cfg(tmp_path, f'[capture]\nsource = "{name}"\npaths = ["{tmp_path / "a.png"}"]')
+        cfg = _cfg(tmp_path, f'[capture]\ntype = "{name}"\npaths = ["{tmp_path / "a.png"}"]')
         src = open_source(cfg)
         assert isinstance(src, ImageFileSource) and src.mode.width == 12
-    emulated = open_source(_cfg(tmp_path, '[capture]\nsource = "emulated"\nmode = "40x30@120"'))
+    emulated = open_source(_cfg(tmp_path, '[capture]\ntype = "emulated"\nmode = "40x30@120"'))
     frame = asyncio.run(emulated.next_frame())
     assert frame.pixels.shape[:2] == (30, 40) and emulated.mode.refresh_hz == 120
-    with pytest.raises(ValueError, match=r"\[capture\] source = 'files' needs paths = \[\.\.\.\]"):
-        open_source(_cfg(tmp_path, '[capture]\nsource = "files"'))
+    with pytest.raises(ValueError, match=r"\[capture\] type = 'files' needs paths = \[\.\.\.\]"):
+        open_source(_cfg(tmp_path, '[capture]\ntype = "files"'))
 
 
 def test_a_registered_source_plug_in_is_opened_by_its_name(monkeypatch):
     monkeypatch.setattr(capture, "SOURCES", dict(capture.SOURCES))
     capture.register_source("x11", "device.capture.source:open_emulated")
     cfg = DeviceConfig()
-    cfg.capture.source = "x11"
+    cfg.capture.type = "x11"
     assert open_source(cfg).mode.width == 640
-    cfg.capture.source = "vnc"
-    with pytest.raises(ValueError, match=r"source = 'vnc': must be one of emulated, v4l2"):
+    cfg.capture.type = "vnc"
+    with pytest.raises(ValueError, match=r"type = 'vnc': must be one of emulated, v4l2"):
         open_source(cfg)
 
 
@@ -142,7 +142,7 @@ def test_the_schema_offers_exactly_the_registered_plug_ins():
     from device.config import ActuatorSection, CaptureSection
     from device.schema import table_of
 
-    kinds = table_of(ActuatorSection).key("kind").kind.choices
-    sources = table_of(CaptureSection).key("source").kind.choices
+    kinds = table_of(ActuatorSection).key("type").kind.choices
+    sources = table_of(CaptureSection).key("type").kind.choices
     assert set(kinds) == set(actuate.SINKS)
     assert set(sources) == set(capture.SOURCES) | set(capture.SOURCE_ALIASES)

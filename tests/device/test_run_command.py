@@ -37,13 +37,13 @@ device_id = "pi-01"
 bundle = "{tmp_path / 'bundle'}"
 executor = "gl"
 [capture]
-source = "images"
+type = "images"
 paths = ["{tmp_path / 'screen.png'}"]
 fps = 200
 [control]
 deadline_ms = 2000
 [actuator]
-kind = "log"
+type = "log"
 """)
         assert main(["device", "run", "--config", str(tmp_path / "device.toml"),
                      "--decisions", "5"]) == 0
@@ -100,10 +100,10 @@ port = {server.port}
 [encoder]
 mode = "server-only"
 [capture]
-source = "x11"
+type = "x11"
 crop = [0, 0, 48, 40]
 [actuator]
-kind = "log"
+type = "log"
 """)
         assert main(["device", "run", "--config", str(tmp_path / "device.toml"),
                      "--decisions", "6"]) == 0

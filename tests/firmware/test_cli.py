@@ -55,7 +55,7 @@ def test_build_overlay_only_carries_the_bundle_and_device_config(tmp_path, capsy
     bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "pi-zero-2w")
     bundle_dir = bundle.write(tmp_path / "bundle")
     config = tmp_path / "my.toml"
-    config.write_text("[actuator]\nkind = 'log'\n")
+    config.write_text("[actuator]\ntype = 'log'\n")
     out = tmp_path / "overlay.tar.gz"
     argv = ["build", "--overlay-only", "--out", str(out), "--bundle", str(bundle_dir),
             "--device-config", str(config)]
@@ -69,11 +69,11 @@ def test_build_overlay_only_carries_the_bundle_and_device_config(tmp_path, capsy
         tar.extractall(root, filter="tar")
     assert Bundle.load(root / "opt/pinfactory/bundle").manifest == bundle.manifest
     assert (root / "etc/pinfactory/device.toml").read_text() == config.read_text()
-    config.write_text("[actuator]\nkind = 'teleport'\n")
+    config.write_text("[actuator]\ntype = 'teleport'\n")
     out.unlink()
     assert cli.main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "kind = 'teleport'" in err[0] and not out.exists()
+    assert len(err) == 1 and "type = 'teleport'" in err[0] and not out.exists()
 
 
 def test_flash_file_target_and_refusal(tmp_path, capsys):

@@ -258,7 +258,7 @@ def test_device_files_install_a_verified_bundle_and_a_checked_config(tmp_path, b
     from shaders.bundle import Bundle
 
     config = tmp_path / "device.toml"
-    config.write_text("[encoder]\nbundle = '/opt/pinfactory/bundle'\n[actuator]\nkind = 'log'\n")
+    config.write_text("[encoder]\nbundle = '/opt/pinfactory/bundle'\n[actuator]\ntype = 'log'\n")
     rootfs = tmp_path / "rootfs"
     image.apply_overlay(rootfs, image.overlay_entries(bundle_dir, config))
     installed = Bundle.load(rootfs / "opt/pinfactory/bundle")
@@ -275,7 +275,7 @@ def test_device_files_install_a_verified_bundle_and_a_checked_config(tmp_path, b
 
 def test_a_given_config_replaces_the_example_and_every_path_is_written_once(tmp_path, bundle_dir):
     config = tmp_path / "device.toml"
-    config.write_text("[actuator]\nkind = 'log'\n")
+    config.write_text("[actuator]\ntype = 'log'\n")
     entries = image.overlay_entries(bundle_dir, config)
     paths = [e.path for e in entries]
     assert len(paths) == len(set(paths))
