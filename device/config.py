@@ -71,6 +71,10 @@ class CaptureSection:
     type: str = setting("v4l2", Str(("emulated", "v4l2", "x11", "files", "images")),
                         "capture plug-in; \"images\" is the old name of \"files\"")
     device: str = setting("/dev/pinfactory/capture", Str(min_len=1), "V4L2 device node")
+    control: str | None = setting(None, Str(min_len=1),
+                                  "V4L2 node for the EDID, DV timings and source-change events "
+                                  "(a media-controller driver such as bcm2835-unicam: the "
+                                  "bridge's /dev/v4l-subdevN); unset: the capture node")
     display: str = setting(":0", Str(min_len=1), "X display (type = \"x11\")")
     paths: list[str] = setting([], List(Str(min_len=1)), "image files (type = \"files\")")
     mode: str | None = setting(None, Str(min_len=1),

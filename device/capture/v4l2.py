@@ -343,8 +343,12 @@ class V4L2Source(FrameSource):
 
     @classmethod
     def from_config(cls, section: Any) -> V4L2Source:
-        """The ``v4l2`` plug-in: ``[capture] device`` at ``mode`` (unset: the device's)."""
-        return cls(section.device, parse_mode(section.mode, "RGB8") if section.mode else None)
+        """The ``v4l2`` plug-in: ``[capture] device`` at ``mode`` (unset: the device's), its
+        EDID, DV timings and events on ``[capture] control`` where set."""
+        control = getattr(section, "control", None)
+        opener = (lambda path: LinuxpyDevice(path, control)) if control else None
+        return cls(section.device, parse_mode(section.mode, "RGB8") if section.mode else None,
+                   opener=opener)
 
     @property
     def is_open(self) -> bool:

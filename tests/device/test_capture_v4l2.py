@@ -383,3 +383,36 @@ def test_the_linuxpy_calls_the_real_device_makes_exist_in_the_installed_linuxpy(
     assert {"width", "height", "interlaced", "pixelclock", "hfrontporch", "hsync", "hbackporch",
             "vfrontporch", "vsync", "vbackporch", "il_vfrontporch", "il_vsync", "il_vbackporch",
             "flags"} <= fields  # what the frame-rate calculation reads
+
+
+def test_the_control_node_of_the_config_reaches_the_capture_device(tmp_path):
+    """`[capture] control` (the bridge's subdevice) is where the EDID and DV-timings ioctls go."""
+    from device.capture import v4l2
+    from device.config import load_device_config
+
+    path = tmp_path / "device.toml"
+    path.write_text('[capture]\ntype = "v4l2"\ndevice = "/dev/video0"\n'
+                    'control = "/dev/v4l-subdev0"\n')
+    section = load_device_config(path).capture
+    assert section.control == "/dev/v4l-subdev0"
+    made = []
+
+    class Recorder:
+        """Records how it was made; has no signal (the source then retries later)."""
+
+        def __init__(self, device_path, control=None):
+            made.append((device_path, control))
+
+        def open(self):
+            raise v4l2.NoSignal("no cable")
+
+        def close(self):
+            pass
+
+    original = v4l2.LinuxpyDevice
+    v4l2.LinuxpyDevice = Recorder
+    try:
+        v4l2.V4L2Source.from_config(section)
+    finally:
+        v4l2.LinuxpyDevice = original
+    assert made == [("/dev/video0", "/dev/v4l-subdev0")]

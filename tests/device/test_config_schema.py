@@ -58,8 +58,8 @@ def write(tmp_path, text, name="device.toml"):
     ('[actuator]\ntype = "serial"',
      r"\[actuator\] type = 'serial': expected one of 'hid', 'can', 'log'$"),
     ('[capture]\nsource = "emulated"',
-     r"device\.toml: \[capture\] source: unknown key; known: type, device, display, paths, "
-     r"mode, fps, crop$"),
+     r"device\.toml: \[capture\] source: unknown key; known: type, device, control, "
+     r"display, paths, mode, fps, crop$"),
     ('[actuator]\nkind = "log"',
      r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
