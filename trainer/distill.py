@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.training import MAX_RETURN, TrainConfig, build_model, check_out_dir, save_run
+from trainer.training import TrainConfig, build_model, check_out_dir, save_run
 
 log = logging.getLogger(__name__)
 
@@ -435,13 +435,11 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
 
 def summary_line(result: DistillResult, cfg: TrainConfig, dcfg: DistillConfig) -> str:
     """Student beside teacher, random play and the task's maximum."""
-    from trainer.training import _number, random_return
+    from trainer.training import format_return, return_scale
 
-    rand = random_return(cfg.task)
-    return (f"student return {_number(result.student_return)}, teacher "
-            f"{_number(result.teacher_return)} (deterministic, mean of {dcfg.eval_episodes} "
-            f"evaluation episodes; random play ~{_number(rand)} over 10 seeded episodes, "
-            f"max {MAX_RETURN[cfg.task]:g})")
+    return (f"student return {format_return(result.student_return)}, teacher "
+            f"{format_return(result.teacher_return)} (deterministic, mean of "
+            f"{dcfg.eval_episodes} evaluation episodes; {return_scale(cfg.task)})")
 
 
 def _mean(values: list[float]) -> float:

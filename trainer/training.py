@@ -207,15 +207,20 @@ def final_returns(model: Any, last: int = 10) -> list[float]:
 def summary_line(model: Any, cfg: TrainConfig) -> str:
     """The final training return beside random play and the task's maximum."""
     returns = final_returns(model)
-    rand = random_return(cfg.task)
-    scale = (f"random play ~{_number(rand)} over 10 seeded episodes, "
-             f"max {MAX_RETURN[cfg.task]:g}")
+    scale = return_scale(cfg.task)
     if not returns:
         return f"no training episode finished in {cfg.steps} steps ({scale})"
     mean = sum(returns) / len(returns)
-    return (f"final return {_number(mean)} (mean of the last {len(returns)} training episodes; "
-            f"{scale})")
+    return (f"final return {format_return(mean)} (mean of the last {len(returns)} training "
+            f"episodes; {scale})")
 
 
-def _number(x: float) -> str:
+def return_scale(task: str) -> str:
+    """What a return on ``task`` is measured against: random play and the maximum."""
+    return (f"random play ~{format_return(random_return(task))} over 10 seeded episodes, "
+            f"max {MAX_RETURN[task]:g}")
+
+
+def format_return(x: float) -> str:
+    """A return for a summary line: three significant digits below 10, one decimal above."""
     return f"{x:.3g}" if abs(x) < 10 else f"{x:.1f}"

@@ -146,10 +146,32 @@ class HostPoller:
         self.ep.poll()
 
 
-def hid_device_toml(tmp_path, port: int, node, mode: str = "32x24@100",
-                    decisions: int = 0) -> Path:
+CAN_DRIVE_TABLE = """
+[can]
+interface = "virtual"
+channel = "{channel}"
+
+[[can.frames]]
+name = "drive"
+arbitration_id = 0x123
+length = 2
+safe = {{ throttle = 0.0 }}
+
+[[can.frames.signals]]
+name = "throttle"
+action = 0
+format = "<h"
+scale = 0.01
+minimum = -1.0
+maximum = 1.0
+"""
+"""A [can] table: one frame, "drive", whose signed throttle is action 0 ({channel}: the bus)."""
+
+
+def emulated_device_toml(tmp_path, port: int, actuator: str, mode: str = "32x24@100",
+                         decisions: int = 0) -> Path:
     """A device.toml: server-only frames of the emulated source at ``mode`` to the server on
-    ``port``, actions as key chords on the HID node ``node``."""
+    ``port``, actions to the ``actuator`` tables (TOML text)."""
     path = tmp_path / "device.toml"
     path.write_text(f"""
 [server]
@@ -162,12 +184,15 @@ mode = "{mode}"
 [control]
 deadline_ms = 2000
 decisions = {decisions}
-[actuator]
-type = "hid"
-mapping = "chord"
-node = "{node}"
-""")
+{actuator}""")
     return path
+
+
+def hid_device_toml(tmp_path, port: int, node, mode: str = "32x24@100",
+                    decisions: int = 0) -> Path:
+    """`emulated_device_toml` with actions as key chords on the HID node ``node``."""
+    actuator = f'[actuator]\ntype = "hid"\nmapping = "chord"\nnode = "{node}"\n'
+    return emulated_device_toml(tmp_path, port, actuator, mode, decisions)
 
 
 def start_device(config: Path) -> subprocess.Popen:

@@ -20,6 +20,7 @@ from device.can_sink import (
     frames_from_dbc,
     load_can_config,
 )
+from tests.device.run_support import CAN_DRIVE_TABLE
 
 DRIVE = FrameSpec(
     "drive",
@@ -282,27 +283,7 @@ def test_duplicate_ids_and_bitrate_are_checked():
 
 def test_load_toml_and_send(tmp_path, channel, peer):
     path = tmp_path / "device.toml"
-    path.write_text(
-        f"""
-[can]
-interface = "virtual"
-channel = "{channel}"
-
-[[can.frames]]
-name = "drive"
-arbitration_id = 0x123
-length = 2
-safe = {{ throttle = 0.0 }}
-
-[[can.frames.signals]]
-name = "throttle"
-action = 0
-format = "<h"
-scale = 0.01
-minimum = -1.0
-maximum = 1.0
-"""
-    )
+    path.write_text(CAN_DRIVE_TABLE.format(channel=channel))
     config = load_can_config(path)
     with CanSink(config) as sink:
         sink.send([-0.25])

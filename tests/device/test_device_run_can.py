@@ -12,7 +12,7 @@ import pytest
 
 from device.can_sink import CAN_ERR_BUSOFF
 from device.config import load_device_config
-from tests.device.test_run_command import ServerThread
+from tests.device.run_support import CAN_DRIVE_TABLE, ServerThread, emulated_device_toml
 from trainer.cli import main
 
 BUS_OFF_AFTER = 10  # frames the peer sees before it reports bus-off
@@ -20,38 +20,8 @@ DECISIONS = 60
 
 
 def _config(tmp_path, port, channel):
-    path = tmp_path / "device.toml"
-    path.write_text(f"""
-[server]
-port = {port}
-[encoder]
-mode = "server-only"
-[capture]
-type = "emulated"
-mode = "32x24@200"
-[control]
-deadline_ms = 2000
-[actuator]
-type = "can"
-[can]
-interface = "virtual"
-channel = "{channel}"
-
-[[can.frames]]
-name = "drive"
-arbitration_id = 0x123
-length = 2
-safe = {{ throttle = 0.0 }}
-
-[[can.frames.signals]]
-name = "throttle"
-action = 0
-format = "<h"
-scale = 0.01
-minimum = -1.0
-maximum = 1.0
-""")
-    return path
+    actuator = '[actuator]\ntype = "can"\n' + CAN_DRIVE_TABLE.format(channel=channel)
+    return emulated_device_toml(tmp_path, port, actuator, mode="32x24@200")
 
 
 class Peer:
