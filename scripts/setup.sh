@@ -11,8 +11,14 @@ have_lib 'libGLESv2.so.2' || need_apt+=(libgles2)
 [ -e /usr/share/glvnd/egl_vendor.d/50_mesa.json ] || need_apt+=(libegl-mesa0)
 ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1 || need_apt+=(libgl1-mesa-dri)
 command -v fdtoverlay >/dev/null 2>&1 || need_apt+=(device-tree-compiler)
+# the real host (Xvfb + Chromium + ChromeDriver) and the NEXUS hub (nats-server)
+command -v Xvfb >/dev/null 2>&1 || need_apt+=(xvfb)
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need_apt+=(chromium-driver)
+command -v nats-server >/dev/null 2>&1 || need_apt+=(nats-server)
 if [ ${#need_apt[@]} -gt 0 ]; then
-    echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders, dtc for overlays)"
+    echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders, dtc for" \
+         "overlays, Xvfb/Chromium for the real host, nats-server for the hub)"
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"
@@ -25,5 +31,5 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # torch's CPU build first: an open range would otherwise pull a multi-GB CUDA build.
 .venv/bin/python -c 'import torch' 2>/dev/null || .venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e '.[device,trainer,dev]'
+.venv/bin/pip install -q -e '.[device,trainer,mujoco,browser,synth,nexus,dev]'
 touch .venv/.pinfactory-ready
