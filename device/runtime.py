@@ -130,6 +130,11 @@ class DeviceRuntime:
         self._ever_connected = False
 
     @property
+    def connected(self) -> bool:
+        """Whether a connection to the policy server is open now."""
+        return self._conn is not None and not self._conn.closed
+
+    @property
     def mode(self) -> str:
         return "split" if self.encoder is not None else "server-only"
 

@@ -1,0 +1,31 @@
+"""Policy-server service: ``pinfactory serve`` in a child process, its metrics in ours.
+
+The server writes its ``batch`` and ``summary`` records to this service's metrics file; a
+server that exits is this service failing (the supervisor restarts it).
+"""
+
+from __future__ import annotations
+
+import time
+
+from trainer.serve.launcher import ServerProcess, serve_command
+
+
+def run(ctx) -> int:
+    p = ctx.params
+    if not p.get("target"):
+        raise ValueError(f"service {ctx.name!r}: params.target (a training run) is required")
+    args = ["--port", str(p["port"]), "--max-batch", str(p["max_batch"]),
+            "--metrics", str(ctx.metrics_path), *map(str, p.get("args", []))]
+    if p["handler"] == "heads":
+        args += ["--mode", p["mode"]]
+    server = ServerProcess(serve_command(p["handler"], p["target"], *args),
+                           name=f"policy server {ctx.name}")
+    with server:
+        ctx.metric({"type": "server", **server.ready})
+        while not ctx.stopping.is_set():
+            if server._proc is not None and server._proc.poll() is not None:
+                raise RuntimeError(f"the policy server exited with status "
+                                   f"{server._proc.returncode}")
+            time.sleep(0.2)
+    return 0
