@@ -52,6 +52,15 @@ class ServerSection:
     tls: bool = setting(False, Bool(), "connect with TLS")
     server_hostname: str | None = setting(None, Str(min_len=1),
                                           "name to check the TLS certificate against")
+    transport: str = setting("tcp", Str(("tcp", "nexus")),
+                             "tcp: connect to host:port; nexus: through the NEXUS hub")
+    hub: str | None = setting(None, Str(min_len=1), "nexus: the hub's nats:// or tls:// URLs, "
+                              "comma-separated")
+    hub_seed_file: str | None = setting(None, Str(min_len=1),
+                                        "nexus: this device's NKey seed file")
+    hub_ca_file: str | None = setting(None, Str(min_len=1),
+                                      "nexus: CA certificate of the hub's TLS certificate")
+    policy: str = setting("default", Str(min_len=1), "nexus: the policy served to this device")
 
 
 @dataclass
@@ -74,13 +83,16 @@ class CaptureSection:
     control: str | None = setting(None, Str(min_len=1),
                                   "V4L2 node for the EDID, DV timings and source-change events "
                                   "(a media-controller driver such as bcm2835-unicam: the "
-                                  "bridge's /dev/v4l-subdevN); unset: the capture node")
+                                  "bridge's /dev/v4l-subdevN, and the media pipeline from it "
+                                  "to device is set up with media-ctl); unset: the capture "
+                                  "node")
     display: str = setting(":0", Str(min_len=1), "X display (type = \"x11\")")
     paths: list[str] = setting([], List(Str(min_len=1)), "image files (type = \"files\")")
     mode: str | None = setting(None, Str(min_len=1),
                                "WIDTHxHEIGHT[@FPS]: the V4L2 mode (unset: the device's) or the "
                                "emulated display (unset: 640x480@60)")
-    fps: float = setting(30.0, Float(0, 1000, lo_open=True), "frames per second")
+    fps: float = setting(30.0, Float(0, 1000, lo_open=True),
+                         "frames per second of type = \"files\" and \"x11\" (x11: 1..240)")
     crop: list[int] | None = setting(None, List(Int(0), 4),
                                      "[x, y, width, height] of the screen to encode")
 
@@ -130,6 +142,10 @@ class DeviceConfig:
     can: Any = setting(None, Deferred("device.can_sink:CAN_TABLE"))  # a CanSinkConfig
 
     def __post_init__(self) -> None:
+        s = self.server
+        if s.transport == "nexus" and not (s.hub and s.hub_seed_file):
+            raise ValueError("[server] transport = 'nexus' needs hub (the hub's URL) and "
+                             "hub_seed_file (this device's NKey seed)")
         a = self.actuator
         if a.type == "can" and self.can is None:
             raise ValueError("[actuator] type = 'can' needs a [can] table (bus and frames)")

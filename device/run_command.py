@@ -67,10 +67,16 @@ def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
     encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor)
                if cfg.encoder.mode == "split" else None)
     s = cfg.server
-    context = ssl.create_default_context() if s.tls else None
-    connect = functools.partial(connect_tcp, s.host, s.port, device_id=s.device_id,
-                                key=cfg.key(), ssl_context=context,
-                                server_hostname=s.server_hostname)
+    if s.transport == "nexus":
+        from bridge.nats_transport import NexusEndpoint, connect_nats
+
+        hub = NexusEndpoint(tuple(s.hub.split(",")), s.policy, s.hub_seed_file, s.hub_ca_file)
+        connect = functools.partial(connect_nats, hub, device_id=s.device_id)
+    else:
+        context = ssl.create_default_context() if s.tls else None
+        connect = functools.partial(connect_tcp, s.host, s.port, device_id=s.device_id,
+                                    key=cfg.key(), ssl_context=context,
+                                    server_hostname=s.server_hostname)
     fallback = Fallback(cfg.control.fallback, noop_action=cfg.control.noop_action)
     source = open_source(cfg)
     try:

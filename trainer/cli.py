@@ -33,8 +33,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calf": ("trainer.commands.calf", "network-aware training and evaluation across links"),
     "graph": ("trainer.commands.graph", "policy graphs: run locally or split, print traces"),
     "demo": ("trainer.commands.demo", "the main job on embedded defaults"),
+    "host": ("trainer.commands.host", "run this machine's services from module packages, with "
+                                      "local routing and a web console"),
+    "webhost": ("trainer.commands.webhost", "a real host: Xvfb + Chromium + MiniWoB++ via HID"),
     "config": ("trainer.commands.config", "check a config file against its schema; print the "
                                           "reference of every config file"),
+    "nexus": ("trainer.commands.nexus", "the NEXUS hub (nats-server): devices and policy "
+                                        "servers across networks"),
 }
 
 EXIT_USAGE = 2

@@ -63,7 +63,8 @@ def write(tmp_path, text, name="device.toml"):
     ('[actuator]\nkind = "log"',
      r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
-                           r"key_file, tls, server_hostname$"),
+                           r"key_file, tls, server_hostname, transport, hub, hub_seed_file, "
+                           r"hub_ca_file, policy$"),
     ("server = 5", r"\[server\] = 5: expected a table$"),
     ('[gadget]\ncolour = "red"', r"\[gadget\] colour: unknown key; known: name, vendor_id"),
     ("[can]\nchanel = 'can1'", r"\[can\] chanel: unknown key; known: frames, interface"),

@@ -50,6 +50,14 @@ SERVE_SCHEMA = Schema("serve", Table((
     Key("actions", Str(choices=ACTION_CHOICES), "", "calf: how actions are picked; empty: "
         "the environment's"),
     Key("units", Str(), "", "graph: comma-separated unit names to host"),
+    Key("nexus", Str(), "", "serve through the NEXUS hub at these nats:// or tls:// URLs "
+        "(comma-separated) instead of listening; docs/nexus.md"),
+    Key("nexus_seed", Str(), "", "nexus: this server's NKey seed file (`pinfactory nexus "
+        "add-server`)"),
+    Key("nexus_ca", Str(), "", "nexus: CA certificate the hub's TLS certificate is checked "
+        "against"),
+    Key("policy", Str(), "default", "nexus: the policy name; its servers share one queue "
+        "group"),
 ), "Every key is also an option of `pinfactory serve` (`max_batch` is `--max-batch`, "
    "`target` the TARGET argument); an option given overrides the file."),
     "`pinfactory serve --config FILE`: the policy server.")
@@ -89,6 +97,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="calf: how actions are picked, greedy or sampled (default: the "
                         "environment's)")
     p.add_argument("--units", help="graph: comma-separated unit names to host")
+    p.add_argument("--nexus", metavar="URL", help="serve through the NEXUS hub at these "
+                   "nats:// or tls:// URLs (comma-separated) instead of listening")
+    p.add_argument("--nexus-seed", metavar="FILE",
+                   help="nexus: this server's NKey seed file (pinfactory nexus add-server)")
+    p.add_argument("--nexus-ca", metavar="FILE",
+                   help="nexus: CA certificate to check the hub's TLS certificate against")
+    p.add_argument("--policy", default="default",
+                   help="nexus: the policy name; its servers share one queue group")
     flags_from_schema(p, SERVE_SCHEMA.table)
 
 
@@ -116,6 +132,22 @@ def check_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         raise ValueError("--tls-cert: TLS needs --transport tcp or --unix")
     if bool(args.tls_cert) != bool(args.tls_key):
         raise ValueError("--tls-cert and --tls-key go together")
+    if args.nexus:
+        from bridge.nats_transport import check_name, split_servers
+
+        split_servers(args.nexus)
+        check_name(args.policy, "--policy")
+        if not args.nexus_seed:
+            raise ValueError("--nexus needs --nexus-seed (the server's NKey seed file)")
+        for flag in ("unix", "keys", "tls_cert"):
+            if getattr(args, flag):
+                raise ValueError(f"--{flag.replace('_', '-')}: not with --nexus (the hub "
+                                 "authenticates devices; TLS is the hub URL's)")
+        if args.transport != "tcp":
+            raise ValueError(f"--transport {args.transport}: not with --nexus (the hub "
+                             "carries the packets)")
+    elif args.nexus_seed or args.nexus_ca:
+        raise ValueError("--nexus-seed and --nexus-ca apply to --nexus only")
 
 
 def build_handler(args: argparse.Namespace):
@@ -169,7 +201,14 @@ def run(args: argparse.Namespace) -> int:
         server = PolicyServer(handler, max_batch=args.max_batch,
                               max_delay_s=args.max_delay_ms / 1e3, metrics_out=out)
         transport = "unix" if args.unix else args.transport
+        nexus = None
+        if args.nexus:
+            from bridge.nats_transport import NexusEndpoint
+
+            transport = "nexus"
+            nexus = NexusEndpoint(tuple(args.nexus.split(",")), args.policy, args.nexus_seed,
+                                  args.nexus_ca or None)
         asyncio.run(serve_until_stopped(server, transport, args.host, args.port,
                                         path=args.unix, keys=keys, ssl_context=context,
-                                        until_eof=args.until_eof))
+                                        until_eof=args.until_eof, nexus=nexus))
     return 0

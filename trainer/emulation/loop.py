@@ -66,8 +66,11 @@ class LoopResult:
 def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
                         decisions: int, seed: int = 0, deadline_s: float = 0.1,
                         display: DisplayMode | None = None,
-                        window_at: tuple[int, int] = (64, 48)) -> LoopResult:
-    """Play pixel CartPole through capture -> encoder -> bridge -> HID gadget -> host."""
+                        window_at: tuple[int, int] = (64, 48),
+                        connect: Callable[[], Any] | None = None) -> LoopResult:
+    """Play pixel CartPole through capture -> encoder -> bridge -> HID gadget -> host.
+
+    ``connect`` opens the bridge connection (default: TCP to ``port`` with ``key``)."""
     from device.executors import open_bundle_executor
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,7 +88,8 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
             host.pump()  # the host polls its HID endpoint
 
         encoder = open_bundle_executor(bundle, "gl") if mode == "split" else None
-        connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID, key=key)
+        connect = connect or functools.partial(connect_tcp, "127.0.0.1", port,
+                                               device_id=DEVICE_ID, key=key)
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=deadline_s,
                                 fallback=Fallback("hold"), crop=crop)
 

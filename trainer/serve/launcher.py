@@ -39,6 +39,8 @@ def announce_ready(transport: str, address: Any, **extra: Any) -> dict[str, Any]
     record: dict[str, Any] = {"event": READY_EVENT, "transport": transport}
     if isinstance(address, tuple):
         record |= {"host": address[0], "port": int(address[1])}
+    elif transport == "nexus":  # hub URLs; ``extra`` names the subject and queue group
+        record["url"] = str(address)
     else:
         record["path"] = str(address)
     record |= extra

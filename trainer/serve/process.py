@@ -27,10 +27,10 @@ async def serve_until_stopped(server: PolicyServer, transport: str = "tcp",
                               host: str = "127.0.0.1", port: int = 0, *,
                               path: str | None = None, keys: Mapping[str, bytes] | None = None,
                               ssl_context: ssl.SSLContext | None = None,
-                              until_eof: bool = False) -> dict[str, Any]:
+                              until_eof: bool = False, nexus: Any = None) -> dict[str, Any]:
     """Serve until stopped; returns the ready record it printed."""
     listener = await server.listen(transport, host, port, path=path, keys=keys,
-                                   ssl_context=ssl_context)
+                                   ssl_context=ssl_context, nexus=nexus)
     loop = asyncio.get_running_loop()
     stop = loop.create_future()
 
@@ -43,10 +43,16 @@ async def serve_until_stopped(server: PolicyServer, transport: str = "tcp",
     if until_eof:
         loop.add_reader(sys.stdin.fileno(),
                         lambda: sys.stdin.buffer.read1(4096) or request_stop())
-    address = path if transport == "unix" else tuple(listener.address[:2])
-    ready = announce_ready(transport, address, handler=server.handler.kind,
-                           auth=keys is not None, tls=ssl_context is not None,
-                           **server.handler.describe())
+    if transport == "nexus":  # the hub authenticates; TLS is the hub URL's
+        address = listener.address
+        ready = announce_ready(transport, address, handler=server.handler.kind, auth=True,
+                               tls=address.startswith("tls://") or nexus.ca_file is not None,
+                               **listener.describe(), **server.handler.describe())
+    else:
+        address = path if transport == "unix" else tuple(listener.address[:2])
+        ready = announce_ready(transport, address, handler=server.handler.kind,
+                               auth=keys is not None, tls=ssl_context is not None,
+                               **server.handler.describe())
     where = address if isinstance(address, str) else f"{address[0]}:{address[1]}"
     batching = (f", max batch {server.batcher.max_batch}, max delay "
                 f"{server.batcher.max_delay_s * 1e3:g} ms" if server.batcher else "")

@@ -27,7 +27,7 @@ from trainer.serve.batcher import BatchRecord, DynamicBatcher
 from trainer.serve.handler import BatchHandler, Handler, Session
 
 log = logging.getLogger(__name__)
-TRANSPORTS = ("tcp", "udp", "unix")
+TRANSPORTS = ("tcp", "udp", "unix", "nexus")
 WINDOW = 10_000
 """Latest batches kept for the percentiles of a summary."""
 
@@ -142,16 +142,24 @@ class PolicyServer:
     # --- listening ------------------------------------------------------------------------
     async def listen(self, transport: str = "tcp", host: str = "127.0.0.1", port: int = 0, *,
                      path: str | None = None, keys: Mapping[str, bytes] | None = None,
-                     ssl_context: ssl.SSLContext | None = None) -> Any:
+                     ssl_context: ssl.SSLContext | None = None, nexus: Any = None) -> Any:
         """Start a bridge server for this policy server; returns it (``close`` to stop).
 
-        ``transport`` is tcp, udp or unix (at ``path``); ``keys`` None accepts any device.
+        ``transport`` is tcp, udp, unix (at ``path``) or nexus (the policy's queue group on
+        the hub ``nexus``, a ``bridge.nats_transport.NexusEndpoint``; the hub authenticates
+        the devices); ``keys`` None accepts any device.
         """
         from bridge import serve_tcp, serve_udp, serve_unix
         from bridge.udp import DEFAULT_UDP_OPTIONS
 
         if transport not in TRANSPORTS:
             raise ValueError(f"transport = {transport!r}: must be one of {', '.join(TRANSPORTS)}")
+        if transport == "nexus":
+            from bridge.nats_transport import DEFAULT_NATS_OPTIONS, serve_nats
+
+            if nexus is None:
+                raise ValueError("transport = 'nexus' needs the hub (a NexusEndpoint)")
+            return await serve_nats(nexus, self.handle, options=self.options(DEFAULT_NATS_OPTIONS))
         if transport == "udp":
             if ssl_context is not None:
                 raise ValueError("transport = 'udp': TLS needs a stream transport (tcp, unix)")

@@ -1,0 +1,1 @@
+"""CALF NEXUS: the hub (nats-server) that devices and policy servers meet on (docs/nexus.md)."""
