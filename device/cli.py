@@ -18,7 +18,13 @@ import sys
 import time
 from pathlib import Path
 
-from device.options import host_port, non_negative_int, positive_int, refuse_overwrite
+from device.options import (
+    host_port,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    refuse_overwrite,
+)
 
 CAPTURE_CHOICES = ("emulated", "files", "x11", "v4l2")
 
@@ -48,6 +54,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="device TOML (`pinfactory device init-config` writes one)")
     run.add_argument("--decisions", type=non_negative_int,
                      help="stop after N decisions (default: the config's [control] decisions)")
+    run.add_argument("--metrics", metavar="FILE",
+                     help="append a live JSON-lines record every --metrics-interval seconds "
+                          "(decisions/s, latency, connection, sink counters; docs/host.md)")
+    run.add_argument("--metrics-interval", type=positive_float, default=0.5, metavar="S",
+                     help="seconds between --metrics records")
 
     init = sub.add_parser("init-config", help="write a commented run-loop device.toml")
     init.add_argument("--out", default="device.toml", help="file to write")
@@ -89,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if args.device_command == "run":
         from device.run_command import run_device
 
-        return run_device(args.config, args.decisions)
+        return run_device(args.config, args.decisions, args.metrics, args.metrics_interval)
     if args.device_command == "init-config":
         return _init_config(args)
     if args.device_command == "screenshot":

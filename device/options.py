@@ -33,6 +33,14 @@ def port_number(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    value = non_negative_float(text)
+    if value == 0.0:
+        raise argparse.ArgumentTypeError(f"{value} is outside the allowed range (0, inf)")
+    return value
+
+
 def host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` with a port 1..65535 (an IPv6 host in brackets: ``[::1]:7600``)."""
     host, sep, port = text.rpartition(":")

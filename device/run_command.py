@@ -25,6 +25,7 @@ from device.actuate import ActionSink, open_sink
 from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal, open_emulated
 from device.capture.source import open_source as open_capture_source
 from device.config import DeviceConfig, load_device_config
+from device.metrics import LiveMetrics
 from device.runtime import DeviceRuntime, Fallback
 from device.systemd import notify
 from shaders.preprocess import CropWindow
@@ -147,12 +148,17 @@ class _ReleaseOnSignal:
             os.kill(os.getpid(), self.signum)
 
 
-def run_device(config_path: str, decisions: int | None = None) -> int:
+def run_device(config_path: str, decisions: int | None = None, metrics: str | None = None,
+               metrics_interval_s: float = 0.5) -> int:
     """`pinfactory device run`: run the loop until ``decisions`` (or the config's) are made or
-    a stop signal; every key is released on every way out, an exception included."""
+    a stop signal; every key is released on every way out, an exception included. With
+    ``metrics``, a live record (`device.metrics`) is appended to that file every
+    ``metrics_interval_s``."""
     cfg = load_device_config(config_path)
     runtime = build_runtime(cfg)
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
+    live = (LiveMetrics.to_file(runtime, cfg.server.device_id, metrics, metrics_interval_s)
+            if metrics else None)
 
     async def main() -> None:
         stop.attach(asyncio.current_task())
@@ -167,6 +173,8 @@ def run_device(config_path: str, decisions: int | None = None) -> int:
             while stop.signum is None and (limit is None or runtime.stats.decisions < limit):
                 await runtime.step()
                 notify("WATCHDOG=1")
+                if live is not None:
+                    live.tick()
         finally:
             await runtime.close()
 
@@ -184,6 +192,8 @@ def run_device(config_path: str, decisions: int | None = None) -> int:
         runtime.sink.release_all()  # also after an exception, and if close never ran
         runtime.sink.close()
         runtime.source.close()
+        if live is not None:
+            live.close()
         notify("STOPPING=1")
     print(json.dumps({**runtime.stats.summary(), "sink": runtime.sink.counters()}))
     stop.die_as_signalled()

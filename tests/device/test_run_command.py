@@ -11,7 +11,7 @@ from device.config import load_device_config
 from shaders.compiler import compile_encoder
 from shaders.spec import get_preset
 from shaders.weights import random_weights
-from tests.device.run_support import ServerThread
+from tests.device.run_support import ServerThread, emulated_device_toml
 from trainer.cli import main
 
 
@@ -113,3 +113,32 @@ type = "log"
     assert summary["mode_changes"] == 1
     # the window does not fit the first mode (whole frame), and is the crop again in the second
     assert server.shapes == [(24, 32, 4)] * 3 + [(40, 48, 4)] * 3
+
+
+def test_device_run_writes_live_metrics_while_it_runs(tmp_path, capsys):
+    server = ServerThread()
+    metrics = tmp_path / "device.jsonl"
+    config = emulated_device_toml(tmp_path, server.port, '[actuator]\ntype = "log"\n',
+                                  mode="32x24@100")
+    try:
+        assert main(["device", "run", "--config", str(config), "--decisions", "40",
+                     "--metrics", str(metrics), "--metrics-interval", "0.1"]) == 0
+    finally:
+        server.stop()
+    records = [json.loads(line) for line in metrics.read_text().splitlines()]
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # 40 decisions at 100 Hz take ~0.4 s: several interval records, then the last one
+    assert len(records) >= 3
+    assert all(r["type"] == "device" and r["device_id"] == "device" for r in records)
+    decisions = [r["decisions"] for r in records]
+    assert decisions == sorted(decisions) and decisions[-1] == summary["decisions"] == 40
+    assert records[0]["connected"] and records[0]["decisions_per_s"] > 0
+    assert records[-1]["latency_ms_p95"] >= records[-1]["latency_ms_p50"] > 0
+    assert records[-1]["sink"]["name"] == "log"
+
+
+def test_device_run_refuses_a_zero_metrics_interval(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["device", "run", "--config", str(tmp_path / "d.toml"), "--metrics-interval", "0"])
+    assert exit_info.value.code == 2
+    assert "--metrics-interval" in capsys.readouterr().err
