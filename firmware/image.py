@@ -57,6 +57,8 @@ PACKAGES = (
     "python3-can", "python3-pil", "python3-opengl", "libegl1", "libgles2",
     # Mesa's EGL/GLES driver: vc4 on the Pi's VideoCore, llvmpipe where there is no GPU.
     "libegl-mesa0", "libgl1-mesa-dri", "ca-certificates",
+    # media-ctl: links and pad formats of the bcm2835-unicam media graph (V4L2 capture).
+    "v4l-utils",
 )  # fmt: skip
 ZERO_2_W_DTB = "bcm2837-rpi-zero-2-w.dtb"  # upstream name, what upstream_kernel=1 loads
 # Gadget (dwc2 UDC, configfs composite, HID and NCM functions) and capture (HDMI-to-CSI-2

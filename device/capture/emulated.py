@@ -24,39 +24,18 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from device.capture.source import CapturedFrame, DisplayMode, FrameSource, NoSignal, parse_mode
-
-V4L2_EVENT_SOURCE_CHANGE = 5  # the event type, as in linux/videodev2.h
-SRC_CH_RESOLUTION = 1 << 0  # V4L2_EVENT_SRC_CH_RESOLUTION, the one change bit V4L2 defines
-
-
-@dataclass
-class CaptureStats:
-    """What the emulated source counted: frames delivered, dropped (late consumer or link),
-    reads without signal, and mode changes."""
-
-    frames: int = 0
-    dropped: int = 0
-    no_signal: int = 0
-    source_changes: int = 0
-
-
-@dataclass(frozen=True)
-class SourceChange:
-    """A source-change event with the fields of V4L2's `struct v4l2_event` for
-    `V4L2_EVENT_SOURCE_CHANGE`: `sequence` counts the events queued (from 0), `changes` is
-    the `u.src_change.changes` bit mask, `timestamp` is monotonic seconds; `mode` is what
-    querying the new timings would return."""
-
-    sequence: int
-    changes: int
-    timestamp: float
-    mode: DisplayMode
-    type: int = V4L2_EVENT_SOURCE_CHANGE
+from device.capture.timing import (  # noqa: F401  (re-exported: the emulated source's events)
+    SRC_CH_RESOLUTION,
+    V4L2_EVENT_SOURCE_CHANGE,
+    CaptureStats,
+    RefreshClock,
+    SourceChange,
+    SourceChanges,
+)
 
 
 class EmulatedDisplayPort(FrameSource):
@@ -85,8 +64,8 @@ class EmulatedDisplayPort(FrameSource):
         self._plugged = True
         self._epoch = 0  # bumped whenever the frame clock restarts
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = set()
-        self._event: SourceChange | None = None
-        self._event_sequence = 0
+        self._changes = SourceChanges()
+        self._clock = RefreshClock(1.0)
         self._use_mode(mode or DisplayMode(1920, 1080, 60.0))
 
     # --- mode and source-change events -------------------------------------------------------
@@ -111,22 +90,18 @@ class EmulatedDisplayPort(FrameSource):
             return False
         self._count_missed()
         self._use_mode(mode)
-        merged = self._event.changes if self._event is not None else 0
-        self._event = SourceChange(self._event_sequence, merged | SRC_CH_RESOLUTION,
-                                   time.monotonic(), mode)
-        self._event_sequence += 1
+        self._changes.report(mode)
         self.stats.source_changes += 1
         return True
 
     def dequeue_event(self) -> SourceChange | None:
         """The pending source-change event, once; None when there is none."""
-        event, self._event = self._event, None
-        return event
+        return self._changes.dequeue()
 
     @property
     def events_pending(self) -> int:
         """Events waiting to be dequeued (0 or 1, as V4L2's `pending`)."""
-        return int(self._event is not None)
+        return self._changes.pending
 
     def _use_mode(self, mode: DisplayMode) -> None:
         blank = np.zeros((mode.height, mode.width, mode.channels), np.uint8)
@@ -139,13 +114,10 @@ class EmulatedDisplayPort(FrameSource):
     def _count_missed(self) -> None:
         """Count as dropped the refreshes of the old mode that no consumer read."""
         if self.realtime and self._plugged:
-            late = time.monotonic() - (self._t0 + self._next_index * self._mode.period_s)
-            if late >= 0:
-                self.stats.dropped += int(late / self._mode.period_s) + 1
+            self.stats.dropped += self._clock.unread(time.monotonic())
 
     def _restart_clock(self) -> None:
-        self._t0 = time.monotonic()
-        self._next_index = 0
+        self._clock.restart(self._mode.period_s)
         self._epoch += 1
         self._wake_waiters()
 
@@ -200,21 +172,18 @@ class EmulatedDisplayPort(FrameSource):
                 self.stats.no_signal += 1
                 await asyncio.sleep(self._mode.period_s)
                 raise NoSignal(f"no signal on the emulated DisplayPort input ({self._mode})")
-            epoch, period = self._epoch, self._mode.period_s
-            index = self._next_index
+            epoch = self._epoch
             if self.realtime:
-                due = self._t0 + index * period
-                now = time.monotonic()
-                if now < due:
+                due = self._clock.due()
+                if time.monotonic() < due:
                     woke_early = not await self._sleep_until(due)
                     if woke_early or epoch != self._epoch or not self._plugged:
                         continue  # mode change or hot-plug while waiting: that refresh is void
-                else:
-                    late = int((now - due) / period)
-                    if late:  # refreshes that went by while the consumer was busy
-                        self.stats.dropped += late
-                        index += late
-            self._next_index = index + 1
+                # refreshes that went by while the consumer was busy count as dropped
+                index, skipped = self._clock.take(time.monotonic())
+                self.stats.dropped += skipped
+            else:
+                index, _ = self._clock.take(None)
             if self.drop_probability and self._rng.random() < self.drop_probability:
                 self.stats.dropped += 1
                 continue

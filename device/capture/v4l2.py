@@ -23,6 +23,10 @@ object with the same methods in tests). What a real driver needs, and does, is h
 - **Frame rate.** The mode's refresh rate is the driver's: from the DV timings (pixel clock
   over total pixels per frame, the 1000/1001 reduced rate included) where the driver has them,
   else from `VIDIOC_G_PARM`'s time per frame, else the rate of the configured mode.
+- **Media pipeline.** With a media-controller driver (upstream bcm2835-unicam), the links and
+  pad formats from the bridge to the video node are set up with media-ctl
+  (:class:`device.capture.media_pipeline.MediaPipeline`, made from ``[capture] control``) at
+  the DV timings' size, after the timings are set on every open and after every source change.
 - **Driver errors.** An error while streaming closes the device and gives `NoSignal`; the next
   reads reopen it after a delay that doubles from `backoff[0]` to `backoff[1]` (a read waits
   out the delay, so a run loop polling on NoSignal does not spin) and is reset by a good frame.
@@ -44,7 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from device.capture.edid import build_edid
-from device.capture.emulated import SRC_CH_RESOLUTION
+from device.capture.media_pipeline import MediaPipeline
 from device.capture.source import (
     CapturedFrame,
     DisplayMode,
@@ -52,6 +56,7 @@ from device.capture.source import (
     NoSignal,
     parse_mode,
 )
+from device.capture.timing import SRC_CH_RESOLUTION
 
 log = logging.getLogger(__name__)
 
@@ -307,7 +312,9 @@ class V4L2Source(FrameSource):
     `mode` asks the driver for a size where the input has no DV timings (and gives the rate
     when the driver reports none); `edid` is loaded into the receiver once (None: leave the
     receiver's own); `opener` opens a `CaptureDevice` for a path (default `LinuxpyDevice`);
-    `backoff` is the first and the longest delay, in seconds, between reopen attempts. The
+    `backoff` is the first and the longest delay, in seconds, between reopen attempts;
+    `pipeline` sets up the media graph at the frame size before buffers are allocated (None: a
+    node that streams as it is, such as a UVC dongle). The
     first open's error is raised, except no signal (the host may be asleep when the device
     boots); later ones, and no signal, give `NoSignal` until a reopen works.
     """
@@ -315,7 +322,8 @@ class V4L2Source(FrameSource):
     def __init__(self, device: str = "/dev/video0", mode: DisplayMode | None = None, *,
                  opener: Callable[[str], CaptureDevice] | None = None,
                  backoff: tuple[float, float] = (0.1, 5.0),
-                 edid: bytes | None = DEVICE_EDID) -> None:
+                 edid: bytes | None = DEVICE_EDID,
+                 pipeline: MediaPipeline | None = None) -> None:
         if not 0 < backoff[0] <= backoff[1]:
             raise ValueError(f"backoff = {backoff}: expected 0 < first <= longest seconds")
         if edid is not None and (not edid or len(edid) % 128):
@@ -324,6 +332,7 @@ class V4L2Source(FrameSource):
         self.requested = mode
         self.backoff = backoff
         self.edid = edid
+        self.pipeline = pipeline
         self.stats = V4L2Stats()
         self.timings: Any = None  # the DV timings in use, None without them
         self.mode = mode or DisplayMode(1920, 1080, 60.0, "RGB8")  # until the first signal
@@ -344,11 +353,13 @@ class V4L2Source(FrameSource):
     @classmethod
     def from_config(cls, section: Any) -> V4L2Source:
         """The ``v4l2`` plug-in: ``[capture] device`` at ``mode`` (unset: the device's), its
-        EDID, DV timings and events on ``[capture] control`` where set."""
+        EDID, DV timings and events on ``[capture] control`` where set, and then the media
+        pipeline from that subdevice to the device set up with media-ctl."""
         control = getattr(section, "control", None)
         opener = (lambda path: LinuxpyDevice(path, control)) if control else None
+        pipeline = MediaPipeline(control, section.device) if control else None
         return cls(section.device, parse_mode(section.mode, "RGB8") if section.mode else None,
-                   opener=opener)
+                   opener=opener, pipeline=pipeline)
 
     @property
     def is_open(self) -> bool:
@@ -360,6 +371,7 @@ class V4L2Source(FrameSource):
             dev.open()
             self._load_edid(dev)
             timings = self._lock_timings(dev)
+            self._set_up_pipeline(timings)
             self._events = self._subscribe(dev)
             self._configure(dev, timings)
         except BaseException:
@@ -401,6 +413,18 @@ class V4L2Source(FrameSource):
                         self.requested)
         return timings
 
+    def _set_up_pipeline(self, timings: Any) -> None:
+        """The media graph at the timings' size (or the requested mode's)."""
+        if self.pipeline is None:
+            return
+        size = ((timings.width, timings.height) if timings is not None else
+                (self.requested.width, self.requested.height) if self.requested else None)
+        if size is None:
+            log.warning("V4L2 capture %s: no DV timings and no [capture] mode; the media "
+                        "pipeline is left as it is", self.device)
+            return
+        self.pipeline.configure(*size)
+
     def _subscribe(self, dev: CaptureDevice) -> bool:
         try:
             dev.subscribe_source_change()
@@ -434,6 +458,7 @@ class V4L2Source(FrameSource):
         dev.stop()
         try:
             timings = self._lock_timings(dev)
+            self._set_up_pipeline(timings)
             self._configure(dev, timings)
         except NoSignal as exc:  # the host went dark: reopen once it is back
             self._close_device()

@@ -6,12 +6,19 @@ feeds them to an :class:`~device.hid.host.EmulatedHost`. Not calling ``poll`` is
 stopped polling: the pipe (shrunk to one page) fills and the kernel returns real ``EAGAIN``.
 :meth:`unplug` closes the read end, so the next write gets real ``EPIPE`` and opens get
 ``ENXIO`` until :meth:`plug`.
+
+With ``out_reports`` a function that has an OUT report (the keyboard's LEDs) is backed by a
+pseudo-terminal in raw mode instead, with ``path`` a link to its slave: a character device,
+so the device's writer opens it read-write as it opens the real node, and the host's
+:meth:`send_output` reaches the writer's LED read.
 """
 
 from __future__ import annotations
 
 import fcntl
 import os
+import pty
+import tty
 from pathlib import Path
 
 from device.hid.descriptors import HidFunction
@@ -23,14 +30,18 @@ PIPE_CAPACITY = 4096  # the smallest a Linux pipe can be: one page
 class EmulatedGadgetEndpoint:
     """Host side of one emulated HID function, backed by a FIFO at ``path``."""
 
-    def __init__(self, path: str | os.PathLike[str], function: HidFunction, host: EmulatedHost):
+    def __init__(self, path: str | os.PathLike[str], function: HidFunction, host: EmulatedHost,
+                 *, out_reports: bool = False):
         self.path = Path(path)
         self.function = function
         self.host = host
         self.raw: list[bytes] = []
         self._fd: int | None = None
+        self._slave: int | None = None
         self._pending = b""
-        os.mkfifo(self.path, 0o600)
+        self.out_reports = out_reports and function.output_report_length > 0
+        if not self.out_reports:
+            os.mkfifo(self.path, 0o600)
         self.plug()
 
     @property
@@ -39,15 +50,36 @@ class EmulatedGadgetEndpoint:
 
     def plug(self) -> None:
         """Connect the host: open the read end (enumeration)."""
-        if self._fd is None:
+        if self._fd is None and self.out_reports:
+            self._fd, self._slave = pty.openpty()
+            tty.setraw(self._slave)
+            os.set_blocking(self._fd, False)
+            os.set_inheritable(self._fd, False)
+            self.path.unlink(missing_ok=True)
+            self.path.symlink_to(os.ttyname(self._slave))
+        elif self._fd is None:
             self._fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
             fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_CAPACITY)
+
+    def fileno(self) -> int:
+        """The host side's descriptor, to wait on with select (OSError when unplugged)."""
+        if self._fd is None:
+            raise OSError(f"{self.path}: unplugged")
+        return self._fd
+
+    def send_output(self, data: bytes) -> None:
+        """Send an OUT report (host to device), e.g. the keyboard's LED byte."""
+        if not self.out_reports or self._fd is None:
+            raise OSError(f"{self.path}: no OUT report path (out_reports=False or unplugged)")
+        if len(data) != self.function.output_report_length:
+            raise ValueError(f"{self.function.name} OUT report is {len(data)} bytes, expected "
+                             f"{self.function.output_report_length}")
+        os.write(self._fd, data)
 
     def unplug(self) -> None:
         """Disconnect: reports still in the pipe are lost and the host releases everything."""
         if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+            self._close_fds()
             self._pending = b""
             self.host.release_all()
 
@@ -74,8 +106,12 @@ class EmulatedGadgetEndpoint:
         return count
 
     def close(self) -> None:
-        """Close the read end and remove the FIFO."""
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+        """Close the read end and remove the FIFO (or the pseudo-terminal's link)."""
+        self._close_fds()
         self.path.unlink(missing_ok=True)
+
+    def _close_fds(self) -> None:
+        for fd in (self._fd, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self._fd = self._slave = None

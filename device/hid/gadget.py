@@ -35,7 +35,10 @@ from device.hid.reports import REPORT_TYPES, AbsMouseReport, KeyboardLeds, Repor
 
 log = logging.getLogger(__name__)
 
-UNPLUGGED_ERRNOS = frozenset({errno.ESHUTDOWN, errno.EPIPE, errno.ENODEV, errno.ENXIO})
+# ESHUTDOWN/ENODEV: f_hid with the gadget unbound; EPIPE/ENXIO: the emulated node's FIFO with
+# no reader; EIO: the emulated keyboard node's pseudo-terminal (OUT reports) hung up.
+UNPLUGGED_ERRNOS = frozenset({errno.ESHUTDOWN, errno.EPIPE, errno.ENODEV, errno.ENXIO,
+                              errno.EIO})
 
 
 class LinkState(Enum):

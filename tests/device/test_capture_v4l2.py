@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from device.capture.edid import Timing, build_edid
-from device.capture.emulated import SRC_CH_RESOLUTION
 from device.capture.source import DisplayMode, NoSignal
+from device.capture.timing import SRC_CH_RESOLUTION
 from device.capture.v4l2 import (
     BufferFormat,
     V4L2Source,

@@ -1,0 +1,110 @@
+"""`pinfactory webhost`: a real host computer (Xvfb + Chromium + MiniWoB++), played via HID.
+
+``webhost run`` starts a host (Xvfb at ``--mode``, the task server, Chromium showing
+``--task``, the host's HID driver), prints one JSON ready line (display, mode, task URL, the
+gadget's HID nodes, the page's screen origin, the processes) and serves until Ctrl-C, then
+stops everything. A device attaches with ``[capture] type = "x11"`` on the display and its HID
+sink on the nodes. ``webhost play`` plays episodes with the scripted DOM-reading policy
+through BrowserEnv (HID only) and prints the success rate. See docs/webhost.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from trainer.commands.options import non_negative_int, positive_int
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="webhost_command", required=True)
+    r = sub.add_parser("run", help="start a host, print its ready line, serve until Ctrl-C")
+    _host_options(r)
+    r.add_argument("--episode", action="store_true",
+                   help="start an episode on the page once the host is up")
+    r.add_argument("--seconds", type=float, default=0.0,
+                   help="stop after this many seconds (0: until Ctrl-C)")
+    pl = sub.add_parser("play", help="play episodes with the scripted DOM policy via HID")
+    _host_options(pl)
+    pl.add_argument("--policy", default="scripted", choices=("scripted",),
+                    help="the policy (the DOM-reading teacher)")
+    pl.add_argument("--episodes", type=positive_int, default=10, help="episodes to play")
+    pl.add_argument("--action", default="absolute", choices=("absolute", "nudge"),
+                    help="BrowserEnv's action kind")
+    pl.add_argument("--max-steps", type=positive_int, default=40, help="steps per episode")
+    pl.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first episode")
+
+
+def _host_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="click-test", help="MiniWoB++ task name")
+    p.add_argument("--display", default=None,
+                   help="X display to start Xvfb on, e.g. :99 (default: a free one)")
+    p.add_argument("--mode", default="1280x720x24", help="screen mode WIDTHxHEIGHT[xDEPTH]")
+    p.add_argument("--timeout", type=float, default=5.0,
+                   help="seconds the page may take to answer before it counts as stale")
+
+
+def _host(args: argparse.Namespace):
+    from trainer.webhost.host import WebHost
+
+    if not 0.5 <= args.timeout <= 120:
+        raise ValueError(f"--timeout {args.timeout}: out of range 0.5..120 seconds")
+    return WebHost(args.task, mode=args.mode, display=args.display, timeout_s=args.timeout)
+
+
+def _stop_on_sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # unwinds the host's `with`, which stops everything
+
+
+def run(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    if args.webhost_command == "run":
+        return _run(args)
+    return _play(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.seconds < 0:
+        raise ValueError(f"--seconds {args.seconds}: must be >= 0")
+    host = _host(args)
+    with host:
+        if args.episode:
+            host.browser.call(host.page.start_episode, None)
+        print(host.ready_line(), flush=True)
+        display = host.display
+        deadline = time.monotonic() + args.seconds if args.seconds else None
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                if host.xserver is not None and not host.xserver.running:
+                    raise RuntimeError(f"Xvfb on {host.display} exited")
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+    print(json.dumps({"event": "stopped", "display": display}), flush=True)
+    return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    from trainer.webhost.browser_env import BrowserEnv
+    from trainer.webhost.scripted import ScriptedPolicy, play_episode
+
+    host = _host(args)
+    with host:
+        env = BrowserEnv(host=host, action=args.action, text=True, max_steps=args.max_steps)
+        policy = ScriptedPolicy(env)
+        wins, steps, t0 = 0, 0, time.monotonic()
+        for i in range(args.episodes):
+            ret, n, info = play_episode(env, policy, seed=args.seed + i)
+            wins += ret > 0
+            steps += n
+            print(f"episode {i + 1}/{args.episodes}: return {ret:+.3f} in {n} steps",
+                  file=sys.stderr, flush=True)
+        env.close()
+        dt = time.monotonic() - t0
+    print(json.dumps({"task": args.task, "policy": args.policy, "action": args.action,
+                      "episodes": args.episodes, "success_rate": wins / args.episodes,
+                      "steps": steps, "steps_per_s": round(steps / dt, 2)}), flush=True)
+    return 0

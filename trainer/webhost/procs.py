@@ -1,0 +1,78 @@
+"""Starting and stopping the host's helper processes so that none is left behind.
+
+Each process is started in a session (and so a process group) of its own; stopping sends
+SIGTERM to the whole group, waits, then SIGKILL. Processes that left the group (Chromium's
+zygote and renderers can) are found by a marker string in their command line, such as a
+throwaway profile directory only they were given.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+
+def alive(pid: int) -> bool:
+    """True if process ``pid`` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state != "Z"
+
+
+def pids_with(marker: str) -> list[int]:
+    """Process ids whose command line contains ``marker`` (never this process)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in cmdline and alive(int(entry.name)):
+            found.append(int(entry.name))
+    return found
+
+
+def kill_group(proc: subprocess.Popen | None, timeout_s: float = 3.0) -> None:
+    """SIGTERM the process group of ``proc`` (a session leader), then SIGKILL; reap it."""
+    if proc is None:
+        return
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=timeout_s)
+            # the leader is gone; give the rest of the group the same signal once more
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    if proc.poll() is None:
+        proc.wait(timeout=timeout_s)
+
+
+def kill_pids(pids: list[int], timeout_s: float = 3.0) -> None:
+    """SIGTERM each of ``pids`` (processes this host started), then SIGKILL what remains."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and any(alive(p) for p in pids):
+            time.sleep(0.02)
+        pids = [p for p in pids if alive(p)]
+        if not pids:
+            return
