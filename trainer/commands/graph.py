@@ -3,6 +3,8 @@
     pinfactory graph example [--out DIR] [--force]
     pinfactory graph trace FILE [--png OUT]
     pinfactory graph run CONFIG [--mode local|split] [--episodes N] [--seed S] [--trace OUT]
+    pinfactory graph synth --env ID --out DIR [--teacher PATH] [--k auto|2..6] [--steps N]
+        [--seed S] [--horizon H] [--condition NAME] ...
 """
 
 from __future__ import annotations
@@ -30,6 +32,55 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--seed", type=non_negative_int, default=0,
                    help="seed of the first episode (then seed + 1, ...)")
     r.add_argument("--trace", help="write the call trace here (JSON lines)")
+    _add_synth(sub)
+
+
+def _k_choice(text: str) -> int | str:
+    """``auto`` or an integer K in 2..6."""
+    from trainer.graph.synth.regimes import K_RANGE
+
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or an integer") from None
+    if not K_RANGE[0] <= value <= K_RANGE[1]:
+        raise argparse.ArgumentTypeError(
+            f"{value} is outside the allowed range [{K_RANGE[0]}, {K_RANGE[1]}] (or 'auto')")
+    return value
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    from trainer.graph.synth.baselines import CONDITIONS
+
+    s = sub.add_parser("synth", help="synthesise a graph from a teacher's saliency regimes "
+                                     "(thesis section 5.6)")
+    s.add_argument("--env", required=True, help="MiniGrid id (discrete actions, 7x7x3 view)")
+    s.add_argument("--out", required=True, help="run directory (resumed when it exists)")
+    s.add_argument("--teacher", help="a saved SB3 PPO teacher (.zip); default: train one")
+    s.add_argument("--k", type=_k_choice, default="auto",
+                   help="specialists: 'auto' (silhouette over 2..6) or an integer in 2..6")
+    s.add_argument("--steps", type=positive_int, default=200_000,
+                   help="teacher PPO steps (when no --teacher)")
+    s.add_argument("--curriculum", default="",
+                   help="comma-separated easier MiniGrid ids the teacher trains on first "
+                        "(the --steps budget is split equally, --env last)")
+    s.add_argument("--seed", type=non_negative_int, default=0, help="seed of every stage")
+    s.add_argument("--horizon", type=positive_int, default=10,
+                   help="commitment horizon H: each specialist call lasts H steps")
+    s.add_argument("--condition", choices=tuple(CONDITIONS), default="saliency",
+                   help="how regimes are derived (baselines of thesis Table 5.4)")
+    s.add_argument("--rollout-steps", type=positive_int, default=20_000,
+                   help="teacher steps recorded for saliency and distillation")
+    s.add_argument("--finetune-steps", type=non_negative_int, default=50_000,
+                   help="PPO fine-tuning steps of the whole graph")
+    s.add_argument("--distill-updates", type=positive_int, default=1500,
+                   help="minibatch updates of specialist and router pretraining")
+    s.add_argument("--mask-episodes", type=non_negative_int, default=20,
+                   help="held-out episodes per masking mode (0: skip the validation)")
+    s.add_argument("--eval-episodes", type=positive_int, default=50,
+                   help="episodes the written graph is evaluated (and traced) on")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,7 +88,29 @@ def run(args: argparse.Namespace) -> int:
         return _example(args)
     if args.graph_command == "trace":
         return _trace(args)
+    if args.graph_command == "synth":
+        return _synth(args)
     return _run(args)
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from trainer.graph.synth.pipeline import SynthConfig, synthesise
+
+    cfg = SynthConfig(env=args.env, out=args.out, teacher=args.teacher, k=args.k,
+                      curriculum=tuple(x for x in args.curriculum.split(",") if x),
+                      teacher_steps=args.steps, rollout_steps=args.rollout_steps,
+                      finetune_steps=args.finetune_steps, horizon=args.horizon, seed=args.seed,
+                      condition=args.condition, mask_episodes=args.mask_episodes,
+                      eval_episodes=args.eval_episodes, distill_updates=args.distill_updates)
+    run = synthesise(cfg)
+    times = ", ".join(f"{name} {sec:.0f} s" for name, sec in run.times.items() if sec > 0)
+    ev = run.json("eval.json")
+    print(f"stage times: {times or 'all stages were already done'}")
+    print(f"wrote {run.path('graph.toml')}: router + {run.k()} specialist(s) "
+          f"({cfg.condition}), success {ev['success_pct']:.1f}% over {ev['episodes']} episodes "
+          f"(teacher {ev['teacher_success_pct']:.1f}%); run it with "
+          f"`pinfactory graph run {run.path('graph.toml')}`")
+    return 0
 
 
 def _example(args: argparse.Namespace) -> int:

@@ -25,7 +25,8 @@ def build_unit(spec: UnitSpec, base_dir: str | Path = ".") -> Unit:
     """The local unit ``spec`` describes; paths in options are relative to ``base_dir``.
 
     rule: ``entry`` is ``fn(obs, ctx)``, or a factory called with ``params`` (a table) that
-    returns one. sb3: ``path`` to a saved model and ``algo`` (PPO by default; sb3_contrib
+    returns one; ``weights``, resolved against ``base_dir``, is passed to the factory too.
+    sb3: ``path`` to a saved model and ``algo`` (PPO by default; sb3_contrib
     algorithms by their name). torch: ``entry`` is a module factory called with ``params``,
     ``weights`` an optional safetensors file. Any kind may name ``termination``, an entry
     ``beta(obs) -> float`` used as the unit's learned termination.
@@ -40,8 +41,11 @@ def _build(spec: UnitSpec, base: Path) -> Unit:
     opts = spec.options
     if spec.kind == "rule":
         fn = load_entry(_required(spec, "entry"))
-        if "params" in opts:
-            fn = fn(**opts["params"])
+        if "params" in opts or "weights" in opts:
+            params = dict(opts.get("params", {}))
+            if "weights" in opts:
+                params["weights"] = str(base / opts["weights"])
+            fn = fn(**params)
         return RuleUnit(spec.name, fn)
     if spec.kind == "sb3":
         algo = _sb3_class(str(opts.get("algo", "PPO")))

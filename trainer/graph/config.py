@@ -74,7 +74,8 @@ UNIT_TABLE = Table((
     Key("params", AnyTable(), None, "keyword arguments for the entry's factory"),
     Key("path", Str(min_len=1), None, "sb3: the saved model, relative to the config file"),
     Key("algo", Str(min_len=1), "PPO", "sb3: the algorithm class (SB3 or sb3-contrib)"),
-    Key("weights", Str(min_len=1), None, "torch: a safetensors file, relative to the config"),
+    Key("weights", Str(min_len=1), None, "torch: a safetensors file, relative to the config; "
+                                         "rule: the same, passed to the factory as `weights`"),
     Key("deterministic", Bool(), True, "sb3, torch: act on the most likely action"),
     Key("termination", _ENTRY, None, "beta(obs) -> float: the unit's learned termination"),
 ), "One unit; NAME is the unit's name, used by `root`, `edges` and `fallback`.")

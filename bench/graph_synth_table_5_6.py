@@ -1,0 +1,55 @@
+"""Thesis Table 5.6: teacher, synthesised graph and monolithic student on the auxiliary
+environments (FourRooms, UnlockPickup, MemoryS13 by default), each from its own base run.
+Writes bench/results/graph_synth_table_5_6.{json,md}.
+
+    .venv/bin/python bench/graph_synth_table_5_6.py [--envs MiniGrid-FourRooms-v0,...] \\
+        [--teacher-steps 300000] [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from graph_synth_common import base_run, condition_runs, pm, write
+
+DEFAULT = "MiniGrid-FourRooms-v0,MiniGrid-UnlockPickup-v0,MiniGrid-MemoryS13-v0"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", default=DEFAULT)
+    p.add_argument("--teacher-steps", type=int, default=300_000)
+    p.add_argument("--rollout-steps", type=int, default=20_000)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--finetune-steps", type=int, default=20_000)
+    p.add_argument("--eval-episodes", type=int, default=30)
+    p.add_argument("--mask-episodes", type=int, default=20)
+    a = p.parse_args()
+    rows = {}
+    lines = [f"### Table 5.6 ({a.teacher_steps} teacher steps, {a.finetune_steps} fine-tuning "
+             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds)", "",
+             "| environment | K | teacher SR (%) | graph SR (%) | monolithic SR (%) | "
+             "masking top / random / none (%) |", "|---|---|---|---|---|---|"]
+    for env in a.envs.split(","):
+        base = base_run(env, a.teacher_steps, a.rollout_steps, a.finetune_steps,
+                        a.mask_episodes, a.eval_episodes)
+        k = json.loads((base / "regimes.json").read_text())["k"]
+        mask = json.loads((base / "masking.json").read_text())
+        common = {"k": k, "horizon": 10, "finetune_steps": a.finetune_steps,
+                  "eval_episodes": a.eval_episodes}
+        graph = condition_runs(env, "saliency", a.seeds, **common)
+        mono = condition_runs(env, "mono-std", a.seeds, **common)
+        teacher = graph[0]["teacher_success_pct"]
+        rows[env] = {"k": k, "teacher_success_pct": teacher, "graph": graph, "mono": mono,
+                     "masking": mask}
+        m = "—" if mask.get("skipped") else (f"{mask['top']['success_pct']:.0f} / "
+                                             f"{mask['random']['success_pct']:.0f} / "
+                                             f"{mask['none']['success_pct']:.0f}")
+        lines.append(f"| {env} | {k} | {teacher:.1f} | {pm(graph, 'success_pct')} | "
+                     f"{pm(mono, 'success_pct')} | {m} |")
+    write("graph_synth_table_5_6", {"args": vars(a), "envs": rows}, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
