@@ -9,6 +9,7 @@ after later refreshes went by takes the newest one and counts those it skipped a
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 
@@ -113,3 +114,33 @@ class SourceChanges:
     def pending(self) -> int:
         """Events waiting to be dequeued (0 or 1, as V4L2's `pending`)."""
         return int(self._event is not None)
+
+
+class ReopenBackoff:
+    """The delays between reopen attempts of a capture device after an error: the first is
+    `first` seconds, each next one doubles up to `longest`, and a good frame (`reset`) starts
+    over from `first`."""
+
+    def __init__(self, first: float, longest: float) -> None:
+        if not 0 < first <= longest:
+            raise ValueError(f"backoff = {(first, longest)}: expected 0 < first <= longest "
+                             "seconds")
+        self.first, self.longest = first, longest
+        self.wait_s = first  # the delay scheduled last (what the NoSignal message says)
+        self.retry_at = 0.0  # monotonic time of the next attempt
+        self._next = first
+
+    def schedule(self) -> float:
+        """Schedule the next attempt one delay from now; returns that delay."""
+        self.wait_s = self._next
+        self.retry_at = time.monotonic() + self._next
+        self._next = min(self._next * 2, self.longest)
+        return self.wait_s
+
+    async def sleep(self) -> None:
+        """Wait until the scheduled attempt is due."""
+        await asyncio.sleep(max(0.0, self.retry_at - time.monotonic()))
+
+    def reset(self) -> None:
+        """A success: the next failure waits `first` again."""
+        self._next = self.first

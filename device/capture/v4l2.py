@@ -35,7 +35,6 @@ object with the same methods in tests). What a real driver needs, and does, is h
 
 from __future__ import annotations
 
-import asyncio
 import errno
 import logging
 import os
@@ -56,7 +55,7 @@ from device.capture.source import (
     NoSignal,
     parse_mode,
 )
-from device.capture.timing import SRC_CH_RESOLUTION
+from device.capture.timing import SRC_CH_RESOLUTION, ReopenBackoff
 
 log = logging.getLogger(__name__)
 
@@ -324,8 +323,7 @@ class V4L2Source(FrameSource):
                  backoff: tuple[float, float] = (0.1, 5.0),
                  edid: bytes | None = DEVICE_EDID,
                  pipeline: MediaPipeline | None = None) -> None:
-        if not 0 < backoff[0] <= backoff[1]:
-            raise ValueError(f"backoff = {backoff}: expected 0 < first <= longest seconds")
+        self._backoff = ReopenBackoff(*backoff)
         if edid is not None and (not edid or len(edid) % 128):
             raise ValueError(f"edid: {len(edid)} bytes; must be whole 128-byte blocks")
         self.device = device
@@ -340,15 +338,13 @@ class V4L2Source(FrameSource):
         self._dev: CaptureDevice | None = None
         self._edid_loaded = False
         self._events = False
-        self._delay = backoff[0]
-        self._retry_at = 0.0
         self._i = 0
         self._last_sequence: int | None = None
         try:
             self._open()
         except NoSignal as exc:
             log.warning("%s", exc)
-            self._schedule_retry()
+            self._backoff.schedule()
 
     @classmethod
     def from_config(cls, section: Any) -> V4L2Source:
@@ -462,35 +458,30 @@ class V4L2Source(FrameSource):
             self._configure(dev, timings)
         except NoSignal as exc:  # the host went dark: reopen once it is back
             self._close_device()
-            self._schedule_retry()
-            raise NoSignal(f"{exc}; reopening in {self._wait:.2f} s") from None
+            self._backoff.schedule()
+            raise NoSignal(f"{exc}; reopening in {self._backoff.wait_s:.2f} s") from None
         log.info("V4L2 capture %s: source changed, %s -> %s", self.device, before, self.mode)
 
     def _lose(self, exc: BaseException) -> NoSignal:
         """Close after a driver error and schedule the reopen."""
         self.stats.errors += 1
         self._close_device()
-        self._schedule_retry()
-        return NoSignal(f"V4L2 capture {self.device}: {exc}; reopening in {self._wait:.2f} s")
-
-    def _schedule_retry(self) -> None:
-        self._wait = self._delay
-        self._retry_at = time.monotonic() + self._delay
-        self._delay = min(self._delay * 2, self.backoff[1])
+        wait = self._backoff.schedule()
+        return NoSignal(f"V4L2 capture {self.device}: {exc}; reopening in {wait:.2f} s")
 
     async def _reopen(self) -> None:
-        await asyncio.sleep(max(0.0, self._retry_at - time.monotonic()))
+        await self._backoff.sleep()
         try:
             self._open()
         except NoSignal as exc:
             self.stats.failed_reopens += 1
-            self._schedule_retry()
-            raise NoSignal(f"{exc}; next try in {self._wait:.2f} s") from None
+            self._backoff.schedule()
+            raise NoSignal(f"{exc}; next try in {self._backoff.wait_s:.2f} s") from None
         except (OSError, ValueError) as exc:
             self.stats.failed_reopens += 1
-            self._schedule_retry()
+            self._backoff.schedule()
             raise NoSignal(f"V4L2 capture {self.device}: reopen failed ({exc}); next try in "
-                           f"{self._wait:.2f} s") from None
+                           f"{self._backoff.wait_s:.2f} s") from None
         self.stats.reopens += 1
         log.info("V4L2 capture %s reopened at %s", self.device, self.mode)
 
@@ -514,7 +505,7 @@ class V4L2Source(FrameSource):
         except ValueError as exc:  # a short (corrupt) buffer: that frame is lost, not the device
             self.stats.dropped += 1
             raise NoSignal(f"V4L2 capture {self.device}: {exc}") from None
-        self._delay = self.backoff[0]
+        self._backoff.reset()
         self.stats.frames += 1
         self._i += 1
         return CapturedFrame(pixels, self._i - 1, time.monotonic())

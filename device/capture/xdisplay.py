@@ -34,7 +34,13 @@ from typing import Any
 import numpy as np
 
 from device.capture.source import CapturedFrame, DisplayMode, FrameSource, NoSignal
-from device.capture.timing import CaptureStats, RefreshClock, SourceChange, SourceChanges
+from device.capture.timing import (
+    CaptureStats,
+    RefreshClock,
+    ReopenBackoff,
+    SourceChange,
+    SourceChanges,
+)
 
 log = logging.getLogger(__name__)
 
@@ -170,8 +176,7 @@ class XDisplaySource(FrameSource):
     def __init__(self, display: str, fps: float = 30.0, *, realtime: bool = True,
                  backoff: tuple[float, float] = (0.1, 5.0),
                  connect: Callable[[str], XScreen] = XScreen) -> None:
-        if not 0 < backoff[0] <= backoff[1]:
-            raise ValueError(f"backoff = {backoff}: expected 0 < first <= longest seconds")
+        self._backoff = ReopenBackoff(*backoff)
         if not 1.0 <= fps <= 240.0:
             raise ValueError(f"[capture] fps = {fps:g}: the x11 source grabs at 1..240 frames "
                              "per second")
@@ -182,9 +187,6 @@ class XDisplaySource(FrameSource):
         self.stats = XCaptureStats()
         self._connect = connect
         self._changes = SourceChanges()
-        self._delay = backoff[0]
-        self._retry_at = 0.0
-        self._wait = backoff[0]
         try:
             self._screen: XScreen | None = connect(display)
             width, height = self._screen.size()
@@ -232,16 +234,11 @@ class XDisplaySource(FrameSource):
     def _lose(self, exc: BaseException) -> NoSignal:
         self.stats.errors += 1
         self._close_screen()
-        self._schedule_retry()
-        return NoSignal(f"X display {self.display}: {exc}; reconnecting in {self._wait:.2f} s")
-
-    def _schedule_retry(self) -> None:
-        self._wait = self._delay
-        self._retry_at = time.monotonic() + self._delay
-        self._delay = min(self._delay * 2, self.backoff[1])
+        wait = self._backoff.schedule()
+        return NoSignal(f"X display {self.display}: {exc}; reconnecting in {wait:.2f} s")
 
     async def _reopen(self) -> None:
-        await asyncio.sleep(max(0.0, self._retry_at - time.monotonic()))
+        await self._backoff.sleep()
         try:
             screen = self._connect(self.display)
             try:
@@ -251,9 +248,8 @@ class XDisplaySource(FrameSource):
                 raise
         except DisplayLost as exc:
             self.stats.failed_reopens += 1
-            self._schedule_retry()
-            raise NoSignal(f"X display {self.display}: {exc}; next try in {self._wait:.2f} s"
-                           ) from None
+            wait = self._backoff.schedule()
+            raise NoSignal(f"X display {self.display}: {exc}; next try in {wait:.2f} s") from None
         self._screen = screen
         self.stats.reopens += 1
         if (width, height) != (self.mode.width, self.mode.height):
@@ -289,7 +285,7 @@ class XDisplaySource(FrameSource):
             raise
         self.stats.dropped += skipped
         self.stats.frames += 1
-        self._delay = self.backoff[0]
+        self._backoff.reset()
         return CapturedFrame(pixels, index, time.monotonic())
 
     def _close_screen(self) -> None:
