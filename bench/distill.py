@@ -1,7 +1,7 @@
 """Distillation from a state teacher on pixel CartPole: learning curve per DAgger round, then
 the student over many unseen seeds, on torch and through the split loop on the GL executor.
 
-    .venv/bin/python -m bench.distill --steps 30000 --rounds 10 --episodes 100
+    .venv/bin/python -m bench.distill --steps 45000 --rounds 15 --episodes 100
     .venv/bin/python -m bench.distill --run RUN_DIR --episodes 100 --decisions 10000
 
 (``--run``: evaluate a run `pinfactory train --teacher state` or `pinfactory demo --out`
@@ -20,21 +20,23 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from bench.common import RESULTS, write_result
+from trainer.distill import DistillConfig
 
 
 def main() -> None:
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
-    from trainer.distill import DistillConfig, distill, student_returns
+    from trainer.distill import distill, student_returns
     from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
     from trainer.training import TrainConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--encoder", default="miniconv-4")
-    p.add_argument("--steps", type=int, default=30_000)
-    p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--steps", type=int, default=45_000)
+    p.add_argument("--rounds", type=int, default=15)
     p.add_argument("--episodes", type=int, default=100, help="unseen-seed evaluation episodes")
     p.add_argument("--decisions", type=int, default=0,
                    help="decisions through the split loop on GL (0: skip)")
@@ -42,7 +44,10 @@ def main() -> None:
     p.add_argument("--run", type=Path, help="evaluate this saved run instead of distilling")
     p.add_argument("--filter", default="area", choices=("nearest", "area"))
     p.add_argument("--no-crop", dest="crop", action="store_false")
+    p.add_argument("--state-loss", type=float, default=DistillConfig.state_loss,
+                   help="weight of the state-regression loss on the features (0: off)")
     args = p.parse_args()
+    torch.set_num_threads(1)  # as training: a second thread only contends on 2 cores
 
     out = Path(tempfile.mkdtemp(prefix="bench-distill-"))
     if args.run:
@@ -56,7 +61,8 @@ def main() -> None:
         cfg = TrainConfig(task="cartpole", encoder=args.encoder, steps=args.steps,
                           seed=args.seed, out=str(out / "run"), progress=False,
                           tensorboard=False)
-        dcfg = DistillConfig(rounds=args.rounds, filter=args.filter, crop=args.crop)
+        dcfg = DistillConfig(rounds=args.rounds, filter=args.filter, crop=args.crop,
+                             state_loss=args.state_loss)
         pre = dcfg.preprocess(cfg.task)
         t0 = time.perf_counter()
         result = distill(cfg, dcfg)

@@ -2,15 +2,21 @@
 
 ``pinfactory train --teacher state`` runs, for a task whose environment exposes its true state:
 
-1. **teacher**: an SB3 policy trained on the state observation (PPO for CartPole, SAC for
-   Pendulum), until its deterministic return reaches the task's target or its budget ends;
+1. **teacher**: a policy on the state observation: for CartPole a linear controller that
+   still balances with observation noise the size of a pixel estimate's (`trainer.
+   linear_teacher`: a teacher the student can imitate; a PPO teacher's students averaged about
+   120 of 500), for Pendulum, Walker2d and Hopper SAC (MuJoCo's state: qpos without the x
+   position, and qvel, the state environment's observation) trained until its return reaches
+   the target or its budget ends;
 2. **DAgger**: the pixel student — the very policy ``pinfactory train`` builds (MiniConv
    encoder + SB3 actor-critic head), so ``export``, ``serve`` and ``demo`` take it unchanged —
    is rolled out on the pixel task, each step acted by the teacher with probability beta (1 in
    the first round, halved each round) and by the student otherwise; every visited pixel
    observation is labelled with the teacher's action on the matching state, added to the
    dataset, and the student is fitted to the whole dataset by cross-entropy (discrete actions)
-   or by regressing its Gaussian mean onto the teacher's action (continuous ones);
+   or by regressing its Gaussian mean onto the teacher's action (continuous ones), plus
+   (`DistillConfig.state_loss`) a linear probe on its features regressing the standardised
+   true state, used in training only, which makes the encoder see velocities;
 3. **fine-tuning** (optional): PPO/A2C from the distilled weights.
 
 The student sees exactly the observations of ``trainer.envs.make_pixel_env``: the frames the
@@ -50,12 +56,19 @@ def pendulum_state(env: Any) -> np.ndarray:
     return np.array([np.cos(theta), np.sin(theta), theta_dot], dtype=np.float32)
 
 
+def mujoco_state(env: Any) -> np.ndarray:
+    """A MuJoCo task's state observation (qpos without the x position, qvel), as its state
+    environment returns it."""
+    return np.asarray(env._get_obs(), dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class StateTeacher:
     """How to train a teacher on one task's state environment.
 
     `state` maps the unwrapped environment to the state observation the teacher acts on; it
-    equals what the state environment itself returns, so the teacher trains on that.
+    equals what the state environment itself returns, so the teacher trains on that. `algo`
+    is an SB3 algorithm, or ``"linear"`` (`trainer.linear_teacher`, `kwargs` its noise).
     """
 
     env_id: str
@@ -68,13 +81,20 @@ class StateTeacher:
 
 
 STATE_TEACHERS = {
-    # RL Baselines3 Zoo's CartPole-v1 PPO settings: 500 in about 30k steps
-    "cartpole": StateTeacher("CartPole-v1", cartpole_state, "ppo", 500.0, 10_000, n_envs=8,
-                             kwargs=dict(n_steps=32, batch_size=256, gae_lambda=0.8,
-                                         gamma=0.98, n_epochs=20, ent_coef=0.0,
-                                         learning_rate=1e-3, clip_range=0.2)),
+    # a linear controller that balances all 500 steps even with Gaussian noise of std (0.03 m,
+    # 0.3 m/s, 0.03 rad, 0.3 rad/s) on what it sees; its students played best (docs/
+    # benchmarks.md). Without "gains", random search finds gains under "noise" instead.
+    "cartpole": StateTeacher("CartPole-v1", cartpole_state, "linear", 500.0, 0,
+                             kwargs=dict(gains=(0.05, 0.2, 1.0, 0.3),
+                                         noise=(0.06, 0.6, 0.06, 0.6))),
     "pendulum": StateTeacher("Pendulum-v1", pendulum_state, "sac", -200.0, 2_000,
                              kwargs=dict(learning_starts=1000)),
+    # the thesis's final pixel returns (Tables 7.2, 7.3) as targets; SAC learns both from the
+    # state in a few hundred thousand steps, far more than the bench here affords
+    "walker2d": StateTeacher("Walker2d-v5", mujoco_state, "sac", 3360.0, 5_000,
+                             kwargs=dict(learning_starts=1000)),
+    "hopper": StateTeacher("Hopper-v5", mujoco_state, "sac", 2360.0, 5_000,
+                           kwargs=dict(learning_starts=1000)),
 }
 
 
@@ -84,7 +104,7 @@ class DistillConfig:
     are the pixel steps labelled over all rounds)."""
 
     teacher: str = "state"
-    teacher_steps: int = 100_000  # the most; training stops at the teacher's target return
+    teacher_steps: int = 300_000  # the most; training stops at the teacher's target return
     rounds: int = 6
     epochs: float = 6.0  # gradient passes per round, counted in that round's new samples
     batch_size: int = 64
@@ -92,6 +112,10 @@ class DistillConfig:
     beta_decay: float = 0.5  # beta of round i = beta_decay ** i
     n_envs: int = 8  # pixel environments rolled out side by side
     soft_targets: bool = False  # discrete: the teacher's probabilities, not its choice
+    # weight of the auxiliary loss: the student's features regress the (standardised) true
+    # state through a linear probe used only in training, which makes the encoder see
+    # velocities; 0 turns it off
+    state_loss: float = 1.0
     eval_episodes: int = 5  # student and teacher episodes evaluated per round
     finetune_steps: int = 0
     threads: int = 1
@@ -118,7 +142,7 @@ class DistillConfig:
         for name in ("teacher_steps", "rounds", "batch_size", "n_envs", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
-        for name in ("finetune_steps", "eval_episodes"):
+        for name in ("finetune_steps", "eval_episodes", "state_loss"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 0")
         for name in ("epochs", "learning_rate"):
@@ -202,14 +226,27 @@ def _env_action(action: np.ndarray) -> Any:
 
 def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = None,
                   progress: bool = True, eval_episodes: int = 5) -> tuple[Any, float, int]:
-    """An SB3 policy on ``task``'s state environment, trained in chunks until its
-    deterministic mean return reaches the task's target; returns (model, return, steps)."""
+    """A policy on ``task``'s state environment, trained until its deterministic mean return
+    reaches the task's target (an SB3 one in chunks, evaluated after each); returns (model,
+    return, steps)."""
     from stable_baselines3.common.env_util import make_vec_env
     from tqdm import tqdm
 
     from trainer.training import algo_class
 
     recipe = STATE_TEACHERS[task]
+    if recipe.algo == "linear":
+        from trainer.linear_teacher import LinearTeacher, train_linear_teacher
+
+        if "gains" in recipe.kwargs:
+            teacher, steps = LinearTeacher(np.asarray(recipe.kwargs["gains"], np.float32)), 0
+        else:
+            teacher, _, steps = train_linear_teacher(recipe.env_id, recipe.kwargs["noise"],
+                                                     recipe.target, max_steps, seed=seed)
+        score = float(np.mean(teacher_returns(teacher, task, eval_episodes, seed)))
+        log.info("teacher: linear on %s state, return %.1f after %d training steps", task,
+                 score, steps)
+        return teacher, score, steps
     env = make_vec_env(recipe.env_id, n_envs=recipe.n_envs, seed=seed)
     model = algo_class(recipe.algo)("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
                                     tensorboard_log=str(out) if out else None, **recipe.kwargs)
@@ -256,20 +293,28 @@ def student_returns(student: Any, task: str, episodes: int, seed: int = 0,
 
 
 class Dataset:
-    """Aggregated pixel observations (uint8, channel-first) and the teacher's targets: its
-    choice one-hot or its probabilities (discrete actions), or its actions (continuous)."""
+    """Aggregated pixel observations (uint8, channel-first), the teacher's targets (its choice
+    one-hot or its probabilities for discrete actions, its actions for continuous ones) and
+    the true states."""
 
-    def __init__(self, capacity: int, obs_shape: Sequence[int], target_shape: Sequence[int]
-                 ) -> None:
+    def __init__(self, capacity: int, obs_shape: Sequence[int], target_shape: Sequence[int],
+                 state_size: int) -> None:
         self.obs = np.empty((capacity, *obs_shape), np.uint8)
         self.targets = np.empty((capacity, *target_shape), np.float32)
+        self.states = np.empty((capacity, state_size), np.float32)
         self.size = 0
 
-    def add(self, obs: np.ndarray, targets: np.ndarray) -> None:
+    def add(self, obs: np.ndarray, targets: np.ndarray, states: np.ndarray) -> None:
         n = min(len(obs), len(self.obs) - self.size)
         self.obs[self.size:self.size + n] = obs[:n]
         self.targets[self.size:self.size + n] = targets[:n]
+        self.states[self.size:self.size + n] = states[:n]
         self.size += n
+
+    def state_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and standard deviation (at least 1e-3) of the states gathered so far."""
+        states = self.states[:self.size]
+        return states.mean(0), np.maximum(states.std(0), 1e-3)
 
 
 def teacher_targets(teacher: Any, states: np.ndarray, n_actions: int | None,
@@ -281,7 +326,7 @@ def teacher_targets(teacher: Any, states: np.ndarray, n_actions: int | None,
     actions = teacher.predict(states, deterministic=True)[0]
     if n_actions is None:
         return actions, np.asarray(actions, np.float32)
-    if not soft:
+    if not soft or not hasattr(teacher, "policy"):  # a linear teacher has no probabilities
         return actions, np.eye(n_actions, dtype=np.float32)[actions]
     with torch.no_grad():
         obs, _ = teacher.policy.obs_to_tensor(states)
@@ -304,17 +349,19 @@ class DaggerRollout:
         self.rng = np.random.default_rng(seed)
 
     def collect(self, steps: int, beta: float, teacher: Any,
-                student: Any) -> tuple[np.ndarray, np.ndarray]:
+                student: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``steps`` visited observations (channel-first) with the teacher's targets on each
-        one's state; each step is acted by the teacher with probability ``beta``."""
+        one's state, and the states; each step is acted by the teacher with probability
+        ``beta``."""
         n_actions = getattr(self.envs[0].action_space, "n", None)
-        observations, labels = [], []
+        observations, labels, visited = [], [], []
         while sum(len(o) for o in observations) < steps:
             states = np.stack([self.state(env.unwrapped) for env in self.envs])
             obs = self.obs.transpose(0, 3, 1, 2).copy()  # self.obs is overwritten below
             expert, targets = teacher_targets(teacher, states, n_actions, self.soft)
             observations.append(obs)
             labels.append(targets)
+            visited.append(states)
             acted = expert
             if beta < 1:
                 own = student.predict(obs, deterministic=True)[0]
@@ -325,38 +372,52 @@ class DaggerRollout:
                 if terminated or truncated:
                     obs_i, _ = env.reset()
                 self.obs[i] = obs_i
-        return np.concatenate(observations)[:steps], np.concatenate(labels)[:steps]
+        return (np.concatenate(observations)[:steps], np.concatenate(labels)[:steps],
+                np.concatenate(visited)[:steps])
 
     def close(self) -> None:
         for env in self.envs:
             env.close()
 
 
-def imitation_loss(policy: Any, obs: Any, targets: Any, discrete: bool) -> Any:
-    """Cross-entropy of the student's action distribution to the teacher's (discrete), or the
-    squared distance of the student's Gaussian mean to the teacher's action (continuous)."""
-    dist = policy.get_distribution(obs).distribution
+def imitation_and_state_loss(policy: Any, probe: Any, obs: Any, targets: Any, states: Any,
+                             discrete: bool, weight: float) -> tuple[Any, Any]:
+    """(imitation loss, that plus ``weight`` times the mean squared error of ``probe`` on the
+    student's features to the standardised ``states``), the actor's features computed once."""
+    features = policy.extract_features(obs, policy.pi_features_extractor)
+    latent = policy.mlp_extractor.forward_actor(features)
+    dist = policy._get_action_dist_from_latent(latent).distribution
     if discrete:
-        return -(targets * dist.logits).sum(dim=1).mean()  # logits are log-probabilities
-    return ((dist.mean - targets) ** 2).sum(dim=1).mean()
+        loss = -(targets * dist.logits).sum(dim=1).mean()  # logits are log-probabilities
+    else:
+        loss = ((dist.mean - targets) ** 2).sum(dim=1).mean()
+    if probe is None or not weight:
+        return loss, loss
+    return loss, loss + weight * ((probe(features) - states) ** 2).mean()
 
 
 def fit(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: int,
-        discrete: bool, rng: np.random.Generator) -> list[float]:
-    """``updates`` Adam steps on minibatches drawn from the whole dataset; their losses."""
+        discrete: bool, rng: np.random.Generator, probe: Any = None,
+        state_loss: float = 0.0) -> list[float]:
+    """``updates`` Adam steps on minibatches drawn from the whole dataset; their imitation
+    losses. With a ``probe`` (a module on the features) and ``state_loss`` > 0 the features
+    also regress the standardised true state (see `DistillConfig.state_loss`)."""
     import torch
 
     policy.set_training_mode(True)
+    mean, std = (torch.from_numpy(x) for x in data.state_scale())
     losses = []
     for _ in range(updates):
         idx = rng.integers(0, data.size, min(batch_size, data.size))
         obs = torch.from_numpy(data.obs[idx]).float()  # the policy divides by 255
         targets = torch.from_numpy(data.targets[idx])
-        loss = imitation_loss(policy, obs, targets, discrete)
+        states = (torch.from_numpy(data.states[idx]) - mean) / std
+        imitation, loss = imitation_and_state_loss(policy, probe, obs, targets, states,
+                                                   discrete, state_loss)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        losses.append(loss.item())
+        losses.append(imitation.item())
     policy.set_training_mode(False)
     return losses
 
@@ -383,12 +444,17 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
                                             n_envs=cfg.n_envs, seed=cfg.seed))
     policy = student.policy
     discrete = hasattr(student.action_space, "n")
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate or dcfg.learning_rate)
+    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre)
+    state_size = len(rollout.state(rollout.envs[0].unwrapped))
+    # the probe regresses the state from the features in training only; it is not saved
+    probe = torch.nn.Linear(policy.features_dim, state_size)
+    optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
+                                 lr=cfg.learning_rate or dcfg.learning_rate)
     per_round = cfg.steps // dcfg.rounds
     updates = max(1, round(dcfg.epochs * per_round / dcfg.batch_size))
     target_shape = (student.action_space.n,) if discrete else student.action_space.shape
-    data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape)
-    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre)
+    data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
+                   state_size)
     rng = np.random.default_rng(cfg.seed)
     history: list[RoundStats] = []
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
@@ -399,7 +465,8 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
             t0 = time.perf_counter()
             beta = dcfg.beta_decay ** i
             data.add(*rollout.collect(per_round, beta, teacher, student))
-            losses = fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng)
+            losses = fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng,
+                         probe, dcfg.state_loss)
             tenth = max(1, len(losses) // 10)
             s_ret = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + i,
                                           pre))
@@ -429,8 +496,13 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     result = DistillResult(student, teacher, out, teacher_score, teacher_steps, final, history)
     save_run(student, cfg, extra={"distill": {**asdict(dcfg), **result.summary()}},
              preprocess=pre)
-    teacher.save(out / "teacher.zip")
+    teacher.save(out / teacher_file(cfg.task))
     return result
+
+
+def teacher_file(task: str) -> str:
+    """Where a run keeps its teacher: ``teacher.zip`` (SB3) or ``teacher.json`` (linear)."""
+    return "teacher.json" if STATE_TEACHERS[task].algo == "linear" else "teacher.zip"
 
 
 def summary_line(result: DistillResult, cfg: TrainConfig, dcfg: DistillConfig) -> str:

@@ -25,6 +25,7 @@ from shaders.preprocess import (
 )
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo reads it on import: headless by default
 
 FRAME_SIZE = 84
 FRAME_STACK = 3
@@ -177,12 +178,40 @@ class MiniGridPixels(gym.ObservationWrapper):
         return observation
 
 
+class MujocoPixels(gym.ObservationWrapper):
+    """A MuJoCo task's picture as the observation, rendered at (size, size) directly.
+
+    Rendering decides what these tasks cost, so the scene is drawn without shadows,
+    reflections, skybox, fog or haze, without multisampling and into a (size, size)
+    offscreen buffer. The GL backend is MuJoCo's ``MUJOCO_GL`` (``egl`` unless set)."""
+
+    def __init__(self, env: gym.Env, size: int = FRAME_SIZE) -> None:
+        import mujoco
+
+        super().__init__(env)
+        model = env.unwrapped.model
+        model.vis.quality.offsamples = 0  # read when the offscreen buffer is made
+        model.vis.global_.offwidth = model.vis.global_.offheight = size
+        viewer = env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+        flags = mujoco.mjtRndFlag
+        for flag in (flags.mjRND_SHADOW, flags.mjRND_REFLECTION, flags.mjRND_SKYBOX,
+                     flags.mjRND_FOG, flags.mjRND_HAZE):
+            viewer.scn.flags[flag] = 0
+        self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+
+    def observation(self, observation: Any) -> np.ndarray:
+        return np.ascontiguousarray(self.env.render())
+
+
 PIXEL_TASKS = {
     "cartpole": "CartPole-v1",
     "pendulum": "Pendulum-v1",
     "minigrid-empty": "MiniGrid-Empty-8x8-v0",
     "minigrid-doorkey": "MiniGrid-DoorKey-8x8-v0",
+    "walker2d": "Walker2d-v5",
+    "hopper": "Hopper-v5",
 }
+MUJOCO_TASKS = ("walker2d", "hopper")
 
 # Each rendered task's crop window, (frame height, width) and window in those pixels: where
 # the task happens. CartPole draws everything (track, cart, pole upright or at the
@@ -207,6 +236,35 @@ def task_preprocess(task: str, filter: str = "nearest", crop: bool = False) -> P
     return Preprocess(filter, window, size)
 
 
+def make_mujoco_env(task: str, **kwargs: Any) -> gym.Env:
+    """`MujocoPixels` on one of `MUJOCO_TASKS`; one-line errors (RuntimeError) without the
+    ``mujoco`` extra or without a GL that renders headless (MuJoCo on EGL by default)."""
+    backend = os.environ.get("MUJOCO_GL", "egl")
+    try:
+        import mujoco  # noqa: F401  (reads MUJOCO_GL)
+    except ImportError:
+        raise RuntimeError(f"task {task!r} needs MuJoCo: pip install -e '.[mujoco]'") from None
+    except RuntimeError as exc:
+        raise RuntimeError(f"task {task!r}: MUJOCO_GL={backend}: {exc}; use egl (headless), "
+                           "osmesa or glfw") from None
+    except Exception as exc:  # noqa: BLE001  (osmesa without libOSMesa: PyOpenGL's AttributeError)
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise RuntimeError(f"task {task!r}: MuJoCo cannot load its GL with MUJOCO_GL={backend} "
+                           f"({reason}); use egl (headless) with libegl1 and Mesa") from None
+    try:  # a context of our own first: a renderer that fails half-built complains on exit
+        context = mujoco.GLContext(FRAME_SIZE, FRAME_SIZE)
+        context.make_current()
+        context.free()
+        env = MujocoPixels(gym.make(PIXEL_TASKS[task], render_mode="rgb_array",
+                                    width=FRAME_SIZE, height=FRAME_SIZE, **kwargs))
+    except Exception as exc:  # noqa: BLE001  (GL failures surface as many exception types)
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise RuntimeError(f"task {task!r}: MuJoCo cannot render headless with MUJOCO_GL="
+                           f"{backend} ({reason}); install EGL (libegl1, Mesa) or set MUJOCO_GL="
+                           "osmesa") from None
+    return env
+
+
 def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
                    preprocess: Preprocess | None = None, **kwargs: Any) -> gym.Env:
     """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations.
@@ -218,13 +276,16 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
     env_id = PIXEL_TASKS[task]
+    direct = env_id.startswith("MiniGrid") or task in MUJOCO_TASKS
+    if direct and preprocess is not None and preprocess != Preprocess():
+        raise ValueError(f"preprocess: {task} draws its 84x84 view directly; it takes no "
+                         f"filter or crop (got {preprocess.to_dict()})")
     if env_id.startswith("MiniGrid"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
 
-        if preprocess is not None and preprocess != Preprocess():
-            raise ValueError(f"preprocess: {task} draws its 84x84 view directly; it takes no "
-                             f"filter or crop (got {preprocess.to_dict()})")
         env: gym.Env = MiniGridPixels(gym.make(env_id, **kwargs))
+    elif task in MUJOCO_TASKS:
+        env = make_mujoco_env(task, **kwargs)
     else:
         env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs),
                                direct=direct_render, preprocess=preprocess)

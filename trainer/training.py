@@ -21,7 +21,8 @@ ACTION_SPACES = {"ppo": ("discrete", "continuous"), "a2c": ("discrete", "continu
 # each pixel task's action space, as (kind, gymnasium space class)
 TASK_ACTIONS = {"cartpole": ("discrete", "Discrete"), "pendulum": ("continuous", "Box"),
                 "minigrid-empty": ("discrete", "Discrete"),
-                "minigrid-doorkey": ("discrete", "Discrete")}
+                "minigrid-doorkey": ("discrete", "Discrete"),
+                "walker2d": ("continuous", "Box"), "hopper": ("continuous", "Box")}
 # the best return an episode can score: CartPole's time limit, Pendulum's zero cost, MiniGrid's
 # goal reward 1 - 0.9 * steps / max_steps (below 1 by a little)
 MAX_RETURN = {"cartpole": 500.0, "pendulum": 0.0, "minigrid-empty": 1.0,
@@ -86,19 +87,26 @@ def algo_class(algo: str) -> Any:
 
 def build_model(cfg: TrainConfig, env: Any = None) -> Any:
     """An SB3 model for `cfg` on its pixel task (a vectorised env is made when not given)."""
-    import numpy as np
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.noise import NormalActionNoise
 
     from trainer.envs import make_pixel_env
-    from trainer.extractor import policy_kwargs_for
 
     cfg.validate()
-    on_policy = cfg.algo in ON_POLICY
     if env is None:
         preprocess = cfg.preprocess()
         env = make_vec_env(lambda: make_pixel_env(cfg.task, preprocess=preprocess),
-                           n_envs=cfg.n_envs if on_policy else 1, seed=cfg.seed)
+                           n_envs=cfg.n_envs if cfg.algo in ON_POLICY else 1, seed=cfg.seed)
+    return algo_class(cfg.algo)("CnnPolicy", env, **model_kwargs(cfg, env))
+
+
+def model_kwargs(cfg: TrainConfig, env: Any) -> dict[str, Any]:
+    """The SB3 constructor arguments (policy kwargs, hyperparameters) of `cfg` on `env`."""
+    import numpy as np
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from trainer.extractor import policy_kwargs_for
+
+    on_policy = cfg.algo in ON_POLICY
     kwargs: dict[str, Any] = dict(
         policy_kwargs=policy_kwargs_for(cfg.encoder, cfg.features_dim), seed=cfg.seed, verbose=0,
         tensorboard_log=str(Path(cfg.out) / "tb") if cfg.tensorboard else None,
@@ -116,7 +124,7 @@ def build_model(cfg: TrainConfig, env: Any = None) -> Any:
             kwargs["action_noise"] = NormalActionNoise(np.zeros(n), 0.1 * np.ones(n))
         if cfg.algo == "sac":
             kwargs.update(batch_size=64)
-    return algo_class(cfg.algo)("CnnPolicy", env, **kwargs)
+    return kwargs
 
 
 def find_extractor(model: Any) -> Any:
@@ -158,19 +166,29 @@ def check_out_dir(out: str | Path, force: bool = False) -> None:
     refuse_earlier_output(out, force, "run")
 
 
-def train(cfg: TrainConfig, force: bool = True) -> tuple[Any, Path]:
+def train(cfg: TrainConfig, force: bool = True, critic: str = "pixels") -> tuple[Any, Path]:
     """Train and save; returns the model and the output directory.
 
     With ``force`` False an output directory that holds files already is refused before any
-    training (see ``check_out_dir``).
+    training (see ``check_out_dir``). ``critic="state"`` trains PPO/A2C with a privileged
+    critic (`trainer.privileged`) and returns and saves the plain pixel model carrying its
+    actor (plus ``privileged.zip``, the whole trained model).
     """
+    from trainer.privileged import actor_model, build_privileged_model, check_critic
+
     cfg.validate()
+    check_critic(critic, cfg)
     check_out_dir(cfg.out, force)
-    model = build_model(cfg)
-    log.info("training %s with %s on pixel %s for %d steps (seed %d)",
-             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed)
+    model = build_model(cfg) if critic == "pixels" else build_privileged_model(cfg)
+    log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)",
+             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, critic)
     model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
-    return model, save_run(model, cfg, preprocess=cfg.preprocess())
+    if critic == "pixels":
+        return model, save_run(model, cfg, preprocess=cfg.preprocess())
+    plain = actor_model(model, cfg)
+    out = save_run(plain, cfg, extra={"critic": critic}, preprocess=cfg.preprocess())
+    model.save(out / "privileged.zip")
+    return plain, out
 
 
 def random_return(task: str, episodes: int = 10, seed: int = 0) -> float:
@@ -217,8 +235,8 @@ def summary_line(model: Any, cfg: TrainConfig) -> str:
 
 def return_scale(task: str) -> str:
     """What a return on ``task`` is measured against: random play and the maximum."""
-    return (f"random play ~{format_return(random_return(task))} over 10 seeded episodes, "
-            f"max {MAX_RETURN[task]:g}")
+    best = f"max {MAX_RETURN[task]:g}" if task in MAX_RETURN else "no fixed maximum"
+    return f"random play ~{format_return(random_return(task))} over 10 seeded episodes, {best}"
 
 
 def format_return(x: float) -> str:

@@ -65,7 +65,7 @@ def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, t
     cfg, _, result = distilled
     out = result.out
     for name in ("model.zip", "train.json", "encoder.json", "encoder.safetensors",
-                 "head.safetensors", "teacher.zip"):
+                 "head.safetensors", "teacher.json"):
         assert (out / name).is_file(), name
     run = json.loads((out / "train.json").read_text())
     assert run["algo"] == "ppo" and run["distill"]["teacher"] == "state"

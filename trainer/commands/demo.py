@@ -1,7 +1,8 @@
 """`pinfactory demo`: the main job on embedded defaults.
 
-1. distils a MiniConv policy for pixel CartPole from a privileged teacher: PPO on the true state
-   (seconds), then DAgger into the split policy on the pixel frames the device sees;
+1. distils a MiniConv policy for pixel CartPole from a privileged teacher, a linear controller
+   on the true state that balances even with noisy observations, by DAgger into the split
+   policy on the pixel frames the device sees, its features also regressing the state;
 2. compiles its encoder to GLSL and checks that the device encoder (numpy reference and GLSL on
    this machine's GL driver) computes the trained torch encoder's uint8 map;
 3. plays CartPole through the whole split policy on localhost: a policy server process, an
@@ -14,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,10 +25,12 @@ from trainer.commands.options import non_negative_int, positive_int
 if TYPE_CHECKING:
     from trainer.emulation.loop import LoopResult
 
-DEMO_STEPS = 30_000
-DEMO_ROUNDS = 10
+DEMO_STEPS = 45_000
+DEMO_ROUNDS = 15
 # a policy "plays" CartPole when it averages this much of the maximum 500
 PLAYS = 475.0
+# the loops' episodes start from seeds far from those the distillation trained on
+LOOP_SEED = 2_000_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="keep the run here (default: a temporary directory)")
     p.add_argument("--force", action="store_true", help="write over an earlier demo in --out")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    p.add_argument("--via-nexus", action="store_true",
+                   help="run both loops through a NEXUS hub (nats-server, started and stopped "
+                        "by the demo) instead of direct TCP; docs/nexus.md")
 
 
 def _parity(model, out: Path, seed: int, preprocess) -> None:
@@ -93,10 +100,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(algo="ppo", task="cartpole", encoder=args.encoder, steps=args.steps,
                       seed=args.seed, out=str(out / "run"), n_envs=4, tensorboard=False)
     # the area filter on CartPole's crop window keeps the 1.4 px pole's position as grey levels
-    dcfg = DistillConfig(rounds=args.rounds, filter="area", crop=True)
+    dcfg = DistillConfig(rounds=args.rounds, filter="area", crop=True, eval_episodes=3)
     pre = dcfg.preprocess(cfg.task)
-    print(f"[1/4] distilling PPO + {cfg.encoder} for pixel CartPole: a PPO teacher on the true "
-          f"state, then {dcfg.rounds} DAgger rounds over {cfg.steps} frames")
+    print(f"[1/4] distilling PPO + {cfg.encoder} for pixel CartPole: a linear teacher on the "
+          f"true state, then {dcfg.rounds} DAgger rounds over {cfg.steps} frames")
     result = distill(cfg, dcfg)
     model, run_dir = result.student, result.out
     print("      " + summary_line(result, cfg, dcfg))
@@ -110,12 +117,17 @@ def run(args: argparse.Namespace) -> int:
 
     keys_file, key = write_keys(out)
     results = []
-    for step, mode in ((3, "split"), (4, "server-only")):
-        print(f"[{step}/4] playing CartPole through the {mode} loop on localhost "
-              f"({args.decisions} decisions)")
-        with policy_server(run_dir, mode, keys_file) as port:
-            results.append(run_emulated_device(port, key, mode, bundle_dir, args.decisions,
-                                               seed=args.seed))
+    with contextlib.ExitStack() as stack:
+        hub = _start_hub(out / "nexus", stack) if args.via_nexus else None
+        for step, mode in ((3, "split"), (4, "server-only")):
+            print(f"[{step}/4] playing CartPole through the {mode} loop on localhost "
+                  f"({args.decisions} decisions{', through the NEXUS hub' if hub else ''})")
+            if hub is not None:
+                results.append(_play_via_hub(hub, run_dir, mode, bundle_dir, args))
+                continue
+            with policy_server(run_dir, mode, keys_file) as port:
+                results.append(run_emulated_device(port, key, mode, bundle_dir,
+                                                   args.decisions, seed=LOOP_SEED + args.seed))
     print()
     print(f"{'mode':<12}{'episodes':>9}{'return':>9}{'p50 ms':>9}{'p95 ms':>9}"
           f"{'bytes/decision':>16}{'timeouts':>10}")
@@ -131,6 +143,36 @@ def run(args: argparse.Namespace) -> int:
     print("(loopback has no bandwidth limit, so latency here is compute; bench/split_latency.py "
           "measures shaped links)")
     return 0
+
+
+def _start_hub(directory: Path, stack: contextlib.ExitStack):
+    """A one-node hub on a free loopback port with the demo's device and server users."""
+    from trainer.emulation.loop import DEVICE_ID
+    from trainer.nexus.hub import Hub, HubConfig
+
+    hub = Hub(HubConfig(dir=str(directory), port=0, cluster_port=0, monitor_port=0))
+    hub.add_device(DEVICE_ID, force=True)
+    hub.add_server("demo-server", "default", force=True)
+    stack.enter_context(hub)
+    print(f"      NEXUS hub at {hub.url} (state in {directory})")
+    return hub
+
+
+def _play_via_hub(hub, run_dir: Path, mode: str, bundle_dir: Path,
+                  args: argparse.Namespace) -> LoopResult:
+    """One loop with the policy server and the device both on the hub."""
+    import functools
+
+    from bridge.nats_transport import NexusEndpoint, connect_nats
+    from trainer.emulation.loop import DEVICE_ID, run_emulated_device, start_policy_server
+
+    extra = ["--nexus", hub.url, "--nexus-seed", str(hub.seed_path("demo-server"))]
+    device = NexusEndpoint(tuple(hub.urls), "default", str(hub.seed_path(DEVICE_ID)))
+    with start_policy_server(run_dir, mode, extra=extra):
+        return run_emulated_device(0, b"", mode, bundle_dir, args.decisions,
+                                   seed=LOOP_SEED + args.seed,
+                                   connect=functools.partial(connect_nats, device,
+                                                             device_id=DEVICE_ID))
 
 
 def _verdict(results: list[LoopResult]) -> str:

@@ -14,7 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                     "override it; keys: docs/config.md)")
     p.add_argument("--algo", help="ppo, a2c, dqn, sac, ddpg or td3 (default ppo)")
     p.add_argument("--task", "--env", dest="task",
-                   help="cartpole, pendulum, minigrid-empty, minigrid-doorkey (default cartpole)")
+                   help="cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, hopper "
+                        "(MuJoCo, rendered on MUJOCO_GL=egl) (default cartpole)")
     p.add_argument("--encoder", help="miniconv-4, miniconv-16 or nature-cnn")
     p.add_argument("--steps", type=int, help="environment steps (default 20000)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -26,12 +27,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="downscaling filter of the preprocess (default nearest)")
     p.add_argument("--crop", action="store_const", const=True,
                    help="crop the task's window before downscaling (recorded for export)")
+    p.add_argument("--critic", choices=("pixels", "state"),
+                   help="state: PPO/A2C with a privileged critic (the value network sees the "
+                        "task's true state, the actor only pixels; the run files hold the "
+                        "actor, as a plain run's; default pixels)")
     d = p.add_argument_group(
         "learning from a privileged teacher",
-        "--teacher state trains an SB3 teacher on the task's true state (cartpole, pendulum), "
-        "then distils it into the pixel policy with DAgger (the student's own visited frames, "
-        "labelled with the teacher's actions); --steps is then the labelled pixel steps over "
-        "all rounds. The run files are those of a plain run, plus teacher.zip.")
+        "--teacher state takes a teacher on the task's true state (cartpole: a linear "
+        "controller robust to noisy observations; pendulum, walker2d, hopper: SAC, trained; "
+        "MuJoCo's state is its qpos/qvel observation), then distils it into "
+        "the pixel policy with DAgger (the student's own visited frames, labelled with the "
+        "teacher's actions, its features also regressing the state); --steps is then the "
+        "labelled pixel steps over all rounds. The run files are those of a plain run, plus "
+        "the teacher (teacher.json: CartPole's linear teacher; teacher.zip: an SB3 one).")
     d.add_argument("--teacher", help="state: a teacher that sees the environment's state")
     d.add_argument("--teacher-steps", dest="teacher_steps", type=int,
                    help="most steps to train the teacher; it stops at its task's target return "
@@ -50,12 +58,15 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from(TrainConfig, args)
     cfg.validate()
     if args.teacher is not None:
+        if args.critic is not None:
+            raise ValueError("--critic and --teacher: choose one (the distilled student has no "
+                             "critic to train)")
         return _distill(cfg, args)
     if args.teacher_steps is not None or args.rounds is not None \
             or args.finetune_steps is not None:
         raise ValueError("--teacher-steps, --dagger-rounds and --finetune-steps need --teacher "
                          "state")
-    model, out = train(cfg, force=args.force)
+    model, out = train(cfg, force=args.force, critic=args.critic or "pixels")
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))
     if cfg.tensorboard:
@@ -65,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
-    from trainer.distill import DistillConfig, distill, summary_line
+    from trainer.distill import DistillConfig, distill, summary_line, teacher_file
 
     given = {k: getattr(args, k) for k in ("teacher_steps", "rounds", "finetune_steps")
              if getattr(args, k) is not None}
@@ -73,7 +84,8 @@ def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
     dcfg.validate(cfg)
     result = distill(cfg, dcfg, force=args.force)
     out = result.out
-    print(f"saved {out}/model.zip, {out}/encoder.json and the teacher in {out}/teacher.zip")
+    print(f"saved {out}/model.zip, {out}/encoder.json and the teacher in "
+          f"{out}/{teacher_file(cfg.task)}")
     if cfg.tensorboard:
         print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
     print(summary_line(result, cfg, dcfg))

@@ -1,0 +1,114 @@
+"""PPO with a privileged critic on a tiny budget: the critic reads the state and the actor does
+not, both learn, and the saved run is a plain split policy that `export` and `serve` take."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from trainer.cli import main
+from trainer.privileged import PrivilegedCriticPolicy
+from trainer.training import TrainConfig, train
+
+
+def call(argv: list[str], capsys) -> tuple[int, str]:
+    try:
+        status = main(argv)
+    except SystemExit as exc:
+        status = exc.code
+    return status, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A privileged-critic run of 256 steps, and the untrained model's weights beside it."""
+    from trainer.privileged import build_privileged_model
+
+    out = tmp_path_factory.mktemp("critic") / "run"
+    cfg = TrainConfig(steps=256, seed=0, out=str(out), n_envs=2, progress=False,
+                      tensorboard=False, filter="area", crop=True)
+    before = {k: v.clone() for k, v in build_privileged_model(cfg).policy.state_dict().items()}
+    plain, run_dir = train(cfg, critic="state")
+    return cfg, before, plain, run_dir
+
+
+def _obs(policy: PrivilegedCriticPolicy, seed: int) -> dict[str, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    pixels = rng.integers(0, 256, (3, *policy.observation_space["pixels"].shape), np.uint8)
+    state = rng.normal(size=(3, *policy.observation_space["state"].shape)).astype(np.float32)
+    return {"pixels": torch.from_numpy(pixels).float(), "state": torch.from_numpy(state)}
+
+
+def test_the_critic_reads_the_state_and_the_actor_only_pixels(trained):
+    from stable_baselines3 import PPO
+
+    _, _, _, run_dir = trained
+    policy = PPO.load(run_dir / "privileged.zip", device="cpu").policy
+    assert isinstance(policy, PrivilegedCriticPolicy)
+    a, b = _obs(policy, 0), _obs(policy, 1)
+    same_pixels = {"pixels": a["pixels"], "state": b["state"]}
+    same_state = {"pixels": b["pixels"], "state": a["state"]}
+    with torch.no_grad():
+        logits = policy.get_distribution(a).distribution.logits
+        # another state, the same pixels: the actor acts the same, the critic values otherwise
+        assert torch.equal(policy.get_distribution(same_pixels).distribution.logits, logits)
+        assert not torch.allclose(policy.predict_values(same_pixels), policy.predict_values(a))
+        # other pixels, the same state: the same value, another action distribution
+        assert torch.equal(policy.predict_values(same_state), policy.predict_values(a))
+        assert not torch.allclose(policy.get_distribution(same_state).distribution.logits,
+                                  logits)
+
+
+def test_training_moves_the_actor_encoder_and_the_state_critic(trained, tmp_path):
+    from stable_baselines3 import PPO
+
+    _, before, _, run_dir = trained
+    after = PPO.load(run_dir / "privileged.zip", device="cpu").policy.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    for prefix in ("pi_features_extractor.inner.encoder.", "pi_features_extractor.inner.head.",
+                   "vf_features_extractor.linear.", "action_net.", "value_net."):
+        assert any(k.startswith(prefix) for k in moved), f"no gradient reached {prefix}"
+
+
+def test_the_saved_run_is_the_plain_split_policy_export_and_serve_take(trained, tmp_path):
+    from stable_baselines3 import PPO
+
+    from shaders.encoder_file import EncoderFile
+    from trainer.serve.heads import PolicyHead
+
+    cfg, _, plain, run_dir = trained
+    for name in ("model.zip", "train.json", "encoder.json", "encoder.safetensors",
+                 "head.safetensors", "privileged.zip"):
+        assert (run_dir / name).is_file(), name
+    assert json.loads((run_dir / "train.json").read_text())["critic"] == "state"
+    saved = PPO.load(run_dir / "model.zip", device="cpu")
+    assert type(saved.policy).__name__ == "ActorCriticCnnPolicy"
+    assert saved.observation_space.shape == (9, 84, 84)
+    privileged = PPO.load(run_dir / "privileged.zip", device="cpu").policy
+    obs = _obs(privileged, 2)
+    with torch.no_grad():  # the deployed actor is the privileged model's actor
+        np.testing.assert_allclose(
+            saved.policy.get_distribution(obs["pixels"]).distribution.logits.numpy(),
+            privileged.get_distribution(obs).distribution.logits.numpy(), rtol=0, atol=1e-6)
+    head = PolicyHead.load(run_dir)
+    assert head.preprocess == cfg.preprocess()
+    assert EncoderFile.load(run_dir).metadata["preprocess"]["filter"] == "area"
+    assert main(["export", str(run_dir), "--profile", "llvmpipe", "--out",
+                 str(tmp_path / "bundle")]) == 0
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--algo", "dqn"], "--critic state: algo = 'dqn': must be ppo or a2c"),
+    (["--task", "minigrid-empty"], "--critic state: task 'minigrid-empty' exposes no state"),
+    (["--teacher", "state"], "--critic and --teacher: choose one"),
+])
+def test_bad_critic_input_is_one_line(argv, expected, tmp_path, capsys):
+    status, err = call(["train", "--critic", "state", "--out", str(tmp_path / "run"),
+                        "--no-progress"] + argv, capsys)
+    lines = err.strip().splitlines()
+    assert status == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert expected in lines[0]
+    assert not (tmp_path / "run").exists()
