@@ -30,7 +30,8 @@ TRAIN_SCHEMA = Schema(
         },
         docs={
             "algo": "Stable-Baselines3 algorithm",
-            "task": "pixel task: cartpole, pendulum, minigrid-empty, minigrid-doorkey",
+            "task": "pixel task: cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, "
+                    "hopper",
             "encoder": "miniconv-4, miniconv-16 or nature-cnn",
             "steps": "environment steps", "seed": "random seed",
             "out": "output directory", "features_dim": "encoder output features",
