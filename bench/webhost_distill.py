@@ -8,7 +8,8 @@ rounds visit nothing new); then the student plays fresh episodes in BrowserEnv, 
 going through HID like the teacher's. Prints teacher and student success on the same seeds.
 
     .venv/bin/python -m bench.webhost_distill [--task click-test] [--train 600] [--eval 100]
-        [--epochs 30] [--data cache.npz]
+        [--epochs 30] [--tune-epochs 10] [--data cache.npz] [--save RUN]
+        [--skip-eval]
 """
 
 from __future__ import annotations
@@ -26,36 +27,57 @@ from bench.common import RESULTS, table, write_result
 from shaders.spec import get_preset
 from trainer.miniconv import MiniConvEncoder
 from trainer.webhost.browser_env import BrowserEnv
+from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH
 from trainer.webhost.scripted import ScriptedPolicy
+from trainer.webhost.student import SpatialSoftmaxHead, fold_inversion, save_student_run
 
 SIZE = 84
 
 
 class Student(nn.Module):
-    """MiniConv encoder (the device part) + a spatial-softmax head: a 1x1 projection of the
-    encoder's K x H' x W' map to one logit per cell, softmax over the cells, and the expected
-    cell position as the click point in -1..1. The encoder reads the inverted frame."""
+    """MiniConv encoder (the device part) + a spatial-softmax head
+    (`trainer.webhost.student.SpatialSoftmaxHead`: the expected cell position as the click
+    point in -1..1). The encoder first reads the inverted frame 1 - x: the page is mostly
+    white, and a layer over 1 - x starts inside its [0, 1] store range, where the clamp passes
+    gradients. `fold` then makes it read the raw frame (`fold_inversion`), exact but for the
+    map's last row and column ('same' padding pads x, not 1 - x, with zeros), which a short
+    fine-tune on the raw frame repairs; what is saved is that raw-frame encoder."""
 
     def __init__(self, sharpness: float = 10.0) -> None:
         super().__init__()
         spec = dataclasses.replace(get_preset("miniconv-4"), frame_stack=1, height=SIZE,
                                    width=SIZE)
         self.encoder = MiniConvEncoder(spec)
-        k, h, w = spec.output_shape
-        self.logit = nn.Conv2d(k, 1, 1)
-        self.sharpness = sharpness
-        gy, gx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w),
-                                indexing="ij")
-        self.register_buffer("gx", gx.flatten())
-        self.register_buffer("gy", gy.flatten())
+        self.head = SpatialSoftmaxHead(spec.output_shape, sharpness)
+        self.inverted = True
+
+    def fold(self) -> None:
+        """From now on read the raw frame, with the first layer folded."""
+        if self.inverted:
+            fold_inversion(self.encoder)
+            self.inverted = False
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        # the page is mostly white: on 1 - x the first layer starts inside its [0, 1] store
-        # range, where the clamp passes gradients; a conv of 1 - x is a conv of x with the
-        # weights negated and their sum added to the bias, so it folds into the exported layer
-        features = self.encoder(1.0 - obs.permute(0, 3, 1, 2).float() / 255.0)
-        p = torch.softmax(self.logit(features).flatten(1) * self.sharpness, dim=1)
-        return torch.stack([(p * self.gx).sum(1), (p * self.gy).sum(1)], 1)
+        x = obs.permute(0, 3, 1, 2).float() / 255.0
+        return self.head(self.encoder(1.0 - x if self.inverted else x))
+
+
+def fit(student: Student, x: torch.Tensor, y: torch.Tensor, epochs: int, lr: float,
+        label: str) -> None:
+    """Regress the student's click points on the teacher's (Adam, batches of 64)."""
+    opt = torch.optim.Adam(student.parameters(), lr=lr)
+    for epoch in range(epochs):
+        perm = torch.randperm(len(x))
+        total = 0.0
+        for i in range(0, len(x), 64):
+            idx = perm[i:i + 64]
+            loss = nn.functional.mse_loss(student(x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        if epoch % 10 == 9 or epoch == epochs - 1:
+            print(f"{label} epoch {epoch + 1}: mse {total / len(x):.4f}", flush=True)
 
 
 def collect(env: BrowserEnv, teacher: ScriptedPolicy, seeds: range
@@ -84,15 +106,27 @@ def evaluate(env: BrowserEnv, student: Student, seeds: range) -> float:
     return wins / len(seeds)
 
 
+def save(env: BrowserEnv, student: Student, out: str, task: str) -> Path:
+    """Write ``student`` as a training run for hosts shaped like ``env``'s."""
+    return save_student_run(student.encoder, student.head, out, preprocess=env.preprocess,
+                            origin=env.origin, screen=env.screen,
+                            task_size=(TASK_WIDTH, TASK_HEIGHT), task=task)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="click-test")
     p.add_argument("--train", type=int, default=600, help="teacher-labelled episodes")
     p.add_argument("--eval", type=int, default=100, help="evaluation episodes (fresh seeds)")
     p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--tune-epochs", type=int, default=10,
+                   help="epochs on the raw frame after folding the inversion")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", help="keep the teacher-labelled episodes in this .npz (and reuse "
                                   "them when it exists)")
+    p.add_argument("--save", metavar="RUN", help="also write the student as a training run "
+                                                  "(`pinfactory export` / `serve` take it)")
+    p.add_argument("--skip-eval", action="store_true", help="fit (and --save) only")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
     torch.set_num_threads(2)
@@ -109,22 +143,16 @@ def main(argv: list[str] | None = None) -> None:
                 np.savez_compressed(args.data, obs=obs, targets=targets, success=teacher_train)
         t_collect = time.perf_counter() - t0
         student = Student()
-        opt = torch.optim.Adam(student.parameters(), lr=3e-3)
         x, y = torch.from_numpy(obs), torch.from_numpy(targets)
         t0 = time.perf_counter()
-        for epoch in range(args.epochs):
-            perm = torch.randperm(len(x))
-            total = 0.0
-            for i in range(0, len(x), 64):
-                idx = perm[i:i + 64]
-                loss = nn.functional.mse_loss(student(x[idx]), y[idx])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-            if epoch % 10 == 9 or epoch == args.epochs - 1:
-                print(f"epoch {epoch + 1}: mse {total / len(x):.4f}", flush=True)
+        fit(student, x, y, args.epochs, 3e-3, "inverted frame")
+        student.fold()
+        fit(student, x, y, args.tune_epochs, 1e-3, "raw frame (folded)")
         t_fit = time.perf_counter() - t0
+        if args.save:
+            save(env, student, args.save, args.task)
+        if args.skip_eval:
+            return
         eval_seeds = range(10_000, 10_000 + args.eval)
         student_success = evaluate(env, student, eval_seeds)
         _, _, teacher_success = collect(env, teacher, eval_seeds)
