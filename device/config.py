@@ -84,8 +84,9 @@ class CaptureSection:
                                   "V4L2 node for the EDID, DV timings and source-change events "
                                   "(a media-controller driver such as bcm2835-unicam: the "
                                   "bridge's /dev/v4l-subdevN, and the media pipeline from it "
-                                  "to device is set up with media-ctl); unset: the capture "
-                                  "node")
+                                  "to device is set up with media-ctl); unset: "
+                                  "/dev/pinfactory/capture-control when it exists (the "
+                                  "image's udev link to a TC358743), else the capture node")
     display: str = setting(":0", Str(min_len=1), "X display (type = \"x11\")")
     paths: list[str] = setting([], List(Str(min_len=1)), "image files (type = \"files\")")
     mode: str | None = setting(None, Str(min_len=1),

@@ -59,6 +59,9 @@ from device.capture.timing import SRC_CH_RESOLUTION, ReopenBackoff
 
 log = logging.getLogger(__name__)
 
+# firmware/udev/90-pinfactory.rules links a TC358743 bridge's subdevice here
+IMAGE_CONTROL_LINK = "/dev/pinfactory/capture-control"
+
 #: V4L2 pixel formats read, and the order of their bytes' channels as RGB indices.
 PIXEL_FORMATS = {"RGB24": (0, 1, 2), "BGR24": (2, 1, 0)}
 FOURCC_NAMES = {"RGB3": "RGB24", "BGR3": "BGR24"}  # V4L2_PIX_FMT_RGB24, V4L2_PIX_FMT_BGR24
@@ -349,9 +352,12 @@ class V4L2Source(FrameSource):
     @classmethod
     def from_config(cls, section: Any) -> V4L2Source:
         """The ``v4l2`` plug-in: ``[capture] device`` at ``mode`` (unset: the device's), its
-        EDID, DV timings and events on ``[capture] control`` where set, and then the media
-        pipeline from that subdevice to the device set up with media-ctl."""
+        EDID, DV timings and events on ``[capture] control`` where set (unset: the image's
+        udev link to a TC358743 subdevice, `IMAGE_CONTROL_LINK`, when it exists), and then the
+        media pipeline from that subdevice to the device set up with media-ctl."""
         control = getattr(section, "control", None)
+        if control is None and os.path.exists(IMAGE_CONTROL_LINK):
+            control = IMAGE_CONTROL_LINK
         opener = (lambda path: LinuxpyDevice(path, control)) if control else None
         pipeline = MediaPipeline(control, section.device) if control else None
         return cls(section.device, parse_mode(section.mode, "RGB8") if section.mode else None,
