@@ -180,3 +180,20 @@ def test_the_image_installs_the_package_that_has_media_ctl():
     from firmware.image import PACKAGES
 
     assert MEDIA_CTL_PACKAGE == "v4l-utils" and MEDIA_CTL_PACKAGE in PACKAGES
+
+
+def test_an_unset_control_takes_the_images_udev_link_when_it_exists(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from device.capture import v4l2
+
+    section = SimpleNamespace(device=str(tmp_path / "video0"), control=None, mode=None)
+    monkeypatch.setattr(v4l2, "IMAGE_CONTROL_LINK", str(tmp_path / "capture-control"))
+    # only what from_config chooses, without opening a node
+    monkeypatch.setattr(V4L2Source, "__init__",
+                        lambda self, path, mode=None, opener=None, pipeline=None:
+                        setattr(self, "pipeline", pipeline))
+    assert V4L2Source.from_config(section).pipeline is None  # no link: the capture node
+    (tmp_path / "capture-control").touch()
+    pipeline = V4L2Source.from_config(section).pipeline
+    assert pipeline is not None and pipeline.control == str(tmp_path / "capture-control")
