@@ -244,8 +244,8 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
             teacher, _, steps = train_linear_teacher(recipe.env_id, recipe.kwargs["noise"],
                                                      recipe.target, max_steps, seed=seed)
         score = float(np.mean(teacher_returns(teacher, task, eval_episodes, seed)))
-        log.info("teacher: linear on %s state, return %.1f after %d training steps", task,
-                 score, steps)
+        how = f"after {steps} training steps" if steps else "(fixed gains, not trained)"
+        log.info("teacher: linear on %s state, return %.1f %s", task, score, how)
         return teacher, score, steps
     env = make_vec_env(recipe.env_id, n_envs=recipe.n_envs, seed=seed)
     model = algo_class(recipe.algo)("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
