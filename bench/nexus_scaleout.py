@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import multiprocessing as mp
 import statistics
 import sys
 import tempfile
@@ -107,22 +106,6 @@ def load_worker(pipe: Pipe, index: int) -> None:
         pipe.send(result)
 
 
-class LoadPool(scal.LoadPool):
-    """``bench.split_scalability.LoadPool`` whose workers connect directly or via the hub."""
-
-    def __init__(self, n_procs: int) -> None:
-        ctx = mp.get_context("spawn")
-        self.pipes, self.procs = [], []
-        for i in range(n_procs):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=load_worker, args=(child, i), daemon=True)
-            proc.start()
-            self.pipes.append(parent)
-            self.procs.append(proc)
-        self.trials = 0
-        self.window = (0.0, 0.0)
-
-
 LADDER = (100, 150, 200, 250, 300, 400, 500, 600, 800, 1000, 1200, 1600)
 
 
@@ -137,7 +120,7 @@ class Config:
     metrics: Path
 
 
-def _trial(pool: LoadPool, cfg: Config, n: int) -> dict[str, Any]:
+def _trial(pool: scal.LoadPool, cfg: Config, n: int) -> dict[str, Any]:
     cpu0, wall0 = [scal._cpu_s(p) for p in cfg.pids + cfg.hub_pids], time.monotonic()
     t = scal.trial(pool, cfg.target, "split", n, None, cfg.metrics)
     # the servers' and the hub's CPU over the whole trial (connecting included), in cores
@@ -153,7 +136,7 @@ def _trial(pool: LoadPool, cfg: Config, n: int) -> dict[str, Any]:
     return t
 
 
-def climb(pool: LoadPool, configs: list[Config], ladder: list[int],
+def climb(pool: scal.LoadPool, configs: list[Config], ladder: list[int],
           trials: list[dict[str, Any]], index: int = 0) -> dict[str, int]:
     """Every configuration at each step of ``ladder`` in turn (the order rotating), so all
     see the same machine; a failed trial is repeated once, a configuration that fails twice
@@ -205,7 +188,7 @@ def measure(args: argparse.Namespace, hub: Any, seeds: dict[str, Path], tmp: Pat
                       ("nexus", hub.url, str(hub.dir / "seeds"), POLICIES[count]))
             configs.append(Config(label, target, [s.pid for s in servers],
                                   [] if kind == "tcp" else hub_pids, metrics))
-        pool = LoadPool(args.load_procs)
+        pool = scal.LoadPool(args.load_procs, worker=load_worker)
         try:
             runs = []
             for r in range(args.repeats):

@@ -158,15 +158,16 @@ def load_worker(pipe: Pipe, index: int) -> None:
 
 
 class LoadPool:
-    """`n_procs` load processes; a trial's clients are split evenly between them."""
+    """`n_procs` load processes running `worker(pipe, index)` (default: this module's
+    `load_worker`); a trial's clients are split evenly between them."""
 
-    def __init__(self, n_procs: int) -> None:
+    def __init__(self, n_procs: int, worker: Any = None) -> None:
         ctx = mp.get_context("spawn")
         self.pipes: list[Pipe] = []
         self.procs = []
         for i in range(n_procs):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=load_worker, args=(child, i), daemon=True)
+            proc = ctx.Process(target=worker or load_worker, args=(child, i), daemon=True)
             proc.start()
             self.pipes.append(parent)
             self.procs.append(proc)

@@ -169,18 +169,19 @@ maximum = 1.0
 
 
 def emulated_device_toml(tmp_path, port: int, actuator: str, mode: str = "32x24@100",
-                         decisions: int = 0) -> Path:
-    """A device.toml: server-only frames of the emulated source at ``mode`` to the server on
-    ``port``, actions to the ``actuator`` tables (TOML text)."""
+                         decisions: int = 0, capture: str | None = None) -> Path:
+    """A device.toml: server-only frames of the emulated source at ``mode`` (or of the
+    ``capture`` table's keys, TOML text) to the server on ``port``, actions to the
+    ``actuator`` tables (TOML text)."""
     path = tmp_path / "device.toml"
+    capture = capture or f'type = "emulated"\nmode = "{mode}"'
     path.write_text(f"""
 [server]
 port = {port}
 [encoder]
 mode = "server-only"
 [capture]
-type = "emulated"
-mode = "{mode}"
+{capture}
 [control]
 deadline_ms = 2000
 decisions = {decisions}

@@ -15,7 +15,7 @@ from device.capture.source import DisplayMode
 from device.capture.timing import SRC_CH_RESOLUTION, V4L2_EVENT_SOURCE_CHANGE
 from device.capture.xdisplay import XDisplaySource, bgrx_to_rgba
 from device.config import DeviceConfig
-from tests.device.run_support import ServerThread
+from tests.device.run_support import ServerThread, emulated_device_toml
 from trainer.cli import main
 from trainer.webhost.xserver import XServer
 
@@ -154,22 +154,10 @@ def test_bgrx_to_rgba_swaps_red_and_blue_and_makes_alpha_opaque():
 def test_device_run_makes_decisions_on_frames_of_an_x_display(xvfb, tmp_path, capsys):
     server = ServerThread()
     try:
-        (tmp_path / "device.toml").write_text(f"""
-[server]
-port = {server.port}
-[encoder]
-mode = "server-only"
-[capture]
-type = "x11"
-display = "{xvfb.display}"
-fps = 60
-[control]
-deadline_ms = 2000
-[actuator]
-type = "log"
-""")
-        assert main(["device", "run", "--config", str(tmp_path / "device.toml"),
-                     "--decisions", "3"]) == 0
+        config = emulated_device_toml(
+            tmp_path, server.port, '[actuator]\ntype = "log"\n',
+            capture=f'type = "x11"\ndisplay = "{xvfb.display}"\nfps = 60')
+        assert main(["device", "run", "--config", str(config), "--decisions", "3"]) == 0
     finally:
         server.stop()
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

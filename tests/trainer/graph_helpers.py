@@ -7,6 +7,22 @@ import numpy as np
 
 from trainer.graph import Context, Decision, GraphSpec, RuleUnit, UnitSpec
 
+# A two-unit graph: the device-side root "m" delegates to the desktop unit "r", which acts
+# on the parity of its observation.
+GRAPH = """
+[graph]
+root = "m"
+max_depth = 1
+
+[units.m]
+entry = "tests.trainer.graph_helpers:first_successor"
+edges = ["r"]
+
+[units.r]
+entry = "tests.trainer.graph_helpers:act_parity"
+placement = "desktop"
+"""
+
 
 class CountEnv(gym.Env):
     """Observation [t, last action]; reward 1 per step; ends after ``length`` steps."""

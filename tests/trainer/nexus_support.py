@@ -1,6 +1,6 @@
-"""What the NEXUS tests share: a hub in a temporary directory with registered users, a
-`PolicyServer` on the hub in a thread of its own, and the graph config the
-`pinfactory serve --handler graph` processes serve."""
+"""What the NEXUS tests share: a hub in a temporary directory with registered users and a
+`PolicyServer` on the hub in a thread of its own (the `pinfactory serve --handler graph`
+processes serve `tests.trainer.graph_helpers.GRAPH`)."""
 
 from __future__ import annotations
 
@@ -21,21 +21,6 @@ ROOT = Path(__file__).resolve().parents[2]
 NEEDS_NATS = pytest.mark.skipif(
     shutil.which("nats-server") is None and not Path("/usr/sbin/nats-server").exists(),
     reason="nats-server (Debian package) is not installed")
-
-GRAPH = """
-[graph]
-root = "m"
-max_depth = 1
-
-[units.m]
-entry = "tests.trainer.graph_helpers:first_successor"
-edges = ["r"]
-
-[units.r]
-entry = "tests.trainer.graph_helpers:act_parity"
-placement = "desktop"
-"""
-"""A two-unit graph; a server hosting ``r`` answers DATA on stream 1."""
 
 
 def make_hub(directory: Path, *, nodes: int = 1, tls: bool = False,

@@ -15,6 +15,7 @@ from importlib import metadata
 import gymnasium as gym
 import pytest
 
+from tests.trainer.cli_support import call, one_line
 from trainer.cli import describe_error, main
 from trainer.commands.options import port_number
 from trainer.training import ACTION_SPACES, TASK_ACTIONS, TrainConfig, random_return
@@ -22,19 +23,6 @@ from trainer.training import ACTION_SPACES, TASK_ACTIONS, TrainConfig, random_re
 CLI = [sys.executable, "-m", "trainer.cli"]
 
 
-def one_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
-
-
-def call(argv: list[str], capsys) -> tuple[int, str]:
-    """``main(argv)`` as the console script runs it: its status and its stderr."""
-    try:
-        status = main(argv)
-    except SystemExit as exc:  # argparse's own usage errors
-        status = exc.code
-    return status, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from tests.trainer.cli_support import call, one_line
 from trainer.cli import main
 from trainer.distill import (
     DistillConfig,
@@ -19,20 +20,6 @@ from trainer.distill import (
     summary_line,
 )
 from trainer.training import TrainConfig
-
-
-def one_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
-
-
-def call(argv: list[str], capsys) -> tuple[int, str]:
-    try:
-        status = main(argv)
-    except SystemExit as exc:
-        status = exc.code
-    return status, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

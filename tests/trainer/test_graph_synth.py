@@ -10,6 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from tests.trainer.cli_support import call_output as call
+from tests.trainer.cli_support import one_line
 from trainer.cli import main
 from trainer.graph.synth.pipeline import ARTEFACTS, STAGES, SynthConfig
 from trainer.graph.synth.regimes import majority_filter, merge_short, smooth
@@ -19,19 +21,6 @@ TINY = ["--env", ENV, "--steps", "1024", "--rollout-steps", "400", "--finetune-s
         "--distill-updates", "30", "--mask-episodes", "1", "--eval-episodes", "2"]
 
 
-def call(argv: list[str], capsys) -> tuple[int, str, str]:
-    try:
-        status = main(argv)
-    except SystemExit as exc:
-        status = exc.code
-    out = capsys.readouterr()
-    return status, out.out, out.err
-
-
-def one_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

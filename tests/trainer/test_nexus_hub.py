@@ -124,7 +124,7 @@ def test_a_port_in_use_fails_the_start_and_stops_the_other_nodes(tmp_path):
 
 def test_serve_through_the_hub_refuses_bad_options_and_an_unreachable_hub_in_one_line(
         tmp_path, capsys):
-    from tests.trainer.nexus_support import GRAPH
+    from tests.trainer.graph_helpers import GRAPH
     from trainer.nexus.hub import free_port, new_seed
 
     graph = tmp_path / "graph.toml"

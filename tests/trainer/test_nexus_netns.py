@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from tests.trainer.nexus_support import GRAPH, NEEDS_NATS, ROOT, make_hub
+from tests.trainer.graph_helpers import GRAPH
+from tests.trainer.nexus_support import NEEDS_NATS, ROOT, make_hub
 from trainer.serve.launcher import ServerProcess, serve_command
 
 pytestmark = NEEDS_NATS

@@ -13,8 +13,8 @@ import time
 from bridge import Data, Vector
 from bridge.nats_transport import connect_nats
 from tests.device.run_support import emulated_device_toml, start_device
+from tests.trainer.graph_helpers import GRAPH
 from tests.trainer.nexus_support import (
-    GRAPH,
     NEEDS_NATS,
     ROOT,
     Chord,

@@ -9,17 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from tests.trainer.cli_support import call
 from trainer.cli import main
 from trainer.privileged import PrivilegedCriticPolicy
 from trainer.training import TrainConfig, train
-
-
-def call(argv: list[str], capsys) -> tuple[int, str]:
-    try:
-        status = main(argv)
-    except SystemExit as exc:
-        status = exc.code
-    return status, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from bridge import Data, RemoteError, Vector, connect_tcp
+from tests.trainer.graph_helpers import GRAPH
 from trainer.serve.launcher import ServerProcess, ServerStartError, serve_command
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -28,19 +29,6 @@ announce_ready("tcp", sock.getsockname(), handler="test")
 sys.stdin.read()
 """
 
-GRAPH = """
-[graph]
-root = "m"
-max_depth = 1
-
-[units.m]
-entry = "tests.trainer.graph_helpers:first_successor"
-edges = ["r"]
-
-[units.r]
-entry = "tests.trainer.graph_helpers:act_parity"
-placement = "desktop"
-"""
 
 
 def test_the_ready_line_gives_the_address_and_stop_ends_the_process():

@@ -21,10 +21,10 @@ if not (shutil.which("Xvfb") and shutil.which("chromium") and shutil.which("chro
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
+from trainer.procs import alive  # noqa: E402
 from trainer.webhost.browser_env import BrowserEnv  # noqa: E402
 from trainer.webhost.host import WebHost  # noqa: E402
 from trainer.webhost.page import check_task  # noqa: E402
-from trainer.webhost.procs import alive  # noqa: E402
 from trainer.webhost.scripted import ScriptedPolicy, play_episode  # noqa: E402
 from trainer.webhost.xserver import XServer  # noqa: E402
 
@@ -53,9 +53,11 @@ def host():
 
 
 def test_browser_env_passes_the_env_checker_in_both_action_kinds(host):
+    # The checker steps twice from one seed and compares the rewards: MiniWoB++'s time-scaled
+    # reward differs with the milliseconds each episode took, so it checks the raw reward.
     for kwargs in ({"observation": "fovea", "action": "nudge", "text": True},
                    {"observation": "task", "action": "absolute", "text": True}):
-        env = BrowserEnv(host=host, **kwargs)
+        env = BrowserEnv(host=host, reward="raw", **kwargs)
         check_env(env, skip_render_check=True)
         env.close()
     assert host.browser is not None  # the shared host survives its envs
@@ -163,3 +165,8 @@ def test_webhost_run_refuses_an_unknown_task_in_one_line():
     assert proc.stderr.strip().splitlines() == [
         "pinfactory webhost run: error: task = 'click-tset': MiniWoB++ has no such task "
         "(130 tasks; near names: click-test, click-test-2, click-shape, click-tab)"]
+
+
+def test_an_unknown_reward_kind_is_refused_before_anything_starts():
+    with pytest.raises(ValueError, match=r"reward = 'fast': must be one of time, raw"):
+        BrowserEnv("click-test", reward="fast")

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.host.routing import Message, RouterClient
+from trainer.procs import die_with_parent
 
 
 class ServiceContext:
@@ -81,20 +82,6 @@ def load_entry(module_dir: str | Path, entry: str) -> Any:
     sys.path.insert(0, str(module_dir))
     module_name, _, attr = entry.partition(":")
     return getattr(importlib.import_module(module_name), attr)
-
-
-def die_with_parent() -> None:
-    """Ask Linux for SIGTERM when the host daemon dies, so a killed daemon orphans nothing
-    (best effort: a no-op elsewhere)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() == 1:  # the daemon died before we asked
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def main(argv: list[str] | None = None) -> int:

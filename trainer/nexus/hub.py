@@ -19,7 +19,6 @@ started it.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import shutil
@@ -41,11 +40,11 @@ from bridge.nats_transport import (
     serve_subject,
 )
 from device.schema import Bool, Int, List, Schema, Str, load, setting, table_of
+from trainer.procs import die_with_parent
 
 NATS_SERVER_PATHS = ("/usr/sbin/nats-server", "/usr/bin/nats-server")
 HUB_USER = "hub"
 """The hub's own user (allowed nothing); it keeps the user list non-empty."""
-PR_SET_PDEATHSIG = 1
 
 
 @dataclass
@@ -333,7 +332,7 @@ class Hub:
                     if self.wrap is not None:
                         argv = self.wrap(argv)
                     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
-                                            stdout=log, stderr=log, preexec_fn=_die_with_parent)
+                                            stdout=log, stderr=log, preexec_fn=die_with_parent)
                 finally:
                     log.close()
                 self._procs.append(proc)
@@ -415,14 +414,6 @@ class Hub:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-def _die_with_parent() -> None:
-    # Linux: the node gets SIGTERM when the process that started it dies, however it dies.
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
 
 
 def _get_json(url: str) -> dict[str, Any] | None:

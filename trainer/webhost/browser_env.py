@@ -25,7 +25,10 @@ of them (slots past the end type nothing).
 during the step), ``clicked`` (the element under the last press: tag, id, text, bbox in task
 pixels, or None), the cursor (screen and task pixels), MiniWoB's raw reward and reason, and
 ``restarted`` when the browser stopped answering and was restarted (the episode then ends,
-truncated). The reward is MiniWoB++'s own (time-scaled, in -1..1) when the task ends.
+truncated). The reward, when the task ends, is MiniWoB++'s own (``reward="time"``: scaled
+down with the wall-clock time the episode took, in -1..1, as MiniWoB++'s environment gives it)
+or the one without the time penalty (``reward="raw"``: -1 or 1, the same for the same seed and
+actions however fast the machine is).
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from trainer.webhost.typing import text_reports
 
 OBSERVATIONS = ("task", "fovea")
 ACTIONS = ("absolute", "nudge")
+REWARDS = ("time", "raw")
 FOVEA = 96
 FIXED_VOCAB = ("<Enter>",)
 SETTLE_TIMEOUT_S = 1.0
@@ -88,7 +92,9 @@ class BrowserEnv(gym.Env):
                  obs_size: tuple[int, int] | None = None, filter: str = "nearest",
                  nudge_step: int = 10, max_steps: int = 20, host: WebHost | None = None,
                  display: str | None = None, mode: str = "1280x720x24",
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, reward: str = "time") -> None:
+        if reward not in REWARDS:
+            raise ValueError(f"reward = {reward!r}: must be one of {', '.join(REWARDS)}")
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation = {observation!r}: must be one of "
                              f"{', '.join(OBSERVATIONS)}")
@@ -101,6 +107,7 @@ class BrowserEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode = {render_mode!r}: must be None or 'rgb_array'")
         self.filter = check_filter(filter)
+        self.reward_key = "reward" if reward == "time" else "raw_reward"
         self.observation_kind, self.action_kind = observation, action
         self.text, self.token_slots = text, token_slots
         self.max_steps, self.render_mode = max_steps, render_mode
@@ -356,7 +363,7 @@ class BrowserEnv(gym.Env):
         was_done = bool(self._state.get("done"))
         self._state = state
         done = bool(state.get("done"))
-        reward = float(state.get("reward") or 0.0) if done and not was_done else 0.0
+        reward = float(state.get(self.reward_key) or 0.0) if done and not was_done else 0.0
         clicked = state.get("last") if state.get("downs", 0) > downs and not navigated else None
         obs = self._grab()
         truncated = not done and self._steps >= self.max_steps

@@ -22,7 +22,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-from trainer.webhost.procs import kill_group, kill_pids, pids_with
+from trainer.procs import kill_group, kill_pids, pids_with
 from trainer.webhost.xserver import check_display
 
 CHROMIUM = "/usr/bin/chromium"

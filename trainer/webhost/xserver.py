@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from trainer.webhost.procs import alive, kill_group
+from trainer.procs import alive, kill_group
 
 MODE_RE = re.compile(r"^(\d+)x(\d+)(?:x(\d+))?$")
 DEPTHS = (16, 24)

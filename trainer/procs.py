@@ -1,9 +1,10 @@
-"""Starting and stopping the host's helper processes so that none is left behind.
+"""Child processes that are never left behind: process groups, markers, death with the parent.
 
 Each process is started in a session (and so a process group) of its own; stopping sends
 SIGTERM to the whole group, waits, then SIGKILL. Processes that left the group (Chromium's
 zygote and renderers can) are found by a marker string in their command line, such as a
-throwaway profile directory only they were given.
+throwaway profile directory only they were given. A child that must not outlive the process
+that started it calls `die_with_parent` (for example as ``preexec_fn``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def alive(pid: int) -> bool:
@@ -76,3 +79,16 @@ def kill_pids(pids: list[int], timeout_s: float = 3.0) -> None:
         pids = [p for p in pids if alive(p)]
         if not pids:
             return
+
+
+def die_with_parent() -> None:
+    """Ask Linux for SIGTERM when this process's parent dies, however it dies (best effort:
+    a no-op elsewhere); a parent already gone ends this process at once."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() == 1:  # the parent died before we asked
+        os.kill(os.getpid(), signal.SIGTERM)
