@@ -6,12 +6,15 @@ the host's display (cropped to the task area), the encoder on the GL executor fr
 `pinfactory export RUN` wrote, and the HID sink writing absolute-mouse reports (``mapping =
 "absolute"``, ``button = "click"``) to the host's gadget node. Each episode: BrowserEnv's reset
 for the seed (the page seeded, the pointer parked, the frame painted), then one `device run
---decisions 1`; the page's reward decides. BrowserEnv plays the same seeds with the same
-network in-process. Also: GL vs torch parity of the encoder on the episodes' frames, and a
-steady-state latency run (one `device run` of many decisions with ``--metrics``).
+--decisions 1` per decision until the page's episode is done, at most ``--decisions`` of them
+(the run's own count, 1 for one-click tasks; between two, the bench waits until the page saw
+the click's mouse-up and painted); the page's reward decides. BrowserEnv plays the same seeds
+with the same network in-process, as many clicks at most. Also: GL vs torch parity of the
+encoder on the episodes' first frames, and a steady-state latency run (one `device run` of
+many decisions with ``--metrics``).
 
     .venv/bin/python -m bench.webhost_device --run RUN [--task click-test] [--episodes 30]
-        [--latency-decisions 50]
+        [--decisions 0] [--latency-decisions 50]
 
 RUN is a student run (`python -m bench.webhost_distill --save RUN`).
 """
@@ -24,7 +27,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -38,32 +40,26 @@ from trainer.parity import compare, torch_encode
 from trainer.serve.heads import PolicyHead
 from trainer.serve.launcher import ServerProcess, serve_command
 from trainer.webhost.browser_env import BrowserEnv
-from trainer.webhost.deploy import device_config
+from trainer.webhost.deploy import device_config, device_run, play_device
 from trainer.webhost.host import WebHost
 
 CLI = [sys.executable, "-m", "trainer.cli"]
 
 
-def device_run(cfg: Path, decisions: int, metrics: Path | None = None) -> dict[str, Any]:
-    """`pinfactory device run` for ``decisions``; its final JSON summary."""
-    extra = ["--metrics", str(metrics)] if metrics else []
-    done = subprocess.run([*CLI, "device", "run", "--config", str(cfg), "--decisions",
-                           str(decisions), *extra], capture_output=True, text=True,
-                          timeout=120)
-    if done.returncode != 0:
-        raise RuntimeError(f"device run failed ({done.returncode}): {done.stderr[-1500:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def wait_done(env: BrowserEnv, timeout_s: float = 3.0) -> dict[str, Any]:
-    """The page's state once its episode is done (or ``timeout_s`` passed)."""
-    page = env.host.page
-    deadline = time.monotonic() + timeout_s
-    state = page.state()
-    while not state.get("done") and time.monotonic() < deadline:
-        time.sleep(0.02)
-        state = page.state()
-    return state
+def play_browser_env(env: BrowserEnv, net: Any, seed: int, decisions: int
+                     ) -> tuple[bool, np.ndarray]:
+    """One episode of ``net`` in BrowserEnv, at most ``decisions`` clicks; (won, first obs)."""
+    obs, _ = env.reset(seed=seed)
+    first, reward = obs, 0.0
+    for _ in range(decisions):
+        with torch.no_grad():
+            x = torch.from_numpy(obs[None]).permute(0, 3, 1, 2).float() / 255.0
+            xy = net(x).numpy()[0]
+        obs, reward, terminated, truncated, _ = env.step(np.array([xy[0], xy[1], 1.0],
+                                                                  np.float32))
+        if terminated or truncated:
+            break
+    return bool(reward > 0), first
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -79,6 +75,7 @@ def run_task(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     subprocess.run([*CLI, "export", str(run), "--profile", args.profile, "--out", str(bundle)],
                    check=True, timeout=120, capture_output=True)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
+    decisions = args.decisions or int(saved.get("decisions", 1))
     with WebHost(args.task) as host:
         env = BrowserEnv(args.task, host=host, obs_size=(net.spec.height, net.spec.width),
                          filter=head.preprocess.filter, action="absolute")
@@ -91,15 +88,12 @@ def run_task(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             env_wins, frames, screens = [], [], []
             source = open_capture("x11", display=host.display)
             for seed in seeds:
-                obs, _ = env.reset(seed=seed)
-                frames.append(obs)
+                won, first = play_browser_env(env, net, seed, decisions)
+                env_wins.append(won)
+                frames.append(first)
                 if len(screens) < args.parity_frames:
+                    env.reset(seed=seed)  # the first frame again, on the screen
                     screens.append(asyncio.run(source.next_frame()).pixels)
-                with torch.no_grad():
-                    x = torch.from_numpy(obs[None]).permute(0, 3, 1, 2).float() / 255.0
-                    xy = net(x).numpy()[0]
-                _, reward, *_ = env.step(np.array([xy[0], xy[1], 1.0], np.float32))
-                env_wins.append(bool(reward > 0))
             source.close()
             parity = gl_parity(net.encoder, bundle, np.stack(frames[:len(screens)]), screens)
             ready = host.ready()
@@ -108,16 +102,13 @@ def run_task(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 cfg = work / "device.toml"
                 cfg.write_text(device_config(ready, bundle, server.port, executor="gl",
                                              deadline_ms=args.deadline_ms))
-                dev_wins, latency, wall = [], [], []
+                dev_wins, latency, wall, clicks = [], [], [], []
                 for seed in seeds:
-                    env.reset(seed=seed)  # the page seeded as BrowserEnv seeds it
-                    t0 = time.perf_counter()
-                    summary = device_run(cfg, 1)
-                    wall.append(time.perf_counter() - t0)
-                    state = wait_done(env)
-                    dev_wins.append(bool(state.get("done") and (state.get("reward") or 0) > 0))
-                    if summary.get("latency_ms_p50") is not None:
-                        latency.append(summary["latency_ms_p50"])
+                    won, lat, secs = play_device(env, cfg, seed, decisions)
+                    dev_wins.append(won)
+                    latency += lat
+                    wall += secs
+                    clicks.append(len(secs))
                 env.reset(seed=seeds[0])
                 metrics = work / "metrics.jsonl"
                 steady = device_run(cfg, args.latency_decisions, metrics)
@@ -127,11 +118,14 @@ def run_task(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             env.close()
     first_seed_ep = int(seeding.np_random(seeds[0])[0].integers(0, 2**31 - 1))
     return {
-        "task": args.task, "episodes": args.episodes, "seeds": [seeds[0], seeds[-1]],
+        "task": args.task, "episodes": args.episodes, "decisions_at_most": decisions,
+        "device_decisions_per_episode_mean": round(float(np.mean(clicks)), 2),
+        "seeds": [seeds[0], seeds[-1]],
         "page_seed_of_first": first_seed_ep,
         "browser_env_success": float(np.mean(env_wins)),
         "device_success": float(np.mean(dev_wins)),
         "device_decision_latency_ms": {"p50": pct(latency, 50), "p95": pct(latency, 95),
+                                       "runs": len(latency),
                                        "source": "device run summary, 1 decision per run"},
         "device_run_wall_s_median": round(float(np.median(wall)), 2),
         "steady_latency_ms": {"p50": steady.get("latency_ms_p50"),
@@ -142,6 +136,8 @@ def run_task(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                               "metrics_records": len(records)},
         "parity": parity, "executor": "gl", "profile": args.profile,
         "agree": int(sum(a == b for a, b in zip(env_wins, dev_wins, strict=True))),
+        "browser_env_failed_seeds": [s for s, w in zip(seeds, env_wins, strict=True) if not w],
+        "device_failed_seeds": [s for s, w in zip(seeds, dev_wins, strict=True) if not w],
     }
 
 
@@ -170,12 +166,40 @@ def gl_parity(encoder: Any, bundle: Path, frames: np.ndarray,
     return out
 
 
+def write_summary() -> Path:
+    """``webhost_device.md``: one row per task from every ``webhost_device_<task>.json`` this
+    bench wrote (those with ``decisions_at_most``), BrowserEnv beside the device."""
+    rows = []
+    for path in sorted(RESULTS.glob("webhost_device_*.json")):
+        r = json.loads(path.read_text())
+        if "decisions_at_most" not in r:
+            continue
+        lat, steady, par = (r["device_decision_latency_ms"], r["steady_latency_ms"],
+                            r["parity"])
+        rows.append([r["task"], r["decisions_at_most"], r["episodes"],
+                     f"{r['browser_env_success']:.0%}", f"{r['device_success']:.0%}",
+                     f"{r['agree']}/{r['episodes']}", f"{lat['p50']} / {lat['p95']}",
+                     f"{steady['p50']:.1f} / {steady['p95']:.1f}",
+                     "; ".join(f"{par[k]['exact_fraction'] * 100:.3f}% / "
+                               f"{par[k]['max_difference']}" for k in ("observations",
+                                                                      "screens"))])
+    md = table(["task", "decisions at most", "episodes", "BrowserEnv success",
+                "device success", "same outcome", "decision ms p50 / p95 (1-decision runs)",
+                "decision ms p50 / p95 (50-decision run)",
+                "GL vs torch exact / max diff (observations; x11 screens)"], rows)
+    out = RESULTS / "webhost_device.md"
+    out.write_text(md + "\n")
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", required=True, help="the student run (webhost_distill --save)")
     p.add_argument("--task", default="click-test")
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--first-seed", type=int, default=10_000)
+    p.add_argument("--decisions", type=int, default=0,
+                   help="decisions per episode at most (0: the run's own, else 1)")
     p.add_argument("--latency-decisions", type=int, default=50)
     p.add_argument("--parity-frames", type=int, default=20)
     p.add_argument("--deadline-ms", type=float, default=2000.0)
@@ -198,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     name = f"webhost_device_{args.task}"
     (RESULTS / f"{name}.md").write_text(md + "\n")
     print(f"wrote {write_result(name, {'config': vars(args), **result})}")
+    print(f"wrote {write_summary()}")
 
 
 if __name__ == "__main__":

@@ -3,8 +3,8 @@
 The teacher for pixel policies. It reads element positions through Selenium (the privileged
 view a pixel policy does not have) and answers with an action of the environment's own
 action space, which the environment turns into HID reports like any other. Tasks it knows:
-click-test, click-test-2, click-button, click-dialog, focus-text, enter-text, and any task
-whose instruction quotes the text of the element to click.
+click-test, click-test-2, click-button, click-dialog, focus-text, click-collapsible(-nodelay),
+enter-text, login-user, and any task whose instruction quotes the text of the element to click.
 
 It also plays MiniWoB++'s own environment (Selenium actions) for the side-by-side bench,
 through :func:`miniwob_plan`, so both run the same plan.
@@ -33,8 +33,13 @@ def plan(task: str, utterance: str) -> list[tuple[str, str]]:
         return [("click", "button.ui-button")]
     if task == "focus-text":
         return [("click", "#tt")]
+    if task in ("click-collapsible", "click-collapsible-nodelay"):
+        return [("click", "#area h3"), ("click", "#subbtn")]
     if task == "enter-text" and quoted:
         return [("click", "#tt"), ("type", quoted[0]), ("click", "#subbtn")]
+    if task == "login-user" and len(quoted) >= 2:
+        return [("click", "#username"), ("type", quoted[0]), ("click", "#password"),
+                ("type", quoted[1]), ("click", "#subbtn")]
     if quoted:
         return [("click", f"text={quoted[0]}")]
     return [("click", "button")]

@@ -2,7 +2,8 @@
 
 The student is a MiniConv encoder (the device part) and a spatial-softmax head (the server
 part: a 1x1 projection of the K x H' x W' map to one logit per cell, a softmax over the cells,
-and the expected cell position, x and y in -1..1 over the task area). Saved as an SB3 PPO
+and the expected cell position, x and y in -1..1 over the task area; or several such points
+weighed by a gate over the whole map). Saved as an SB3 PPO
 model whose features extractor is :class:`PointerExtractor` (a :class:`MiniConvExtractor`
 with this head) and whose action layer is the affine map from task-area coordinates to the
 whole screen's, with the click value fixed at 1: the server's deterministic action is then
@@ -25,48 +26,78 @@ from trainer.miniconv import MiniConvEncoder
 
 
 class SpatialSoftmaxHead(nn.Module):
-    """(B, K, H', W') stored values (float in [0, 1], or the uint8 map) -> (B, 2) x, y."""
+    """(B, K, H', W') stored values (float in [0, 1], or the uint8 map) -> (B, 2) x, y.
 
-    def __init__(self, feature_shape: tuple[int, int, int], sharpness: float = 10.0) -> None:
+    A 1x1 projection to one logit per cell, a softmax over the cells, the expected cell
+    position. With ``modes`` M > 1 there are M such logit maps, each giving a point, and a
+    gate (a linear layer over the whole map, softmax over the M) that weighs them: the cells'
+    logits see only their receptive field, the gate the whole page, so a page whose state
+    decides what to click (expanded or not) can point at one of several visible things."""
+
+    def __init__(self, feature_shape: tuple[int, int, int], sharpness: float = 10.0,
+                 modes: int = 1) -> None:
         super().__init__()
+        if not 1 <= modes <= 8:
+            raise ValueError(f"modes = {modes}: out of range 1..8")
         k, h, w = feature_shape
         self.feature_shape = tuple(feature_shape)
-        self.logit = nn.Conv2d(k, 1, 1)
+        self.modes = modes
+        self.logit = nn.Conv2d(k, modes, 1)
+        self.gate = nn.Linear(k * h * w, modes) if modes > 1 else None
         self.sharpness = sharpness
         gy, gx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w),
                                 indexing="ij")
         self.register_buffer("gx", gx.flatten())
         self.register_buffer("gy", gy.flatten())
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
+    def parts(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The modes' points (B, M, 2) and the gate's weights (B, M)."""
         if features.dtype == torch.uint8:
             features = features.float() / 255.0
-        p = torch.softmax(self.logit(features).flatten(1) * self.sharpness, dim=1)
-        return torch.stack([(p * self.gx).sum(1), (p * self.gy).sum(1)], 1)
+        p = torch.softmax(self.logit(features).flatten(2) * self.sharpness, dim=2)
+        points = torch.stack([(p * self.gx).sum(2), (p * self.gy).sum(2)], 2)
+        if self.gate is None:
+            return points, torch.ones(points.shape[:2], dtype=points.dtype)
+        return points, torch.softmax(self.gate(features.flatten(1)), dim=1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        points, gate = self.parts(features)
+        return (gate.unsqueeze(2) * points).sum(1)
 
 
 class PointerExtractor(MiniConvExtractor):
     """MiniConv encoder + :class:`SpatialSoftmaxHead` (``features_dim`` is 2: x, y)."""
 
     def __init__(self, observation_space: gym.spaces.Box, preset: str = "miniconv-4",
-                 spec: Any = None, features_dim: int = 2, sharpness: float = 10.0) -> None:
+                 spec: Any = None, features_dim: int = 2, sharpness: float = 10.0,
+                 modes: int = 1) -> None:
         super().__init__(observation_space, preset, spec, features_dim=2)
-        self.head = SpatialSoftmaxHead(self.spec.output_shape, sharpness)
+        self.head = SpatialSoftmaxHead(self.spec.output_shape, sharpness, modes)
+
+
+def folded(weight: torch.Tensor, bias: torch.Tensor, rgb: torch.Tensor | None
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first conv's (weight, bias) on the raw frame ``x`` that equal ``(weight, bias)`` on
+    the inverted frame ``1 - x``: w' = -w, b' = b + the sum of w over the RGB channels ``rgb``
+    (all of them if None). Differentiable (a student may train through it).
+
+    Exact everywhere, padding included, when the inverted frame is taken to be padded with
+    ones: the device pads the raw frame with zeros, and 1 - 0 = 1. A layer trained on
+    ``1 - x`` padded with zeros instead (torch's own padding) differs from its fold on the
+    map's padded rows and columns."""
+    w = weight if rgb is None else weight.index_select(1, rgb)
+    return -weight, bias + w.sum(dim=(1, 2, 3))
 
 
 def fold_inversion(encoder: MiniConvEncoder) -> None:
-    """Make the first conv of ``x`` what it was of ``1 - x``: w' = -w, b' = b + sum(w).
-
-    Exact away from the zero padding only ('same' padding pads x, not 1 - x, with zeros): the
-    map's last row and column change, so a folded trained encoder wants a short fine-tune on
-    the raw frame (as `bench.webhost_distill` does) before it is saved."""
-    first = encoder.layers[0]
-    conv = first.conv
-    rgb = first.input_channels  # the frame's channels; the zero alpha ones add nothing
+    """Make ``encoder``'s first conv read the raw frame ``x`` as it read ``1 - x`` (padded with
+    ones, see :func:`folded`), in place: on mostly white pages a fresh layer then starts inside
+    its [0, 1] store range."""
+    conv = encoder.layers[0].conv
     with torch.no_grad():
-        w = conv.weight if rgb is None else conv.weight.index_select(1, rgb)
-        conv.bias += w.sum(dim=(1, 2, 3))
-        conv.weight.neg_()
+        w, b = folded(conv.weight, conv.bias, encoder.layers[0].input_channels)
+        conv.weight.copy_(w)
+        conv.bias.copy_(b)
 
 
 def task_to_screen(origin: tuple[int, int], screen: tuple[int, int],
@@ -114,7 +145,8 @@ def save_student_run(encoder: MiniConvEncoder, head: SpatialSoftmaxHead, out: st
                 device="cpu", policy_kwargs=dict(
                     features_extractor_class=PointerExtractor,
                     features_extractor_kwargs=dict(spec=spec.to_dict(),
-                                                   sharpness=head.sharpness),
+                                                   sharpness=head.sharpness,
+                                                   modes=head.modes),
                     net_arch=dict(pi=[], vf=[])))
     extractor = model.policy.features_extractor
     extractor.encoder.load_state_dict(encoder.state_dict())
