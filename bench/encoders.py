@@ -117,6 +117,7 @@ class Variant:
     encoder: str
     module: ModuleType | None = None
     direct_render: bool = True  # pixel CartPole drawn directly (False: render() then resize)
+    channels_last: bool = False  # the extractor's weights channels-last (input stays NCHW)
 
     @property
     def before(self) -> bool:
@@ -167,6 +168,12 @@ def speed_variants(before: ModuleType | None) -> list[Variant]:
     return out
 
 
+def channels_last_baseline() -> Variant:
+    """SB3's NatureCNN with channels-last weights (same NCHW float input): the baseline given
+    the memory-layout tuning MiniConv gets, for the update comparison."""
+    return Variant("nature-cnn (channels-last)", "nature-cnn", channels_last=True)
+
+
 def render_variant() -> Variant:
     """The current miniconv-4 on the general render path: the encoder's share of the PPO gain."""
     return Variant("miniconv-4 (render())", "miniconv-4", direct_render=False)
@@ -181,12 +188,15 @@ def features_extractor(v: Variant, features_dim: int = 256) -> torch.nn.Module:
     space = gym.spaces.Box(0, 255, (9, 84, 84), np.uint8)
     kw = policy_kwargs_for(v.encoder, features_dim)
     with encoder_module(v.module):
-        return kw["features_extractor_class"](space, **kw["features_extractor_kwargs"])
+        net = kw["features_extractor_class"](space, **kw["features_extractor_kwargs"])
+    return net.to(memory_format=torch.channels_last) if v.channels_last else net
 
 
 def update_times(variants: list[Variant], batch: int, repeats: int, warmup: int = 3,
                  seed: int = 0) -> dict[str, dict[str, float]]:
-    """Median forward+backward wall and CPU ms per sample, the variants taken in turn."""
+    """Median forward+backward wall and CPU ms per sample, the variants taken in turn: each
+    gets the same (batch, 9, 84, 84) float input in [0, 1] (what SB3's image normalisation
+    hands a features extractor), on the same torch thread count, and no optimizer step."""
     torch.manual_seed(seed)
     nets = {v.label: features_extractor(v) for v in variants}
     x = torch.rand(batch, 9, 84, 84)
@@ -259,8 +269,9 @@ def speed(args: argparse.Namespace) -> dict:
     variants = speed_variants(before)
     result: dict = {"torch_threads": args.threads, "before_commit": BEFORE_COMMIT,
                     "update": {}, "ppo": {}}
+    update_variants = [*variants, channels_last_baseline()]
     for batch, repeats in ((64, args.repeats), (256, max(5, args.repeats // 3))):
-        result["update"][str(batch)] = update_times(variants, batch, repeats)
+        result["update"][str(batch)] = update_times(update_variants, batch, repeats)
     result["env_steps_per_second"] = env_steps_per_second(args.env_steps, args.ppo_rounds)
     ppo_variants = [*variants, render_variant()]
     runs = ppo_steps_per_second(ppo_variants, args.ppo_steps, args.ppo_rounds, args.seed)
@@ -281,6 +292,8 @@ def _speed_ratios(result: dict, with_before: bool) -> dict[str, float]:
             key = f"{clock}_ms_per_sample"
             r[f"nature_over_miniconv4_update_b{batch}_{clock}"] = (
                 rows["nature-cnn"][key] / rows["miniconv-4"][key])
+            r[f"nature_channels_last_over_miniconv4_update_b{batch}_{clock}"] = (
+                rows[channels_last_baseline().label][key] / rows["miniconv-4"][key])
             if with_before:
                 r[f"before_over_now_miniconv4_update_b{batch}_{clock}"] = (
                     rows["miniconv-4 (before)"][key] / rows["miniconv-4"][key])
@@ -306,7 +319,8 @@ def _print_speed(result: dict, variants: list[Variant]) -> None:
                   f"{up['64'][v.label]['cpu_ms_per_sample']:.3f}",
                   f"{up['256'][v.label]['wall_ms_per_sample']:.3f} / "
                   f"{up['256'][v.label]['cpu_ms_per_sample']:.3f}",
-                  ppo[v.label]["steps_per_second"]] for v in variants]))
+                  ppo[v.label]["steps_per_second"] if v.label in ppo else "-"]
+                 for v in [*variants, channels_last_baseline()]]))
     render = render_variant().label
     print(f"PPO with the current miniconv-4 on render(): {ppo[render]['steps_per_second']:.1f} "
           "steps/s")
@@ -325,10 +339,12 @@ def _plot_speed(result: dict, variants: list[Variant]) -> None:
 
     labels = [v.label for v in variants]
     colours = ["tab:gray" if v.before else "tab:blue" for v in variants]
+    update_labels = [*labels, channels_last_baseline().label]
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
     for ax, batch in zip(axes[:2], ("64", "256"), strict=True):
-        ax.bar(labels, [result["update"][batch][k]["wall_ms_per_sample"] for k in labels],
-               color=colours)
+        ax.bar(update_labels,
+               [result["update"][batch][k]["wall_ms_per_sample"] for k in update_labels],
+               color=[*colours, "tab:olive"])
         ax.set_title(f"forward+backward, batch {batch}, 1 thread")
         ax.set_ylabel("ms per sample (median)")
     ppo_labels = [*labels, render_variant().label]

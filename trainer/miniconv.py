@@ -7,8 +7,11 @@ float summation order. The layer semantics are defined once in `shaders.spec`.
 Training speed, with the same function: the zero alpha channel each RGB frame is padded with
 on the device is never materialised (the first conv reads only the weight columns of the RGB
 channels, which is all a zero channel contributes); the observation is padded, made
-channels-last and (if uint8) converted in one copy; later layers pad inside the convolution;
-the storage step is one autograd function.
+channels-last and (if uint8) converted in one copy (numpy's, where no gradient flows to it);
+with 8 output channels that conv computes two output columns per pass (`wide_conv2d`); the
+storage step is one autograd function, which also writes the zero border the next conv's
+one-sided 'same' padding needs (the rest of that padding is symmetric and done inside the
+convolution), so no conv pads by a copy or by a widened kernel.
 """
 
 from __future__ import annotations
@@ -38,14 +41,42 @@ def _round_stored_(zc: torch.Tensor) -> torch.Tensor:
     return zc.mul_(255.0).add_(0.5).floor_().div_(255.0)
 
 
+def _bordered(z: torch.Tensor, border: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A new (B, C, H + bottom, W + right) tensor in `z`'s memory format whose extra rows and
+    columns are zero, and the (B, C, H, W) view of it the values go to."""
+    right, bottom = border
+    b, c, h, w = z.shape
+    fmt = (torch.channels_last if not z.is_contiguous()
+           and z.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format)
+    out = torch.empty((b, c, h + bottom, w + right), dtype=z.dtype, device=z.device,
+                      memory_format=fmt)
+    if bottom:
+        out[:, :, h:].zero_()
+    if right:
+        out[:, :, :h, w:].zero_()
+    return out, out[:, :, :h, :w]
+
+
+def _clamped(z: torch.Tensor, border: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """clamp(z, 0, 1) into a new tensor with `border` (see `_bordered`): (whole, values)."""
+    if not any(border):
+        zc = torch.clamp(z, 0.0, 1.0)
+        return zc, zc
+    out, inner = _bordered(z, border)
+    torch.clamp(z, 0.0, 1.0, out=inner)
+    return out, inner
+
+
 class _StoreRGBA8(torch.autograd.Function):
-    """Forward: store ``offset + scale * y`` as RGBA8. Backward: the gradient of the clamp
-    (passed where ``0 <= z <= 1``, zero elsewhere and for NaN), times ``scale``."""
+    """Forward: store ``offset + scale * y`` as RGBA8 (with a zero `border`). Backward: the
+    gradient of the clamp (passed where ``0 <= z <= 1``, zero elsewhere and for NaN), times
+    ``scale``; the border's gradient is dropped."""
 
     @staticmethod
-    def forward(ctx: Any, y: torch.Tensor, scale: float, offset: float) -> torch.Tensor:
+    def forward(ctx: Any, y: torch.Tensor, scale: float, offset: float,
+                border: tuple[int, int]) -> torch.Tensor:
         z = _affine(y, scale, offset)
-        zc = torch.clamp(z, 0.0, 1.0)
+        out, zc = _clamped(z, border)
         # 1.0 exactly where the clamp passes its gradient, else 0.0: a float mask makes the
         # backward one vectorised multiply (a boolean `where` costs several times more); for
         # finite incoming gradients the result equals the clamp's own.
@@ -53,21 +84,52 @@ class _StoreRGBA8(torch.autograd.Function):
         torch.eq(zc, z, out=inside)
         ctx.save_for_backward(inside)
         ctx.scale = scale
-        return _round_stored_(zc)
+        _round_stored_(zc)
+        return out
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
         (inside,) = ctx.saved_tensors
+        if grad.shape != inside.shape:  # drop the border
+            grad = grad[:, :, :inside.shape[2], :inside.shape[3]]
         grad = grad * inside
-        return (grad * ctx.scale if ctx.scale != 1.0 else grad), None, None
+        return (grad * ctx.scale if ctx.scale != 1.0 else grad), None, None, None
 
 
-def store_rgba8(y: torch.Tensor, scale: float = 1.0, offset: float = 0.0) -> torch.Tensor:
+def store_rgba8(y: torch.Tensor, scale: float = 1.0, offset: float = 0.0,
+                border: tuple[int, int] = (0, 0)) -> torch.Tensor:
     """Store ``z = offset + scale * y`` as an RGBA8 texture would: clamp to [0, 1], round to
-    k/255; straight-through gradient (that of the clamp) back to ``y``."""
+    k/255; straight-through gradient (that of the clamp) back to ``y``.
+
+    ``border = (right, bottom)`` appends that many zero columns and rows to the (B, C, H, W)
+    result (the one-sided part of the next conv's 'same' padding).
+    """
+    if y.dim() != 4 and any(border):
+        raise ValueError(f"border = {border}: needs a (B, C, H, W) input, got {tuple(y.shape)}")
     if torch.is_grad_enabled() and y.requires_grad:
-        return _StoreRGBA8.apply(y, scale, offset)
-    return _round_stored_(torch.clamp(_affine(y, scale, offset), 0.0, 1.0))
+        return _StoreRGBA8.apply(y, scale, offset, border)
+    # Without a graph the border is a padded copy: rounding in place inside the bordered
+    # tensor, as the autograd function does, makes torch.compile fail on the no-grad graph.
+    stored = _round_stored_(torch.clamp(_affine(y, scale, offset), 0.0, 1.0))
+    return F.pad(stored, (0, border[0], 0, border[1])) if any(border) else stored
+
+
+def wide_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: int,
+                phases: int) -> torch.Tensor:
+    """``conv2d(x, weight, bias, stride)`` (no padding) computed as one conv with `phases` times
+    the output channels: channel group ``p`` of its column ``j`` is output column
+    ``phases * j + p``, whose kernel is the weight shifted right by ``p * stride`` columns
+    (zeros elsewhere). Few output channels fill part of a vector register; the wider conv
+    fills it. On a channels-last input the result is a free view of the wider conv's output,
+    and autograd folds the gradient back onto `weight` and `bias`."""
+    s = stride
+    out_width = (x.shape[3] - weight.shape[3]) // s + 1
+    if out_width % phases:
+        raise ValueError(f"phases = {phases}: must divide the output width {out_width}")
+    wide_w = torch.cat([F.pad(weight, (p * s, (phases - 1 - p) * s)) for p in range(phases)])
+    y = F.conv2d(x, wide_w, bias.repeat(phases), (s, phases * s))
+    b, _, oh, ow = y.shape
+    return y.permute(0, 2, 3, 1).reshape(b, oh, ow * phases, weight.shape[0]).permute(0, 3, 1, 2)
 
 
 def padded_channels_last(x: torch.Tensor, padding: tuple[int, int, int, int],
@@ -88,10 +150,26 @@ def padded_channels_last(x: torch.Tensor, padding: tuple[int, int, int, int],
             region.zero_()
     buf = nhwc.permute(0, 3, 1, 2)
     inner = buf[:, :, top:top + h, left:left + w]
-    inner.copy_(x)
+    if _numpy_copyable(x, out_dtype):
+        # numpy's strided copy does this transpose in under half the time of torch's copy_
+        # (same values: an exact copy, or the same C conversion to float).
+        np.copyto(nhwc.numpy()[:, top:top + h, left:left + w], x.numpy().transpose(0, 2, 3, 1),
+                  casting="same_kind")
+    else:
+        inner.copy_(x)
     if x.dtype == torch.uint8 and out_dtype != torch.uint8:
         inner.div_(255.0)
     return buf
+
+
+_NUMPY_COPY_DTYPES = (torch.uint8, torch.float32, torch.float64)
+
+
+def _numpy_copyable(x: torch.Tensor, out_dtype: torch.dtype) -> bool:
+    """Whether `padded_channels_last` may copy through numpy: CPU, no autograd, plain dtypes,
+    not while `torch.compile` traces (it gets torch's copy to compile)."""
+    return (x.device.type == "cpu" and not x.requires_grad and x.dtype in _NUMPY_COPY_DTYPES
+            and out_dtype in _NUMPY_COPY_DTYPES[1:] and not torch.compiler.is_compiling())
 
 
 def preprocess_frames(frames: torch.Tensor, out_height: int, out_width: int,
@@ -114,70 +192,92 @@ def rgb_channels(frame_stack: int) -> list[int]:
     return [CHANNELS_PER_TEXTURE * f + c for f in range(frame_stack) for c in range(3)]
 
 
+def same_padding(layer: ConvLayer, in_height: int, in_width: int) -> tuple[int, int, int, int]:
+    """The zero padding (left, right, top, bottom) the spec gives a conv on an H x W input;
+    'same' puts any odd pixel after (right >= left, bottom >= top)."""
+    k, s = layer.kernel, layer.stride
+    oh, ow = layer.output_size(in_height), layer.output_size(in_width)
+    top, left = layer.pad_before(in_height), layer.pad_before(in_width)
+    bottom = max((oh - 1) * s + k - in_height - top, 0)
+    right = max((ow - 1) * s + k - in_width - left, 0)
+    return left, right, top, bottom
+
+
+def one_sided_border(layer: ConvLayer, in_height: int, in_width: int) -> tuple[int, int]:
+    """(right - left, bottom - top) of `same_padding`: the zero columns and rows the layer
+    before a conv appends to its output, so the conv itself pads symmetrically."""
+    left, right, top, bottom = same_padding(layer, in_height, in_width)
+    return right - left, bottom - top
+
+
 class MiniConvConv(nn.Module):
     """One conv layer of a spec, with the device's padding, activation and RGBA8 storage.
 
     The weight keeps the device's shape (out, in, k, k). With ``input_channels`` the layer
-    reads only those input channels (the others are the zero alpha channels of the frames,
-    whose products are zero) and its input has just those channels.
+    reads the observation and only those of its channels (the others are the zero alpha
+    channels of the frames, whose products are zero). Otherwise its input already carries
+    the one-sided part of its padding (`one_sided_border`). ``border`` is the zero border its
+    own output gets for the conv after it.
     """
 
     def __init__(self, layer: ConvLayer, in_channels: int, in_height: int, in_width: int,
-                 input_channels: list[int] | None = None) -> None:
+                 input_channels: list[int] | None = None,
+                 border: tuple[int, int] = (0, 0)) -> None:
         super().__init__()
         self.layer = layer
         self.conv = nn.Conv2d(in_channels, layer.out_channels, layer.kernel, layer.stride)
         # He init keeps activations spread over the 255 storage levels instead of the first few.
         nn.init.kaiming_normal_(self.conv.weight, nonlinearity="relu")
         nn.init.zeros_(self.conv.bias)
-        k, s = layer.kernel, layer.stride
-        oh, ow = layer.output_size(in_height), layer.output_size(in_width)
-        top, left = layer.pad_before(in_height), layer.pad_before(in_width)
-        bottom = max((oh - 1) * s + k - in_height - top, 0)
-        right = max((ow - 1) * s + k - in_width - left, 0)
-        self.padding = (left, right, top, bottom)
+        self.padding = same_padding(layer, in_height, in_width)
+        self.border = border
+        # 8 output channels fill half an AVX-512 register (oneDNN's kernels on the build
+        # machine): the first conv, the costly one on the full-size input, computes two
+        # output columns per pass where it can (about 15% off its forward there).
+        ow = layer.output_size(in_width)
+        self.phases = 2 if layer.out_channels == 8 and ow % 2 == 0 else 1
         self.offset = 0.5 if layer.activation == "clamp" else 0.0
-        # The first conv reads the observation: one copy pads it and makes it channels-last
-        # (and float). Later convs read channels-last activations and pad inside the
-        # convolution, symmetrically by (bottom, right); where 'same' padding is one-sided
-        # (right = left + 1) the kernel gets a leading zero column (row for bottom / top),
-        # which moves its window back to where the spec has it.
-        self.kernel_lead = (right - left, bottom - top)
         index = None if input_channels is None else torch.tensor(input_channels)
         self.register_buffer("input_channels", index, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         weight = self.conv.weight
         if self.input_channels is not None:
+            # The observation: one copy pads it and makes it channels-last (and float).
             weight = weight.index_select(1, self.input_channels)
             x = padded_channels_last(x, self.padding, weight.dtype)
+            if self.phases > 1:
+                y = wide_conv2d(x, weight, self.conv.bias, self.layer.stride, self.phases)
+                return store_rgba8(y, self.layer.scale, self.offset, self.border)
             pad = (0, 0)
         else:
-            if any(self.kernel_lead):
-                weight = F.pad(weight, (self.kernel_lead[0], 0, self.kernel_lead[1], 0))
-            pad = (self.padding[3], self.padding[1])
+            pad = (self.padding[2], self.padding[0])  # (top, left); the rest is in x
         y = F.conv2d(x, weight, self.conv.bias, self.layer.stride, pad)
-        return store_rgba8(y, self.layer.scale, self.offset)
+        return store_rgba8(y, self.layer.scale, self.offset, self.border)
 
 
 class MiniConvPool(nn.Module):
-    """Max or integer-rounded average pooling on stored values."""
+    """Max or integer-rounded average pooling on stored values (with a zero ``border`` for
+    the conv after it, as `MiniConvConv`)."""
 
-    def __init__(self, layer: PoolLayer) -> None:
+    def __init__(self, layer: PoolLayer, border: tuple[int, int] = (0, 0)) -> None:
         super().__init__()
         self.layer = layer
+        self.border = border
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not x.is_floating_point():  # a pool before any conv reads the input bytes
             x = padded_channels_last(x, (0, 0, 0, 0), torch.float32)
         k = self.layer.kernel
         if self.layer.mode == "max":
-            return F.max_pool2d(x, k)
-        n = k * k
-        mean = F.avg_pool2d(x, k)
-        total = F.avg_pool2d(torch.round(x * 255.0), k) * n  # exact integer byte sums
-        q = torch.floor((total + n // 2) / n) / 255.0
-        return mean + (q - mean).detach()
+            out = F.max_pool2d(x, k)
+        else:
+            n = k * k
+            mean = F.avg_pool2d(x, k)
+            total = F.avg_pool2d(torch.round(x * 255.0), k) * n  # exact integer byte sums
+            q = torch.floor((total + n // 2) / n) / 255.0
+            out = mean + (q - mean).detach()
+        return F.pad(out, (0, self.border[0], 0, self.border[1])) if any(self.border) else out
 
 
 class MiniConvEncoder(nn.Module):
@@ -194,12 +294,19 @@ class MiniConvEncoder(nn.Module):
         self.spec = spec
         blocks: list[nn.Module] = []
         rgb: list[int] | None = rgb_channels(spec.frame_stack)  # until the first conv
-        for g in spec.geometry():
+        geometry = spec.geometry()
+        for g, after in zip(geometry, [*geometry[1:], None], strict=True):
+            border = (0, 0)
+            # The first conv pads the observation itself (in its channels-last copy).
+            first_conv_after = rgb is not None and not isinstance(g.layer, ConvLayer)
+            if isinstance(after.layer if after else None, ConvLayer) and not first_conv_after:
+                border = one_sided_border(after.layer, after.in_height, after.in_width)
             if isinstance(g.layer, ConvLayer):
-                blocks.append(MiniConvConv(g.layer, g.in_channels, g.in_height, g.in_width, rgb))
+                blocks.append(MiniConvConv(g.layer, g.in_channels, g.in_height, g.in_width, rgb,
+                                           border))
                 rgb = None
             else:
-                blocks.append(MiniConvPool(g.layer))
+                blocks.append(MiniConvPool(g.layer, border))
         self.layers = nn.ModuleList(blocks)
 
     @property

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from shaders.spec import PRESETS, ConvLayer, EncoderSpec, PoolLayer
 from tests.strategies import random_spec
-from trainer.miniconv import MiniConvEncoder, store_rgba8
+from trainer.miniconv import MiniConvEncoder, padded_channels_last, store_rgba8, wide_conv2d
 
 
 def plain_store(z: torch.Tensor) -> torch.Tensor:
@@ -120,3 +120,77 @@ def test_alpha_weight_columns_get_zero_gradient_and_keep_their_values():
     enc(torch.rand(2, 9, 84, 84)).sum().backward()
     grad = enc.layers[0].conv.weight.grad
     assert torch.all(grad[:, 3::4] == 0) and grad[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]].abs().sum() > 0
+
+
+@pytest.mark.parametrize(("stride", "phases", "width"), [(2, 2, 17), (1, 2, 12), (2, 4, 25)])
+def test_wide_conv_is_the_plain_conv_in_values_and_gradients(stride, phases, width):
+    gen = torch.Generator().manual_seed(stride * 10 + phases)
+    x = torch.rand(3, 5, 9, width, dtype=torch.float64, generator=gen)
+    x = x.contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(8, 5, 3, 3, dtype=torch.float64, generator=gen)
+    bias = torch.randn(8, dtype=torch.float64, generator=gen)
+    ours_in = [t.clone().requires_grad_() for t in (x, weight, bias)]
+    plain_in = [t.clone().requires_grad_() for t in (x, weight, bias)]
+    plain = F.conv2d(*plain_in, stride)
+    assert plain.shape[-1] % phases == 0  # the sizes above give whole groups of columns
+    ours = wide_conv2d(*ours_in, stride, phases)
+    torch.testing.assert_close(ours, plain, rtol=1e-12, atol=1e-12)
+    upstream = torch.randn(plain.shape, dtype=torch.float64, generator=gen)
+    ours.backward(upstream)
+    plain.backward(upstream)
+    for a, b in zip(ours_in, plain_in, strict=True):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-10)
+
+
+def test_stored_border_is_zero_and_passes_no_gradient():
+    y = torch.randn(2, 4, 5, 6, generator=torch.Generator().manual_seed(4)).requires_grad_()
+    out = store_rgba8(y, 1.0, 0.5, border=(1, 2))
+    assert out.shape == (2, 4, 7, 7)
+    assert torch.equal(out[:, :, :5, :6], store_rgba8(y.detach(), 1.0, 0.5))
+    assert not out[:, :, 5:].any() and not out[:, :, :, 6:].any()
+    with torch.no_grad():
+        assert torch.equal(store_rgba8(y, 1.0, 0.5, border=(1, 2)), out)
+    out.sum().backward()
+    inside = ((0.5 + y.detach()) >= 0) & ((0.5 + y.detach()) <= 1)
+    assert torch.equal(y.grad, inside.float())
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32, torch.float64])
+def test_observation_copy_is_the_same_with_and_without_autograd(dtype):
+    x = torch.randint(0, 256, (3, 6, 7, 9), dtype=torch.uint8)
+    x = x if dtype == torch.uint8 else x.to(dtype) / 255
+    out_dtype = torch.float64 if dtype == torch.float64 else torch.float32
+    fast = padded_channels_last(x[:, :, :, 1:], (1, 2, 0, 1), out_dtype)  # a strided input
+    assert fast.shape == (3, 6, 8, 11) and fast.is_contiguous(memory_format=torch.channels_last)
+    expected = F.pad(x[:, :, :, 1:].to(out_dtype), (1, 2, 0, 1))
+    assert torch.equal(fast, expected / 255 if dtype == torch.uint8 else expected)
+    if dtype != torch.uint8:  # an input that needs its gradient (saliency) takes torch's copy
+        leaf = x[:, :, :, 1:].clone().requires_grad_()
+        through = padded_channels_last(leaf, (1, 2, 0, 1), out_dtype)
+        assert torch.equal(through, fast)
+        through.sum().backward()
+        assert torch.equal(leaf.grad, torch.ones_like(leaf))
+
+
+def test_input_gradient_equals_the_plain_formulation():
+    spec = PRESETS["miniconv-4"].with_input(20, 24)
+    torch.manual_seed(2)
+    enc = MiniConvEncoder(spec).double()
+    for p in enc.parameters():
+        if p.dim() == 1:
+            torch.nn.init.uniform_(p, -0.3, 0.6)
+    params = [p.detach().clone() for p in enc.parameters()]
+    x = torch.rand(2, 9, 20, 24, dtype=torch.float64)
+    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ours, plain = enc(x1), plain_forward(spec, params, x2)
+    assert torch.equal(ours, plain)
+    upstream = torch.randn(ours.shape, dtype=torch.float64)
+    ours.backward(upstream)
+    plain.backward(upstream)
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-9, atol=1e-12)
+    assert x1.grad.abs().sum() > 0
+
+
+def test_wide_conv_refuses_a_width_it_cannot_split():
+    with pytest.raises(ValueError, match=r"phases = 2: must divide the output width 7"):
+        wide_conv2d(torch.zeros(1, 3, 5, 15), torch.zeros(8, 3, 3, 3), torch.zeros(8), 2, 2)
