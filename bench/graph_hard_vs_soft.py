@@ -86,7 +86,13 @@ def decisions_per_second(model: Any, env_fn, settings: dict[str, Any], n: int = 
         obs, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             obs, _ = env.reset()
-    if settings["method"] == "hard":
+    return time_decisions(model, obs_list, settings["method"], n)
+
+
+def time_decisions(model: Any, obs_list: list[np.ndarray], method: str, n: int = 3000) -> float:
+    """Decisions per second of a trained ``model`` (``method`` hard or soft) cycling through
+    recorded observations, batch of one, on the calling thread."""
+    if method == "hard":
         graph = model.graph()
         graph.reset()
         t0 = time.perf_counter()

@@ -23,7 +23,7 @@ from trainer.graph.spec import GraphSpec, UnitSpec
 from trainer.graph.trace import TraceWriter
 from trainer.routing.buffers import CallBuffer, StepBuffer
 from trainer.routing.metrics import RoutingMetrics, metrics_from_trace
-from trainer.routing.nets import GridActorCritic, grid_tensor
+from trainer.routing.nets import GridActorCritic, NetFactory, grid_nets, grid_tensor
 from trainer.routing.penalty import UsagePenalty, switching_penalty
 from trainer.routing.ppo import PPOConfig, ppo_update
 
@@ -113,7 +113,8 @@ class HardRouting:
     """Router and specialists, the engine that runs them, and the training loop."""
 
     def __init__(self, env_fn: Callable[[], Any], cfg: HardConfig,
-                 to_tensor: Callable[[np.ndarray], torch.Tensor] = grid_tensor) -> None:
+                 to_tensor: Callable[[np.ndarray], torch.Tensor] = grid_tensor,
+                 make_nets: NetFactory = grid_nets) -> None:
         self.cfg = cfg
         self.env = env_fn()
         torch.manual_seed(cfg.seed)
@@ -121,8 +122,7 @@ class HardRouting:
         self._gen = gen
         n_actions = int(self.env.action_space.n)
         self.names = specialist_names(cfg.k)
-        self.router_net = GridActorCritic(cfg.k)
-        self.expert_nets = [GridActorCritic(n_actions) for _ in range(cfg.k)]
+        self.router_net, self.expert_nets = make_nets(cfg.k, n_actions)
         self.to_tensor = to_tensor
         self.router = RouterUnit(self.names, _Sampler(self.router_net, gen, to_tensor),
                                  self._on_call)

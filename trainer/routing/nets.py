@@ -1,10 +1,13 @@
 """Small actor-critic networks for MiniGrid's 7x7x3 symbolic view, and the soft mixture.
 
 Every network maps a float batch (B, 7, 7, 3) to ``(log_probs, value)``; log-probabilities
-(not raw logits) so that mixtures of experts stay exact in log space.
+(not raw logits) so that mixtures of experts stay exact in log space. Other observations bring
+their own networks of the same contract through a ``NetFactory``.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -38,6 +41,15 @@ class GridActorCritic(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.body(x.permute(0, 3, 1, 2))
         return torch.log_softmax(self.pi(h), dim=-1), self.v(h).squeeze(-1)
+
+
+NetFactory = Callable[[int, int], tuple[nn.Module, list[nn.Module]]]
+
+
+def grid_nets(k: int, n_actions: int) -> tuple[nn.Module, list[nn.Module]]:
+    """A router (``k`` outputs) and ``k`` experts (``n_actions`` outputs) for the grid view;
+    any factory of this shape (``NetFactory``) gives the routers their networks."""
+    return GridActorCritic(k), [GridActorCritic(n_actions) for _ in range(k)]
 
 
 class SoftMixture(nn.Module):

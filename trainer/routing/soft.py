@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from trainer.routing.metrics import RoutingMetrics, soft_metrics
-from trainer.routing.nets import GridActorCritic, SoftMixture, grid_tensor
+from trainer.routing.nets import NetFactory, SoftMixture, grid_nets, grid_tensor
 from trainer.routing.ppo import Batch, PPOConfig, gae, ppo_update
 
 
@@ -35,14 +35,14 @@ class SoftRouting:
     """A SoftMixture policy and its PPO training loop."""
 
     def __init__(self, env_fn: Callable[[], Any], cfg: SoftConfig,
-                 to_tensor: Callable[[np.ndarray], torch.Tensor] = grid_tensor) -> None:
+                 to_tensor: Callable[[np.ndarray], torch.Tensor] = grid_tensor,
+                 make_nets: NetFactory = grid_nets) -> None:
         self.cfg = cfg
         self.env = env_fn()
         torch.manual_seed(cfg.seed)
         self._gen = torch.Generator().manual_seed(cfg.seed)
         n_actions = int(self.env.action_space.n)
-        self.net = SoftMixture(GridActorCritic(cfg.k),
-                               [GridActorCritic(n_actions) for _ in range(cfg.k)], cfg.top_k)
+        self.net = SoftMixture(*make_nets(cfg.k, n_actions), cfg.top_k)
         self.to_tensor = to_tensor
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.ppo.lr, eps=cfg.ppo.eps)
         self.history: list[dict[str, float]] = []
