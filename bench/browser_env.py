@@ -6,16 +6,20 @@ the task in Chromium on Xvfb, observes by grabbing the X screen through the devi
 preprocess and acts only through HID reports delivered by the host's HID driver. Both use
 Debian's chromium and chromium-driver and the package's local task pages (no network).
 
-Per task: environment steps/s (median of ``--repeats`` runs of ``--steps`` steps each) for
-no-op steps (MiniWoB's NONE action, BrowserEnv's absolute pointer report at the current
-position) and for click steps (a click on the instruction bar, which no task reacts to:
-MiniWoB's CLICK_COORDS, BrowserEnv's pointer report with a click, after which it waits for
-the page to see the release and paint a frame), and the
-scripted DOM policy's success rate over ``--episodes`` episodes through each (the same plan
-and targets; MiniWoB acts by Selenium CLICK_COORDS / TYPE_TEXT, BrowserEnv by HID).
+Per task, in ``--rounds`` interleaved rounds (the two sides alternate which goes first; each
+side starts its browser for the round and stops it after, so one browser runs at a time):
+environment steps/s over ``--steps`` steps from a reset with seed 0 for no-op steps
+(MiniWoB's NONE action, BrowserEnv's absolute pointer report at the current position) and for
+click steps (a click on the instruction bar, which no task reacts to: MiniWoB's
+CLICK_COORDS, BrowserEnv's pointer report with a click, after which it waits until the page
+saw the release and the frame holding its response is on the X screen); the figures are the
+medians over rounds. Then the scripted DOM policy's success rate over ``--episodes``
+episodes (seeds 100..) through each (the same plan and targets; MiniWoB acts by Selenium
+CLICK_COORDS / TYPE_TEXT, BrowserEnv by HID). ``mark_timeouts`` counts BrowserEnv steps whose
+frame did not reach the screen within the settle timeout (0: no step returned a stale frame).
 
     .venv/bin/python -m bench.browser_env [--tasks click-test,click-button,enter-text]
-        [--episodes 10] [--steps 30] [--repeats 5]
+        [--episodes 10] [--steps 30] [--rounds 5]
 """
 
 from __future__ import annotations
@@ -37,15 +41,12 @@ QUERY_POINT = (80.0, 20.0)
 TASKS = ("click-test", "click-button", "focus-text", "click-dialog", "enter-text")
 
 
-def _rate(step: Any, reset: Any, steps: int, repeats: int) -> float:
-    rates = []
-    for _ in range(repeats):
-        reset()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            step()
-        rates.append(steps / (time.perf_counter() - t0))
-    return statistics.median(rates)
+def _rate(step: Any, reset: Any, steps: int) -> float:
+    reset()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return steps / (time.perf_counter() - t0)
 
 
 class MiniWoBRun:
@@ -137,40 +138,72 @@ class BrowserEnvRun:
         self.env.close()
 
 
-def measure(cls: type, task: str, episodes: int, steps: int, repeats: int) -> dict[str, Any]:
+def rates(cls: type, task: str, steps: int) -> dict[str, float]:
+    """One round for one side: start, no-op and click steps/s from a seed-0 reset, stop."""
     t0 = time.perf_counter()
     run = cls(task)
     startup = time.perf_counter() - t0
     try:
-        rate = _rate(run.noop, run.reset, steps, repeats)
-        click_rate = _rate(run.click, run.reset, steps, repeats)
+        out = {"steps_per_s": _rate(run.noop, run.reset, steps),
+               "click_steps_per_s": _rate(run.click, run.reset, steps), "startup_s": startup}
+        if isinstance(run, BrowserEnvRun):
+            out["mark_timeouts"] = run.env.mark_timeouts
+        return out
+    finally:
+        run.close()
+
+
+def scripted(cls: type, task: str, episodes: int) -> dict[str, Any]:
+    """The scripted DOM policy over ``episodes`` episodes (seeds 100..)."""
+    run = cls(task)
+    try:
         wins, n_steps, t_play = 0, 0, time.perf_counter()
         for i in range(episodes):
             ret, n = run.episode(seed=100 + i)
             wins += ret > 0
             n_steps += n
         t_play = time.perf_counter() - t_play
+        extra = {"mark_timeouts": run.env.mark_timeouts} if isinstance(run, BrowserEnvRun) else {}
     finally:
         run.close()
-    return {"steps_per_s": round(rate, 2), "click_steps_per_s": round(click_rate, 2),
-            "success": wins / episodes,
-            "episodes": episodes, "play_steps": n_steps,
-            "play_s_per_episode": round(t_play / episodes, 3), "startup_s": round(startup, 2)}
+    return {"success": wins / episodes, "episodes": episodes, "play_steps": n_steps,
+            "play_s_per_episode": round(t_play / episodes, 3), **extra}
+
+
+def measure(task: str, episodes: int, steps: int, rounds: int) -> dict[str, Any]:
+    """Both sides on one task: interleaved rate rounds (medians), then the scripted policy."""
+    sides = {"miniwob": MiniWoBRun, "browser_env": BrowserEnvRun}
+    samples: dict[str, list[dict[str, float]]] = {k: [] for k in sides}
+    for r in range(rounds):
+        order = list(sides) if r % 2 == 0 else list(sides)[::-1]
+        for name in order:
+            samples[name].append(rates(sides[name], task, steps))
+    out: dict[str, Any] = {}
+    for name, cls in sides.items():
+        got = samples[name]
+        out[name] = {key: round(statistics.median(s[key] for s in got), 2)
+                     for key in ("steps_per_s", "click_steps_per_s", "startup_s")}
+        out[name]["rounds"] = {key: [round(s[key], 2) for s in got]
+                               for key in ("steps_per_s", "click_steps_per_s")}
+        if name == "browser_env":
+            out[name]["rate_mark_timeouts"] = sum(s["mark_timeouts"] for s in got)
+        out[name].update(scripted(cls, task, episodes))
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default=",".join(TASKS), help="comma-separated MiniWoB++ tasks")
     p.add_argument("--episodes", type=int, default=10, help="scripted episodes per task")
-    p.add_argument("--steps", type=int, default=30, help="no-op steps per rate sample")
-    p.add_argument("--repeats", type=int, default=5, help="rate samples (median)")
+    p.add_argument("--steps", type=int, default=30, help="steps per rate sample")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rate rounds (median)")
     args = p.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
     results: dict[str, Any] = {}
     rows = []
     for task in tasks:
-        mw = measure(MiniWoBRun, task, args.episodes, args.steps, args.repeats)
-        be = measure(BrowserEnvRun, task, args.episodes, args.steps, args.repeats)
+        both = measure(task, args.episodes, args.steps, args.rounds)
+        mw, be = both["miniwob"], both["browser_env"]
         results[task] = {"miniwob": mw, "browser_env": be,
                          "speedup": round(be["steps_per_s"] / mw["steps_per_s"], 2),
                          "click_speedup": round(be["click_steps_per_s"]

@@ -28,7 +28,8 @@ pixels, or None), the cursor (screen and task pixels), MiniWoB's raw reward and 
 truncated). The reward, when the task ends, is MiniWoB++'s own (``reward="time"``: scaled
 down with the wall-clock time the episode took, in -1..1, as MiniWoB++'s environment gives it)
 or the one without the time penalty (``reward="raw"``: -1 or 1, the same for the same seed and
-actions however fast the machine is).
+actions however fast the machine is). With ``blur`` each reset also takes the keyboard focus
+off the element that kept it from the last episode (MiniWoB++ reuses the page).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from device.hid.mapping import AbsolutePointerMapping, RelativeNudgeMapping
 from shaders.preprocess import CropWindow, Preprocess, check_filter, preprocess_frame
 from trainer.webhost.chromium import BrowserTimeout
 from trainer.webhost.host import WebHost
-from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH
+from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH, wait_mark
 from trainer.webhost.typing import text_reports
 
 OBSERVATIONS = ("task", "fovea")
@@ -57,6 +58,7 @@ FOVEA = 96
 FIXED_VOCAB = ("<Enter>",)
 SETTLE_TIMEOUT_S = 1.0
 # resolves after the page has painted a frame (two animation frames)
+BLUR_JS = "if (document.activeElement) { document.activeElement.blur(); }"
 FRAME_JS = ("var done = arguments[arguments.length - 1];"
             "requestAnimationFrame(function () { requestAnimationFrame(function () {"
             " done(true); }); });")
@@ -92,7 +94,8 @@ class BrowserEnv(gym.Env):
                  obs_size: tuple[int, int] | None = None, filter: str = "nearest",
                  nudge_step: int = 10, max_steps: int = 20, host: WebHost | None = None,
                  display: str | None = None, mode: str = "1280x720x24",
-                 render_mode: str | None = None, reward: str = "time") -> None:
+                 render_mode: str | None = None, reward: str = "time",
+                 blur: bool = False) -> None:
         if reward not in REWARDS:
             raise ValueError(f"reward = {reward!r}: must be one of {', '.join(REWARDS)}")
         if observation not in OBSERVATIONS:
@@ -111,6 +114,7 @@ class BrowserEnv(gym.Env):
         self.observation_kind, self.action_kind = observation, action
         self.text, self.token_slots = text, token_slots
         self.max_steps, self.render_mode = max_steps, render_mode
+        self.blur = blur
         self.nudge = RelativeNudgeMapping(step=nudge_step)
         self.pointer = AbsolutePointerMapping(button="click")
         self.vocab_size = (len(FIXED_VOCAB) + token_slots) if text else 0
@@ -135,6 +139,7 @@ class BrowserEnv(gym.Env):
         self._steps = 0
         self._frame: np.ndarray | None = None
         self.restarts = 0
+        self.mark_timeouts = 0  # steps whose painted frame did not show within the timeout
         try:
             if self._own_host:
                 self.host.start()
@@ -271,21 +276,39 @@ class BrowserEnv(gym.Env):
         """Wait until the page saw the input just sent (or navigated); (state, navigated).
 
         One round trip: the page itself waits for the mouse-up and key-up events the reports
-        make and, when there were any, for the frame they repaint."""
+        make and, when there were any, then colours its frame mark (the next frame holds the
+        colour and the page's response); the screen is then polled until that frame is on
+        it (:meth:`_wait_painted`)."""
         browser, page = self.host.browser, self.host.page
         assert browser is not None and page is not None and self.host.driver is not None
-        self.host.driver.wait_delivered(self._sent)
+        if not (ups or keyups):  # else the page itself waits for them
+            self.host.driver.wait_delivered(self._sent)
         want_ups = self._state.get("ups", 0) + ups
         want_keys = self._state.get("keyups", 0) + keyups
         try:
             state = browser.call(page.settle, want_ups, want_keys, bool(ups or keyups),
-                                 SETTLE_TIMEOUT_S)
+                                 SETTLE_TIMEOUT_S, None, True)
         except BrowserTimeout:
             state = browser.call(page.state)  # a navigation cut the wait short; else stale
         if state.get("token") != page.token:
             browser.call(page.instrument)
             return browser.call(page.state), True
+        if ups or keyups:
+            self.host.driver.wait_delivered(self._sent)
+            self._wait_painted()
         return state, False
+
+    def _wait_painted(self) -> None:
+        """Wait until the frame the last marked settle coloured is on the X screen (the page's
+        frame mark shows its colour; :data:`SETTLE_TIMEOUT_S` at most)."""
+        page = self.host.page
+        assert page is not None
+        if page.mark_point is None or not page.mark:
+            return
+        ox, oy = self.origin
+        mx, my = page.mark_point
+        if not wait_mark(self._sct, ox + mx, oy + my, page.mark_rgb(), SETTLE_TIMEOUT_S):
+            self.mark_timeouts += 1
 
     def _info(self, state: dict[str, Any], navigated: bool, clicked: Any) -> dict[str, Any]:
         ox, oy = self.origin
@@ -317,17 +340,26 @@ class BrowserEnv(gym.Env):
         assert browser is not None and page is not None
         self._steps = 0
         self._state = browser.call(page.start_episode, episode_seed)
-        self._park()
+        if self.blur:  # no element keeps the keyboard focus (and its ring) from the last episode
+            browser.call(browser.driver.execute_script, BLUR_JS)
+        moved = self._park()
         if self._state.get("token") != page.token:
             browser.call(page.instrument)
             self._state = browser.call(page.state)
-        browser.call(browser.driver.execute_async_script, FRAME_JS)
+        # the park's move reached the page (its hover styles apply), then one painted frame
+        ox, oy = self.origin
+        cx, cy = self.cursor()
+        at = (cx - ox, cy - oy, moved)
+        state = browser.call(page.settle, 0, 0, True, SETTLE_TIMEOUT_S, at, True)
+        if state.get("token") == page.token:
+            self._wait_painted()
         obs = self._stable_grab()
         return obs, self._info(self._state, False, None)
 
-    def _park(self) -> None:
+    def _park(self) -> bool:
         """Put the pointer at the task area's centre with one absolute report (as a device
-        parks its pointer), so every episode starts from the same place."""
+        parks its pointer), so every episode starts from the same place; whether it moved."""
+        before = self.cursor()
         ox, oy = self.origin
         sw, sh = self.screen
         cx, cy = ox + TASK_WIDTH // 2, oy + TASK_HEIGHT // 2
@@ -335,6 +367,7 @@ class BrowserEnv(gym.Env):
                                           -1.0])))
         assert self.host.driver is not None
         self.host.driver.wait_delivered(self._sent)
+        return self.cursor() != before
 
     def _stable_grab(self, tries: int = 20) -> np.ndarray:
         """A grab that two consecutive grabs agree on (the page finished painting)."""
@@ -348,7 +381,13 @@ class BrowserEnv(gym.Env):
         return obs
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        reports = self.reports(action)
+        return self.step_reports(self.reports(action))
+
+    def step_reports(self, reports: list[Any]
+                     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One step that sends ``reports`` (built by the caller with the device's builders,
+        e.g. by a wrapper with an action space of its own) and returns what :meth:`step`
+        returns."""
         self._steps += 1
         try:
             ups, keyups = self._send(reports)
