@@ -35,11 +35,14 @@ def tag(env_id: str) -> str:
 
 def base_run(env_id: str, teacher_steps: int, rollout_steps: int, finetune_steps: int,
              mask_episodes: int = 20, eval_episodes: int = 50, k: int | str = "auto",
-             base: str = "base", curriculum: tuple[str, ...] = ()) -> Path:
-    """The saliency pipeline at seed 0 (teacher trained here unless already in the dir)."""
+             base: str = "base", curriculum: tuple[str, ...] = (), teacher_from: str = "ppo",
+             expert: str = "explore", dagger_iterations: int = 6) -> Path:
+    """The saliency pipeline at seed 0 (teacher trained here unless already in the dir):
+    PPO from reward, or with ``teacher_from="expert"`` DAgger from the privileged expert."""
     out = RUNS / tag(env_id) / base
     synthesise(SynthConfig(env=env_id, out=str(out), k=k, teacher_steps=teacher_steps,
-                           curriculum=curriculum,
+                           curriculum=curriculum, teacher_from=teacher_from, expert=expert,
+                           dagger_iterations=dagger_iterations,
                            rollout_steps=rollout_steps, finetune_steps=finetune_steps,
                            mask_episodes=mask_episodes, eval_episodes=eval_episodes),
                log=_log)

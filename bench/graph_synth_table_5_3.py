@@ -6,7 +6,8 @@ units, fine-tuning, graph, evaluation, figures. Writes
 bench/results/graph_synth_table_5_3_<env>.{json,md} and copies the run's figures next to them.
 
     .venv/bin/python bench/graph_synth_table_5_3.py --env MiniGrid-KeyCorridorS3R3-v0 \\
-        [--teacher-steps 400000] [--rollout-steps 20000] [--finetune-steps 50000]
+        [--teacher-steps 400000] [--rollout-steps 20000] [--finetune-steps 50000] \\
+        [--base NAME] [--curriculum ID,ID] [--teacher-from ppo|expert] [--expert explore]
 """
 
 from __future__ import annotations
@@ -27,10 +28,16 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--base", default="base", help="name of the base run directory")
     p.add_argument("--curriculum", default="", help="easier ids the teacher trains on first")
+    p.add_argument("--teacher-from", choices=("ppo", "expert"), default="ppo",
+                   help="expert: DAgger from the privileged planner (--teacher-steps steps)")
+    p.add_argument("--expert", choices=("explore", "omniscient"), default="explore")
+    p.add_argument("--dagger-iterations", type=int, default=6)
     a = p.parse_args()
     run = base_run(a.env, a.teacher_steps, a.rollout_steps, a.finetune_steps, a.mask_episodes,
                    a.eval_episodes, base=a.base,
-                   curriculum=tuple(x for x in a.curriculum.split(",") if x))
+                   curriculum=tuple(x for x in a.curriculum.split(",") if x),
+                   teacher_from=a.teacher_from, expert=a.expert,
+                   dagger_iterations=a.dagger_iterations)
     import json
 
     reg = json.loads((run / "regimes.json").read_text())

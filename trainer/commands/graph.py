@@ -3,8 +3,8 @@
     pinfactory graph example [--out DIR] [--force]
     pinfactory graph trace FILE [--png OUT]
     pinfactory graph run CONFIG [--mode local|split] [--episodes N] [--seed S] [--trace OUT]
-    pinfactory graph synth --env ID --out DIR [--teacher PATH] [--k auto|2..6] [--steps N]
-        [--seed S] [--horizon H] [--condition NAME] ...
+    pinfactory graph synth --env ID --out DIR [--teacher PATH | --teacher-from ppo|expert]
+        [--k auto|2..6] [--steps N] [--seed S] [--horizon H] [--condition NAME] ...
 """
 
 from __future__ import annotations
@@ -66,6 +66,15 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--curriculum", default="",
                    help="comma-separated easier MiniGrid ids the teacher trains on first "
                         "(the --steps budget is split equally, --env last)")
+    s.add_argument("--teacher-from", choices=("ppo", "expert"), default="ppo",
+                   help="ppo: PPO from reward; expert: DAgger (--steps environment steps) "
+                        "from a planner that reads the full grid")
+    s.add_argument("--expert", choices=("explore", "omniscient"), default="explore",
+                   help="the expert's view: cells seen this episode, or the whole grid")
+    s.add_argument("--dagger-iterations", type=positive_int, default=6,
+                   help="DAgger iterations (with --teacher-from expert)")
+    s.add_argument("--expert-ppo-steps", type=non_negative_int, default=0,
+                   help="PPO steps after DAgger (with --teacher-from expert)")
     s.add_argument("--seed", type=non_negative_int, default=0, help="seed of every stage")
     s.add_argument("--horizon", type=positive_int, default=10,
                    help="commitment horizon H: each specialist call lasts H steps")
@@ -98,6 +107,9 @@ def _synth(args: argparse.Namespace) -> int:
 
     cfg = SynthConfig(env=args.env, out=args.out, teacher=args.teacher, k=args.k,
                       curriculum=tuple(x for x in args.curriculum.split(",") if x),
+                      teacher_from=args.teacher_from, expert=args.expert,
+                      dagger_iterations=args.dagger_iterations,
+                      expert_ppo_steps=args.expert_ppo_steps,
                       teacher_steps=args.steps, rollout_steps=args.rollout_steps,
                       finetune_steps=args.finetune_steps, horizon=args.horizon, seed=args.seed,
                       condition=args.condition, mask_episodes=args.mask_episodes,

@@ -1,6 +1,7 @@
 """Saliency-guided graph synthesis (thesis section 5.6): from one teacher to a policy graph.
 
-Stages, one module each: ``teacher`` (SB3 PPO on the 7x7x3 view), ``rollouts``, ``saliency``
+Stages, one module each: ``teacher`` (SB3 PPO on the 7x7x3 view; or ``dagger``, the same
+policy imitating ``expert``, a planner that reads the full grid), ``rollouts``, ``saliency``
 (action-conditioned gradient saliency), ``regimes`` (PCA, K-means with silhouette selection,
 temporal smoothing; HMM and random baselines), ``masking`` (validation), ``distill``
 (specialists by KL, router by cross-entropy), ``finetune`` (PPO through the graph engine),

@@ -23,6 +23,7 @@ from trainer.graph.synth import export, regimes, rollouts
 from trainer.graph.synth.baselines import Condition, condition
 from trainer.graph.synth.envs import make_env
 
+TEACHER_SOURCES = ("ppo", "expert")  # PPO from reward, or DAgger from the privileged expert
 STAGES = ("teacher", "rollouts", "saliency", "regimes", "masking", "distill", "finetune",
           "graph", "evaluate", "figures")
 
@@ -35,6 +36,10 @@ class SynthConfig:
     out: str
     teacher: str | None = None
     curriculum: tuple[str, ...] = ()
+    teacher_from: str = "ppo"
+    expert: str = "explore"
+    dagger_iterations: int = 6
+    expert_ppo_steps: int = 0
     k: int | str = "auto"
     teacher_steps: int = 200_000
     rollout_steps: int = 20_000
@@ -53,11 +58,21 @@ class SynthConfig:
         """ValueError naming the field, the value and the limit."""
         regimes.check_k(self.k)
         condition(self.condition)
+        if self.teacher_from not in TEACHER_SOURCES:
+            raise ValueError(f"--teacher-from={self.teacher_from!r}: not one of "
+                             f"{', '.join(TEACHER_SOURCES)}")
+        if self.teacher_from == "expert":
+            from trainer.graph.synth.expert import check_view
+
+            check_view(self.expert)
+            if self.teacher:
+                raise ValueError("--teacher and --teacher-from=expert exclude each other "
+                                 "(a given teacher is copied, not trained)")
         for name in ("teacher_steps", "rollout_steps", "horizon", "eval_episodes",
-                     "distill_updates", "rollout_size"):
+                     "distill_updates", "rollout_size", "dagger_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} is below the limit 1")
-        for name in ("finetune_steps", "mask_episodes", "seed"):
+        for name in ("finetune_steps", "mask_episodes", "seed", "expert_ppo_steps"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} is below the limit 0")
         if self.imitation < 0 or self.load_balance < 0:
@@ -136,6 +151,17 @@ def stage_teacher(run: Run) -> dict[str, Any]:
         load_teacher(cfg.teacher, cfg.env)  # refuses a wrong file before copying it
         shutil.copyfile(cfg.teacher, dest)
         return {"source": str(cfg.teacher), "trained_steps": 0}
+    if cfg.teacher_from == "expert":
+        from trainer.graph.synth.dagger import DaggerConfig, train_dagger
+
+        dcfg = DaggerConfig(steps=cfg.teacher_steps, iterations=cfg.dagger_iterations,
+                            view=cfg.expert, ppo_steps=cfg.expert_ppo_steps, seed=cfg.seed)
+        doc = train_dagger(cfg.env, dcfg, dest, run.log)
+        run.write_json("dagger.json", {"config": asdict(dcfg), **doc})
+        return {"source": f"expert ({cfg.expert}) by DAgger", "trained_steps": cfg.teacher_steps,
+                "dagger_success_pct": doc["history"][-1]["success_pct"],
+                "expert_success_pct": doc["expert_success_pct"],
+                "ppo_steps": cfg.expert_ppo_steps}
     from stable_baselines3.common.callbacks import BaseCallback
 
     from trainer.graph.synth.teacher import train_teacher
@@ -382,6 +408,14 @@ def synthesise(cfg: SynthConfig, log: Callable[[str], None] = print) -> Run:
     torch.set_num_threads(1)
     for name in (*cfg.curriculum, cfg.env):  # one clear line for an unusable environment
         make_env(name).close()
+    if cfg.teacher_from == "expert":
+        from trainer.graph.synth.expert import task_kind
+
+        env = make_env(cfg.env)
+        try:
+            task_kind(env)
+        finally:
+            env.close()
     if cfg.teacher:
         from trainer.graph.synth.teacher import load_teacher
 

@@ -43,6 +43,15 @@ class GridExtractor(BaseFeaturesExtractor):
         return self.net((observations / _SCALE).permute(0, 3, 1, 2))
 
 
+def new_model(vec: Any, seed: int) -> Any:
+    """An untrained teacher: SB3 PPO with ``GridExtractor`` and linear heads on ``vec``."""
+    from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0,
+               policy_kwargs={"features_extractor_class": GridExtractor,
+                              "net_arch": {"pi": [], "vf": []}}, **TEACHER_PPO)
+
+
 def train_teacher(env_id: str, steps: int, seed: int, path: Path, progress: Any = None,
                   curriculum: tuple[str, ...] = ()) -> Any:
     """Train the teacher with PPO for ``steps`` environment steps and save it to ``path``.
@@ -50,7 +59,6 @@ def train_teacher(env_id: str, steps: int, seed: int, path: Path, progress: Any 
     ``curriculum``: easier MiniGrid ids (same view and actions) trained on first; the budget
     is split equally between them and ``env_id``, which comes last.
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     envs = (*curriculum, env_id)
@@ -59,9 +67,7 @@ def train_teacher(env_id: str, steps: int, seed: int, path: Path, progress: Any 
         vec = VecMonitor(DummyVecEnv([lambda name=name: make_env(name)] * N_ENVS))
         vec.seed(seed + i)
         if model is None:
-            model = PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0,
-                        policy_kwargs={"features_extractor_class": GridExtractor,
-                                       "net_arch": {"pi": [], "vf": []}}, **TEACHER_PPO)
+            model = new_model(vec, seed)
         else:
             model.set_env(vec)
         share = steps // len(envs) if i < len(envs) - 1 else steps - (steps // len(envs)) * i
