@@ -41,14 +41,8 @@ def expert_success(env_id: str, view: str, episodes: int) -> tuple[float, float,
     wins, lengths, t0 = [], [], time.perf_counter()
     try:
         for ep in range(episodes):
-            obs, _ = env.reset(seed=HELD_OUT + ep)
-            expert.reset(obs)
-            done, total, n = False, 0.0, 0
-            while not done:
-                obs, r, term, trunc, _ = env.step(expert.act())
-                expert.observe(obs)
-                total, n, done = total + float(r), n + 1, term or trunc
-            wins.append(total > 0)
+            won, n = expert.play(HELD_OUT + ep)
+            wins.append(won)
             lengths.append(n)
     finally:
         env.close()

@@ -27,16 +27,8 @@ from trainer.graph.synth.pipeline import (
 
 def _solve(env_id: str, view: str, seed: int) -> tuple[bool, int]:
     env = make_env(env_id)
-    expert = Expert(env, view)
     try:
-        obs, _ = env.reset(seed=seed)
-        expert.reset(obs)
-        done, total, n = False, 0.0, 0
-        while not done:
-            obs, r, term, trunc, _ = env.step(expert.act())
-            expert.observe(obs)
-            total, n, done = total + float(r), n + 1, term or trunc
-        return total > 0, n
+        return Expert(env, view).play(seed)
     finally:
         env.close()
 

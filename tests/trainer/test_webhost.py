@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import time
@@ -12,12 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("selenium")
-pytest.importorskip("Xlib")
-pytest.importorskip("miniwob")
-if not (shutil.which("Xvfb") and shutil.which("chromium") and shutil.which("chromedriver")):
-    pytest.skip("Xvfb, chromium and chromedriver are installed by scripts/setup.sh",
-                allow_module_level=True)
+from tests.trainer.webhost_support import require_browser_host
+
+require_browser_host()
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 

@@ -4,18 +4,14 @@ routing over the typing / clicking / scrolling units run on it."""
 
 from __future__ import annotations
 
-import shutil
 import time
 
 import numpy as np
 import pytest
 
-pytest.importorskip("selenium")
-pytest.importorskip("Xlib")
-pytest.importorskip("miniwob")
-if not (shutil.which("Xvfb") and shutil.which("chromium") and shutil.which("chromedriver")):
-    pytest.skip("Xvfb, chromium and chromedriver are installed by scripts/setup.sh",
-                allow_module_level=True)
+from tests.trainer.webhost_support import require_browser_host
+
+require_browser_host()
 
 import torch  # noqa: E402
 

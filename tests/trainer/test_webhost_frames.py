@@ -3,18 +3,14 @@ the click, and reset's first observation shows the hover state of the parked poi
 
 from __future__ import annotations
 
-import shutil
 import time
 
 import numpy as np
 import pytest
 
-pytest.importorskip("selenium")
-pytest.importorskip("Xlib")
-pytest.importorskip("miniwob")
-if not (shutil.which("Xvfb") and shutil.which("chromium") and shutil.which("chromedriver")):
-    pytest.skip("Xvfb, chromium and chromedriver are installed by scripts/setup.sh",
-                allow_module_level=True)
+from tests.trainer.webhost_support import require_browser_host
+
+require_browser_host()
 
 from trainer.webhost.browser_env import BrowserEnv, grab_region  # noqa: E402
 from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH  # noqa: E402

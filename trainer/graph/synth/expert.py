@@ -60,6 +60,17 @@ class Expert:
         self.view = check_view(view)
         self.known = np.zeros((0, 0), bool)
 
+    def play(self, seed: int) -> tuple[bool, int]:
+        """Play one episode of ``self.env`` from ``seed`` alone; (succeeded, steps)."""
+        obs, _ = self.env.reset(seed=seed)
+        self.reset(obs)
+        done, total, steps = False, 0.0, 0
+        while not done:
+            obs, reward, term, trunc, _ = self.env.step(self.act())
+            self.observe(obs)
+            total, steps, done = total + float(reward), steps + 1, term or trunc
+        return total > 0, steps
+
     # ------------------------------------------------------------ knowledge
 
     def reset(self, image: np.ndarray) -> None:
