@@ -44,7 +44,7 @@ from device.hid.reports import RelMouseReport
 from trainer.webhost.browser_env import BrowserEnv
 from trainer.webhost.host import WebHost
 from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH
-from trainer.webhost.scripted import QUOTED, find_target, plan
+from trainer.webhost.scripted import QUOTED, PlanCursor, find_target
 from trainer.webhost.typing import text_reports
 
 WAIT = 0
@@ -174,22 +174,19 @@ class FormTeacher:
 
     def __init__(self, env: FormEnv) -> None:
         self.env = env
-        self._steps: list[tuple[str, str]] = []
-        self._utterance: str | None = None
+        self.plan = PlanCursor()
 
     def reset(self) -> None:
         """Forget the plan (call after env.reset)."""
-        self._steps, self._utterance = [], None
+        self.plan.reset()
 
     def act(self, info: dict[str, Any]) -> int:
         """The next action, given the last ``info`` from reset or step."""
-        utterance = info.get("instruction") or ""
-        if utterance != self._utterance:
-            self._utterance = utterance
-            self._steps = plan(self.env.browser.host.task, utterance)
-        if not self._steps:
+        step = self.plan.current(self.env.browser.host.task, info)
+        if step is None:
             return WAIT
-        kind, arg = self._steps.pop(0)
+        self.plan.advance()
+        kind, arg = step
         if kind == "type":
             return self.env.type_action(arg)
         elements = self.env.browser.elements

@@ -61,11 +61,11 @@ def find_target(elements_of: Any, target: str) -> tuple[float, float] | None:
     return (point[0], point[1]) if point else (left + w / 2, top + h / 2)
 
 
-class ScriptedPolicy:
-    """Plays a :class:`BrowserEnv` (either action kind) from the page's DOM."""
+class PlanCursor:
+    """Where a DOM teacher is in :func:`plan` for the current instruction; the plan is made
+    anew whenever the instruction changes (a new episode, or a page that moved on)."""
 
-    def __init__(self, env: BrowserEnv) -> None:
-        self.env = env
+    def __init__(self) -> None:
         self._steps: list[tuple[str, str]] = []
         self._utterance: str | None = None
 
@@ -73,30 +73,51 @@ class ScriptedPolicy:
         """Forget the plan (call after env.reset)."""
         self._steps, self._utterance = [], None
 
-    def act(self, info: dict[str, Any]) -> Any:
-        """The next action, given the last ``info`` from reset or step."""
+    def current(self, task: str, info: dict[str, Any]) -> tuple[str, str] | None:
+        """The step to do now, given the last ``info`` from reset or step; None when done."""
         utterance = info.get("instruction") or ""
         if utterance != self._utterance:
             self._utterance = utterance
-            self._steps = plan(self.env.host.task, utterance)
-        if not self._steps:
+            self._steps = plan(task, utterance)
+        return self._steps[0] if self._steps else None
+
+    def advance(self) -> None:
+        """The current step is done."""
+        self._steps.pop(0)
+
+
+class ScriptedPolicy:
+    """Plays a :class:`BrowserEnv` (either action kind) from the page's DOM."""
+
+    def __init__(self, env: BrowserEnv) -> None:
+        self.env = env
+        self.plan = PlanCursor()
+
+    def reset(self) -> None:
+        """Forget the plan (call after env.reset)."""
+        self.plan.reset()
+
+    def act(self, info: dict[str, Any]) -> Any:
+        """The next action, given the last ``info`` from reset or step."""
+        step = self.plan.current(self.env.host.task, info)
+        if step is None:
             return self._noop()
-        kind, arg = self._steps[0]
+        kind, arg = step
         if kind == "type":
-            self._steps.pop(0)
+            self.plan.advance()
             return self._type(arg)
         point = find_target(self.env.elements, arg)
         if point is None:
             return self._noop()
         tx, ty = point
         if self.env.action_kind == "absolute":
-            self._steps.pop(0)
+            self.plan.advance()
             return self._absolute(tx, ty, click=True)
         cx, cy = info["cursor_task"]
         dx, dy = tx - cx, ty - cy
         half = self.env.nudge.step / 2
         if abs(dx) <= max(half, 1) and abs(dy) <= max(half, 1):
-            self._steps.pop(0)
+            self.plan.advance()
             return 5  # click
         if abs(dx) >= abs(dy):
             return 4 if dx > 0 else 3
