@@ -136,6 +136,23 @@ CONNECT_ATTEMPTS = 2
 """Tries of each hub URL before a first connection fails."""
 
 
+def _failure_reason(problems: list[Exception], final: BaseException) -> str:
+    """The one reason a first connection failed: the hub's own word where it gave one (an
+    ``-ERR`` such as 'Authorization Violation', a TLS refusal), else the last problem seen.
+    The hub resets a refused client's socket, so that reset often comes last and must not
+    hide the refusal."""
+    from nats import errors
+
+    def from_hub(problem: Exception) -> bool:
+        if isinstance(problem, ssl.SSLError):
+            return True
+        return isinstance(problem, errors.Error) and not isinstance(
+            problem, (errors.TimeoutError, errors.StaleConnectionError, errors.NoServersError))
+
+    chosen = next((p for p in problems if from_hub(p)), problems[-1] if problems else final)
+    return str(chosen) or type(chosen).__name__
+
+
 async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = None,
                     error_cb: Any = None, closed_cb: Any = None,
                     reconnect_attempts: int = -1) -> Any:
@@ -154,10 +171,10 @@ async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = N
     context = tls_context(endpoint.ca_file)
     if context is None and any(u.startswith("tls://") for u in endpoint.servers):
         context = ssl.create_default_context()
-    problems: list[str] = []
+    problems: list[Exception] = []
 
     async def record(exc: Exception) -> None:
-        problems.append(str(exc) or type(exc).__name__)
+        problems.append(exc)
         if error_cb is not None:
             await error_cb(exc)
 
@@ -175,7 +192,7 @@ async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = N
     except (OSError, asyncio.TimeoutError, NatsError, ssl.SSLError) as exc:
         with contextlib.suppress(Exception):
             await client.close()
-        why = problems[-1] if problems else (str(exc) or type(exc).__name__)
+        why = _failure_reason(problems, exc)
         raise ConnectionError(f"hub {endpoint.url} unreachable as {name!r}: {why}") from None
     client.options["max_reconnect_attempts"] = reconnect_attempts  # read at each reconnect
     return client

@@ -103,6 +103,19 @@ def test_a_wrong_nkey_is_refused_with_one_line(hub, tmp_path):
         asyncio.run(connect_nats(bad, device_id="pi-01"))
 
 
+def test_the_hubs_refusal_outranks_the_socket_reset_that_follows_it():
+    from nats import errors
+
+    from bridge.nats_transport import _failure_reason
+
+    refusal = errors.Error("nats: 'Authorization Violation'")
+    reset = ConnectionResetError(104, "Connection reset by peer")
+    final = errors.NoServersError()
+    assert _failure_reason([refusal, reset], final) == str(refusal)
+    assert _failure_reason([reset, errors.TimeoutError()], final) == "nats: timeout"
+    assert _failure_reason([], final) == str(final)
+
+
 def test_a_device_may_publish_and_subscribe_only_on_its_own_subjects(hub):
     async def main():
         errors: list[str] = []
