@@ -8,10 +8,11 @@ Training speed, with the same function: the zero alpha channel each RGB frame is
 on the device is never materialised (the first conv reads only the weight columns of the RGB
 channels, which is all a zero channel contributes); the observation is padded, made
 channels-last and (if uint8) converted in one copy (numpy's, where no gradient flows to it);
-with 8 output channels that conv computes two output columns per pass (`wide_conv2d`); the
-storage step is one autograd function, which also writes the zero border the next conv's
-one-sided 'same' padding needs (the rest of that padding is symmetric and done inside the
-convolution), so no conv pads by a copy or by a widened kernel.
+with 8 output channels and AVX-512 that conv computes two output columns per pass
+(`wide_conv2d`, `first_conv_phases`); the storage step is one autograd function, which also
+writes the zero border the next conv's one-sided 'same' padding needs (the rest of that
+padding is symmetric and done inside the convolution), so no conv pads by a copy or by a
+widened kernel.
 """
 
 from __future__ import annotations
@@ -210,6 +211,18 @@ def one_sided_border(layer: ConvLayer, in_height: int, in_width: int) -> tuple[i
     return right - left, bottom - top
 
 
+def first_conv_phases(out_channels: int, out_width: int) -> int:
+    """How many output columns the first conv computes per pass (see `wide_conv2d`).
+
+    With AVX-512, oneDNN's kernels hold 16 floats per register, so 8 output channels fill
+    half of one: two columns per pass take about 15% off that conv there. With AVX2 the
+    8 channels fill a register already and the wider conv is 12-15% slower, so it is not
+    used.
+    """
+    wide_registers = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
+    return 2 if wide_registers and out_channels == 8 and out_width % 2 == 0 else 1
+
+
 class MiniConvConv(nn.Module):
     """One conv layer of a spec, with the device's padding, activation and RGBA8 storage.
 
@@ -231,11 +244,8 @@ class MiniConvConv(nn.Module):
         nn.init.zeros_(self.conv.bias)
         self.padding = same_padding(layer, in_height, in_width)
         self.border = border
-        # 8 output channels fill half an AVX-512 register (oneDNN's kernels on the build
-        # machine): the first conv, the costly one on the full-size input, computes two
-        # output columns per pass where it can (about 15% off its forward there).
         ow = layer.output_size(in_width)
-        self.phases = 2 if layer.out_channels == 8 and ow % 2 == 0 else 1
+        self.phases = first_conv_phases(layer.out_channels, ow) if input_channels else 1
         self.offset = 0.5 if layer.activation == "clamp" else 0.0
         index = None if input_channels is None else torch.tensor(input_channels)
         self.register_buffer("input_channels", index, persistent=False)

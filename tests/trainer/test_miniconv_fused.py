@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from shaders.spec import PRESETS, ConvLayer, EncoderSpec, PoolLayer
 from tests.strategies import random_spec
+from trainer import miniconv
 from trainer.miniconv import MiniConvEncoder, padded_channels_last, store_rgba8, wide_conv2d
 
 
@@ -84,9 +85,22 @@ def _compare_with_plain(spec: EncoderSpec, seed: int) -> None:
         assert p.grad.abs().sum() > 0, name
 
 
+@pytest.mark.parametrize("phases", [1, 2])
 @pytest.mark.parametrize("preset", sorted(PRESETS))
-def test_preset_gradients_equal_the_plain_formulation(preset):
-    _compare_with_plain(PRESETS[preset].with_input(36, 36), seed=0)
+def test_preset_gradients_equal_the_plain_formulation(preset, phases, monkeypatch):
+    # the first conv's one- and two-column forms (chosen by the CPU) on every machine
+    monkeypatch.setattr(miniconv, "first_conv_phases", lambda *_: phases)
+    spec = PRESETS[preset].with_input(36, 36)
+    assert MiniConvEncoder(spec).layers[0].phases == phases
+    _compare_with_plain(spec, seed=0)
+
+
+def test_the_two_column_first_conv_is_chosen_only_with_avx512(monkeypatch):
+    for capability, wide in [("AVX512", 2), ("AVX2", 1), ("DEFAULT", 1)]:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
+        assert miniconv.first_conv_phases(8, 42) == wide, capability
+        assert miniconv.first_conv_phases(8, 41) == 1, capability  # odd width: one column
+        assert miniconv.first_conv_phases(16, 42) == 1, capability
 
 
 def test_gradients_equal_the_plain_formulation_over_random_specs():
