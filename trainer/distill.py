@@ -7,7 +7,8 @@
    linear_teacher`: a teacher the student can imitate; a PPO teacher's students averaged about
    120 of 500), for Pendulum, Walker2d and Hopper SAC (MuJoCo's state: qpos without the x
    position, and qvel, the state environment's observation) trained until its return reaches
-   the target or its budget ends;
+   the target or its budget ends, for MiniGrid the omniscient planner on the full grid
+   (`trainer.grid_teacher`, no training);
 2. **DAgger**: the pixel student — the very policy ``pinfactory train`` builds (MiniConv
    encoder + SB3 actor-critic head), so ``export``, ``serve`` and ``demo`` take it unchanged —
    is rolled out on the pixel task, each step acted by the teacher with probability beta (1 in
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.grid_teacher import minigrid_state
 from trainer.training import TrainConfig, build_model, check_out_dir, save_run
 
 log = logging.getLogger(__name__)
@@ -68,7 +70,9 @@ class StateTeacher:
 
     `state` maps the unwrapped environment to the state observation the teacher acts on; it
     equals what the state environment itself returns, so the teacher trains on that. `algo`
-    is an SB3 algorithm, or ``"linear"`` (`trainer.linear_teacher`, `kwargs` its noise).
+    is an SB3 algorithm, ``"linear"`` (`trainer.linear_teacher`, `kwargs` its noise) or
+    ``"planner"`` (`trainer.grid_teacher`: acts from the environment's full grid, which is
+    also what `state` gives the probe).
     """
 
     env_id: str
@@ -78,6 +82,14 @@ class StateTeacher:
     chunk: int  # steps between evaluations
     n_envs: int = 1
     kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def make_env(self) -> Any:
+        """The state environment (MiniGrid's ids registered first)."""
+        import gymnasium as gym
+
+        if self.env_id.startswith("MiniGrid"):
+            import minigrid  # noqa: F401  (registers the MiniGrid ids)
+        return gym.make(self.env_id)
 
 
 STATE_TEACHERS = {
@@ -95,6 +107,9 @@ STATE_TEACHERS = {
                              kwargs=dict(learning_starts=1000)),
     "hopper": StateTeacher("Hopper-v5", mujoco_state, "sac", 2360.0, 5_000,
                            kwargs=dict(learning_starts=1000)),
+    "minigrid-empty": StateTeacher("MiniGrid-Empty-8x8-v0", minigrid_state, "planner", 0.0, 0),
+    "minigrid-doorkey": StateTeacher("MiniGrid-DoorKey-8x8-v0", minigrid_state, "planner", 0.0,
+                                     0),
 }
 
 
@@ -235,6 +250,14 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
     from trainer.training import algo_class
 
     recipe = STATE_TEACHERS[task]
+    if recipe.algo == "planner":
+        from trainer.grid_teacher import GridPlannerTeacher
+
+        teacher = GridPlannerTeacher()
+        score = float(np.mean(teacher_returns(teacher, task, eval_episodes, seed)))
+        log.info("teacher: the omniscient planner on %s's full grid, return %.3f (not trained)",
+                 task, score)
+        return teacher, score, 0
     if recipe.algo == "linear":
         from trainer.linear_teacher import LinearTeacher, train_linear_teacher
 
@@ -270,14 +293,20 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
 
 def teacher_returns(teacher: Any, task: str, episodes: int, seed: int = 0) -> list[float]:
     """The teacher's deterministic returns on the state environment, evaluation seeds."""
-    import gymnasium as gym
-
     recipe = STATE_TEACHERS[task]
 
     def act(envs: list[Any], obs: np.ndarray) -> np.ndarray:
-        return teacher.predict(obs, deterministic=True)[0]
+        return teacher_actions(teacher, envs, obs)
 
-    return play(lambda: gym.make(recipe.env_id), act, episodes, EVAL_SEED + seed)
+    return play(recipe.make_env, act, episodes, EVAL_SEED + seed)
+
+
+def teacher_actions(teacher: Any, envs: list[Any], states: np.ndarray) -> np.ndarray:
+    """The teacher's deterministic action for each environment: a planner reads the
+    environments themselves, a policy the batch of their ``states``."""
+    if hasattr(teacher, "act_in"):
+        return teacher.act_in(envs)
+    return teacher.predict(states, deterministic=True)[0]
 
 
 def student_returns(student: Any, task: str, episodes: int, seed: int = 0,
@@ -318,15 +347,17 @@ class Dataset:
 
 
 def teacher_targets(teacher: Any, states: np.ndarray, n_actions: int | None,
-                    soft: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """The teacher's (deterministic actions, imitation targets) on a batch of states: for
-    ``n_actions`` discrete actions its choice one-hot, or with ``soft`` its probabilities."""
+                    soft: bool = False, envs: list[Any] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The teacher's (deterministic actions, imitation targets) on a batch of states (and
+    their environments, for a planner): for ``n_actions`` discrete actions its choice
+    one-hot, or with ``soft`` its probabilities."""
     import torch
 
-    actions = teacher.predict(states, deterministic=True)[0]
+    actions = teacher_actions(teacher, envs or [], states)
     if n_actions is None:
         return actions, np.asarray(actions, np.float32)
-    if not soft or not hasattr(teacher, "policy"):  # a linear teacher has no probabilities
+    if not soft or not hasattr(teacher, "policy"):  # linear, planner: no probabilities
         return actions, np.eye(n_actions, dtype=np.float32)[actions]
     with torch.no_grad():
         obs, _ = teacher.policy.obs_to_tensor(states)
@@ -358,7 +389,8 @@ class DaggerRollout:
         while sum(len(o) for o in observations) < steps:
             states = np.stack([self.state(env.unwrapped) for env in self.envs])
             obs = self.obs.transpose(0, 3, 1, 2).copy()  # self.obs is overwritten below
-            expert, targets = teacher_targets(teacher, states, n_actions, self.soft)
+            expert, targets = teacher_targets(teacher, states, n_actions, self.soft,
+                                              self.envs)
             observations.append(obs)
             labels.append(targets)
             visited.append(states)
@@ -501,8 +533,10 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
 
 
 def teacher_file(task: str) -> str:
-    """Where a run keeps its teacher: ``teacher.zip`` (SB3) or ``teacher.json`` (linear)."""
-    return "teacher.json" if STATE_TEACHERS[task].algo == "linear" else "teacher.zip"
+    """Where a run keeps its teacher: ``teacher.zip`` (SB3) or ``teacher.json`` (linear gains,
+    or which planner)."""
+    return "teacher.zip" if STATE_TEACHERS[task].algo not in ("linear", "planner") \
+        else "teacher.json"
 
 
 def summary_line(result: DistillResult, cfg: TrainConfig, dcfg: DistillConfig) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tests.trainer.cli_support import call, one_line
+from trainer import distill as distill_module
 from trainer.cli import main
 from trainer.distill import (
     DistillConfig,
@@ -102,12 +103,14 @@ def test_play_runs_each_seeded_episode_once():
 
 
 @pytest.mark.parametrize("argv, expected", [
-    (["--task", "minigrid-empty"], "task 'minigrid-empty' has no state teacher"),
+    (["--task", "hopper"], "task 'hopper' has no state teacher"),
     (["--algo", "dqn"], "--teacher state: algo = 'dqn': the student must be ppo or a2c"),
     (["--teacher", "oracle"], "teacher = 'oracle': must be one of state"),
     (["--dagger-rounds", "0"], "rounds = 0: must be >= 1"),
 ])
-def test_bad_teacher_input_is_one_line(argv, expected, tmp_path, capsys):
+def test_bad_teacher_input_is_one_line(argv, expected, tmp_path, capsys, monkeypatch):
+    # every task has a state teacher today; one without stands in for a task added later
+    monkeypatch.delitem(distill_module.STATE_TEACHERS, "hopper")
     args = ["train", "--out", str(tmp_path / "run"), "--no-progress"]
     if "--teacher" not in argv:
         args += ["--teacher", "state"]
@@ -142,3 +145,34 @@ def test_the_student_preprocess_is_checked_before_anything_trains():
         DistillConfig(filter="bicubic").validate(TrainConfig())
     with pytest.raises(ValueError, match="crop"):
         DistillConfig(crop=True).validate(TrainConfig(task="pendulum"))
+
+
+def test_the_minigrid_state_is_the_fully_observable_grid():
+    import minigrid  # noqa: F401
+    from minigrid.wrappers import FullyObsWrapper
+
+    from trainer.grid_teacher import minigrid_state
+
+    env = FullyObsWrapper(gym.make("MiniGrid-DoorKey-5x5-v0"))
+    obs, _ = env.reset(seed=1)
+    for action in (0, 2, 1, 2):
+        state = minigrid_state(env.unwrapped)
+        np.testing.assert_array_equal(state[:-2], obs["image"].ravel())
+        assert state[-2:].tolist() == [0, 0]  # carries nothing
+        obs, *_ = env.step(action)
+    key = next(c for c in env.unwrapped.grid.grid if c is not None and c.type == "key")
+    env.unwrapped.carrying = key
+    assert minigrid_state(env.unwrapped)[-2:].tolist() == [5, 4]  # a yellow key
+
+
+def test_the_grid_planner_teaches_a_minigrid_student(tmp_path):
+    out = tmp_path / "run"
+    cfg = TrainConfig(task="minigrid-empty", steps=600, seed=0, out=str(out), n_envs=1,
+                      progress=False, tensorboard=False)
+    dcfg = DistillConfig(rounds=2, epochs=8, batch_size=32, n_envs=2, eval_episodes=2)
+    result = distill(cfg, dcfg)
+    assert result.teacher_steps == 0 and result.teacher_return > 0.9  # the planner solves it
+    assert [r.teacher_return > 0.9 for r in result.rounds] == [True, True]
+    assert result.rounds[-1].loss < result.rounds[0].loss_first
+    assert json.loads((out / "teacher.json").read_text())["teacher"] == "minigrid-planner"
+    assert (out / "encoder.json").is_file()

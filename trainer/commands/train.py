@@ -35,11 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "learning from a privileged teacher",
         "--teacher state takes a teacher on the task's true state (cartpole: a linear "
         "controller robust to noisy observations; pendulum, walker2d, hopper: SAC, trained; "
-        "MuJoCo's state is its qpos/qvel observation), then distils it into "
+        "MuJoCo's state is its qpos/qvel observation; minigrid-empty, minigrid-doorkey: a "
+        "planner on the full grid, not trained), then distils it into "
         "the pixel policy with DAgger (the student's own visited frames, labelled with the "
         "teacher's actions, its features also regressing the state); --steps is then the "
         "labelled pixel steps over all rounds. The run files are those of a plain run, plus "
-        "the teacher (teacher.json: CartPole's linear teacher; teacher.zip: an SB3 one).")
+        "the teacher (teacher.json: CartPole's linear teacher or the planner; teacher.zip: an "
+        "SB3 one).")
     d.add_argument("--teacher", help="state: a teacher that sees the environment's state")
     d.add_argument("--teacher-steps", dest="teacher_steps", type=int,
                    help="most steps to train the teacher; it stops at its task's target return "
