@@ -99,7 +99,9 @@ STATE_TEACHERS = {
     "cartpole": StateTeacher("CartPole-v1", cartpole_state, "linear", 500.0, 0,
                              kwargs=dict(gains=(0.05, 0.2, 1.0, 0.3),
                                          noise=(0.06, 0.6, 0.06, 0.6))),
-    "pendulum": StateTeacher("Pendulum-v1", pendulum_state, "sac", -200.0, 2_000,
+    # SAC passes -160 on the state in about 6,000 steps: a teacher with headroom above the
+    # thesis's final pixel return (-192), which its students then reach (docs/benchmarks.md)
+    "pendulum": StateTeacher("Pendulum-v1", pendulum_state, "sac", -160.0, 2_000,
                              kwargs=dict(learning_starts=1000)),
     # the thesis's final pixel returns (Tables 7.2, 7.3) as targets; SAC learns both from the
     # state in a few hundred thousand steps, far more than the bench here affords
