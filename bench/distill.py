@@ -5,9 +5,11 @@ the student over many unseen seeds, on torch and through the split loop on the G
     .venv/bin/python -m bench.distill --run RUN_DIR --episodes 100 --decisions 10000
 
 (``--run``: evaluate a run `pinfactory train --teacher state` or `pinfactory demo --out`
-saved, instead of distilling one.)
+saved, instead of distilling one; on its own task, which for a task other than CartPole
+evaluates on torch only.)
 
-Writes bench/results/distill.json and distill.png (student and teacher return per round).
+Writes bench/results/distill.json and distill.png (student and teacher return per round), or
+distill_<task>.json and .png for a run of another task.
 """
 
 from __future__ import annotations
@@ -55,10 +57,14 @@ def main() -> None:
 
         head = PolicyHead.load(args.run)
         run_dir, student, pre = args.run, head.model, head.preprocess
-        data = {"run": str(args.run),
-                "distill": json.loads((args.run / "train.json").read_text()).get("distill")}
+        saved_run = json.loads((args.run / "train.json").read_text())
+        task = saved_run["task"]
+        data = {"run": str(args.run), "task": task, "distill": saved_run.get("distill")}
+        if args.decisions and task != "cartpole":
+            p.error(f"--decisions: the split loop plays CartPole; {args.run} is a {task} run")
     else:
-        cfg = TrainConfig(task="cartpole", encoder=args.encoder, steps=args.steps,
+        task = "cartpole"
+        cfg = TrainConfig(task=task, encoder=args.encoder, steps=args.steps,
                           seed=args.seed, out=str(out / "run"), progress=False,
                           tensorboard=False)
         dcfg = DistillConfig(rounds=args.rounds, filter=args.filter, crop=args.crop,
@@ -71,17 +77,22 @@ def main() -> None:
         data = {"config": {**asdict(cfg), **asdict(dcfg)}, "train_seconds": round(train_s, 1),
                 **result.summary()}
         print(f"distilled in {train_s:.0f} s")
+    name = "distill" if task == "cartpole" else f"distill_{task}"
     if data.get("distill") or data.get("rounds"):
         rounds = (data.get("distill") or data)["rounds"]
-        _plot(rounds, RESULTS / "distill.png")
+        _plot(rounds, RESULTS / f"{name}.png", task)
     # seeds far from the training (seed + i) and the per-round evaluation (1_000_000 + seed + i)
-    returns = student_returns(student, "cartpole", args.episodes, seed=5_000_000,
-                              preprocess=pre)
+    returns = student_returns(student, task, args.episodes, seed=5_000_000, preprocess=pre)
     data.update({"eval_episodes": args.episodes,
             "eval_mean": float(np.mean(returns)), "eval_min": float(np.min(returns)),
             "eval_median": float(np.median(returns))})
+    success = ""
+    if task.startswith("minigrid"):  # a MiniGrid episode scores only when it reaches the goal
+        data["eval_success"] = float(np.mean(np.asarray(returns) > 0))
+        success = f", success {data['eval_success']:.0%}"
     print(f"student over {args.episodes} unseen seeds (torch): mean "
-          f"{data['eval_mean']:.1f}, median {data['eval_median']:.1f}, min {data['eval_min']:.0f}")
+          f"{data['eval_mean']:.3f}, median {data['eval_median']:.3f}, min "
+          f"{data['eval_min']:.3f}{success}")
     if args.decisions:
         saved = EncoderFile.load(run_dir)
         bundle = compile_encoder(saved.spec, saved.weights, "llvmpipe",
@@ -92,13 +103,15 @@ def main() -> None:
         data["split_loop"] = {"decisions": loop.decisions, "episodes": loop.episodes,
                               "mean_return": loop.mean_return}
         print(f"split loop on GL: {loop.episodes} episodes, mean return {loop.mean_return:.1f}")
-    path = write_result("distill", data)
+    path = write_result(name, data)
     print(f"wrote {path}")
 
 
-def _plot(rounds: list[dict], path: Path) -> None:
+def _plot(rounds: list[dict], path: Path, task: str) -> None:
     """Student and teacher return per DAgger round (`RoundStats` as dicts)."""
     import matplotlib
+
+    from trainer.training import MAX_RETURN
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -107,10 +120,11 @@ def _plot(rounds: list[dict], path: Path) -> None:
     x = [r["samples"] for r in rounds]
     ax.plot(x, [r["student_return"] for r in rounds], "o-", label="pixel student (miniconv)")
     ax.plot(x, [r["teacher_return"] for r in rounds], "s--", label="state teacher")
-    ax.axhline(500, color="grey", lw=0.8)
+    if task in MAX_RETURN:
+        ax.axhline(MAX_RETURN[task], color="grey", lw=0.8)
     ax.set_xlabel("labelled pixel frames (DAgger rounds)")
     ax.set_ylabel("return (5 evaluation episodes)")
-    ax.set_title("CartPole: DAgger from a state teacher")
+    ax.set_title(f"{task}: DAgger from a state teacher")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
