@@ -91,6 +91,15 @@ class StateTeacher:
             import minigrid  # noqa: F401  (registers the MiniGrid ids)
         return gym.make(self.env_id)
 
+    def state_size(self) -> int:
+        """The length of the `state` vector (read off a freshly reset state environment)."""
+        env = self.make_env()
+        try:
+            env.reset(seed=0)
+            return len(self.state(env.unwrapped))
+        finally:
+            env.close()
+
 
 STATE_TEACHERS = {
     # a linear controller that balances all 500 steps even with Gaussian noise of std (0.03 m,

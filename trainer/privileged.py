@@ -117,7 +117,7 @@ def build_privileged_model(cfg: Any) -> Any:
     cfg.validate()
     preprocess = cfg.preprocess()
     recipe = STATE_TEACHERS[cfg.task]
-    size = gym.spec(recipe.env_id).make().observation_space.shape[0]
+    size = recipe.state_size()
 
     def make() -> gym.Env:
         return StateAndPixels(make_pixel_env(cfg.task, preprocess=preprocess), recipe.state,

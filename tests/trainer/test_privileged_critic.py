@@ -11,6 +11,7 @@ import torch
 
 from tests.trainer.cli_support import call
 from trainer.cli import main
+from trainer.distill import STATE_TEACHERS
 from trainer.privileged import PrivilegedCriticPolicy
 from trainer.training import TrainConfig, train
 
@@ -95,13 +96,27 @@ def test_the_saved_run_is_the_plain_split_policy_export_and_serve_take(trained, 
 
 @pytest.mark.parametrize("argv, expected", [
     (["--algo", "dqn"], "--critic state: algo = 'dqn': must be ppo or a2c"),
-    (["--task", "minigrid-empty"], "--critic state: task 'minigrid-empty' exposes no state"),
+    (["--task", "hopper"], "--critic state: task 'hopper' exposes no state"),
     (["--teacher", "state"], "--critic and --teacher: choose one"),
 ])
-def test_bad_critic_input_is_one_line(argv, expected, tmp_path, capsys):
+def test_bad_critic_input_is_one_line(argv, expected, tmp_path, capsys, monkeypatch):
+    # every task exposes a state today; one without stands in for a task added later
+    monkeypatch.delitem(STATE_TEACHERS, "hopper")
     status, err = call(["train", "--critic", "state", "--out", str(tmp_path / "run"),
                         "--no-progress"] + argv, capsys)
     lines = err.strip().splitlines()
     assert status == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert expected in lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_the_critic_of_a_minigrid_task_reads_its_full_grid(tmp_path):
+    from trainer.privileged import build_privileged_model
+
+    cfg = TrainConfig(algo="ppo", task="minigrid-empty", steps=64, n_envs=1, seed=0,
+                      out=str(tmp_path / "run"), progress=False, tensorboard=False)
+    model = build_privileged_model(cfg)
+    obs = model.get_env().reset()
+    assert model.observation_space["state"].shape == (8 * 8 * 3 + 2,)  # grid cells, carrying
+    assert obs["state"].shape == (1, 8 * 8 * 3 + 2)
+    assert obs["pixels"].shape[1:] == (9, 84, 84)
