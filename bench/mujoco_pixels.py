@@ -165,21 +165,23 @@ def train_one(task: str, encoder: str, steps: int, wall: float, seed: int,
 
 
 def distill_one(task: str, steps: int, teacher_steps: int, rounds: int, seed: int,
-                out: Path) -> dict[str, Any]:
-    """The miniconv-4 PPO student distilled from the task's state teacher."""
+                out: Path, teacher_file: str | None = None) -> dict[str, Any]:
+    """The miniconv-4 PPO student distilled from the task's state teacher (trained, or the
+    one in ``teacher_file``)."""
     from trainer.distill import DistillConfig, distill
     from trainer.training import TrainConfig
 
     cfg = TrainConfig(algo="ppo", task=task, encoder="miniconv-4", steps=steps, seed=seed,
                       out=str(out / f"{task}-distilled"), progress=False, tensorboard=False)
     dcfg = DistillConfig(teacher_steps=teacher_steps, rounds=rounds, eval_episodes=5,
-                         n_envs=4)
+                         n_envs=4, teacher_file=teacher_file)
     t0 = time.perf_counter()
     result = distill(cfg, dcfg)
     seconds = time.perf_counter() - t0
     curve = [(r.samples, r.student_return) for r in result.rounds]
     return {"task": task, "encoder": "miniconv-4", "algo": "ppo", "kind": "distilled",
             "seed": seed, "steps": steps, "teacher_steps": result.teacher_steps,
+            "teacher_file": teacher_file,
             "teacher_return": result.teacher_return, "seconds": round(seconds, 1),
             "curve": curve, "student_return": result.student_return,
             "best": max(r for _, r in curve), "final": result.student_return,
@@ -237,6 +239,7 @@ def main() -> None:
     p.add_argument("--distill", action="store_true", help="the distilled miniconv-4 only")
     p.add_argument("--teacher-steps", type=int, default=10_000)
     p.add_argument("--rounds", type=int, default=4)
+    p.add_argument("--teacher-file", help="a saved teacher (teacher.zip) instead of training")
     p.add_argument("--plot-only", action="store_true",
                    help="redraw --task's PNG from its JSON")
     args = p.parse_args()
@@ -260,7 +263,7 @@ def main() -> None:
         out = Path(tempfile.mkdtemp(prefix="bench-mujoco-"))
         if args.distill:
             new = [distill_one(args.task, args.steps, args.teacher_steps, args.rounds,
-                               args.seed, out)]
+                               args.seed, out, args.teacher_file)]
         else:
             new = [train_one(args.task, e, args.steps, args.wall, args.seed, out)
                    for e in args.encoders]

@@ -131,6 +131,9 @@ class DistillConfig:
 
     teacher: str = "state"
     teacher_steps: int = 300_000  # the most; training stops at the teacher's target return
+    # a teacher an earlier run of the same task saved (its teacher.zip or teacher.json), used
+    # instead of training one
+    teacher_file: str | None = None
     rounds: int = 6
     epochs: float = 6.0  # gradient passes per round, counted in that round's new samples
     batch_size: int = 64
@@ -162,6 +165,8 @@ class DistillConfig:
         if student.task not in STATE_TEACHERS:
             raise ValueError(f"task {student.task!r} has no state teacher (tasks with one: "
                              f"{', '.join(STATE_TEACHERS)})")
+        if self.teacher_file is not None and not Path(self.teacher_file).is_file():
+            raise ValueError(f"teacher_file = {self.teacher_file!r}: not found")
         if student.algo not in STUDENT_ALGOS:
             raise ValueError(f"--teacher state: algo = {student.algo!r}: the student must be "
                              f"{' or '.join(STUDENT_ALGOS)} (an actor-critic policy)")
@@ -300,6 +305,51 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
     log.info("teacher: %s on %s state, return %.1f after %d steps", recipe.algo.upper(),
              task, score, steps)
     return model, score, steps
+
+
+def load_teacher(task: str, path: str | Path, eval_episodes: int = 5,
+                 seed: int = 0) -> tuple[Any, float, int]:
+    """A teacher an earlier ``--teacher state`` run of ``task`` saved (`teacher_file`), as
+    `train_teacher` returns one (its steps 0: none trained here); ValueError in one line for a
+    file of the wrong kind or for another task."""
+    import json
+
+    recipe = STATE_TEACHERS[task]
+    name = f"teacher_file = {str(path)!r}"
+    if recipe.algo in ("linear", "planner"):
+        from trainer.grid_teacher import KIND, GridPlannerTeacher
+        from trainer.linear_teacher import LinearTeacher
+
+        try:
+            saved = json.loads(Path(path).read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{name}: not a teacher.json ({exc})") from None
+        if recipe.algo == "linear" and isinstance(saved, dict) and saved.get("type") == "linear":
+            teacher: Any = LinearTeacher.load(path)
+            if teacher.gains.shape != (recipe.state_size(),):
+                raise ValueError(f"{name}: {len(teacher.gains)} gains, {task}'s state has "
+                                 f"{recipe.state_size()} values")
+        elif recipe.algo == "planner" and isinstance(saved, dict) \
+                and saved.get("teacher") == KIND:
+            teacher = GridPlannerTeacher()
+        else:
+            what = "linear" if recipe.algo == "linear" else KIND
+            raise ValueError(f"{name}: not a {what} teacher, which is what {task} takes")
+    else:
+        from trainer.training import algo_class
+
+        try:
+            teacher = algo_class(recipe.algo).load(path, device="cpu")
+        except Exception as exc:  # SB3 raises whatever its zip reader meets
+            raise ValueError(f"{name}: not a Stable-Baselines3 {recipe.algo.upper()} model "
+                             f"({type(exc).__name__}: {exc})") from None
+        want = (recipe.state_size(),)
+        if teacher.observation_space.shape != want:
+            raise ValueError(f"{name}: the model observes {teacher.observation_space}, "
+                             f"{task}'s state is {want}")
+    score = float(np.mean(teacher_returns(teacher, task, eval_episodes, seed)))
+    log.info("teacher: loaded from %s, return %.1f on %s's state", path, score, task)
+    return teacher, score, 0
 
 
 def teacher_returns(teacher: Any, task: str, episodes: int, seed: int = 0) -> list[float]:
@@ -475,11 +525,14 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     from trainer.envs import make_pixel_env
 
     dcfg.validate(cfg)
+    # a saved teacher is checked before anything is written
+    saved = None if dcfg.teacher_file is None else load_teacher(
+        cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed)
     check_out_dir(cfg.out, force)
     torch.set_num_threads(dcfg.threads)
     out = Path(cfg.out)
     writer = _tensorboard(out, cfg.tensorboard)
-    teacher, teacher_score, teacher_steps = train_teacher(
+    teacher, teacher_score, teacher_steps = saved or train_teacher(
         cfg.task, dcfg.teacher_steps, cfg.seed, out / "tb" if cfg.tensorboard else None,
         cfg.progress, max(dcfg.eval_episodes, 1))
     pre = dcfg.preprocess(cfg.task)

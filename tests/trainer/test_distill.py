@@ -176,3 +176,42 @@ def test_the_grid_planner_teaches_a_minigrid_student(tmp_path):
     assert result.rounds[-1].loss < result.rounds[0].loss_first
     assert json.loads((out / "teacher.json").read_text())["teacher"] == "minigrid-planner"
     assert (out / "encoder.json").is_file()
+
+
+def test_a_saved_teacher_is_used_instead_of_training_one(tmp_path, capsys):
+    from trainer.linear_teacher import LinearTeacher
+
+    saved = tmp_path / "teacher.json"
+    LinearTeacher(np.array([0.05, 0.2, 1.0, 0.3], np.float32)).save(saved)
+    out = tmp_path / "run"
+    status = main(["train", "--teacher", "state", "--teacher-file", str(saved), "--steps", "200",
+                   "--dagger-rounds", "1", "--n-envs", "1", "--out", str(out), "--no-progress"])
+    assert status == 0
+    run = json.loads((out / "train.json").read_text())["distill"]
+    assert run["teacher_file"] == str(saved) and run["teacher_steps_trained"] == 0
+    assert run["teacher_return"] == 500.0  # those gains balance every evaluation episode
+    assert LinearTeacher.load(out / "teacher.json").gains.tolist() == pytest.approx(
+        [0.05, 0.2, 1.0, 0.3])
+
+
+def test_a_teacher_file_of_the_wrong_kind_is_one_line(tmp_path, capsys):
+    from trainer.grid_teacher import GridPlannerTeacher
+    from trainer.linear_teacher import LinearTeacher
+
+    planner, short, junk = (tmp_path / n for n in ("planner.json", "short.json", "junk.zip"))
+    GridPlannerTeacher().save(planner)
+    LinearTeacher(np.ones(3, np.float32)).save(short)
+    junk.write_bytes(b"not a zip")
+    cases = [
+        (["--task", "cartpole"], planner, "not a linear teacher, which is what cartpole takes"),
+        (["--task", "cartpole"], short, "3 gains, cartpole's state has 4 values"),
+        (["--task", "minigrid-empty"], short, "not a minigrid-planner teacher"),
+        (["--task", "pendulum"], junk, "not a Stable-Baselines3 SAC model"),
+        (["--task", "cartpole"], tmp_path / "missing.json", "not found"),
+    ]
+    for argv, path, expected in cases:
+        status, err = call(["train", "--teacher", "state", "--teacher-file", str(path),
+                            "--out", str(tmp_path / "run"), "--no-progress"] + argv, capsys)
+        assert status == 2 and f"teacher_file = '{path}'" in one_line(err), err
+        assert expected in one_line(err), err
+        assert not (tmp_path / "run").exists()  # nothing written

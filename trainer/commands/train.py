@@ -8,6 +8,9 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from trainer.training import TrainConfig
 
+# the `DistillConfig` fields the command line sets, each only with --teacher state
+TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "rounds", "finetune_steps")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML file with any of the options below (flags given "
@@ -46,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--teacher-steps", dest="teacher_steps", type=int,
                    help="most steps to train the teacher; it stops at its task's target return "
                         "(default 100000)")
+    d.add_argument("--teacher-file", dest="teacher_file",
+                   help="the teacher an earlier --teacher state run of the same task saved "
+                        "(its teacher.zip or teacher.json), used instead of training one")
     d.add_argument("--dagger-rounds", dest="rounds", type=int,
                    help="DAgger rounds; beta, the teacher's share of actions, is 1 in the first "
                         "and halves each round (default 6)")
@@ -64,10 +70,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--critic and --teacher: choose one (the distilled student has no "
                              "critic to train)")
         return _distill(cfg, args)
-    if args.teacher_steps is not None or args.rounds is not None \
-            or args.finetune_steps is not None:
-        raise ValueError("--teacher-steps, --dagger-rounds and --finetune-steps need --teacher "
-                         "state")
+    if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
+        raise ValueError("--teacher-steps, --teacher-file, --dagger-rounds and --finetune-steps "
+                         "need --teacher state")
     model, out = train(cfg, force=args.force, critic=args.critic or "pixels")
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))
@@ -80,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
 def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
     from trainer.distill import DistillConfig, distill, summary_line, teacher_file
 
-    given = {k: getattr(args, k) for k in ("teacher_steps", "rounds", "finetune_steps")
-             if getattr(args, k) is not None}
+    given = {k: getattr(args, k) for k in TEACHER_OPTIONS if getattr(args, k) is not None}
     dcfg = DistillConfig(teacher=args.teacher, filter=cfg.filter, crop=cfg.crop, **given)
     dcfg.validate(cfg)
     result = distill(cfg, dcfg, force=args.force)
