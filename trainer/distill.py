@@ -317,24 +317,21 @@ def load_teacher(task: str, path: str | Path, eval_episodes: int = 5,
     recipe = STATE_TEACHERS[task]
     name = f"teacher_file = {str(path)!r}"
     if recipe.algo in ("linear", "planner"):
-        from trainer.grid_teacher import KIND, GridPlannerTeacher
+        from trainer.grid_teacher import GridPlannerTeacher
         from trainer.linear_teacher import LinearTeacher
 
+        teacher_class = LinearTeacher if recipe.algo == "linear" else GridPlannerTeacher
         try:
             saved = json.loads(Path(path).read_text())
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{name}: not a teacher.json ({exc})") from None
-        if recipe.algo == "linear" and isinstance(saved, dict) and saved.get("type") == "linear":
-            teacher: Any = LinearTeacher.load(path)
-            if teacher.gains.shape != (recipe.state_size(),):
-                raise ValueError(f"{name}: {len(teacher.gains)} gains, {task}'s state has "
-                                 f"{recipe.state_size()} values")
-        elif recipe.algo == "planner" and isinstance(saved, dict) \
-                and saved.get("teacher") == KIND:
-            teacher = GridPlannerTeacher()
-        else:
-            what = "linear" if recipe.algo == "linear" else KIND
-            raise ValueError(f"{name}: not a {what} teacher, which is what {task} takes")
+        kind = teacher_class.kind
+        if not isinstance(saved, dict) or saved.get("type") != kind:
+            raise ValueError(f"{name}: not a {kind} teacher, which is what {task} takes")
+        teacher: Any = teacher_class.from_saved(saved)
+        if recipe.algo == "linear" and len(teacher.gains) != recipe.state_size():
+            raise ValueError(f"{name}: {len(teacher.gains)} gains, {task}'s state has "
+                             f"{recipe.state_size()} values")
     else:
         from trainer.training import algo_class
 

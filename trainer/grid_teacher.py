@@ -15,8 +15,6 @@ from typing import Any
 
 import numpy as np
 
-KIND = "minigrid-planner"
-
 
 def minigrid_state(env: Any) -> np.ndarray:
     """The full grid as MiniGrid's fully observable encoding, (width, height, 3) object,
@@ -35,7 +33,7 @@ def minigrid_state(env: Any) -> np.ndarray:
 class GridPlannerTeacher:
     """The omniscient planner as a teacher: one action per environment from its true grid."""
 
-    kind = KIND
+    kind = "minigrid-planner"  # the "type" of its teacher.json
 
     def act_in(self, envs: list[Any]) -> np.ndarray:
         """The planner's action in each environment's current state (int64)."""
@@ -50,5 +48,10 @@ class GridPlannerTeacher:
 
     def save(self, path: str | Path) -> None:
         """What the teacher was, as JSON (it has no weights)."""
-        Path(path).write_text(json.dumps({"teacher": KIND, "view": "omniscient"}) + "\n")
+        Path(path).write_text(json.dumps({"type": self.kind, "view": "omniscient"}) + "\n")
+
+    @classmethod
+    def from_saved(cls, saved: dict[str, Any]) -> GridPlannerTeacher:
+        """The teacher a teacher.json holds (its parsed contents)."""
+        return cls()
 

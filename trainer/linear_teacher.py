@@ -25,18 +25,24 @@ class LinearTeacher:
     """``action = 1 if gains . state > 0 else 0`` (two discrete actions)."""
 
     gains: np.ndarray
+    kind = "linear"  # the "type" of its teacher.json
 
     def predict(self, states: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
         """SB3's ``predict`` signature: (actions, None) for a batch of states."""
         return (np.asarray(states, np.float32) @ self.gains > 0).astype(np.int64), None
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps({"type": "linear", "gains": self.gains.tolist()})
+        Path(path).write_text(json.dumps({"type": self.kind, "gains": self.gains.tolist()})
                               + "\n")
 
     @classmethod
+    def from_saved(cls, saved: dict[str, Any]) -> LinearTeacher:
+        """The teacher a teacher.json holds (its parsed contents)."""
+        return cls(np.asarray(saved["gains"], np.float32))
+
+    @classmethod
     def load(cls, path: str | Path) -> LinearTeacher:
-        return cls(np.asarray(json.loads(Path(path).read_text())["gains"], np.float32))
+        return cls.from_saved(json.loads(Path(path).read_text()))
 
 
 def episode_return(env: Any, gains: np.ndarray, noise: np.ndarray, rng: np.random.Generator,

@@ -174,7 +174,7 @@ def test_the_grid_planner_teaches_a_minigrid_student(tmp_path):
     assert result.teacher_steps == 0 and result.teacher_return > 0.9  # the planner solves it
     assert [r.teacher_return > 0.9 for r in result.rounds] == [True, True]
     assert result.rounds[-1].loss < result.rounds[0].loss_first
-    assert json.loads((out / "teacher.json").read_text())["teacher"] == "minigrid-planner"
+    assert json.loads((out / "teacher.json").read_text())["type"] == "minigrid-planner"
     assert (out / "encoder.json").is_file()
 
 
