@@ -16,7 +16,7 @@ many decisions with ``--metrics``).
     .venv/bin/python -m bench.webhost_device --run RUN [--task click-test] [--episodes 30]
         [--decisions 0] [--latency-decisions 50]
 
-RUN is a student run (`python -m bench.webhost_distill --save RUN`).
+RUN is a student run (`pinfactory webhost train --out RUN`).
 """
 
 from __future__ import annotations
@@ -194,7 +194,8 @@ def write_summary() -> Path:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--run", required=True, help="the student run (webhost_distill --save)")
+    p.add_argument("--run", required=True,
+                   help="the student run (pinfactory webhost train --out RUN)")
     p.add_argument("--task", default="click-test")
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--first-seed", type=int, default=10_000)

@@ -5,7 +5,9 @@
 gadget's HID nodes, the page's screen origin, the processes) and serves until Ctrl-C, then
 stops everything. A device attaches with ``[capture] type = "x11"`` on the display and its HID
 sink on the nodes. ``webhost play`` plays episodes with the scripted DOM-reading policy
-through BrowserEnv (HID only) and prints the success rate. See docs/webhost.md.
+through BrowserEnv (HID only) and prints the success rate. ``webhost train`` distills a
+MiniConv pointing student from that policy and saves it as a run that ``export`` and ``serve``
+take. See docs/webhost.md.
 """
 
 from __future__ import annotations
@@ -16,7 +18,12 @@ import signal
 import sys
 import time
 
-from trainer.commands.options import non_negative_int, positive_int
+from trainer.commands.options import (
+    int_range,
+    non_negative_int,
+    positive_int,
+    refuse_earlier_output,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,6 +43,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="BrowserEnv's action kind")
     pl.add_argument("--max-steps", type=positive_int, default=40, help="steps per episode")
     pl.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first episode")
+    t = sub.add_parser("train", help="distill a MiniConv pointing student from the DOM policy")
+    _host_options(t)
+    t.add_argument("--out", required=True, help="the run directory to write")
+    t.add_argument("--force", action="store_true", help="write over an earlier run in --out")
+    t.add_argument("--episodes", type=int_range(1, 100_000), default=600,
+                   help="teacher-labelled training episodes (seeds 0..N-1)")
+    t.add_argument("--eval", type=int_range(0, 100_000), default=100,
+                   help="evaluation episodes on fresh seeds from 10000 (0: none)")
+    t.add_argument("--epochs", type=int_range(1, 10_000), default=40)
+    t.add_argument("--lr", type=float, default=3e-3, help="Adam's learning rate")
+    t.add_argument("--size", default="84x84",
+                   help="observation HxW (the task area resized by the area filter)")
+    t.add_argument("--decisions", type=int_range(1, 20), default=1,
+                   help="clicks per episode at most (2 for click-collapsible)")
+    t.add_argument("--modes", type=int_range(1, 8), default=1,
+                   help="the head's pointing modes, gated by the whole map (2 where the "
+                        "page's state decides between visible targets)")
+    t.add_argument("--preset", default="miniconv-4", help="the encoder (a MiniConv preset)")
+    t.add_argument("--seed", type=non_negative_int, default=0, help="torch's seed")
 
 
 def _host_options(p: argparse.ArgumentParser) -> None:
@@ -63,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     if args.webhost_command == "run":
         return _run(args)
+    if args.webhost_command == "train":
+        return _train(args)
     return _play(args)
 
 
@@ -107,4 +135,25 @@ def _play(args: argparse.Namespace) -> int:
     print(json.dumps({"task": args.task, "policy": args.policy, "action": args.action,
                       "episodes": args.episodes, "success_rate": wins / args.episodes,
                       "steps": steps, "steps_per_s": round(steps / dt, 2)}), flush=True)
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from trainer.webhost.distill import WebDistillConfig, distill_env, parse_size, train_student
+
+    # every setting is checked before a browser starts or a file is written
+    cfg = WebDistillConfig(task=args.task, episodes=args.episodes, eval_episodes=args.eval,
+                           epochs=args.epochs, lr=args.lr, size=parse_size(args.size),
+                           decisions=args.decisions, modes=args.modes, preset=args.preset,
+                           seed=args.seed)
+    refuse_earlier_output(args.out, args.force)
+    host = _host(args)
+    with host:
+        env = distill_env(host, cfg)
+        try:
+            summary = train_student(env, cfg, args.out,
+                                    log=lambda text: print(text, file=sys.stderr, flush=True))
+        finally:
+            env.close()
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}), flush=True)
     return 0
