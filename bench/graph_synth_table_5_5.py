@@ -1,9 +1,10 @@
-"""Thesis Table 5.5: commitment horizon H sweep (base K, one seed), number of specialists K
-sweep (H = 10) and the HMM segmentation baseline at K = 2, from the base run's teacher.
+"""Thesis Table 5.5: commitment horizon H sweep (base K, ``--h-seeds`` seeds), number of
+specialists K sweep (H = 10) and the HMM segmentation baseline at K = 2, from the base run's
+teacher.
 Writes bench/results/graph_synth_table_5_5_<env>.{json,md}.
 
     .venv/bin/python bench/graph_synth_table_5_5.py --env MiniGrid-KeyCorridorS3R3-v0 \\
-        [--horizons 1,5,10,20,50] [--ks 2,3,4,5,6] [--k-seeds 1] [--hmm-seeds 1] \\
+        [--horizons 1,5,10,20,50] [--ks 2,3,4,5,6] [--h-seeds 1] [--k-seeds 1] [--hmm-seeds 1] \\
         [--finetune-steps 20000] [--eval-episodes 30]
 """
 
@@ -20,6 +21,7 @@ def main() -> None:
     p.add_argument("--env", default="MiniGrid-KeyCorridorS3R3-v0")
     p.add_argument("--horizons", default="1,5,10,20,50")
     p.add_argument("--ks", default="2,3,4,5,6")
+    p.add_argument("--h-seeds", type=int, default=1)
     p.add_argument("--k-seeds", type=int, default=1)
     p.add_argument("--hmm-seeds", type=int, default=1)
     p.add_argument("--finetune-steps", type=int, default=20_000)
@@ -32,7 +34,7 @@ def main() -> None:
               "base_name": a.base}
     sweeps: dict[str, dict[str, list]] = {"horizon": {}, "k": {}, "hmm": {}}
     for h in [int(x) for x in a.horizons.split(",") if x]:
-        sweeps["horizon"][str(h)] = condition_runs(a.env, "saliency", 1, k=k0, horizon=h,
+        sweeps["horizon"][str(h)] = condition_runs(a.env, "saliency", a.h_seeds, k=k0, horizon=h,
                                                    **common)
     for k in [int(x) for x in a.ks.split(",") if x]:
         sweeps["k"][str(k)] = condition_runs(a.env, "saliency", a.k_seeds, k=k, horizon=10,

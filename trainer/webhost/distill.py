@@ -220,8 +220,8 @@ def train_student(env: BrowserEnv, cfg: WebDistillConfig, out: str | Path,
     fit_s = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "task": env.host.task, "run": str(out), "labelled_clicks": len(obs),
-        "teacher_success": teacher_success, "first_epoch_mse": errors[0],
-        "last_epoch_mse": errors[-1],
+        "teacher_success": teacher_success, "first_epoch_mse": round(errors[0], 6),
+        "last_epoch_mse": round(errors[-1], 6),
         "collect_s": round(collect_s, 2), "fit_s": round(fit_s, 2),
         "config": {**dataclasses.asdict(cfg), "size": list(cfg.size)}}
     if cfg.eval_episodes:
