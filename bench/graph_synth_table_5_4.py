@@ -7,7 +7,11 @@ the base run's teacher, rollouts and saliency (run graph_synth_table_5_3.py firs
 base run's K. Writes bench/results/graph_synth_table_5_4_<env>.{json,md}.
 
     .venv/bin/python bench/graph_synth_table_5_4.py --env MiniGrid-KeyCorridorS3R3-v0 \\
-        [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] [--conditions saliency,...]
+        [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] [--conditions saliency,...] \\
+        [--base NAME] [--specialist-data regimes|calls] [--no-pretrain-values]
+
+The last two options are `pinfactory graph synth`'s; each adds a suffix (``_calls``,
+``_novalues``) to the run directories and the result files.
 """
 
 from __future__ import annotations
@@ -33,6 +37,10 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--conditions", default=DEFAULT)
     p.add_argument("--base", default="base", help="name of the base run directory")
+    p.add_argument("--specialist-data", choices=("regimes", "calls"), default="regimes",
+                   help="what the specialists are distilled on (pinfactory graph synth's option)")
+    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
+                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
     a = p.parse_args()
     base = RUNS / tag(a.env) / a.base
     k = json.loads((base / "regimes.json").read_text())["k"]
@@ -41,9 +49,13 @@ def main() -> None:
     for cond in a.conditions.split(","):
         rows[cond] = condition_runs(a.env, cond, a.seeds, k=k, horizon=a.horizon,
                                     finetune_steps=a.finetune_steps,
-                                    eval_episodes=a.eval_episodes, base_name=a.base)
+                                    eval_episodes=a.eval_episodes, base_name=a.base,
+                                    specialist_data=a.specialist_data,
+                                    pretrain_values=a.pretrain_values)
+    data = ("" if a.specialist_data == "regimes" else ", specialists on the router's calls") + (
+        "" if a.pretrain_values else ", value heads not pretrained")
     lines = [f"### Table 5.4: {a.env}, K = {k}, H = {a.horizon}, {a.finetune_steps} fine-tuning "
-             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds", "",
+             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds{data}", "",
              "| condition | return | SR (%) | entropy (nats) | collapse |", "|---|---|---|---|---|",
              f"| Teacher (reference, its rollouts) | — | {teacher:.1f} | — | — |"]
     for cond, res in rows.items():
@@ -51,7 +63,10 @@ def main() -> None:
         lines.append(f"| {LABEL.get(cond, cond)} | {pm(res, 'return', '.3f')} | "
                      f"{pm(res, 'success_pct')} | {'—' if mono else pm(res, 'entropy', '.3f')} | "
                      f"{'—' if mono else pm(res, 'collapse', '.2f')} |")
-    write(f"graph_synth_table_5_4_{tag(a.env)}" + ("" if a.base == "base" else f"_{a.base}"),
+    suffix = ("" if a.base == "base" else f"_{a.base}") + (
+        "" if a.specialist_data == "regimes" else f"_{a.specialist_data}") + (
+        "" if a.pretrain_values else "_novalues")
+    write(f"graph_synth_table_5_4_{tag(a.env)}{suffix}",
           {"env": a.env, "k": k, "teacher_success_pct": teacher, "args": vars(a),
            "conditions": rows}, "\n".join(lines))
 

@@ -13,8 +13,10 @@ import pytest
 from tests.trainer.cli_support import call_output as call
 from tests.trainer.cli_support import one_line
 from trainer.cli import main
+from trainer.graph.synth.distill import call_labels
 from trainer.graph.synth.pipeline import ARTEFACTS, STAGES, SynthConfig
 from trainer.graph.synth.regimes import majority_filter, merge_short, smooth
+from trainer.graph.synth.rollouts import returns_to_go
 
 ENV = "MiniGrid-Empty-5x5-v0"
 TINY = ["--env", ENV, "--steps", "1024", "--rollout-steps", "400", "--finetune-steps", "256",
@@ -82,6 +84,68 @@ def test_written_graph_runs_in_the_engine_and_traces(run_dir, tmp_path, capsys):
     png = tmp_path / "timeline.png"
     status, _, err = call(["graph", "trace", str(trace), "--png", str(png)], capsys)
     assert status == 0 and png.is_file(), err
+
+
+def test_specialists_on_the_routers_calls_run_in_the_engine(run_dir, tmp_path):
+    out = tmp_path / "calls"
+    out.mkdir()
+    for name in ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json", "regimes.npz",
+                 "regimes.json"):
+        shutil.copyfile(run_dir / name, out / name)
+    assert main(["graph", "synth", *TINY, "--out", str(out), "--k", "2", "--horizon", "4",
+                 "--specialist-data", "calls"]) == 0
+    distill = json.loads((out / "units" / "distill.json").read_text())
+    assert distill["specialist_data"] == "calls"
+    assert sum(distill["specialist_frames_pct"]) == pytest.approx(100, abs=0.2)
+    assert json.loads((out / "eval.json").read_text())["episodes"] == 2
+
+
+def test_returns_to_go_restart_at_every_episode():
+    rewards = np.array([0.0, 0.0, 1.0, 0.0, 0.5], np.float32)
+    episode = np.array([0, 0, 0, 1, 1])
+    g = returns_to_go(rewards, episode, 0.5)
+    assert g.tolist() == [0.25, 0.5, 1.0, 0.25, 0.5]
+
+
+def test_pretrained_value_heads_fit_the_returns_and_can_be_left_out(run_dir, tmp_path):
+    """With value pretraining the units' critics start near the teacher's returns to go."""
+    import torch
+
+    from trainer.graph.synth import export
+    from trainer.graph.synth.rollouts import load
+    from trainer.routing.nets import grid_tensor
+
+    data = load(run_dir / "rollouts.npz")
+    g = returns_to_go(data["rewards"], data["episode"], 0.99)
+    x = grid_tensor(data["obs"])
+    n_act = data["teacher_logp"].shape[1]
+    errors = {}
+    for flag in ("on", "off"):
+        out = tmp_path / flag
+        out.mkdir()
+        for name in ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json",
+                     "regimes.npz", "regimes.json"):
+            shutil.copyfile(run_dir / name, out / name)
+        extra = [] if flag == "on" else ["--no-pretrain-values"]
+        assert main(["graph", "synth", *TINY, "--out", str(out), "--k", "2", "--horizon", "4",
+                     "--distill-updates", "200", "--finetune-steps", "0", *extra]) == 0
+        router = export.load_net(out / "units" / "router.safetensors", 2)
+        with torch.no_grad():
+            errors[flag] = float(((router(x)[1].numpy() - g) ** 2).mean())
+        doc = json.loads((out / "units" / "distill.json").read_text())
+        assert (doc["value_pretraining"] == "none") == (flag == "off")
+        assert export.load_net(out / "units" / "expert0.safetensors", n_act) is not None
+    assert errors["on"] < 0.5 * errors["off"]
+
+
+def test_call_labels_hold_the_routers_choice_for_each_h_step_call():
+    # two episodes (5 and 4 frames); the router's choice per frame; H = 2
+    t = np.array([0, 1, 2, 3, 4, 0, 1, 2, 3])
+    choice = np.array([1, 0, 0, 1, 1, 0, 1, 1, 0])
+    assert call_labels(choice, t, 2).tolist() == [1, 1, 0, 0, 1, 0, 0, 1, 1]
+    assert call_labels(choice, t, 1).tolist() == choice.tolist()
+    with pytest.raises(ValueError, match="horizon = 0: below the limit 1"):
+        call_labels(choice, t, 0)
 
 
 @pytest.mark.parametrize("condition", ["mono-std", "hmm"])

@@ -80,6 +80,11 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                    help="commitment horizon H: each specialist call lasts H steps")
     s.add_argument("--condition", choices=tuple(CONDITIONS), default="saliency",
                    help="how regimes are derived (baselines of thesis Table 5.4)")
+    s.add_argument("--specialist-data", choices=("regimes", "calls"), default="regimes",
+                   help="what each specialist is distilled on: its regime's frames, or the "
+                        "frames the pretrained router's H-step calls run it on")
+    s.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
+                   help="leave the units' value heads untrained before fine-tuning")
     s.add_argument("--rollout-steps", type=positive_int, default=20_000,
                    help="teacher steps recorded for saliency and distillation")
     s.add_argument("--finetune-steps", type=non_negative_int, default=50_000,
@@ -113,7 +118,9 @@ def _synth(args: argparse.Namespace) -> int:
                       teacher_steps=args.steps, rollout_steps=args.rollout_steps,
                       finetune_steps=args.finetune_steps, horizon=args.horizon, seed=args.seed,
                       condition=args.condition, mask_episodes=args.mask_episodes,
-                      eval_episodes=args.eval_episodes, distill_updates=args.distill_updates)
+                      eval_episodes=args.eval_episodes, distill_updates=args.distill_updates,
+                      specialist_data=args.specialist_data,
+                      pretrain_values=args.pretrain_values)
     run = synthesise(cfg)
     times = ", ".join(f"{name} {sec:.0f} s" for name, sec in run.times.items() if sec > 0)
     ev = run.json("eval.json")

@@ -22,6 +22,7 @@ import torch
 
 from trainer.graph.synth.envs import make_env
 from trainer.graph.synth.expert import Expert, check_view
+from trainer.graph.synth.rollouts import discounted_returns
 
 
 @dataclass
@@ -68,11 +69,7 @@ def _episodes(env: Any, expert: Expert, model: Any, beta: float, steps: int,
             expert.observe(obs)
             rewards.append(float(r))
             done = term or trunc
-        g, back = 0.0, []
-        for r in reversed(rewards):
-            g = r + gamma * g
-            back.append(g)
-        ret_l.extend(reversed(back))
+        ret_l.extend(discounted_returns(rewards, gamma))
         wins.append(sum(rewards) > 0)
     return (np.asarray(obs_l, np.uint8), np.asarray(lab_l, np.int64),
             np.asarray(ret_l, np.float32), wins)

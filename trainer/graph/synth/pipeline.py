@@ -50,14 +50,21 @@ class SynthConfig:
     mask_episodes: int = 20
     eval_episodes: int = 50
     distill_updates: int = 1500
+    specialist_data: str = "regimes"  # or "calls": the frames the router's calls run them on
+    pretrain_values: bool = True  # value heads regress the teacher's return to go
     imitation: float = 0.1
     load_balance: float = 0.01
     rollout_size: int = 1024
 
     def validate(self) -> SynthConfig:
         """ValueError naming the field, the value and the limit."""
+        from trainer.graph.synth.distill import SPECIALIST_DATA
+
         regimes.check_k(self.k)
         condition(self.condition)
+        if self.specialist_data not in SPECIALIST_DATA:
+            raise ValueError(f"--specialist-data={self.specialist_data!r}: not one of "
+                             f"{', '.join(SPECIALIST_DATA)}")
         if self.teacher_from not in TEACHER_SOURCES:
             raise ValueError(f"--teacher-from={self.teacher_from!r}: not one of "
                              f"{', '.join(TEACHER_SOURCES)}")
@@ -253,7 +260,13 @@ def stage_distill(run: Run) -> dict[str, Any]:
     """Pretrain specialists (KL) and router (cross-entropy), or a monolithic student."""
     import torch
 
-    from trainer.graph.synth.distill import DistillConfig, distill_specialists, train_router
+    from trainer.graph.synth.distill import (
+        DistillConfig,
+        call_labels,
+        distill_specialists,
+        predict_regimes,
+        train_router,
+    )
     from trainer.graph.synth.nets import matched_hidden, param_count
     from trainer.routing.nets import GridActorCritic
 
@@ -275,8 +288,18 @@ def stage_distill(run: Run) -> dict[str, Any]:
         hidden = 64
         experts = [GridActorCritic(n_act) for _ in range(k_reg)]
         router = GridActorCritic(k_reg)
-    kls = distill_specialists(experts, data["obs"], data["teacher_logp"], labels, dcfg)
-    acc = train_router(router, data["obs"], labels, dcfg)
+    returns = None
+    if cfg.pretrain_values:
+        from trainer.routing.ppo import PPOConfig
+
+        returns = rollouts.returns_to_go(data["rewards"], data["episode"], PPOConfig().gamma)
+    acc = train_router(router, data["obs"], labels, dcfg, returns)
+    specialist_labels = labels
+    if cfg.specialist_data == "calls" and cond.method != "monolithic":
+        specialist_labels = call_labels(predict_regimes(router, data["obs"]), data["t"],
+                                        cfg.horizon)
+    kls = distill_specialists(experts, data["obs"], data["teacher_logp"], specialist_labels,
+                              dcfg, returns)
     units = run.path("units")
     units.mkdir(exist_ok=True)
     for i, net in enumerate(experts):
@@ -286,7 +309,11 @@ def stage_distill(run: Run) -> dict[str, Any]:
            "params_experts": sum(param_count(n) for n in experts),
            "params_units": sum(param_count(n) for n in experts) + param_count(router),
            "params_pool": pool, "updates": dcfg.updates, "lr": dcfg.lr,
-           "weighting": "inverse-frequency sampling"}
+           "weighting": "inverse-frequency sampling", "specialist_data": cfg.specialist_data,
+           "value_pretraining": "teacher's discounted return to go (gamma 0.99)"
+           if cfg.pretrain_values else "none",
+           "specialist_frames_pct": [round(100 * float(np.mean(specialist_labels == i)), 1)
+                                     for i in range(len(experts))]}
     run.write_json("units/distill.json", doc)
     return {"k": len(experts), "kl": kls, "router_accuracy": acc}
 

@@ -67,3 +67,21 @@ def load(path: Path) -> dict[str, np.ndarray]:
     """Read a rollout dataset written by ``save``."""
     with np.load(path, allow_pickle=False) as f:
         return {k: f[k] for k in f.files}
+
+
+def discounted_returns(rewards: list[float] | np.ndarray, gamma: float) -> np.ndarray:
+    """One episode's discounted return from every step: G_t = r_t + gamma * G_{t+1}."""
+    g, back = 0.0, []
+    for r in reversed(list(rewards)):
+        g = float(r) + gamma * g
+        back.append(g)
+    return np.asarray(back[::-1], np.float32)
+
+
+def returns_to_go(rewards: np.ndarray, episode: np.ndarray, gamma: float) -> np.ndarray:
+    """Per frame of recorded whole episodes (in order), the discounted return from it on."""
+    out = np.empty(len(rewards), np.float32)
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(rewards)], strict=True):
+        out[a:b] = discounted_returns(rewards[a:b], gamma)
+    return out
