@@ -27,11 +27,13 @@ def main() -> None:
     p.add_argument("--finetune-steps", type=int, default=20_000)
     p.add_argument("--eval-episodes", type=int, default=30)
     p.add_argument("--base", default="base", help="name of the base run directory")
+    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
+                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
     a = p.parse_args()
     base = RUNS / tag(a.env) / a.base
     k0 = json.loads((base / "regimes.json").read_text())["k"]
     common = {"finetune_steps": a.finetune_steps, "eval_episodes": a.eval_episodes,
-              "base_name": a.base}
+              "base_name": a.base, "pretrain_values": a.pretrain_values}
     sweeps: dict[str, dict[str, list]] = {"horizon": {}, "k": {}, "hmm": {}}
     for h in [int(x) for x in a.horizons.split(",") if x]:
         sweeps["horizon"][str(h)] = condition_runs(a.env, "saliency", a.h_seeds, k=k0, horizon=h,
@@ -56,7 +58,8 @@ def main() -> None:
             name = f"H = {key}" if sweep == "horizon" else f"K = {key}"
             lines.append(f"| {name} | {pm(res, 'return', '.3f')} | {pm(res, 'success_pct')} | "
                          f"{pm(res, 'collapse', '.2f')} | {len(res)} |")
-    write(f"graph_synth_table_5_5_{tag(a.env)}" + ("" if a.base == "base" else f"_{a.base}"),
+    write(f"graph_synth_table_5_5_{tag(a.env)}" + ("" if a.base == "base" else f"_{a.base}")
+          + ("" if a.pretrain_values else "_novalues"),
           {"env": a.env, "base_k": k0, "args": vars(a), "sweeps": sweeps}, "\n".join(lines))
 
 

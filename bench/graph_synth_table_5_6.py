@@ -27,6 +27,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=30)
     p.add_argument("--mask-episodes", type=int, default=20)
     p.add_argument("--base", default="base", help="name of each environment's base run")
+    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
+                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
     p.add_argument("--teacher-from", choices=("ppo", "expert"), default="ppo",
                    help="expert: DAgger from the privileged planner (--teacher-steps steps)")
     p.add_argument("--expert", default="explore",
@@ -52,7 +54,8 @@ def main() -> None:
         k = json.loads((base / "regimes.json").read_text())["k"]
         mask = json.loads((base / "masking.json").read_text())
         common = {"k": k, "horizon": 10, "finetune_steps": a.finetune_steps,
-                  "eval_episodes": a.eval_episodes, "base_name": a.base}
+                  "eval_episodes": a.eval_episodes, "base_name": a.base,
+                  "pretrain_values": a.pretrain_values}
         graph = condition_runs(env, "saliency", a.seeds, **common)
         mono = condition_runs(env, "mono-std", a.seeds, **common)
         teacher = graph[0]["teacher_success_pct"]
@@ -65,7 +68,8 @@ def main() -> None:
         name = env if a.teacher_from == "ppo" or len(set(views)) < 2 else f"{env} ({view})"
         lines.append(f"| {name} | {k} | {teacher:.1f} | {pm(graph, 'success_pct')} | "
                      f"{pm(mono, 'success_pct')} | {m} |")
-    write("graph_synth_table_5_6" + ("" if a.base == "base" else f"_{a.base}"),
+    write("graph_synth_table_5_6" + ("" if a.base == "base" else f"_{a.base}")
+          + ("" if a.pretrain_values else "_novalues"),
           {"args": vars(a), "envs": rows}, "\n".join(lines))
 
 
