@@ -8,7 +8,7 @@ base run's K. Writes bench/results/graph_synth_table_5_4_<env>.{json,md}.
 
     .venv/bin/python bench/graph_synth_table_5_4.py --env MiniGrid-KeyCorridorS3R3-v0 \\
         [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] [--conditions saliency,...] \\
-        [--base NAME] [--specialist-data regimes|calls] [--no-pretrain-values]
+        [--base NAME] [--specialist-data regimes|calls] [--no-pretrain-values] [--name NAME]
 
 The last two options are `pinfactory graph synth`'s; each adds a suffix (``_calls``,
 ``_novalues``) to the run directories and the result files.
@@ -41,6 +41,8 @@ def main() -> None:
                    help="what the specialists are distilled on (pinfactory graph synth's option)")
     p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
                    help="fine-tune from untrained value heads (pinfactory graph synth's option)")
+    p.add_argument("--name", help="the result files' name (default: from the env, the base "
+                                  "and the two options above)")
     a = p.parse_args()
     base = RUNS / tag(a.env) / a.base
     k = json.loads((base / "regimes.json").read_text())["k"]
@@ -66,7 +68,7 @@ def main() -> None:
     suffix = ("" if a.base == "base" else f"_{a.base}") + (
         "" if a.specialist_data == "regimes" else f"_{a.specialist_data}") + (
         "" if a.pretrain_values else "_novalues")
-    write(f"graph_synth_table_5_4_{tag(a.env)}{suffix}",
+    write(a.name or f"graph_synth_table_5_4_{tag(a.env)}{suffix}",
           {"env": a.env, "k": k, "teacher_success_pct": teacher, "args": vars(a),
            "conditions": rows}, "\n".join(lines))
 
