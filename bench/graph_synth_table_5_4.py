@@ -21,6 +21,8 @@ import json
 
 from graph_synth_common import RUNS, condition_runs, pm, tag, write
 
+from trainer.graph.synth.baselines import SPECIALIST_DATA
+
 DEFAULT = "saliency,random,raw,hidden,no-smoothing,mono-std,mono-teacher"
 LABEL = {"saliency": "Saliency graph (ours)", "random": "Random decomposition",
          "raw": "Raw observation clustering", "hidden": "Hidden-state clustering",
@@ -37,7 +39,7 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--conditions", default=DEFAULT)
     p.add_argument("--base", default="base", help="name of the base run directory")
-    p.add_argument("--specialist-data", choices=("regimes", "calls"), default="regimes",
+    p.add_argument("--specialist-data", choices=SPECIALIST_DATA, default="regimes",
                    help="what the specialists are distilled on (pinfactory graph synth's option)")
     p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
                    help="fine-tune from untrained value heads (pinfactory graph synth's option)")

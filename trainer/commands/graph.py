@@ -52,7 +52,7 @@ def _k_choice(text: str) -> int | str:
 
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
-    from trainer.graph.synth.baselines import CONDITIONS
+    from trainer.graph.synth.baselines import CONDITIONS, SPECIALIST_DATA
 
     s = sub.add_parser("synth", help="synthesise a graph from a teacher's saliency regimes "
                                      "(thesis section 5.6)")
@@ -80,7 +80,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                    help="commitment horizon H: each specialist call lasts H steps")
     s.add_argument("--condition", choices=tuple(CONDITIONS), default="saliency",
                    help="how regimes are derived (baselines of thesis Table 5.4)")
-    s.add_argument("--specialist-data", choices=("regimes", "calls"), default="regimes",
+    s.add_argument("--specialist-data", choices=SPECIALIST_DATA, default="regimes",
                    help="what each specialist is distilled on: its regime's frames, or the "
                         "frames the pretrained router's H-step calls run it on")
     s.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",

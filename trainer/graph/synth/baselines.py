@@ -42,3 +42,8 @@ def condition(name: str) -> Condition:
     if name not in CONDITIONS:
         raise ValueError(f"condition={name!r} is not one of {', '.join(CONDITIONS)}")
     return CONDITIONS[name]
+
+
+# What each specialist is distilled on (`pinfactory graph synth --specialist-data`): its
+# regime's frames, or the frames the pretrained router's H-step calls give it.
+SPECIALIST_DATA = ("regimes", "calls")

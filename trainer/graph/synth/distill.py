@@ -47,9 +47,6 @@ def inverse_frequency(labels: np.ndarray, k: int) -> np.ndarray:
     return w / w.sum()
 
 
-SPECIALIST_DATA = ("regimes", "calls")
-
-
 def call_labels(router_choice: np.ndarray, t: np.ndarray, horizon: int) -> np.ndarray:
     """Per frame, the specialist that fixed-horizon calls along the recorded episodes run it
     with: ``router_choice`` at the call's first frame, the latest step ``t - t % horizon`` of

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from trainer.graph.synth import export, regimes, rollouts
-from trainer.graph.synth.baselines import Condition, condition
+from trainer.graph.synth.baselines import SPECIALIST_DATA, Condition, condition
 from trainer.graph.synth.envs import make_env
 
 TEACHER_SOURCES = ("ppo", "expert")  # PPO from reward, or DAgger from the privileged expert
@@ -58,8 +58,6 @@ class SynthConfig:
 
     def validate(self) -> SynthConfig:
         """ValueError naming the field, the value and the limit."""
-        from trainer.graph.synth.distill import SPECIALIST_DATA
-
         regimes.check_k(self.k)
         condition(self.condition)
         if self.specialist_data not in SPECIALIST_DATA:
