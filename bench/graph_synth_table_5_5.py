@@ -1,11 +1,11 @@
 """Thesis Table 5.5: commitment horizon H sweep (base K, ``--h-seeds`` seeds), number of
 specialists K sweep (H = 10) and the HMM segmentation baseline at K = 2, from the base run's
 teacher.
-Writes bench/results/graph_synth_table_5_5_<env>.{json,md}.
+Writes bench/results/graph_synth_table_5_5_<env>[_BASE][_novalues].{json,md}.
 
     .venv/bin/python bench/graph_synth_table_5_5.py --env MiniGrid-KeyCorridorS3R3-v0 \\
         [--horizons 1,5,10,20,50] [--ks 2,3,4,5,6] [--h-seeds 1] [--k-seeds 1] [--hmm-seeds 1] \\
-        [--finetune-steps 20000] [--eval-episodes 30]
+        [--finetune-steps 20000] [--eval-episodes 30] [--base NAME] [--no-pretrain-values]
 """
 
 from __future__ import annotations

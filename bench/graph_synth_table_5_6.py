@@ -1,10 +1,11 @@
 """Thesis Table 5.6: teacher, synthesised graph and monolithic student on the auxiliary
 environments (FourRooms, UnlockPickup, MemoryS13 by default), each from its own base run.
-Writes bench/results/graph_synth_table_5_6.{json,md}.
+Writes bench/results/graph_synth_table_5_6[_BASE][_novalues].{json,md} (or ``--name``).
 
     .venv/bin/python bench/graph_synth_table_5_6.py [--envs MiniGrid-FourRooms-v0,...] \\
         [--teacher-steps 300000] [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] \\
-        [--base NAME] [--teacher-from ppo|expert] [--expert explore|omniscient]
+        [--base NAME] [--teacher-from ppo|expert] [--expert explore|omniscient] \\
+        [--no-pretrain-values] [--name NAME]
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ def main() -> None:
     p.add_argument("--base", default="base", help="name of each environment's base run")
     p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
                    help="fine-tune from untrained value heads (pinfactory graph synth's option)")
+    p.add_argument("--name", help="the result files' name (default: from the base and "
+                                  "--no-pretrain-values)")
     p.add_argument("--teacher-from", choices=("ppo", "expert"), default="ppo",
                    help="expert: DAgger from the privileged planner (--teacher-steps steps)")
     p.add_argument("--expert", default="explore",
@@ -68,8 +71,8 @@ def main() -> None:
         name = env if a.teacher_from == "ppo" or len(set(views)) < 2 else f"{env} ({view})"
         lines.append(f"| {name} | {k} | {teacher:.1f} | {pm(graph, 'success_pct')} | "
                      f"{pm(mono, 'success_pct')} | {m} |")
-    write("graph_synth_table_5_6" + ("" if a.base == "base" else f"_{a.base}")
-          + ("" if a.pretrain_values else "_novalues"),
+    write(a.name or ("graph_synth_table_5_6" + ("" if a.base == "base" else f"_{a.base}")
+                     + ("" if a.pretrain_values else "_novalues")),
           {"args": vars(a), "envs": rows}, "\n".join(lines))
 
 
