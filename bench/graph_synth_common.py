@@ -51,13 +51,14 @@ def base_run(env_id: str, teacher_steps: int, rollout_steps: int, finetune_steps
 
 def condition_runs(env_id: str, condition: str, seeds: int, *, k: int | str, horizon: int,
                    finetune_steps: int, eval_episodes: int, base_name: str = "base",
-                   specialist_data: str = "regimes", pretrain_values: bool = True
-                   ) -> list[dict[str, Any]]:
+                   specialist_data: str = "regimes", pretrain_values: bool = True,
+                   load_balance: float = 0.01) -> list[dict[str, Any]]:
     """``seeds`` fine-tuning seeds of one condition; each seed's eval.json plus its times."""
     base = RUNS / tag(env_id) / base_name
     root = RUNS / tag(env_id) / (f"{base_name}-{condition}_k{k}_h{horizon}_f{finetune_steps}"
                                  + ("" if specialist_data == "regimes" else f"_{specialist_data}")
-                                 + ("" if pretrain_values else "_novalues"))
+                                 + ("" if pretrain_values else "_novalues")
+                                 + ("" if load_balance == 0.01 else f"_lb{load_balance:g}"))
     results = []
     for seed in range(seeds):
         out = root / f"s{seed}"
@@ -78,7 +79,8 @@ def condition_runs(env_id: str, condition: str, seeds: int, *, k: int | str, hor
                                      finetune_steps=finetune_steps,
                                      eval_episodes=eval_episodes,
                                      specialist_data=specialist_data,
-                                     pretrain_values=pretrain_values), log=_log)
+                                     pretrain_values=pretrain_values,
+                                     load_balance=load_balance), log=_log)
         doc = run.json("eval.json")
         doc.update(seed=seed, k=run.k(), seconds=time.perf_counter() - t0,
                    stage_seconds=run.times)

@@ -8,10 +8,12 @@ base run's K. Writes bench/results/graph_synth_table_5_4_<env>.{json,md}.
 
     .venv/bin/python bench/graph_synth_table_5_4.py --env MiniGrid-KeyCorridorS3R3-v0 \\
         [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] [--conditions saliency,...] \\
-        [--base NAME] [--specialist-data regimes|calls] [--no-pretrain-values] [--name NAME]
+        [--base NAME] [--specialist-data regimes|calls] [--no-pretrain-values] \\
+        [--load-balance 0.01] [--name NAME]
 
-The last two options are `pinfactory graph synth`'s; each adds a suffix (``_calls``,
-``_novalues``) to the run directories and the result files.
+``--specialist-data``, ``--no-pretrain-values`` and ``--load-balance`` are `pinfactory graph
+synth`'s; away from their defaults each adds a suffix (``_calls``, ``_novalues``, ``_lbX``) to
+the run directories, the first two also to the result files.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ def main() -> None:
                    help="what the specialists are distilled on (pinfactory graph synth's option)")
     p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
                    help="fine-tune from untrained value heads (pinfactory graph synth's option)")
+    p.add_argument("--load-balance", type=float, default=0.01,
+                   help="the router's load-balancing coefficient (pinfactory graph synth's option)")
     p.add_argument("--name", help="the result files' name (default: from the env, the base "
                                   "and the two options above)")
     a = p.parse_args()
@@ -55,9 +59,11 @@ def main() -> None:
                                     finetune_steps=a.finetune_steps,
                                     eval_episodes=a.eval_episodes, base_name=a.base,
                                     specialist_data=a.specialist_data,
-                                    pretrain_values=a.pretrain_values)
+                                    pretrain_values=a.pretrain_values,
+                                    load_balance=a.load_balance)
     data = ("" if a.specialist_data == "regimes" else ", specialists on the router's calls") + (
-        "" if a.pretrain_values else ", value heads not pretrained")
+        "" if a.pretrain_values else ", value heads not pretrained") + (
+        "" if a.load_balance == 0.01 else f", load balance {a.load_balance:g}")
     lines = [f"### Table 5.4: {a.env}, K = {k}, H = {a.horizon}, {a.finetune_steps} fine-tuning "
              f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds{data}", "",
              "| condition | return | SR (%) | entropy (nats) | collapse |", "|---|---|---|---|---|",

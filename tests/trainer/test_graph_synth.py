@@ -183,6 +183,7 @@ def test_smoothing_majority_then_min_segment():
     (["--env", "Pendulum-v1"], "--env='Pendulum-v1': action space Box"),
     (["--env", ENV, "--k", "7"], "argument --k: 7 is outside the allowed range [2, 6]"),
     (["--env", ENV, "--k", "1"], "argument --k: 1 is outside the allowed range [2, 6]"),
+    (["--env", ENV, "--load-balance", "20"], "load_balance=20.0 is outside the range [0, 10]"),
 ])
 def test_bad_input_is_one_line(argv, needle, tmp_path, capsys):
     status, _, err = call(["graph", "synth", *argv, "--out", str(tmp_path / "o")], capsys)

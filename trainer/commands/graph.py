@@ -85,6 +85,8 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                         "frames the pretrained router's H-step calls run it on")
     s.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
                    help="leave the units' value heads untrained before fine-tuning")
+    s.add_argument("--load-balance", type=float, default=0.01,
+                   help="coefficient of the router's load-balancing penalty in fine-tuning")
     s.add_argument("--rollout-steps", type=positive_int, default=20_000,
                    help="teacher steps recorded for saliency and distillation")
     s.add_argument("--finetune-steps", type=non_negative_int, default=50_000,
@@ -120,7 +122,7 @@ def _synth(args: argparse.Namespace) -> int:
                       condition=args.condition, mask_episodes=args.mask_episodes,
                       eval_episodes=args.eval_episodes, distill_updates=args.distill_updates,
                       specialist_data=args.specialist_data,
-                      pretrain_values=args.pretrain_values)
+                      pretrain_values=args.pretrain_values, load_balance=args.load_balance)
     run = synthesise(cfg)
     times = ", ".join(f"{name} {sec:.0f} s" for name, sec in run.times.items() if sec > 0)
     ev = run.json("eval.json")

@@ -80,8 +80,9 @@ class SynthConfig:
         for name in ("finetune_steps", "mask_episodes", "seed", "expert_ppo_steps"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} is below the limit 0")
-        if self.imitation < 0 or self.load_balance < 0:
-            raise ValueError("imitation and load_balance must be >= 0")
+        for name in ("imitation", "load_balance"):
+            if not 0 <= getattr(self, name) <= 10:
+                raise ValueError(f"{name}={getattr(self, name)} is outside the range [0, 10]")
         return self
 
 
