@@ -9,6 +9,7 @@ pretrained units, so that seeds vary only fine-tuning (and evaluation episodes).
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import sys
@@ -21,11 +22,49 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, machine  # noqa: E402
 
+from trainer.graph.synth.baselines import SPECIALIST_DATA  # noqa: E402
 from trainer.graph.synth.pipeline import SynthConfig, synthesise  # noqa: E402
 
 RUNS = RESULTS / "runs" / "graph_synth"
 SHARED = ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json")
 PER_CONDITION = ("regimes.npz", "regimes.json", "units")
+
+
+# `pinfactory graph synth` options a condition run may take away from their defaults
+VARIANT_DEFAULTS: dict[str, Any] = {"specialist_data": "regimes", "pretrain_values": True,
+                                    "load_balance": 0.01}
+
+
+def add_variant_options(p: argparse.ArgumentParser) -> None:
+    """The variant options (`pinfactory graph synth`'s) on a bench's command line."""
+    p.add_argument("--specialist-data", choices=SPECIALIST_DATA, default="regimes",
+                   help="what the specialists are distilled on (pinfactory graph synth's option)")
+    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
+                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
+    p.add_argument("--load-balance", type=float, default=0.01,
+                   help="the router's load-balancing coefficient (pinfactory graph synth's option)")
+
+
+def variant(args: argparse.Namespace) -> dict[str, Any]:
+    """The variant options of parsed bench arguments, as `condition_runs` keywords."""
+    return {k: getattr(args, k) for k in VARIANT_DEFAULTS}
+
+
+def variant_suffix(specialist_data: str = "regimes", pretrain_values: bool = True,
+                   load_balance: float = 0.01) -> str:
+    """The name suffix of a variant: ``_calls``, ``_novalues``, ``_lbX`` for each option away
+    from its default, in that order (empty for the defaults)."""
+    return (("" if specialist_data == "regimes" else f"_{specialist_data}")
+            + ("" if pretrain_values else "_novalues")
+            + ("" if load_balance == 0.01 else f"_lb{load_balance:g}"))
+
+
+def variant_label(specialist_data: str = "regimes", pretrain_values: bool = True,
+                  load_balance: float = 0.01) -> str:
+    """A table title's words for a variant (empty for the defaults)."""
+    return (("" if specialist_data == "regimes" else ", specialists on the router's calls")
+            + ("" if pretrain_values else ", value heads not pretrained")
+            + ("" if load_balance == 0.01 else f", load balance {load_balance:g}"))
 
 
 def tag(env_id: str) -> str:
@@ -56,9 +95,7 @@ def condition_runs(env_id: str, condition: str, seeds: int, *, k: int | str, hor
     """``seeds`` fine-tuning seeds of one condition; each seed's eval.json plus its times."""
     base = RUNS / tag(env_id) / base_name
     root = RUNS / tag(env_id) / (f"{base_name}-{condition}_k{k}_h{horizon}_f{finetune_steps}"
-                                 + ("" if specialist_data == "regimes" else f"_{specialist_data}")
-                                 + ("" if pretrain_values else "_novalues")
-                                 + ("" if load_balance == 0.01 else f"_lb{load_balance:g}"))
+                                 + variant_suffix(specialist_data, pretrain_values, load_balance))
     results = []
     for seed in range(seeds):
         out = root / f"s{seed}"

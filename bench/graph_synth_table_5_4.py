@@ -13,7 +13,7 @@ base run's K. Writes bench/results/graph_synth_table_5_4_<env>.{json,md}.
 
 ``--specialist-data``, ``--no-pretrain-values`` and ``--load-balance`` are `pinfactory graph
 synth`'s; away from their defaults each adds a suffix (``_calls``, ``_novalues``, ``_lbX``) to
-the run directories, the first two also to the result files.
+the run directories and the result files.
 """
 
 from __future__ import annotations
@@ -21,9 +21,17 @@ from __future__ import annotations
 import argparse
 import json
 
-from graph_synth_common import RUNS, condition_runs, pm, tag, write
-
-from trainer.graph.synth.baselines import SPECIALIST_DATA
+from graph_synth_common import (
+    RUNS,
+    add_variant_options,
+    condition_runs,
+    pm,
+    tag,
+    variant,
+    variant_label,
+    variant_suffix,
+    write,
+)
 
 DEFAULT = "saliency,random,raw,hidden,no-smoothing,mono-std,mono-teacher"
 LABEL = {"saliency": "Saliency graph (ours)", "random": "Random decomposition",
@@ -41,14 +49,9 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--conditions", default=DEFAULT)
     p.add_argument("--base", default="base", help="name of the base run directory")
-    p.add_argument("--specialist-data", choices=SPECIALIST_DATA, default="regimes",
-                   help="what the specialists are distilled on (pinfactory graph synth's option)")
-    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
-                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
-    p.add_argument("--load-balance", type=float, default=0.01,
-                   help="the router's load-balancing coefficient (pinfactory graph synth's option)")
+    add_variant_options(p)
     p.add_argument("--name", help="the result files' name (default: from the env, the base "
-                                  "and the two options above)")
+                                  "and the variant options)")
     a = p.parse_args()
     base = RUNS / tag(a.env) / a.base
     k = json.loads((base / "regimes.json").read_text())["k"]
@@ -58,14 +61,10 @@ def main() -> None:
         rows[cond] = condition_runs(a.env, cond, a.seeds, k=k, horizon=a.horizon,
                                     finetune_steps=a.finetune_steps,
                                     eval_episodes=a.eval_episodes, base_name=a.base,
-                                    specialist_data=a.specialist_data,
-                                    pretrain_values=a.pretrain_values,
-                                    load_balance=a.load_balance)
-    data = ("" if a.specialist_data == "regimes" else ", specialists on the router's calls") + (
-        "" if a.pretrain_values else ", value heads not pretrained") + (
-        "" if a.load_balance == 0.01 else f", load balance {a.load_balance:g}")
+                                    **variant(a))
     lines = [f"### Table 5.4: {a.env}, K = {k}, H = {a.horizon}, {a.finetune_steps} fine-tuning "
-             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds{data}", "",
+             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds"
+             f"{variant_label(**variant(a))}", "",
              "| condition | return | SR (%) | entropy (nats) | collapse |", "|---|---|---|---|---|",
              f"| Teacher (reference, its rollouts) | — | {teacher:.1f} | — | — |"]
     for cond, res in rows.items():
@@ -73,9 +72,7 @@ def main() -> None:
         lines.append(f"| {LABEL.get(cond, cond)} | {pm(res, 'return', '.3f')} | "
                      f"{pm(res, 'success_pct')} | {'—' if mono else pm(res, 'entropy', '.3f')} | "
                      f"{'—' if mono else pm(res, 'collapse', '.2f')} |")
-    suffix = ("" if a.base == "base" else f"_{a.base}") + (
-        "" if a.specialist_data == "regimes" else f"_{a.specialist_data}") + (
-        "" if a.pretrain_values else "_novalues")
+    suffix = ("" if a.base == "base" else f"_{a.base}") + variant_suffix(**variant(a))
     write(a.name or f"graph_synth_table_5_4_{tag(a.env)}{suffix}",
           {"env": a.env, "k": k, "teacher_success_pct": teacher, "args": vars(a),
            "conditions": rows}, "\n".join(lines))

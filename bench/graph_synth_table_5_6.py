@@ -1,11 +1,13 @@
 """Thesis Table 5.6: teacher, synthesised graph and monolithic student on the auxiliary
 environments (FourRooms, UnlockPickup, MemoryS13 by default), each from its own base run.
-Writes bench/results/graph_synth_table_5_6[_BASE][_novalues].{json,md} (or ``--name``).
+Writes bench/results/graph_synth_table_5_6[_BASE][_calls][_novalues][_lbX].{json,md} (or
+``--name``).
 
     .venv/bin/python bench/graph_synth_table_5_6.py [--envs MiniGrid-FourRooms-v0,...] \\
         [--teacher-steps 300000] [--seeds 3] [--finetune-steps 20000] [--eval-episodes 30] \\
         [--base NAME] [--teacher-from ppo|expert] [--expert explore|omniscient] \\
-        [--no-pretrain-values] [--name NAME]
+        [--specialist-data regimes|calls] [--no-pretrain-values] [--load-balance 0.01] \\
+        [--name NAME]
 """
 
 from __future__ import annotations
@@ -13,7 +15,16 @@ from __future__ import annotations
 import argparse
 import json
 
-from graph_synth_common import base_run, condition_runs, pm, write
+from graph_synth_common import (
+    add_variant_options,
+    base_run,
+    condition_runs,
+    pm,
+    variant,
+    variant_label,
+    variant_suffix,
+    write,
+)
 
 DEFAULT = "MiniGrid-FourRooms-v0,MiniGrid-UnlockPickup-v0,MiniGrid-MemoryS13-v0"
 
@@ -28,10 +39,9 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=30)
     p.add_argument("--mask-episodes", type=int, default=20)
     p.add_argument("--base", default="base", help="name of each environment's base run")
-    p.add_argument("--no-pretrain-values", dest="pretrain_values", action="store_false",
-                   help="fine-tune from untrained value heads (pinfactory graph synth's option)")
-    p.add_argument("--name", help="the result files' name (default: from the base and "
-                                  "--no-pretrain-values)")
+    add_variant_options(p)
+    p.add_argument("--name", help="the result files' name (default: from the base and the "
+                                  "variant options)")
     p.add_argument("--teacher-from", choices=("ppo", "expert"), default="ppo",
                    help="expert: DAgger from the privileged planner (--teacher-steps steps)")
     p.add_argument("--expert", default="explore",
@@ -47,7 +57,8 @@ def main() -> None:
     source = source if len(set(views)) < 2 else "DAgger from the expert (view per row)"
     lines = [f"### Table 5.6 ({a.teacher_steps} teacher steps, {source}, "
              f"{a.finetune_steps} fine-tuning "
-             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds)", "",
+             f"steps, {a.eval_episodes} evaluation episodes x {a.seeds} seeds)"
+             f"{variant_label(**variant(a))}", "",
              "| environment | K | teacher SR (%) | graph SR (%) | monolithic SR (%) | "
              "masking top / random / none (%) |", "|---|---|---|---|---|---|"]
     for env, view in zip(envs, views, strict=True):
@@ -57,8 +68,7 @@ def main() -> None:
         k = json.loads((base / "regimes.json").read_text())["k"]
         mask = json.loads((base / "masking.json").read_text())
         common = {"k": k, "horizon": 10, "finetune_steps": a.finetune_steps,
-                  "eval_episodes": a.eval_episodes, "base_name": a.base,
-                  "pretrain_values": a.pretrain_values}
+                  "eval_episodes": a.eval_episodes, "base_name": a.base, **variant(a)}
         graph = condition_runs(env, "saliency", a.seeds, **common)
         mono = condition_runs(env, "mono-std", a.seeds, **common)
         teacher = graph[0]["teacher_success_pct"]
@@ -72,7 +82,7 @@ def main() -> None:
         lines.append(f"| {name} | {k} | {teacher:.1f} | {pm(graph, 'success_pct')} | "
                      f"{pm(mono, 'success_pct')} | {m} |")
     write(a.name or ("graph_synth_table_5_6" + ("" if a.base == "base" else f"_{a.base}")
-                     + ("" if a.pretrain_values else "_novalues")),
+                     + variant_suffix(**variant(a))),
           {"args": vars(a), "envs": rows}, "\n".join(lines))
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from trainer.graph.synth.distill import value_loss
 from trainer.graph.synth.envs import make_env
 from trainer.graph.synth.expert import Expert, check_view
 from trainer.graph.synth.rollouts import discounted_returns
@@ -90,7 +91,7 @@ def _fit(model: Any, obs: np.ndarray, labels: np.ndarray, returns: np.ndarray,
             idx = order[i:i + cfg.batch]
             values, logp, _ = policy.evaluate_actions(x_all[idx], y_all[idx])
             ce = -logp.mean()
-            loss = ce + 0.5 * torch.mean((values.flatten() - g_all[idx]) ** 2)
+            loss = ce + value_loss(values.flatten(), g_all[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()

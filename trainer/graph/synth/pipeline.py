@@ -287,11 +287,11 @@ def stage_distill(run: Run) -> dict[str, Any]:
         hidden = 64
         experts = [GridActorCritic(n_act) for _ in range(k_reg)]
         router = GridActorCritic(k_reg)
-    returns = None
-    if cfg.pretrain_values:
-        from trainer.routing.ppo import PPOConfig
+    from trainer.routing.ppo import PPOConfig
 
-        returns = rollouts.returns_to_go(data["rewards"], data["episode"], PPOConfig().gamma)
+    gamma = PPOConfig().gamma  # the fine-tuning's discount, so the critics start on its scale
+    returns = (rollouts.returns_to_go(data["rewards"], data["episode"], gamma)
+               if cfg.pretrain_values else None)
     acc = train_router(router, data["obs"], labels, dcfg, returns)
     specialist_labels = labels
     if cfg.specialist_data == "calls" and cond.method != "monolithic":
@@ -309,7 +309,7 @@ def stage_distill(run: Run) -> dict[str, Any]:
            "params_units": sum(param_count(n) for n in experts) + param_count(router),
            "params_pool": pool, "updates": dcfg.updates, "lr": dcfg.lr,
            "weighting": "inverse-frequency sampling", "specialist_data": cfg.specialist_data,
-           "value_pretraining": "teacher's discounted return to go (gamma 0.99)"
+           "value_pretraining": f"teacher's discounted return to go (gamma {gamma:g})"
            if cfg.pretrain_values else "none",
            "specialist_frames_pct": [round(100 * float(np.mean(specialist_labels == i)), 1)
                                      for i in range(len(experts))]}
