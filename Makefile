@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 export EGL_PLATFORM ?= surfaceless
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test kernel-test lint bench clean
 
 $(VENV)/.pinfactory-ready: pyproject.toml scripts/setup.sh
 	./scripts/setup.sh
@@ -16,6 +16,10 @@ demo: setup
 test: setup
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
+
+# the device's kernel-facing code against real drivers in a QEMU guest (also part of `test`)
+kernel-test: setup
+	$(PY) -m pytest tests/kernel
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -7,7 +7,7 @@ gadget and the CAN sink.
                fps, crop
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
     [actuator] type ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
-               button, node
+               button, node, tap_ms
     [gadget]   the USB identity and functions (device.usb.identity), read by the firmware
     [can]      the CAN sink's bus and frames (device.can_sink)
 
@@ -124,6 +124,10 @@ class ActuatorSection:
     node: str | None = setting(None, Str(min_len=1),
                                "HID gadget node; unset: the /dev/hidgN of the mapping's function "
                                "in [gadget] functions order")
+    tap_ms: float = setting(33.3, Float(0, 1000),
+                            "how long a tap (a key or button pressed and released by one action) "
+                            "is held before its release, so a host that reads input once a "
+                            "frame sees it; default two frames at 60 Hz; 0: back to back")
 
 
 _SECTIONS = {"server": ServerSection, "encoder": EncoderSection, "capture": CaptureSection,

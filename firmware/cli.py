@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("rebind", "unbind and bind the gadget again"),
     ]:
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.add_argument("--config", required=True, help="device TOML file with a [gadget] table")
+        p.add_argument("--config", required=True,
+                       help="device TOML file; without a [gadget] table, the default gadget")
         p.add_argument("--root", help="configfs mount point (default /sys/kernel/config)")
         if name != "teardown":
             p.add_argument("--udc-dir", help="UDC class dir (default /sys/class/udc)")

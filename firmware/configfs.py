@@ -16,7 +16,14 @@ the stand-in works on the device:
   attributes are ``EBUSY`` once the function is linked into a config.
 * Symlinks go only from a config to a function of the same gadget (each function once per
   config) or from ``os_desc`` to a config, else ``EPERM``/``EEXIST``; removing one of a
-  bound gadget unbinds the gadget first, as the kernel does.
+  bound gadget unbinds the gadget first, as the kernel does. ``os_desc`` takes one config
+  only (``os_desc_link``: ``EBUSY`` once one is linked, ``EINVAL`` for another gadget's).
+* The Microsoft OS descriptor attributes parse and read back as the kernel's store and show
+  functions do (:data:`ATTR_STORES`): ``os_desc/use`` is a kstrtobool (``EINVAL``),
+  ``os_desc/b_vendor_code`` a kstrtou8 (``EINVAL``/``ERANGE``, reads ``0x%02x``),
+  ``os_desc/qw_sign`` keeps 7 characters, and a function's
+  ``os_desc/interface.NAME/compatible_id`` (and ``sub_compatible_id``) copy at most 8 bytes
+  over the 8 stored, which read back whole.
 * Writing ``UDC``: a name binds (``EBUSY`` if already bound, the controller is unknown or in
   use, or a config has no function); an empty line unbinds (``ENODEV`` if not bound).
 """
@@ -56,8 +63,83 @@ FUNCTION_ATTRS: dict[str, dict[str, bytes]] = {
         "max_segment_size": b"1514\n",
     },
 }  # fmt: skip
-#: Default groups inside a function directory, by function type.
+#: Default groups inside a function directory, by function type: f_ncm.c calls
+#: usb_os_desc_prepare_interf_dir() with the interface name "ncm".
 FUNCTION_GROUPS = {"ncm": ("os_desc", "os_desc/interface.ncm")}
+#: Attributes of those default groups (configfs.c, interf_grp_attrs: 8-byte ids, zeroed).
+FUNCTION_GROUP_ATTRS = {
+    "os_desc/interface.ncm": {"compatible_id": b"\x00" * 8, "sub_compatible_id": b"\x00" * 8},
+}
+OS_STRING_QW_SIGN_LEN = 14  # include/linux/usb/composite.h: 7 UTF-16 characters
+
+
+def _kstrtobool(data: bytes) -> bool:
+    """lib/kstrtox.c kstrtobool (6.x): y/t/1/on true, n/f/0/off false (either case), by the
+    first one or two characters; anything else EINVAL."""
+    s = data[:2].lower()
+    if s[:1] in (b"y", b"t", b"1") or s == b"on":
+        return True
+    if s[:1] in (b"n", b"f", b"0") or s == b"of":
+        return False
+    raise OSError(errno.EINVAL, os.strerror(errno.EINVAL))
+
+
+def _kstrtou8(data: bytes) -> int:
+    """lib/kstrtox.c kstrtou8 with base 0: 0x hex, 0 octal, else decimal; one trailing
+    newline; EINVAL if not a number, ERANGE above 255."""
+    text = data.decode("ascii", errors="replace")
+    text = text[:-1] if text.endswith("\n") else text
+    m = re.fullmatch(r"\+?(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)", text)
+    if not m:
+        raise OSError(errno.EINVAL, os.strerror(errno.EINVAL))
+    digits = m.group(1)
+    value = int(digits, 16 if digits[:2].lower() == "0x" else 8 if digits[0] == "0" else 10)
+    if value > 0xFF:
+        raise OSError(errno.ERANGE, os.strerror(errno.ERANGE))
+    return value
+
+
+def _store_use(old: bytes, data: bytes) -> bytes:
+    # configfs.c os_desc_use_store: kstrtobool; os_desc_use_show: "%d\n".
+    return b"1\n" if _kstrtobool(data) else b"0\n"
+
+
+def _store_vendor_code(old: bytes, data: bytes) -> bytes:
+    # configfs.c os_desc_b_vendor_code_store: kstrtou8(page, 0); show: "0x%02x\n".
+    return f"0x{_kstrtou8(data):02x}\n".encode()
+
+
+def _store_qw_sign(old: bytes, data: bytes) -> bytes:
+    # configfs.c os_desc_qw_sign_store: l = min(len, OS_STRING_QW_SIGN_LEN >> 1), a newline
+    # at l - 1 dropped, converted to UTF-16; show converts back up to a NUL and adds "\n".
+    n = min(len(data), OS_STRING_QW_SIGN_LEN >> 1)
+    if n and data[n - 1:n] == b"\n":
+        n -= 1
+    try:
+        text = data[:n].decode("utf-8")
+    except UnicodeDecodeError:
+        raise OSError(errno.EINVAL, os.strerror(errno.EINVAL)) from None
+    return text.split("\x00")[0].encode() + b"\n"
+
+
+def _store_compat_id(old: bytes, data: bytes) -> bytes:
+    # configfs.c interf_grp_compatible_id_store (and sub_compatible_id): l = min(8, len), a
+    # newline at l - 1 dropped, memcpy over the stored 8 bytes; show returns all 8.
+    n = min(8, len(data))
+    if n and data[n - 1:n] == b"\n":
+        n -= 1
+    return data[:n] + old[n:8]
+
+
+#: How the kernel stores a write to these attributes: (kind of path, attribute) -> store.
+#: ``os_desc`` is the gadget's; ``interface`` a function's ``os_desc/interface.NAME``.
+ATTR_STORES = {
+    ("os_desc", "use"): _store_use,
+    ("os_desc", "b_vendor_code"): _store_vendor_code,
+    ("os_desc", "qw_sign"): _store_qw_sign,
+    ("interface", "compatible_id"): _store_compat_id,
+    ("interface", "sub_compatible_id"): _store_compat_id,
+}
 
 
 class ConfigFs(Protocol):
@@ -220,6 +302,11 @@ class StandInConfigFs(OsConfigFs):
         p.mkdir()
         for g in groups:
             (p / g).mkdir()
+        if kind == "function":
+            for g, group_attrs in FUNCTION_GROUP_ATTRS.items():
+                if g in groups:
+                    for attr, value in group_attrs.items():
+                        (p / g / attr).write_bytes(value)
         if kind == "gadget":
             for attr, value in OS_DESC_ATTRS.items():
                 (p / "os_desc" / attr).write_bytes(value)
@@ -255,6 +342,16 @@ class StandInConfigFs(OsConfigFs):
         from_config = self._made_kind(holder) == "config"
         from_os_desc = len(holder) == 3 and holder[2] == "os_desc"
         wanted = "function" if from_config else "config" if from_os_desc else None
+        if from_os_desc and self._made_kind(tparts) == "config":
+            # configfs.c os_desc_link: the config must be one of this gadget's (EINVAL), and
+            # the gadget has one os_desc config (EBUSY once one is linked).
+            if self._gadget_of(tparts) != gadget:
+                raise _error(errno.EINVAL, p, "not a config of this gadget")
+            if not self.is_dir(target):
+                raise _error(errno.ENOENT, self._p(target))
+            holder_path = "/".join(holder)
+            if any(self.is_link(f"{holder_path}/{n}") for n in self.listdir(holder_path)):
+                raise _error(errno.EBUSY, p, "os_desc already has its config")
         if (
             wanted is None
             or self._gadget_of(tparts) != gadget
@@ -297,7 +394,23 @@ class StandInConfigFs(OsConfigFs):
             function = "/".join(parts[:4])
             if any(target == function for _, target in self._links_into(gadget)):
                 raise _error(errno.EBUSY, p, "the function is linked into a config")
+        store = ATTR_STORES.get((self._attr_group(parts), parts[-1])) if gadget else None
+        if store is not None:
+            try:
+                data = store(p.read_bytes(), data)
+            except OSError as e:
+                raise _error(e.errno, p, f"the kernel's store refuses {data!r}") from None
         p.write_bytes(data)
+
+    def _attr_group(self, parts: tuple[str, ...]) -> str | None:
+        """"os_desc" for a gadget's os_desc attribute, "interface" for a function's
+        os_desc/interface.NAME attribute, else None."""
+        if len(parts) == 4 and parts[2] == "os_desc":
+            return "os_desc"
+        if (len(parts) == 7 and self._made_kind(parts[:4]) == "function"
+                and parts[4] == "os_desc" and parts[5].startswith("interface.")):
+            return "interface"
+        return None
 
     def _write_udc(self, gadget: str, p: Path, data: bytes) -> None:
         name = data.decode(errors="replace").rstrip("\n")

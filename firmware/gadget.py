@@ -30,6 +30,17 @@ CONFIGFS_ROOT = Path("/sys/kernel/config")
 UDC_CLASS_DIR = Path("/sys/class/udc")
 CONFIG_DIR = "configs/c.1"
 LANG = "0x409"
+#: Microsoft OS 1.0 descriptors (Documentation/usb/gadget-testing.rst, "NCM function" and
+#: Documentation/ABI/testing/configfs-usb-gadget, os_desc): composite.c answers the host's
+#: GET_DESCRIPTOR for string 0xEE with ``qw_sign`` and the vendor request ``b_vendor_code``
+#: with each interface's compatible id; "WINNCM" binds Windows 10's UsbNcm.sys driver.
+OS_DESC_VENDOR_CODE = 0xCD
+OS_DESC_SIGN = "MSFT100"
+NCM_COMPATIBLE_ID = b"WINNCM\x00\x00"  # the 8 bytes configfs stores and reads back
+#: Device class 0xEF/0x02/0x01 ("Miscellaneous, Interface Association Descriptor"): NCM's two
+#: interfaces come with an IAD, and Windows' composite driver honours IADs only on a device
+#: that declares these class codes.
+IAD_DEVICE_CLASS = (0xEF, 0x02, 0x01)
 
 
 @dataclass(frozen=True)
@@ -85,6 +96,13 @@ def plan(config: GadgetConfig, udc: str) -> list[Op]:
         MkDir(f"{c}/strings", implicit=True),
         _attr(f"{c}/MaxPower", str(config.max_power_ma)),
     ]
+    if config.has_ncm:
+        cls, sub, proto = IAD_DEVICE_CLASS
+        ops += [
+            _attr(f"{g}/bDeviceClass", f"0x{cls:02x}"),
+            _attr(f"{g}/bDeviceSubClass", f"0x{sub:02x}"),
+            _attr(f"{g}/bDeviceProtocol", f"0x{proto:02x}"),
+        ]
     functions: list[str] = []
     for instance, f in config.hid_functions:
         d = f"{g}/functions/{instance}"
@@ -101,18 +119,34 @@ def plan(config: GadgetConfig, udc: str) -> list[Op]:
         functions.append(instance)
     if config.has_ncm:
         d = f"{g}/functions/ncm.usb0"
-        host_addr, dev_addr = ncm_macs(config.serial)
-        ops += [MkDir(d), _attr(f"{d}/host_addr", host_addr), _attr(f"{d}/dev_addr", dev_addr)]
+        host_addr, dev_addr = ncm_macs(config.serial_number)
+        ops += [
+            MkDir(d),
+            MkDir(f"{d}/os_desc", implicit=True),
+            MkDir(f"{d}/os_desc/interface.ncm", implicit=True),
+            _attr(f"{d}/host_addr", host_addr),
+            _attr(f"{d}/dev_addr", dev_addr),
+            _attr(f"{d}/os_desc/interface.ncm/compatible_id", NCM_COMPATIBLE_ID),
+        ]
         functions.append("ncm.usb0")
     ops += [
         MkDir(f"{g}/strings/{LANG}"),
         _attr(f"{g}/strings/{LANG}/manufacturer", config.manufacturer),
         _attr(f"{g}/strings/{LANG}/product", config.product),
-        _attr(f"{g}/strings/{LANG}/serialnumber", config.serial),
+        _attr(f"{g}/strings/{LANG}/serialnumber", config.serial_number),
         MkDir(f"{c}/strings/{LANG}"),
         _attr(f"{c}/strings/{LANG}/configuration", config.configuration),
     ]
     ops += [Symlink(f"{c}/{name}", f"{g}/functions/{name}") for name in functions]
+    if config.has_ncm:
+        # Values written as the kernel's show() prints them, so is_built can compare.
+        ops += [
+            MkDir(f"{g}/os_desc", implicit=True),
+            _attr(f"{g}/os_desc/use", "1"),
+            _attr(f"{g}/os_desc/b_vendor_code", f"0x{OS_DESC_VENDOR_CODE:02x}"),
+            _attr(f"{g}/os_desc/qw_sign", OS_DESC_SIGN),
+            Symlink(f"{g}/os_desc/{CONFIG_DIR.split('/')[-1]}", c),
+        ]
     ops.append(BindUdc(f"{g}/UDC", udc))
     return ops
 

@@ -10,8 +10,11 @@
    ``raspi-firmware`` (maintainer scripts run under qemu-user-static through binfmt_misc);
    then the capture drivers Debian's kernel lacks, built in the rootfs
    (:func:`build_capture_modules`).
-3. The pinfactory overlay (units, udev rules, modules-load, device config, first-boot unit and
-   the boot config snippet), both wheels unpacked into ``/usr/local``, ``fstab``.
+3. The pinfactory overlay (units, udev rules, modules-load, device config, first-boot unit,
+   the usb0 network file with systemd-networkd enabled, and the boot config snippet), both
+   wheels unpacked into ``/usr/local``, ``fstab``; the boot config kept for Debian's
+   raspi-firmware hooks (:func:`kept_boot_config`), the kernel held (:func:`hold_kernel`)
+   and ``/etc/machine-id`` left for the first boot to make.
 4. The boot partition tree: GPU firmware, the kernel package's device trees, the pinfactory
    device-tree overlays compiled with ``dtc`` (:mod:`firmware.overlays`), kernel, initrd,
    ``config.txt`` and ``cmdline.txt``.
@@ -37,7 +40,7 @@ import sys
 import tarfile
 import time
 import zipfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,9 +85,31 @@ class OverlayEntry:
     link: str | None = None
 
 
+USB0_NETWORK = "etc/systemd/network/20-usb0.network"
+#: The units pinfactory installs; pinfactory-gadget.service is started by udev when the USB
+#: device controller appears (udev/90-pinfactory.rules), so no target wants it.
+UNITS = ("pinfactory-gadget.service", "pinfactory-firstboot.service",
+         "pinfactory-device.service")  # fmt: skip
+SYSTEMD_UNIT_DIR = "/usr/lib/systemd/system"
+#: systemd-networkd enabled as ``systemctl enable`` does from its [Install] section, less
+#: systemd-networkd-wait-online.service: usb0 must not hold network-online.target, and the
+#: runtime reconnects to its server on its own.
+NETWORKD_LINKS = {
+    "etc/systemd/system/multi-user.target.wants/systemd-networkd.service":
+        f"{SYSTEMD_UNIT_DIR}/systemd-networkd.service",
+    "etc/systemd/system/sockets.target.wants/systemd-networkd.socket":
+        f"{SYSTEMD_UNIT_DIR}/systemd-networkd.socket",
+    "etc/systemd/system/dbus-org.freedesktop.network1.service":
+        f"{SYSTEMD_UNIT_DIR}/systemd-networkd.service",
+}  # fmt: skip
+#: Raspberry Pi OS manages interfaces with NetworkManager: leave usb0 to networkd's file.
+NM_UNMANAGED = ("etc/NetworkManager/conf.d/90-pinfactory-usb0.conf",
+                b"# pinfactory: usb0 is configured by systemd-networkd (20-usb0.network).\n"
+                b"[keyfile]\nunmanaged-devices=interface-name:usb0\n")  # fmt: skip
+
+
 def _units_wanted() -> list[tuple[str, str]]:
     return [
-        ("pinfactory-gadget.service", "sysinit.target"),
         ("pinfactory-firstboot.service", "sysinit.target"),
         ("pinfactory-device.service", "multi-user.target"),
     ]
@@ -114,11 +139,15 @@ def overlay_entries(bundle: str | Path | None = None,
         OverlayEntry(
             "etc/udev/rules.d/90-pinfactory.rules", (DATA / "udev/90-pinfactory.rules").read_bytes()
         ),
+        OverlayEntry(USB0_NETWORK, (DATA / "network/20-usb0.network").read_bytes()),
+        OverlayEntry(*NM_UNMANAGED),
+        *(OverlayEntry(path, link=target) for path, target in NETWORKD_LINKS.items()),
     ]
-    for unit, target in _units_wanted():
+    for unit in UNITS:
         out.append(
             OverlayEntry(f"etc/systemd/system/{unit}", (DATA / "systemd" / unit).read_bytes())
         )
+    for unit, target in _units_wanted():
         out.append(
             OverlayEntry(
                 f"etc/systemd/system/{target}.wants/{unit}", link=f"/etc/systemd/system/{unit}"
@@ -286,24 +315,94 @@ def tree_size(path: str | Path) -> int:
 IMAGE_BOOT_SNIPPET = "boot/image-config.txt"  # names only the overlays the image ships
 
 
-def boot_config(kernel: str, initrd: str) -> str:
-    """``config.txt``: 64-bit, upstream kernel and device trees, serial console, pinfactory."""
+# Debian's raspi-firmware rewrites config.txt and cmdline.txt on every kernel or initramfs
+# update (/etc/kernel/postinst.d/z50-raspi-firmware, /etc/initramfs/post-update.d/
+# z50-raspi-firmware): its own lines (arm_64bit, kernel=, initramfs) then the contents of
+# /etc/default/raspi-firmware-custom; cmdline.txt from CONSOLES and ROOTPART in
+# /etc/default/raspi-firmware plus /etc/default/raspi-extra-cmdline. The image writes its
+# settings there, so the rewritten files keep them (:func:`kept_boot_config`).
+RASPI_FIRMWARE_DEFAULTS = "etc/default/raspi-firmware"
+RASPI_FIRMWARE_CUSTOM = "etc/default/raspi-firmware-custom"
+RASPI_EXTRA_CMDLINE = "etc/default/raspi-extra-cmdline"
+CONSOLES = ("serial0,115200", "tty1")
+CMDLINE_EXTRA = "rootfstype=ext4 rootwait fsck.repair=yes net.ifnames=0"
+
+
+def raspi_firmware_custom() -> str:
+    """The image's own ``config.txt`` settings, as ``/etc/default/raspi-firmware-custom``.
+
+    ``[all]`` first, since the hook appends this after its own (possibly model-filtered)
+    sections; then the upstream kernel and device tree, the serial console and the pinfactory
+    snippet (the overlays the image ships).
+    """
     return (
-        "# Generated by pinfactory firmware build.\n"
-        "arm_64bit=1\n"
+        "# pinfactory image: appended to /boot/firmware/config.txt by raspi-firmware's hooks.\n"
+        "[all]\n"
         "upstream_kernel=1\n"
-        "enable_uart=1\n"
+        "enable_uart=1\n\n" + (DATA / IMAGE_BOOT_SNIPPET).read_text()
+    )
+
+
+def boot_config(kernel: str, initrd: str) -> str:
+    """``config.txt``: 64-bit, the kernel and initrd, then :func:`raspi_firmware_custom`."""
+    return (
+        "# Generated by pinfactory firmware build; on a kernel update raspi-firmware rewrites\n"
+        "# it from /etc/default/raspi-firmware-custom, which holds the lines below [all].\n"
+        "arm_64bit=1\n"
         f"kernel={kernel}\n"
-        f"initramfs {initrd} followkernel\n\n" + (DATA / IMAGE_BOOT_SNIPPET).read_text()
+        f"initramfs {initrd} followkernel\n\n" + raspi_firmware_custom()
     )
 
 
 def cmdline(layout: Layout) -> str:
     """``cmdline.txt`` with the root partition by PARTUUID."""
-    return (
-        f"console=serial0,115200 console=tty1 root=PARTUUID={layout.partuuid(2)} "
-        "rootfstype=ext4 rw rootwait fsck.repair=yes net.ifnames=0\n"
+    consoles = " ".join(f"console={c}" for c in CONSOLES)
+    return f"{consoles} root=PARTUUID={layout.partuuid(2)} rw {CMDLINE_EXTRA}\n"
+
+
+def kept_boot_config(layout: Layout, defaults: str = "") -> list[OverlayEntry]:
+    """The files raspi-firmware's hooks read, so the boot config survives kernel updates.
+
+    ``defaults`` is the package's ``/etc/default/raspi-firmware`` (a conffile, kept and
+    extended: the later shell assignments win when the hook sources it).
+    """
+    consoles = " ".join(CONSOLES)
+    ours = (
+        "\n# pinfactory image: cmdline.txt's root and consoles when raspi-firmware rewrites it.\n"
+        f"ROOTPART=PARTUUID={layout.partuuid(2)}\n"
+        f'CONSOLES="{consoles}"\n'
+        'KERNEL_ARCH="arm64"\n'
     )
+    return [
+        OverlayEntry(RASPI_FIRMWARE_DEFAULTS, (defaults.rstrip("\n") + "\n" + ours).lstrip()
+                     .encode()),
+        OverlayEntry(RASPI_FIRMWARE_CUSTOM, raspi_firmware_custom().encode()),
+        OverlayEntry(RASPI_EXTRA_CMDLINE, (CMDLINE_EXTRA + "\n").encode()),
+    ]
+
+
+#: Held so that ``apt upgrade`` never installs a kernel of a new ABI: the capture modules
+#: (build_capture_modules) are built for the image's kernel only, and the image carries no
+#: compiler to rebuild them. Updates within the ABI (same modules directory) still install.
+KERNEL_HOLD = ("linux-image-arm64",)
+
+
+def hold_kernel(rootfs: str | Path, run: Callable[..., object] | None = None) -> list[str]:
+    """``apt-mark hold`` the kernel metapackage in the rootfs (``run``: how to run a command
+    there, default chroot); returns what is held."""
+    (run or _chroot)(Path(rootfs), "apt-mark", "hold", *KERNEL_HOLD)
+    return list(KERNEL_HOLD)
+
+
+def first_boot_machine_id(rootfs: str | Path) -> None:
+    """``/etc/machine-id`` = "uninitialized": every device makes its own on first boot
+    (machine-id(5)), never one shared by all the cards flashed from this image."""
+    root = Path(rootfs)
+    (root / "etc").mkdir(parents=True, exist_ok=True)
+    (root / "etc/machine-id").write_text("uninitialized\n")
+    dbus = root / "var/lib/dbus/machine-id"
+    if dbus.exists() and not dbus.is_symlink():
+        dbus.unlink()
 
 
 def fstab(layout: Layout) -> str:
@@ -758,6 +857,11 @@ def build_image(
     (rootfs / "etc/hostname").write_text("pinfactory\n")
     probe = compute_layout(1, disk_id=disk_id_for(layout_seed))
     (rootfs / "etc/fstab").write_text(fstab(probe))
+    defaults = rootfs / RASPI_FIRMWARE_DEFAULTS
+    apply_overlay(rootfs, kept_boot_config(
+        probe, defaults.read_text() if defaults.exists() else ""))  # fmt: skip
+    held = hold_kernel(rootfs)
+    first_boot_machine_id(rootfs)
     (rootfs / BOOT_MOUNT).mkdir(parents=True, exist_ok=True)
     dtbs = populate_boot(rootfs, boot_dir, probe)
     packages = installed_packages(rootfs)
@@ -781,7 +885,7 @@ def build_image(
                "overlays": sorted(p.name for p in (boot_dir / "overlays").glob("*.dtbo")),
                "kernel": {"version": kernel, "modules": modules, "built_from_source": sorted(
                    n for n, rel in modules.items() if rel and rel.startswith(CAPTURE_MODULE_DIR))},
-               "imports": imports,
+               "imports": imports, "held_packages": held,
                "python_site": f"/usr/local/lib/python{py}/dist-packages",
                "timings_s": timings},
     )  # fmt: skip

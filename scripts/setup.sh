@@ -16,9 +16,18 @@ command -v Xvfb >/dev/null 2>&1 || need_apt+=(xvfb)
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v chromedriver >/dev/null 2>&1 || need_apt+=(chromium-driver)
 command -v nats-server >/dev/null 2>&1 || need_apt+=(nats-server)
+# the kernel tests (tests/kernel): Debian's kernel under QEMU with vivid and dummy_hcd, a static
+# busybox for its initramfs, v4l2-ctl to drive vivid and media-ctl for the media pipeline
+command -v qemu-system-x86_64 >/dev/null 2>&1 || need_apt+=(qemu-system-x86)
+ls /boot/vmlinuz-* >/dev/null 2>&1 || need_apt+=(linux-image-amd64)
+[ -x /bin/busybox ] && file -L /bin/busybox 2>/dev/null | grep -q static \
+    || need_apt+=(busybox-static)
+command -v v4l2-ctl >/dev/null 2>&1 || need_apt+=(v4l-utils)
+command -v file >/dev/null 2>&1 || need_apt+=(file)
 if [ ${#need_apt[@]} -gt 0 ]; then
     echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders, dtc for" \
-         "overlays, Xvfb/Chromium for the real host, nats-server for the hub)"
+         "overlays, Xvfb/Chromium for the real host, nats-server for the hub, QEMU and" \
+         "Debian's kernel for the kernel tests)"
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"

@@ -5,6 +5,14 @@ An HDMI/DP-to-CSI bridge (the TC358743) holds no EDID of its own: until one is l
 128-byte EDID 1.4 (or 1.3) base block with a detailed timing descriptor for each mode the
 device can encode, the first one preferred, and a valid checksum.
 
+A mode is only worth advertising if it reaches memory: the TC358743 sends every active pixel
+over the CSI-2 lanes, and a mode that needs more lanes than the receiver has is refused at
+STREAMON (:mod:`device.capture.csi_model` has the driver's rules). So by default the EDID lists
+only the modes of :data:`CANDIDATE_TIMINGS` that fit the configured lanes, link frequency and
+bus format (the Zero 2 W: 2 lanes, 297 MHz = 594 Mb/s per lane, UYVY), 720p60 first and
+preferred. At those settings 1080p60 (4 lanes in UYVY) and 1080p50 (3) are left out, as PiKVM's
+EDID for 2-lane boards leaves them out.
+
 :class:`Timing` holds one mode's timings with the field names of the kernel's
 ``struct v4l2_bt_timings``, so the same object describes a mode to the EDID, to
 ``VIDIOC_S_DV_TIMINGS`` and to :func:`device.capture.v4l2.dv_timings_hz`.
@@ -14,6 +22,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+from device.capture import csi_model
 
 HEADER = bytes([0x00, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0x00])
 BLOCK = 128
@@ -61,13 +71,39 @@ class Timing:
         return f"{self.width}x{self.height}@{self.refresh_hz:.3g}"
 
 
-# CEA-861 VIC 16, VIC 4 and VIC 1 (the last is also DMT 640x480@60).
+# CEA-861 VIC 16, 31, 34, 4 and 1 (the last is also DMT 640x480@60).
 CEA_1080P60 = Timing(1920, 88, 44, 148, 1080, 4, 5, 36, 148_500_000,
+                     VSYNC_POS_POL | HSYNC_POS_POL)
+CEA_1080P50 = Timing(1920, 528, 44, 148, 1080, 4, 5, 36, 148_500_000,
+                     VSYNC_POS_POL | HSYNC_POS_POL)
+CEA_1080P30 = Timing(1920, 88, 44, 148, 1080, 4, 5, 36, 74_250_000,
                      VSYNC_POS_POL | HSYNC_POS_POL)
 CEA_720P60 = Timing(1280, 110, 40, 220, 720, 5, 5, 20, 74_250_000, VSYNC_POS_POL | HSYNC_POS_POL)
 CEA_480P60 = Timing(640, 16, 96, 48, 480, 10, 2, 33, 25_175_000)
-#: The modes the device encodes, the preferred first.
-DEVICE_TIMINGS = (CEA_1080P60, CEA_720P60, CEA_480P60)
+#: The modes the device would advertise, in order of preference, before the lane budget.
+CANDIDATE_TIMINGS = (CEA_720P60, CEA_1080P60, CEA_1080P50, CEA_1080P30, CEA_480P60)
+#: The CSI-2 link the default EDID is sized for: the Zero 2 W's, in UYVY.
+LANES = csi_model.ZERO2W_LANES
+LINK_FREQUENCY_HZ = csi_model.LINK_FREQUENCY_HZ
+BUS_FORMAT = csi_model.BUS_FORMAT
+MAX_TIMINGS = 3  # DTD slots beside the display name
+
+
+def fitting_timings(candidates: Sequence[Timing] = CANDIDATE_TIMINGS, *,
+                    lanes: int = LANES, link_frequency_hz: int = LINK_FREQUENCY_HZ,
+                    bus_format: str = BUS_FORMAT, limit: int = MAX_TIMINGS) -> tuple[Timing, ...]:
+    """The first `limit` of `candidates` that the CSI-2 link carries (csi_model.fits)."""
+    fit = tuple(t for t in candidates
+                if csi_model.fits(t, lanes, link_frequency_hz, bus_format))
+    if not fit:
+        raise ValueError(f"no mode of {', '.join(map(str, candidates))} fits {lanes} CSI-2 "
+                         f"lanes at {link_frequency_hz} Hz in {bus_format}")
+    return fit[:limit]
+
+
+#: The modes the device encodes, the preferred first: on 2 lanes at 594 Mb/s in UYVY,
+#: 720p60, 1080p30 and 480p60.
+DEVICE_TIMINGS = fitting_timings()
 
 # What each DTD field can hold: (timing field, bits).
 _DTD_LIMITS = (("width", 12), ("hblank", 12), ("height", 12), ("vblank", 12),
@@ -141,17 +177,34 @@ def _range_limits(timings: Sequence[Timing], version: int) -> bytes:
                   0x0A]) + b" " * 6
 
 
-def build_edid(timings: Sequence[Timing] = DEVICE_TIMINGS, *, name: str = "pinfactory",
+def build_edid(timings: Sequence[Timing] | None = None, *, name: str = "pinfactory",
                manufacturer: str = "PNF", product: int = 1, serial: int = 0,
                year: int = 2026, size_cm: tuple[int, int] = (53, 30),
-               version: int = 4) -> bytes:
+               version: int = 4, lanes: int | None = LANES,
+               link_frequency_hz: int = LINK_FREQUENCY_HZ,
+               bus_format: str = BUS_FORMAT) -> bytes:
     """A 128-byte EDID base block advertising ``timings`` (1 to 3; the first preferred).
+
+    ``timings`` None: the :data:`CANDIDATE_TIMINGS` that fit ``lanes`` CSI-2 lanes at
+    ``link_frequency_hz`` in ``bus_format`` (:data:`DEVICE_TIMINGS` at the defaults; two for
+    EDID 1.3). Given timings must each fit too, or ValueError names the one that does not;
+    ``lanes=None`` skips the lane budget (a receiver without CSI-2 lanes: a UVC dongle, vivid).
 
     The four descriptors are the modes' detailed timings, the display name and, for EDID 1.3
     (``version=3``, where it is required) or where a slot is left, the range limits.
     """
     if version not in (3, 4):
         raise ValueError(f"version = {version}: EDID 1.3 or 1.4 (3 or 4)")
+    if timings is None:
+        timings = (CANDIDATE_TIMINGS[:MAX_TIMINGS] if lanes is None else
+                   fitting_timings(lanes=lanes, link_frequency_hz=link_frequency_hz,
+                                   bus_format=bus_format))
+        timings = timings[:2] if version == 3 else timings
+    elif lanes is not None:
+        for t in timings:
+            message = csi_model.refusal(t, lanes, link_frequency_hz, bus_format)
+            if message is not None:
+                raise ValueError(f"timing {t} is not advertised: {message}")
     if not 1 <= len(timings) <= 3:
         raise ValueError(f"timings: {len(timings)} given; an EDID base block holds 1 to 3 "
                          "beside the name")

@@ -21,9 +21,15 @@ device node is ``[capture] device``, and the path is followed along the links be
 format to its source pad). It is run after the DV timings are set on every open and after each
 source change, as the size follows the host's mode.
 
-The bus format is ``RGB888_1X24`` by default: unicam turns it into ``RGB24`` frames, which the
-V4L2 source reads as they are (``UYVY8_1X16`` halves the CSI-2 bandwidth but would need a YUV to
-RGB pass on the device).
+The bus format is ``UYVY8_1X16`` by default: 16 bits a pixel on the CSI-2 lanes against
+RGB888's 24, which is what lets the Zero 2 W's two lanes at 594 Mb/s carry 720p60 and 1080p30
+at all (RGB888 needs 3 lanes for 720p60; :mod:`device.capture.csi_model` has tc358743's lane
+rule). unicam writes it as ``V4L2_PIX_FMT_UYVY`` frames (BT.601 limited range from a TC358743),
+which :mod:`device.capture.colour` converts to RGB (and the preprocess shader on the device).
+``RGB888_1X24`` stays an option (``bus_format=``): unicam labels it ``RGB24`` but the bytes in
+memory are B,G,R (:func:`device.capture.csi_model.rgb_channel_order`). The video node must be set
+to the fourcc unicam pairs with the bus format (:attr:`MediaPipeline.pixel_format`), or STREAMON
+fails with EPIPE.
 """
 
 from __future__ import annotations
@@ -37,10 +43,14 @@ import subprocess
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from device.capture import csi_model
+
 log = logging.getLogger(__name__)
 
-#: The bus format set on the path: RGB888_1X24 gives unicam's RGB24, read as is.
-BUS_FORMAT = "RGB888_1X24"
+#: The bus format set on the path by default: UYVY8_1X16, unicam's UYVY frames.
+BUS_FORMAT = csi_model.BUS_FORMAT
+#: The bus formats the TC358743 emits (tc358743_enum_mbus_code); RGB888_1X24 is the option.
+BUS_FORMATS = csi_model.BRIDGE_BUS_FORMATS
 BUS_FORMAT_NAME = re.compile(r"[A-Z0-9_]+")
 MEDIA_CTL_PACKAGE = "v4l-utils"
 
@@ -182,6 +192,13 @@ class MediaPipeline:
         self.media_devices = media_devices
         self.run = run
         self.media_device: str | None = None  # found on the first configure
+
+    @property
+    def pixel_format(self) -> str:
+        """The V4L2 pixel format the video node must be set to for this bus format (unicam's
+        pairing: UYVY8_1X16 -> UYVY, RGB888_1X24 -> RGB24); ValueError for a code unicam has
+        no image format for."""
+        return csi_model.fourcc_for(self.bus_format)
 
     def _find(self) -> tuple[str, Topology]:
         """The media device whose graph holds both nodes, and that graph."""

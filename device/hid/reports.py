@@ -189,6 +189,21 @@ REPORT_TYPES: dict[str, type[KeyboardReport] | type[AbsMouseReport] | type[RelMo
 }
 
 
+def held(report: object) -> frozenset[int]:
+    """What a report holds down: the key usages of a keyboard report (its modifier bits as
+    usages 0xE0..0xE7), the buttons of a mouse report (button n as 0x100 + n)."""
+    keys = getattr(report, "keys", ())
+    modifiers = getattr(report, "modifiers", 0)
+    buttons = getattr(report, "buttons", 0)
+    return frozenset((*keys, *(0xE0 + i for i in range(8) if modifiers >> i & 1),
+                      *(0x100 + i + 1 for i in range(8) if buttons >> i & 1)))
+
+
+def releases(before: object, after: object) -> bool:
+    """Whether ``after`` lets go of something ``before`` holds (a key up, a button up)."""
+    return bool(held(before) - held(after))
+
+
 def decode(function: HidFunction, data: bytes) -> KeyboardReport | AbsMouseReport | RelMouseReport:
     """Decode an input report of ``function``."""
     return REPORT_TYPES[function.name].from_bytes(data)

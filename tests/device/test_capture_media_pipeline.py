@@ -80,8 +80,9 @@ def test_the_pads_from_the_bridge_to_unicam_get_the_bus_format_at_the_timings_si
     media_ctl = MediaCtl({"/dev/media0": CODEC, "/dev/media1": UNICAM})
     pipeline = MediaPipeline("/dev/v4l-subdev1", "/dev/video0",
                              media_devices=["/dev/media0", "/dev/media1"], run=media_ctl)
+    assert pipeline.bus_format == "UYVY8_1X16" and pipeline.pixel_format == "UYVY"
     pipeline.configure(1920, 1080)
-    fmt = "[fmt:RGB888_1X24/1920x1080 field:none]"
+    fmt = "[fmt:UYVY8_1X16/1920x1080 field:none]"
     assert media_ctl.calls == [
         ["-d", "/dev/media0", "-p"], ["-d", "/dev/media1", "-p"],  # the graph with both nodes
         # immutable links are already enabled: only the formats, bridge source then unicam sink
@@ -90,9 +91,21 @@ def test_the_pads_from_the_bridge_to_unicam_get_the_bus_format_at_the_timings_si
     media_ctl.calls.clear()
     pipeline.configure(1280, 720)  # after a source change: the same device, read again
     assert media_ctl.calls[0] == ["-d", "/dev/media1", "-p"]
-    assert media_ctl.calls[1][3] == ('"tc358743 10-000f":0 [fmt:RGB888_1X24/1280x720 '
-                                     'field:none], "unicam":0 [fmt:RGB888_1X24/1280x720 '
+    assert media_ctl.calls[1][3] == ('"tc358743 10-000f":0 [fmt:UYVY8_1X16/1280x720 '
+                                     'field:none], "unicam":0 [fmt:UYVY8_1X16/1280x720 '
                                      'field:none]')
+
+
+def test_rgb888_stays_an_option_with_the_fourcc_unicam_pairs_with_it():
+    media_ctl = MediaCtl({"/dev/media0": UNICAM})
+    pipeline = MediaPipeline("/dev/v4l-subdev1", "/dev/video0", bus_format="RGB888_1X24",
+                             media_devices=["/dev/media0"], run=media_ctl)
+    assert pipeline.pixel_format == "RGB24"  # unicam's label; the bytes are B,G,R
+    _, argv = pipeline.commands(1280, 720)
+    assert argv[-1][3] == ('"tc358743 10-000f":0 [fmt:RGB888_1X24/1280x720 field:none], '
+                           '"unicam":0 [fmt:RGB888_1X24/1280x720 field:none]')
+    with pytest.raises(ValueError, match="bus format UYVY8_2X8: not in unicam's image formats"):
+        _ = MediaPipeline("/dev/v4l-subdev1", "/dev/video0", bus_format="UYVY8_2X8").pixel_format
 
 
 def test_a_disabled_link_is_enabled_before_the_formats_are_set():
@@ -134,8 +147,9 @@ def test_the_v4l2_source_sets_up_the_pipeline_after_the_timings_and_after_a_sour
             node.calls.append(("media-ctl", width, height))
             super().configure(width, height)
 
-    pipeline = Recorded("/dev/v4l-subdev1", "/dev/video0", media_devices=["/dev/media0"],
-                        run=media_ctl)
+    # the V4L2 source still reads RGB24 frames: the pads get the matching RGB888 code
+    pipeline = Recorded("/dev/v4l-subdev1", "/dev/video0", bus_format="RGB888_1X24",
+                        media_devices=["/dev/media0"], run=media_ctl)
     src = V4L2Source("/dev/video0", opener=Opener(node), pipeline=pipeline)
     assert asyncio.run(src.next_frame()).pixels.shape == (6, 8, 3)
     assert asyncio.run(src.next_frame()).pixels.shape == (4, 12, 3)
@@ -191,7 +205,7 @@ def test_an_unset_control_takes_the_images_udev_link_when_it_exists(monkeypatch,
     monkeypatch.setattr(v4l2, "IMAGE_CONTROL_LINK", str(tmp_path / "capture-control"))
     # only what from_config chooses, without opening a node
     monkeypatch.setattr(V4L2Source, "__init__",
-                        lambda self, path, mode=None, opener=None, pipeline=None:
+                        lambda self, path, mode=None, opener=None, pipeline=None, **_:
                         setattr(self, "pipeline", pipeline))
     assert V4L2Source.from_config(section).pipeline is None  # no link: the capture node
     (tmp_path / "capture-control").touch()

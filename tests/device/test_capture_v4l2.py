@@ -17,6 +17,7 @@ from device.capture.source import DisplayMode, NoSignal
 from device.capture.timing import SRC_CH_RESOLUTION
 from device.capture.v4l2 import (
     BufferFormat,
+    FrameRead,
     V4L2Source,
     dv_timings_hz,
     frame_pixels,
@@ -50,7 +51,9 @@ def test_bad_formats_and_short_buffers_are_named():
     with pytest.raises(ValueError, match=r"bytes_per_line = 14: less than one 5-pixel line "
                                          r"of 3 bytes \(15\)"):
         BufferFormat(5, 3, 14)
-    with pytest.raises(ValueError, match="pixel format 'UYVY' is not read here"):
+    with pytest.raises(ValueError, match="pixel format 'YUYV' is not read here"):
+        BufferFormat(5, 3, 20, "YUYV")
+    with pytest.raises(ValueError, match="5x3 UYVY: the width must be even"):
         BufferFormat(5, 3, 20, "UYVY")
     with pytest.raises(ValueError, match="buffer of 50 bytes: a 5x3 frame at 20 bytes per line "
                                          "needs 55"):
@@ -139,12 +142,18 @@ class FakeNode:
     def frame_rate(self):
         return self.rate
 
-    def read(self):
+    def read(self, timeout_s, convert):
+        """One scripted item: (data, sequence), an exception, or None (a wait that timed
+        out: the read sleeps `timeout_s`, as the real select would)."""
         self.reads += 1
         item = self.script.pop(0)
         if isinstance(item, Exception):
             raise item
-        return item
+        if item is None:
+            time.sleep(timeout_s)
+            return None
+        data, sequence = item
+        return FrameRead(convert(memoryview(data), len(data)), sequence)
 
     def close(self):
         self.closed += 1
@@ -315,7 +324,7 @@ def test_a_source_change_to_no_signal_closes_and_reopens_at_the_new_mode():
     with pytest.raises(NoSignal, match=r"no signal .*No locks available.*; reopening in 0.02 s"):
         grab(src)
     assert first.closed == 1 and not src.is_open
-    assert grab(src).pixels.shape == (4, 12, 3) and src.mode.refresh_hz == 60
+    assert grab(src).pixels.shape == (4, 12, 3) and src.mode.refresh_hz == 50  # the timings' rate
 
 
 def test_a_node_without_edid_dv_timings_or_events_is_read_as_before():
@@ -386,7 +395,8 @@ def test_the_linuxpy_calls_the_real_device_makes_exist_in_the_installed_linuxpy(
 
 
 def test_the_control_node_of_the_config_reaches_the_capture_device(tmp_path):
-    """`[capture] control` (the bridge's subdevice) is where the EDID and DV-timings ioctls go."""
+    """`[capture] control` (the bridge's subdevice) is where the EDID and DV-timings ioctls go,
+    and the capture node is asked for the pipeline's pixel format."""
     from device.capture import v4l2
     from device.config import load_device_config
 
@@ -400,8 +410,8 @@ def test_the_control_node_of_the_config_reaches_the_capture_device(tmp_path):
     class Recorder:
         """Records how it was made; has no signal (the source then retries later)."""
 
-        def __init__(self, device_path, control=None):
-            made.append((device_path, control))
+        def __init__(self, device_path, control=None, pixel_format="RGB24"):
+            made.append((device_path, control, pixel_format))
 
         def open(self):
             raise v4l2.NoSignal("no cable")
@@ -415,4 +425,38 @@ def test_the_control_node_of_the_config_reaches_the_capture_device(tmp_path):
         v4l2.V4L2Source.from_config(section)
     finally:
         v4l2.LinuxpyDevice = original
-    assert made == [("/dev/video0", "/dev/v4l-subdev0")]
+    # behind a bridge the node streams what unicam pairs with the UYVY8_1X16 bus format
+    assert made == [("/dev/video0", "/dev/v4l-subdev0", "UYVY")]
+
+
+def test_uyvy_lines_are_cut_out_and_converted_and_unicam_rgb_is_read_as_bgr():
+    from device.capture.colour import rgb_to_uyvy, uyvy_to_rgb
+
+    rgb = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3) * 3
+    uyvy = rgb_to_uyvy(rgb)  # (4, 12), 12 bytes a line
+    fmt = BufferFormat(6, 4, 16, "UYVY")
+    padded = np.full((4, 16), 0xEE, np.uint8)
+    padded[:, :12] = uyvy
+    assert np.array_equal(frame_pixels(padded.tobytes(), fmt), uyvy_to_rgb(uyvy))
+    # unicam's "RGB24" is B,G,R in memory (csi_model.rgb_channel_order)
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    fmt = BufferFormat(6, 4, 18, "RGB24", rgb_order=(2, 1, 0))
+    assert np.array_equal(frame_pixels(bgr.tobytes(), fmt), rgb)
+
+
+def test_a_mode_the_two_lanes_cannot_carry_is_refused_with_one_warning(caplog):
+    from device.capture.edid import CEA_1080P60
+
+    pipeline = type("Pipeline", (), {"bus_format": "UYVY8_1X16", "pixel_format": "UYVY",
+                                     "configure": lambda self, w, h: None})()
+    node = FakeNode(FMT, [], timings=[CEA_1080P60])
+    src = V4L2Source("/dev/video9", opener=Opener(node, node, node), pipeline=pipeline,
+                     backoff=(0.01, 0.02))
+    assert not src.is_open and "S_DV_TIMINGS" not in [c[0] for c in node.calls
+                                                      if isinstance(c, tuple)]
+    for _ in range(2):
+        with pytest.raises(NoSignal, match="needs 4 CSI-2 lanes"):
+            grab(src)
+    warnings = [r for r in caplog.records if r.levelname == "WARNING" and "lanes" in r.message]
+    assert len(warnings) == 1 and "1920x1080" in warnings[0].message
+    assert "the receiver has 2" in warnings[0].message

@@ -61,7 +61,7 @@ def write(tmp_path, text, name="device.toml"):
      r"device\.toml: \[capture\] source: unknown key; known: type, device, control, "
      r"display, paths, mode, fps, crop$"),
     ('[actuator]\nkind = "log"',
-     r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node$"),
+     r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node, tap_ms$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
                            r"key_file, tls, server_hostname, transport, hub, hub_seed_file, "
                            r"hub_ca_file, policy$"),

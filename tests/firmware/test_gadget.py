@@ -52,9 +52,9 @@ def no_gadget_left(root: Path) -> bool:
 
 #: Attribute files the kernel makes on mkdir that the gadget leaves at their defaults.
 KERNEL_DEFAULTS = {
-    "bDeviceClass", "bDeviceSubClass", "bDeviceProtocol", "bMaxPacketSize0", "max_speed",
-    "os_desc/use", "os_desc/b_vendor_code", "os_desc/qw_sign", "configs/c.1/bmAttributes",
+    "bMaxPacketSize0", "max_speed", "configs/c.1/bmAttributes",
     "functions/ncm.usb0/qmult", "functions/ncm.usb0/ifname",
+    "functions/ncm.usb0/os_desc/interface.ncm/sub_compatible_id",
     "functions/ncm.usb0/max_segment_size", "functions/hid.usb0/no_out_endpoint",
     *(f"functions/hid.usb{i}/dev" for i in range(3)),
 }  # fmt: skip
@@ -69,11 +69,20 @@ def test_setup_writes_exactly_the_expected_files(sysfs):
         f"{g}/idVendor": b"0x1d6b\n",
         f"{g}/idProduct": b"0x0104\n",
         f"{g}/bcdDevice": b"0x0100\n",
+        # Windows: the IAD class codes and the Microsoft OS descriptors that bind UsbNcm.sys
+        f"{g}/bDeviceClass": b"0xef\n",
+        f"{g}/bDeviceSubClass": b"0x02\n",
+        f"{g}/bDeviceProtocol": b"0x01\n",
+        f"{g}/os_desc/use": b"1\n",
+        f"{g}/os_desc/b_vendor_code": b"0xcd\n",
+        f"{g}/os_desc/qw_sign": b"MSFT100\n",
+        f"{g}/os_desc/c.1": f"-> {g}/configs/c.1",
+        f"{g}/functions/ncm.usb0/os_desc/interface.ncm/compatible_id": b"WINNCM\x00\x00",
         f"{g}/bcdUSB": b"0x0200\n",
         f"{g}/strings/0x409/manufacturer": b"pinfactory\n",
         f"{g}/strings/0x409/product": b"pinfactory edge device\n",
         f"{g}/strings/0x409/serialnumber": b"PF-0042\n",
-        f"{g}/configs/c.1/MaxPower": b"250\n",
+        f"{g}/configs/c.1/MaxPower": b"500\n",
         f"{g}/configs/c.1/strings/0x409/configuration": b"pinfactory HID+NCM\n",
         f"{g}/functions/ncm.usb0/host_addr": f"{host}\n".encode(),
         f"{g}/functions/ncm.usb0/dev_addr": f"{dev}\n".encode(),
@@ -113,6 +122,7 @@ def test_teardown_follows_the_kernels_order(sysfs):
     g = "usb_gadget/pinfactory"
     assert [(type(s).__name__, s.path) for s in steps] == [
         ("Unbind", f"{g}/UDC"),
+        ("Unlink", f"{g}/os_desc/c.1"),
         ("Unlink", f"{g}/configs/c.1/ncm.usb0"),
         ("Unlink", f"{g}/configs/c.1/hid.usb2"),
         ("Unlink", f"{g}/configs/c.1/hid.usb1"),
@@ -246,9 +256,8 @@ def test_cli_setup_and_teardown_with_example_config(sysfs, capsys):
 
 
 def test_example_config_is_the_default_config():
-    assert load_gadget_config(DATA / "device.example.toml") == gadget_config_from_mapping(
-        {"serial": GadgetConfig().serial}
-    )
+    assert load_gadget_config(DATA / "device.example.toml") == gadget_config_from_mapping({})
+    assert load_gadget_config(DATA / "device.example.toml") == GadgetConfig()
 
 
 def test_boot_config_and_modules():
@@ -265,13 +274,14 @@ def test_boot_config_and_modules():
 
 
 def _unit(name):
+    """{section: {key: value}}; a key given twice accumulates, as dependency lists do."""
     sections, cur = {}, None
     for ln in (DATA / "systemd" / name).read_text().splitlines():
         if ln.startswith("["):
             cur = sections.setdefault(ln.strip("[]"), {})
         elif "=" in ln and not ln.startswith("#"):
             k, v = ln.split("=", 1)
-            cur[k] = v
+            cur[k] = f"{cur[k]} {v}" if k in cur else v
     return sections
 
 
@@ -283,6 +293,10 @@ def test_systemd_units():
     assert "-m firmware teardown" in g["Service"]["ExecStop"]
     d = _unit("pinfactory-device.service")
     assert "pinfactory-gadget.service" in d["Unit"]["After"]
+    # a gadget that fails or comes late must not keep the runtime down for the boot
+    assert "pinfactory-gadget.service" not in d["Unit"].get("Requires", "")
+    assert "pinfactory-gadget.service" not in d["Unit"].get("BindsTo", "")
+    assert "pinfactory-gadget.service" in d["Unit"]["Wants"].split()
     assert d["Service"]["Restart"] == "on-failure"
     assert d["Service"]["Type"] == "notify" and d["Service"]["WatchdogSec"] == "5s"
 
@@ -293,3 +307,103 @@ def test_udev_names_follow_hidg_order_of_default_config():
         assert f'KERNEL=="hidg{i}", SYMLINK+="pinfactory/hid-{f.name}"' in rules
     assert rules.count('SYMLINK+="pinfactory/capture"') == 2
     assert 'ATTR{name}=="unicam-image"' in rules
+
+
+UDC_DEVICE = "sys-subsystem-udc-pinfactory.device"
+
+
+def _udev_rules():
+    """Each rule line of the pinfactory rules as {key op: value}."""
+    import re
+
+    out = []
+    for ln in (DATA / "udev/90-pinfactory.rules").read_text().splitlines():
+        if ln.strip() and not ln.startswith("#"):
+            out.append({f"{k}{op}": v for k, op, v in
+                        re.findall(r'([A-Z_]+(?:\{[^}]*\})?)\s*(==|!=|\+=|=)\s*"([^"]*)"', ln)})
+    return out
+
+
+def test_gadget_starts_when_its_udc_appears_never_before():
+    (rule,) = [r for r in _udev_rules() if r.get("SUBSYSTEM==") == "udc"]
+    assert rule["TAG+="] == "systemd"  # only a systemd-tagged device pulls in SYSTEMD_WANTS
+    assert rule["ENV{SYSTEMD_WANTS}+="] == "pinfactory-gadget.service"
+    # the alias is the device unit the gadget binds to (systemd.device(5))
+    assert rule["ENV{SYSTEMD_ALIAS}+="] == "/sys/subsystem/udc/pinfactory"
+    assert "ACTION==" not in rule  # the tag must stay on change events too
+    g = _unit("pinfactory-gadget.service")
+    assert UDC_DEVICE in g["Unit"]["BindsTo"].split()
+    assert UDC_DEVICE in g["Unit"]["After"].split()
+    assert "WantedBy" not in g.get("Install", {})  # no target starts it before the UDC
+    from firmware import image
+
+    paths = {e.path for e in image.overlay_entries()}
+    assert "etc/systemd/system/pinfactory-gadget.service" in paths
+    assert not any(p.endswith(".wants/pinfactory-gadget.service") for p in paths)
+
+
+def test_serial_comes_from_the_soc_so_macs_differ_per_device(tmp_path, monkeypatch):
+    from device.usb import identity
+
+    def board(name, dt=None, cpuinfo=None, machine_id=None):
+        d = tmp_path / name
+        d.mkdir()
+        if dt is not None:
+            (d / "serial-number").write_bytes(dt)
+        (d / "cpuinfo").write_text(cpuinfo or "processor\t: 0\n")
+        if machine_id is not None:
+            (d / "machine-id").write_text(machine_id)
+        return [str(d / "serial-number")], str(d / "cpuinfo"), str(d / "machine-id")
+
+    a = board("a", dt=b"00000000a1b2c3d4\x00")
+    b = board("b", cpuinfo="Hardware\t: BCM2835\nSerial\t\t: 00000000deadbeef\nModel\t: Pi\n")
+    c = board("c", dt=b"0000000000000000\x00", machine_id="0123456789abcdef0123456789abcdef\n")
+    assert identity.soc_serial(*a[:2]) == "00000000a1b2c3d4"
+    assert identity.soc_serial(*b[:2]) == "00000000deadbeef"
+    assert identity.soc_serial(*c[:2]) is None  # all zeros: no serial
+    serials = [identity.default_serial(*x) for x in (a, b, c)]
+    assert len(serials[2]) == 16 and len(set(serials)) == 3
+    assert identity.default_serial(*board("d")) == identity.FALLBACK_SERIAL
+    configs = []
+    for x in (a, b):
+        monkeypatch.setattr(identity, "default_serial", lambda x=x: identity.soc_serial(*x[:2]))
+        configs.append(GadgetConfig())
+    assert [cfg.serial for cfg in configs] == ["00000000a1b2c3d4", "00000000deadbeef"]
+    macs = [ncm_macs(cfg.serial_number) for cfg in configs]
+    assert macs[0][0] != macs[1][0] and macs[0][1] != macs[1][1]
+    assert GadgetConfig(serial="PF-0042").serial == "PF-0042"  # a configured one wins
+
+
+def test_default_max_power_is_what_the_board_may_draw():
+    assert GadgetConfig().max_power_ma == 500
+    ops = gadget.plan(GadgetConfig(serial="x"), "u")
+    assert gadget.WriteAttr("usb_gadget/pinfactory/configs/c.1/MaxPower", b"500\n") in ops
+
+
+def test_windows_binds_ncm_through_os_descriptors(sysfs):
+    root, udc = sysfs
+    fs = configfs.StandInConfigFs(root, ["3f980000.usb"])
+    gadget.setup(CONFIG, root, udc, fs=fs)
+    g = "usb_gadget/pinfactory"
+    assert fs.read(f"{g}/os_desc/use") == b"1\n"
+    assert fs.read(f"{g}/os_desc/qw_sign") == b"MSFT100\n"
+    assert fs.read(f"{g}/os_desc/b_vendor_code") == b"0xcd\n"
+    assert fs.readlink(f"{g}/os_desc/c.1") == f"{g}/configs/c.1"
+    assert fs.read(f"{g}/functions/ncm.usb0/os_desc/interface.ncm/compatible_id")[:6] == b"WINNCM"
+    assert fs.read(f"{g}/bDeviceClass") == b"0xef\n"
+    # rebind sees the same gadget as built: every value reads back as written
+    assert gadget.is_built(fs, "pinfactory", gadget.plan(CONFIG, "3f980000.usb"))
+    hid_only = gadget.plan(GadgetConfig(serial="x", functions=["keyboard"]), "u")
+    assert not any("os_desc" in getattr(op, "path", "") for op in hid_only)
+
+
+def test_setup_without_a_gadget_table_uses_the_defaults(sysfs, tmp_path, capsys):
+    root, udc = sysfs
+    path = tmp_path / "device.toml"
+    path.write_text("[server]\nhost = '192.168.7.1'\n")  # what `device init-config` writes
+    assert load_gadget_config(path) == GadgetConfig()
+    assert main(["setup", "--config", str(path), "--root", str(root), "--udc-dir", str(udc)]) == 0
+    g = root / "usb_gadget/pinfactory"
+    assert (g / "UDC").read_text() == "3f980000.usb\n"
+    assert sorted(p.name for p in (g / "functions").iterdir()) == [
+        "hid.usb0", "hid.usb1", "hid.usb2", "ncm.usb0"]

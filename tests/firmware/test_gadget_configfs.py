@@ -170,3 +170,59 @@ def test_kernel_links_are_read_back_relative_to_the_root(tmp_path):
     assert real.readlink(f"{G}/configs/c.1/hid.usb0") == f"{G}/functions/hid.usb0"
     assert real.is_link(f"{G}/configs/c.1/hid.usb0")
     assert not real.is_dir(f"{G}/configs/c.1/hid.usb0")
+
+
+def test_os_desc_takes_one_config_of_its_own_gadget(fs):
+    # configfs.c os_desc_link: EINVAL for a config not in this gadget, EBUSY once one is set
+    build(fs)
+    build(fs, "usb_gadget/other")
+    fs.mkdir(f"{G}/configs/c.2")
+    raises(errno.EINVAL, fs.symlink, "usb_gadget/other/configs/c.1", f"{G}/os_desc/c.1")
+    fs.symlink(f"{G}/configs/c.1", f"{G}/os_desc/c.1")
+    raises(errno.EBUSY, fs.symlink, f"{G}/configs/c.2", f"{G}/os_desc/c.2")
+    raises(errno.EPERM, fs.symlink, f"{G}/functions/hid.usb0", f"{G}/os_desc/hid.usb0")
+
+
+@pytest.mark.parametrize(
+    "attr,data,reads,code",
+    [
+        # os_desc_use_store: kstrtobool; show "%d\n"
+        ("use", b"1\n", b"1\n", None),
+        ("use", b"on\n", b"1\n", None),
+        ("use", b"N\n", b"0\n", None),
+        ("use", b"2\n", None, errno.EINVAL),
+        # os_desc_b_vendor_code_store: kstrtou8(page, 0); show "0x%02x\n"
+        ("b_vendor_code", b"0xCD\n", b"0xcd\n", None),
+        ("b_vendor_code", b"205\n", b"0xcd\n", None),
+        ("b_vendor_code", b"256\n", None, errno.ERANGE),
+        ("b_vendor_code", b"cd\n", None, errno.EINVAL),
+        # os_desc_qw_sign_store: at most OS_STRING_QW_SIGN_LEN / 2 = 7 characters
+        ("qw_sign", b"MSFT100\n", b"MSFT100\n", None),
+        ("qw_sign", b"MSFT1000", b"MSFT100\n", None),
+        ("qw_sign", b"MS\n", b"MS\n", None),
+    ],
+)
+def test_os_desc_attributes_store_as_the_kernel_does(fs, attr, data, reads, code):
+    fs.mkdir(G)
+    before = fs.read(f"{G}/os_desc/{attr}")
+    if code is not None:
+        raises(code, fs.write, f"{G}/os_desc/{attr}", data)
+        assert fs.read(f"{G}/os_desc/{attr}") == before
+    else:
+        fs.write(f"{G}/os_desc/{attr}", data)
+        assert fs.read(f"{G}/os_desc/{attr}") == reads
+
+
+def test_ncm_compatible_id_is_8_bytes_copied_over_the_old(fs):
+    # interf_grp_compatible_id_store: l = min(8, len), a trailing newline dropped, memcpy
+    fs.mkdir(G)
+    fs.mkdir(f"{G}/functions/ncm.usb0")
+    d = f"{G}/functions/ncm.usb0/os_desc/interface.ncm"
+    assert fs.listdir(d) == ["compatible_id", "sub_compatible_id"]
+    assert fs.read(f"{d}/compatible_id") == b"\x00" * 8
+    fs.write(f"{d}/compatible_id", b"WINNCM\n")
+    assert fs.read(f"{d}/compatible_id") == b"WINNCM\x00\x00"
+    fs.write(f"{d}/compatible_id", b"RNDIS\n")  # the kernel leaves the old tail in place
+    assert fs.read(f"{d}/compatible_id") == b"RNDISM\x00\x00"
+    fs.write(f"{d}/sub_compatible_id", b"123456789\n")
+    assert fs.read(f"{d}/sub_compatible_id") == b"12345678"

@@ -78,14 +78,14 @@ def test_teardown_of_an_unbound_gadget(fs, udc_dir):
     gadget.setup(CONFIG, udc_dir=udc_dir, fs=fs)
     fs.write(f"{G}/UDC", b"\n")  # the host went away and it was unbound
     steps = gadget.teardown(CONFIG, fs=fs)
-    assert isinstance(steps[0], gadget.Unbind) and len(steps) == 13
+    assert isinstance(steps[0], gadget.Unbind) and len(steps) == 14  # os_desc link too
     assert fs.snapshot() == EMPTY
 
 
 def test_teardown_of_a_bound_gadget_and_twice(fs, udc_dir):
     gadget.setup(CONFIG, udc_dir=udc_dir, fs=fs)
     assert fs.read(f"{G}/UDC") == f"{UDC}\n".encode()
-    assert len(gadget.teardown(CONFIG, fs=fs)) == 13
+    assert len(gadget.teardown(CONFIG, fs=fs)) == 14  # with the os_desc link
     assert fs.snapshot() == EMPTY
     assert gadget.teardown(CONFIG, fs=fs) == []  # idempotent: nothing there, nothing done
     assert fs.snapshot() == EMPTY
@@ -147,6 +147,7 @@ def test_teardown_removes_what_no_config_describes(fs, udc_dir):
     fs.mkdir(f"{G}/configs/c.2")  # made by hand: a second config, an os_desc link, a spare
     fs.mkdir(f"{G}/configs/c.2/strings/0x409")
     fs.symlink(f"{G}/functions/ncm.usb0", f"{G}/configs/c.2/ncm.usb0")
+    fs.unlink(f"{G}/os_desc/c.1")  # os_desc takes one config (os_desc_link: EBUSY)
     fs.symlink(f"{G}/configs/c.2", f"{G}/os_desc/c.2")
     fs.mkdir(f"{G}/functions/hid.spare")
     fs.mkdir(f"{G}/strings/0x407")

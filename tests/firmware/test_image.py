@@ -28,9 +28,11 @@ def test_overlay_tarball_contents_and_reproducibility(tmp_path):
             "etc/udev/rules.d/90-pinfactory.rules",
             *(f"etc/systemd/system/{u}" for u in UNITS),
         } <= set(members)
-        wants = members["etc/systemd/system/sysinit.target.wants/pinfactory-gadget.service"]
-        assert wants.issym() and wants.linkname == "/etc/systemd/system/pinfactory-gadget.service"
+        wants = members["etc/systemd/system/sysinit.target.wants/pinfactory-firstboot.service"]
+        assert wants.issym()
+        assert wants.linkname == "/etc/systemd/system/pinfactory-firstboot.service"
         assert members["etc/systemd/system/multi-user.target.wants/pinfactory-device.service"]
+        assert "etc/systemd/system/sysinit.target.wants/pinfactory-gadget.service" not in members
         assert all(m.uid == 0 and m.mtime == 0 for m in members.values())
         snippet = tar.extractfile("boot/firmware/pinfactory-config.txt").read().decode()
         assert "dtoverlay=dwc2,dr_mode=peripheral" in snippet
@@ -286,3 +288,101 @@ def test_a_given_config_replaces_the_example_and_every_path_is_written_once(tmp_
     assert [e.path for e in image.overlay_entries()] == [
         p for p in paths if not p.startswith(image.BUNDLE_DIR + "/")
     ]
+
+
+def _ini(text):
+    """{section: {key: [values]}} of a systemd-style file."""
+    out, cur = {}, None
+    for ln in text.splitlines():
+        ln = ln.strip()
+        if ln.startswith("["):
+            cur = out.setdefault(ln.strip("[]"), {})
+        elif "=" in ln and not ln.startswith("#"):
+            k, v = ln.split("=", 1)
+            cur.setdefault(k, []).append(v)
+    return out
+
+
+def test_built_tree_configures_usb0_with_no_manual_step(tmp_path):
+    import ipaddress
+
+    image.apply_overlay(tmp_path)
+    net = _ini((tmp_path / "etc/systemd/network/20-usb0.network").read_text())
+    assert net["Match"]["Name"] == ["usb0"]  # f_ncm's ifname usb%d: the first is usb0
+    (address,) = net["Network"]["Address"]
+    iface = ipaddress.ip_interface(address)
+    assert str(iface.ip) == "192.168.7.2"
+    assert net["Network"]["DHCPServer"] == ["yes"]
+    # the pool counts from the network address: it holds exactly the documented server address
+    dhcp = net["DHCPServer"]
+    first = iface.network.network_address + int(dhcp["PoolOffset"][0])
+    pool = [first + i for i in range(int(dhcp["PoolSize"][0]))]
+    assert [str(a) for a in pool] == ["192.168.7.1"]
+    assert iface.ip not in pool
+    readme = (image.DATA.parent / "README.md").read_text()
+    assert "--server 192.168.7.1:7600" in readme  # where the docs put the server
+    assert dhcp["EmitRouter"] == ["no"] and dhcp["EmitDNS"] == ["no"]  # host's routes untouched
+    assert net["Link"]["RequiredForOnline"] == ["no"]
+    # networkd enabled (its [Install]: WantedBy=multi-user.target, Also= the socket)
+    for link, target in image.NETWORKD_LINKS.items():
+        assert (tmp_path / link).is_symlink() and str((tmp_path / link).readlink()) == target
+    assert "unmanaged-devices=interface-name:usb0" in (
+        tmp_path / image.NM_UNMANAGED[0]).read_text()  # fmt: skip
+    rules = (tmp_path / "etc/udev/rules.d/90-pinfactory.rules").read_text()
+    assert 'SUBSYSTEM=="udc"' in rules and "SYSTEMD_WANTS" in rules
+    assert not (tmp_path / "etc/systemd/system/sysinit.target.wants/pinfactory-gadget.service"
+                ).exists()  # fmt: skip
+
+
+def _settings(text):
+    return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def raspi_firmware_hook(root, kernel, initrd):
+    """What Debian's /etc/kernel/postinst.d/z50-raspi-firmware writes after a kernel update:
+    its own lines, then /etc/default/raspi-firmware-custom appended; cmdline.txt from
+    CONSOLES and ROOTPART (sourced from /etc/default/raspi-firmware) and raspi-extra-cmdline."""
+    env = subprocess.run(
+        ["sh", "-c", '. "$1"; printf "%s\\n%s\\n" "$ROOTPART" "$CONSOLES"', "sh",
+         str(root / image.RASPI_FIRMWARE_DEFAULTS)],
+        capture_output=True, text=True, check=True).stdout.splitlines()  # fmt: skip
+    rootpart, consoles = env
+    config = (f"# Do not modify this file!\narm_64bit=1\n[all]\nkernel={kernel}\n"
+              f"initramfs {initrd} followkernel\n"
+              + (root / image.RASPI_FIRMWARE_CUSTOM).read_text())  # fmt: skip
+    extra = (root / image.RASPI_EXTRA_CMDLINE).read_text().strip()
+    cons = " ".join(f"console={c}" for c in consoles.split())
+    return config, f"{cons} root={rootpart} rw {extra}\n"
+
+
+def test_boot_config_is_kept_across_kernel_updates(tmp_path):
+    layout = compute_layout(64 * MIB, disk_id=0xA1B2C3D4)
+    shipped = "# Defaults for raspi-firmware\n#ROOTPART=/dev/mmcblk0p2\nCONSOLES=auto\n"
+    image.apply_overlay(tmp_path, image.kept_boot_config(layout, shipped))
+    kernel, initrd = "vmlinuz-6.12.99-arm64", "initrd.img-6.12.99-arm64"
+    config, cmd = raspi_firmware_hook(tmp_path, kernel, initrd)
+    built = image.boot_config("vmlinuz-6.12.9-arm64", "initrd.img-6.12.9-arm64")
+    keep = [ln for ln in _settings(built) if not ln.startswith(("kernel=", "initramfs "))]
+    assert set(keep) <= set(_settings(config))  # every setting of the built config.txt
+    for line in ("dtoverlay=pinfactory-dwc2", "dtoverlay=pinfactory-tc358743",
+                 "upstream_kernel=1", "enable_uart=1"):  # fmt: skip
+        assert line in _settings(config)
+    # the rewritten cmdline.txt boots the same root with the same options
+    assert sorted(cmd.split()) == sorted(image.cmdline(layout).split())
+    assert "root=PARTUUID=a1b2c3d4-02" in cmd
+    defaults = (tmp_path / image.RASPI_FIRMWARE_DEFAULTS).read_text()
+    assert defaults.startswith("# Defaults for raspi-firmware\n")  # the conffile kept
+
+
+def test_kernel_is_held_and_machine_id_left_for_first_boot(tmp_path):
+    calls = []
+    held = image.hold_kernel(tmp_path, run=lambda root, *cmd: calls.append((root, cmd)))
+    assert held == ["linux-image-arm64"] and set(held) <= set(image.PACKAGES)
+    assert calls == [(tmp_path, ("apt-mark", "hold", "linux-image-arm64"))]
+    (tmp_path / "etc").mkdir()
+    (tmp_path / "etc/machine-id").write_text("0123456789abcdef0123456789abcdef\n")
+    (tmp_path / "var/lib/dbus").mkdir(parents=True)
+    (tmp_path / "var/lib/dbus/machine-id").write_text("0123456789abcdef0123456789abcdef\n")
+    image.first_boot_machine_id(tmp_path)
+    assert (tmp_path / "etc/machine-id").read_text() == "uninitialized\n"
+    assert not (tmp_path / "var/lib/dbus/machine-id").exists()

@@ -92,6 +92,25 @@ def test_both_overlays_give_a_peripheral_port_and_the_bridge_bound_to_unicam(tmp
     assert get("/tc358743-refclk", "clock-frequency") == ["27000000"]
 
 
+def test_the_bridge_runs_at_the_link_frequency_the_driver_has_dphy_timings_for(tmp_path):
+    from device.capture import csi_model
+
+    dtbos = overlays.compile_overlays(tmp_path / "overlays")
+    merged = overlays.merge(_dtb(tmp_path, BASE), dtbos, tmp_path / "merged.dtb")
+    tree = overlays.inspect_merged(merged)
+    get = lambda path, prop: subprocess.run(  # noqa: E731
+        ["fdtget", "-t", "u", str(merged), path, prop], capture_output=True, text=True,
+        check=True).stdout.split()
+    high, low = map(int, get(f"{tree.bridge_path}/port/endpoint", "link-frequencies"))
+    link_frequency = high << 32 | low  # /bits/ 64, big-endian cells
+    assert link_frequency == csi_model.LINK_FREQUENCY_HZ == 297_000_000
+    assert csi_model.has_dphy_timings(link_frequency)  # 594 Mb/s: no "untested bps per lane"
+    refclk = int(get("/tc358743-refclk", "clock-frequency")[0])
+    assert csi_model.bps_per_lane(link_frequency, refclk) == 594_000_000
+    lanes = get(f"{tree.bridge_path}/port/endpoint", "data-lanes")
+    assert len(lanes) == csi_model.ZERO2W_LANES == 2
+
+
 def test_the_base_tree_alone_or_with_dwc2_only_is_not_a_capture_path(tmp_path):
     base = _dtb(tmp_path, BASE)
     bare = overlays.inspect_merged(base)
