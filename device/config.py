@@ -2,7 +2,8 @@
 gadget and the CAN sink.
 
     [server]   the policy server: host, port, device_id, key_file (hex key), tls
-    [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only")
+    [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only"),
+               renderer ("auto" | "gpu" | "any")
     [capture]  type ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
                fps, crop
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
@@ -71,6 +72,11 @@ class EncoderSection:
     executor: str = setting("gl", Str(("gl", "numpy")), "GLES shaders or the numpy reference")
     mode: str = setting("split", Str(("split", "server-only")),
                         "split: send features; server-only: send frames to the server")
+    renderer: str = setting("auto", Str(("auto", "gpu", "any")),
+                            "executor = \"gl\": gpu refuses a software renderer (llvmpipe) "
+                            "for a GPU profile's bundle; any runs on whatever renders; auto: "
+                            "gpu on the profile's own board (a Raspberry Pi, a Jetson, by "
+                            "/proc/device-tree/model), any elsewhere (CI, a laptop)")
 
 
 @dataclass

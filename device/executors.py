@@ -31,18 +31,20 @@ def open_executor(kind: str, spec: EncoderSpec, weights: dict[str, np.ndarray],
     raise ValueError(f"executor = {kind!r}: must be one of {', '.join(EXECUTORS)}")
 
 
-def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl"):
+def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl", renderer: str = "any"):
     """An executor for a compiled bundle (a verified directory or an in-memory bundle).
 
     The numpy executor is used only when `kind` asks for it; a machine without EGL raises
     `device.gl.egl.EGLUnavailable` (a RuntimeError) naming the packages that provide it.
+    `renderer` is the GL renderer check (`device.gl.renderer`; `[encoder] renderer`): a
+    refused renderer raises `device.gl.renderer.RendererRefused` (a RuntimeError).
     """
     if not isinstance(bundle, Bundle):
         bundle = Bundle.load(bundle)
     if kind == "gl":
         from device.gl.executor import GLExecutor
 
-        return GLExecutor(bundle)
+        return GLExecutor(bundle, renderer=renderer)
     if kind == "numpy":
         import tempfile
 

@@ -65,7 +65,8 @@ def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
     """The run loop of a device config: its source, encoder, sink and server."""
     from device.executors import open_bundle_executor
 
-    encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor)
+    encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor,
+                                    renderer=cfg.encoder.renderer)
                if cfg.encoder.mode == "split" else None)
     s = cfg.server
     if s.transport == "nexus":
@@ -224,6 +225,9 @@ bundle = {encoder_bundle}
 executor = {encoder_executor}
 # "split" sends feature maps; "server-only" sends raw frames (the baseline).
 # mode = {encoder_mode}
+# A software GL renderer (llvmpipe) for a GPU profile's bundle: "gpu" refuses it, "any"
+# runs it, "auto" refuses it on the profile's own board (a Pi, a Jetson); docs/gpu.md.
+# renderer = {encoder_renderer}
 
 # Where frames come from: "v4l2" (an HDMI/DP-to-CSI bridge or UVC dongle), "x11", "files"
 # (image files; "images" is the old name) or "emulated" (a test pattern).

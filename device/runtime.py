@@ -180,12 +180,17 @@ class DeviceRuntime:
             frame = await self.source.next_frame()
         except NoSignal as exc:
             self.stats.no_signal += 1
-            log.debug("%s", exc)
             if not self._released_without_signal:
+                # the change is news (a warning, once); its repeats are not
+                log.warning("no picture, decisions paused: %s", exc)
                 # No picture, no decisions: the last action's keys must not stay held.
                 self.sink.release_all()
                 self._released_without_signal = True
+            else:
+                log.debug("%s", exc)
             return None
+        if self._released_without_signal:
+            log.info("picture back, decisions resume")
         self._released_without_signal = False
         t0 = time.perf_counter()
         self._follow_mode(frame.pixels.shape)

@@ -24,6 +24,10 @@ class DeviceProfile:
     macs_per_second: float  # assumed sustained multiply-add rate, for the cost model only
     pass_overhead_s: float  # assumed fixed cost per pass (state change + draw), cost model only
     description: str
+    # What the device runtime checks GL against (device.gl.renderer); GL itself is not used here.
+    gpu_renderers: tuple[str, ...] = ()  # GL_RENDERER/GL_VENDOR families of the GPU; (): any
+    board_models: tuple[str, ...] = ()  # device-tree model names of the board it is for
+    egl_platform: str = "surfaceless"  # EGL platform the board's driver offers first
 
     @property
     def is_gles3(self) -> bool:
@@ -43,6 +47,8 @@ PROFILES: dict[str, DeviceProfile] = {
         macs_per_second=670e6,
         pass_overhead_s=0.5e-3,
         description="Raspberry Pi Zero 2 W, VideoCore IV, GLES 2.0",
+        gpu_renderers=("VC4", "V3D"),  # Mesa's vc4 ("VC4 V3D 2.1") and v3d (Pi 4/5) drivers
+        board_models=("Raspberry Pi",),
     ),
     "jetson-nano": DeviceProfile(
         name="jetson-nano",
@@ -55,6 +61,9 @@ PROFILES: dict[str, DeviceProfile] = {
         macs_per_second=50e9,
         pass_overhead_s=0.05e-3,
         description="NVIDIA Jetson Nano, Maxwell GPU, GLES 3.2 driver",
+        gpu_renderers=("NVIDIA", "Tegra"),  # L4T: "NVIDIA Tegra X1 (nvgpu)/integrated"
+        board_models=("NVIDIA Jetson",),
+        egl_platform="device",  # NVIDIA's EGL: EGL_EXT_platform_device, no Mesa surfaceless
     ),
     "llvmpipe": DeviceProfile(
         name="llvmpipe",

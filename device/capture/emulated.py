@@ -17,6 +17,12 @@ that carries the newest sequence number and mode. `stats.source_changes` counts 
 The frame clock restarts at the new refresh rate: the next frame is index 0 at the new size,
 refreshes of the old mode that went unread count as dropped, and a consumer waiting for an old
 refresh is woken to wait on the new clock instead.
+
+With ``wire_format="UYVY"`` every frame crosses the link as a TC358743 delivers it: the desktop
+is encoded to UYVY (`device.capture.colour.rgb_to_uyvy`: 4:2:2 chroma, the encoding's range)
+and decoded back (`decode_uyvy`), so a consumer (and training, through this source or
+`trainer.uyvy`) sees exactly the pixels the V4L2 source would give; `last_uyvy` keeps the bus
+bytes of the last frame for a consumer that converts on the GPU (`GLExecutor.push_uyvy`).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from device.capture.colour import TC358743_UYVY, Encoding, decode_uyvy, rgb_to_uyvy
 from device.capture.source import CapturedFrame, DisplayMode, FrameSource, NoSignal, parse_mode
 from device.capture.timing import (  # noqa: F401  (re-exported: the emulated source's events)
     SRC_CH_RESOLUTION,
@@ -46,14 +53,26 @@ class EmulatedDisplayPort(FrameSource):
     next refresh and counts the refreshes the consumer missed as dropped; without it every call
     returns the next frame at once (for training-speed emulation). `drop_probability` drops
     frames on the link at random (seeded), as a marginal cable or capture bridge does.
+    `wire_format` is "RGB" (frames as rendered) or "UYVY" (frames through the capture bridge's
+    4:2:2 Y'CbCr bus in `encoding`, BT.601 limited range by default; the mode's width must be
+    even).
     """
+
+    WIRE_FORMATS = ("RGB", "UYVY")
 
     def __init__(self, render: Callable[[], np.ndarray], mode: DisplayMode | None = None,
                  window_at: tuple[int, int] = (0, 0), realtime: bool = True,
                  drop_probability: float = 0.0, seed: int = 0,
-                 stats: CaptureStats | None = None) -> None:
+                 stats: CaptureStats | None = None, wire_format: str = "RGB",
+                 encoding: Encoding = TC358743_UYVY) -> None:
         if not 0.0 <= drop_probability < 1.0:
             raise ValueError(f"drop_probability = {drop_probability}: must be in [0, 1)")
+        if wire_format not in self.WIRE_FORMATS:
+            raise ValueError(f"wire_format = {wire_format!r}: must be one of "
+                             f"{', '.join(self.WIRE_FORMATS)}")
+        self.wire_format = wire_format
+        self.encoding = encoding
+        self.last_uyvy: np.ndarray | None = None  # bus bytes (H, W*2) of the last UYVY frame
         self.render = render
         self.window_at = window_at
         self.realtime = realtime
@@ -104,6 +123,9 @@ class EmulatedDisplayPort(FrameSource):
         return self._changes.pending
 
     def _use_mode(self, mode: DisplayMode) -> None:
+        if self.wire_format == "UYVY" and mode.width % 2:
+            raise ValueError(f"display mode {mode}: UYVY needs an even width (pixel pairs "
+                             "share their chroma)")
         blank = np.zeros((mode.height, mode.width, mode.channels), np.uint8)
         if mode.channels == 4:
             blank[..., 3] = 255
@@ -203,4 +225,8 @@ class EmulatedDisplayPort(FrameSource):
             raise ValueError(f"window_at = {self.window_at}: outside the {self._mode} desktop")
         desktop = self._blank.copy()
         desktop[y:y + h, x:x + w, :3] = window[:h, :w, :3]
+        if self.wire_format == "UYVY":
+            bus = rgb_to_uyvy(np.ascontiguousarray(desktop[..., :3]), self.encoding)
+            desktop[..., :3] = decode_uyvy(bus, self.encoding)
+            self.last_uyvy = bus
         return desktop

@@ -1,5 +1,18 @@
 """A headless EGL context with no display: surfaceless on Mesa, a device display or a pbuffer
 where that is what the board's driver offers (NVIDIA's EGL on a Jetson).
+
+The EGL platform is chosen in this order:
+
+- ``EGLContext(platform=...)`` when given ("surfaceless", "device" or "default");
+- else ``EGL_PLATFORM`` when it is "surfaceless" or "device" (Mesa's own variable; any other
+  value, "x11" or "wayland", is left to the default display, which Mesa resolves with it);
+- else the bundle profile's platform first (``DeviceProfile.egl_platform``: "device" for the
+  Jetson, whose NVIDIA EGL offers ``EGL_EXT_platform_device``; "surfaceless" for Mesa boards),
+  then the others, then ``eglGetDisplay(EGL_DEFAULT_DISPLAY)``.
+
+A platform that was asked for by name and is missing fails with one line naming the extension
+the EGL lacks. On the device platform a GPU device is taken before Mesa's software device
+(``EGL_MESA_device_software``), which is used only when it is the only one.
 """
 
 from __future__ import annotations
@@ -15,6 +28,9 @@ log = logging.getLogger(__name__)
 EGL_PACKAGES = "libegl1 libgles2 libegl-mesa0 libgl1-mesa-dri (Debian/Raspberry Pi OS)"
 EGL_PLATFORM_SURFACELESS_MESA = 0x31DD
 EGL_PLATFORM_DEVICE_EXT = 0x313F
+#: The platforms `EGLContext` can open by name ("auto": in the order the module doc gives).
+PLATFORMS = ("auto", "surfaceless", "device", "default")
+_MAX_DEVICES = 16
 
 
 class EGLUnavailable(RuntimeError):
@@ -41,37 +57,143 @@ def _load_egl():
 
 
 def _client_extensions(EGL) -> set[str]:
-    raw = EGL.eglQueryString(EGL.EGL_NO_DISPLAY, EGL.EGL_EXTENSIONS)
+    """The client extensions (EGL 1.5 / EGL_EXT_client_extensions); none on an older EGL."""
+    try:
+        raw = EGL.eglQueryString(EGL.EGL_NO_DISPLAY, EGL.EGL_EXTENSIONS)
+    except Exception:  # EGL_BAD_DISPLAY where client extensions are not supported
+        return set()
     return set(raw.decode().split()) if raw else set()
 
 
-class EGLContext:
-    """A current GLES context (2 or 3) with no window; `close()` releases it."""
+def platform_order(platform: str | None = None, prefer: str = "surfaceless") -> tuple[str, ...]:
+    """The EGL platforms to try, in order, for `platform` (None or "auto": ``EGL_PLATFORM``
+    if it names "surfaceless" or "device", else `prefer` first, then the rest, then the
+    default display). A platform named explicitly, or by ``EGL_PLATFORM``, is tried alone."""
+    if platform is None or platform == "auto":
+        env = os.environ.get("EGL_PLATFORM", "").strip().lower()
+        if env in ("surfaceless", "device"):
+            return (env,)
+        if prefer not in ("surfaceless", "device"):
+            raise ValueError(f"prefer = {prefer!r}: must be 'surfaceless' or 'device'")
+        other = "device" if prefer == "surfaceless" else "surfaceless"
+        return (prefer, other, "default")
+    if platform not in PLATFORMS:
+        raise ValueError(f"platform = {platform!r}: must be one of {', '.join(PLATFORMS)}")
+    return (platform,)
 
-    def __init__(self, gles_major: int = 2) -> None:
+
+def _device_extensions(device) -> set[str]:
+    """A device's extension string (EGL_EXT_device_query), empty where it cannot be read."""
+    try:
+        from OpenGL import EGL
+        from OpenGL.EGL.EXT.device_query import eglQueryDeviceStringEXT
+
+        raw = eglQueryDeviceStringEXT(device, EGL.EGL_EXTENSIONS)
+    except Exception:  # no EGL_EXT_device_query, or the driver refused the query
+        return set()
+    return set(raw.decode().split()) if raw else set()
+
+
+def _initialize(EGL, dpy) -> tuple[int, int] | str:
+    """eglInitialize `dpy`: its EGL version, or a one-line reason it failed (a str)."""
+    major, minor = EGL.EGLint(), EGL.EGLint()
+    try:
+        ok = EGL.eglInitialize(dpy, ctypes.pointer(major), ctypes.pointer(minor))
+    except Exception as exc:
+        return f"eglInitialize failed ({_short(exc)})"
+    return (major.value, minor.value) if ok else "eglInitialize failed (no driver answered)"
+
+
+def _platform_displays(EGL, name: str, client: set[str]) -> list | str:
+    """The candidate displays of platform `name`, best first, or a one-line reason it has
+    none (a str)."""
+    if name == "default":
+        dpy = EGL.eglGetDisplay(EGL.EGL_DEFAULT_DISPLAY)
+        return [dpy] if dpy else "eglGetDisplay(EGL_DEFAULT_DISPLAY) gave no display"
+    need = ["EGL_EXT_platform_base"]
+    need += (["EGL_MESA_platform_surfaceless"] if name == "surfaceless" else
+             ["EGL_EXT_platform_device", "EGL_EXT_device_enumeration"])
+    missing = [ext for ext in need if ext not in client]
+    if missing:
+        return f"this EGL has no {' or '.join(missing)}"
+    from OpenGL.EGL.EXT.platform_base import eglGetPlatformDisplayEXT
+
+    if name == "surfaceless":
+        dpy = eglGetPlatformDisplayEXT(EGL_PLATFORM_SURFACELESS_MESA, EGL.EGL_DEFAULT_DISPLAY,
+                                       None)
+        return [dpy] if dpy else "eglGetPlatformDisplayEXT(SURFACELESS) gave no display"
+    from OpenGL.EGL.EXT.device_enumeration import eglQueryDevicesEXT
+
+    devices = (EGL.EGLDeviceEXT * _MAX_DEVICES)()
+    count = EGL.EGLint()
+    if not eglQueryDevicesEXT(_MAX_DEVICES, devices, ctypes.pointer(count)) or not count.value:
+        return "eglQueryDevicesEXT found no EGL device"
+    found = [devices[i] for i in range(count.value)]
+    # A GPU first; Mesa's software device (llvmpipe) only when it is all there is.
+    found.sort(key=lambda d: "EGL_MESA_device_software" in _device_extensions(d))
+    displays = [eglGetPlatformDisplayEXT(EGL_PLATFORM_DEVICE_EXT, d, None) for d in found]
+    return [d for d in displays if d] or f"none of the {count.value} EGL devices gave a display"
+
+
+def open_display(EGL, order: tuple[str, ...], client: set[str] | None = None,
+                 asked: str = "platform="):
+    """The first display of the platforms in `order` that initializes:
+    (display, platform name, EGL version).
+
+    `client` is the client extension string's set (queried when None); `asked` says where a
+    single platform was named ("EGL_PLATFORM=device"). Where nothing opens, EGLUnavailable
+    says in one line why each platform gave none."""
+    client = _client_extensions(EGL) if client is None else client
+    reasons = []
+    for name in order:
+        try:
+            result = _platform_displays(EGL, name, client)
+        except Exception as exc:  # PyOpenGL raises EGLError where a driver refuses a call
+            result = _short(exc)
+        if not isinstance(result, str):
+            for dpy in result:
+                version = _initialize(EGL, dpy)
+                if not isinstance(version, str):
+                    return dpy, name, version
+            result = version
+        log.debug("EGL platform %s: %s", name, result)
+        reasons.append(f"{name}: {result}")
+    if len(order) == 1 and order[0] != "default":
+        other = "surfaceless" if order[0] == "device" else "device"
+        raise EGLUnavailable(f"EGL platform {order[0]} ({asked}) cannot be opened: "
+                             f"{reasons[0].split(': ', 1)[1]}; unset EGL_PLATFORM to let "
+                             f"pinfactory choose, or ask for {other}")
+    raise EGLUnavailable(f"no EGL display ({'; '.join(reasons)}); install {EGL_PACKAGES}")
+
+
+class EGLContext:
+    """A current GLES context (2 or 3) with no window; `close()` releases it.
+
+    `platform` names the EGL platform ("surfaceless", "device", "default"; None or "auto":
+    ``EGL_PLATFORM``, else `prefer` first, see the module doc). After it is made current,
+    `renderer`, `vendor`, `version` and `glsl_version` hold the driver's GL strings.
+    """
+
+    def __init__(self, gles_major: int = 2, platform: str | None = None,
+                 prefer: str = "surfaceless") -> None:
         if gles_major not in (2, 3):
             raise ValueError(f"gles_major = {gles_major}: must be 2 or 3")
+        order = platform_order(platform, prefer)
         EGL = _load_egl()
         self._egl = EGL
         self.gles_major = gles_major
         self.surface = EGL.EGL_NO_SURFACE
+        self.context = None
+        asked = (f"platform={platform!r}" if platform not in (None, "auto")
+                 else f"EGL_PLATFORM={os.environ.get('EGL_PLATFORM', '')}")
         try:
-            self.display, self.platform = self._open_display(EGL)
+            self.display, self.platform, self.egl_version = open_display(EGL, order,
+                                                                          asked=asked)
         except Exception as exc:
             if isinstance(exc, EGLUnavailable):
                 raise
             raise EGLUnavailable(f"EGL is not available ({_short(exc)}); install "
                                  f"{EGL_PACKAGES}") from None
-        major, minor = EGL.EGLint(), EGL.EGLint()
-        try:
-            ok = EGL.eglInitialize(self.display, ctypes.pointer(major), ctypes.pointer(minor))
-        except Exception as exc:
-            ok, reason = False, _short(exc)
-        else:
-            reason = "no driver answered"
-        if not ok:
-            raise EGLUnavailable(f"eglInitialize failed ({reason}); install {EGL_PACKAGES}")
-        self.egl_version = (major.value, minor.value)
         EGL.eglBindAPI(EGL.EGL_OPENGL_ES_API)
         config = self._choose_config(EGL)
         attribs = (EGL.EGLint * 3)(EGL.EGL_CONTEXT_CLIENT_VERSION, gles_major, EGL.EGL_NONE)
@@ -91,6 +213,7 @@ class EGLContext:
             return ctypes.cast(value, ctypes.c_char_p).value.decode() if value else "?"
 
         self.renderer = text(gl.GL_RENDERER)
+        self.vendor = text(gl.GL_VENDOR)
         self.version = text(gl.GL_VERSION)
         self.glsl_version = text(gl.GL_SHADING_LANGUAGE_VERSION)
         log.debug("EGL %s via %s: %s / %s", self.egl_version, self.platform, self.renderer,
@@ -103,31 +226,6 @@ class EGLContext:
 
         if not EGL.eglMakeCurrent(self.display, self.surface, self.surface, self.context):
             raise EGLUnavailable(f"eglMakeCurrent failed (EGL error 0x{EGL.eglGetError():x})")
-
-    @staticmethod
-    def _open_display(EGL):
-        client = _client_extensions(EGL)
-        if "EGL_EXT_platform_base" in client:
-            from OpenGL.EGL.EXT.platform_base import eglGetPlatformDisplayEXT
-
-            if "EGL_MESA_platform_surfaceless" in client:
-                dpy = eglGetPlatformDisplayEXT(EGL_PLATFORM_SURFACELESS_MESA,
-                                               EGL.EGL_DEFAULT_DISPLAY, None)
-                if dpy:
-                    return dpy, "surfaceless"
-            if "EGL_EXT_platform_device" in client:
-                from OpenGL.EGL.EXT.device_enumeration import eglQueryDevicesEXT
-
-                devices = (ctypes.c_void_p * 4)()
-                count = EGL.EGLint()
-                if eglQueryDevicesEXT(4, devices, ctypes.pointer(count)) and count.value:
-                    dpy = eglGetPlatformDisplayEXT(EGL_PLATFORM_DEVICE_EXT, devices[0], None)
-                    if dpy:
-                        return dpy, "device"
-        dpy = EGL.eglGetDisplay(EGL.EGL_DEFAULT_DISPLAY)
-        if not dpy:
-            raise EGLUnavailable(f"no EGL display; install {EGL_PACKAGES}")
-        return dpy, "default"
 
     def _choose_config(self, EGL):
         bit = EGL.EGL_OPENGL_ES2_BIT if self.gles_major == 2 else 0x40  # EGL_OPENGL_ES3_BIT

@@ -14,10 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from device.capture.colour import TC358743_UYVY, Encoding
 from device.gl.egl import EGLContext
+from device.gl.renderer import RENDERER_CHECKS, RendererRefused, check_renderer
+from device.gl.uyvy import UYVYConverter, check_uyvy
 from shaders import glsl
 from shaders.bundle import Bundle
 from shaders.preprocess import CropWindow, bundle_preprocess, check_frame, check_taps
+from shaders.profiles import PROFILES
 from shaders.spec import EncoderSpec
 
 _QUAD = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype=np.float32)
@@ -37,18 +41,36 @@ class _Pass:
 
 
 class GLExecutor:
-    """Runs `bundle` on a headless GLES context (created unless one is given)."""
+    """Runs `bundle` on a headless GLES context (created unless one is given).
+
+    `renderer` is the check of the context's GL renderer against the bundle's profile
+    (`device.gl.renderer`: "any", "gpu" or "auto"); a refused renderer raises
+    `device.gl.renderer.RendererRefused` before anything is compiled. The context is made on
+    the profile's preferred EGL platform unless ``EGL_PLATFORM`` names one.
+    """
 
     name = "gl"
 
     def __init__(self, bundle: Bundle, context: EGLContext | None = None,
-                 null_passes: bool = False) -> None:
+                 null_passes: bool = False, renderer: str = "any") -> None:
         m = bundle.manifest
         self.bundle = bundle
         self.spec = EncoderSpec.from_dict(m["encoder"])
         self.preprocess_config, self._taps = bundle_preprocess(m)
+        profile = PROFILES.get(m.get("profile", ""))
+        if renderer not in RENDERER_CHECKS:  # before a context is made
+            raise ValueError(f"renderer = {renderer!r}: must be one of "
+                             f"{', '.join(RENDERER_CHECKS)}")
         self._own_context = context is None
-        self.context = context or EGLContext(m["gles_major"])
+        self.context = context or EGLContext(
+            m["gles_major"], prefer=profile.egl_platform if profile else "surfaceless")
+        try:
+            self.renderer_check = check_renderer(self.context, m.get("profile", ""), renderer)
+        except RendererRefused:
+            if self._own_context:
+                self.context.close()
+            self.context = None
+            raise
         from OpenGL import GLES2 as gl
 
         self.gl = gl
@@ -61,6 +83,7 @@ class GLExecutor:
         self.passes: list[_Pass] = []
         self.textures: dict[str, int] = {}
         self.fbos: dict[str, int] = {}
+        self._uyvy: dict[Encoding, UYVYConverter] = {}  # one conversion pass per encoding
         try:
             self._setup(m)
         except Exception:
@@ -280,6 +303,33 @@ class GLExecutor:
         else:
             gl.glTexSubImage2D(gl.GL_TEXTURE_2D, 0, 0, 0, w, h, fmt, gl.GL_UNSIGNED_BYTE, frame)
 
+    def upload_uyvy(self, buf: np.ndarray, encoding: Encoding = TC358743_UYVY) -> None:
+        """Upload a captured UYVY buffer (H, W*2) and convert it to RGB on the GPU into the
+        frame texture (`device.gl.uyvy`, byte for byte `decode_uyvy(buf, encoding)`), where
+        the preprocess pass reads it as it reads an uploaded RGBA frame."""
+        buf = check_uyvy(buf)
+        conv = self._uyvy.get(encoding)
+        if conv is None:
+            conv = UYVYConverter(encoding, self.context, self._dialect.version)
+            self._uyvy[encoding] = conv
+        gl = self.gl
+        h, w = buf.shape[0], buf.shape[1] // 2
+        tex = self.textures["frame"]
+        if self._frame_size != (h, w, 4):
+            gl.glBindTexture(gl.GL_TEXTURE_2D, tex)
+            gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_RGBA, w, h, 0, gl.GL_RGBA,
+                            gl.GL_UNSIGNED_BYTE, None)
+            self._frame_size = (h, w, 4)
+        conv.convert(buf, target=tex)
+
+    def push_uyvy(self, buf: np.ndarray, encoding: Encoding = TC358743_UYVY,
+                  crop: CropWindow | None = None) -> np.ndarray:
+        """`push_frame` of a captured UYVY buffer, converted to RGB on the GPU."""
+        self.upload_uyvy(buf, encoding)
+        self.preprocess(crop)
+        self.run_layers()
+        return self.read_features()
+
     def preprocess(self, crop: CropWindow | None) -> None:
         """Run the preprocess pass from the uploaded frame into the stack (ring advance).
 
@@ -331,6 +381,8 @@ class GLExecutor:
         if getattr(self, "context", None) is None:
             return
         gl = self.gl
+        for conv in getattr(self, "_uyvy", {}).values():
+            conv.close()
         for p in self.passes:
             gl.glDeleteProgram(p.program)
         if getattr(self, "_vertex", None):

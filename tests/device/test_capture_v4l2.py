@@ -460,3 +460,33 @@ def test_a_mode_the_two_lanes_cannot_carry_is_refused_with_one_warning(caplog):
     warnings = [r for r in caplog.records if r.levelname == "WARNING" and "lanes" in r.message]
     assert len(warnings) == 1 and "1920x1080" in warnings[0].message
     assert "the receiver has 2" in warnings[0].message
+
+
+def test_the_run_loop_warns_once_when_the_picture_goes_and_says_when_it_is_back(caplog):
+    from device.runtime import DeviceRuntime
+
+    class Source:
+        reads = iter([NoSignal("cable out"), NoSignal("cable out"), None])
+
+        async def next_frame(self):
+            item = next(self.reads)
+            if item is not None:
+                raise item
+            raise NoSignal("stop here")  # the third read: a fresh loss after none came back
+
+    class Sink:
+        released = 0
+
+        def release_all(self):
+            self.released += 1
+
+    async def connect():
+        raise OSError("no server in this test")
+
+    runtime = DeviceRuntime(Source(), None, Sink(), connect)
+    caplog.set_level("DEBUG", logger="device.runtime")
+    for _ in range(3):
+        assert asyncio.run(runtime.step()) is None
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "no picture" in warnings[0].message
+    assert runtime.stats.no_signal == 3

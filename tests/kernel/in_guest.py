@@ -14,7 +14,7 @@ import time
 import traceback
 from pathlib import Path
 
-CHECKS = ("v4l2", "gadget")
+CHECKS = ("v4l2", "gadget", "loop")
 
 
 def main(out: str, names: list[str]) -> int:

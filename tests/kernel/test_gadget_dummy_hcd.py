@@ -26,7 +26,7 @@ def test_keys_arrive_key_for_key_as_the_host_kernel_decodes_them(check_results):
 def test_absolute_pointer_positions_arrive_unchanged(check_results):
     r = check_results
     expected = []
-    last = (None, None)
+    last = (0, 0)  # an axis starts at 0 (input_register_device), so (0, 0) sends nothing
     for x, y in r["abs_points_sent"]:
         # evdev reports an axis only when its value changed
         expected += [[3, 0, x]] if x != last[0] else []
