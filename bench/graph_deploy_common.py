@@ -23,7 +23,9 @@ REMOTE = {"placement": "desktop"}  # a unit served by the desktop process
 def train_ppo(env_fn: Callable[[], Any], steps: int, path: Path, seed: int,
               **kwargs: Any) -> float:
     """Train SB3 PPO (MlpPolicy) on ``env_fn`` and save it; returns seconds taken."""
-    if path.exists():
+    from trainer.run_files import has_policy, save_policy
+
+    if has_policy(path):
         return 0.0
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -34,6 +36,7 @@ def train_ppo(env_fn: Callable[[], Any], steps: int, path: Path, seed: int,
     model.learn(steps)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
+    save_policy(model, path)  # what the graph's sb3 units read (the .zip is a pickle)
     return time.perf_counter() - t0
 
 

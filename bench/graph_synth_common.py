@@ -26,7 +26,7 @@ from trainer.graph.synth.baselines import SPECIALIST_DATA  # noqa: E402
 from trainer.graph.synth.pipeline import SynthConfig, synthesise  # noqa: E402
 
 RUNS = RESULTS / "runs" / "graph_synth"
-SHARED = ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json")
+SHARED = ("teacher.json", "teacher.safetensors", "rollouts.npz", "saliency.npz", "masking.json")
 PER_CONDITION = ("regimes.npz", "regimes.json", "units")
 
 

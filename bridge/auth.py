@@ -13,6 +13,8 @@ from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
+from .secure_files import read_private, write_private
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
@@ -54,10 +56,14 @@ class KeyStore(Mapping[str, bytes]):
         self._keys = dict(keys)
 
     @classmethod
-    def load(cls, path: str | Path) -> KeyStore:
-        """Read a key file; the format follows the suffix (``.toml``, otherwise JSON)."""
+    def load(cls, path: str | Path, *, insecure_permissions: bool = False) -> KeyStore:
+        """Read a key file; the format follows the suffix (``.toml``, otherwise JSON).
+
+        A file with any group or world bit is refused in one line (``chmod 600`` it) unless
+        ``insecure_permissions`` (``--insecure-permissions``)."""
         path = Path(path)
-        text = path.read_text()
+        text = read_private(path, what="key store",
+                            insecure_ok=insecure_permissions).decode()
         document = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
         devices = document.get("devices") if isinstance(document, dict) else None
         if not isinstance(devices, dict):
@@ -70,16 +76,19 @@ class KeyStore(Mapping[str, bytes]):
                 raise ValueError(f"{path}: key for device {device_id!r} is not hex") from None
         return cls(keys)
 
-    def save(self, path: str | Path) -> None:
-        """Write the store in the format its suffix names (``.toml``, otherwise JSON)."""
+    def save(self, path: str | Path, *, overwrite: bool = True) -> None:
+        """Write the store in the format its suffix names (``.toml``, otherwise JSON), mode
+        0600 from its creation; an existing file is replaced whole unless not ``overwrite``
+        (then FileExistsError)."""
         path = Path(path)
         hex_keys = {device_id: key.hex() for device_id, key in self._keys.items()}
         if path.suffix == ".toml":
             # json.dumps quoting yields valid TOML basic strings for ids and hex keys.
             lines = [f"{json.dumps(d)} = {json.dumps(k)}" for d, k in hex_keys.items()]
-            path.write_text("[devices]\n" + "".join(line + "\n" for line in lines))
+            text = "[devices]\n" + "".join(line + "\n" for line in lines)
         else:
-            path.write_text(json.dumps({"devices": hex_keys}, indent=2) + "\n")
+            text = json.dumps({"devices": hex_keys}, indent=2) + "\n"
+        write_private(path, text, overwrite=overwrite)
 
     def __getitem__(self, device_id: str) -> bytes:
         return self._keys[device_id]

@@ -36,6 +36,7 @@ from .client import Connection, open_authenticated
 from .errors import ConnectionClosed, ErrorCode, ProtocolError
 from .framing import decode_datagram
 from .packets import MAX_PAYLOAD, PROTOCOL_VERSION, Data, Error, Hello, HelloStage, encode
+from .secure_files import check_private
 from .session import ActionHandler, ServerOptions, ServerSession, _State
 
 log = logging.getLogger(__name__)
@@ -97,13 +98,17 @@ def split_servers(servers: str | Sequence[str]) -> list[str]:
 
 @dataclass(frozen=True)
 class NexusEndpoint:
-    """Where and as whom to meet on the hub: its URLs, the policy, and this peer's NKey."""
+    """Where and as whom to meet on the hub: its URLs, the policy, and this peer's NKey.
+
+    The seed file is refused when it has group or world bits, unless
+    ``insecure_permissions`` (``--insecure-permissions``)."""
 
     servers: tuple[str, ...]
     policy: str
     seed_file: str
     ca_file: str | None = None
     connect_timeout: float = 5.0
+    insecure_permissions: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "servers", tuple(split_servers(list(self.servers))))
@@ -165,6 +170,8 @@ async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = N
     """
     if not os.path.isfile(endpoint.seed_file):
         raise FileNotFoundError(f"NKey seed file {endpoint.seed_file}: not found")
+    check_private(endpoint.seed_file, what="NKey seed file",
+                  insecure_ok=endpoint.insecure_permissions)
     nats = _import_nats()
     from nats.errors import Error as NatsError
 

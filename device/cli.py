@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                           "(decisions/s, latency, connection, sink counters; docs/host.md)")
     run.add_argument("--metrics-interval", type=positive_float, default=0.5, metavar="S",
                      help="seconds between --metrics records")
+    run.add_argument("--insecure-permissions", action="store_true",
+                     help="use a key_file or hub_seed_file that others may read (refused "
+                          "otherwise, like ssh; better: chmod 600 it)")
 
     init = sub.add_parser("init-config", help="write a commented run-loop device.toml")
     init.add_argument("--out", default="device.toml", help="file to write")
@@ -100,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     if args.device_command == "run":
         from device.run_command import run_device
 
-        return run_device(args.config, args.decisions, args.metrics, args.metrics_interval)
+        return run_device(args.config, args.decisions, args.metrics, args.metrics_interval,
+                          insecure_permissions=args.insecure_permissions)
     if args.device_command == "init-config":
         return _init_config(args)
     if args.device_command == "screenshot":

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bridge.secure_files import read_private
 from device.schema import (
     Bool,
     Deferred,
@@ -189,15 +190,19 @@ class DeviceConfig:
         for name in _SECTIONS:
             check_object(_TABLE.key(name).kind, getattr(self, name), [name])  # type: ignore[arg-type]
 
-    def key(self) -> bytes | None:
-        """The device key from `key_file` (hex), or None for an open server."""
+    def key(self, *, insecure_permissions: bool = False) -> bytes | None:
+        """The device key from `key_file` (hex), or None for an open server. A key file with
+        group or world bits is refused in one line unless ``insecure_permissions``."""
         if not self.server.key_file:
             return None
         path = Path(self.server.key_file)
         try:
-            return bytes.fromhex(path.read_text().strip())
+            text = read_private(path, what="[server] key_file",
+                                insecure_ok=insecure_permissions)
         except FileNotFoundError:
             raise FileNotFoundError(f"[server] key_file = {path}: not found") from None
+        try:
+            return bytes.fromhex(text.decode().strip())
         except ValueError:
             raise ValueError(f"[server] key_file = {path}: must hold the key as hex") from None
 

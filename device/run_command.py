@@ -61,8 +61,9 @@ def crop_rule(cfg: DeviceConfig):
     return rule
 
 
-def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
-    """The run loop of a device config: its source, encoder, sink and server."""
+def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> DeviceRuntime:
+    """The run loop of a device config: its source, encoder, sink and server.
+    ``insecure_permissions`` accepts a key or seed file that others may read."""
     from device.executors import open_bundle_executor
 
     encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor,
@@ -72,12 +73,14 @@ def build_runtime(cfg: DeviceConfig) -> DeviceRuntime:
     if s.transport == "nexus":
         from bridge.nats_transport import NexusEndpoint, connect_nats
 
-        hub = NexusEndpoint(tuple(s.hub.split(",")), s.policy, s.hub_seed_file, s.hub_ca_file)
+        hub = NexusEndpoint(tuple(s.hub.split(",")), s.policy, s.hub_seed_file, s.hub_ca_file,
+                            insecure_permissions=insecure_permissions)
         connect = functools.partial(connect_nats, hub, device_id=s.device_id)
     else:
         context = ssl.create_default_context() if s.tls else None
         connect = functools.partial(connect_tcp, s.host, s.port, device_id=s.device_id,
-                                    key=cfg.key(), ssl_context=context,
+                                    key=cfg.key(insecure_permissions=insecure_permissions),
+                                    ssl_context=context,
                                     server_hostname=s.server_hostname)
     fallback = Fallback(cfg.control.fallback, noop_action=cfg.control.noop_action)
     source = open_source(cfg)
@@ -150,13 +153,13 @@ class _ReleaseOnSignal:
 
 
 def run_device(config_path: str, decisions: int | None = None, metrics: str | None = None,
-               metrics_interval_s: float = 0.5) -> int:
+               metrics_interval_s: float = 0.5, *, insecure_permissions: bool = False) -> int:
     """`pinfactory device run`: run the loop until ``decisions`` (or the config's) are made or
     a stop signal; every key is released on every way out, an exception included. With
     ``metrics``, a live record (`device.metrics`) is appended to that file every
     ``metrics_interval_s``."""
     cfg = load_device_config(config_path)
-    runtime = build_runtime(cfg)
+    runtime = build_runtime(cfg, insecure_permissions=insecure_permissions)
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
     live = (LiveMetrics.to_file(runtime, cfg.server.device_id, metrics, metrics_interval_s)
             if metrics else None)

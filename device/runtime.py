@@ -26,7 +26,7 @@ import numpy as np
 
 from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
 from device.actuate import ActionSink, as_sink
-from device.capture.source import FrameSource, NoSignal
+from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
@@ -164,10 +164,15 @@ class DeviceRuntime:
         self._ensure_connection()
         await asyncio.wait_for(asyncio.shield(self._reconnect_task), timeout)
 
-    def _observation(self, pixels: np.ndarray) -> tuple[Any, np.ndarray | None]:
+    def _observation(self, frame: CapturedFrame | UYVYFrame) -> tuple[Any, np.ndarray | None]:
         if self.encoder is not None:
-            features = self.encoder.push_frame(pixels, self.crop)
+            push_uyvy = getattr(self.encoder, "push_uyvy", None)
+            if isinstance(frame, UYVYFrame) and push_uyvy is not None:  # converted on the GPU
+                features = push_uyvy(frame.uyvy, frame.encoding, self.crop)
+            else:
+                features = self.encoder.push_frame(frame.pixels, self.crop)
             return FeatureMap(features, 1.0 / 255.0), features
+        pixels = frame.pixels
         if self.crop is not None:
             c = self.crop
             pixels = pixels[c.y:c.y + c.height, c.x:c.x + c.width]
@@ -193,8 +198,8 @@ class DeviceRuntime:
             log.info("picture back, decisions resume")
         self._released_without_signal = False
         t0 = time.perf_counter()
-        self._follow_mode(frame.pixels.shape)
-        body, features = self._observation(frame.pixels)
+        self._follow_mode(frame.shape)
+        body, features = self._observation(frame)
         t_encoded = time.perf_counter()
         self._ensure_connection()
         self.stats.decisions += 1

@@ -24,6 +24,8 @@ from importlib import metadata
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
+    "convert": ("trainer.commands.convert", "rewrite a trusted SB3 model.zip (a pickle) as "
+                                            "model.json + model.safetensors (data)"),
     "device": ("device.cli", "edge-device commands: encode, bench, run, init-config, "
                              "screenshot"),
     "serve": ("trainer.commands.serve", "serve policy heads to many devices over the bridge"),

@@ -134,6 +134,8 @@ class DistillConfig:
     # a teacher an earlier run of the same task saved (its teacher.zip or teacher.json), used
     # instead of training one
     teacher_file: str | None = None
+    # let teacher_file be SB3's .zip alone (a pickle: it runs code when loaded)
+    trust_pickle: bool = False
     rounds: int = 6
     epochs: float = 6.0  # gradient passes per round, counted in that round's new samples
     batch_size: int = 64
@@ -150,6 +152,10 @@ class DistillConfig:
     threads: int = 1
     filter: str = "nearest"  # the preprocess filter: nearest or area (trainer.envs)
     crop: bool = False  # the task's crop window (trainer.envs.TASK_CROPS)
+    # capture augmentation of each fitted minibatch (`CaptureAugment`): a comma-separated list
+    # of AUGMENTATIONS, or "default" (DEFAULT_AUGMENT); None (the default) fits the frames as
+    # rendered, exactly as before
+    augment: str | None = None
 
     def preprocess(self, task: str) -> Any:
         """The `shaders.preprocess.Preprocess` the student's frames go through."""
@@ -182,6 +188,8 @@ class DistillConfig:
         if not 0 <= self.beta_decay <= 1:
             raise ValueError(f"beta_decay = {self.beta_decay}: must be in [0, 1]")
         self.preprocess(student.task)  # a bad filter or crop, in one line
+        if self.augment is not None:
+            CaptureAugment.parse(self.augment)  # an unknown augmentation, in one line
         if student.steps < self.rounds:
             raise ValueError(f"steps = {student.steps}: must be >= rounds ({self.rounds}), "
                              "one labelled step per round at least")
@@ -308,10 +316,12 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
 
 
 def load_teacher(task: str, path: str | Path, eval_episodes: int = 5,
-                 seed: int = 0) -> tuple[Any, float, int]:
+                 seed: int = 0, trust_pickle: bool = False) -> tuple[Any, float, int]:
     """A teacher an earlier ``--teacher state`` run of ``task`` saved (`teacher_file`), as
     `train_teacher` returns one (its steps 0: none trained here); ValueError in one line for a
-    file of the wrong kind or for another task."""
+    file of the wrong kind or for another task. An SB3 teacher is read from ``teacher.json``
+    + ``teacher.safetensors`` (`trainer.run_files`); its ``teacher.zip`` alone, a pickle, only
+    with ``trust_pickle``."""
     import json
 
     recipe = STATE_TEACHERS[task]
@@ -333,10 +343,12 @@ def load_teacher(task: str, path: str | Path, eval_episodes: int = 5,
             raise ValueError(f"{name}: {len(teacher.gains)} gains, {task}'s state has "
                              f"{recipe.state_size()} values")
     else:
-        from trainer.training import algo_class
+        from trainer.run_files import PickleRefused, load_policy
 
         try:
-            teacher = algo_class(recipe.algo).load(path, device="cpu")
+            teacher = load_policy(path, trust_pickle=trust_pickle, algo=recipe.algo)
+        except PickleRefused as exc:
+            raise ValueError(f"{name}: {str(exc).split(': ', 1)[-1]}") from None
         except Exception as exc:  # SB3 raises whatever its zip reader meets
             raise ValueError(f"{name}: not a Stable-Baselines3 {recipe.algo.upper()} model "
                              f"({type(exc).__name__}: {exc})") from None
@@ -486,12 +498,94 @@ def imitation_and_state_loss(policy: Any, probe: Any, obs: Any, targets: Any, st
     return loss, loss + weight * ((probe(features) - states) ** 2).mean()
 
 
+#: What `CaptureAugment` can do to a minibatch (see its docstring).
+AUGMENTATIONS = ("shift", "range", "gamma", "gain", "noise", "repeat")
+#: The set ``augment="default"`` names (why these: docs/benchmarks.md, robustness section).
+DEFAULT_AUGMENT = ("shift", "range", "gamma", "gain", "noise")
+
+
+@dataclass(frozen=True)
+class CaptureAugment:
+    """Capture conditions as augmentation of (B, 3k, H, W) uint8 stacks, per sample, the same
+    draw for every frame of a stack (a capture condition lasts longer than a stack):
+
+    - ``shift``: DrQ's random shift, the stack padded by `pad` pixels (edge replicated) and
+      cropped back at a random offset (a window moved or scaled a little);
+    - ``range``, ``gamma``, ``gain``: with probability `p` each, the lookup tables of
+      `device.capture.conditions` (`QuantRange` in a random direction, `Gamma` within
+      +-0.3, `Gain` within +-10% per channel), composed exactly into one table per colour;
+    - ``noise``: with probability `p`, Gaussian noise of a standard deviation drawn up to
+      `sigma` (`SensorNoise`'s rounding);
+    - ``repeat``: with probability `p`, one frame of the stack replaced by the one before it
+      (a repeated capture).
+
+    All draws come from the ``rng`` given, so a seeded fit stays reproducible.
+    """
+
+    kinds: tuple[str, ...] = DEFAULT_AUGMENT
+    pad: int = 4
+    p: float = 0.5
+    sigma: float = 3.0
+
+    @classmethod
+    def parse(cls, text: str) -> CaptureAugment:
+        """``"default"`` or a comma-separated list of AUGMENTATIONS; ValueError in one line."""
+        kinds = DEFAULT_AUGMENT if text.strip() == "default" else tuple(
+            k.strip() for k in text.split(",") if k.strip())
+        bad = [k for k in kinds if k not in AUGMENTATIONS]
+        if bad or not kinds:
+            raise ValueError(f"augment = {text!r}: a comma-separated list of "
+                             f"{', '.join(AUGMENTATIONS)}, or 'default'")
+        return cls(kinds)
+
+    def _luts(self, rng: np.random.Generator) -> np.ndarray | None:
+        from device.capture import conditions as cc
+
+        luts = None
+        drawn = {"range": cc.QuantRange.random, "gamma": cc.Gamma.random, "gain": cc.Gain.random}
+        for kind in ("gamma", "gain", "range"):  # source colour first, then the link's range
+            if kind in self.kinds and rng.random() < self.p:
+                table = drawn[kind](rng).luts()
+                luts = table if luts is None else cc.compose_luts(luts, table)
+        return luts
+
+    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A fresh augmented copy of the (B, 3k, H, W) uint8 batch `obs`."""
+        out = obs.copy()
+        b, c, h, w = obs.shape
+        if "repeat" in self.kinds and c > 3:
+            for i in np.flatnonzero(rng.random(b) < self.p):
+                k = int(rng.integers(1, c // 3))
+                out[i, 3 * k:3 * k + 3] = out[i, 3 * k - 3:3 * k]
+        if {"range", "gamma", "gain"} & set(self.kinds):
+            for i in range(b):
+                luts = self._luts(rng)  # the sample's draws composed into one table a colour
+                if luts is not None:
+                    for colour in range(3):
+                        out[i, colour::3] = luts[colour][out[i, colour::3]]
+        if "noise" in self.kinds:
+            chosen = np.flatnonzero(rng.random(b) < self.p)
+            if len(chosen):
+                sigma = rng.uniform(0.0, self.sigma, len(chosen)).astype(np.float32)
+                noise = rng.standard_normal((len(chosen), c, h, w), dtype=np.float32)
+                noisy = out[chosen] + noise * sigma[:, None, None, None] + np.float32(0.5)
+                out[chosen] = np.clip(np.floor(noisy), 0, 255)
+        if "shift" in self.kinds and self.pad:
+            n = self.pad
+            padded = np.pad(out, ((0, 0), (0, 0), (n, n), (n, n)), mode="edge")
+            dy, dx = rng.integers(0, 2 * n + 1, (2, b))
+            for i in range(b):
+                out[i] = padded[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w]
+        return out
+
+
 def fit(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: int,
         discrete: bool, rng: np.random.Generator, probe: Any = None,
-        state_loss: float = 0.0) -> list[float]:
+        state_loss: float = 0.0, augment: CaptureAugment | None = None) -> list[float]:
     """``updates`` Adam steps on minibatches drawn from the whole dataset; their imitation
     losses. With a ``probe`` (a module on the features) and ``state_loss`` > 0 the features
-    also regress the standardised true state (see `DistillConfig.state_loss`)."""
+    also regress the standardised true state (see `DistillConfig.state_loss`); with
+    ``augment`` each minibatch is augmented first (`CaptureAugment`)."""
     import torch
 
     policy.set_training_mode(True)
@@ -499,7 +593,8 @@ def fit(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: in
     losses = []
     for _ in range(updates):
         idx = rng.integers(0, data.size, min(batch_size, data.size))
-        obs = torch.from_numpy(data.obs[idx]).float()  # the policy divides by 255
+        batch = data.obs[idx] if augment is None else augment(data.obs[idx], rng)
+        obs = torch.from_numpy(batch).float()  # the policy divides by 255
         targets = torch.from_numpy(data.targets[idx])
         states = (torch.from_numpy(data.states[idx]) - mean) / std
         imitation, loss = imitation_and_state_loss(policy, probe, obs, targets, states,
@@ -514,7 +609,8 @@ def fit(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: in
 
 def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> DistillResult:
     """Train the teacher, distil it into the pixel student with DAgger, optionally fine-tune
-    with RL, and save the student as ``pinfactory train`` saves a run (plus teacher.zip)."""
+    with RL, and save the student as ``pinfactory train`` saves a run (plus the teacher,
+    `save_teacher`)."""
     import torch
     from stable_baselines3.common.env_util import make_vec_env
     from tqdm import tqdm
@@ -524,7 +620,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     dcfg.validate(cfg)
     # a saved teacher is checked before anything is written
     saved = None if dcfg.teacher_file is None else load_teacher(
-        cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed)
+        cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed, dcfg.trust_pickle)
     check_out_dir(cfg.out, force)
     torch.set_num_threads(dcfg.threads)
     out = Path(cfg.out)
@@ -549,6 +645,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
                    state_size)
     rng = np.random.default_rng(cfg.seed)
+    augment = None if dcfg.augment is None else CaptureAugment.parse(dcfg.augment)
     history: list[RoundStats] = []
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
              cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)
@@ -559,7 +656,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
             beta = dcfg.beta_decay ** i
             data.add(*rollout.collect(per_round, beta, teacher, student))
             losses = fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng,
-                         probe, dcfg.state_loss)
+                         probe, dcfg.state_loss, augment)
             tenth = max(1, len(losses) // 10)
             s_ret = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + i,
                                           pre))
@@ -589,13 +686,27 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     result = DistillResult(student, teacher, out, teacher_score, teacher_steps, final, history)
     save_run(student, cfg, extra={"distill": {**asdict(dcfg), **result.summary()}},
              preprocess=pre)
-    teacher.save(out / teacher_file(cfg.task))
+    save_teacher(teacher, out / teacher_file(cfg.task))
     return result
 
 
+def save_teacher(teacher: Any, path: Path) -> None:
+    """Save a teacher at ``path``: a linear or planner one as its JSON; an SB3 one as
+    ``teacher.json`` + ``teacher.safetensors`` (what `load_teacher` reads) and, when trained
+    here, SB3's ``teacher.zip`` for SB3's own tools."""
+    if not hasattr(teacher, "policy"):
+        teacher.save(path)
+        return
+    from trainer.run_files import save_policy
+
+    if hasattr(teacher, "save"):
+        teacher.save(path)
+    save_policy(teacher, path)
+
+
 def teacher_file(task: str) -> str:
-    """Where a run keeps its teacher: ``teacher.zip`` (SB3) or ``teacher.json`` (linear gains,
-    or which planner)."""
+    """Where a run keeps its teacher: ``teacher.zip`` (SB3; its policy in ``teacher.json`` +
+    ``teacher.safetensors`` beside it) or ``teacher.json`` (linear gains, or which planner)."""
     return "teacher.zip" if STATE_TEACHERS[task].algo not in ("linear", "planner") \
         else "teacher.json"
 

@@ -138,15 +138,19 @@ def find_extractor(model: Any) -> Any:
 
 def save_run(model: Any, cfg: TrainConfig, extra: dict[str, Any] | None = None,
              preprocess: Any = None) -> Path:
-    """Save the SB3 model (desktop only) and, for MiniConv, the device-facing encoder files.
+    """Save the policy (``model.json`` + ``model.safetensors``, what every loader reads; SB3's
+    ``model.zip`` beside them for SB3's own tools), ``train.json`` and, for MiniConv, the
+    device-facing encoder files.
 
     `preprocess` (a `shaders.preprocess.Preprocess`) is the filter and crop the run trained on;
     it goes into encoder.json's metadata, whence `export` and `serve` take it."""
     from trainer.extractor import MiniConvExtractor
+    from trainer.run_files import save_policy
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
+    save_policy(model, out / "model.zip")
     (out / "train.json").write_text(json.dumps({**asdict(cfg), **(extra or {})}, indent=2) + "\n")
     extractor = find_extractor(model)
     if isinstance(extractor, MiniConvExtractor):

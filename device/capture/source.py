@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,37 @@ class CapturedFrame:
     pixels: np.ndarray
     index: int
     t_capture: float
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """(H, W, channels) of the frame."""
+        return self.pixels.shape
+
+
+@dataclass(frozen=True, eq=False)
+class UYVYFrame:
+    """A captured frame as the capture delivered it: UYVY 4:2:2 bytes (H, W*2) and the
+    `encoding` (:class:`device.capture.colour.Encoding`) its format's colorimetry names.
+
+    It reads like a :class:`CapturedFrame`: `pixels` is the RGB frame, converted on the CPU
+    (:func:`device.capture.colour.decode_uyvy`) the first time it is asked for; a GL encoder
+    takes `uyvy` as it is and converts on the GPU (``GLExecutor.push_uyvy``), byte for byte
+    the same, so a split run never pays the CPU conversion."""
+
+    uyvy: np.ndarray
+    encoding: Any
+    index: int
+    t_capture: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.uyvy.shape[0], self.uyvy.shape[1] // 2, 3)
+
+    @cached_property
+    def pixels(self) -> np.ndarray:
+        from device.capture.colour import decode_uyvy
+
+        return decode_uyvy(self.uyvy, self.encoding)
 
 
 class NoSignal(Exception):

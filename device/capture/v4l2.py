@@ -48,7 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from device.capture import csi_model
-from device.capture.colour import uyvy_to_rgb
+from device.capture.colour import Encoding, uyvy_to_rgb
 from device.capture.edid import Timing, build_edid
 from device.capture.media_pipeline import MediaPipeline
 from device.capture.source import (
@@ -56,6 +56,7 @@ from device.capture.source import (
     DisplayMode,
     FrameSource,
     NoSignal,
+    UYVYFrame,
     parse_mode,
 )
 from device.capture.timing import SRC_CH_RESOLUTION, ReopenBackoff
@@ -156,6 +157,22 @@ def frame_pixels(data: Any, fmt: BufferFormat, used: int | None = None) -> np.nd
         return np.array(lines)
     return np.ascontiguousarray(lines[..., list(order)] if order != (2, 1, 0)
                                 else lines[..., ::-1])
+
+
+def frame_bytes(data: Any, fmt: BufferFormat, used: int | None = None) -> np.ndarray:
+    """One buffer as the source hands it on: UYVY lines (H, W*2) as they are, padding cut
+    out (a GL encoder converts them on the GPU), any other format as RGB (`frame_pixels`);
+    always one copy."""
+    if fmt.pixel_format != "UYVY":
+        return frame_pixels(data, fmt, used)
+    buf = np.frombuffer(data, np.uint8)
+    if used is not None:
+        buf = buf[:used]
+    if buf.size < fmt.min_bytes:
+        raise ValueError(f"capture buffer of {buf.size} bytes: a {fmt.width}x{fmt.height} frame "
+                         f"at {fmt.bytes_per_line} bytes per line needs {fmt.min_bytes}")
+    return np.array(np.lib.stride_tricks.as_strided(
+        buf, (fmt.height, fmt.line_bytes), (fmt.bytes_per_line, 1), writeable=False))
 
 
 def dv_timings_hz(bt: Any) -> float | None:
@@ -610,6 +627,8 @@ class V4L2Source(FrameSource):
                         self.device, hz)
         self.timings = timings
         self._fmt = fmt
+        if fmt.pixel_format == "UYVY":
+            self._encoding = Encoding.from_v4l2(fmt.colorspace, fmt.ycbcr_enc, fmt.quantization)
         self.mode = DisplayMode(fmt.width, fmt.height, hz, "RGB8")
         self._last_sequence = None
 
@@ -667,7 +686,7 @@ class V4L2Source(FrameSource):
                 if changes is not None and changes & SRC_CH_RESOLUTION:
                     self._follow_source_change(dev)
                 got = dev.read(max(0.0, deadline - time.monotonic()),
-                               lambda data, used, fmt=self._fmt: frame_pixels(data, fmt, used))
+                               lambda data, used, fmt=self._fmt: frame_bytes(data, fmt, used))
                 if got is not None:
                     break
                 if time.monotonic() >= deadline:
@@ -687,6 +706,8 @@ class V4L2Source(FrameSource):
         self._backoff.reset()
         self.stats.frames += 1
         self._i += 1
+        if self._fmt.pixel_format == "UYVY":  # converted where the encoder runs (the GPU)
+            return UYVYFrame(pixels, self._encoding, self._i - 1, time.monotonic())
         return CapturedFrame(pixels, self._i - 1, time.monotonic())
 
     def _stalled(self, dev: CaptureDevice) -> NoSignal:

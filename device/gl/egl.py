@@ -162,7 +162,8 @@ def open_display(EGL, order: tuple[str, ...], client: set[str] | None = None,
         other = "surfaceless" if order[0] == "device" else "device"
         raise EGLUnavailable(f"EGL platform {order[0]} ({asked}) cannot be opened: "
                              f"{reasons[0].split(': ', 1)[1]}; unset EGL_PLATFORM to let "
-                             f"pinfactory choose, or ask for {other}")
+                             f"pinfactory choose, or ask for {other} (a machine with no EGL "
+                             f"driver needs {EGL_PACKAGES})")
     raise EGLUnavailable(f"no EGL display ({'; '.join(reasons)}); install {EGL_PACKAGES}")
 
 

@@ -21,6 +21,7 @@ def test_key_store_saves_and_loads_hex_keys(tmp_path, suffix):
 def test_key_store_reads_hand_written_toml(tmp_path):
     path = tmp_path / "keys.toml"
     path.write_text('[devices]\npi-07 = "' + "ab" * 16 + '"\n')
+    path.chmod(0o600)  # a key store others may read is refused (tests/bridge/test_secure_files.py)
     assert KeyStore.load(path)["pi-07"] == b"\xab" * 16
 
 
@@ -35,6 +36,7 @@ def test_key_store_reads_hand_written_toml(tmp_path):
 def test_key_store_rejects_bad_files(tmp_path, text, message):
     path = tmp_path / "keys.json"
     path.write_text(text)
+    path.chmod(0o600)
     with pytest.raises(ValueError, match=message):
         KeyStore.load(path)
 

@@ -98,6 +98,7 @@ def test_a_wrong_nkey_is_refused_with_one_line(hub, tmp_path):
 
     stranger = tmp_path / "stranger.nk"
     stranger.write_text(new_seed()[0] + "\n")
+    stranger.chmod(0o600)
     bad = NexusEndpoint(tuple(hub.urls), "default", str(stranger), connect_timeout=1)
     with pytest.raises(ConnectionError, match="unreachable as 'pi-01'.*[Aa]uthorization"):
         asyncio.run(connect_nats(bad, device_id="pi-01"))

@@ -490,3 +490,58 @@ def test_the_run_loop_warns_once_when_the_picture_goes_and_says_when_it_is_back(
     warnings = [r for r in caplog.records if r.levelname == "WARNING"]
     assert len(warnings) == 1 and "no picture" in warnings[0].message
     assert runtime.stats.no_signal == 3
+
+
+def test_uyvy_frames_reach_a_gl_encoder_unconverted_and_give_the_cpu_features(egl_context):
+    """A UYVY capture is handed on as it is; the GL executor converts it on the GPU, to the
+    same features as the frame converted on the CPU."""
+    from device.capture.colour import rgb_to_uyvy
+    from device.capture.source import UYVYFrame
+    from device.gl.executor import GLExecutor
+    from device.runtime import DeviceRuntime
+    from shaders.compiler import compile_encoder
+    from shaders.spec import PRESETS
+    from shaders.weights import random_weights
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    fmt = BufferFormat(64, 48, 160, "UYVY")
+    lines = np.zeros((48, 160), np.uint8)
+    lines[:, :128] = rgb_to_uyvy(rgb)
+    node = FakeNode(fmt, [(lines.tobytes(), 0)])
+    node.configure = lambda mode: fmt
+    src = V4L2Source("/dev/video9", opener=Opener(node), edid=None)
+    frame = grab(src)
+    assert isinstance(frame, UYVYFrame) and frame.shape == (48, 64, 3)
+    assert np.array_equal(frame.uyvy, lines[:, :128])
+    spec = PRESETS["miniconv-4"]
+    bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), "llvmpipe")
+    seen = []
+
+    class Recording(GLExecutor):
+        def push_uyvy(self, *args, **kw):
+            seen.append("uyvy")
+            return super().push_uyvy(*args, **kw)
+
+    with Recording(bundle, context=egl_context) as gl:
+        runtime = DeviceRuntime(src, gl, lambda action: None, None)
+        _, on_gpu = runtime._observation(frame)
+    with GLExecutor(bundle, context=egl_context) as gl:
+        on_cpu = gl.push_frame(frame.pixels)
+    assert seen == ["uyvy"] and np.array_equal(on_gpu, on_cpu)
+
+
+def test_a_read_returns_well_within_the_units_watchdog():
+    """The longest a read can take (the stall wait, then the longest reopen delay) stays well
+    below WatchdogSec of the device unit, so a long no-signal period never trips it."""
+    import re
+    from pathlib import Path
+
+    from device.capture.timing import ReopenBackoff
+    from device.capture.v4l2 import DEFAULT_BACKOFF, DEFAULT_STALL_S
+
+    unit = Path(__file__).parents[2] / "firmware/systemd/pinfactory-device.service"
+    watchdog_s = float(re.search(r"^WatchdogSec=(\d+)s$", unit.read_text(), re.M)[1])
+    assert DEFAULT_STALL_S + DEFAULT_BACKOFF[1] <= watchdog_s * 0.7
+    backoff = ReopenBackoff(*DEFAULT_BACKOFF)
+    assert max(backoff.schedule() for _ in range(10)) == DEFAULT_BACKOFF[1]

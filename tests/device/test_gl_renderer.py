@@ -209,7 +209,8 @@ def test_a_named_platform_the_egl_lacks_fails_in_one_line(monkeypatch):
     line = str(info.value)
     assert line == ("EGL platform device (EGL_PLATFORM=device) cannot be opened: this EGL has "
                     "no EGL_EXT_platform_device; unset EGL_PLATFORM to let pinfactory choose, "
-                    "or ask for surfaceless")
+                    "or ask for surfaceless (a machine with no EGL driver needs libegl1 "
+                    "libgles2 libegl-mesa0 libgl1-mesa-dri (Debian/Raspberry Pi OS))")
     # Without a name, a missing platform is skipped for the next one.
     dpy, name, _ = open_display(EGL, ("device", "surfaceless"), client)
     assert name == "surfaceless"

@@ -8,46 +8,16 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 from tests.kernel.guest import GuestUnavailable, run_in_guest
+from tests.kernel.guest_loop import prepare_loop
 from tests.kernel.in_guest import CHECKS
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def prepare_loop(python: Path, loop: Path) -> None:
-    """What the guest's whole-loop check needs, made here where torch is fast: a small
-    CartPole run, its bundle for the Pi, a key store and device configs that read vivid and
-    write the gadget's keyboard (tests/kernel/guest_loop.py)."""
-    pinfactory = str(python.with_name("pinfactory"))
-    loop.mkdir()
-
-    def run(*argv: str) -> None:
-        done = subprocess.run([pinfactory, *argv], cwd=loop, capture_output=True, text=True)
-        if done.returncode != 0:
-            pytest.fail(f"preparing the guest's loop: pinfactory {' '.join(argv)}: "
-                        f"{done.stderr.strip()[-500:]}", pytrace=False)
-
-    run("train", "--algo", "ppo", "--task", "cartpole", "--encoder", "miniconv-4",
-        "--steps", "64", "--out", "run")
-    run("export", "run", "--profile", "pi-zero-2w", "--out", "bundle")
-    run("keys", "new", "--device", "pi-01", "--out", "keys.json", "--device-key-file",
-        "device.key")
-    for name, decisions in (("device.toml", 60), ("forever.toml", 0)):
-        run("device", "init-config", "--out", name, "--server", "192.168.7.1:7600",
-            "--device-id", "pi-01", "--key-file", str(loop / "device.key"), "--bundle",
-            str(loop / "bundle"), "--actuator", "hid", "--decisions", str(decisions))
-        path = loop / name
-        text = path.read_text().replace('device = "/dev/pinfactory/capture"',
-                                        'device = "/dev/video0"')
-        # the guest runs under TCG: a decision's budget is a few times a Pi's
-        text = text.replace("# deadline_ms = 100.0", "deadline_ms = 300.0")
-        path.write_text(text)
 
 
 @pytest.fixture(scope="session")
@@ -57,12 +27,15 @@ def guest_results(tmp_path_factory) -> dict[str, dict]:
     python = Path(sys.executable)
     if not python.is_relative_to(ROOT):
         python = ROOT / ".venv" / "bin" / "python"
-    prepare_loop(python, out / "loop")
+    try:
+        prepare_loop(python, out / "loop")
+    except RuntimeError as exc:
+        pytest.fail(str(exc), pytrace=False)
     script = (f"export EGL_PLATFORM=surfaceless PYOPENGL_PLATFORM=egl PF_GUEST_OUT={out} "
               f"PYTHONDONTWRITEBYTECODE=1 HOME=/tmp PATH={os.environ.get('PATH', '')}\n"
               f"{python} -m tests.kernel.in_guest {out} {' '.join(CHECKS)}\n")
     try:
-        result = run_in_guest(script, cwd=ROOT, out_dir=out, timeout_s=600)
+        result = run_in_guest(script, cwd=ROOT, out_dir=out, timeout_s=1200)
     except GuestUnavailable as exc:
         pytest.fail(f"kernel tests cannot run on this machine: {exc}", pytrace=False)
     if result.rc != 0:

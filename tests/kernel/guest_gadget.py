@@ -13,8 +13,10 @@ namespaces, so packets cross the USB link rather than the loopback.
 from __future__ import annotations
 
 import array
+import contextlib
 import fcntl
 import glob
+import io
 import os
 import select
 import socket
@@ -29,6 +31,7 @@ from typing import Any
 from device.hid.descriptors import ABS_MOUSE, KEYBOARD
 from device.hid.gadget import HidGadgetWriter, open_node
 from device.hid.reports import AbsMouseReport, KeyboardReport
+from firmware.cli import main as firmware_main
 
 EVENT = struct.Struct("llHHi")  # struct input_event on a 64-bit kernel: timeval, type, code, value
 EV_SYN, EV_KEY, EV_ABS, EV_LED = 0, 1, 3, 0x11
@@ -53,9 +56,14 @@ def input_devices() -> dict[str, str]:
     product strings, as usbhid names it)."""
     found = {}
     for node in sorted(glob.glob("/dev/input/event*")):
-        fd = os.open(node, os.O_RDONLY | os.O_NONBLOCK)
+        try:
+            fd = os.open(node, os.O_RDONLY | os.O_NONBLOCK)
+        except OSError:  # gone between the listing and the open (a teardown in progress)
+            continue
         try:
             name = eviocgname(fd)
+        except OSError:
+            continue
         finally:
             os.close(fd)
         if name.startswith("pinfactory"):
@@ -96,9 +104,13 @@ def read_events(fd: int, quiet_s: float = 0.5, limit_s: float = 10.0) -> list[tu
 
 
 def firmware(action: str, config: Path) -> subprocess.CompletedProcess:
-    """`python -m firmware ACTION --config CONFIG`: the command the gadget unit runs."""
-    return subprocess.run([sys.executable, "-m", "firmware", action, "--config", str(config)],
-                          capture_output=True, text=True, timeout=120)
+    """`python -m firmware ACTION --config CONFIG`, the command the gadget unit runs, called in
+    this process (its `main`, as `python -m firmware` calls it: a Python start costs seconds
+    under TCG)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = firmware_main([action, "--config", str(config)])
+    return subprocess.CompletedProcess([action], rc, out.getvalue(), err.getvalue())
 
 
 def net_by_driver(driver: str) -> list[str]:

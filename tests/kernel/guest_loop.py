@@ -22,6 +22,7 @@ from typing import Any
 
 from tests.kernel.guest_gadget import (
     EV_KEY,
+    firmware,
     gadget_net,
     input_devices,
     net_by_driver,
@@ -48,6 +49,9 @@ class KeyWatcher:
             for fd in self._fds:
                 self.events += [e for e in read_events(fd, 0.02, 0.5) if e[0] == EV_KEY]
 
+    def presses(self) -> int:
+        return sum(1 for e in self.events if e[2] == 1)
+
     def held(self) -> list[int]:
         """Key codes whose last event was a press (or an autorepeat)."""
         last: dict[int, int] = {}
@@ -62,14 +66,17 @@ class KeyWatcher:
             os.close(fd)
 
 
-def device_run(config: Path, *, stop_after_s: float | None = None,
+def device_run(config: Path, *, stop_when: Any = None,
                sig: int = signal.SIGTERM) -> tuple[int, dict | None, str]:
-    """`pinfactory device run` in the device's namespace; with `stop_after_s`, signalled."""
+    """`pinfactory device run` in the device's namespace; signalled `sig` once `stop_when()`
+    is true (at most 180 s in) when given."""
     proc = subprocess.Popen(["ip", "netns", "exec", "pfdev", PINFACTORY, "device", "run",
                              "--config", str(config)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    if stop_after_s is not None:
-        time.sleep(stop_after_s)
+    if stop_when is not None:
+        start = time.monotonic()
+        while not stop_when() and time.monotonic() - start < 180:
+            time.sleep(0.05)
         proc.send_signal(sig)
     out, err = proc.communicate(timeout=300)
     summary = None
@@ -79,11 +86,42 @@ def device_run(config: Path, *, stop_after_s: float | None = None,
     return proc.returncode, summary, err[-3000:]
 
 
+def prepare_loop(python: Path, loop: Path) -> None:
+    """What :func:`check` needs, made on the build machine before the boot (torch is fast
+    there): a small CartPole run, its bundle for the Pi, a key store and device configs that
+    read vivid and write the gadget's keyboard. RuntimeError names a step that failed."""
+    pinfactory = str(python.with_name("pinfactory"))
+    loop.mkdir()
+
+    def run(*argv: str) -> None:
+        done = subprocess.run([pinfactory, *argv], cwd=loop, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"preparing the guest's loop: pinfactory {' '.join(argv)}: "
+                               f"{done.stderr.strip()[-500:]}")
+
+    run("train", "--algo", "ppo", "--task", "cartpole", "--encoder", "miniconv-4",
+        "--steps", "64", "--out", "run")
+    run("export", "run", "--profile", "pi-zero-2w", "--out", "bundle")
+    run("keys", "new", "--device", "pi-01", "--out", "keys.json", "--device-key-file",
+        "device.key")
+    for name, decisions in (("device.toml", 60), ("hold.toml", 0)):
+        run("device", "init-config", "--out", name, "--server", "192.168.7.1:7600",
+            "--device-id", "pi-01", "--key-file", str(loop / "device.key"), "--bundle",
+            str(loop / "bundle"), "--actuator", "hid", "--decisions", str(decisions))
+        path = loop / name
+        text = path.read_text().replace('device = "/dev/pinfactory/capture"',
+                                        'device = "/dev/video0"')
+        # the guest runs under TCG: a decision's budget is a few times a Pi's
+        text = text.replace("# deadline_ms = 100.0", "deadline_ms = 300.0")
+        if decisions == 0:  # taps held 1 s, so a signal always lands with a key down
+            text = text.replace('type = "hid"\n', 'type = "hid"\ntap_ms = 1000.0\n')
+        path.write_text(text)
+
+
 def check(results: dict[str, Any]) -> None:
     """Set the gadget and link up, serve, run the device loop; record what arrived."""
     loop = Path(os.environ["PF_GUEST_OUT"], "loop")
-    done = subprocess.run([sys.executable, "-m", "firmware", "setup", "--config",
-                           str(loop / "device.toml")], capture_output=True, text=True)
+    done = firmware("setup", loop / "device.toml")
     results["setup"] = [done.returncode, done.stderr.strip()]
     wait_for(lambda: len(input_devices()) >= 3, 20, "the gadget's input devices")
     device_if = wait_for(gadget_net, 10, "the gadget's usb0")[0]
@@ -116,16 +154,21 @@ def check(results: dict[str, Any]) -> None:
 
         # SIGTERM mid-run: `device run` releases its keys itself
         watcher.events.clear()
-        rc, summary, err = device_run(loop / "forever.toml", stop_after_s=25)
+        # signalled in the middle of a tap, with a key held on the host
+        rc, summary, err = device_run(loop / "hold.toml",
+                                      stop_when=lambda: watcher.presses() >= 5
+                                      and watcher.held() != [])
         time.sleep(0.5)
         results["sigterm"] = [rc, (summary or {}).get("decisions"), err if rc else ""]
         results["held_after_sigterm"] = watcher.held()
         # SIGKILL mid-run: the unit's ExecStopPost command releases them
         watcher.events.clear()
-        rc, _, _ = device_run(loop / "forever.toml", stop_after_s=25, sig=signal.SIGKILL)
+        rc, _, _ = device_run(loop / "hold.toml", sig=signal.SIGKILL,
+                              stop_when=lambda: watcher.presses() >= 5
+                              and watcher.held() != [])
         results["held_at_sigkill"] = watcher.held()
         done = subprocess.run([sys.executable, "-m", "device.hid.release", "--config",
-                               str(loop / "forever.toml")], capture_output=True, text=True)
+                               str(loop / "hold.toml")], capture_output=True, text=True)
         time.sleep(0.5)
         results["release"] = [done.returncode, done.stdout.strip(), done.stderr.strip()]
         results["held_after_sigkill_release"] = watcher.held()
@@ -133,5 +176,4 @@ def check(results: dict[str, Any]) -> None:
     finally:
         server.terminate()
         server.wait(30)
-    subprocess.run([sys.executable, "-m", "firmware", "teardown", "--config",
-                    str(loop / "device.toml")], capture_output=True)
+    firmware("teardown", loop / "device.toml")

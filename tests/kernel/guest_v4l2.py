@@ -90,6 +90,11 @@ async def check(results: dict[str, Any]) -> None:
         count += 1
     results["fps_720p60_rgb24"] = count / (time.monotonic() - start)
     results["dropped_while_reading"] = src.stats.dropped
+    # a reader that fell behind gets the newest frame, not the oldest queued one
+    await asyncio.sleep(0.5)
+    before = src.stats.dropped
+    await src.next_frame()
+    results["skipped_after_pause"] = src.stats.dropped - before
 
     # a restarted runtime: the receiver already holds the EDID, no hot-plug pulse
     src.close()
@@ -170,4 +175,37 @@ async def check(results: dict[str, Any]) -> None:
     results["rebind_to_frame_s"] = time.monotonic() - t0
     results["rebind_frame_shape"] = list(frame.pixels.shape)
     results["stats"] = vars(src.stats)
+    rgb_frame = frame.pixels
+    src.close()
+    await check_uyvy(results, rgb_frame)
+
+
+async def check_uyvy(results: dict[str, Any], rgb_frame: Any) -> None:
+    """UYVY capture (what a TC358743 sends on two lanes): the frame rate, and its colours,
+    decoded as the format's colorimetry fields say, against vivid's own RGB24 picture."""
+    import numpy as np
+
+    from device.capture.colour import Encoding, decode_uyvy
+    from device.capture.source import UYVYFrame
+
+    src = V4L2Source(NODE, backoff=(0.05, 0.5), pixel_format="UYVY")
+    frame, _ = await frame_within(src, 10)
+    results["uyvy_frame"] = [type(frame).__name__, list(frame.uyvy.shape)
+                             if isinstance(frame, UYVYFrame) else None]
+    fmt = src._fmt
+    results["uyvy_colorimetry"] = [fmt.colorspace, fmt.ycbcr_enc, fmt.quantization]
+    results["uyvy_encoding"] = [frame.encoding.matrix, frame.encoding.full_range]
+    count, start = 0, time.monotonic()
+    while time.monotonic() - start < 3.0:
+        await src.next_frame()
+        count += 1
+    results["fps_720p60_uyvy"] = count / (time.monotonic() - start)
+    # vivid's colour bars, below its text overlay: the decoded UYVY against the RGB24 capture,
+    # with the format's encoding and with a wrong one (full-range BT.601)
+    rows = slice(rgb_frame.shape[0] // 2, rgb_frame.shape[0] // 2 + 64)
+    want = rgb_frame[rows].astype(int)
+    right = decode_uyvy(frame.uyvy, frame.encoding)[rows].astype(int)
+    wrong = decode_uyvy(frame.uyvy, Encoding("bt601", True))[rows].astype(int)
+    results["uyvy_vs_rgb_mean_abs"] = float(np.abs(right - want).mean())
+    results["uyvy_wrong_encoding_mean_abs"] = float(np.abs(wrong - want).mean())
     src.close()

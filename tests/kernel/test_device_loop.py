@@ -6,6 +6,8 @@ What each test reads was measured in the guest by tests/kernel/guest_loop.py.
 
 from __future__ import annotations
 
+import signal
+
 CHECK = "loop"
 
 
@@ -27,7 +29,9 @@ def test_the_actions_arrive_as_key_presses_on_the_host_side(check_results):
 
 def test_no_key_stays_held_after_sigterm_or_sigkill(check_results):
     r = check_results
-    assert r["sigterm"][0] == 0 and r["sigterm"][1] > 0, r["sigterm"]
+    # `device run` releases, prints its summary and ends by the signal (as systemd expects)
+    assert r["sigterm"][0] == -signal.SIGTERM and r["sigterm"][1] >= 5, r["sigterm"]
     assert r["held_after_sigterm"] == []
+    assert r["held_at_sigkill"] != []  # killed with a key down: only the release frees it
     assert r["release"][0] == 0, r["release"]
     assert r["held_after_sigkill_release"] == []

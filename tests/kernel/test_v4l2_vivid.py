@@ -15,6 +15,8 @@ def test_the_edid_is_loaded_once_per_boot_and_the_host_mode_is_captured(check_re
     assert r["mode"] == [1280, 720, 60.0]  # vivid's default timings, the rate from them
     assert r["frame_shape"] == [720, 1280, 3] and r["frame_mean"] > 0
     assert r["fps_720p60_rgb24"] > 1
+    # after a 0.5 s pause every filled buffer but the newest is skipped (4 buffers: 3)
+    assert r["skipped_after_pause"] >= 2
 
 
 def test_twenty_signal_losses_and_returns_recover_without_a_hang(check_results):
@@ -45,3 +47,13 @@ def test_a_vanished_node_is_reopened_when_it_returns(check_results):
     r = check_results
     assert r["node_gone"] and r["vanish_errors"] == 1 and r["vanish_to_nosignal_s"] < 3.0
     assert r["rebind_frame_shape"] == [720, 1280, 3] and r["rebind_to_frame_s"] < 10
+
+
+def test_uyvy_is_captured_unconverted_and_decodes_to_vivids_own_rgb(check_results):
+    r = check_results
+    assert r["uyvy_frame"] == ["UYVYFrame", [720, 2560]]
+    assert r["fps_720p60_uyvy"] > 1
+    # decoded as the format says, within chroma subsampling's error of vivid's RGB24 picture;
+    # decoded as something else, visibly off
+    assert r["uyvy_vs_rgb_mean_abs"] < 3.0
+    assert r["uyvy_wrong_encoding_mean_abs"] > 2 * r["uyvy_vs_rgb_mean_abs"] + 1

@@ -30,9 +30,13 @@ def state_model(tmp_path_factory):
     """An (untrained) SB3 model of state CartPole: observes Box(4,), acts in Discrete(2)."""
     from stable_baselines3 import PPO
 
+    from trainer.run_files import save_policy
+
     path = tmp_path_factory.mktemp("model") / "cartpole.zip"
-    PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, seed=0,
-        device="cpu").save(path)
+    model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, seed=0,
+                device="cpu")
+    model.save(path)
+    save_policy(model, path)  # cartpole.json + cartpole.safetensors, which the units read
     return path
 
 

@@ -206,7 +206,8 @@ def test_a_teacher_file_of_the_wrong_kind_is_one_line(tmp_path, capsys):
         (["--task", "cartpole"], planner, "not a linear teacher, which is what cartpole takes"),
         (["--task", "cartpole"], short, "3 gains, cartpole's state has 4 values"),
         (["--task", "minigrid-empty"], short, "not a minigrid-planner teacher"),
-        (["--task", "pendulum"], junk, "not a Stable-Baselines3 SAC model"),
+        (["--task", "pendulum"], junk, "pass --trust-pickle"),  # a pickle is never opened
+        (["--task", "pendulum", "--trust-pickle"], junk, "not a Stable-Baselines3 SAC model"),
         (["--task", "cartpole"], tmp_path / "missing.json", "not found"),
     ]
     for argv, path, expected in cases:

@@ -89,8 +89,8 @@ def test_written_graph_runs_in_the_engine_and_traces(run_dir, tmp_path, capsys):
 def test_specialists_on_the_routers_calls_run_in_the_engine(run_dir, tmp_path):
     out = tmp_path / "calls"
     out.mkdir()
-    for name in ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json", "regimes.npz",
-                 "regimes.json"):
+    for name in ("teacher.json", "teacher.safetensors", "rollouts.npz", "saliency.npz",
+                 "masking.json", "regimes.npz", "regimes.json"):
         shutil.copyfile(run_dir / name, out / name)
     assert main(["graph", "synth", *TINY, "--out", str(out), "--k", "2", "--horizon", "4",
                  "--specialist-data", "calls"]) == 0
@@ -123,8 +123,8 @@ def test_pretrained_value_heads_fit_the_returns_and_can_be_left_out(run_dir, tmp
     for flag in ("on", "off"):
         out = tmp_path / flag
         out.mkdir()
-        for name in ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json",
-                     "regimes.npz", "regimes.json"):
+        for name in ("teacher.json", "teacher.safetensors", "rollouts.npz", "saliency.npz",
+                     "masking.json", "regimes.npz", "regimes.json"):
             shutil.copyfile(run_dir / name, out / name)
         extra = [] if flag == "on" else ["--no-pretrain-values"]
         assert main(["graph", "synth", *TINY, "--out", str(out), "--k", "2", "--horizon", "4",
@@ -154,7 +154,8 @@ def test_baseline_conditions_reuse_the_teacher_and_run(run_dir, tmp_path, condit
 
     out = tmp_path / condition
     out.mkdir()
-    for name in ("teacher.zip", "rollouts.npz", "saliency.npz", "masking.json"):
+    for name in ("teacher.json", "teacher.safetensors", "rollouts.npz", "saliency.npz",
+                 "masking.json"):
         shutil.copyfile(run_dir / name, out / name)
     assert main(["graph", "synth", *TINY, "--out", str(out), "--k", "2", "--horizon", "4",
                  "--condition", condition]) == 0
@@ -193,12 +194,15 @@ def test_bad_input_is_one_line(argv, needle, tmp_path, capsys):
 def test_teacher_of_the_wrong_kind_is_one_line(tmp_path, capsys):
     from stable_baselines3 import PPO
 
-    junk = tmp_path / "junk.zip"
+    from trainer.run_files import save_policy
+
+    junk = tmp_path / "junk.json"
     junk.write_text("not a model")
-    cartpole = tmp_path / "cartpole.zip"
-    PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, device="cpu",
-        seed=0).save(cartpole)
-    for path, needle in ((junk, "not a Stable-Baselines3 model"),
+    (tmp_path / "pickle.zip").write_text("an SB3 zip alone")
+    cartpole = tmp_path / "cartpole.json"
+    save_policy(PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32,
+                    device="cpu", seed=0), cartpole)
+    for path, needle in ((junk, "not JSON"), (tmp_path / "pickle.zip", "--trust-pickle"),
                          (cartpole, "observes Box(4,)"),
                          (tmp_path / "missing.zip", "no such file")):
         status, _, err = call(["graph", "synth", "--env", ENV, "--teacher", str(path),

@@ -131,6 +131,7 @@ def test_serve_through_the_hub_refuses_bad_options_and_an_unreachable_hub_in_one
     graph.write_text(GRAPH)
     seed = tmp_path / "desk.nk"
     seed.write_text(new_seed()[0] + "\n")
+    seed.chmod(0o600)
     base = ["serve", str(graph), "--handler", "graph", "--units", "r"]
     cases = [
         (["--nexus", "hub:4222", "--nexus-seed", str(seed)],

@@ -115,11 +115,12 @@ class PolicyProcess:
     """
 
     def __init__(self, run_dir: Path, transport: str = "udp", prefix: list[str] | None = None,
-                 host: str = "127.0.0.1", actions: str = "") -> None:
+                 host: str = "127.0.0.1", actions: str = "", trust_pickle: bool = False) -> None:
         from trainer.serve.launcher import ServerProcess, serve_command
 
         argv = serve_command("calf", run_dir, "--transport", transport, "--host", host,
-                             "--port", "0", *(["--actions", actions] if actions else []))
+                             "--port", "0", *(["--actions", actions] if actions else []),
+                             *(["--trust-pickle"] if trust_pickle else []))
         self._proc = ServerProcess([*(prefix or []), *argv],
                                    name=f"policy server for {run_dir}").start()
         self.address = self._proc.address
@@ -219,8 +220,8 @@ def _open_link(link: str, log) -> Any:
 
 def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                  rt_max_steps: int | None = None, transport: str = "udp",
-                 log=print, link: str = "auto",
-                 actions: str = "") -> dict[str, dict[str, float]]:
+                 log=print, link: str = "auto", actions: str = "",
+                 trust_pickle: bool = False) -> dict[str, dict[str, float]]:
     """Every requested mode for one trained policy; also saved in ``run_dir/eval.json``, beside
     the other modes an earlier evaluation of the same training, with the same ``actions``
     ("greedy" or "sampled"; "": the environment's), recorded there.
@@ -229,10 +230,11 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     ``link`` "netns" (or "auto", where the machine allows) in two network namespaces joined
     by a veth pair, the environment's wall-clock shim impairing the traffic between them;
     with "loopback" (or "auto" elsewhere) the environment runs in this process, on loopback.
+    A run with SB3's ``model.zip`` alone (a pickle) is loaded only with ``trust_pickle``.
     """
     cfg = load_run_config(run_dir)
     spec = env_spec(cfg.env)
-    runner = PolicyRunner(run_dir / "model.zip", spec, actions)
+    runner = PolicyRunner(run_dir / "model.zip", spec, actions, trust_pickle)
     summary: dict[str, dict[str, float]] = {}
     for mode in (m for m in modes if m in SIM_MODES):
         summary[mode] = evaluate_sim(runner, spec, mode_edge(mode), episodes,
@@ -241,7 +243,7 @@ def evaluate_run(run_dir: Path, modes: tuple[str, ...], episodes: int, rt_episod
     rt = [m for m in modes if m in RT_MODES]
     if rt:
         summary |= evaluate_rt_modes(run_dir, cfg, spec, rt, rt_episodes, rt_max_steps,
-                                     transport, link, log, runner.actions)
+                                     transport, link, log, runner.actions, trust_pickle)
     path = run_dir / "eval.json"
     earlier = json.loads(path.read_text()) if path.exists() else {}
     same = (earlier.get("config") == asdict(cfg)
@@ -271,14 +273,16 @@ def recorded_actions(record: dict[str, Any]) -> str:
 
 def evaluate_rt_modes(run_dir: Path, cfg: Any, spec: EnvSpec, rt: list[str], episodes: int,
                       max_steps: int | None, transport: str, link: str,
-                      log, actions: str = "") -> dict[str, dict[str, Any]]:
+                      log, actions: str = "",
+                      trust_pickle: bool = False) -> dict[str, dict[str, Any]]:
     """Real-time modes of one run (``evaluate_run``'s): one policy process, one link each."""
     summary: dict[str, dict[str, Any]] = {}
     ns = _open_link(link, log)
     try:
         server = ({"prefix": ns.exec_in("server", []), "host": ns.address("server")}
                   if ns is not None else {})
-        with PolicyProcess(run_dir, transport, actions=actions, **server) as proc:
+        with PolicyProcess(run_dir, transport, actions=actions, trust_pickle=trust_pickle,
+                           **server) as proc:
             for mode in rt:
                 trace_dir = run_dir / "traces" / mode
                 if ns is not None:
@@ -303,7 +307,7 @@ def find_runs(root: Path) -> list[Path]:
     naming it.
     """
     return sorted(p.parent for p in root.rglob("config.json")
-                  if (p.parent / "model.zip").exists()
+                  if any((p.parent / f).exists() for f in ("model.json", "model.zip"))
                   and "checkpoints" not in p.parent.relative_to(root).parts)
 
 

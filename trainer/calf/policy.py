@@ -23,14 +23,19 @@ ACTION_CHOICES = ("greedy", "sampled")
 
 
 class PolicyRunner:
-    """Actions from a saved SB3 model, one decision per control period.
+    """Actions from a saved SB3 policy, one decision per control period.
 
-    ``actions``: "greedy" or "sampled" (``ACTION_CHOICES``); "" is the environment's
-    ``EnvSpec.eval_actions``.
+    ``model_path``: the run's ``model.json`` + ``model.safetensors`` (`trainer.run_files`;
+    naming ``model.zip`` reads them too; SB3's ``model.zip`` itself, a pickle, only with
+    ``trust_pickle``). ``actions``: "greedy" or "sampled" (``ACTION_CHOICES``); "" is the
+    environment's ``EnvSpec.eval_actions``.
     """
 
-    def __init__(self, model_path: str | Path, spec: EnvSpec, actions: str = "") -> None:
+    def __init__(self, model_path: str | Path, spec: EnvSpec, actions: str = "",
+                 trust_pickle: bool = False) -> None:
         import torch
+
+        from trainer.run_files import load_policy
 
         actions = actions or spec.eval_actions
         if actions not in ACTION_CHOICES:
@@ -38,14 +43,8 @@ class PolicyRunner:
         self.actions = actions
         self._deterministic = actions == "greedy"
         torch.set_num_threads(1)
-        if spec.recurrent:
-            from sb3_contrib import RecurrentPPO
-
-            self.model: Any = RecurrentPPO.load(model_path, device="cpu")
-        else:
-            from stable_baselines3 import PPO
-
-            self.model = PPO.load(model_path, device="cpu")
+        self.model: Any = load_policy(model_path, trust_pickle=trust_pickle,
+                                      algo="RecurrentPPO" if spec.recurrent else "PPO")
         self.recurrent = spec.recurrent
         self._state: Any = None
         self._start = np.ones((1,), dtype=bool)

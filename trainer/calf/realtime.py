@@ -92,14 +92,16 @@ class TickedPolicy(Handler):
         self.decisions = 0
 
     @classmethod
-    def load(cls, run_dir: Path, tick_age: bool = True, actions: str = "") -> TickedPolicy:
-        """The policy of a CALF training run (``run_dir/model.zip`` and ``config.json``)."""
+    def load(cls, run_dir: Path, tick_age: bool = True, actions: str = "",
+             trust_pickle: bool = False) -> TickedPolicy:
+        """The policy of a CALF training run (``config.json`` and ``model.json`` +
+        ``model.safetensors``; SB3's ``model.zip`` only with ``trust_pickle``)."""
         from trainer.calf.envs import env_spec
         from trainer.calf.training import load_run_config
 
         cfg = load_run_config(run_dir)
         spec = env_spec(cfg.env)
-        runner = PolicyRunner(run_dir / "model.zip", spec, actions)
+        runner = PolicyRunner(run_dir / "model.zip", spec, actions, trust_pickle)
         return cls(runner, spec, tick_age=tick_age, **cfg.delivery())
 
     def open(self, session: Session) -> _Session:

@@ -111,16 +111,16 @@ def plot(summary: dict[str, Any], modes: list[str], path: Path, ylabel: str,
 
 def evaluate_tree(root: Path, modes: tuple[str, ...], episodes: int, rt_episodes: int,
                   rt_max_steps: int | None = None, transport: str = "udp",
-                  link: str = "auto", actions: str = "") -> str:
+                  link: str = "auto", actions: str = "", trust_pickle: bool = False) -> str:
     """Evaluate every run under ``root``; writes ``eval_summary.json``; returns a table."""
     runs = find_runs(root)
     if not runs:
-        raise ValueError(f"dir={str(root)!r} holds no trained runs (config.json + model.zip)")
+        raise ValueError(f"dir={str(root)!r} holds no trained runs (config.json + model.json)")
     evals = []
     for i, run_dir in enumerate(runs, 1):
         print(f"[{i}/{len(runs)}] evaluating {run_dir}", flush=True)
         evaluate_run(run_dir, modes, episodes, rt_episodes, rt_max_steps, transport, link=link,
-                     actions=actions)
+                     actions=actions, trust_pickle=trust_pickle)
         evals.append(json.loads((run_dir / "eval.json").read_text()))
     summary = summarise(evals, "return")
     success = summarise(evals, "success")

@@ -181,9 +181,10 @@ def _initial_steps(cfg: CalfTrainConfig) -> int:
     if not cfg.init_from:
         return 0
     init = Path(cfg.init_from)
-    if not (init / "model.zip").is_file() or not (init / "config.json").is_file():
+    if not (init / "config.json").is_file() or not any(
+            (init / f).is_file() for f in ("model.json", "model.zip")):
         raise ValueError(f"init_from={cfg.init_from!r} is not a trained run "
-                         "(config.json + model.zip)")
+                         "(config.json + model.json)")
     before = load_run_config(init)
     if before.env != cfg.env:
         raise ValueError(f"init_from={cfg.init_from!r} trained env={before.env!r}, "
@@ -193,7 +194,8 @@ def _initial_steps(cfg: CalfTrainConfig) -> int:
 
 def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
                checkpoint_every: int = 0) -> Path:
-    """Train one policy; writes ``model.zip`` and ``config.json`` into ``out``; returns it.
+    """Train one policy; writes ``model.json`` + ``model.safetensors`` (the policy loaders
+    read), SB3's ``model.zip`` and ``config.json`` into ``out``; returns it.
 
     ``checkpoint_every`` > 0 also saves the run so far every that many environment steps, as
     ``out/checkpoints/steps<N>`` (each a run directory ``calf eval`` takes, its config's
@@ -206,6 +208,8 @@ def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from trainer.run_files import save_policy
 
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
@@ -238,14 +242,13 @@ def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
         algo_class, args = PlanPPO, (venv,)
     else:
         algo_class, args = PPO, ("MlpPolicy", venv)
+    model = algo_class(*args, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
     if cfg.init_from:
-        # the saved network, with this run's settings (the network's shape is the saved one)
-        settings = {k: v for k, v in kwargs.items() if k != "policy_kwargs"}
-        model = algo_class.load(Path(cfg.init_from) / "model.zip", env=venv, device="cpu",
-                                **settings)
-        model.set_random_seed(cfg.seed)
-    else:
-        model = algo_class(*args, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+        # the saved network's weights (safetensors), with this run's settings; the optimizer
+        # starts afresh, as the learning-rate schedule does
+        from trainer.run_files import load_weights
+
+        load_weights(model.policy, Path(cfg.init_from) / "model.zip")
     augmentation = spec.augmentation(scheduled=cfg.action_schedule_ms > 0)
     algo = algo_class.__name__
     t0 = time.monotonic()
@@ -253,6 +256,7 @@ def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
     def save(trained: Any, steps: int, where: Path) -> None:
         where.mkdir(parents=True, exist_ok=True)
         trained.save(where / "model.zip")
+        save_policy(trained, where / "model.zip")
         record = asdict(cfg) | {"steps": initial_steps + steps, "initial_steps": initial_steps,
                                 "hyperparameters": hp, "algo": algo,
                                 "augmentation": augmentation, "period_ms": spec.period_ms,

@@ -3,7 +3,8 @@
     pinfactory calf train --regime full --env cartpole --seeds 0 1 2 --steps 150000 --out runs/full
     pinfactory calf eval runs --episodes 50 --rt-episodes 3
 
-``train`` writes ``OUT/seed<N>/model.zip`` and ``config.json`` per seed. ``eval`` finds every
+``train`` writes ``OUT/seed<N>/model.json``, ``model.safetensors`` (the policy, which
+``eval`` and ``serve`` read), SB3's ``model.zip`` and ``config.json`` per seed. ``eval`` finds every
 trained run under DIR, evaluates it in each mode (virtual-clock episodes: ``--episodes``;
 real-time episodes, which take up to 10 s each on CartPole: ``--rt-episodes``), writes
 ``eval.json`` per run and ``DIR/eval_summary.json``, and prints a table with the sim-to-real
@@ -102,6 +103,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument("--link", default="auto",
                    help="where real-time modes run: netns (two network namespaces joined by a "
                         "veth pair; needs root), loopback, or auto (netns where possible)")
+    e.add_argument("--trust-pickle", action="store_true",
+                   help="evaluate runs that have only SB3's model.zip (a pickle: it runs code "
+                        "when loaded; only for files you trust, see docs/security.md)")
 
 
 def _check_choice(field: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -185,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
                   flush=True)
             path = train_calf(cfg, out / f"seed{seed}", progress=not args.quiet,
                               checkpoint_every=args.checkpoint_every)
-            print(f"  saved {path / 'model.zip'} and {path / 'config.json'}", flush=True)
+            print(f"  saved {path / 'model.json'}, {path / 'model.safetensors'} and "
+                  f"{path / 'config.json'}", flush=True)
         print(f"trained {len(args.seeds)} run(s) in {out}; `pinfactory calf eval {out}` "
               "evaluates them")
         return 0
@@ -197,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"dir={str(root)!r} is not a directory")
     modes = tuple(m for m in args.modes if args.rt_episodes > 0 or not m.startswith("rt-"))
     table = evaluate_tree(root, modes, args.episodes, args.rt_episodes, args.rt_max_steps,
-                          args.transport, args.link, args.actions)
+                          args.transport, args.link, args.actions, args.trust_pickle)
     print(table)
     print()
     print(_runs_table(root, modes))

@@ -27,7 +27,8 @@ class FileKind:
 
 KINDS: tuple[FileKind, ...] = (
     FileKind("gadget", "device.usb.identity:load_gadget_config", ("gadget*.toml",),
-             "device.toml that must have a [gadget] table (`pinfactory firmware setup`)"),
+             "device.toml whose [gadget] table (optional: the defaults) `pinfactory firmware "
+             "setup` reads"),
     FileKind("can", "device.can_sink:load_can_config", ("can*.toml",),
              "device.toml that must have a [can] table (the CAN sink)"),
     FileKind("device", "device.config:load_device_config", ("device*.toml",),

@@ -32,6 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--seed", type=non_negative_int, default=0,
                    help="seed of the first episode (then seed + 1, ...)")
     r.add_argument("--trace", help="write the call trace here (JSON lines)")
+    r.add_argument("--trust-pickle", action="store_true",
+                   help="let sb3 units load an SB3 .zip with no .json + .safetensors beside it "
+                        "(a pickle: it runs code when loaded; only for files you trust, see "
+                        "docs/security.md)")
     _add_synth(sub)
 
 
@@ -58,7 +62,11 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                                      "(thesis section 5.6)")
     s.add_argument("--env", required=True, help="MiniGrid id (discrete actions, 7x7x3 view)")
     s.add_argument("--out", required=True, help="run directory (resumed when it exists)")
-    s.add_argument("--teacher", help="a saved SB3 PPO teacher (.zip); default: train one")
+    s.add_argument("--teacher", help="a saved PPO teacher (its .json + .safetensors, or a "
+                   "name.zip whose name.json is beside it); default: train one")
+    s.add_argument("--trust-pickle", action="store_true",
+                   help="let --teacher be an SB3 .zip alone (a pickle: it runs code when "
+                        "loaded; only for files you trust, see docs/security.md)")
     s.add_argument("--k", type=_k_choice, default="auto",
                    help="specialists: 'auto' (silhouette over 2..6) or an integer in 2..6")
     s.add_argument("--steps", type=positive_int, default=200_000,
@@ -122,7 +130,8 @@ def _synth(args: argparse.Namespace) -> int:
                       condition=args.condition, mask_episodes=args.mask_episodes,
                       eval_episodes=args.eval_episodes, distill_updates=args.distill_updates,
                       specialist_data=args.specialist_data,
-                      pretrain_values=args.pretrain_values, load_balance=args.load_balance)
+                      pretrain_values=args.pretrain_values, load_balance=args.load_balance,
+                      trust_pickle=args.trust_pickle)
     run = synthesise(cfg)
     times = ", ".join(f"{name} {sec:.0f} s" for name, sec in run.times.items() if sec > 0)
     ev = run.json("eval.json")
@@ -180,9 +189,10 @@ def _run(args: argparse.Namespace) -> int:
     from trainer.graph.build import check_fits
 
     for spec in cfg.spec.units.values():
-        check_fits(spec, cfg.base_dir, env, str(env_id))
+        check_fits(spec, cfg.base_dir, env, str(env_id), trust_pickle=args.trust_pickle)
     with TraceWriter(args.trace, keep=False) as trace, \
-            deploy(cfg, args.config, mode=args.mode, trace=trace, seed=args.seed) as dep:
+            deploy(cfg, args.config, mode=args.mode, trace=trace, seed=args.seed,
+                   trust_pickle=args.trust_pickle) as dep:
         lat: list[float] = []
         for ep in range(args.episodes):
             res = dep.graph.run_episode(env, seed=args.seed + ep)

@@ -4,15 +4,16 @@
 
 writes the server's key store (``{"devices": {"pi-01": "<hex>"}}``, what ``serve --keys``
 reads; ``.toml`` for TOML) and the device's key file (the same key as bare hex, what
-``[server] key_file`` in ``device.toml`` names). Both are readable by their owner only.
+``[server] key_file`` in ``device.toml`` names). Both are created mode 0600 (never wider,
+not even for a moment); ``--force`` replaces a file whole.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
+from bridge.secure_files import write_private
 from trainer.commands.options import refuse_overwrite
 
 
@@ -28,14 +29,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     new.add_argument("--force", action="store_true", help="replace files that exist")
 
 
-def _write_private(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)  # an existing file replaced with --force keeps no wider mode
-
-
 def run(args: argparse.Namespace) -> int:
     from bridge import KeyStore
     from bridge.auth import generate_key
@@ -48,10 +41,10 @@ def run(args: argparse.Namespace) -> int:
     for path in (store, device_file):
         refuse_overwrite(path, args.force)
     key = generate_key()
-    _write_private(device_file, key.hex() + "\n")
-    store.parent.mkdir(parents=True, exist_ok=True)
-    KeyStore({args.device: key}).save(store)
-    os.chmod(store, 0o600)
+    for path in (store, device_file):
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    write_private(device_file, key.hex() + "\n", overwrite=args.force)
+    KeyStore({args.device: key}).save(store, overwrite=args.force)
     KeyStore.load(store)  # what `serve --keys` will read back
     print(f"wrote {store} (server key store, device {args.device!r}) and {device_file} "
           f"(the device's key, hex); keep both private")

@@ -58,6 +58,11 @@ SERVE_SCHEMA = Schema("serve", Table((
         "against"),
     Key("policy", Str(), "default", "nexus: the policy name; its servers share one queue "
         "group"),
+    Key("insecure_permissions", Bool(), False, "use a key store or NKey seed that others may "
+        "read (refused otherwise, like ssh; better: chmod 600 it)"),
+    Key("trust_pickle", Bool(), False, "heads, calf, graph: load an SB3 model.zip (a pickle: "
+        "it runs code when loaded) where a run has no model.json + model.safetensors; only "
+        "for files you trust (docs/security.md)"),
 ), "Every key is also an option of `pinfactory serve` (`max_batch` is `--max-batch`, "
    "`target` the TARGET argument); an option given overrides the file."),
     "`pinfactory serve --config FILE`: the policy server.")
@@ -105,6 +110,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="nexus: CA certificate to check the hub's TLS certificate against")
     p.add_argument("--policy", default="default",
                    help="nexus: the policy name; its servers share one queue group")
+    p.add_argument("--insecure-permissions", action="store_true",
+                   help="use a --keys store or --nexus-seed that others may read (refused "
+                        "otherwise, like ssh; better: chmod 600 it)")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="load an SB3 model.zip where a run has no model.json + "
+                        "model.safetensors (a pickle runs code when loaded: only for files "
+                        "you trust; see docs/security.md)")
     flags_from_schema(p, SERVE_SCHEMA.table)
 
 
@@ -157,15 +169,17 @@ def build_handler(args: argparse.Namespace):
     if args.handler == "heads":
         from trainer.serve.heads import HeadHandler, PolicyHead
 
-        return HeadHandler(PolicyHead.load(args.target), args.mode)
+        return HeadHandler(PolicyHead.load(args.target, trust_pickle=args.trust_pickle),
+                           args.mode)
     if args.handler == "calf":
         from trainer.calf.realtime import TickedPolicy
 
         return TickedPolicy.load(Path(args.target), tick_age=not args.raw_age,
-                                 actions=args.actions or "")
+                                 actions=args.actions or "", trust_pickle=args.trust_pickle)
     from trainer.graph.remote import UnitHandler
 
-    return UnitHandler.load(args.target, [n for n in args.units.split(",") if n])
+    return UnitHandler.load(args.target, [n for n in args.units.split(",") if n],
+                            trust_pickle=args.trust_pickle)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -187,7 +201,8 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     handler = build_handler(args)
-    keys = KeyStore.load(args.keys) if args.keys else None
+    keys = (KeyStore.load(args.keys, insecure_permissions=args.insecure_permissions)
+            if args.keys else None)
     context = None
     if args.tls_cert:
         context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
@@ -207,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
 
             transport = "nexus"
             nexus = NexusEndpoint(tuple(args.nexus.split(",")), args.policy, args.nexus_seed,
-                                  args.nexus_ca or None)
+                                  args.nexus_ca or None,
+                                  insecure_permissions=args.insecure_permissions)
         asyncio.run(serve_until_stopped(server, transport, args.host, args.port,
                                         path=args.unix, keys=keys, ssl_context=context,
                                         until_eof=args.until_eof, nexus=nexus))

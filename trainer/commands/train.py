@@ -9,7 +9,7 @@ if TYPE_CHECKING:
     from trainer.training import TrainConfig
 
 # the `DistillConfig` fields the command line sets, each only with --teacher state
-TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "rounds", "finetune_steps")
+TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "trust_pickle", "rounds", "finetune_steps")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--teacher-file", dest="teacher_file",
                    help="the teacher an earlier --teacher state run of the same task saved "
                         "(its teacher.zip or teacher.json), used instead of training one")
+    d.add_argument("--trust-pickle", dest="trust_pickle", action="store_true", default=None,
+                   help="let --teacher-file be SB3's teacher.zip with no teacher.json + "
+                        "teacher.safetensors beside it (a pickle: it runs code when loaded; only "
+                        "for files you trust, see docs/security.md)")
     d.add_argument("--dagger-rounds", dest="rounds", type=int,
                    help="DAgger rounds; beta, the teacher's share of actions, is 1 in the first "
                         "and halves each round (default 6)")
@@ -71,8 +75,8 @@ def run(args: argparse.Namespace) -> int:
                              "critic to train)")
         return _distill(cfg, args)
     if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
-        raise ValueError("--teacher-steps, --teacher-file, --dagger-rounds and --finetune-steps "
-                         "need --teacher state")
+        raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
+                         "--finetune-steps need --teacher state")
     model, out = train(cfg, force=args.force, critic=args.critic or "pixels")
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))

@@ -82,7 +82,7 @@ def create_app(daemon: HostDaemon) -> Starlette:
     async def validate(request: Request):
         wiring = await _wiring(request)
         with tempfile.TemporaryDirectory() as tmp:
-            p = plan(wiring, daemon.modules, Path(tmp))
+            p = plan(wiring, daemon.modules, Path(tmp), daemon.roots)
             toml = p.graph_toml.read_text() if p.graph_toml else ""
         return JSONResponse({"ok": True, "root": p.root, "graph_toml": toml,
                              "services": [[n, m.name] for n, m, _ in p.services],

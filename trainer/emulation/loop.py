@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import os
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -115,6 +114,5 @@ def write_keys(directory: Path) -> tuple[Path, bytes]:
     """A key store with one device key, as an operator provisions it."""
     key = generate_key()
     path = directory / "keys.json"
-    KeyStore({DEVICE_ID: key}).save(path)
-    os.chmod(path, 0o600)
+    KeyStore({DEVICE_ID: key}).save(path)  # 0600 from its creation
     return path, key

@@ -21,23 +21,25 @@ def load_entry(entry: str) -> Any:
         raise ValueError(f"entry={entry!r} cannot be loaded ({exc})") from None
 
 
-def build_unit(spec: UnitSpec, base_dir: str | Path = ".") -> Unit:
+def build_unit(spec: UnitSpec, base_dir: str | Path = ".", *, trust_pickle: bool = False) -> Unit:
     """The local unit ``spec`` describes; paths in options are relative to ``base_dir``.
 
     rule: ``entry`` is ``fn(obs, ctx)``, or a factory called with ``params`` (a table) that
     returns one; ``weights``, resolved against ``base_dir``, is passed to the factory too.
-    sb3: ``path`` to a saved model and ``algo`` (PPO by default; sb3_contrib
-    algorithms by their name). torch: ``entry`` is a module factory called with ``params``,
+    sb3: ``path`` to a saved policy (``P.json`` + ``P.safetensors``, `trainer.run_files`; a
+    path naming ``P.zip`` reads them too; SB3's ``P.zip`` itself, a pickle, only with
+    ``trust_pickle``) and ``algo`` (PPO by default; sb3_contrib algorithms by their name; used
+    only for a trusted ``.zip``). torch: ``entry`` is a module factory called with ``params``,
     ``weights`` an optional safetensors file. Any kind may name ``termination``, an entry
     ``beta(obs) -> float`` used as the unit's learned termination.
     """
-    unit = _build(spec, Path(base_dir))
+    unit = _build(spec, Path(base_dir), trust_pickle)
     if "termination" in spec.options:
         unit.termination = load_entry(spec.options["termination"])
     return unit
 
 
-def _build(spec: UnitSpec, base: Path) -> Unit:
+def _build(spec: UnitSpec, base: Path, trust_pickle: bool = False) -> Unit:
     opts = spec.options
     if spec.kind == "rule":
         fn = load_entry(_required(spec, "entry"))
@@ -48,8 +50,10 @@ def _build(spec: UnitSpec, base: Path) -> Unit:
             fn = fn(**params)
         return RuleUnit(spec.name, fn)
     if spec.kind == "sb3":
-        algo = _sb3_class(str(opts.get("algo", "PPO")))
-        model = algo.load(str(base / _required(spec, "path")), device="cpu")
+        from trainer.run_files import load_policy
+
+        model = load_policy(base / _required(spec, "path"), trust_pickle=trust_pickle,
+                            algo=str(opts.get("algo", "PPO")))
         return SB3Unit(spec.name, model, deterministic=bool(opts.get("deterministic", True)))
     if spec.kind == "torch":
         module = load_entry(_required(spec, "entry"))(**opts.get("params", {}))
@@ -61,35 +65,28 @@ def _build(spec: UnitSpec, base: Path) -> Unit:
     raise ValueError(f"unit {spec.name!r}: kind={spec.kind!r} cannot be built locally")
 
 
-def check_fits(spec: UnitSpec, base_dir: str | Path, env: Any, env_id: str) -> None:
+def check_fits(spec: UnitSpec, base_dir: str | Path, env: Any, env_id: str, *,
+               trust_pickle: bool = False) -> None:
     """Refuse an sb3 unit whose saved model observes or acts in other spaces than ``env``.
 
-    Reads only the model's saved spaces (no weights), so a misfit is one ValueError naming the
+    Reads only the model's saved spaces (its JSON, no weights; a ``.zip`` only with
+    ``trust_pickle``), so a misfit is one ValueError naming the
     unit, the model's shape and the environment's before any unit is built or served.
     """
     if spec.kind != "sb3":
         return
+    from trainer.run_files import saved_spaces
+
     path = Path(base_dir) / _required(spec, "path")
-    saved = _saved_spaces(path)
+    try:
+        saved = saved_spaces(path, trust_pickle=trust_pickle)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: model not found") from None
     for what, verb in (("observation_space", "observes"), ("action_space", "acts in")):
         mine, theirs = _describe(saved.get(what)), _describe(getattr(env, what))
         if mine != theirs:
             raise ValueError(f"unit {spec.name!r}: model {path} {verb} {mine}, but {env_id} "
                              f"{'gives' if what == 'observation_space' else 'takes'} {theirs}")
-
-
-def _saved_spaces(path: Path) -> dict[str, Any]:
-    import zipfile
-
-    from stable_baselines3.common.save_util import json_to_data
-
-    try:
-        with zipfile.ZipFile(path) as archive:
-            return json_to_data(archive.read("data").decode())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: model not found") from None
-    except (zipfile.BadZipFile, KeyError) as exc:
-        raise ValueError(f"{path}: not a Stable-Baselines3 model ({exc})") from None
 
 
 def _describe(space: Any) -> str:
@@ -109,13 +106,3 @@ def _required(spec: UnitSpec, key: str) -> Any:
     if key not in spec.options:
         raise ValueError(f"unit {spec.name!r} (kind {spec.kind}) needs {key!r}")
     return spec.options[key]
-
-
-def _sb3_class(name: str) -> Any:
-    import sb3_contrib
-    import stable_baselines3
-
-    for module in (stable_baselines3, sb3_contrib):
-        if hasattr(module, name):
-            return getattr(module, name)
-    raise ValueError(f"algo={name!r} is not a Stable-Baselines3 or sb3-contrib algorithm")

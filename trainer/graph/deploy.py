@@ -45,19 +45,23 @@ class Deployment:
 
 
 def deploy(cfg: GraphConfig, config_path: str, *, mode: Mode = "local",
-           trace: TraceWriter | None = None, seed: int = 0) -> Deployment:
-    """Build the graph for ``mode``; use as a context manager so everything is torn down."""
+           trace: TraceWriter | None = None, seed: int = 0,
+           trust_pickle: bool = False) -> Deployment:
+    """Build the graph for ``mode``; use as a context manager so everything is torn down.
+
+    ``trust_pickle`` lets sb3 units load SB3 ``.zip`` files (pickles), here and in the unit
+    server of ``split`` mode."""
     if mode not in ("local", "split"):
         raise ValueError(f"mode={mode!r} is not one of local, split")
     spec = cfg.spec
     desktop = [n for n, u in spec.units.items() if u.placement == "desktop"] if mode == "split" \
         else []
-    units: dict[str, Unit] = {n: build_unit(u, cfg.base_dir) for n, u in spec.units.items()
-                              if n not in desktop}
+    units: dict[str, Unit] = {n: build_unit(u, cfg.base_dir, trust_pickle=trust_pickle)
+                              for n, u in spec.units.items() if n not in desktop}
     dep = Deployment(graph=None)  # type: ignore[arg-type]
     try:
         if desktop:
-            _start_remote(dep, cfg, config_path, desktop, units, seed)
+            _start_remote(dep, cfg, config_path, desktop, units, seed, trust_pickle)
         period = cfg.env.get("control_period_ms")
         dep.graph = PolicyGraph(spec, units, trace=trace, seed=seed,
                                 control_period_s=None if period is None else period / 1e3,
@@ -69,12 +73,13 @@ def deploy(cfg: GraphConfig, config_path: str, *, mode: Mode = "local",
 
 
 def _start_remote(dep: Deployment, cfg: GraphConfig, config_path: str, names: list[str],
-                  units: dict[str, Unit], seed: int) -> None:
+                  units: dict[str, Unit], seed: int, trust_pickle: bool = False) -> None:
     from trainer.net import WallClockShim, preset
     from trainer.serve.launcher import ServerProcess, serve_command
 
+    trust = ("--trust-pickle",) if trust_pickle else ()
     server = ServerProcess(serve_command("graph", config_path, "--units", ",".join(names),
-                                         "--port", "0"),
+                                         "--port", "0", *trust),
                            env={**os.environ, "OMP_NUM_THREADS": "1"},
                            name=f"unit server for {', '.join(names)}")
     dep._stack.enter_context(server)

@@ -150,8 +150,10 @@ class UnitHandler(Handler):
         self.decisions = 0
 
     @classmethod
-    def load(cls, config: str | Path, names: list[str]) -> UnitHandler:
-        """Build the units ``names`` of the graph config at ``config``."""
+    def load(cls, config: str | Path, names: list[str],
+             trust_pickle: bool = False) -> UnitHandler:
+        """Build the units ``names`` of the graph config at ``config`` (SB3 ``.zip`` files,
+        pickles, only with ``trust_pickle``)."""
         from trainer.graph.build import build_unit
         from trainer.graph.config import load_config
 
@@ -162,7 +164,8 @@ class UnitHandler(Handler):
                                  f"(units: {', '.join(cfg.spec.units)})")
         if not names:
             raise ValueError("--units: name at least one unit to host")
-        return cls(cfg.spec, {n: build_unit(cfg.spec.units[n], cfg.base_dir) for n in names})
+        return cls(cfg.spec, {n: build_unit(cfg.spec.units[n], cfg.base_dir,
+                                            trust_pickle=trust_pickle) for n in names})
 
     def handle(self, session: Session, data: Data) -> np.ndarray:
         unit = self._by_stream.get(data.stream_id)

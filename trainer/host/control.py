@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bridge.secure_files import ensure_private_dir, open_private_log
+
 DEFAULT_STATE = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local/state")) \
     / "pinfactory" / "host"
 
@@ -37,9 +39,11 @@ def request(state_dir: str | Path, op: str, timeout_s: float = 30.0, **fields: A
 
 
 def start_daemon(state_dir: str | Path, daemon_args: list[str], timeout_s: float = 60.0) -> dict:
-    """Start the daemon in a session of its own; its ready record once it listens."""
-    state = Path(state_dir).resolve()
-    state.mkdir(parents=True, exist_ok=True)
+    """Start the daemon in a session of its own; its ready record once it listens.
+
+    The state directory is created 0700 (an existing one owned or writable by another user
+    is refused in one line); ``host.log`` is 0600 and never holds the console token."""
+    state = ensure_private_dir(state_dir)
     ready = state / "ready.json"
     if ready.exists():
         pid = json.loads(ready.read_text()).get("pid")
@@ -47,11 +51,13 @@ def start_daemon(state_dir: str | Path, daemon_args: list[str], timeout_s: float
             raise RuntimeError(f"a host daemon already runs for {state} (pid {pid}); "
                                "`pinfactory host stop` it first")
         ready.unlink()
-    log = open(state / "host.log", "ab")  # noqa: SIM115 (handed to the child)
-    proc = subprocess.Popen([sys.executable, "-m", "trainer.host.daemon", str(state),
-                             *daemon_args], stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                            start_new_session=True)
-    log.close()
+    log = open_private_log(state / "host.log")
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "trainer.host.daemon", str(state),
+                                 *daemon_args], stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=log, start_new_session=True)
+    finally:
+        os.close(log)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if ready.exists():

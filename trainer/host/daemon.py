@@ -7,6 +7,11 @@ socket (``STATE/control.sock``) and the web console. When all listen it writes
     {"event": "ready", "pid": 1234, "console": "http://127.0.0.1:8765/", "token": "...",
      "control": "STATE/control.sock", "state_dir": "STATE"}
 
+less the token: the printed line goes to ``STATE/host.log``, and no secret goes to a log
+(``ready.json`` is 0600 from its creation and the only place the token is written).
+The state directory is created 0700 and refused when another user owns it or may read or
+change it; both sockets are bound 0600 (docs/security.md, "State and secrets").
+
 The control socket takes one JSON request a line and answers one JSON line:
 ``{"op": "status"}``, ``{"op": "deploy", "wiring": {...}}``, ``{"op": "start", "name": N,
 "module": M, "params": {...}}``, ``{"op": "stop_service", "name": N}`` and ``{"op": "stop"}``
@@ -30,10 +35,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from trainer.host.manifest import ModuleInfo, library
+from bridge.secure_files import bind_private_unix, ensure_private_dir, write_private
+from trainer.host.manifest import ModuleInfo, ParamRoots, check_params, library
 from trainer.host.routing import Router
 from trainer.host.supervisor import Supervisor
-from trainer.host.wiring import plan
+from trainer.host.wiring import check_service_name, plan
 
 log = logging.getLogger(__name__)
 ERROR_PREFIX = "host daemon: error: "
@@ -46,10 +52,11 @@ class HostDaemon:
                  watch: list[str] | None = None, host: str = "127.0.0.1", port: int = 8765,
                  token: str | None = None, console: bool = True, max_restarts: int = 5,
                  backoff_s: float = 0.5) -> None:
-        self.state_dir = state_dir.resolve()
+        self.state_dir = ensure_private_dir(state_dir)
         self.module_dirs = list(module_dirs or [])
         self.modules: dict[str, ModuleInfo] = library(*self.module_dirs)
         self.watch = [str(Path(w).resolve()) for w in watch or []]
+        self.roots = ParamRoots.of(self.state_dir, self.watch)  # what path params may name
         self.host, self.port = host, port
         self.token = token or secrets.token_urlsafe(24)
         self.console = console
@@ -67,7 +74,7 @@ class HostDaemon:
     async def deploy(self, wiring: dict[str, Any]) -> dict[str, Any]:
         """Check a wiring, stop an earlier deployment of its name, start its services."""
         name = wiring.get("name") or "graph"
-        p = plan(wiring, self.modules, self.state_dir / "deploy" / str(name))
+        p = plan(wiring, self.modules, self.state_dir / "deploy" / str(name), self.roots)
         await self.undeploy(p.name)
         self.deployments[p.name] = {"services": [s[0] for s in p.services],
                                     "routes": p.routes, "wiring": wiring,
@@ -92,7 +99,8 @@ class HostDaemon:
         if info is None:
             raise ValueError(f"module = {module!r}: not in the module library "
                              f"({', '.join(sorted(self.modules))})")
-        self.supervisor.start(name, info, params)
+        params = check_params(info, params, self.roots)  # declared parameters only
+        self.supervisor.start(check_service_name(name), info, params)
 
     def _apply_routes(self) -> None:
         routes = [r for d in self.deployments.values() for r in d["routes"]]
@@ -155,8 +163,8 @@ class HostDaemon:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(path)
         await self.router.start(self.router_path)
-        control = await asyncio.start_unix_server(self._control, self.control_path)
-        os.chmod(self.control_path, 0o600)
+        control = await asyncio.start_unix_server(self._control,
+                                                  sock=bind_private_unix(self.control_path))
         server = None
         serve_task = None
         try:
@@ -206,10 +214,10 @@ class HostDaemon:
                   "console": f"http://{self.host}:{self.port}/" if self.console else None,
                   "token": self.token, "control": self.control_path,
                   "state_dir": str(self.state_dir)}
-        ready = self.state_dir / "ready.json"
-        ready.write_text(json.dumps(record))
-        os.chmod(ready, 0o600)
-        print(json.dumps(record), flush=True)
+        write_private(self.state_dir / "ready.json", json.dumps(record), overwrite=True)
+        shown = {k: v for k, v in record.items() if k != "token"}
+        print(json.dumps({**shown, "token_file": str(self.state_dir / "ready.json")}),
+              flush=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                                                    "%(message)s")
     state = Path(args.state_dir)
-    state.mkdir(parents=True, exist_ok=True)
+
     async def go() -> None:
         initial = json.loads(Path(args.deploy).read_text()) if args.deploy else None
         daemon = HostDaemon(state, module_dirs=args.modules, watch=args.watch, host=args.host,

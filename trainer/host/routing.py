@@ -31,6 +31,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.secure_files import bind_private_unix
+
 log = logging.getLogger(__name__)
 MAX_LINE = 1 << 20
 QUEUE = 1000
@@ -90,8 +92,10 @@ class Router:
         return sorted(n for n, p in self._peers.items() if p.writer is not None)
 
     async def start(self, path: str) -> None:
-        """Listen on the Unix socket ``path``."""
-        self._server = await asyncio.start_unix_server(self._client, path, limit=MAX_LINE)
+        """Listen on the Unix socket ``path``, mode 0600 from its bind (a service name is
+        claimed by connecting, so no other user may connect)."""
+        self._server = await asyncio.start_unix_server(self._client, limit=MAX_LINE,
+                                                       sock=bind_private_unix(path))
 
     async def close(self) -> None:
         """Stop listening and close every connection."""

@@ -71,7 +71,7 @@ class Supervisor:
         self.grace_s = grace_s
         self.services: dict[str, Service] = {}
         for sub in ("logs", "metrics", "services"):
-            (state_dir / sub).mkdir(parents=True, exist_ok=True)
+            (state_dir / sub).mkdir(mode=0o700, parents=True, exist_ok=True)
 
     def start(self, name: str, module: ModuleInfo, params: dict[str, Any] | None = None) -> Service:
         """Start a service instance ``name`` of ``module``; ValueError if the name is taken."""

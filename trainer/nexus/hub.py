@@ -8,6 +8,10 @@ A hub lives in one state directory (``[hub] dir`` of ``hub.toml``)::
     node-N.conf         the nats-server config of node N, written on every start
     logs/node-N.log     what node N wrote
 
+The directory is created 0700 (one owned by another user, or that others may read or
+change, is refused in one line) and every seed, config and the registry is written 0600
+from its creation; a seed with group or world bits is refused on read.
+
 Every user authenticates with its own NKey (Ed25519 nonce signing, done by nats-server).
 A device may publish only to ``pinfactory.*.<device>`` and subscribe only to
 ``_INBOX.<device>.>``; a policy server of policy P may subscribe only to
@@ -39,6 +43,7 @@ from bridge.nats_transport import (
     queue_group,
     serve_subject,
 )
+from bridge.secure_files import ensure_private_dir, read_private, write_private
 from device.schema import Bool, Int, List, Schema, Str, load, setting, table_of
 from trainer.procs import die_with_parent
 
@@ -107,11 +112,9 @@ def new_seed() -> tuple[str, str]:
 
 
 def _write_private(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)
+    """``text`` to ``path`` (replaced whole), 0600 from its creation, in a 0700 directory."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    write_private(path, text, overwrite=True)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -163,7 +166,7 @@ class Hub:
         """``wrap`` rewrites each node's command line (e.g. to run it in a network
         namespace); a wrapped node is ready when its log says so (no HTTP check)."""
         self.config = config
-        self.dir = Path(config.dir).resolve()
+        self.dir = ensure_private_dir(config.dir, what="hub state directory")
         self.wrap = wrap
         self.registry = Registry.load(self.dir / "users.json")
         self.nodes: list[dict[str, Any]] = []
@@ -217,7 +220,8 @@ class Hub:
             _write_private(path, seed + "\n")
         import nkeys
 
-        public = nkeys.from_seed(bytearray(path.read_text().strip().encode())).public_key
+        seed = read_private(path, what="NKey seed").strip()
+        public = nkeys.from_seed(bytearray(seed)).public_key
         return {"nkey": public.decode(),
                 "permissions": {"publish": {"deny": [">"]}, "subscribe": {"deny": [">"]}}}
 
@@ -233,7 +237,7 @@ class Hub:
         cert = tls / "hub.pem"
         if cert.exists() and (tls / "hub.key").exists() and (tls / "ca.pem").exists():
             return tls
-        tls.mkdir(parents=True, exist_ok=True)
+        tls.mkdir(mode=0o700, exist_ok=True)
         openssl = shutil.which("openssl")
         if openssl is None:
             raise RuntimeError("tls = true needs the openssl command (apt-get install openssl)")
@@ -254,11 +258,10 @@ class Hub:
              "-CAcreateserial", "-days", "825", "-extfile", "san.ext", "-out", "hub.pem"],
         ]
         for argv in steps:
-            proc = subprocess.run(argv, cwd=tls, capture_output=True, text=True)
+            # umask 077: the keys openssl writes are never readable by others, not chmodded
+            proc = subprocess.run(argv, cwd=tls, capture_output=True, text=True, umask=0o077)
             if proc.returncode != 0:
                 raise RuntimeError(f"openssl {argv[1]} failed: {proc.stderr.strip()[-300:]}")
-        for name in ("ca.key", "hub.key"):
-            os.chmod(tls / name, 0o600)
         return tls
 
     # --- nodes ------------------------------------------------------------------------
@@ -323,7 +326,7 @@ class Hub:
         binary = nats_server_binary()
         self._node_ports = self._ports()
         self.nodes = [{"index": i, **p} for i, p in enumerate(self._node_ports)]
-        (self.dir / "logs").mkdir(parents=True, exist_ok=True)
+        (self.dir / "logs").mkdir(mode=0o700, exist_ok=True)
         try:
             for i, path in enumerate(self._write_configs()):
                 log = open(self.dir / "logs" / f"node-{i}.log", "wb")

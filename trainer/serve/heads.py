@@ -20,6 +20,7 @@ import torch
 from bridge import Data, FeatureMap, Frame
 from shaders.preprocess import Preprocess, preprocess_frame
 from trainer.extractor import MiniConvExtractor
+from trainer.run_files import load_policy
 from trainer.serve import HEAD_MODES
 from trainer.serve.handler import BatchHandler, Session
 from trainer.training import algo_class, find_extractor
@@ -42,13 +43,16 @@ class PolicyHead:
         self.preprocess = Preprocess()  # the run's filter and crop (server-only frames)
 
     @classmethod
-    def load(cls, run_dir: str | Path) -> PolicyHead:
-        """Load `pinfactory train`'s output directory (model.zip and train.json)."""
+    def load(cls, run_dir: str | Path, trust_pickle: bool = False) -> PolicyHead:
+        """Load `pinfactory train`'s output directory (train.json and the policy's
+        model.json + model.safetensors; its SB3 model.zip only with ``trust_pickle``)."""
         d = Path(run_dir)
-        if not (d / "train.json").exists() or not (d / "model.zip").exists():
-            raise FileNotFoundError(f"{d}: not a training run (needs train.json and model.zip)")
+        if not (d / "train.json").exists() or not any(
+                (d / f).exists() for f in ("model.json", "model.zip")):
+            raise FileNotFoundError(f"{d}: not a training run (needs train.json and "
+                                    "model.json + model.safetensors)")
         algo = json.loads((d / "train.json").read_text())["algo"]
-        head = cls(algo_class(algo).load(d / "model.zip", device="cpu"))
+        head = cls(load_policy(d, trust_pickle=trust_pickle, algo=algo_class(algo)))
         if (d / "encoder.json").exists():
             meta = json.loads((d / "encoder.json").read_text()).get("metadata", {})
             head.preprocess = Preprocess.from_dict(meta.get("preprocess"))

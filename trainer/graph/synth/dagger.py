@@ -108,7 +108,7 @@ def train_dagger(env_id: str, cfg: DaggerConfig, path: Path,
     model to ``path``; returns the per-iteration history and the expert's own success."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from trainer.graph.synth.teacher import N_ENVS, new_model
+    from trainer.graph.synth.teacher import N_ENVS, new_model, save_teacher
 
     check_view(cfg.view)
     if cfg.steps < cfg.iterations or cfg.iterations < 1:
@@ -147,5 +147,5 @@ def train_dagger(env_id: str, cfg: DaggerConfig, path: Path,
         model.set_env(ppo_vec)
         model.learn(total_timesteps=cfg.ppo_steps, reset_num_timesteps=False)
         ppo_vec.close()
-    model.save(str(path))
+    save_teacher(model, path)
     return {"history": history, "expert_success_pct": history[0]["success_pct"]}

@@ -10,7 +10,6 @@ too when an earlier result should propagate).
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -55,6 +54,7 @@ class SynthConfig:
     imitation: float = 0.1
     load_balance: float = 0.01
     rollout_size: int = 1024
+    trust_pickle: bool = False  # --teacher may be an SB3 .zip (a pickle)
 
     def validate(self) -> SynthConfig:
         """ValueError naming the field, the value and the limit."""
@@ -106,11 +106,11 @@ class Run:
         return self.dir / name
 
     def teacher(self) -> Any:
-        """The run's teacher (loaded once from ``teacher.zip``)."""
+        """The run's teacher (loaded once from ``teacher.json`` + ``teacher.safetensors``)."""
         if self._teacher is None:
             from trainer.graph.synth.teacher import load_teacher
 
-            self._teacher = load_teacher(self.path("teacher.zip"), self.cfg.env)
+            self._teacher = load_teacher(self.path("teacher.json"), self.cfg.env)
         return self._teacher
 
     def data(self) -> dict[str, np.ndarray]:
@@ -153,9 +153,10 @@ def stage_teacher(run: Run) -> dict[str, Any]:
     dest = run.path("teacher.zip")
     if cfg.teacher:
         from trainer.graph.synth.teacher import load_teacher
+        from trainer.run_files import save_policy
 
-        load_teacher(cfg.teacher, cfg.env)  # refuses a wrong file before copying it
-        shutil.copyfile(cfg.teacher, dest)
+        # refuses a wrong file; the run keeps it as JSON + safetensors
+        save_policy(load_teacher(cfg.teacher, cfg.env, cfg.trust_pickle).model, dest)
         return {"source": str(cfg.teacher), "trained_steps": 0}
     if cfg.teacher_from == "expert":
         from trainer.graph.synth.dagger import DaggerConfig, train_dagger
@@ -403,7 +404,7 @@ def stage_figures(run: Run) -> dict[str, Any]:
 
 
 ARTEFACTS: dict[str, tuple[str, ...]] = {
-    "teacher": ("teacher.zip",),
+    "teacher": ("teacher.json", "teacher.safetensors"),
     "rollouts": ("rollouts.npz",),
     "saliency": ("saliency.npz",),
     "regimes": ("regimes.npz", "regimes.json"),
@@ -445,7 +446,7 @@ def synthesise(cfg: SynthConfig, log: Callable[[str], None] = print) -> Run:
     if cfg.teacher:
         from trainer.graph.synth.teacher import load_teacher
 
-        load_teacher(cfg.teacher, cfg.env)
+        load_teacher(cfg.teacher, cfg.env, cfg.trust_pickle)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     run = Run(cfg, out, log)

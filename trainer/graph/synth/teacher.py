@@ -73,31 +73,43 @@ def train_teacher(env_id: str, steps: int, seed: int, path: Path, progress: Any 
         share = steps // len(envs) if i < len(envs) - 1 else steps - (steps // len(envs)) * i
         model.learn(total_timesteps=share, callback=progress, reset_num_timesteps=False)
         vec.close()
-    model.save(str(path))
+    save_teacher(model, path)
     return model
 
 
-def load_teacher(path: str | Path, env_id: str) -> Teacher:
-    """Load a saved PPO teacher, refusing (one line) a file that is not one or does not fit."""
-    from stable_baselines3 import PPO
+def save_teacher(model: Any, path: str | Path) -> None:
+    """Save a trained teacher at ``path`` (``P.zip``): ``P.json`` + ``P.safetensors``, which
+    `load_teacher` reads, and SB3's ``P.zip`` for SB3's own tools."""
+    from trainer.run_files import save_policy
 
+    model.save(str(path))
+    save_policy(model, path)
+
+
+def load_teacher(path: str | Path, env_id: str, trust_pickle: bool = False) -> Teacher:
+    """Load a saved PPO teacher (``P.json`` + ``P.safetensors``; SB3's ``P.zip``, a pickle,
+    only with ``trust_pickle``), refusing (one line) a file that is not one or does not fit."""
     from trainer.graph.build import check_fits
     from trainer.graph.spec import UnitSpec
+    from trainer.run_files import PickleRefused, load_policy, policy_files
 
     path = Path(path)
-    if not path.is_file():
+    if not any(p.is_file() for p in policy_files(path)):
         raise FileNotFoundError(f"--teacher={str(path)!r}: no such file")
     env = make_env(env_id)
     try:
         spec = UnitSpec("teacher", kind="sb3", options={"path": path.name})
         try:
-            check_fits(spec, path.parent, env, env_id)
+            check_fits(spec, path.parent, env, env_id, trust_pickle=trust_pickle)
+        except PickleRefused as exc:
+            raise PickleRefused(f"--teacher={str(path)!r}: {str(exc).split(': ', 1)[-1]}") \
+                from None
         except ValueError as exc:
             raise ValueError(f"--teacher={str(path)!r}: {str(exc).split(': ', 1)[-1]}") from None
     finally:
         env.close()
     try:
-        model = PPO.load(str(path), device="cpu")
+        model = load_policy(path, trust_pickle=trust_pickle, algo="PPO")
     except Exception as exc:  # noqa: BLE001 - any failure means the file is not a PPO model
         raise ValueError(f"--teacher={str(path)!r}: not a Stable-Baselines3 PPO model "
                          f"({type(exc).__name__}: {exc})") from None

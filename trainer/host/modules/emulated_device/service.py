@@ -1,10 +1,11 @@
 """Device service: ``pinfactory device run``'s loop with a live ``device`` metrics record.
 
-``params.config`` names a device.toml; without it the service writes one for server-only
-frames of an emulated display to ``host:port``. Every 0.5 s it writes the record of
-``device.metrics.LiveMetrics`` (the one ``pinfactory device run --metrics`` writes): the run's
-counters, decisions per second and p50/p95 latency over the last window, whether the server is
-connected, and the action sink's name and counters (HID/CAN sink state).
+The service writes its own ``WORK/device.toml`` (with the host's TOML writer, so no value can
+add a table) for server-only frames of an emulated display to ``host:port``, from the
+parameters its info.json declares; a deploy names no config file. Every 0.5 s it writes the
+record of ``device.metrics.LiveMetrics`` (the one ``pinfactory device run --metrics``
+writes): the run's counters, decisions per second and p50/p95 latency over the last window,
+whether the server is connected, and the action sink's name and counters.
 """
 
 from __future__ import annotations
@@ -15,29 +16,24 @@ import logging
 from device.config import load_device_config
 from device.metrics import LiveMetrics
 from device.run_command import build_runtime
-
-TOML = """[server]
-host = "{host}"
-port = {port}
-device_id = "{device_id}"
-[encoder]
-mode = "server-only"
-[capture]
-type = "emulated"
-mode = "{mode}"
-[control]
-deadline_ms = {deadline_ms}
-[actuator]
-type = "{actuator}"
-"""
+from trainer.host.service import ServiceContext
+from trainer.host.toml_writer import dumps
 
 
-def run(ctx) -> int:
+def device_settings(p: dict) -> dict:
+    """The device.toml tables for the declared parameters ``p``."""
+    return {"server": {"host": p["host"], "port": p["port"], "device_id": p["device_id"]},
+            "encoder": {"mode": "server-only"},
+            "capture": {"type": "emulated", "mode": p["mode"]},
+            "control": {"deadline_ms": p["deadline_ms"]},
+            "actuator": {"type": p["actuator"]}}
+
+
+def run(ctx: ServiceContext) -> int:
+    """Run the device loop on the emulated display until the service is stopped."""
     p = ctx.params
-    path = p["config"]
-    if not path:
-        path = ctx.work_dir / "device.toml"
-        path.write_text(TOML.format(**p))
+    path = ctx.work_dir / "device.toml"
+    path.write_text(dumps(device_settings(p)))
     logging.getLogger("device.actuate").setLevel(logging.WARNING)
     runtime = build_runtime(load_device_config(path))
     try:

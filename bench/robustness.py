@@ -1,0 +1,415 @@
+"""Robustness to capture conditions: the CartPole student through the real split loop under each
+capture condition alone and a few combined; return as a fraction of the nominal return.
+
+Each cell plays pixel CartPole through the whole split policy, as `pinfactory demo` does: a
+policy server process (`pinfactory serve`, heads, split mode), an emulated device
+(`EmulatedDisplayPort` at 1280x720 with the host window at (64, 48), the GL encoder on this
+machine's driver, the bridge over TCP, the USB HID keyboard gadget) and the emulated host,
+which sees only HID reports. Between the source and the device runtime every captured frame
+goes through one `device.capture.conditions` condition (or a composition), drawn afresh with
+the cell's seeded generator at each episode start: the frames the device encodes are what a
+real capture chain would deliver (applied to the part of the desktop the device reads, with
+margins; see BOX). A frame `FrameDrop` loses is one the host moved on from
+without the device seeing it: the device's last key press is sent again through the gadget
+(its input stays in effect for that frame) and the next frame is captured.
+
+Every cell plays the same host episodes (the host's seed HOST_SEED + seed, far from the seeds
+distillation trains and evaluates on), so cells differ only by the condition. The decision
+deadline is generous (2 s) so that a loaded machine measures the policy, not its timeouts.
+
+    .venv/bin/python -m bench.robustness                      # distils the demo's student
+    .venv/bin/python -m bench.robustness --run demo=RUN_DIR --run aug=RUN2 --episodes 5
+
+``--run LABEL=DIR`` (repeatable) evaluates saved runs (`pinfactory demo --out`, `pinfactory
+train --teacher state`) side by side; without one the bench distils the demo's recipe (45,000
+frames, 15 rounds, area filter on the crop; cached under the temp dir) and, with
+``--augmented``, the same recipe with capture augmentation (`DistillConfig.augment`). Writes
+bench/results/robustness.json and robustness.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import functools
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import RESULTS, machine, table, write_result
+from device.capture import conditions as cc
+from device.capture.source import CapturedFrame, DisplayMode
+
+RUNS = Path(tempfile.gettempdir()) / "pinfactory-robustness-runs"
+HOST_SEED = 3_000_000  # the host's episodes: unseen by distillation (seed + i, 1_000_000 + ...)
+MODE = DisplayMode(1280, 720, 60.0)
+WINDOW_AT = (64, 48)  # where the host window (600x400) sits on the desktop, as in the demo
+WINDOW = (600, 400)
+# The device reads only the task's band of the window (trainer.envs.TASK_CROPS: rows 160..327
+# of the 600x400 window, so desktop rows 208..375, columns 64..663; checked on the GL
+# executor). Conditions are applied to BOX, the band with the margins every condition here
+# needs (`device.capture.conditions.Within`: the pixels window scale 0.9..1.1 and the offsets
+# sample, a corner on JPEG's 16-pixel grid, 32+ px around the band), which gives the device
+# exactly the pixels the condition on the whole desktop would, at a quarter of its cost.
+BOX = (0, 176, 768, 256)
+ORIGIN = (WINDOW_AT[0] - BOX[0], WINDOW_AT[1] - BOX[1])  # the window's corner, box coordinates
+BAND = (ORIGIN[0], ORIGIN[1] + 160, WINDOW[0], 168)  # the band, box coordinates
+DEADLINE_S = 2.0
+PLAYS = 475.0
+TARGET = 0.95  # every cell at least this fraction of the nominal return (issue 29)
+
+Factory = Callable[[np.random.Generator], cc.Condition]
+
+
+def _fixed(condition: cc.Condition) -> Factory:
+    return lambda rng: condition
+
+
+def _pointer(rng: np.random.Generator) -> cc.Condition:
+    """The pointer resting at a seeded spot over the task's band (a new one each episode)."""
+    x, y, w, h = BAND
+    return cc.Pointer(at=(int(x + rng.integers(w)), int(y + rng.integers(h))))
+
+
+def _combined(*parts: Factory, label: str) -> Factory:
+    return lambda rng: cc.Compose(tuple(p(rng) for p in parts), label=label)
+
+
+SCALE_ORIGIN = ORIGIN  # the window grows or shrinks from its top-left corner
+RANGE, WB = cc.QuantRange("full_to_limited"), cc.Gain((1.1, 1.0, 0.9))
+CELLS: dict[str, Factory] = {
+    "nominal": _fixed(cc.Identity()),
+    "range full->limited": _fixed(RANGE),
+    "range limited->full": _fixed(cc.QuantRange("limited_to_full")),
+    "gamma +0.3": _fixed(cc.Gamma(0.3)),
+    "gamma -0.3": _fixed(cc.Gamma(-0.3)),
+    "gain x0.9": _fixed(cc.Gain((0.9, 0.9, 0.9))),
+    "gain x1.1": _fixed(cc.Gain((1.1, 1.1, 1.1))),
+    "white balance (1.1, 1, 0.9)": _fixed(WB),
+    "white balance (0.9, 1, 1.1)": _fixed(cc.Gain((0.9, 1.0, 1.1))),
+    "chroma 4:2:2": _fixed(cc.Chroma422()),
+    "chroma 4:2:0": _fixed(cc.Chroma420()),
+    "window scale x0.9": _fixed(cc.WindowScale(0.9, SCALE_ORIGIN)),
+    "window scale x1.1": _fixed(cc.WindowScale(1.1, SCALE_ORIGIN)),
+    "window offset (+12, +8)": _fixed(cc.WindowOffset(12, 8)),
+    "window offset (-12, -8)": _fixed(cc.WindowOffset(-12, -8)),
+    "pointer over the band": _pointer,
+    "frame repeats 10%": lambda rng: cc.FrameRepeat(0.1),
+    "frame drops 10%": _fixed(cc.FrameDrop(0.1)),
+    "JPEG q75": _fixed(cc.Jpeg(75)),
+    "sensor noise sigma 3": _fixed(cc.SensorNoise(3.0)),
+    # combined, in the order a chain applies them: host window, source colour, link, stream
+    "HDMI capture: limited + 4:2:2 + noise 2": _combined(
+        _fixed(RANGE), _fixed(cc.Chroma422()), _fixed(cc.SensorNoise(2.0)),
+        label="HDMI capture: limited + 4:2:2 + noise 2"),
+    "colour: gamma +0.3 + WB + limited": _combined(
+        _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE),
+        label="colour: gamma +0.3 + WB + limited"),
+    "stream: pointer + JPEG + repeats + drops": _combined(
+        _pointer, _fixed(cc.Jpeg(75)), lambda rng: cc.FrameRepeat(0.1),
+        _fixed(cc.FrameDrop(0.1)), label="stream: pointer + JPEG + repeats + drops"),
+    "everything": _combined(
+        _fixed(cc.WindowScale(1.05, SCALE_ORIGIN)), _fixed(cc.WindowOffset(6, 4)), _pointer,
+        _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
+        _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
+        _fixed(cc.FrameDrop(0.1)), label="everything"),
+}
+DESCRIBE = {
+    "window scale x0.9": "nearest neighbour about the window's top-left corner",
+    "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
+    "pointer over the band": "12x19 arrow at a seeded spot over the task's band, per episode",
+    "frame repeats 10%": "10% of frames are the previous frame again",
+    "frame drops 10%": "10% of frames lost; the host moves on one step with the held key",
+    "everything": "scale 1.05, offset (6, 4), pointer, gamma +0.3, WB, limited, 4:2:0, JPEG, "
+                  "noise 2, repeats and drops 10%",
+}
+
+
+class ConditionedSource:
+    """A frame source whose frames pass through a capture condition on their way to the
+    device; the condition is redrawn (with `rng`) whenever `new_episode()` says so, and a
+    frame it drops calls `on_drop` and is replaced by the next capture."""
+
+    def __init__(self, source: Any, factory: Factory, rng: np.random.Generator,
+                 new_episode: Callable[[], bool], on_drop: Callable[[], None]) -> None:
+        self.source = source
+        self.factory = factory
+        self.rng = rng
+        self.new_episode = new_episode
+        self.on_drop = on_drop
+        self.condition: cc.Condition | None = None
+        self.dropped = 0
+        self.frames = 0
+
+    @property
+    def mode(self) -> DisplayMode:
+        return self.source.mode
+
+    def __getattr__(self, name: str) -> Any:  # events, stats, plug state: the source's own
+        return getattr(self.source, name)
+
+    async def next_frame(self) -> CapturedFrame:
+        if self.condition is None or self.new_episode():
+            self.condition = cc.Within(BOX, self.factory(self.rng))
+            self.condition.reset()
+        while True:
+            frame = await self.source.next_frame()
+            pixels = self.condition(frame.pixels, self.rng)
+            if pixels is not None:
+                self.frames += 1
+                return CapturedFrame(pixels, frame.index, frame.t_capture)
+            self.dropped += 1
+            self.on_drop()
+
+    def close(self) -> None:
+        self.source.close()
+
+
+@dataclass
+class Cell:
+    """One condition x policy: the episodes' returns and what the loop counted."""
+
+    policy: str
+    condition: str
+    returns: list[float]
+    decisions: int
+    timeouts: int
+    dropped: int
+    seconds: float
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else float("nan")
+
+
+def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
+              seed: int) -> tuple[list[float], dict[str, Any], int]:
+    """`episodes` host episodes through the split loop under one condition (see the module);
+    (returns, the runtime's stats summary, frames dropped)."""
+    from bridge import connect_tcp
+    from device.capture import EmulatedDisplayPort
+    from device.executors import open_bundle_executor
+    from device.hid.descriptors import KEYBOARD
+    from device.hid.gadget import HidGadgetWriter, open_node
+    from device.hid.mapping import DiscreteKeyMapping
+    from device.runtime import DeviceRuntime, Fallback
+    from trainer.emulation.host import cartpole_host
+    from trainer.emulation.loop import DEVICE_ID
+
+    with tempfile.TemporaryDirectory() as tmp:
+        host = cartpole_host(Path(tmp) / "hidg0", seed=HOST_SEED + seed)
+        raw = EmulatedDisplayPort(host.render, MODE, window_at=WINDOW_AT, realtime=False)
+        crop = raw.window_crop(*host.render().shape[:2])
+        writer = HidGadgetWriter(KEYBOARD, open_node(host.fifo))
+        mapping = DiscreteKeyMapping()
+        last: list[Any] = []
+
+        def sink(action: Any) -> None:
+            for report in mapping(action):
+                writer.send(report)
+            host.pump()  # the host polls its HID endpoint
+            last[:] = [action]
+
+        def on_drop() -> None:  # the host shows a frame the device never sees: key still held
+            if last:
+                sink(last[0])
+
+        seen = [0]
+
+        def new_episode() -> bool:
+            done = len(host.returns)
+            fresh, seen[0] = done != seen[0], done
+            return fresh
+
+        source = ConditionedSource(raw, factory, np.random.default_rng(seed), new_episode,
+                                   on_drop)
+        encoder = open_bundle_executor(bundle, "gl")
+        connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID,
+                                    key=key)
+        runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=DEADLINE_S,
+                                fallback=Fallback("hold"), crop=crop)
+
+        async def main() -> None:
+            await runtime.connect_first()
+            await runtime.run(episodes * 520, until=lambda: len(host.returns) >= episodes)
+            await runtime.close()
+
+        try:
+            asyncio.run(main())
+        finally:
+            encoder.close()
+            host.close()
+        return list(host.returns[:episodes]), runtime.stats.summary(), source.dropped
+
+
+# --- the students ---------------------------------------------------------------------------
+
+
+def distilled_run(seed: int, augment: str | None = None) -> Path:
+    """The demo's student (its recipe exactly; with `augment`, capture augmentation in the
+    fit), distilled once and cached under the temp dir."""
+    from trainer.commands.demo import DEMO_ROUNDS, DEMO_STEPS
+    from trainer.distill import DistillConfig, distill
+    from trainer.training import TrainConfig
+
+    out = RUNS / f"cartpole-demo-s{seed}" if not augment else \
+        RUNS / f"cartpole-demo-s{seed}-aug-{augment.replace(',', '-')}"
+    if (out / "encoder.json").exists() and (out / "train.json").exists():
+        return out
+    cfg = TrainConfig(algo="ppo", task="cartpole", encoder="miniconv-4", steps=DEMO_STEPS,
+                      seed=seed, out=str(out), n_envs=4, tensorboard=False)
+    extra = {"augment": augment} if augment else {}
+    dcfg = DistillConfig(rounds=DEMO_ROUNDS, filter="area", crop=True, eval_episodes=3,
+                         **extra)
+    t0 = time.perf_counter()
+    result = distill(cfg, dcfg)
+    print(f"distilled {out.name} in {time.perf_counter() - t0:.0f} s: student return "
+          f"{result.student_return:.1f} (its last round's evaluation)")
+    return out
+
+
+def compile_bundle(run: Path, out: Path) -> Path:
+    """The run's encoder as a GLSL bundle for llvmpipe, on the preprocess it trained on."""
+    from shaders.compiler import compile_encoder
+    from shaders.encoder_file import EncoderFile
+    from shaders.preprocess import Preprocess
+
+    saved = EncoderFile.load(run)
+    pre = Preprocess.from_dict(saved.metadata.get("preprocess"))
+    return compile_encoder(saved.spec, saved.weights, "llvmpipe", preprocess=pre).write(out)
+
+
+# --- the table ------------------------------------------------------------------------------
+
+
+def summarise(cells: list[Cell], policies: list[str]) -> list[dict[str, Any]]:
+    """One row per condition: each policy's mean return and its fraction of that policy's
+    nominal mean, with the share of episodes that reached PLAYS."""
+    nominal = {c.policy: c.mean for c in cells if c.condition == "nominal"}
+    rows: dict[str, dict[str, Any]] = {}
+    for c in cells:
+        row = rows.setdefault(c.condition, {"condition": c.condition})
+        row[c.policy] = {
+            "mean": c.mean, "median": float(statistics.median(c.returns)) if c.returns else None,
+            "min": min(c.returns, default=None), "fraction": c.mean / nominal[c.policy],
+            "plays": float(np.mean([r >= PLAYS for r in c.returns])) if c.returns else None,
+            "returns": c.returns, "decisions": c.decisions, "timeouts": c.timeouts,
+            "dropped_frames": c.dropped, "seconds": round(c.seconds, 1)}
+    return list(rows.values())
+
+
+def markdown(rows: list[dict[str, Any]], policies: list[str]) -> str:
+    headers = ["condition"]
+    for p in policies:
+        headers += [f"{p}: mean return", f"{p}: fraction of nominal", f"{p}: episodes >= 475"]
+    body = []
+    for row in rows:
+        line: list[object] = [row["condition"]]
+        for p in policies:
+            r = row[p]
+            mark = "" if r["fraction"] >= TARGET else " **<0.95**"
+            line += [f"{r['mean']:.1f}", f"{r['fraction']:.2f}{mark}", f"{r['plays']:.0%}"]
+        body.append(line)
+    return table(headers, body)
+
+
+def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) * max(1, len(policies)) + 1.5))
+    y = np.arange(len(rows))
+    height = 0.8 / len(policies)
+    for i, p in enumerate(policies):
+        ax.barh(y + i * height, [r[p]["fraction"] for r in rows], height, label=p)
+    ax.axvline(TARGET, color="grey", lw=0.8, ls="--")
+    ax.set_yticks(y + 0.4 - height / 2)
+    ax.set_yticklabels([r["condition"] for r in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.1)
+    ax.set_xlabel("return as a fraction of the nominal return (split loop, GL encoder)")
+    ax.set_title("CartPole student under capture conditions")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    import torch
+
+    from trainer.emulation.loop import policy_server, write_keys
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", action="append", default=[], metavar="LABEL=DIR",
+                   help="a saved CartPole run to evaluate (repeatable); default: distil the "
+                        "demo's student")
+    p.add_argument("--augmented", metavar="LIST", nargs="?", const="default",
+                   help="without --run: also distil the demo recipe with capture augmentation "
+                        "(DistillConfig.augment; default list if none given)")
+    p.add_argument("--episodes", type=int, default=5, help="host episodes per cell")
+    p.add_argument("--seed", type=int, default=0,
+                   help="cell seed (conditions' draws) and host seed offset")
+    p.add_argument("--cells", nargs="*", choices=list(CELLS), help="only these conditions "
+                   "(nominal is always played)")
+    p.add_argument("--name", default="robustness", help="result file name in bench/results")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="serve a --run that has only an SB3 model.zip (runs the bench distils "
+                        "itself are trusted)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+
+    runs: dict[str, Path] = {}
+    for item in args.run:
+        label, _, path = item.rpartition("=")
+        runs[label or Path(path).name] = Path(path)
+    trusted = set(runs) if args.trust_pickle else set()
+    if not runs:
+        runs["demo student"] = distilled_run(0)
+        if args.augmented:
+            runs["augmented student"] = distilled_run(0, args.augmented)
+        trusted = set(runs)
+    names = ["nominal", *[c for c in (args.cells or CELLS) if c != "nominal"]]
+    work = Path(tempfile.mkdtemp(prefix="bench-robustness-"))
+    keys_file, key = write_keys(work)
+    cells: list[Cell] = []
+    t_all = time.perf_counter()
+    for label, run in runs.items():
+        bundle = compile_bundle(run, work / f"bundle-{len(cells)}")
+        # a run with only SB3's model.zip (a pickle) is served only when trusted
+        pickle = label in trusted and not (run / "model.safetensors").exists()
+        with policy_server(run, "split", keys_file,
+                           extra=["--trust-pickle"] if pickle else None) as port:
+            for name in names:
+                t0 = time.perf_counter()
+                returns, stats, dropped = play_cell(port, key, bundle, CELLS[name],
+                                                    args.episodes, args.seed)
+                cell = Cell(label, name, returns, stats["decisions"], stats["timeouts"],
+                            dropped, time.perf_counter() - t0)
+                cells.append(cell)
+                print(f"{label:>18} | {name:<42} mean {cell.mean:6.1f}  returns "
+                      f"{[round(r) for r in returns]}  ({cell.seconds:.0f} s, "
+                      f"{cell.timeouts} timeouts)", flush=True)
+    policies = list(runs)
+    rows = summarise(cells, policies)
+    md = markdown(rows, policies)
+    print(md)
+    data = {"policies": {label: str(run) for label, run in runs.items()},
+            "episodes_per_cell": args.episodes, "seed": args.seed,
+            "host_seed": HOST_SEED + args.seed, "display": str(MODE), "window_at": WINDOW_AT,
+            "deadline_s": DEADLINE_S, "target_fraction": TARGET, "describe": DESCRIBE,
+            "seconds": round(time.perf_counter() - t_all, 1), "rows": rows, "markdown": md}
+    path = write_result(args.name, data)
+    plot(rows, policies, RESULTS / f"{args.name}.png")
+    print(f"wrote {path} and {args.name}.png ({machine()['cpu']})")
+
+
+if __name__ == "__main__":
+    main()
