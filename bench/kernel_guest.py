@@ -74,7 +74,7 @@ def figures(r: dict[str, dict]) -> dict[str, float | int | str | None]:
             f"{summary.get('latency_ms_p50', 0):.0f} / {summary.get('latency_ms_p95', 0):.0f}",
         "loop encode median (ms)": summary.get("encode_ms_median"),
         "loop key presses seen on evdev": loop.get("key_presses"),
-        "serve start in the guest (s)": loop.get("serve_start_s"),
+        "waiting for serve after the other checks (s)": loop.get("serve_wait_s"),
         "guest wall time (s)": r["guest"]["wall_s"],
     }
 

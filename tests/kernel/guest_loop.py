@@ -118,6 +118,23 @@ def prepare_loop(python: Path, loop: Path) -> None:
         path.write_text(text)
 
 
+_server: subprocess.Popen | None = None
+
+
+def prestart() -> subprocess.Popen:
+    """Start `pinfactory serve` on the host end before the other checks run: its torch import
+    takes a minute or more under TCG. It listens on every address (with the key store), so it
+    answers on 192.168.7.1 once the NCM link has that address; the device, in its own
+    namespace, reaches it only over the link."""
+    global _server
+    loop = Path(os.environ["PF_GUEST_OUT"], "loop")
+    _server = subprocess.Popen([PINFACTORY, "serve", str(loop / "run"), "--host", "0.0.0.0",
+                                "--port", "7600", "--keys", str(loop / "keys.json")],
+                               stdout=subprocess.PIPE, stderr=(loop / "serve.log").open("w"),
+                               text=True)
+    return _server
+
+
 def check(results: dict[str, Any]) -> None:
     """Set the gadget and link up, serve, run the device loop; record what arrived."""
     loop = Path(os.environ["PF_GUEST_OUT"], "loop")
@@ -136,12 +153,10 @@ def check(results: dict[str, Any]) -> None:
     sh("ip", "link", "set", host_if, "up")
 
     t0 = time.monotonic()
-    server = subprocess.Popen([PINFACTORY, "serve", str(loop / "run"), "--host", "192.168.7.1",
-                               "--port", "7600", "--keys", str(loop / "keys.json")],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    server = _server or prestart()
     ready = json.loads(server.stdout.readline() or "{}")
     results["serve_ready"] = ready.get("event") == "ready"
-    results["serve_start_s"] = time.monotonic() - t0
+    results["serve_wait_s"] = time.monotonic() - t0
     try:
         watcher = KeyWatcher()
         rc, summary, err = device_run(loop / "device.toml")

@@ -18,11 +18,18 @@ CHECKS = ("v4l2", "gadget", "loop")
 
 
 def main(out: str, names: list[str]) -> int:
+    modules = {}
+    for name in names or CHECKS:  # what takes long to start starts first (guest_loop: serve)
+        try:
+            modules[name] = importlib.import_module(f"tests.kernel.guest_{name}")
+            getattr(modules[name], "prestart", lambda: None)()
+        except BaseException:  # noqa: BLE001 - reported as the check's error below
+            modules.pop(name, None)
     for name in names or CHECKS:
         results: dict = {}
         start = time.monotonic()
         try:
-            module = importlib.import_module(f"tests.kernel.guest_{name}")
+            module = modules.get(name) or importlib.import_module(f"tests.kernel.guest_{name}")
             outcome = module.check(results)
             if asyncio.iscoroutine(outcome):
                 asyncio.run(outcome)
