@@ -65,6 +65,10 @@ WATCH = re.compile(r"pinfactory|pf-qemu|multi-user|Kernel panic|login:|modules-l
 # Loaded at boot in qemu as well as dummy_hcd: the capture drivers load against this kernel
 # (symbol versions, dependencies), though the virt machine has no device for them to bind.
 BOOT_MODULES = ("dummy_hcd", "tc358743", "bcm2835_unicam")
+#: systemd's status lines for the UDC's device unit (the udev rule's alias) and the gadget.
+CONSOLE_GADGET = re.compile(r"(Found device|Starting|Finished|Started|Failed|Stopp\w+) "
+                            r"(sys-subsystem-udc|pinfactory-gadget)")
+SPINNER = re.compile(r"Job \S+ running")  # systemd's progress line for a job still waiting
 MODULE_FAILURE = re.compile(r"Failed to (insert module|start .*modules-load)", re.IGNORECASE)
 
 
@@ -376,6 +380,7 @@ if [ -n "$host" ]; then
   sec host-addr; ip -4 -o addr show dev "$host"
 fi
 sec networkctl-usb0; networkctl status usb0 --no-pager -n 0
+sec jobs; systemctl list-jobs --no-pager
 sec journal-gadget; journalctl -b -o short-monotonic --no-pager -u {GADGET_UNIT}
 sec journal-networkd
 journalctl -b -o short-monotonic --no-pager -u systemd-networkd.service
@@ -424,6 +429,15 @@ def _ipv4(lines: list[str]) -> str | None:
     return m.group(1) if m else None
 
 
+def device_unit_name(sysfs: str | None) -> str | None:
+    """The device unit systemd names after a sysfs path (``systemd-escape --path``)."""
+    if not sysfs:
+        return None
+    parts = ("".join(c if c.isalnum() or c in ":_." else f"\\x{ord(c):02x}" for c in part)
+             for part in sysfs.strip("/").split("/"))  # fmt: skip
+    return "-".join(parts) + ".device"
+
+
 def probe_findings(sections: dict[str, list[str]]) -> dict:
     """What the probe shows: the gadget started after its UDC appeared, usb0 and the lease."""
     dev, gadget = _props(sections.get("udc-device-unit", [])), _props(
@@ -441,8 +455,10 @@ def probe_findings(sections: dict[str, list[str]]) -> dict:
         "gadget_started_s": round(gadget_start / 1e6, 2) if gadget_start else None,
         "gadget_started_after_udc": bool(udc_up and gadget_start and gadget_start >= udc_up),
         # SYSTEMD_WANTS on the UDC: its device unit (sysfs name, or the alias) wants the gadget.
-        "gadget_wanted_by_udc": bool({UDC_DEVICE_UNIT, dev.get("Id"), *dev.get("Names", "").split()}
+        "gadget_wanted_by_udc": bool({UDC_DEVICE_UNIT, device_unit_name(dev.get("SysFSPath"))}
                                      & set(gadget.get("WantedBy", "").split())),
+        "jobs_queued": [ln for ln in sections.get("jobs", []) if ".service" in ln
+                        or ".target" in ln],  # fmt: skip
         "device_unit": _props(sections.get("device-unit", [])),
         "networkd": _props(sections.get("networkd", [])),
         "usb0_address": _ipv4(sections.get("usb0-addr", [])),
@@ -530,8 +546,9 @@ def boot(image: Path, timeout: float, marker: str, probe: bool = True,
         "marker": marker,
         "boot_modules": list(BOOT_MODULES),
         "boot_modules_failed": [ln for ln in seen if MODULE_FAILURE.search(ln)],
-        "console_gadget": [ln for ln in seen if GADGET_UNIT.removesuffix(".service") in ln],
-        "console_usb0": [ln for ln in seen if "usb0" in ln or "networkd" in ln],
+        "console_gadget": [ln for ln in seen if CONSOLE_GADGET.search(ln)],
+        "console_usb0": [ln for ln in seen if ("usb0" in ln or "networkd" in ln)
+                         and not SPINNER.search(ln) and "audit:" not in ln],  # fmt: skip
         **after,
         "console": seen[-60:],
         "qemu": " ".join(cmd[:6]),
@@ -583,8 +600,9 @@ def summary_rows(result: dict) -> list[list[object]]:
     if "ready" in result:
         rows += [["boot to ready (s)", result["boot_to_ready_s"]],
                  ["marker", result["marker"]],
-                 ["console: gadget", " / ".join(ln.split("s ", 1)[-1][:70]
-                                                for ln in result["console_gadget"][-2:]) or "-"]]
+                 ["console: UDC and gadget", " / ".join(
+                     re.sub(r"\s+", " ", ln.strip())[:90] for ln in result["console_gadget"][:4])
+                  or "-"]]
         pr = result.get("probe")
         if "probe" in result and pr is None:
             rows.append(["probe", "no output on the copy's FAT partition"])
@@ -600,9 +618,10 @@ def summary_rows(result: dict) -> list[list[object]]:
                 ["host side by DHCP", f"{pr['host_iface']}: {pr['host_address_by_dhcp']}"],
                 ["networkd usb0 (journal)", " / ".join(
                     ln.split(": ", 1)[-1] for ln in pr["journal_usb0"][:4]) or "-"],
-                ["pinfactory-device.service", f"{pr['device_unit'].get('ActiveState')}/"
-                 f"{pr['device_unit'].get('Result')}, restarts "
-                 f"{pr['device_unit'].get('NRestarts')}"],
+                ["pinfactory-device.service (at the probe)",
+                 f"{pr['device_unit'].get('ActiveState')}/{pr['device_unit'].get('Result')}, "
+                 f"restarts {pr['device_unit'].get('NRestarts')}; jobs queued: "
+                 + (", ".join(" ".join(j.split()[1:3]) for j in pr["jobs_queued"]) or "none")],
             ]
     return rows
 

@@ -105,32 +105,53 @@ class Authenticator:
 
     A nonce is bound to the device id and version it was issued for, verifies at most
     once (it is removed whether or not the response matches) and expires after
-    ``challenge_ttl`` seconds. At most ``max_pending`` challenges are outstanding; the
-    oldest is dropped first.
+    ``challenge_ttl`` seconds. At most ``max_pending`` challenges are outstanding, and at
+    most ``max_pending_per_source`` for one source address: a source over its own cap loses
+    its own oldest challenge, and a full table drops the oldest challenge of the source
+    holding the most, so mass handshakes from one source never evict another's.
     """
 
     def __init__(
-        self, keys: Mapping[str, bytes], *, challenge_ttl: float = 30.0, max_pending: int = 4096
+        self,
+        keys: Mapping[str, bytes],
+        *,
+        challenge_ttl: float = 30.0,
+        max_pending: int = 4096,
+        max_pending_per_source: int = 16,
     ) -> None:
+        if max_pending < 1 or max_pending_per_source < 1:
+            raise ValueError(f"max_pending {max_pending} and max_pending_per_source "
+                             f"{max_pending_per_source} must be >= 1")
         self._keys = keys
         self._challenge_ttl = challenge_ttl
         self._max_pending = max_pending
-        self._pending: OrderedDict[bytes, tuple[str, int, float]] = OrderedDict()
+        self._max_per_source = max_pending_per_source
+        # nonce -> (device id, version, deadline, source), oldest first
+        self._pending: OrderedDict[bytes, tuple[str, int, float, str]] = OrderedDict()
+        self._by_source: dict[str, OrderedDict[bytes, None]] = {}
 
-    def challenge(self, device_id: str, version: int) -> bytes:
-        """A fresh nonce for ``device_id``; issued even for unknown ids, which then fail."""
+    def challenge(self, device_id: str, version: int, source: str = "") -> bytes:
+        """A fresh nonce for ``device_id`` asked from ``source`` (the peer's address);
+        issued even for unknown ids, which then fail."""
+        now = time.monotonic()
+        self._expire(now)
+        mine = self._by_source.setdefault(source, OrderedDict())
+        if len(mine) >= self._max_per_source:
+            self._drop(next(iter(mine)))
+        if len(self._pending) >= self._max_pending:
+            busiest = max(self._by_source, key=lambda s: len(self._by_source[s]))
+            self._drop(next(iter(self._by_source[busiest])))
         nonce = secrets.token_bytes(NONCE_SIZE)
-        self._pending[nonce] = (device_id, version, time.monotonic() + self._challenge_ttl)
-        while len(self._pending) > self._max_pending:
-            self._pending.popitem(last=False)
+        self._pending[nonce] = (device_id, version, now + self._challenge_ttl, source)
+        self._by_source.setdefault(source, OrderedDict())[nonce] = None
         return nonce
 
     def verify(self, nonce: bytes, device_id: str, version: int, response: bytes) -> bool:
         """Whether ``response`` answers ``nonce`` for this device; consumes the nonce."""
-        issued = self._pending.pop(nonce, None)
+        issued = self._drop(nonce)
         if issued is None:
             return False
-        issued_id, issued_version, deadline = issued
+        issued_id, issued_version, deadline, _source = issued
         key = self._keys.get(device_id)
         if key is None or (issued_id, issued_version) != (device_id, version):
             return False
@@ -139,9 +160,31 @@ class Authenticator:
 
     def discard(self, nonce: bytes) -> None:
         """Forget an unanswered nonce (its session ended before a valid response)."""
-        self._pending.pop(nonce, None)
+        self._drop(nonce)
 
     @property
     def pending(self) -> int:
         """Challenges issued and not yet answered."""
         return len(self._pending)
+
+    def pending_from(self, source: str) -> int:
+        """Challenges issued to ``source`` and not yet answered."""
+        return len(self._by_source.get(source, ()))
+
+    def _drop(self, nonce: bytes) -> tuple[str, int, float, str] | None:
+        issued = self._pending.pop(nonce, None)
+        if issued is not None:
+            source = issued[3]
+            mine = self._by_source[source]
+            del mine[nonce]
+            if not mine:
+                del self._by_source[source]
+        return issued
+
+    def _expire(self, now: float) -> None:
+        # Every challenge lives challenge_ttl, so the oldest are at the front.
+        while self._pending:
+            nonce, issued = next(iter(self._pending.items()))
+            if issued[2] >= now:
+                return
+            self._drop(nonce)

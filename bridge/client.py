@@ -190,15 +190,17 @@ async def authenticate(
     *,
     timeout: float,
     attempts: int = 1,
+    padding: int = 0,
 ) -> None:
     """Run the HELLO handshake; each attempt waits at most ``timeout`` seconds.
 
     Retrying (``attempts`` > 1) is for datagram transports, where a HELLO can be lost;
-    a new CLIENT_HELLO restarts the handshake on the server.
+    a new CLIENT_HELLO restarts the handshake on the server. ``padding`` zero bytes go in
+    the CLIENT_HELLO's token (UDP servers answer only a CLIENT_HELLO as long as their reply).
     """
     for attempt in range(1, attempts + 1):
         try:
-            await asyncio.wait_for(_handshake(connection, device_id, key), timeout)
+            await asyncio.wait_for(_handshake(connection, device_id, key, padding), timeout)
         except asyncio.TimeoutError:
             if attempt == attempts:
                 raise TimeoutError(
@@ -210,8 +212,10 @@ async def authenticate(
             return
 
 
-async def _handshake(connection: Connection, device_id: str, key: bytes | None) -> None:
-    await connection.send(Hello(HelloStage.CLIENT_HELLO, device_id))
+async def _handshake(
+    connection: Connection, device_id: str, key: bytes | None, padding: int = 0
+) -> None:
+    await connection.send(Hello(HelloStage.CLIENT_HELLO, device_id, bytes(padding)))
     reply = await _next_hello(connection)
     if reply.stage == HelloStage.CHALLENGE:
         if key is None:
@@ -247,10 +251,13 @@ async def open_authenticated(
     *,
     timeout: float,
     attempts: int = 1,
+    padding: int = 0,
 ) -> Connection:
     """Authenticate a freshly opened connection, closing it if that fails."""
     try:
-        await authenticate(connection, device_id, key, timeout=timeout, attempts=attempts)
+        await authenticate(
+            connection, device_id, key, timeout=timeout, attempts=attempts, padding=padding
+        )
     except BaseException:
         await connection.close()
         raise

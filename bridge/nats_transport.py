@@ -5,10 +5,12 @@ own NKey, so a device behind NAT reaches a server on another network. Every brid
 travels unchanged, header included, as the payload of one NATS message (docs/nexus.md):
 
 - a device publishes to ``pinfactory.<policy>.<device>`` with the reply subject
-  ``_INBOX.<device>.<nuid>`` (one inbox per connection, which it subscribes to);
+  ``_INBOX.<device>.<policy>.<nuid>`` (one inbox per connection, which it subscribes to);
 - the policy servers of ``<policy>`` subscribe to ``pinfactory.<policy>.*`` in the queue
   group ``pinfactory-<policy>``, so each message goes to exactly one of them, and publish
   their answers (ACTION, HELLO ACCEPT, ERROR, HEARTBEAT echoes) to the message's reply subject.
+  The hub lets a server of ``<policy>`` publish only to ``_INBOX.*.<policy>.>``: inboxes of
+  devices talking to its own policy.
 
 The hub authenticates the device (NKey nonce signing) and its permissions let the device
 publish only on its own subjects, so the subject names the sender: the HELLO handshake is
@@ -44,7 +46,8 @@ log = logging.getLogger(__name__)
 SUBJECT_ROOT = "pinfactory"
 """First token of every request subject."""
 INBOX_ROOT = "_INBOX"
-"""First token of every reply subject; the second is the device's name."""
+"""First token of every reply subject; the second is the device's name, the third the
+policy's."""
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 """Device and policy names: one NATS subject token (no dots, wildcards or spaces)."""
 DEFAULT_NATS_OPTIONS = ServerOptions(idle_timeout=60.0)
@@ -79,9 +82,14 @@ def queue_group(policy: str) -> str:
     return f"{SUBJECT_ROOT}-{check_name(policy, 'policy')}"
 
 
-def inbox_prefix(device: str) -> str:
-    """Reply subjects of ``device`` are ``<this>.<nuid>``."""
-    return f"{INBOX_ROOT}.{check_name(device, 'device')}"
+def inbox_prefix(device: str, policy: str) -> str:
+    """Reply subjects of ``device`` talking to ``policy`` are ``<this>.<nuid>``."""
+    return f"{INBOX_ROOT}.{check_name(device, 'device')}.{check_name(policy, 'policy')}"
+
+
+def policy_inboxes(policy: str) -> str:
+    """The reply subjects the servers of ``policy`` may publish to (a hub permission)."""
+    return f"{INBOX_ROOT}.*.{check_name(policy, 'policy')}.>"
 
 
 def split_servers(servers: str | Sequence[str]) -> list[str]:
@@ -270,7 +278,7 @@ async def connect_nats(endpoint: NexusEndpoint, *, device_id: str,
     refuses the HELLO and TimeoutError when nobody answers within ``timeout``.
     """
     subject = request_subject(endpoint.policy, device_id)
-    prefix = inbox_prefix(device_id)
+    prefix = inbox_prefix(device_id, endpoint.policy)
     holder: list[NatsConnection] = []
 
     async def closed() -> None:  # nats-py gave up reconnecting: the device reconnects itself
@@ -420,8 +428,10 @@ class NatsServer:
         t_recv_ns = time.monotonic_ns()
         device = msg.subject.rsplit(".", 1)[-1]
         reply = msg.reply or ""
-        if not reply.startswith(f"{INBOX_ROOT}.{device}."):
-            self.dropped += 1  # nowhere (or somebody else's inbox) to answer: ignore it
+        if not reply.startswith(f"{INBOX_ROOT}.{device}.{self.endpoint.policy}."):
+            # nowhere to answer, somebody else's inbox, or another policy's (which the hub
+            # would refuse this server anyway): ignore it
+            self.dropped += 1
             log.debug("dropping a message on %s with reply %r", msg.subject, reply)
             return
         session = self._sessions.get(reply)

@@ -15,6 +15,7 @@ from ._net import peer_name, set_nodelay
 from .auth import Authenticator
 from .errors import ErrorCode, ProtocolError
 from .framing import StreamDecoder
+from .limits import HandshakeLimiter, source_address
 from .session import DEFAULT_OPTIONS, ActionHandler, ServerOptions, ServerSession
 
 LINGER_SECONDS = 1.0
@@ -29,7 +30,16 @@ class Server:
     ) -> None:
         self.options = options
         self._handler = handler
-        self._authenticator = Authenticator(keys) if keys is not None else None
+        self._authenticator = (
+            Authenticator(keys, max_pending_per_source=options.max_unauthenticated_per_address)
+            if keys is not None
+            else None
+        )
+        self.limiter = HandshakeLimiter(
+            options.unauthenticated_limit, options.max_unauthenticated_per_address,
+            where="bridge server",
+        )
+        """Counts the sessions that have not authenticated yet (see ``bridge.limits``)."""
         self._sessions: set[ServerSession] = set()
         self._listener: asyncio.AbstractServer | None = None
         self._unix_path: Path | None = None
@@ -75,8 +85,16 @@ class Server:
     def _new_protocol(self) -> _StreamServerProtocol:
         return _StreamServerProtocol(self)
 
-    def _open_session(self, protocol: _StreamServerProtocol, peer: str) -> ServerSession:
+    def _open_session(self, protocol: _StreamServerProtocol, peer: str) -> ServerSession | None:
+        """A session for a new connection, or None when the limits refuse it."""
         transport = protocol.transport
+        source = source_address(
+            transport.get_extra_info("peername"), transport.get_extra_info("socket")
+        )
+        ticket = self.limiter.admit(source, protocol.evict)
+        if ticket is None:
+            return None
+        limiter = self.limiter
         session = ServerSession(
             peer=peer,
             handler=self._handler,
@@ -85,6 +103,8 @@ class Server:
             write=transport.write,
             close_transport=protocol.close_gracefully,
             set_paused=protocol.set_handler_backlog,
+            source=source,
+            on_handshake_over=lambda: limiter.release(ticket),
         )
         self._sessions.add(session)
         return session
@@ -113,16 +133,30 @@ class _StreamServerProtocol(asyncio.Protocol):
         self._last_byte_ns = 0
         self.transport: asyncio.Transport
         self._session: ServerSession
+        self._refused = False
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
         set_nodelay(transport)
         peer = peer_name(transport.get_extra_info("peername"))
-        self._session = self._server._open_session(self, peer)
+        session = self._server._open_session(self, peer)
+        if session is None:
+            # Refused by the unauthenticated-session limits: give the descriptor back now,
+            # without a reply or a linger.
+            self._refused = True
+            transport.abort()
+            return
+        self._session = session
+
+    def evict(self) -> None:
+        """Drop this still-unauthenticated connection at once (the global limit needs room)."""
+        self._refused = True
+        self._session.connection_lost()
+        self.transport.abort()
 
     def data_received(self, data: bytes) -> None:
-        if self._lingering:
+        if self._lingering or self._refused:
             return
         t_recv_ns = time.monotonic_ns()
         session = self._session
@@ -166,7 +200,7 @@ class _StreamServerProtocol(asyncio.Protocol):
 
     def eof_received(self) -> bool:
         pending = self._decoder.pending
-        if pending and not self._lingering:
+        if pending and not self._lingering and not self._refused:
             self._session.fail(
                 ErrorCode.MALFORMED, f"stream ended inside a packet after {pending} bytes of it"
             )
@@ -176,6 +210,8 @@ class _StreamServerProtocol(asyncio.Protocol):
         for timer in (self._linger_timer, self._stall_timer):
             if timer is not None:
                 timer.cancel()
+        if not hasattr(self, "_session"):
+            return  # refused before it had a session
         self._session.connection_lost()
         self._server._forget(self._session)
 
@@ -194,7 +230,7 @@ class _StreamServerProtocol(asyncio.Protocol):
             self._pause_reasons.add(reason)
         else:
             self._pause_reasons.discard(reason)
-        if self._lingering or self.transport.is_closing():
+        if self._lingering or self._refused or self.transport.is_closing():
             return
         if self._pause_reasons and not was_paused:
             self.transport.pause_reading()
@@ -252,7 +288,9 @@ async def serve_tcp(
         handler,
         keys,
         options,
-        lambda factory: loop.create_server(factory, host, port, ssl=ssl_context),
+        lambda factory: loop.create_server(
+            factory, host, port, ssl=ssl_context, **_tls_timeout(ssl_context, options)
+        ),
     )
 
 
@@ -276,10 +314,17 @@ async def serve_unix(
         handler,
         keys,
         options,
-        lambda factory: loop.create_unix_server(factory, str(path), ssl=ssl_context),
+        lambda factory: loop.create_unix_server(
+            factory, str(path), ssl=ssl_context, **_tls_timeout(ssl_context, options)
+        ),
     )
     server._unix_path = path
     return server
+
+
+def _tls_timeout(ssl_context: ssl.SSLContext | None, options: ServerOptions) -> dict[str, Any]:
+    """A TLS handshake (before any session exists) gets no longer than the HELLO handshake."""
+    return {"ssl_handshake_timeout": options.handshake_timeout} if ssl_context else {}
 
 
 def _is_socket(path: Path) -> bool:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from .auth import Authenticator
 from .codecs import ActionValue
 from .errors import ErrorCode, ProtocolError
+from .limits import DEFAULT_MAX_UNAUTHENTICATED_PER_ADDRESS, default_max_unauthenticated
 from .packets import (
     HELLO_MAX_PAYLOAD,
     MAX_PAYLOAD,
@@ -69,6 +70,13 @@ class ServerOptions:
     """Seconds without any packet from an authenticated peer before it is dropped."""
     max_inflight: int = 64
     """Async handler calls outstanding per peer before the server stops reading from it."""
+    max_unauthenticated: int | None = None
+    """Sessions connected but not yet authenticated, all sources together (None: 256, at
+    most a quarter of RLIMIT_NOFILE); beyond it the oldest unauthenticated session of the
+    busiest source is dropped. Authenticated sessions do not count."""
+    max_unauthenticated_per_address: int = DEFAULT_MAX_UNAUTHENTICATED_PER_ADDRESS
+    """Unauthenticated sessions one source address (IPv6: one /64; Unix: one uid) may hold;
+    a further connection from it is refused, and its pending challenges are bounded alike."""
     control_handler: ControlHandler | None = None
     """Receives CONTROL packets; without one they are ignored."""
     on_session_closed: Callable[[ServerSession], None] | None = None
@@ -88,11 +96,23 @@ class ServerOptions:
                 raise ValueError(f"{name} {value} is not a positive number of seconds")
         if self.max_inflight < 1:
             raise ValueError(f"max_inflight {self.max_inflight} is less than 1")
+        if self.max_unauthenticated is not None and self.max_unauthenticated < 1:
+            raise ValueError(f"max_unauthenticated {self.max_unauthenticated} is less than 1")
+        if self.max_unauthenticated_per_address < 1:
+            raise ValueError(f"max_unauthenticated_per_address "
+                             f"{self.max_unauthenticated_per_address} is less than 1")
 
     @property
     def handshake_payload_limit(self) -> int:
         """The payload limit in force until a session is authenticated."""
         return min(self.max_payload, self.max_handshake_payload)
+
+    @property
+    def unauthenticated_limit(self) -> int:
+        """``max_unauthenticated``, or its default read from RLIMIT_NOFILE now."""
+        if self.max_unauthenticated is not None:
+            return self.max_unauthenticated
+        return default_max_unauthenticated()
 
 
 DEFAULT_OPTIONS = ServerOptions()
@@ -122,8 +142,14 @@ class ServerSession:
         write: Callable[[bytes | bytearray], None],
         close_transport: Callable[[], None],
         set_paused: Callable[[bool], None] | None = None,
+        source: str | None = None,
+        on_handshake_over: Callable[[], None] | None = None,
     ) -> None:
+        """``source`` is the address per-source limits count the peer by (default ``peer``);
+        ``on_handshake_over`` is called once, when the session authenticates or ends."""
         self.peer = peer
+        self.source = peer if source is None else source
+        self._on_handshake_over = on_handshake_over
         self.device_id: str | None = None
         self._handler = handler
         self._authenticator = authenticator
@@ -219,7 +245,8 @@ class ServerSession:
         if self._authenticator is None:
             self._accept()
             return
-        self._nonce = self._authenticator.challenge(packet.device_id, packet.version)
+        self._nonce = self._authenticator.challenge(packet.device_id, packet.version,
+                                                    source=self.source)
         self._state = _State.AWAIT_RESPONSE
         self.send(Hello(HelloStage.CHALLENGE, packet.device_id, self._nonce))
 
@@ -249,6 +276,7 @@ class ServerSession:
     def _accept(self) -> None:
         self._state = _State.READY
         self._cancel_timer()
+        self._handshake_over()
         if self._options.idle_timeout is not None:
             self._timer = self._loop.call_later(self._options.idle_timeout, self._idle_check)
         self.send(Hello(HelloStage.ACCEPT, self.device_id or ""))
@@ -343,6 +371,11 @@ class ServerSession:
         else:
             self._timer = self._loop.call_later(timeout - idle, self._idle_check)
 
+    def _handshake_over(self) -> None:
+        callback, self._on_handshake_over = self._on_handshake_over, None
+        if callback is not None:
+            callback()
+
     def _cancel_timer(self) -> None:
         if self._timer is not None:
             self._timer.cancel()
@@ -355,6 +388,7 @@ class ServerSession:
             self._authenticator.discard(self._nonce)
         self._state = _State.CLOSED
         self._cancel_timer()
+        self._handshake_over()
         current = asyncio.current_task(self._loop)
         for task in self._tasks:
             if task is not current:

@@ -5,6 +5,13 @@ The handshake runs over the same socket. The server keys sessions by the peer's 
 the client retransmits CLIENT_HELLO when a reply is lost. A peer that misbehaves gets an
 ERROR datagram and its session is dropped; other addresses are unaffected. DATA arriving
 while a peer already has ``max_inflight`` handler calls outstanding is dropped.
+
+A UDP source address can be forged, so the server never sends an address that has not
+authenticated more bytes than the datagram it is answering (no amplification): a keyed
+server answers only a CLIENT_HELLO padded to the size of its CHALLENGE
+(``HELLO_PADDING`` bytes of token, which ``connect_udp`` sends), an ERROR's message is cut
+to fit, and nothing is sent unprompted (no handshake-timeout ERROR, no BYE) before ACCEPT.
+Unauthenticated sessions are capped per source address and in all (``bridge.limits``).
 """
 
 from __future__ import annotations
@@ -17,11 +24,12 @@ from dataclasses import replace
 from typing import Any, cast
 
 from ._net import peer_name
-from .auth import Authenticator
+from .auth import NONCE_SIZE, Authenticator
 from .client import Connection, open_authenticated
-from .errors import ProtocolError
+from .errors import ErrorCode, ProtocolError
 from .framing import decode_datagram
-from .packets import HEADER_SIZE, Data, Hello, HelloStage
+from .limits import HandshakeLimiter, source_address
+from .packets import HEADER_SIZE, Data, Error, Hello, HelloStage, PacketType, encode
 from .session import ActionHandler, ServerOptions, ServerSession
 
 logger = logging.getLogger(__name__)
@@ -32,7 +40,29 @@ MAX_DATAGRAM_PAYLOAD = 65507 - HEADER_SIZE
 DEFAULT_UDP_OPTIONS = ServerOptions(max_payload=MAX_DATAGRAM_PAYLOAD, idle_timeout=60.0)
 """UDP has no connection to lose, so idle sessions expire after a minute by default."""
 
+HELLO_PADDING = NONCE_SIZE
+"""Token bytes (zeros) a CLIENT_HELLO carries over UDP: it is then exactly as long as the
+CHALLENGE that answers it."""
+ERROR_HEAD_SIZE = HEADER_SIZE + 2
+"""The smallest ERROR datagram (no message): a shorter datagram gets no answer at all."""
+
 Address = Any
+
+
+def challenge_size(device_id: str) -> int:
+    """Bytes of the CHALLENGE datagram answering a CLIENT_HELLO for ``device_id``."""
+    return HEADER_SIZE + 4 + len(device_id.encode()) + 1 + NONCE_SIZE
+
+
+def fit_reply(data: bytes | bytearray, budget: int) -> bytes | bytearray | None:
+    """``data`` if it fits ``budget`` bytes; an ERROR with its message cut to fit; else None."""
+    if len(data) <= budget:
+        return data
+    if budget < ERROR_HEAD_SIZE or data[0] != PacketType.ERROR:
+        return None
+    code = int.from_bytes(data[HEADER_SIZE:ERROR_HEAD_SIZE], "big")
+    message = bytes(data[ERROR_HEAD_SIZE:budget]).decode("utf-8", "ignore")
+    return encode(Error(code, message))
 
 
 class UdpServer:
@@ -45,8 +75,19 @@ class UdpServer:
             options = replace(options, max_payload=MAX_DATAGRAM_PAYLOAD)
         self.options = options
         self._handler = handler
-        self._authenticator = Authenticator(keys) if keys is not None else None
+        self._authenticator = (
+            Authenticator(keys, max_pending_per_source=options.max_unauthenticated_per_address)
+            if keys is not None
+            else None
+        )
+        self.limiter = HandshakeLimiter(
+            options.unauthenticated_limit, options.max_unauthenticated_per_address,
+            where="UDP bridge server",
+        )
+        """Counts the sessions that have not authenticated yet (see ``bridge.limits``)."""
         self._sessions: dict[Address, ServerSession] = {}
+        # (address, bytes left) while a datagram from an unauthenticated address is handled
+        self._budget: tuple[Address, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
 
@@ -87,6 +128,18 @@ class UdpServer:
     def _datagram_received(self, datagram: bytes, addr: Address) -> None:
         t_recv_ns = time.monotonic_ns()
         session = self._sessions.get(addr)
+        if session is not None and session.authenticated:
+            self._handle(session, datagram, addr, t_recv_ns)
+            return
+        self._budget = (addr, len(datagram))
+        try:
+            self._handle(session, datagram, addr, t_recv_ns)
+        finally:
+            self._budget = None
+
+    def _handle(
+        self, session: ServerSession | None, datagram: bytes, addr: Address, t_recv_ns: int
+    ) -> None:
         options = self.options
         try:
             if session is not None and session.authenticated:
@@ -97,30 +150,73 @@ class UdpServer:
             else:
                 packet = decode_datagram(datagram, options.max_payload)
         except ProtocolError as exc:
-            (session or self._open(addr)).fail(exc.code, str(exc))
+            if session is not None:
+                session.fail(exc.code, str(exc))
+            else:
+                self._answer(addr, Error(exc.code, str(exc)))
             return
         restart = type(packet) is Hello and packet.stage == HelloStage.CLIENT_HELLO
-        if session is None or restart:
+        if restart and self._authenticator is not None:
+            needed = challenge_size(packet.device_id)
+            if len(datagram) < needed:
+                self._answer(addr, Error(ErrorCode.MALFORMED,
+                                         f"padding: a CLIENT_HELLO over UDP must be at least "
+                                         f"{needed} bytes (a {HELLO_PADDING}-byte token), "
+                                         f"got {len(datagram)}"))
+                return
+        if restart:
             if session is not None:
                 session.connection_lost()
+                self._forget(addr, session)
             session = self._open(addr)
+            if session is None:
+                return  # refused by the limits: no answer at all
+        elif session is None:
+            self._answer(addr, Error(ErrorCode.UNEXPECTED_PACKET,
+                                     f"{type(packet).__name__.upper()} before authentication: "
+                                     f"only HELLO is allowed until ACCEPT"))
+            return
         elif type(packet) is Data and session.inflight >= self.options.max_inflight:
             return
         session.handle(packet, t_recv_ns)
 
-    def _open(self, addr: Address) -> ServerSession:
+    def _send(self, addr: Address, data: bytes | bytearray, authenticated: bool) -> None:
+        """Send one datagram; to an unauthenticated address only within the reply budget."""
         transport = self._transport
-        assert transport is not None
+        if transport is None:
+            return
+        if not authenticated:
+            budget = self._budget[1] if self._budget and self._budget[0] == addr else 0
+            fitted = fit_reply(data, budget)
+            if fitted is None:
+                logger.debug("not sending %d bytes to unauthenticated %s (budget %d)",
+                             len(data), peer_name(addr), budget)
+                return
+            self._budget = (addr, budget - len(fitted))
+            data = fitted
+        transport.sendto(data, addr)
+
+    def _answer(self, addr: Address, packet: Error) -> None:
+        self._send(addr, encode(packet), authenticated=False)
+
+    def _open(self, addr: Address) -> ServerSession | None:
+        source = source_address(addr)
+
+        def evict() -> None:
+            session.connection_lost()
+            self._forget(addr, session)
+
+        ticket = self.limiter.admit(source, evict)
+        if ticket is None:
+            return None
 
         def write(data: bytes | bytearray) -> None:
-            transport.sendto(data, addr)
+            self._send(addr, data, session.authenticated)
 
         def forget() -> None:
-            if self._sessions.get(addr) is session:
-                del self._sessions[addr]
-                if self.options.on_session_closed is not None:
-                    self.options.on_session_closed(session)
+            self._forget(addr, session)
 
+        limiter = self.limiter
         session = ServerSession(
             peer=peer_name(addr),
             handler=self._handler,
@@ -128,9 +224,17 @@ class UdpServer:
             options=self.options,
             write=write,
             close_transport=forget,
+            source=source,
+            on_handshake_over=lambda: limiter.release(ticket),
         )
         self._sessions[addr] = session
         return session
+
+    def _forget(self, addr: Address, session: ServerSession) -> None:
+        if self._sessions.get(addr) is session:
+            del self._sessions[addr]
+            if self.options.on_session_closed is not None:
+                self.options.on_session_closed(session)
 
     def _connection_lost(self) -> None:
         for session in list(self._sessions.values()):
@@ -221,5 +325,6 @@ async def connect_udp(
         remote_addr=(host, port),
     )
     return await open_authenticated(
-        protocol.connection, device_id, key, timeout=timeout, attempts=attempts
+        protocol.connection, device_id, key, timeout=timeout, attempts=attempts,
+        padding=HELLO_PADDING,
     )

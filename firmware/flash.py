@@ -1,9 +1,13 @@
 """``pinfactory firmware flash IMAGE --device DEV``: write an image to an SD card and verify it.
 
 Before anything is written the target is checked (see :func:`check_target`): a block device
-that is mounted (itself or any of its partitions), holds ``/`` or ``/boot``, or is not
-removable is refused unless ``force``; anything that is not a block device is refused unless
-``allow_file`` names it as a regular-file target. The image must have an
+that is mounted (itself or any of its partitions, ``/proc/mounts``), used as swap
+(``/proc/swaps``), held by another block device (``/sys/block/DISK/holders`` and each
+partition's ``holders``: dm-crypt, LVM, md RAID, any device-mapper target), holds ``/`` or
+``/boot``, or is not removable is refused unless ``force``; anything that is not a block
+device is refused unless ``allow_file`` names it as a regular-file target. A block device is
+then opened with ``O_EXCL``, so the kernel itself refuses it (``EBUSY``) while anything has it
+mounted or claimed, whatever ``force`` says. The image must have an
 ``IMAGE.manifest.json`` beside it (as ``firmware build`` writes) whose sha256 it matches; without
 ``require_manifest`` (``--no-manifest``) an image with none is flashed unchecked. A compressed
 file or an archive (the overlay tarball) is refused either way: it is not a disk image. The
@@ -13,6 +17,7 @@ bytes are read back and hashed.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -56,6 +61,51 @@ def disk_of_devnum(major: int, minor: int, sys_root: str | Path = "/sys") -> str
     return node.parent.name if (node / "partition").exists() else node.name
 
 
+def swaps(proc_swaps: str | Path = "/proc/swaps") -> list[str]:
+    """The swap areas in use (device or file paths) from a swaps table; none if unreadable."""
+    try:
+        lines = Path(proc_swaps).read_text().splitlines()[1:]  # a header line first
+    except OSError:
+        return []
+    return [_unescape(line.split()[0]) for line in lines if line.split()]
+
+
+def holders(name: str, sys_root: str | Path = "/sys") -> list[str]:
+    """What holds the block device ``name`` (a disk or one of its partitions): each entry of
+    its sysfs ``holders`` directory, described (``dm-0 (dm-crypt cryptdata)``, ``md0 (md
+    RAID)``)."""
+    block = Path(sys_root) / "block"
+    disk_dir = block / name
+    if not disk_dir.is_dir():  # a partition lives under its disk: /sys/block/sdb/sdb1
+        found = [p for p in block.glob(f"*/{name}") if (p / "partition").exists()]
+        disk_dir = found[0] if found else disk_dir
+    d = disk_dir / "holders"
+    if not d.is_dir():
+        return []
+    return [_describe_holder(h.name, sys_root) for h in sorted(d.iterdir())]
+
+
+def _describe_holder(holder: str, sys_root: str | Path) -> str:
+    """``dm-0 (dm-crypt cryptdata)``: a holder with what it is, from its sysfs entries."""
+    base = Path(sys_root) / "block" / holder
+
+    def read(rel: str) -> str:
+        try:
+            return (base / rel).read_text().strip()
+        except OSError:
+            return ""
+
+    if holder.startswith("md"):
+        level = read("md/level")
+        return f"{holder} (md RAID{' ' + level if level else ''})"
+    if holder.startswith("dm-") or (base / "dm").is_dir():
+        uuid, dm_name = read("dm/uuid"), read("dm/name")
+        kind = ("dm-crypt" if uuid.startswith("CRYPT-") else "LVM" if uuid.startswith("LVM-")
+                else "device-mapper")
+        return f"{holder} ({kind}{' ' + dm_name if dm_name else ''})"
+    return holder
+
+
 def partitions(disk: str, sys_root: str | Path = "/sys") -> list[str]:
     """Partition names of ``disk`` (``sdb1``, ``mmcblk0p2``...)."""
     d = Path(sys_root) / "block" / disk
@@ -82,6 +132,7 @@ def target_problems(
     sys_root: str | Path = "/sys",
     proc_mounts: str | Path = "/proc/mounts",
     system_paths: Iterable[str | Path] = SYSTEM_MOUNTS,
+    proc_swaps: str | Path = "/proc/swaps",
 ) -> list[str]:
     """Why writing to ``disk`` is unsafe; empty when it is a removable, unused disk."""
     problems = []
@@ -90,6 +141,12 @@ def target_problems(
         if src.startswith("/dev/") and os.path.basename(os.path.realpath(src)) in names:
             kind = "system disk: " if where in SYSTEM_MOUNTS else ""
             problems.append(f"{kind}{os.path.basename(src)} is mounted on {where}")
+    for area in swaps(proc_swaps):
+        if area.startswith("/dev/") and os.path.basename(os.path.realpath(area)) in names:
+            problems.append(f"{os.path.basename(area)} is in use as swap (swapoff it first)")
+    for name in sorted(names):
+        for holder in holders(name, sys_root):
+            problems.append(f"{name} is held by {holder} (close or stop it first)")
     if disk in system_disks(system_paths, sys_root):
         problems.append(f"{disk} holds the running system ({', '.join(map(str, system_paths))})")
     removable = Path(sys_root) / "block" / disk / "removable"
@@ -110,6 +167,7 @@ def check_target(
     sys_root: str | Path = "/sys",
     proc_mounts: str | Path = "/proc/mounts",
     system_paths: Iterable[str | Path] = SYSTEM_MOUNTS,
+    proc_swaps: str | Path = "/proc/swaps",
 ) -> None:
     """Raise ValueError if ``target`` must not be written (see the module docstring)."""
     target = Path(target)
@@ -122,7 +180,7 @@ def check_target(
     if stat.S_ISBLK(st.st_mode):
         problems = target_problems(
             disk_of(target, sys_root), sys_root=sys_root, proc_mounts=proc_mounts,
-            system_paths=system_paths,
+            system_paths=system_paths, proc_swaps=proc_swaps,
         )  # fmt: skip
         if problems and not force:
             raise ValueError(f"refusing {target}: {'; '.join(problems)} (--force to override)")
@@ -206,13 +264,34 @@ def _progress(total: int) -> Callable[[int], None]:
     return update
 
 
+def open_target(target: str | Path) -> int:
+    """``target`` open for writing: a regular file created or truncated; a block device with
+    ``O_EXCL`` (RuntimeError in one line when the kernel reports it busy)."""
+    try:
+        block = stat.S_ISBLK(os.stat(target).st_mode)
+    except FileNotFoundError:
+        block = False
+    if not block:
+        is_file = not Path(target).exists() or Path(target).is_file()
+        return os.open(target, os.O_WRONLY | (os.O_CREAT | os.O_TRUNC if is_file else 0), 0o644)
+    try:
+        return os.open(target, os.O_WRONLY | os.O_EXCL)
+    except OSError as exc:
+        if exc.errno == errno.EBUSY:
+            raise RuntimeError(f"refusing {target}: the kernel reports it busy (EBUSY on an "
+                               "exclusive open: mounted, swap, or held by dm-crypt, LVM or md; "
+                               "--force cannot override this)") from None
+        raise
+
+
 def write_image(
     image: str | Path, target: str | Path, chunk_size: int, progress: Callable[[int], None]
 ) -> None:
-    """Copy ``image`` to the start of ``target`` in chunks, fsync and drop the cached pages."""
-    is_file = not Path(target).exists() or Path(target).is_file()
-    flags = os.O_WRONLY | (os.O_CREAT | os.O_TRUNC if is_file else 0)
-    fd = os.open(target, flags, 0o644)
+    """Copy ``image`` to the start of ``target`` in chunks, fsync and drop the cached pages.
+
+    A block device is opened with ``O_EXCL``: the kernel refuses it with ``EBUSY`` while it
+    (or a partition of it) is mounted, used as swap or claimed by dm-crypt, LVM or md."""
+    fd = open_target(target)
     try:
         with open(image, "rb") as src:
             while block := src.read(chunk_size):
@@ -251,6 +330,7 @@ def flash(
     system_paths: Iterable[str | Path] = SYSTEM_MOUNTS,
     progress: Callable[[int], None] | None = None,
     require_manifest: bool = True,
+    proc_swaps: str | Path = "/proc/swaps",
 ) -> str:
     """Check, write and verify; returns the verified sha256."""
     if chunk_size <= 0:
@@ -258,7 +338,7 @@ def flash(
     digest = check_image(image, require_manifest=require_manifest)
     check_target(
         device, image, force=force, allow_file=allow_file, sys_root=sys_root,
-        proc_mounts=proc_mounts, system_paths=system_paths,
+        proc_mounts=proc_mounts, system_paths=system_paths, proc_swaps=proc_swaps,
     )  # fmt: skip
     size = os.path.getsize(image)
     write_image(image, device, chunk_size, progress or _progress(size))

@@ -86,6 +86,8 @@ class OverlayEntry:
 
 
 USB0_NETWORK = "etc/systemd/network/20-usb0.network"
+#: The device runtime's user and groups (sysusers.d(5)); build_image applies it in the rootfs.
+SYSUSERS_CONF = "usr/lib/sysusers.d/pinfactory.conf"
 #: The units pinfactory installs; pinfactory-gadget.service is started by udev when the USB
 #: device controller appears (udev/90-pinfactory.rules), so no target wants it.
 UNITS = ("pinfactory-gadget.service", "pinfactory-firstboot.service",
@@ -140,6 +142,7 @@ def overlay_entries(bundle: str | Path | None = None,
             "etc/udev/rules.d/90-pinfactory.rules", (DATA / "udev/90-pinfactory.rules").read_bytes()
         ),
         OverlayEntry(USB0_NETWORK, (DATA / "network/20-usb0.network").read_bytes()),
+        OverlayEntry(SYSUSERS_CONF, (DATA / "sysusers.d/pinfactory.conf").read_bytes()),
         OverlayEntry(*NM_UNMANAGED),
         *(OverlayEntry(path, link=target) for path, target in NETWORKD_LINKS.items()),
     ]
@@ -186,7 +189,8 @@ def device_file_entries(bundle: str | Path | None,
 def write_overlay_tarball(out: str | Path, entries: Sequence[OverlayEntry] | None = None) -> Path:
     """A reproducible ``.tar.gz`` of the overlay, to extract at / of Raspberry Pi OS.
 
-    After extracting, append ``/boot/firmware/pinfactory-config.txt`` to ``config.txt``.
+    After extracting, append ``/boot/firmware/pinfactory-config.txt`` to ``config.txt`` and run
+    ``systemd-sysusers`` (the runtime's user, ``pinfactory``).
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -851,6 +855,7 @@ def build_image(
     t = time.monotonic()
     layout_seed = f"{suite}:{sha256_file(wheel)}"
     apply_overlay(rootfs, entries)
+    _chroot(rootfs, "systemd-sysusers", f"/{SYSUSERS_CONF}")  # the runtime's user, not root
     py = python_version(rootfs)
     install_wheel(wheel, rootfs, py)
     install_wheel(linuxpy, rootfs, py, scripts={})

@@ -1,11 +1,16 @@
 """A trained encoder on disk: `encoder.json` (spec, file names, content hashes) beside
 safetensors weights. This is what `pinfactory train` writes and `pinfactory export` and the
 policy server read; it never holds a pickle.
+
+A run directory is data, confined to itself (docs/security.md, "Files"): each file entry of
+``encoder.json`` must be a plain name whose real path stays inside the directory, and a
+malformed ``encoder.json`` is one ValueError line naming the field.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +22,7 @@ from shaders.tensorfile import file_sha256, load_tensors, save_tensors
 from shaders.weights import check_weights
 
 ENCODER_MANIFEST = "encoder.json"
+MAX_ENCODER_MANIFEST_BYTES = 1 << 20
 ENCODER_WEIGHTS = "encoder.safetensors"
 HEAD_WEIGHTS = "head.safetensors"
 
@@ -54,19 +60,58 @@ class EncoderFile:
         d = path.parent
         if not path.exists():
             raise FileNotFoundError(f"{path}: no encoder manifest (run `pinfactory train` first)")
-        manifest = json.loads(path.read_text())
-        spec = EncoderSpec.from_dict(manifest["spec"])
+        root = os.path.realpath(d)
+        if os.path.commonpath([os.path.realpath(path), root]) != root:
+            raise ValueError(f"{path}: resolves to {os.path.realpath(path)}, outside the run "
+                             f"directory {root}")
+        if not path.is_file():
+            raise ValueError(f"{path}: not a regular file")
+        if path.stat().st_size > MAX_ENCODER_MANIFEST_BYTES:
+            raise ValueError(f"{path}: {path.stat().st_size} bytes, over the limit of "
+                             f"{MAX_ENCODER_MANIFEST_BYTES} bytes")
+        try:
+            manifest = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(manifest, dict):
+            raise ValueError(f"{path}: must be a JSON object")
+        for key in ("spec", "weights"):
+            if key not in manifest:
+                raise ValueError(f"{path}: missing key {key!r}")
+        try:
+            spec = EncoderSpec.from_dict(manifest["spec"])
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:
+            why = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise ValueError(f"{path}: spec is malformed ({why})") from None
 
-        def verified(entry: dict[str, str]) -> dict[str, np.ndarray]:
-            file = d / entry["file"]
+        def verified(key: str) -> dict[str, np.ndarray]:
+            entry = manifest[key]
+            if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) \
+                    or not isinstance(entry.get("sha256"), str):
+                raise ValueError(f"{path}: {key} must be an object with a file name and a "
+                                 "sha256")
+            name = entry["file"]
+            if not name or Path(name).name != name or name in (".", ".."):
+                raise ValueError(f"{path}: {key}.file {name!r} must be a plain file name in "
+                                 "the run directory")
+            file = d / name
+            real = os.path.realpath(file)
+            if os.path.commonpath([real, root]) != root:
+                raise ValueError(f"{path}: {key}.file {name!r} resolves to {real}, outside "
+                                 f"the run directory {root}")
             if not file.exists():
                 raise FileNotFoundError(f"{file}: listed in {path.name} but missing")
+            if not file.is_file():
+                raise ValueError(f"{file}: listed in {path.name} but not a regular file")
             digest = file_sha256(file)
             if digest != entry["sha256"]:
                 raise ValueError(f"{file}: sha256 {digest[:12]}… does not match "
                                  f"{path.name}'s {entry['sha256'][:12]}…")
             return load_tensors(file)
 
-        weights = check_weights(spec, verified(manifest["weights"]))
-        head = verified(manifest["head"]) if "head" in manifest else None
-        return cls(spec, weights, head, manifest.get("metadata", {}))
+        weights = check_weights(spec, verified("weights"))
+        head = verified("head") if "head" in manifest else None
+        metadata = manifest.get("metadata", {})
+        if not isinstance(metadata, dict):
+            raise ValueError(f"{path}: metadata must be an object")
+        return cls(spec, weights, head, metadata)

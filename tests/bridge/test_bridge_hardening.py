@@ -277,12 +277,15 @@ def test_heartbeat_before_accept_is_refused_over_udp():
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.settimeout(2.0)
                 sock.sendto(bytes(encode(Heartbeat(5))), ("127.0.0.1", server.port))
-                reply = decode_datagram(sock.recv(65536))
+                raw = sock.recv(65536)
                 sock.close()
-                return reply
+                return raw
 
-            reply = await asyncio.to_thread(heartbeat_early)
+            raw = await asyncio.to_thread(heartbeat_early)
+            # No amplification: the ERROR is cut to the 14 bytes of the HEARTBEAT.
+            assert len(raw) <= len(encode(Heartbeat(5)))
+            reply = decode_datagram(raw)
             assert reply.code == ErrorCode.UNEXPECTED_PACKET
-            assert "HEARTBEAT before authentication" in reply.message
+            assert "HEARTBEAT before authentication".startswith(reply.message)
 
     run(scenario())

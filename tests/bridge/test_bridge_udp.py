@@ -62,15 +62,24 @@ def test_garbled_datagrams_get_error_while_other_address_continues():
                     bytes(encode(Data(0, 0, feature_map()))),
                 ):
                     sock.sendto(garbage, ("127.0.0.1", server.port))
-                    replies.append(decode_datagram(sock.recv(65536)))
+                    # Never more bytes than received: datagrams shorter than an ERROR (7 bytes)
+                    # get no answer at all.
+                    sock.settimeout(0.3 if len(garbage) < 7 else 2.0)
+                    try:
+                        reply = sock.recv(65536)
+                    except TimeoutError:
+                        replies.append(None)
+                        continue
+                    assert len(reply) <= len(garbage)
+                    replies.append(decode_datagram(reply))
                 sock.close()
                 return replies
 
             async with client:
                 replies = await asyncio.to_thread(attack)
-                assert [r.code for r in replies] == [
-                    ErrorCode.MALFORMED,
-                    ErrorCode.UNKNOWN_TYPE,
+                assert [r and r.code for r in replies] == [
+                    None,
+                    None,
                     ErrorCode.UNEXPECTED_PACKET,
                 ]
                 action = await client.request(Data(0, 1, feature_map(1)), timeout=2.0)

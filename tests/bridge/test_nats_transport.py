@@ -153,7 +153,8 @@ def test_a_device_may_publish_and_subscribe_only_on_its_own_subjects(hub):
 def test_a_hello_naming_another_device_is_refused(hub):
     async def main():
         server = await serve_nats(endpoint(hub, "desk"), double)
-        client = await open_nats(endpoint(hub, "pi-01"), name="pi-01", inbox="_INBOX.pi-01")
+        client = await open_nats(endpoint(hub, "pi-01"), name="pi-01",
+                                 inbox="_INBOX.pi-01.default")
         conn = NatsConnection(client, request_subject("default", "pi-01"), client.new_inbox())
         await conn.start()
         try:

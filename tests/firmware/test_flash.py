@@ -181,3 +181,106 @@ def test_block_device_node_is_checked_unless_forced(tmp_path, image):
     with pytest.raises(ValueError, match=r"sdz1 is mounted on /mnt \(--force to override\)"):
         flash.check_target(node, image, **kw)
     flash.check_target(node, image, force=True, **kw)
+
+
+# --- holders, swap and O_EXCL (issue 27, finding 6: swap, dm-crypt, LVM and md passed) -----
+
+
+def _holder(sys_root, under, holder, uuid="", dm_name="", level=""):
+    """``holder`` in ``under``'s sysfs holders directory, and its own /sys/block entry."""
+    (sys_root / under / "holders").mkdir(parents=True, exist_ok=True)
+    (sys_root / under / "holders" / holder).mkdir()
+    base = sys_root / "block" / holder
+    if holder.startswith("dm-"):
+        (base / "dm").mkdir(parents=True)
+        (base / "dm/uuid").write_text(uuid + "\n")
+        (base / "dm/name").write_text(dm_name + "\n")
+    elif level:
+        (base / "md").mkdir(parents=True)
+        (base / "md/level").write_text(level + "\n")
+
+
+@pytest.mark.parametrize("holder, uuid, dm_name, level, described", [
+    ("dm-0", "CRYPT-LUKS2-0123-cryptcard", "cryptcard", "", "dm-0 (dm-crypt cryptcard)"),
+    ("dm-1", "LVM-abcdef", "vg0-home", "", "dm-1 (LVM vg0-home)"),
+    ("md0", "", "", "raid1", "md0 (md RAID raid1)"),
+])
+def test_a_partition_with_a_holder_is_refused(tmp_path, holder, uuid, dm_name, level, described):
+    sys_root = fake_sys(tmp_path / "sys", "sdx", parts=["sdx1", "sdx2"])
+    empty = tmp_path / "empty"
+    empty.write_text("")
+    kw = dict(sys_root=sys_root, proc_mounts=empty, proc_swaps=empty, system_paths=())
+    assert flash.target_problems("sdx", **kw) == []
+    _holder(sys_root, "block/sdx/sdx2", holder, uuid, dm_name, level)
+    assert flash.target_problems("sdx", **kw) == [
+        f"sdx2 is held by {described} (close or stop it first)"]
+
+
+def test_a_disk_with_a_holder_is_refused(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "sdx")
+    _holder(sys_root, "block/sdx", "dm-3", "LVM-xyz", "vg1-data")
+    empty = tmp_path / "empty"
+    empty.write_text("")
+    (problem,) = flash.target_problems("sdx", sys_root=sys_root, proc_mounts=empty,
+                                       proc_swaps=empty, system_paths=())
+    assert problem == "sdx is held by dm-3 (LVM vg1-data) (close or stop it first)"
+
+
+def test_a_swap_partition_is_refused(tmp_path):
+    sys_root = fake_sys(tmp_path / "sys", "sdx", parts=["sdx1", "sdx2"])
+    empty, swaps = tmp_path / "empty", tmp_path / "swaps"
+    empty.write_text("")
+    swaps.write_text("Filename\t\t\t\tType\t\tSize\t\tUsed\t\tPriority\n"
+                     "/dev/sdx1                               partition\t1048572\t\t0\t\t-2\n"
+                     "/swapfile                               file\t\t1048572\t\t0\t\t-3\n")
+    assert flash.target_problems("sdx", sys_root=sys_root, proc_mounts=empty, proc_swaps=swaps,
+                                 system_paths=()) == [
+        "sdx1 is in use as swap (swapoff it first)"]
+
+
+def test_a_holder_refuses_the_block_device_node_unless_forced(tmp_path, image):
+    if os.geteuid() != 0:
+        pytest.skip("creating a block device node needs root")
+    sys_root = fake_sys(tmp_path / "sys", "sdz", parts=["sdz1"], devnum="7:200")
+    _holder(sys_root, "block/sdz/sdz1", "dm-0", "CRYPT-LUKS2-x", "card")
+    node = tmp_path / "sdz"
+    os.mknod(node, 0o600 | 0o060000, os.makedev(7, 200))  # S_IFBLK; never opened
+    empty = tmp_path / "empty"
+    empty.write_text("")
+    with pytest.raises(ValueError, match=r"sdz1 is held by dm-0 \(dm-crypt card\)"):
+        flash.check_target(node, image, sys_root=sys_root, proc_mounts=empty, proc_swaps=empty,
+                           system_paths=())
+
+
+@pytest.fixture
+def loop_device(tmp_path):
+    """A real loop block device over a 2 MiB file (root and losetup needed)."""
+    import shutil
+    import subprocess
+
+    if os.geteuid() != 0 or not shutil.which("losetup"):
+        pytest.skip("a loop device needs root and losetup")
+    backing = tmp_path / "card.backing"
+    backing.write_bytes(bytes(2 * MiB))
+    made = subprocess.run(["losetup", "--find", "--show", str(backing)], capture_output=True,
+                          text=True)
+    if made.returncode != 0:
+        pytest.skip(f"losetup: {made.stderr.strip()}")
+    dev = made.stdout.strip()
+    try:
+        yield dev
+    finally:
+        subprocess.run(["losetup", "--detach", dev], check=False)
+
+
+def test_the_kernel_s_exclusive_open_refuses_a_claimed_device(tmp_path, image, loop_device):
+    # another claim on the device (as a mount, dm-crypt, LVM or md makes): O_EXCL gets EBUSY
+    claim = os.open(loop_device, os.O_RDONLY | os.O_EXCL)
+    try:
+        with pytest.raises(RuntimeError, match=r"the kernel reports it busy \(EBUSY"):
+            flash.flash(image, loop_device, force=True, progress=lambda n: None)
+    finally:
+        os.close(claim)
+    # and once the claim is gone the same device is written and verified
+    digest = flash.flash(image, loop_device, force=True, progress=lambda n: None)
+    assert digest == sha256_file(image)

@@ -1,6 +1,6 @@
 """The host's web console in headless Chromium: live figures from a real `pinfactory serve`
 and the device run loop, a two-unit graph wired and deployed through the page (after the
-engine refused a cycle), a screenshot, and the token check."""
+engine refused a cycle), a screenshot, and the token check (the one-time URL's cookie)."""
 
 from __future__ import annotations
 
@@ -102,25 +102,37 @@ def test_console_live_figures_wiring_deploy_and_token(host, browser, tmp_path):
         {"id": "pi", "module": "emulated-device", "params": {"port": port, "device_id": "pi-0"}},
     ], "links": []})
 
-    # a request without the token, or with a wrong one, is refused; reads too
+    # a request without the token, or with a wrong one, is refused; reads too; the token
+    # goes in the Authorization header (or the page's cookie), never in an API query string
     assert httpx.get(base + "api/status").status_code == 401
     assert httpx.post(base + "api/graph/deploy", json={"nodes": []}).status_code == 401
     assert httpx.get(base + "api/metrics", headers={"Authorization": "Bearer nope"}
                      ).status_code == 401
-    assert httpx.get(base + "api/status", params={"token": token}).status_code == 200
-    from websockets.exceptions import InvalidStatus
+    bearer = {"Authorization": f"Bearer {token}"}
+    assert httpx.get(base + "api/status", headers=bearer).status_code == 200
+    assert httpx.get(base + "api/status", params={"token": token}).status_code == 401
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     ws_url = base.replace("http://", "ws://") + "ws"
-    with pytest.raises(InvalidStatus):
-        connect(ws_url + "?token=nope", open_timeout=10).close()
-    with connect(f"{ws_url}?token={token}", open_timeout=10) as ws:
+    with connect(ws_url, open_timeout=10) as ws, pytest.raises(ConnectionClosed) as closed:
+        ws.recv(timeout=10)
+    assert closed.value.rcvd.code == 4401 and "token" in closed.value.rcvd.reason
+    with connect(ws_url, additional_headers=bearer, open_timeout=10) as ws:
         assert "services" in json.loads(ws.recv(timeout=10))["status"]
 
     browser.get(f"{base}?token=nope")  # the page says so, and shows no data
     assert _until(lambda: "token refused" in browser.find_element("id", "conn").text, 15)
     assert not browser.find_elements("css selector", "#devices-table tbody tr")
+    assert "nope" not in browser.current_url  # taken out of the address bar and the history
+    # the one-time URL: an HttpOnly, SameSite=Strict cookie, and the token out of the URL
     browser.get(f"{base}?token={token}")
+    assert _until(lambda: browser.current_url == base, 10), browser.current_url
+    cookie = browser.get_cookie("pinfactory_console")
+    assert cookie and cookie["httpOnly"] and cookie["sameSite"] == "Strict", cookie
+    assert token not in cookie["value"]
+    assert _until(lambda: browser.find_element("id", "conn").text == "live", 15), \
+        browser.find_element("id", "conn").text
     # live figures: the device's decision count and the server's request count keep growing
     first = _until(lambda: int(_cell(browser, "devices-table", "decisions") or 0) > 0 and
                    int(_cell(browser, "devices-table", "decisions")), 60)

@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.nexus_command == "show":
         ports = [{"client": 0, "cluster": 0, "monitor": 0}] * hub.config.nodes
-        print(json.dumps({"users": hub.registry.users(), "node-0": hub.node_config(0, ports)},
-                         indent=2))
+        print(json.dumps({"users": hub.registry.users(),
+                          "node-0": hub.node_config(0, ports, redact=True)}, indent=2))
         return 0
     if not hub.registry.devices:
         print("note: no device is registered yet (pinfactory nexus add-device NAME)",

@@ -17,7 +17,12 @@ from __future__ import annotations
 import argparse
 
 from device.schema import Bool, Float, Int, Key, Schema, Str, Table, flags_from_schema
-from trainer.commands.options import non_negative_float, port_number, positive_int
+from trainer.commands.options import (
+    non_negative_float,
+    non_negative_int,
+    port_number,
+    positive_int,
+)
 from trainer.serve import HEAD_MODES
 
 HANDLERS = ("heads", "calf", "graph")
@@ -58,6 +63,13 @@ SERVE_SCHEMA = Schema("serve", Table((
         "against"),
     Key("policy", Str(), "default", "nexus: the policy name; its servers share one queue "
         "group"),
+    Key("max_unauthenticated", Int(0, 1_000_000), 0, "sessions connected but not yet "
+        "authenticated (HELLO not completed), all sources together; at the cap the oldest of "
+        "the busiest source is dropped; 0: 256, at most a quarter of the descriptor limit "
+        "(RLIMIT_NOFILE)"),
+    Key("max_unauthenticated_per_address", Int(1, 1_000_000), 16, "unauthenticated sessions "
+        "one source address (IPv6: one /64) may hold; further connections from it are "
+        "refused, with a warning at most every 10 s"),
     Key("insecure_permissions", Bool(), False, "use a key store or NKey seed that others may "
         "read (refused otherwise, like ssh; better: chmod 600 it)"),
     Key("trust_pickle", Bool(), False, "heads, calf, graph: load an SB3 model.zip (a pickle: "
@@ -110,6 +122,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="nexus: CA certificate to check the hub's TLS certificate against")
     p.add_argument("--policy", default="default",
                    help="nexus: the policy name; its servers share one queue group")
+    p.add_argument("--max-unauthenticated", type=non_negative_int, default=0,
+                   help="sessions connected but not yet authenticated, all sources together; "
+                        "at the cap the oldest of the busiest source is dropped (default 0: "
+                        "256, at most a quarter of the descriptor limit)")
+    p.add_argument("--max-unauthenticated-per-address", type=positive_int, default=16,
+                   help="unauthenticated sessions one source address may hold; more are "
+                        "refused (default 16)")
     p.add_argument("--insecure-permissions", action="store_true",
                    help="use a --keys store or --nexus-seed that others may read (refused "
                         "otherwise, like ssh; better: chmod 600 it)")
@@ -214,7 +233,10 @@ def run(args: argparse.Namespace) -> int:
         elif args.metrics:
             out = stack.enter_context(open(args.metrics, "a"))
         server = PolicyServer(handler, max_batch=args.max_batch,
-                              max_delay_s=args.max_delay_ms / 1e3, metrics_out=out)
+                              max_delay_s=args.max_delay_ms / 1e3, metrics_out=out,
+                              max_unauthenticated=args.max_unauthenticated or None,
+                              max_unauthenticated_per_address=(
+                                  args.max_unauthenticated_per_address))
         transport = "unix" if args.unix else args.transport
         nexus = None
         if args.nexus:

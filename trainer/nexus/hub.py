@@ -15,8 +15,11 @@ from its creation; a seed with group or world bits is refused on read.
 Every user authenticates with its own NKey (Ed25519 nonce signing, done by nats-server).
 A device may publish only to ``pinfactory.*.<device>`` and subscribe only to
 ``_INBOX.<device>.>``; a policy server of policy P may subscribe only to
-``pinfactory.P.*`` (in its queue group) and publish only to ``_INBOX.>``. ``nodes > 1``
-starts a cluster of that many nodes on this machine, joined by routes on loopback.
+``pinfactory.P.*`` (in its queue group) and publish only to ``_INBOX.*.P.>`` (the inboxes
+of devices talking to P). ``nodes > 1`` starts a cluster of that many nodes on this machine,
+joined by routes on loopback that authenticate with a shared secret (``route.secret``, 0600)
+and, with ``tls = true``, run TLS checked against the hub's CA. The HTTP monitoring endpoint
+(which lists every connection and subscription) is off unless ``monitor = true``.
 Every node is started with a parent-death signal, so none outlives the process that
 started it.
 """
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -40,6 +44,7 @@ from bridge.nats_transport import (
     INBOX_ROOT,
     SUBJECT_ROOT,
     check_name,
+    policy_inboxes,
     queue_group,
     serve_subject,
 )
@@ -50,6 +55,11 @@ from trainer.procs import die_with_parent
 NATS_SERVER_PATHS = ("/usr/sbin/nats-server", "/usr/bin/nats-server")
 HUB_USER = "hub"
 """The hub's own user (allowed nothing); it keeps the user list non-empty."""
+ROUTE_USER = "pinfactory-route"
+"""The user name nodes of one hub authenticate their routes with (password: route.secret)."""
+ROUTE_SECRET = "route.secret"
+"""The routes' shared password, in the state directory (0600, made on first use)."""
+REDACTED = "<redacted>"
 
 
 @dataclass
@@ -63,8 +73,11 @@ class HubConfig:
                         "0: any free port")
     cluster_port: int = setting(6222, Int(0, 65535), "route port of node 0 (node N: + N); "
                                 "0: any free port")
+    monitor: bool = setting(False, Bool(), "serve nats-server's HTTP monitoring on "
+                            "127.0.0.1:monitor_port; off by default: it shows every "
+                            "connection and subscription (devices' inboxes) to any local user")
     monitor_port: int = setting(8222, Int(0, 65535), "HTTP monitoring port of node 0 "
-                                "(node N: + N); 0: any free port")
+                                "(node N: + N), with monitor = true; 0: any free port")
     nodes: int = setting(1, Int(1, 9), "nodes of the cluster on this machine")
     tls: bool = setting(False, Bool(), "TLS for every client connection (a self-signed CA "
                         "and certificate are made in dir/tls on first start)")
@@ -153,7 +166,7 @@ class Registry:
         for _name, entry in sorted(self.servers.items()):
             policy = entry["policy"]
             users.append({"nkey": entry["public"], "permissions": {
-                "publish": {"allow": [f"{INBOX_ROOT}.>"]},
+                "publish": {"allow": [policy_inboxes(policy)]},
                 "subscribe": {"allow": [f"{serve_subject(policy)} {queue_group(policy)}"]}}})
         return users
 
@@ -225,6 +238,13 @@ class Hub:
         return {"nkey": public.decode(),
                 "permissions": {"publish": {"deny": [">"]}, "subscribe": {"deny": [">"]}}}
 
+    def route_secret(self) -> str:
+        """The password the nodes' routes authenticate with (made on first use, 0600)."""
+        path = self.dir / ROUTE_SECRET
+        if not path.exists():
+            _write_private(path, secrets.token_urlsafe(32) + "\n")
+        return read_private(path, what="route secret").decode().strip()
+
     # --- TLS --------------------------------------------------------------------------
     @property
     def ca_file(self) -> Path | None:
@@ -271,28 +291,44 @@ class Hub:
         def port(base: int, i: int) -> int:
             return base + i if base else free_port(c.host)
 
-        return [{"client": port(c.port, i), "cluster": port(c.cluster_port, i),
-                 "monitor": port(c.monitor_port, i)} for i in range(c.nodes)]
+        return [{"client": port(c.port, i),
+                 "cluster": port(c.cluster_port, i) if c.nodes > 1 else None,
+                 "monitor": port(c.monitor_port, i) if c.monitor else None}
+                for i in range(c.nodes)]
 
-    def node_config(self, i: int, ports: list[dict[str, int]]) -> dict[str, Any]:
-        """The nats-server config of node ``i`` (written as JSON, which nats-server reads)."""
+    def node_config(self, i: int, ports: list[dict[str, Any]], *,
+                    redact: bool = False) -> dict[str, Any]:
+        """The nats-server config of node ``i`` (written as JSON, which nats-server reads).
+
+        ``redact`` hides the route secret (for showing the config)."""
         c = self.config
         conf: dict[str, Any] = {
             "server_name": f"pinfactory-nexus-{i}",
             "listen": f"{c.host}:{ports[i]['client']}",
-            "http": f"127.0.0.1:{ports[i]['monitor']}",
             "authorization": {"users": [self._hub_user(), *self.registry.users()]},
             "max_payload": 8 * 1024 * 1024,
         }
-        if c.tls:
-            tls = self.ensure_certificates()
+        if c.monitor:
+            conf["http"] = f"127.0.0.1:{ports[i]['monitor']}"
+        tls = self.ensure_certificates() if c.tls else None
+        if tls is not None:
             conf["tls"] = {"cert_file": str((tls / "hub.pem").resolve()),
                            "key_file": str((tls / "hub.key").resolve()), "timeout": 5}
         if c.nodes > 1:
+            secret = REDACTED if redact else self.route_secret()
             conf["cluster"] = {
                 "name": "pinfactory-nexus", "listen": f"127.0.0.1:{ports[i]['cluster']}",
-                "routes": [f"nats-route://127.0.0.1:{p['cluster']}"
+                # every route, both ways, authenticates: no local process joins as a node
+                "authorization": {"user": ROUTE_USER, "password": secret, "timeout": 2},
+                "routes": [f"nats-route://{ROUTE_USER}:{secret}@127.0.0.1:{p['cluster']}"
                            for j, p in enumerate(ports) if j != i]}
+            if tls is not None:
+                # nats-server always verifies route certificates: each node presents the hub
+                # certificate, checked against the hub's CA, both ways
+                conf["cluster"]["tls"] = {"cert_file": str((tls / "hub.pem").resolve()),
+                                          "key_file": str((tls / "hub.key").resolve()),
+                                          "ca_file": str((tls / "ca.pem").resolve()),
+                                          "timeout": 5}
         return conf
 
     def _write_configs(self) -> list[Path]:
@@ -358,6 +394,9 @@ class Hub:
                 if self.wrap is not None:
                     if "Server is ready" in self.log_tail(i, 50):
                         break
+                elif not self.config.monitor:
+                    if self._ready_in_log(i, routes):
+                        break
                 else:
                     status = _get_json(f"http://127.0.0.1:{node['monitor']}/routez")
                     if status is not None and status.get("num_routes", 0) >= routes:
@@ -366,6 +405,12 @@ class Hub:
                     raise RuntimeError(f"nats-server node {i} not ready within {timeout_s:g} s: "
                                        f"{self.log_tail(i)}")
                 time.sleep(0.05)
+
+    def _ready_in_log(self, i: int, routes: int) -> bool:
+        """Node ``i``'s log says it is ready and has had ``routes`` routes created."""
+        path = self.dir / "logs" / f"node-{i}.log"
+        text = path.read_text(errors="replace") if path.exists() else ""
+        return "Server is ready" in text and text.count("Route connection created") >= routes
 
     def log_tail(self, i: int, lines: int = 5) -> str:
         path = self.dir / "logs" / f"node-{i}.log"

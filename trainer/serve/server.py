@@ -66,8 +66,18 @@ class PolicyServer:
     """
 
     def __init__(self, handler: Handler, *, max_batch: int = 64, max_delay_s: float = 0.002,
-                 metrics_out: TextIO | None = None, metrics_interval_s: float = 1.0) -> None:
+                 metrics_out: TextIO | None = None, metrics_interval_s: float = 1.0,
+                 max_unauthenticated: int | None = None,
+                 max_unauthenticated_per_address: int | None = None) -> None:
+        """``max_unauthenticated`` (None: the bridge default, 256 at most a quarter of
+        RLIMIT_NOFILE) and ``max_unauthenticated_per_address`` (None: 16) cap the sessions
+        that have connected but not completed HELLO (``bridge.ServerOptions``)."""
         self.handler = handler
+        self._limits: dict[str, int] = {}
+        if max_unauthenticated is not None:
+            self._limits["max_unauthenticated"] = max_unauthenticated
+        if max_unauthenticated_per_address is not None:
+            self._limits["max_unauthenticated_per_address"] = max_unauthenticated_per_address
         self.metrics = ServerMetrics()
         self.sessions: dict[ServerSession, Session] = {}
         self.batcher: DynamicBatcher | None = None
@@ -124,8 +134,9 @@ class PolicyServer:
             self.handler.close(session)
 
     def options(self, base: ServerOptions | None = None) -> ServerOptions:
-        """``base`` (the transport's defaults if None) with this server's session hook."""
-        return replace(base or ServerOptions(), on_session_closed=self.forget)
+        """``base`` (the transport's defaults if None) with this server's session hook and
+        its limits on unauthenticated sessions."""
+        return replace(base or ServerOptions(), on_session_closed=self.forget, **self._limits)
 
     def _reject(self, session: Session, exc: Exception) -> None:
         self.metrics.rejected += 1

@@ -1,16 +1,19 @@
 // The host console: live figures over the /ws websocket, the graph page over /api.
 "use strict";
 
-const params = new URLSearchParams(location.search);
-if (params.get("token")) sessionStorage.setItem("token", params.get("token"));
-const TOKEN = sessionStorage.getItem("token") || "";
+// The token travels once, in the URL the host's ready line prints (/?token=...): the server
+// answers it with an HttpOnly session cookie and a redirect to "/". A token still in the
+// address bar here is one the server refused; it is taken out of the history all the same.
+const REFUSED = new URLSearchParams(location.search).has("token");
+if (REFUSED) history.replaceState(null, "", location.pathname);
+const UNAUTHORISED = 4401;  // the websocket's close code for a missing or wrong token
 const COLORS = ["#2a7", "#c52", "#37c", "#a3a", "#aa2", "#2aa"];
 const $ = (sel) => document.querySelector(sel);
 const fmt = (v, d = 2) => (v === null || v === undefined) ? "–" :
   (typeof v === "number" ? v.toFixed(d) : String(v));
 
 async function api(path, body) {
-  const opts = { headers: { "Authorization": "Bearer " + TOKEN } };
+  const opts = { headers: {}, credentials: "same-origin" };  // the session cookie
   if (body !== undefined) {
     opts.method = "POST";
     opts.headers["Content-Type"] = "application/json";
@@ -158,14 +161,21 @@ function render(msg) {
 }
 
 async function connect() {
-  if (!TOKEN) { $("#conn").textContent = "no token: open the URL the host's ready line prints"; return; }
-  try { await api("/api/status"); } catch (e) { $("#conn").textContent = "token refused: " + e.message; return; }
-  const ws = new WebSocket(`ws://${location.host}/ws?token=${encodeURIComponent(TOKEN)}`);
+  try { await api("/api/status"); } catch (e) {
+    $("#conn").textContent = (REFUSED ? "token refused: " : "no session: ") + e.message;
+    return;
+  }
+  const scheme = location.protocol === "https:" ? "wss" : "ws";
+  const ws = new WebSocket(`${scheme}://${location.host}/ws`);  // the cookie goes along
   ws.onopen = () => { $("#conn").textContent = "live"; };
   ws.onmessage = (e) => render(JSON.parse(e.data));
   ws.onclose = (e) => {
-    $("#conn").textContent = e.code === 4401 ? "token refused" : "disconnected; retrying";
-    if (e.code !== 4401) setTimeout(connect, 1000);
+    if (e.code === UNAUTHORISED) {  // retrying cannot help: a new URL from the host is needed
+      $("#conn").textContent = "token refused: " + (e.reason || "open the URL the host prints");
+      return;
+    }
+    $("#conn").textContent = "disconnected; retrying";
+    setTimeout(connect, 1000);
   };
 }
 
