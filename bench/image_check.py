@@ -68,6 +68,7 @@ BOOT_MODULES = ("dummy_hcd", "tc358743", "bcm2835_unicam")
 #: systemd's status lines for the UDC's device unit (the udev rule's alias) and the gadget.
 CONSOLE_GADGET = re.compile(r"(Found device|Starting|Finished|Started|Failed|Stopp\w+) "
                             r"(sys-subsystem-udc|pinfactory-gadget)")
+ANSI = re.compile(r"\x1b(\[[0-9;?]*[A-Za-z]|[A-Za-z])|\r")  # colours, cursor moves, CR
 SPINNER = re.compile(r"Job \S+ running")  # systemd's progress line for a job still waiting
 MODULE_FAILURE = re.compile(r"Failed to (insert module|start .*modules-load)", re.IGNORECASE)
 
@@ -237,14 +238,21 @@ def usb_link(image: Path, manifest: dict) -> dict:
         if d.endswith((".wants", ".requires")) and GADGET_UNIT in _root_ls(
                 image, manifest, f"{UNIT_DIR}/{d}"):  # fmt: skip
             pulled_by.append(f"{d}/{GADGET_UNIT}")
-    network_ok = network is not None and network.encode() == (
-        DATA / "network/20-usb0.network").read_bytes()
+    source_network = (DATA / "network/20-usb0.network").read_text()
+    network_ok = network == source_network
     net = unit_section(network or "", "Network")
+    # What the link needs, compared with the source tree's file (a later edit elsewhere in the
+    # file, after the image was built, does not fail the check; same_as_source says it).
+    settings = {s: unit_section(network or "", s) for s in ("Match", "Network", "DHCPServer")}
+    source_udc_rule = next(ln for ln in (DATA / "udev/90-pinfactory.rules").read_text()
+                           .splitlines() if ln.startswith('SUBSYSTEM=="udc"'))  # fmt: skip
     return {
         "usb0_network": {
             "path": "/" + USB0_NETWORK,
             "present": network is not None,
             "same_as_source": network_ok,
+            "settings_as_source": network is not None and settings == {
+                s: unit_section(source_network, s) for s in settings},
             "match": unit_section(network or "", "Match").get("Name"),
             "address": net.get("Address"),
             "dhcp_server": net.get("DHCPServer"),
@@ -262,6 +270,7 @@ def usb_link(image: Path, manifest: dict) -> dict:
             "same_as_source": rules is not None
             and rules.encode() == (DATA / "udev/90-pinfactory.rules").read_bytes(),
             "udc_rule": udc_rule,
+            "udc_rule_as_source": udc_rule == source_udc_rule,
             "content": rules,
         },
         "gadget_unit": {
@@ -363,9 +372,14 @@ do sleep 1; i=$((i+1)); done
 sec usb0-waited-s; echo $i
 sec usb0-addr; ip -4 -o addr show dev usb0
 host=
-for d in /sys/class/net/*; do
-  case "$(readlink "$d/device/driver")" in */cdc_ncm) host=${{d##*/}};; esac
+i=0
+while [ $i -lt 90 ] && [ -z "$host" ]; do
+  for d in /sys/class/net/*; do
+    case "$(readlink "$d/device/driver")" in */cdc_ncm) host=${{d##*/}};; esac
+  done
+  [ -n "$host" ] || sleep 1; i=$((i+1))
 done
+sec host-iface-waited-s; echo $i
 sec host-iface; echo "$host"
 if [ -n "$host" ]; then
   mkdir -p /run/systemd/network
@@ -519,7 +533,7 @@ def boot(image: Path, timeout: float, marker: str, probe: bool = True,
                 buf += chunk
                 *lines, buf = buf.split(b"\n")
                 for raw in lines:
-                    line = re.sub(r"\x1b\[[0-9;]*m", "", raw.decode(errors="replace")).strip()
+                    line = ANSI.sub("", raw.decode(errors="replace")).strip()
                     if WATCH.search(line):
                         seen.append(f"{time.monotonic() - t0:7.1f}s {line}")
                         print(seen[-1], file=sys.stderr)
@@ -538,7 +552,8 @@ def boot(image: Path, timeout: float, marker: str, probe: bool = True,
             text = subprocess.run(["mtype", "-i", _fat(disk, manifest), f"::{PROBE_OUT}"],
                                   capture_output=True, text=True).stdout  # fmt: skip
             after = {"probe_done_s": None if probe_s is None else round(probe_s, 1),
-                     "probe": probe_findings(parse_probe(text)) if text else None}  # fmt: skip
+                     "probe": probe_findings(parse_probe(text)) if text else None,
+                     "probe_output": text.splitlines()}  # fmt: skip
     return {
         "ready": ready_s is not None,
         "boot_to_ready_s": None if ready_s is None else round(ready_s, 1),
@@ -560,9 +575,9 @@ def readout_ok(result: dict) -> dict[str, bool]:
     link, kept = result["usb_link"], result["boot_config"]
     gadget = link["gadget_unit"]
     return {
-        "usb0_network": link["usb0_network"]["same_as_source"],
+        "usb0_network": link["usb0_network"]["settings_as_source"],
         "networkd_enabled": link["networkd_links_ok"],
-        "udev_rule": link["udev_rule"]["same_as_source"] and bool(link["udev_rule"]["udc_rule"]),
+        "udev_rule": link["udev_rule"]["udc_rule_as_source"],
         "gadget_bound_to_udc": gadget["binds_to_udc"] and gadget["after_udc"],
         "gadget_in_no_wants_dir": not gadget["wants_links"],
         "config_txt_keeps_custom": bool(kept["raspi_firmware_custom"])
@@ -579,12 +594,14 @@ def summary_rows(result: dict) -> list[list[object]]:
     rows: list[list[object]] = [
         ["build (s)", result.get("build_s", "-")],
         ["usb0 network file", f"{net['path']}: {'present' if net['present'] else 'MISSING'}, "
-         f"same as source: {net['same_as_source']}, Address={' '.join(net['address'] or [])}, "
+         f"same as source: {net['same_as_source']} (settings: {net['settings_as_source']}), "
+         f"Address={' '.join(net['address'] or [])}, "
          f"DHCPServer={' '.join(net['dhcp_server'] or [])}, "
          f"pool {net['dhcp_pool']}"],
         ["networkd links", f"ok: {link['networkd_links_ok']} ({len(link['networkd_links'])}), "
          f"wait-online enabled: {link['networkd_wait_online_enabled']}"],
-        ["udev rule", f"{rule['path']}: {rule['udc_rule'] or 'no udc rule'}"],
+        ["udev rule", f"{rule['path']}: {rule['udc_rule'] or 'no udc rule'} (as source: "
+         f"{rule['udc_rule_as_source']}; whole file: {rule['same_as_source']})"],
         ["gadget unit [Unit]", f"BindsTo={' '.join(gadget['unit'].get('BindsTo', []))}; "
          f"After={' '.join(gadget['unit'].get('After', []))}"],
         ["gadget wants-links", ", ".join(gadget["wants_links"]) or "none (sysinit.target: no)"],
