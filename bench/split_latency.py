@@ -182,7 +182,7 @@ async def device_decisions(run: Path, host: str, port: int, encoder_kind: str | 
             encoder.close()
     s = runtime.stats
     return {"decisions": s.actions, "timeouts": s.timeouts, "disconnected": s.disconnected,
-            "latency_ms": s.latency_ms, "encode_ms": s.encode_ms,
+            "latency_ms": list(s.latency_ms), "encode_ms": list(s.encode_ms),
             "bytes_per_decision": s.bytes_sent / max(1, s.decisions)}
 
 

@@ -12,7 +12,6 @@ picks its HID plug-in: ``hid`` (the USB gadget), ``can`` (a CAN bus, see
 from __future__ import annotations
 
 import asyncio
-import importlib
 import logging
 import math
 import time
@@ -20,13 +19,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from device.entry_points import resolve
 from device.hid.gadget import HidGadgetWriter, SendResult
-from device.hid.mapping import (
-    AbsolutePointerMapping,
-    DiscreteKeyMapping,
-    KeyChordMapping,
-    RelativeNudgeMapping,
-)
+from device.hid.mapping import MAPPINGS, make_mapping  # noqa: F401  (MAPPINGS re-exported)
 from device.hid.reports import Report, releases
 
 if TYPE_CHECKING:
@@ -74,23 +69,12 @@ class LogSink(ActionSink):
     name = "log"
 
     def send(self, action: Any) -> None:
-        log.info("action %s", action)
+        log.debug("action %s", action)  # per decision: DEBUG only, never to the card at INFO
 
 
 def as_sink(sink: ActionSink | Callable[[Any], Any]) -> ActionSink:
     """``sink`` itself, or a plain callable wrapped in a :class:`CallbackSink`."""
     return sink if isinstance(sink, ActionSink) else CallbackSink(sink)
-
-
-MAPPINGS: dict[str, type] = {m.name: m for m in (DiscreteKeyMapping, RelativeNudgeMapping,
-                                                 AbsolutePointerMapping, KeyChordMapping)}
-
-
-def make_mapping(name: str, **options: Any):
-    """One of `MAPPINGS` by name (ValueError listing the names); ``options`` go to it."""
-    if name not in MAPPINGS:
-        raise ValueError(f"mapping = {name!r}: must be one of {', '.join(MAPPINGS)}")
-    return MAPPINGS[name](**options)
 
 
 #: How long a tap is held by default: two frames of a 60 Hz host, so a game that reads the
@@ -297,8 +281,7 @@ def register_sink(name: str, target: str) -> None:
 def _resolve(registry: dict[str, str], what: str, name: str) -> Callable[..., Any]:
     if name not in registry:
         raise ValueError(f"{what} = {name!r}: must be one of {', '.join(registry)}")
-    module, _, attr = registry[name].partition(":")
-    return getattr(importlib.import_module(module), attr)
+    return resolve(registry[name])
 
 
 def open_sink(cfg: DeviceConfig) -> ActionSink:

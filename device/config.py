@@ -176,8 +176,8 @@ class DeviceConfig:
         mapping's function in the gadget's function order."""
         if self.actuator.node is not None:
             return self.actuator.node
-        from device.actuate import MAPPINGS
         from device.hid.gadget import gadget_node
+        from device.hid.mapping import MAPPINGS
 
         function = MAPPINGS[self.actuator.mapping].function
         try:

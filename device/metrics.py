@@ -1,11 +1,13 @@
 """Live metrics of the run loop: one JSON record per interval while it runs.
 
 A record is ``{"type": "device", "device_id", "connected", "decisions_per_s",
-"latency_ms_p50", "latency_ms_p95" (over the interval), "fallbacks" (timeouts + decisions made
+"latency_ms_p50", "latency_ms_p95" (over the interval's decisions, its last 4096 at most: the
+run's ring buffer, `device.bounded`), "fallbacks" (timeouts + decisions made
 while disconnected), the run's counters so far ("decisions", "actions", "timeouts",
 "disconnected", "reconnects", "bytes_per_decision"), "sink": {"name", ...its counters}}``.
 `pinfactory device run --metrics FILE` writes them as JSON lines, and the web console of
-`pinfactory host` reads them (docs/host.md).
+`pinfactory host` reads them (docs/host.md). The file rotates by size (`RotatingWriter`:
+FILE, FILE.1 ... FILE.3 of 10 MiB each by default), so a run of months stays within 40 MiB.
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+
+from device.bounded import DEFAULT_BACKUPS, DEFAULT_MAX_BYTES, RotatingWriter
 
 COUNTERS = ("decisions", "actions", "timeouts", "disconnected", "reconnects",
             "bytes_per_decision")
@@ -36,16 +40,18 @@ class LiveMetrics:
         self.interval_s = interval_s
         self._window_t = time.monotonic()
         self._window_start = runtime.stats.decisions
+        self._window_samples = runtime.stats.latency_ms.count
 
     @classmethod
     def to_file(cls, runtime: Any, device_id: str, path: str | Path,
-                interval_s: float = 0.5) -> LiveMetrics:
-        """Records appended to `path` as JSON lines, each flushed when written."""
-        handle: IO[str] = open(path, "a", encoding="utf-8")  # noqa: SIM115 (closed by close())
+                interval_s: float = 0.5, *, max_bytes: int = DEFAULT_MAX_BYTES,
+                backups: int = DEFAULT_BACKUPS) -> LiveMetrics:
+        """Records appended to `path` as JSON lines, each flushed when written; the file
+        rotates at `max_bytes` keeping `backups` older ones (`device.bounded.RotatingWriter`)."""
+        handle = RotatingWriter(path, max_bytes, backups)
 
         def write(record: dict) -> None:
             handle.write(json.dumps(record) + "\n")
-            handle.flush()
 
         metrics = cls(runtime, device_id, write, interval_s)
         metrics._handle = handle
@@ -68,12 +74,14 @@ class LiveMetrics:
         rt = self.runtime
         stats = rt.stats
         since = self._window_start
-        recent = stats.latency_ms[since:] or stats.latency_ms[-1:]
+        lat = stats.latency_ms
+        recent = lat.last(lat.count - self._window_samples) if lat.count > self._window_samples \
+            else lat.last(1)
         summary = stats.summary()
         return {"type": "device", "device_id": self.device_id, "connected": rt.connected,
                 "decisions_per_s": round((stats.decisions - since) / max(seconds, 1e-3), 2),
-                "latency_ms_p50": float(np.percentile(recent, 50)) if recent else None,
-                "latency_ms_p95": float(np.percentile(recent, 95)) if recent else None,
+                "latency_ms_p50": float(np.percentile(recent, 50)) if recent.size else None,
+                "latency_ms_p95": float(np.percentile(recent, 95)) if recent.size else None,
                 "fallbacks": stats.timeouts + stats.disconnected,
                 **{k: summary[k] for k in COUNTERS},
                 "sink": {"name": getattr(rt.sink, "name", type(rt.sink).__name__),
@@ -83,3 +91,4 @@ class LiveMetrics:
         now = time.monotonic()
         self.emit(self.record(now - self._window_t))
         self._window_t, self._window_start = now, self.runtime.stats.decisions
+        self._window_samples = self.runtime.stats.latency_ms.count

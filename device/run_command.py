@@ -22,7 +22,8 @@ from types import FrameType
 
 from bridge import connect_tcp
 from device.actuate import ActionSink, open_sink
-from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal, open_emulated
+from device.capture.emulated import open_emulated
+from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal
 from device.capture.source import open_source as open_capture_source
 from device.config import DeviceConfig, load_device_config
 from device.metrics import LiveMetrics

@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import statistics
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ import numpy as np
 
 from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
 from device.actuate import ActionSink, as_sink
+from device.bounded import RateLimit, RingBuffer, as_ring
 from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
 from shaders.preprocess import CropWindow
 
@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 
 CLOSE_TIMEOUT_S = 2.0
 """How long closing the server connection may take when the device stops."""
+LOG_REPEAT_S = 60.0
+"""A repeated INFO/WARNING line (reconnect tries, fallback entered/left, mode changes) passes at
+most once per this many seconds; the repeats in between go to DEBUG and are counted."""
 
 Connector = Callable[[], Awaitable[Any]]
 CropRule = Callable[[int, int], "CropWindow | None"]
@@ -63,7 +66,13 @@ class Fallback:
 
 @dataclass
 class RunStats:
-    """Counters and latency samples of one run."""
+    """Counters of one run, and its latest latency samples in fixed-size ring buffers.
+
+    ``latency_ms`` and ``encode_ms`` are :class:`~device.bounded.RingBuffer`s of the last
+    ``DEFAULT_CAPACITY`` (4096) decisions: a run of months holds 2 x 32 KiB of samples, and
+    the summary's percentiles are exact over that window (not the whole run). A list passed in
+    is turned into one.
+    """
 
     decisions: int = 0
     actions: int = 0
@@ -74,21 +83,24 @@ class RunStats:
     reconnects: int = 0
     mode_changes: int = 0
     bytes_sent: int = 0
-    latency_ms: list[float] = field(default_factory=list)
-    encode_ms: list[float] = field(default_factory=list)
+    latency_ms: RingBuffer = field(default_factory=RingBuffer)
+    encode_ms: RingBuffer = field(default_factory=RingBuffer)
+
+    def __post_init__(self) -> None:
+        self.latency_ms = as_ring(self.latency_ms)
+        self.encode_ms = as_ring(self.encode_ms)
 
     def summary(self) -> dict[str, Any]:
-        def pct(values: list[float], q: float) -> float | None:
-            return float(np.percentile(values, q)) if values else None
-
+        """Counters, and latency p50/p95 and encode median over the latest samples."""
         return {
             "decisions": self.decisions, "actions": self.actions, "timeouts": self.timeouts,
             "disconnected": self.disconnected, "interrupted": self.interrupted,
             "no_signal": self.no_signal,
             "reconnects": self.reconnects, "mode_changes": self.mode_changes,
             "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
-            "latency_ms_p50": pct(self.latency_ms, 50), "latency_ms_p95": pct(self.latency_ms, 95),
-            "encode_ms_median": statistics.median(self.encode_ms) if self.encode_ms else None,
+            "latency_ms_p50": self.latency_ms.percentile(50),
+            "latency_ms_p95": self.latency_ms.percentile(95),
+            "encode_ms_median": self.encode_ms.median(),
         }
 
 
@@ -128,6 +140,9 @@ class DeviceRuntime:
         self._last_action: Any = None
         self._seq = 0
         self._ever_connected = False
+        self._log_limit = RateLimit(LOG_REPEAT_S)
+        self._on_fallback = False
+        self._fallback_run = 0
 
     @property
     def connected(self) -> bool:
@@ -146,10 +161,12 @@ class DeviceRuntime:
                 if self._ever_connected:
                     self.stats.reconnects += 1
                 self._ever_connected = True
-                log.info("connected to the policy server")
+                self._log_limit.reset("unreachable")
+                self._note(logging.INFO, "connected", "connected to the policy server")
                 return
             except (OSError, ConnectionClosed, RemoteError, asyncio.TimeoutError) as exc:
-                log.warning("policy server unreachable (%s); retrying in %.2fs", exc, delay)
+                self._note(logging.WARNING, "unreachable",
+                           "policy server unreachable (%s); retrying in %.2fs", exc, delay)
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, self.backoff[1])
 
@@ -187,7 +204,7 @@ class DeviceRuntime:
             self.stats.no_signal += 1
             if not self._released_without_signal:
                 # the change is news (a warning, once); its repeats are not
-                log.warning("no picture, decisions paused: %s", exc)
+                self._note(logging.WARNING, "no-picture", "no picture, decisions paused: %s", exc)
                 # No picture, no decisions: the last action's keys must not stay held.
                 self.sink.release_all()
                 self._released_without_signal = True
@@ -195,7 +212,7 @@ class DeviceRuntime:
                 log.debug("%s", exc)
             return None
         if self._released_without_signal:
-            log.info("picture back, decisions resume")
+            self._note(logging.INFO, "picture-back", "picture back, decisions resume")
         self._released_without_signal = False
         t0 = time.perf_counter()
         self._follow_mode(frame.shape)
@@ -222,7 +239,7 @@ class DeviceRuntime:
                 self.stats.timeouts += 1
                 record["outcome"] = "timeout"
             except (ConnectionClosed, RemoteError, OSError) as exc:
-                log.warning("lost the policy server: %s", exc)
+                self._note(logging.WARNING, "lost", "lost the policy server: %s", exc)
                 self.stats.disconnected += 1
                 self._conn = None
                 record["outcome"] = "disconnected"
@@ -231,23 +248,51 @@ class DeviceRuntime:
                 raise
         if action is None:
             action = self.fallback.action(self._last_action, features)
+        self._follow_fallback(record["outcome"])
         self.sink.send(action)
         self._last_action = action
         t_done = time.perf_counter()
-        self.stats.encode_ms.append((t_encoded - t0) * 1e3)
+        self.stats.encode_ms.append((t_encoded - t0) * 1e3)  # ring buffers: bounded
         self.stats.latency_ms.append((t_done - t0) * 1e3)
         record.update(latency_ms=(t_done - t0) * 1e3, action=action)
         if self.on_decision:
             self.on_decision(record)
         return record
 
+    def _note(self, level: int, key: str, msg: str, *args: Any) -> None:
+        """Log a change at ``level``, at most once per ``LOG_REPEAT_S`` per ``key``; the
+        repeats in between go to DEBUG, and the next line that passes says how many."""
+        held = self._log_limit.allow(key)
+        if held is None:
+            log.debug(msg, *args)
+            return
+        if held:
+            msg, args = msg + " (%d more like it since the last)", (*args, held)
+        log.log(level, msg, *args)
+
+    def _follow_fallback(self, outcome: str) -> None:
+        """INFO when decisions start and stop using the fallback (not for each decision)."""
+        on_fallback = outcome != "action"
+        if on_fallback:
+            self._fallback_run += 1
+        if on_fallback == self._on_fallback:
+            return
+        self._on_fallback = on_fallback
+        if on_fallback:
+            self._note(logging.INFO, "fallback-entered", "fallback %r entered: %s",
+                       self.fallback.kind, outcome)
+        else:
+            self._note(logging.INFO, "fallback-left", "fallback left after %d decisions",
+                       self._fallback_run)
+            self._fallback_run = 0
+
     def _follow_mode(self, shape: tuple[int, ...]) -> None:
         if shape == self._frame_shape:
             return
         if self._frame_shape is not None:
             self.stats.mode_changes += 1
-            log.info("capture mode changed: %dx%d -> %dx%d", self._frame_shape[1],
-                     self._frame_shape[0], shape[1], shape[0])
+            self._note(logging.INFO, "mode", "capture mode changed: %dx%d -> %dx%d",
+                       self._frame_shape[1], self._frame_shape[0], shape[1], shape[0])
             reset = getattr(self.encoder, "reset", None)
             if reset is not None:
                 reset()

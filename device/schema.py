@@ -295,10 +295,9 @@ class Deferred(Kind):
     def resolve(self) -> Kind:
         """The kind named by the target."""
         if self._kind is None:
-            import importlib
+            from device.entry_points import resolve
 
-            module, _, name = self.target.partition(":")
-            self._kind = getattr(importlib.import_module(module), name)
+            self._kind = resolve(self.target)
         return self._kind
 
 

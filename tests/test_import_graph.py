@@ -47,7 +47,7 @@ def _imports(module: str, path: Path, *, top_level_only: bool) -> Iterator[str]:
     """Absolute names each import statement of ``module`` refers to."""
     tree = ast.parse(path.read_text(), str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    nodes = tree.body if top_level_only else ast.walk(tree)
+    nodes = tree.body if top_level_only else _walk_outside_type_checking(tree)
     for node in nodes:
         if isinstance(node, ast.Import):
             yield from (alias.name for alias in node.names)
@@ -59,6 +59,25 @@ def _imports(module: str, path: Path, *, top_level_only: bool) -> Iterator[str]:
                 base = ".".join(anchor + ([base] if base else []))
             for alias in node.names:
                 yield f"{base}.{alias.name}" if alias.name != "*" else base
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    """``if TYPE_CHECKING:`` or ``if typing.TYPE_CHECKING:``."""
+    if isinstance(test, ast.Name):
+        return test.id == "TYPE_CHECKING"
+    return isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+
+
+def _walk_outside_type_checking(tree: ast.AST) -> Iterator[ast.AST]:
+    """Every node of ``tree`` except the bodies of ``if TYPE_CHECKING:`` blocks (never run)."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        yield node
+        if isinstance(node, ast.If) and _is_type_checking(node.test):
+            todo.extend([node.test, *node.orelse])
+            continue
+        todo.extend(ast.iter_child_nodes(node))
 
 
 def _resolve(name: str, modules: dict[str, Path]) -> str | None:
@@ -84,14 +103,37 @@ def test_parts_import_only_what_the_design_allows() -> None:
     assert not violations, "\n".join(violations)
 
 
-def test_no_import_cycles_between_modules() -> None:
+# Import circles still standing, each with why it is not broken yet. A circle is matched by
+# its exact set of modules, so a new circle, or a module joining one of these, fails the test;
+# an entry that no longer matches a circle must be removed.
+KNOWN_CYCLES: dict[frozenset[str], str] = {
+    # device.usb.identity.load_gadget_config checks the whole device.toml, so it needs
+    # device.config's schema, and device.config needs identity's [gadget] table. The loader
+    # belongs in device.config, but firmware/cli.py imports it from device.usb.identity and
+    # firmware/ was out of bounds for the change that broke the other circles (issue 28).
+    frozenset({"device.config", "device.usb.identity"}):
+        "load_gadget_config belongs in device.config; firmware/cli.py imports it from identity",
+}
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports anywhere (outside ``if TYPE_CHECKING:``)."""
     modules = _sources()
     graph: dict[str, set[str]] = {}
     for module, path in modules.items():
-        targets = {_resolve(n, modules) for n in _imports(module, path, top_level_only=True)}
+        targets = {_resolve(n, modules) for n in _imports(module, path, top_level_only=False)}
         graph[module] = {t for t in targets if t is not None and t != module}
-    cycles = _strongly_connected(graph)
-    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(sorted(c)) for c in cycles)
+    return graph
+
+
+def test_no_import_cycles_between_modules() -> None:
+    """Every import counts, function-local ones too: a lazy import does not hide a circle."""
+    cycles = [frozenset(c) for c in _strongly_connected(_module_graph())]
+    new = [c for c in cycles if c not in KNOWN_CYCLES]
+    assert not new, "import cycles:\n" + "\n".join(" -> ".join(sorted(c)) for c in new)
+    gone = [c for c in KNOWN_CYCLES if c not in cycles]
+    assert not gone, "KNOWN_CYCLES lists circles that are gone; remove:\n" + "\n".join(
+        " -> ".join(sorted(c)) for c in gone)
 
 
 def _strongly_connected(graph: dict[str, set[str]]) -> list[set[str]]:
@@ -136,3 +178,18 @@ def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
     names = set(_imports("bridge.mod", src, top_level_only=False))
     assert names == {"torch", "bridge.codecs.Vector"}
     assert set(_imports("bridge.mod", src, top_level_only=True)) == set()
+
+
+def test_the_checker_sees_a_circle_made_by_a_function_local_import(tmp_path: Path) -> None:
+    """A function-local import closes a circle; one under ``if TYPE_CHECKING:`` does not."""
+    (tmp_path / "a.py").write_text("import pkg.b\n")
+    (tmp_path / "b.py").write_text("def f():\n    from pkg import a\n")
+    (tmp_path / "c.py").write_text("from typing import TYPE_CHECKING\nimport pkg.a\n"
+                                   "if TYPE_CHECKING:\n    from pkg.d import D\n")
+    (tmp_path / "d.py").write_text("def g():\n    import pkg.c\n")
+    modules = {f"pkg.{n}": tmp_path / f"{n}.py" for n in "abcd"}
+    graph = {m: {t for t in (_resolve(n, modules) for n in _imports(m, p, top_level_only=False))
+                 if t is not None and t != m}
+             for m, p in modules.items()}
+    assert graph["pkg.c"] == {"pkg.a"}
+    assert _strongly_connected(graph) == [{"pkg.a", "pkg.b"}]

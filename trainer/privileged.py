@@ -12,6 +12,8 @@ trained privileged model is kept beside it as ``privileged.zip``.
 
 from __future__ import annotations
 
+import logging
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -21,6 +23,19 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from trainer.task_states import STATE_TEACHERS
+from trainer.training import (
+    ON_POLICY,
+    algo_class,
+    build_model,
+    check_out_dir,
+    model_kwargs,
+    save_run,
+    train,
+)
+
+log = logging.getLogger(__name__)
+
 CRITICS = ("pixels", "state")
 PIXELS, STATE = "pixels", "state"
 
@@ -29,7 +44,7 @@ class StateAndPixels(gym.ObservationWrapper):
     """A pixel env's observation together with the true state: ``{"pixels", "state"}``.
 
     `state` maps the unwrapped environment to its state vector of length `size`
-    (``trainer.distill``'s `STATE_TEACHERS` hold one per task)."""
+    (`trainer.task_states.STATE_TEACHERS` hold one per task)."""
 
     def __init__(self, env: gym.Env, state: Any, size: int) -> None:
         super().__init__(env)
@@ -89,9 +104,6 @@ class PrivilegedCriticPolicy(ActorCriticPolicy):
 def check_critic(critic: str, cfg: Any) -> None:
     """One line naming the value and the limit for a critic `cfg` (a `TrainConfig`) cannot
     take."""
-    from trainer.distill import STATE_TEACHERS
-    from trainer.training import ON_POLICY
-
     if critic not in CRITICS:
         raise ValueError(f"critic = {critic!r}: must be one of {', '.join(CRITICS)}")
     if critic == "pixels":
@@ -109,9 +121,7 @@ def build_privileged_model(cfg: Any) -> Any:
     hyperparameters `trainer.training.build_model` gives the plain pixel model."""
     from stable_baselines3.common.env_util import make_vec_env
 
-    from trainer.distill import STATE_TEACHERS
     from trainer.envs import make_pixel_env
-    from trainer.training import algo_class, model_kwargs
 
     check_critic("state", cfg)
     cfg.validate()
@@ -131,8 +141,6 @@ def actor_model(privileged: Any, cfg: Any) -> Any:
     """The plain pixel model of `cfg` carrying ``privileged``'s actor: its extractor, policy
     MLP, action net (and log std). Its own critic stays as built (untrained): only the actor
     acts on the device and the server."""
-    from trainer.training import build_model
-
     plain = build_model(cfg)
     src, dst = privileged.policy, plain.policy
     dst.features_extractor.load_state_dict(src.pi_features_extractor.inner.state_dict())
@@ -143,3 +151,23 @@ def actor_model(privileged: Any, cfg: Any) -> Any:
     plain.num_timesteps = privileged.num_timesteps
     plain.ep_info_buffer = privileged.ep_info_buffer
     return plain
+
+
+def train_with_critic(cfg: Any, force: bool = True, critic: str = "pixels") -> tuple[Any, Path]:
+    """`trainer.training.train` with the critic chosen; returns the model and the output
+    directory. ``critic="pixels"`` is the plain run; ``"state"`` trains PPO/A2C with the
+    privileged critic and returns and saves the plain pixel model carrying its actor (plus
+    ``privileged.zip``, the whole trained model)."""
+    cfg.validate()
+    check_critic(critic, cfg)
+    if critic == "pixels":
+        return train(cfg, force)
+    check_out_dir(cfg.out, force)
+    model = build_privileged_model(cfg)
+    log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)",
+             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, critic)
+    model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
+    plain = actor_model(model, cfg)
+    out = save_run(plain, cfg, extra={"critic": critic}, preprocess=cfg.preprocess())
+    model.save(out / "privileged.zip")
+    return plain, out

@@ -170,29 +170,20 @@ def check_out_dir(out: str | Path, force: bool = False) -> None:
     refuse_earlier_output(out, force, "run")
 
 
-def train(cfg: TrainConfig, force: bool = True, critic: str = "pixels") -> tuple[Any, Path]:
+def train(cfg: TrainConfig, force: bool = True) -> tuple[Any, Path]:
     """Train and save; returns the model and the output directory.
 
     With ``force`` False an output directory that holds files already is refused before any
-    training (see ``check_out_dir``). ``critic="state"`` trains PPO/A2C with a privileged
-    critic (`trainer.privileged`) and returns and saves the plain pixel model carrying its
-    actor (plus ``privileged.zip``, the whole trained model).
+    training (see ``check_out_dir``). A privileged (state) critic is
+    `trainer.privileged.train_with_critic`, which builds on this module.
     """
-    from trainer.privileged import actor_model, build_privileged_model, check_critic
-
     cfg.validate()
-    check_critic(critic, cfg)
     check_out_dir(cfg.out, force)
-    model = build_model(cfg) if critic == "pixels" else build_privileged_model(cfg)
+    model = build_model(cfg)
     log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)",
-             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, critic)
+             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, "pixels")
     model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
-    if critic == "pixels":
-        return model, save_run(model, cfg, preprocess=cfg.preprocess())
-    plain = actor_model(model, cfg)
-    out = save_run(plain, cfg, extra={"critic": critic}, preprocess=cfg.preprocess())
-    model.save(out / "privileged.zip")
-    return plain, out
+    return model, save_run(model, cfg, preprocess=cfg.preprocess())
 
 
 def random_return(task: str, episodes: int = 10, seed: int = 0) -> float:

@@ -30,11 +30,19 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from device.capture.colour import TC358743_UYVY, Encoding, decode_uyvy, rgb_to_uyvy
-from device.capture.source import CapturedFrame, DisplayMode, FrameSource, NoSignal, parse_mode
+from device.capture.source import (
+    CapturedFrame,
+    DisplayMode,
+    FrameSource,
+    NoSignal,
+    TestPattern,
+    parse_mode,
+)
 from device.capture.timing import (  # noqa: F401  (re-exported: the emulated source's events)
     SRC_CH_RESOLUTION,
     V4L2_EVENT_SOURCE_CHANGE,
@@ -230,3 +238,10 @@ class EmulatedDisplayPort(FrameSource):
             desktop[..., :3] = decode_uyvy(bus, self.encoding)
             self.last_uyvy = bus
         return desktop
+
+
+def open_emulated(section: Any, realtime: bool = True) -> FrameSource:
+    """The ``emulated`` source: the test pattern at ``section.mode`` (default 640x480@60),
+    delivered at the mode's refresh rate."""
+    mode = parse_mode(section.mode or "640x480@60")
+    return EmulatedDisplayPort(TestPattern(mode.width, mode.height), mode, realtime=realtime)

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from device.entry_points import resolve
+
 PIXEL_FORMATS = {"RGBA8": 4, "RGB8": 3}
 
 
@@ -125,7 +127,7 @@ class FrameSource:
 #: (``device.config.CaptureSection``) and returns a FrameSource. Imported only when chosen,
 #: so a source's library (linuxpy, an X client) is needed only where it is used.
 SOURCES: dict[str, str] = {
-    "emulated": "device.capture.source:open_emulated",
+    "emulated": "device.capture.emulated:open_emulated",
     "v4l2": "device.capture.v4l2:V4L2Source.from_config",
     "x11": "device.capture.xdisplay:XDisplaySource.from_config",
     "files": "device.capture.files:ImageFileSource.from_config",
@@ -142,17 +144,11 @@ def register_source(name: str, target: str) -> None:
 
 def open_source(section: Any) -> FrameSource:
     """The source named by ``section.type`` (a ``[capture]`` table), opened."""
-    import importlib
-
     name = SOURCE_ALIASES.get(section.type, section.type)
     if name not in SOURCES:
         raise ValueError(f"[capture] type = {section.type!r}: must be one of "
                          f"{', '.join(SOURCES)}")
-    module, _, attr = SOURCES[name].partition(":")
-    factory: Any = importlib.import_module(module)
-    for part in attr.split("."):
-        factory = getattr(factory, part)
-    return factory(section)
+    return resolve(SOURCES[name])(section)
 
 
 class TestPattern:
@@ -173,12 +169,3 @@ class TestPattern:
 
     def __call__(self) -> np.ndarray:
         return self.image
-
-
-def open_emulated(section: Any, realtime: bool = True) -> FrameSource:
-    """The ``emulated`` source: the test pattern at ``section.mode`` (default 640x480@60),
-    delivered at the mode's refresh rate."""
-    from device.capture.emulated import EmulatedDisplayPort
-
-    mode = parse_mode(section.mode or "640x480@60")
-    return EmulatedDisplayPort(TestPattern(mode.width, mode.height), mode, realtime=realtime)

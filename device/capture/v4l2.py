@@ -572,8 +572,9 @@ class V4L2Source(FrameSource):
         return timings
 
     def _check_lanes(self, timings: Any) -> None:
-        """Refuse, before STREAMON, a mode the CSI-2 link cannot carry (a bridge behind a
-        media pipeline only): one warning per mode, then NoSignal until the host changes it."""
+        """Refuse, before STREAMON, a mode the CSI-2 link cannot carry, or one whose width
+        unicam would round (a bridge behind a media pipeline only): one warning per mode, then
+        NoSignal until the host changes it."""
         if self.pipeline is None:
             return
         mode = timings if isinstance(timings, Timing) else Timing(
@@ -582,6 +583,12 @@ class V4L2Source(FrameSource):
             timings.pixelclock)
         message = csi_model.refusal(mode, self.lanes, self.link_frequency_hz,
                                     self.pipeline.bus_format)
+        if message is None and csi_model.unicam_width(mode.width) != mode.width:
+            message = (f"capture mode {mode.width}x{mode.height}: unicam rounds the width to "
+                       f"{csi_model.unicam_width(mode.width)} (a multiple of "
+                       f"{csi_model.UNICAM_WIDTH_ALIGNMENT}), so the video node and the "
+                       "bridge's pad would differ and STREAMON would fail (EPIPE); set the "
+                       "host to a mode the EDID lists")
         if message is None:
             self._refused = None
             return

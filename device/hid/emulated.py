@@ -36,6 +36,9 @@ from device.hid.host import EmulatedHost
 PIPE_CAPACITY = 4096  # the smallest a Linux pipe can be: one page
 F_HID_QLEN = 4  # OUT requests f_hid queues (hidg_alloc: hidg->qlen = 4)
 FLUSH_WAIT_S = 0.05
+RAW_KEPT = 1024
+"""The latest raw reports an endpoint keeps in ``raw`` (for inspection): once it holds twice
+this many the older ones are dropped, so a host that runs for months holds at most 2 x 1024."""
 
 
 class EmulatedGadgetEndpoint:
@@ -135,6 +138,8 @@ class EmulatedGadgetEndpoint:
                 continue
             report, self._pending = self._pending[:size], self._pending[size:]
             self.raw.append(report)
+            if len(self.raw) >= 2 * RAW_KEPT:
+                del self.raw[:-RAW_KEPT]  # bounded: only the latest reports are kept
             self.host.receive(self.function, report)
             count += 1
         return count

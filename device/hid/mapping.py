@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -206,3 +207,15 @@ class KeyChordMapping:
         keys = [self.ARROWS[vals[0]]] if vals[0] else []
         keys += [k for k, on in ((self.key_a, vals[1]), (self.key_b, vals[2])) if on]
         return [KeyboardReport(keys=tuple(keys))]
+
+
+#: ``[actuator] mapping`` -> its mapping class (each names the gadget ``function`` it writes).
+MAPPINGS: dict[str, type] = {m.name: m for m in (DiscreteKeyMapping, RelativeNudgeMapping,
+                                                 AbsolutePointerMapping, KeyChordMapping)}
+
+
+def make_mapping(name: str, **options: Any):
+    """One of `MAPPINGS` by name (ValueError listing the names); ``options`` go to it."""
+    if name not in MAPPINGS:
+        raise ValueError(f"mapping = {name!r}: must be one of {', '.join(MAPPINGS)}")
+    return MAPPINGS[name](**options)

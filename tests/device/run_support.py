@@ -228,7 +228,7 @@ OPENED: list = []
 def open_watched_emulated(section):
     """The ``emulated`` capture plug-in, kept in `OPENED` so a test can unplug or switch it
     while `device run` reads it in this process."""
-    from device.capture.source import open_emulated
+    from device.capture.emulated import open_emulated
 
     source = open_emulated(section)
     OPENED.append(source)

@@ -545,3 +545,16 @@ def test_a_read_returns_well_within_the_units_watchdog():
     assert DEFAULT_STALL_S + DEFAULT_BACKOFF[1] <= watchdog_s * 0.7
     backoff = ReopenBackoff(*DEFAULT_BACKOFF)
     assert max(backoff.schedule() for _ in range(10)) == DEFAULT_BACKOFF[1]
+
+
+def test_a_width_unicam_would_round_is_refused_before_streaming(caplog):
+    from device.capture.edid import Timing
+
+    wxga = Timing(1366, 70, 143, 213, 768, 3, 3, 24, 85_500_000)  # 1366x768@60, 2 lanes fit
+    pipeline = type("Pipeline", (), {"bus_format": "UYVY8_1X16", "pixel_format": "UYVY",
+                                     "configure": lambda self, w, h: None})()
+    node = FakeNode(FMT, [], timings=[wxga])
+    src = V4L2Source("/dev/video9", opener=Opener(node), pipeline=pipeline)
+    assert not src.is_open
+    warnings = [r.message for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "rounds the width to 1368" in warnings[0]

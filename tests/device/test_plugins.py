@@ -122,7 +122,7 @@ def test_sources_are_picked_by_name_and_images_is_the_old_name_of_files(tmp_path
 
 def test_a_registered_source_plug_in_is_opened_by_its_name(monkeypatch):
     monkeypatch.setattr(capture, "SOURCES", dict(capture.SOURCES))
-    capture.register_source("x11", "device.capture.source:open_emulated")
+    capture.register_source("x11", "device.capture.emulated:open_emulated")
     cfg = DeviceConfig()
     cfg.capture.type = "x11"
     assert open_source(cfg).mode.width == 640

@@ -124,3 +124,18 @@ def test_systemd_rates_the_unit_s_exposure_low(tmp_path):
                            f"--threshold={int(MAX_EXPOSURE * 10)}", str(UNIT)],
                           capture_output=True, text=True)
     assert gate.returncode == 0, gate.stdout[-300:]
+
+
+def test_the_runtime_does_not_wait_for_network_online():
+    """The runtime reconnects by itself; waiting for network-online.target held its first start
+    behind systemd-networkd-wait-online, whose timeout a usb0-only card always runs into."""
+    unit = {}
+    section = None
+    for line in UNIT.read_text().splitlines():
+        if line.startswith("["):
+            section = line.strip("[]")
+        elif section == "Unit" and "=" in line and not line.startswith("#"):
+            key, value = line.split("=", 1)
+            unit.setdefault(key, []).extend(value.split())
+    assert "network-online.target" not in unit.get("After", []) + unit.get("Wants", [])
+    assert "pinfactory-gadget.service" in unit["After"] and "network.target" in unit["After"]

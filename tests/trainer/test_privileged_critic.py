@@ -12,8 +12,8 @@ import torch
 from tests.trainer.cli_support import call
 from trainer.cli import main
 from trainer.distill import STATE_TEACHERS
-from trainer.privileged import PrivilegedCriticPolicy
-from trainer.training import TrainConfig, train
+from trainer.privileged import PrivilegedCriticPolicy, train_with_critic
+from trainer.training import TrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def trained(tmp_path_factory):
     cfg = TrainConfig(steps=256, seed=0, out=str(out), n_envs=2, progress=False,
                       tensorboard=False, filter="area", crop=True)
     before = {k: v.clone() for k, v in build_privileged_model(cfg).policy.state_dict().items()}
-    plain, run_dir = train(cfg, critic="state")
+    plain, run_dir = train_with_critic(cfg, critic="state")
     return cfg, before, plain, run_dir
 
 

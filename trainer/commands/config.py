@@ -8,11 +8,12 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 from dataclasses import dataclass
 from fnmatch import fnmatch
 from pathlib import Path
 from typing import Any
+
+from device.entry_points import resolve
 
 
 @dataclass(frozen=True)
@@ -50,11 +51,6 @@ KINDS: tuple[FileKind, ...] = (
 SCHEMAS = ("device.config:DEVICE_SCHEMA", "firmware.firstboot:FIRSTBOOT_SCHEMA",
            "trainer.graph.config:GRAPH_SCHEMA", "trainer.config:TRAIN_SCHEMA",
            "trainer.commands.calf:TRAIN_SCHEMA", "trainer.commands.serve:SERVE_SCHEMA")
-
-
-def _resolve(target: str) -> Any:
-    module, _, name = target.partition(":")
-    return getattr(importlib.import_module(module), name)
 
 
 def kind_of(path: str | Path) -> FileKind:
@@ -99,7 +95,7 @@ def check(path: str | Path, kind: str | None = None) -> str:
     ValueError (one line, naming the file) when the file does not pass."""
     found = next(k for k in KINDS if k.name == kind) if kind else kind_of(path)
     try:
-        _resolve(found.loader)(path)
+        resolve(found.loader)(path)
     except ValueError as exc:
         if not str(exc).startswith(str(path)):
             raise ValueError(f"{path}: {exc}") from None
@@ -131,7 +127,7 @@ def reference() -> str:
         names = ", ".join(f"`{p}`" for p in k.patterns)
         lines.append(f"| {k.name} | {names} | {k.read_by} |")
     lines.append("")
-    body = [markdown(_resolve(target)) for target in SCHEMAS]
+    body = [markdown(resolve(target)) for target in SCHEMAS]
     return "\n".join(lines) + "\n" + "\n".join(body)
 
 

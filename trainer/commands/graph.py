@@ -190,7 +190,7 @@ def _run(args: argparse.Namespace) -> int:
 
     for spec in cfg.spec.units.values():
         check_fits(spec, cfg.base_dir, env, str(env_id), trust_pickle=args.trust_pickle)
-    with TraceWriter(args.trace, keep=False) as trace, \
+    with TraceWriter(args.trace, keep=False, max_bytes=None) as trace, \
             deploy(cfg, args.config, mode=args.mode, trace=trace, seed=args.seed,
                    trust_pickle=args.trust_pickle) as dep:
         lat: list[float] = []

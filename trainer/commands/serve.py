@@ -97,7 +97,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keys", help="device key store (JSON/TOML); omit for an open server")
     p.add_argument("--tls-cert", help="PEM certificate for TLS (tcp, unix)")
     p.add_argument("--tls-key", help="PEM private key for TLS")
-    p.add_argument("--metrics", help="JSON-lines metrics file ('-' for stdout)")
+    p.add_argument("--metrics", help="JSON-lines metrics file ('-' for stdout); rotated at "
+                   "10 MiB, 3 older files kept (FILE.1 ... FILE.3)")
     p.add_argument("--max-batch", type=positive_int, default=64,
                    help="largest batch; 1 turns batching off (default 64)")
     p.add_argument("--max-delay-ms", type=non_negative_float, default=2.0,
@@ -215,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from bridge import KeyStore
+    from device.bounded import RotatingWriter
     from trainer.serve.process import serve_until_stopped
     from trainer.serve.server import PolicyServer
 
@@ -231,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
         if args.metrics == "-":
             out = sys.stdout
         elif args.metrics:
-            out = stack.enter_context(open(args.metrics, "a"))
+            out = stack.enter_context(RotatingWriter(args.metrics))  # 10 MiB x 3, rotated
         server = PolicyServer(handler, max_batch=args.max_batch,
                               max_delay_s=args.max_delay_ms / 1e3, metrics_out=out,
                               max_unauthenticated=args.max_unauthenticated or None,

@@ -65,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from trainer.config import config_from
-    from trainer.training import TrainConfig, summary_line, train
+    from trainer.training import TrainConfig, summary_line
 
     cfg = config_from(TrainConfig, args)
     cfg.validate()
@@ -77,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
     if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
         raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
                          "--finetune-steps need --teacher state")
-    model, out = train(cfg, force=args.force, critic=args.critic or "pixels")
+    from trainer.privileged import train_with_critic
+
+    model, out = train_with_critic(cfg, force=args.force, critic=args.critic or "pixels")
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))
     if cfg.tensorboard:

@@ -24,7 +24,6 @@ import contextlib
 import hashlib
 import hmac
 import secrets
-import tempfile
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,7 +36,6 @@ from starlette.staticfiles import StaticFiles
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from trainer.console.metrics import MetricsReader
-from trainer.host.wiring import plan
 
 if TYPE_CHECKING:
     from trainer.host.daemon import HostDaemon
@@ -171,13 +169,7 @@ def create_app(daemon: HostDaemon, extra_hosts: tuple[str, ...] = ()) -> Starlet
         return body
 
     async def validate(request: Request):
-        wiring = await _wiring(request)
-        with tempfile.TemporaryDirectory() as tmp:
-            p = plan(wiring, daemon.modules, Path(tmp), daemon.roots)
-            toml = p.graph_toml.read_text() if p.graph_toml else ""
-        return JSONResponse({"ok": True, "root": p.root, "graph_toml": toml,
-                             "services": [[n, m.name] for n, m, _ in p.services],
-                             "routes": p.routes})
+        return JSONResponse({"ok": True, **daemon.check_wiring(await _wiring(request))})
 
     async def deploy(request: Request):
         done = await daemon.deploy(await _wiring(request))
@@ -185,7 +177,7 @@ def create_app(daemon: HostDaemon, extra_hosts: tuple[str, ...] = ()) -> Starlet
         return JSONResponse({"ok": True, **done, "graph_toml_text": toml})
 
     async def stop_service(request: Request):
-        await daemon.supervisor.stop(request.path_params["name"])
+        await daemon.stop_service(request.path_params["name"])
         return JSONResponse({"ok": True})
 
     async def undeploy(request: Request):

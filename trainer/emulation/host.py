@@ -37,7 +37,6 @@ class GymHost:
         self.endpoint = EmulatedGadgetEndpoint(self.fifo, KEYBOARD, self.hid)
         self.env.reset(seed=self.seed)
         self._episode_return = 0.0
-        self._seen_events = 0
 
     def render(self) -> np.ndarray:
         return np.asarray(self.env.render())
@@ -46,8 +45,10 @@ class GymHost:
         """Read the reports waiting in the gadget FIFO and apply each key press; returns steps."""
         self.endpoint.poll()
         stepped = 0
-        events = self.hid.events[self._seen_events:]
-        self._seen_events = len(self.hid.events)
+        # Take what arrived and trim it from the host, so its event list stays as short as one
+        # poll's worth over a run of any length.
+        events = self.hid.events[:]
+        del self.hid.events[:len(events)]
         for event in events:
             if event.kind != "key_down" or event.code not in self.key_actions:
                 continue

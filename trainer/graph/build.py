@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import Any
 
+from device.entry_points import EntryPointError, resolve
 from trainer.graph.spec import UnitSpec
 from trainer.graph.units import RuleUnit, SB3Unit, TorchUnit, Unit
 
 
 def load_entry(entry: str) -> Any:
     """Import ``"package.module:attribute"``."""
-    module_name, sep, attr = entry.partition(":")
-    if not sep or not attr:
-        raise ValueError(f"entry={entry!r} is not 'module:attribute'")
     try:
-        return getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
+        return resolve(entry)
+    except EntryPointError as exc:
+        raise ValueError(f"entry={exc}") from None
+    except ImportError as exc:  # the module exists; a library it needs does not
         raise ValueError(f"entry={entry!r} cannot be loaded ({exc})") from None
 
 

@@ -16,17 +16,31 @@ from typing import IO, Any
 
 import numpy as np
 
+from device.bounded import DEFAULT_BACKUPS, DEFAULT_MAX_BYTES, RotatingWriter
+
 EVENTS = ("episode_start", "act", "call", "return", "forced_return", "fallback", "refused",
           "episode_end")
 
 
 class TraceWriter:
-    """Collects events in memory and, given a path, appends them to a JSON-lines file."""
+    """Collects events in memory and, given a path, writes them to a JSON-lines file.
 
-    def __init__(self, path: str | Path | None = None, *, keep: bool = True) -> None:
+    The file starts empty and rotates by size (`device.bounded.RotatingWriter`: PATH, PATH.1
+    ... PATH.<backups>, ``max_bytes`` each), so a live trace of a service that runs for
+    months stays bounded; ``max_bytes=None`` keeps one file of any size, for a finite run
+    whose whole trace is read back (``graph run --trace``).
+    """
+
+    def __init__(self, path: str | Path | None = None, *, keep: bool = True,
+                 max_bytes: int | None = DEFAULT_MAX_BYTES,
+                 backups: int = DEFAULT_BACKUPS) -> None:
         self.events: list[dict[str, Any]] = []
         self._keep = keep
-        self._file: IO[str] | None = open(path, "w", encoding="utf-8") if path else None
+        self._file: IO[str] | RotatingWriter | None = None
+        if path and max_bytes is not None:
+            self._file = RotatingWriter(path, max_bytes, backups, mode="w", flush_each=False)
+        elif path:
+            self._file = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed by close())
 
     def emit(self, event: str, **fields: Any) -> None:
         """Record one event (``event`` must be one of EVENTS)."""

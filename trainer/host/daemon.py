@@ -31,6 +31,7 @@ import os
 import secrets
 import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -84,6 +85,19 @@ class HostDaemon:
         for service, module, params in p.services:
             self.supervisor.start(service, module, params)
         return {"deployed": p.name, **self.deployments[p.name]}
+
+    def check_wiring(self, wiring: dict[str, Any]) -> dict[str, Any]:
+        """What deploying ``wiring`` would start, planned in a scratch directory and started
+        never (the console's "validate"): its root, graph TOML, services and routes."""
+        with tempfile.TemporaryDirectory() as tmp:
+            p = plan(wiring, self.modules, Path(tmp), self.roots)
+            toml = p.graph_toml.read_text() if p.graph_toml else ""
+        return {"root": p.root, "graph_toml": toml,
+                "services": [[n, m.name] for n, m, _ in p.services], "routes": p.routes}
+
+    async def stop_service(self, name: str) -> None:
+        """Stop one service (its supervisor gives it its grace period)."""
+        await self.supervisor.stop(name)
 
     async def undeploy(self, name: str) -> None:
         """Stop the services of deployment ``name`` (nothing if there is none)."""
@@ -142,7 +156,7 @@ class HostDaemon:
                 self.start_service(req["name"], req["module"], req.get("params"))
                 return {"ok": True}
             if op == "stop_service":
-                await self.supervisor.stop(req["name"])
+                await self.stop_service(req["name"])
                 return {"ok": True}
             if op == "routes":
                 self.extra_routes = [tuple(r) for r in req.get("routes", [])]

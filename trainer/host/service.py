@@ -10,7 +10,6 @@ traceback goes to the service's log and the supervisor restarts it.
 
 from __future__ import annotations
 
-import importlib
 import json
 import logging
 import os
@@ -21,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from device.entry_points import resolve
 from trainer.host.routing import Message, RouterClient
 from trainer.procs import die_with_parent
 
@@ -80,8 +80,7 @@ class ServiceContext:
 def load_entry(module_dir: str | Path, entry: str) -> Any:
     """The callable ``module:function`` with ``module_dir`` first on ``sys.path``."""
     sys.path.insert(0, str(module_dir))
-    module_name, _, attr = entry.partition(":")
-    return getattr(importlib.import_module(module_name), attr)
+    return resolve(entry)
 
 
 def main(argv: list[str] | None = None) -> int:

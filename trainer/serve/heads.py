@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from bridge import Data, FeatureMap, Frame
+from device.bounded import RingBuffer
 from shaders.preprocess import Preprocess, preprocess_frame
 from trainer.extractor import MiniConvExtractor
 from trainer.run_files import load_policy
@@ -95,7 +96,7 @@ class HeadHandler(BatchHandler):
             raise ValueError(f"mode = {mode!r}: must be one of {', '.join(HEAD_MODES)}")
         self.head = head
         self.mode = mode
-        self.preprocess_ms: deque[float] = deque(maxlen=10_000)
+        self.preprocess_ms = RingBuffer(10_000)  # fixed size: a server that runs for months
 
     def open(self, session: Session) -> deque:
         """A session's state: its frame stack (server-only mode)."""
@@ -139,5 +140,5 @@ class HeadHandler(BatchHandler):
         return {"mode": self.mode, "feature_shape": list(self.head.feature_shape)}
 
     def summary(self) -> dict[str, Any]:
-        p50 = float(np.median(self.preprocess_ms)) if self.preprocess_ms else None
+        p50 = self.preprocess_ms.median()
         return {"preprocess_ms_p50": None if p50 is None else round(p50, 4)}

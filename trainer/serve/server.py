@@ -15,14 +15,12 @@ import json
 import logging
 import ssl
 import time
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
-import numpy as np
-
 from bridge import Data, ErrorCode, ServerOptions, ServerSession
+from device.bounded import RingBuffer, RotatingWriter
 from trainer.serve.batcher import BatchRecord, DynamicBatcher
 from trainer.serve.handler import BatchHandler, Handler, Session
 
@@ -34,26 +32,30 @@ WINDOW = 10_000
 
 @dataclass
 class ServerMetrics:
-    """Counters since start, and the latest ``WINDOW`` batches for percentiles."""
+    """Counters since start, and the latest ``WINDOW`` batches for percentiles (fixed-size
+    ring buffers, `device.bounded.RingBuffer`: exact percentiles over that window, and the same
+    memory after a billion batches as after the first ``WINDOW``)."""
 
     requests: int = 0
     rejected: int = 0
     failed: int = 0
     sessions_opened: int = 0
     batches: int = 0
-    batch_sizes: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
-    queue_ms: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
-    compute_ms: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    batch_sizes: RingBuffer = field(default_factory=lambda: RingBuffer(WINDOW))
+    queue_ms: RingBuffer = field(default_factory=lambda: RingBuffer(WINDOW))
+    compute_ms: RingBuffer = field(default_factory=lambda: RingBuffer(WINDOW))
 
     def summary(self) -> dict[str, Any]:
         """The counters and batch percentiles as one JSON-serialisable record."""
-        def p(values: deque, q: float) -> float | None:
-            return round(float(np.percentile(values, q)), 4) if values else None
+        def p(values: RingBuffer, q: float) -> float | None:
+            v = values.percentile(q)
+            return None if v is None else round(v, 4)
 
         return {"type": "summary", "requests": self.requests, "rejected": self.rejected,
                 "failed": self.failed, "sessions_opened": self.sessions_opened,
                 "batches": self.batches,
-                "batch_size_mean": float(np.mean(self.batch_sizes)) if self.batch_sizes else 0,
+                "batch_size_mean": (float(self.batch_sizes.values().mean())
+                                    if self.batch_sizes else 0),
                 "queue_ms_p50": p(self.queue_ms, 50), "queue_ms_p95": p(self.queue_ms, 95),
                 "compute_ms_p50": p(self.compute_ms, 50), "compute_ms_p95": p(self.compute_ms, 95)}
 
@@ -66,7 +68,8 @@ class PolicyServer:
     """
 
     def __init__(self, handler: Handler, *, max_batch: int = 64, max_delay_s: float = 0.002,
-                 metrics_out: TextIO | None = None, metrics_interval_s: float = 1.0,
+                 metrics_out: TextIO | RotatingWriter | None = None,
+                 metrics_interval_s: float = 1.0,
                  max_unauthenticated: int | None = None,
                  max_unauthenticated_per_address: int | None = None) -> None:
         """``max_unauthenticated`` (None: the bridge default, 256 at most a quarter of

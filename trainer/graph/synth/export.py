@@ -103,7 +103,7 @@ def run_graph(config: Path, episodes: int, seed: int, trace_path: Path) -> tuple
     env = ImgObsWrapper(gym.make(cfg.env["id"]))
     returns = []
     try:
-        with TraceWriter(trace_path, keep=False) as trace, \
+        with TraceWriter(trace_path, keep=False, max_bytes=None) as trace, \
                 deploy(cfg, str(config), trace=trace, seed=seed) as dep:
             for ep in range(episodes):
                 returns.append(dep.graph.run_episode(env, seed=seed + ep).ret)
