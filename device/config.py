@@ -28,6 +28,7 @@ from typing import Any
 from bridge.secure_files import read_private
 from device.schema import (
     Bool,
+    ConfigError,
     Deferred,
     Float,
     Int,
@@ -39,7 +40,7 @@ from device.schema import (
     setting,
     table_of,
 )
-from device.usb.identity import GADGET_TABLE, GadgetConfig
+from device.usb.identity import GADGET_TABLE, GadgetConfig, GadgetConfigError
 
 
 @dataclass
@@ -220,3 +221,18 @@ DEVICE_SCHEMA = Schema(
 def load_device_config(path: str | Path) -> DeviceConfig:
     """Read and check a device TOML file; ConfigError naming the file, table.key and value."""
     return load(DEVICE_SCHEMA, path)
+
+
+def load_gadget_config(path: str | Path) -> GadgetConfig:
+    """The ``[gadget]`` table of a device TOML file, or the default gadget if it has none.
+
+    The whole file is checked. A file without ``[gadget]`` (such as the one
+    ``pinfactory device init-config`` writes) gives the schema's defaults, as
+    ``DeviceConfig.gadget_or_default`` does for the run loop.
+    """
+    try:
+        return load_device_config(path).gadget_or_default()
+    except GadgetConfigError:
+        raise
+    except ConfigError as e:
+        raise GadgetConfigError(str(e)) from None

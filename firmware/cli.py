@@ -138,7 +138,7 @@ def _size(path: object) -> str:
 
 
 def _gadget(args: argparse.Namespace) -> int:
-    from device.usb.identity import load_gadget_config
+    from device.config import load_gadget_config
     from firmware import gadget
 
     config = load_gadget_config(args.config)

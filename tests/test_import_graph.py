@@ -107,12 +107,7 @@ def test_parts_import_only_what_the_design_allows() -> None:
 # its exact set of modules, so a new circle, or a module joining one of these, fails the test;
 # an entry that no longer matches a circle must be removed.
 KNOWN_CYCLES: dict[frozenset[str], str] = {
-    # device.usb.identity.load_gadget_config checks the whole device.toml, so it needs
-    # device.config's schema, and device.config needs identity's [gadget] table. The loader
-    # belongs in device.config, but firmware/cli.py imports it from device.usb.identity and
-    # firmware/ was out of bounds for the change that broke the other circles (issue 28).
-    frozenset({"device.config", "device.usb.identity"}):
-        "load_gadget_config belongs in device.config; firmware/cli.py imports it from identity",
+    # none today: an entry is a circle that cannot be broken yet, with the reason
 }
 
 

@@ -51,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
 
     backend, vendor_id, product_id = None, DEFAULT_VENDOR_ID, DEFAULT_PRODUCT_ID
     if args.emulated:
+        from device.config import load_gadget_config
         from device.usb.emulated_backend import EmulatedBackend
-        from device.usb.identity import load_gadget_config
 
         configs = [load_gadget_config(p) for p in args.emulated]
         backend = EmulatedBackend(*configs)

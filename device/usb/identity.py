@@ -241,20 +241,3 @@ def gadget_config_from_mapping(table: Mapping[str, Any]) -> GadgetConfig:
         raise
     except ConfigError as e:
         raise GadgetConfigError(str(e)) from None
-
-
-def load_gadget_config(path: str | Path) -> GadgetConfig:
-    """The ``[gadget]`` table of a device TOML file, or the default gadget if it has none.
-
-    The whole file is checked. A file without ``[gadget]`` (such as the one
-    ``pinfactory device init-config`` writes) gives the schema's defaults, as
-    ``DeviceConfig.gadget_or_default`` does for the run loop.
-    """
-    from device.config import load_device_config
-
-    try:
-        return load_device_config(path).gadget_or_default()
-    except GadgetConfigError:
-        raise
-    except ConfigError as e:
-        raise GadgetConfigError(str(e)) from None

@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from device.config import DEVICE_SCHEMA, DeviceConfig, load_device_config
+from device.config import DEVICE_SCHEMA, DeviceConfig, load_device_config, load_gadget_config
 from device.schema import (
     REQUIRED,
     Bool,
@@ -28,7 +28,7 @@ from device.schema import (
     setting,
     table_of,
 )
-from device.usb.identity import GadgetConfigError, load_gadget_config
+from device.usb.identity import GadgetConfigError
 
 
 def write(tmp_path, text, name="device.toml"):

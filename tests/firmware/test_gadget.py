@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 import firmware
+from device.config import load_gadget_config
 from device.hid.descriptors import ABS_MOUSE, KEYBOARD, REL_MOUSE, HidFunction
 from device.usb.identity import (
     REPORT_DESC_MAX,
@@ -14,7 +15,6 @@ from device.usb.identity import (
     GadgetConfigError,
     check_hid_function,
     gadget_config_from_mapping,
-    load_gadget_config,
     ncm_macs,
 )
 from firmware import configfs, gadget

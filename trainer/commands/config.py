@@ -27,7 +27,7 @@ class FileKind:
 
 
 KINDS: tuple[FileKind, ...] = (
-    FileKind("gadget", "device.usb.identity:load_gadget_config", ("gadget*.toml",),
+    FileKind("gadget", "device.config:load_gadget_config", ("gadget*.toml",),
              "device.toml whose [gadget] table (optional: the defaults) `pinfactory firmware "
              "setup` reads"),
     FileKind("can", "device.can_sink:load_can_config", ("can*.toml",),
