@@ -5,7 +5,7 @@ gadget and the CAN sink.
     [encoder]  bundle, executor ("gl" | "numpy"), mode ("split" | "server-only"),
                renderer ("auto" | "gpu" | "any")
     [capture]  type ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
-               fps, crop
+               fps, crop, crop_check
     [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
     [actuator] type ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
                button, node, tap_ms
@@ -104,6 +104,10 @@ class CaptureSection:
                          "frames per second of type = \"files\" and \"x11\" (x11: 1..240)")
     crop: list[int] | None = setting(None, List(Int(0), 4),
                                      "[x, y, width, height] of the screen to encode")
+    crop_check: bool = setting(True, Bool(),
+                               "with a crop: check its border every few frames; a moved "
+                               "window pauses decisions until it is found again within "
+                               "64 px and the crop follows it")
 
 
 @dataclass

@@ -92,7 +92,8 @@ def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> D
         raise
     return DeviceRuntime(source, encoder, sink, connect,
                          deadline_s=cfg.control.deadline_ms / 1e3, fallback=fallback,
-                         crop=crop_rule(cfg))
+                         crop=crop_rule(cfg),
+                         crop_check=cfg.capture.crop is not None and cfg.capture.crop_check)
 
 
 class _Stopped(BaseException):

@@ -9,6 +9,10 @@ nothing is silently lost.
 A frame whose shape differs from the last one is a capture mode change: the crop is derived
 again for the new size and the encoder's frame stack starts over, so no stacked observation
 mixes frames of two modes.
+
+With a crop check (:mod:`device.crop_check`) a crop that no longer holds the task's window (the
+window was moved) is detected by its border: decisions pause (held keys released, each frame
+counted in ``crop_lost``) until the window is found again nearby and the crop moves there.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, Remot
 from device.actuate import ActionSink, as_sink
 from device.bounded import RateLimit, RingBuffer, as_ring
 from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
+from device.crop_check import CropCheck
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
@@ -82,6 +87,8 @@ class RunStats:
     no_signal: int = 0
     reconnects: int = 0
     mode_changes: int = 0
+    crop_lost: int = 0  # frames not encoded: the crop no longer held the task's window
+    crop_moves: int = 0  # times the window was found again and the crop moved to it
     bytes_sent: int = 0
     latency_ms: RingBuffer = field(default_factory=RingBuffer)
     encode_ms: RingBuffer = field(default_factory=RingBuffer)
@@ -97,11 +104,16 @@ class RunStats:
             "disconnected": self.disconnected, "interrupted": self.interrupted,
             "no_signal": self.no_signal,
             "reconnects": self.reconnects, "mode_changes": self.mode_changes,
+            "crop_lost": self.crop_lost, "crop_moves": self.crop_moves,
             "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
             "latency_ms_p50": self.latency_ms.percentile(50),
             "latency_ms_p95": self.latency_ms.percentile(95),
             "encode_ms_median": self.encode_ms.median(),
         }
+
+
+def _crop_str(crop: Any) -> str:
+    return f"[{crop.x}, {crop.y}, {crop.width}, {crop.height}]"
 
 
 class DeviceRuntime:
@@ -110,7 +122,9 @@ class DeviceRuntime:
     `connect` opens a bridge connection (e.g. `functools.partial(bridge.connect_tcp, ...)`).
     `sink` is an :class:`~device.actuate.ActionSink` (a plain callable is wrapped in one).
     `crop` is a window, or a function of the frame's (height, width) giving one (or None for
-    the whole frame): it is called again whenever the frame size changes.
+    the whole frame): it is called again whenever the frame size changes. `crop_check` (a
+    :class:`~device.crop_check.CropCheck`, or True for the default one) checks every crop
+    against the border it had when it was set.
     """
 
     def __init__(self, source: FrameSource, encoder: Any | None,
@@ -118,7 +132,8 @@ class DeviceRuntime:
                  deadline_s: float = 0.1, fallback: Fallback | None = None,
                  crop: CropWindow | CropRule | None = None, stream_id: int = 0,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
-                 on_decision: Callable[[dict], None] | None = None) -> None:
+                 on_decision: Callable[[dict], None] | None = None,
+                 crop_check: CropCheck | bool | None = None) -> None:
         if deadline_s <= 0:
             raise ValueError(f"deadline_s = {deadline_s}: must be > 0")
         self.source = source
@@ -143,6 +158,8 @@ class DeviceRuntime:
         self._log_limit = RateLimit(LOG_REPEAT_S)
         self._on_fallback = False
         self._fallback_run = 0
+        self.crop_check = CropCheck() if crop_check is True else (crop_check or None)
+        self._crop_lost = False
 
     @property
     def connected(self) -> bool:
@@ -216,6 +233,8 @@ class DeviceRuntime:
         self._released_without_signal = False
         t0 = time.perf_counter()
         self._follow_mode(frame.shape)
+        if not self._follow_crop(frame):
+            return None
         body, features = self._observation(frame)
         t_encoded = time.perf_counter()
         self._ensure_connection()
@@ -299,6 +318,41 @@ class DeviceRuntime:
         self._frame_shape = shape
         if self._crop_rule is not None:
             self.crop = self._crop_rule(shape[0], shape[1])
+        if self.crop_check is not None:
+            self.crop_check.forget()  # the (new) crop's border is recorded at this frame
+            self._crop_lost = False
+
+    def _follow_crop(self, frame: CapturedFrame | UYVYFrame) -> bool:
+        """False while the crop no longer holds the task's window (nothing is encoded or
+        sent; held keys are released once); moves the crop where the window was found."""
+        check = self.crop_check
+        if check is None or self.crop is None:
+            return True
+        verdict = check.check(frame, self.crop)
+        if verdict.state == "ok":
+            return True
+        if verdict.state == "moved":
+            old, self.crop = self.crop, check.crop_at(verdict.offset)
+            self.stats.crop_moves += 1
+            self._crop_lost = False
+            self._log_limit.reset("crop-lost")
+            self._note(logging.INFO, "crop-moved", "window found again: crop %s -> %s "
+                       "(border mismatch inner %.1f, outer %.1f); decisions resume",
+                       _crop_str(old), _crop_str(self.crop), *verdict.mismatch)
+            reset = getattr(self.encoder, "reset", None)
+            if reset is not None:  # no stacked observation mixes the two places
+                reset()
+            return True
+        self.stats.crop_lost += 1
+        if not self._crop_lost:
+            self.sink.release_all()  # no window, no decisions: nothing stays held
+            self._crop_lost = True
+        if verdict.checked:
+            self._note(logging.WARNING, "crop-lost", "crop %s no longer holds the task's "
+                       "window (border mismatch inner %.1f, outer %.1f > %.1f); decisions "
+                       "paused, window not found within ±%d px", _crop_str(self.crop),
+                       *verdict.mismatch, check.lost_threshold, check.search)
+        return False
 
     async def run(self, decisions: int | None = None,
                   until: Callable[[], bool] | None = None) -> RunStats:

@@ -59,7 +59,7 @@ def write(tmp_path, text, name="device.toml"):
      r"\[actuator\] type = 'serial': expected one of 'hid', 'can', 'log'$"),
     ('[capture]\nsource = "emulated"',
      r"device\.toml: \[capture\] source: unknown key; known: type, device, control, "
-     r"display, paths, mode, fps, crop$"),
+     r"display, paths, mode, fps, crop, crop_check$"),
     ('[actuator]\nkind = "log"',
      r"device\.toml: \[actuator\] kind: unknown key; known: type, mapping, button, node, tap_ms$"),
     ("[server]\nprot = 1", r"\[server\] prot: unknown key; known: host, port, device_id, "
