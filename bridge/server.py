@@ -12,11 +12,16 @@ from pathlib import Path
 from typing import Any
 
 from ._net import peer_name, set_nodelay
-from .auth import Authenticator
 from .errors import ErrorCode, ProtocolError
 from .framing import StreamDecoder
-from .limits import HandshakeLimiter, source_address
-from .session import DEFAULT_OPTIONS, ActionHandler, ServerOptions, ServerSession
+from .limits import source_address
+from .session import (
+    DEFAULT_OPTIONS,
+    ActionHandler,
+    ServerOptions,
+    ServerSession,
+    handshake_guards,
+)
 
 LINGER_SECONDS = 1.0
 """How long a closing connection keeps draining the peer before it is dropped."""
@@ -30,16 +35,8 @@ class Server:
     ) -> None:
         self.options = options
         self._handler = handler
-        self._authenticator = (
-            Authenticator(keys, max_pending_per_source=options.max_unauthenticated_per_address)
-            if keys is not None
-            else None
-        )
-        self.limiter = HandshakeLimiter(
-            options.unauthenticated_limit, options.max_unauthenticated_per_address,
-            where="bridge server",
-        )
-        """Counts the sessions that have not authenticated yet (see ``bridge.limits``)."""
+        self._authenticator, self.limiter = handshake_guards(keys, options, "bridge server")
+        """`limiter` counts the sessions that have not authenticated yet (``bridge.limits``)."""
         self._sessions: set[ServerSession] = set()
         self._listener: asyncio.AbstractServer | None = None
         self._unix_path: Path | None = None

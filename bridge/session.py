@@ -11,13 +11,17 @@ import asyncio
 import inspect
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
 from .auth import Authenticator
 from .codecs import ActionValue
 from .errors import ErrorCode, ProtocolError
-from .limits import DEFAULT_MAX_UNAUTHENTICATED_PER_ADDRESS, default_max_unauthenticated
+from .limits import (
+    DEFAULT_MAX_UNAUTHENTICATED_PER_ADDRESS,
+    HandshakeLimiter,
+    default_max_unauthenticated,
+)
 from .packets import (
     HELLO_MAX_PAYLOAD,
     MAX_PAYLOAD,
@@ -401,3 +405,18 @@ def _describe(packet: Packet) -> str:
     if type(packet) is Hello:
         return f"HELLO {packet.stage.name}"
     return type(packet).__name__.upper()
+
+
+def handshake_guards(keys: Mapping[str, bytes] | None, options: ServerOptions,
+                     where: str) -> tuple[Authenticator | None, HandshakeLimiter]:
+    """What every server transport checks before a peer is authenticated: the authenticator
+    (None for an open server; its pending challenges bounded per source) and the counter of
+    unauthenticated sessions (see ``bridge.limits``); `where` names the server in log lines."""
+    authenticator = (
+        Authenticator(keys, max_pending_per_source=options.max_unauthenticated_per_address)
+        if keys is not None
+        else None
+    )
+    limiter = HandshakeLimiter(options.unauthenticated_limit,
+                               options.max_unauthenticated_per_address, where=where)
+    return authenticator, limiter

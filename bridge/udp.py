@@ -24,13 +24,13 @@ from dataclasses import replace
 from typing import Any, cast
 
 from ._net import peer_name
-from .auth import NONCE_SIZE, Authenticator
+from .auth import NONCE_SIZE
 from .client import Connection, open_authenticated
 from .errors import ErrorCode, ProtocolError
 from .framing import decode_datagram
-from .limits import HandshakeLimiter, source_address
+from .limits import source_address
 from .packets import HEADER_SIZE, Data, Error, Hello, HelloStage, PacketType, encode
-from .session import ActionHandler, ServerOptions, ServerSession
+from .session import ActionHandler, ServerOptions, ServerSession, handshake_guards
 
 logger = logging.getLogger(__name__)
 
@@ -75,16 +75,8 @@ class UdpServer:
             options = replace(options, max_payload=MAX_DATAGRAM_PAYLOAD)
         self.options = options
         self._handler = handler
-        self._authenticator = (
-            Authenticator(keys, max_pending_per_source=options.max_unauthenticated_per_address)
-            if keys is not None
-            else None
-        )
-        self.limiter = HandshakeLimiter(
-            options.unauthenticated_limit, options.max_unauthenticated_per_address,
-            where="UDP bridge server",
-        )
-        """Counts the sessions that have not authenticated yet (see ``bridge.limits``)."""
+        self._authenticator, self.limiter = handshake_guards(keys, options, "UDP bridge server")
+        """`limiter` counts the sessions that have not authenticated yet (``bridge.limits``)."""
         self._sessions: dict[Address, ServerSession] = {}
         # (address, bytes left) while a datagram from an unauthenticated address is handled
         self._budget: tuple[Address, int] | None = None

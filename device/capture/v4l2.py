@@ -136,20 +136,25 @@ class BufferFormat:
         return self.bytes_per_line * (self.height - 1) + self.line_bytes
 
 
-def frame_pixels(data: Any, fmt: BufferFormat, used: int | None = None) -> np.ndarray:
-    """The (H, W, 3) RGB pixels of one buffer (its first `used` bytes, all when None),
-    skipping each line's padding; always one copy, as the driver refills the buffer once it
-    is queued again."""
+def _checked_buffer(data: Any, fmt: BufferFormat, used: int | None) -> np.ndarray:
+    """The first `used` bytes of a buffer (all when None), refused when shorter than a frame."""
     buf = np.frombuffer(data, np.uint8)
     if used is not None:
         buf = buf[:used]
     if buf.size < fmt.min_bytes:
         raise ValueError(f"capture buffer of {buf.size} bytes: a {fmt.width}x{fmt.height} frame "
                          f"at {fmt.bytes_per_line} bytes per line needs {fmt.min_bytes}")
+    return buf
+
+
+def frame_pixels(data: Any, fmt: BufferFormat, used: int | None = None) -> np.ndarray:
+    """The (H, W, 3) RGB pixels of one buffer (its first `used` bytes, all when None),
+    skipping each line's padding; always one copy, as the driver refills the buffer once it
+    is queued again."""
     if fmt.pixel_format == "UYVY":
-        lines = np.lib.stride_tricks.as_strided(buf, (fmt.height, fmt.line_bytes),
-                                                (fmt.bytes_per_line, 1), writeable=False)
-        return uyvy_to_rgb(lines, fmt.colorspace, fmt.ycbcr_enc, fmt.quantization)
+        return uyvy_to_rgb(frame_bytes(data, fmt, used), fmt.colorspace, fmt.ycbcr_enc,
+                           fmt.quantization)
+    buf = _checked_buffer(data, fmt, used)
     lines = np.lib.stride_tricks.as_strided(buf, (fmt.height, fmt.width, 3),
                                             (fmt.bytes_per_line, 3, 1), writeable=False)
     order = fmt.rgb_order or FOURCC_ORDER[fmt.pixel_format]
@@ -165,12 +170,7 @@ def frame_bytes(data: Any, fmt: BufferFormat, used: int | None = None) -> np.nda
     always one copy."""
     if fmt.pixel_format != "UYVY":
         return frame_pixels(data, fmt, used)
-    buf = np.frombuffer(data, np.uint8)
-    if used is not None:
-        buf = buf[:used]
-    if buf.size < fmt.min_bytes:
-        raise ValueError(f"capture buffer of {buf.size} bytes: a {fmt.width}x{fmt.height} frame "
-                         f"at {fmt.bytes_per_line} bytes per line needs {fmt.min_bytes}")
+    buf = _checked_buffer(data, fmt, used)
     return np.array(np.lib.stride_tricks.as_strided(
         buf, (fmt.height, fmt.line_bytes), (fmt.bytes_per_line, 1), writeable=False))
 
