@@ -20,17 +20,22 @@ UNIT = DATA / "systemd" / "pinfactory-device.service"
 MAX_EXPOSURE = 2.5
 
 
-def _service() -> dict[str, list[str]]:
-    """The [Service] section: each key's values in order (a key may repeat)."""
+def _section(name: str) -> dict[str, list[str]]:
+    """A section of the unit: each key's values in order (a key may repeat)."""
     out: dict[str, list[str]] = {}
     section = None
     for line in UNIT.read_text().splitlines():
         if line.startswith("["):
             section = line.strip("[]")
-        elif section == "Service" and "=" in line and not line.startswith("#"):
+        elif section == name and "=" in line and not line.startswith("#"):
             key, value = line.split("=", 1)
             out.setdefault(key, []).append(value)
     return out
+
+
+def _service() -> dict[str, list[str]]:
+    """The [Service] section."""
+    return _section("Service")
 
 
 def test_the_runtime_runs_as_its_own_user_with_only_its_groups():
@@ -129,13 +134,6 @@ def test_systemd_rates_the_unit_s_exposure_low(tmp_path):
 def test_the_runtime_does_not_wait_for_network_online():
     """The runtime reconnects by itself; waiting for network-online.target held its first start
     behind systemd-networkd-wait-online, whose timeout a usb0-only card always runs into."""
-    unit = {}
-    section = None
-    for line in UNIT.read_text().splitlines():
-        if line.startswith("["):
-            section = line.strip("[]")
-        elif section == "Unit" and "=" in line and not line.startswith("#"):
-            key, value = line.split("=", 1)
-            unit.setdefault(key, []).extend(value.split())
+    unit = {key: " ".join(values).split() for key, values in _section("Unit").items()}
     assert "network-online.target" not in unit.get("After", []) + unit.get("Wants", [])
     assert "pinfactory-gadget.service" in unit["After"] and "network.target" in unit["After"]
