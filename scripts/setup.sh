@@ -24,6 +24,8 @@ ls /boot/vmlinuz-* >/dev/null 2>&1 || need_apt+=(linux-image-amd64)
     || need_apt+=(busybox-static)
 command -v v4l2-ctl >/dev/null 2>&1 || need_apt+=(v4l-utils)
 command -v file >/dev/null 2>&1 || need_apt+=(file)
+command -v ip >/dev/null 2>&1 || need_apt+=(iproute2)   # the guest's network namespaces
+command -v modprobe >/dev/null 2>&1 || need_apt+=(kmod)  # the guest's module dependencies
 if [ ${#need_apt[@]} -gt 0 ]; then
     echo "setup: installing ${need_apt[*]} (Mesa EGL/GLES for headless shaders, dtc for" \
          "overlays, Xvfb/Chromium for the real host, nats-server for the hub, QEMU and" \
