@@ -35,7 +35,7 @@ def run_checks() -> dict[str, dict]:
     python = ROOT / ".venv" / "bin" / "python"
     prepare_loop(python, out / "loop")
     script = (f"export EGL_PLATFORM=surfaceless PYOPENGL_PLATFORM=egl PF_GUEST_OUT={out} "
-              f"PYTHONDONTWRITEBYTECODE=1 HOME=/tmp PATH=/usr/sbin:/usr/bin:/sbin:/bin\n"
+              f"PYTHONDONTWRITEBYTECODE=1 PATH=/usr/sbin:/usr/bin:/sbin:/bin\n"
               f"{python} -m tests.kernel.in_guest {out} {' '.join(CHECKS)}\n")
     result = run_in_guest(script, cwd=ROOT, out_dir=out, timeout_s=900)
     found = {name: json.loads((out / f"{name}.json").read_text()) for name in CHECKS

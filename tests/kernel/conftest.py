@@ -32,7 +32,7 @@ def guest_results(tmp_path_factory) -> dict[str, dict]:
     except RuntimeError as exc:
         pytest.fail(str(exc), pytrace=False)
     script = (f"export EGL_PLATFORM=surfaceless PYOPENGL_PLATFORM=egl PF_GUEST_OUT={out} "
-              f"PYTHONDONTWRITEBYTECODE=1 HOME=/tmp PATH={os.environ.get('PATH', '')}\n"
+              f"PYTHONDONTWRITEBYTECODE=1 PATH={os.environ.get('PATH', '')}\n"
               f"{python} -m tests.kernel.in_guest {out} {' '.join(CHECKS)}\n")
     try:
         result = run_in_guest(script, cwd=ROOT, out_dir=out, timeout_s=1200)

@@ -8,8 +8,10 @@ whose host side is the same kernel), ``libcomposite`` with ``f_hid`` and ``f_ncm
 host-side drivers ``usbhid``, ``hid-generic``, ``evdev`` and ``cdc_ncm``.
 
 The guest mounts this machine's root read-only over virtio-9p and ``chroot``s into it, so the
-checkout and its ``.venv`` run unchanged; a second 9p share, writable, is the guest's output
-folder, which holds the script the guest runs and what it writes back. Everything the guest
+checkout and its ``.venv`` run unchanged wherever they are (/tmp included: the guest's
+writable scratch space is a tmpfs on /run, ``TMPDIR=/run/tmp``, never one over /tmp); a
+second 9p share, writable, is the guest's output folder, which holds the script the guest
+runs and what it writes back. Everything the guest
 needs comes from apt packages that ``scripts/setup.sh`` installs.
 
 Run a command in a guest by hand::
@@ -72,14 +74,16 @@ mount -t sysfs sys $R/sys
 mount -t configfs none $R/sys/kernel/config
 mount -t devtmpfs dev $R/dev
 mkdir -p $R/dev/pts; mount -t devpts devpts $R/dev/pts
-mount -t tmpfs tmp $R/tmp
 mount -t tmpfs run $R/run
+mkdir -p $R/run/tmp $R/run/home
 OUT=$(cat /out/.path)
 mkdir -p "$R$OUT"
 mount --bind /out "$R$OUT"
 ip link set lo up
 echo "guest: ready after $(cut -d' ' -f1 /proc/uptime) s"
-chroot $R /bin/sh -c "cd $(cat /out/.cwd) && exec /bin/sh $OUT/run.sh" > /out/stdout 2> /out/stderr
+SCRATCH="TMPDIR=/run/tmp HOME=/run/home"
+chroot $R /bin/sh -c "cd $(cat /out/.cwd) && $SCRATCH exec /bin/sh $OUT/run.sh" \
+    > /out/stdout 2> /out/stderr
 echo $? > /out/rc
 sync
 echo "guest: done"

@@ -24,6 +24,7 @@ import statistics
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -168,7 +169,7 @@ def measure_ncm(results: dict[str, Any]) -> None:
 
 def check(results: dict[str, Any]) -> None:
     """Set up, use, tear down, rebind and change the gadget; record what the host side saw."""
-    config = Path("/tmp/gadget-device.toml")
+    config = Path(tempfile.gettempdir(), "gadget-device.toml")
     config.write_text('[gadget]\nname = "pinfactory"\nserial = "kerneltest0001"\n')
     done = firmware("setup", config)
     results["setup"] = [done.returncode, done.stdout.strip(), done.stderr.strip()]
