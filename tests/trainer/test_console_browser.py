@@ -8,14 +8,13 @@ import json
 import os
 import shutil
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 
+from tests.trainer.host_support import running_host
 from trainer.host import control
 
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
@@ -30,11 +29,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _host(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
-                          capture_output=True, text=True, timeout=60)
-
-
 @pytest.fixture()
 def host(tmp_path):
     from trainer.training import TrainConfig, train
@@ -42,17 +36,8 @@ def host(tmp_path):
     run = tmp_path / "run"
     train(TrainConfig(steps=128, out=str(run), n_envs=2, progress=False, tensorboard=True))
     state = tmp_path / "state"
-    started = _host("start", "--state-dir", str(state), "--port", "0", "--watch", str(run))
-    assert started.returncode == 0, started.stderr
-    ready = json.loads(started.stdout.splitlines()[0])
-    try:
+    with running_host(state, "--watch", str(run)) as ready:
         yield state, ready, run
-    finally:
-        _host("stop", "--state-dir", str(state))
-        try:
-            os.kill(ready["pid"], 9)
-        except ProcessLookupError:
-            pass
 
 
 @pytest.fixture()

@@ -10,13 +10,12 @@ HTTP 403 and the page then retried forever) and one opened from another site's p
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
 import pytest
+
+from tests.trainer.host_support import running_host
 
 STATIC = Path(__file__).parents[2] / "trainer" / "console" / "static"
 WIRING = {"name": "g", "nodes": [{"id": "env", "module": "cartpole"},
@@ -25,27 +24,13 @@ WIRING = {"name": "g", "nodes": [{"id": "env", "module": "cartpole"},
                     {"from": "boss.action", "to": "env.action"}]}
 
 
-def _host(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
-                          capture_output=True, text=True, timeout=60)
-
-
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     """A real daemon's console on a free loopback port: its URL, port and token."""
     state = tmp_path_factory.mktemp("host") / "state"
-    started = _host("start", "--state-dir", str(state), "--port", "0")
-    assert started.returncode == 0, started.stderr
-    ready = json.loads((state / "ready.json").read_text())
-    url = ready["console"]
-    try:
+    with running_host(state) as ready:
+        url = ready["console"]
         yield {"url": url, "token": ready["token"], "port": int(url.rstrip("/").rsplit(":", 1)[1])}
-    finally:
-        _host("stop", "--state-dir", str(state))
-        try:
-            os.kill(ready["pid"], 9)
-        except ProcessLookupError:
-            pass
 
 
 def _bearer(c: dict) -> dict[str, str]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.trainer.host_support import running_host
 from trainer.host import control
 from trainer.host.manifest import library
 from trainer.host.wiring import plan
@@ -42,11 +42,6 @@ GRAPH = {"nodes": [{"id": "env", "module": "cartpole"}, {"id": "boss", "module":
                    {"from": "boss.calls", "to": "stab.called"}]}
 
 
-def _host(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
-                          capture_output=True, text=True, timeout=60)
-
-
 @pytest.fixture(scope="module")
 def host(tmp_path_factory):
     """A real daemon with its console on a free loopback port; ``--watch`` names a run."""
@@ -54,18 +49,9 @@ def host(tmp_path_factory):
     watched = root / "watched"
     (watched / "run-1").mkdir(parents=True)
     state = root / "state"
-    started = _host("start", "--state-dir", str(state), "--port", "0", "--watch", str(watched))
-    assert started.returncode == 0, started.stderr
-    ready = json.loads((state / "ready.json").read_text())
-    try:
+    with running_host(state, "--watch", str(watched)) as ready:
         yield {"state": state, "root": root, "watched": watched, "url": ready["console"],
                "token": ready["token"]}
-    finally:
-        _host("stop", "--state-dir", str(state))
-        try:
-            os.kill(ready["pid"], 9)
-        except ProcessLookupError:
-            pass
 
 
 def _files(state: Path) -> set[str]:

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from tests.trainer.host_support import host_cli
 from trainer.host import control
 from trainer.host.manifest import ManifestError, library, load_info
 
@@ -69,11 +68,6 @@ def _alive(pid: int) -> bool:
     return stat.exists() and stat.read_text().split(") ")[1][0] != "Z"
 
 
-def _host(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
-                          capture_output=True, text=True, timeout=60)
-
-
 def _wait(cond, timeout: float = 20.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -91,14 +85,14 @@ def daemon(tmp_path):
     _module(lib, "echo", ECHO, inputs=["in"], outputs=["reply"])
     _module(lib, "crash-once", CRASH_ONCE)
     state = tmp_path / "state"
-    started = _host("start", "--state-dir", str(state), "--modules", str(lib), "--no-console")
+    started = host_cli("start", "--state-dir", str(state), "--modules", str(lib), "--no-console")
     assert started.returncode == 0, started.stderr
     ready = json.loads(started.stdout.splitlines()[0])
     try:
         yield state, ready
     finally:
         if (state / "control.sock").exists():
-            _host("stop", "--state-dir", str(state))
+            host_cli("stop", "--state-dir", str(state))
         if _alive(ready["pid"]):
             os.kill(ready["pid"], 9)
 
@@ -117,9 +111,9 @@ def test_two_services_talk_through_the_router_and_stop_leaves_no_process(daemon)
     assert status["routes"]["b.reply -> a.back"]["forwarded"] == 50
     pids = [s["pid"] for s in status["services"]]
     assert all(pids) and all(map(_alive, pids))
-    text = _host("status", "--state-dir", str(state)).stdout
+    text = host_cli("status", "--state-dir", str(state)).stdout
     assert "ping" in text and "echo" in text and "running" in text
-    stopped = _host("stop", "--state-dir", str(state))
+    stopped = host_cli("stop", "--state-dir", str(state))
     assert stopped.returncode == 0, stopped.stderr
     assert not any(map(_alive, [ready["pid"], *pids]))
     assert not (state / "control.sock").exists()
@@ -139,13 +133,13 @@ def test_a_crashing_service_is_restarted_and_counted(daemon):
     log = Path(svc["log"]).read_text()
     assert log.count("--- start") == 2
     pid = svc["pid"]
-    assert _host("stop", "--state-dir", str(state)).returncode == 0
+    assert host_cli("stop", "--state-dir", str(state)).returncode == 0
     assert not _alive(pid)
 
 
 def test_a_second_daemon_is_refused_and_a_killed_daemon_orphans_no_service(daemon):
     state, ready = daemon
-    again = _host("start", "--state-dir", str(state), "--no-console")
+    again = host_cli("start", "--state-dir", str(state), "--no-console")
     assert again.returncode == 2
     assert f"a host daemon already runs for {state} (pid {ready['pid']})" in again.stderr
     control.request(state, "start", name="e", module="echo")
@@ -169,12 +163,12 @@ def test_bad_info_json_gives_one_line_per_mistake(tmp_path):
                "policy-unit" in e for e in errors)
     assert any("resources.cpu = 0: must be a number in (0, 64]" in e for e in errors)
     assert any("colour = \"red\": unknown field" in e for e in errors)
-    checked = _host("check", str(bad))
+    checked = host_cli("check", str(bad))
     lines = checked.stderr.strip().splitlines()
     assert checked.returncode == 2 and len(lines) == 7
     assert all(ln.startswith("pinfactory host check: error: ") for ln in lines)
     # the daemon refuses the library before it starts: one line, exit 2, nothing left running
-    started = _host("start", "--state-dir", str(tmp_path / "s"), "--modules", str(tmp_path),
+    started = host_cli("start", "--state-dir", str(tmp_path / "s"), "--modules", str(tmp_path),
                     "--no-console")
     assert started.returncode == 2
     err = started.stderr.strip().splitlines()
@@ -189,7 +183,7 @@ def test_the_shipped_library_is_valid_and_host_check_accepts_it():
             "logger", "policy-server", "emulated-device"} <= set(mods)
     kinds = {m.kind for m in mods.values()}
     assert kinds == {"environment", "agent", "shim", "logger", "policy-unit"}
-    out = _host("check", str(mods["cartpole"].path))
+    out = host_cli("check", str(mods["cartpole"].path))
     assert out.returncode == 0 and "ok (environment cartpole" in out.stdout
 
 

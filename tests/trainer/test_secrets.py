@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 
 from bridge import KeyStore, generate_key
+from tests.trainer.host_support import host_cli
 from trainer.cli import main
 
 NOBODY = 65534
@@ -42,8 +43,7 @@ def _as_nobody(*argv: str) -> subprocess.CompletedProcess:
 
 
 def _host(*argv: str, umask: int = 0o022) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
-                          capture_output=True, text=True, timeout=60, umask=umask)
+    return host_cli(*argv, umask=umask)
 
 
 def _mode(path: Path) -> int:

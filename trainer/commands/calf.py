@@ -17,6 +17,7 @@ import argparse
 
 from device.schema import Bool, Float, Int, Key, List, Schema, Str, Table, flags_from_schema
 from trainer.calf.modes import MODES as _MODES
+from trainer.commands.options import add_trust_pickle
 from trainer.net.names import REGIMES as _REGIMES
 
 _ENVS = ("cartpole", "doorkey", "doorkey-5x5")
@@ -103,9 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument("--link", default="auto",
                    help="where real-time modes run: netns (two network namespaces joined by a "
                         "veth pair; needs root), loopback, or auto (netns where possible)")
-    e.add_argument("--trust-pickle", action="store_true",
-                   help="evaluate runs that have only SB3's model.zip (a pickle: it runs code "
-                        "when loaded; only for files you trust, see docs/security.md)")
+    add_trust_pickle(e, "evaluate runs that have only SB3's model.zip")
 
 
 def _check_choice(field: str, value: str, allowed: tuple[str, ...]) -> None:

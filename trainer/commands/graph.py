@@ -12,7 +12,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from trainer.commands.options import non_negative_int, positive_int, refuse_overwrite
+from trainer.commands.options import (
+    add_trust_pickle,
+    non_negative_int,
+    positive_int,
+    refuse_overwrite,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,10 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--seed", type=non_negative_int, default=0,
                    help="seed of the first episode (then seed + 1, ...)")
     r.add_argument("--trace", help="write the call trace here (JSON lines)")
-    r.add_argument("--trust-pickle", action="store_true",
-                   help="let sb3 units load an SB3 .zip with no .json + .safetensors beside it "
-                        "(a pickle: it runs code when loaded; only for files you trust, see "
-                        "docs/security.md)")
+    add_trust_pickle(r, "let sb3 units load an SB3 .zip with no .json + .safetensors beside "
+                        "it")
     _add_synth(sub)
 
 
@@ -64,9 +67,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", required=True, help="run directory (resumed when it exists)")
     s.add_argument("--teacher", help="a saved PPO teacher (its .json + .safetensors, or a "
                    "name.zip whose name.json is beside it); default: train one")
-    s.add_argument("--trust-pickle", action="store_true",
-                   help="let --teacher be an SB3 .zip alone (a pickle: it runs code when "
-                        "loaded; only for files you trust, see docs/security.md)")
+    add_trust_pickle(s, "let --teacher be an SB3 .zip alone")
     s.add_argument("--k", type=_k_choice, default="auto",
                    help="specialists: 'auto' (silhouette over 2..6) or an integer in 2..6")
     s.add_argument("--steps", type=positive_int, default=200_000,

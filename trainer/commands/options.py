@@ -1,11 +1,15 @@
 """The argparse types every subcommand shares (``port_number``, ``positive_int``, ...) and the
-no-overwrite-without-``--force`` rules.
+no-overwrite-without-``--force`` rules, and the ``--trust-pickle`` flag every loader of runs
+shares.
 
 They are defined once in ``device.options`` (``device`` may not import ``trainer``, and the
 device commands use them too) and re-exported here for the trainer's commands.
 """
 
 from __future__ import annotations
+
+import argparse
+from typing import Any
 
 from device.options import (
     MAX_PORT,
@@ -19,5 +23,14 @@ from device.options import (
     refuse_overwrite,
 )
 
-__all__ = ["MAX_PORT", "host_port", "int_range", "non_negative_float", "non_negative_int",
-           "port_number", "positive_int", "refuse_earlier_output", "refuse_overwrite"]
+__all__ = ["MAX_PORT", "add_trust_pickle", "host_port", "int_range", "non_negative_float",
+           "non_negative_int", "port_number", "positive_int", "refuse_earlier_output",
+           "refuse_overwrite"]
+
+
+def add_trust_pickle(parser: argparse.ArgumentParser, what: str, **kwargs: Any) -> None:
+    """``--trust-pickle`` on `parser`: `what` says which file it lets be an SB3 ``.zip``
+    alone; `kwargs` go to ``add_argument`` (``default=None`` where a config file may set it)."""
+    parser.add_argument("--trust-pickle", dest="trust_pickle", action="store_true",
+                        help=f"{what} (a pickle: it runs code when loaded; only for files you "
+                             "trust, see docs/security.md)", **kwargs)

@@ -18,6 +18,7 @@ import argparse
 
 from device.schema import Bool, Float, Int, Key, Schema, Str, Table, flags_from_schema
 from trainer.commands.options import (
+    add_trust_pickle,
     non_negative_float,
     non_negative_int,
     port_number,
@@ -133,10 +134,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--insecure-permissions", action="store_true",
                    help="use a --keys store or --nexus-seed that others may read (refused "
                         "otherwise, like ssh; better: chmod 600 it)")
-    p.add_argument("--trust-pickle", action="store_true",
-                   help="load an SB3 model.zip where a run has no model.json + "
-                        "model.safetensors (a pickle runs code when loaded: only for files "
-                        "you trust; see docs/security.md)")
+    add_trust_pickle(p, "load an SB3 model.zip where a run has no model.json + "
+                        "model.safetensors")
     flags_from_schema(p, SERVE_SCHEMA.table)
 
 

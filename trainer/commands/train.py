@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
+from trainer.commands.options import add_trust_pickle
+
 if TYPE_CHECKING:
     from trainer.training import TrainConfig
 
@@ -52,10 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--teacher-file", dest="teacher_file",
                    help="the teacher an earlier --teacher state run of the same task saved "
                         "(its teacher.zip or teacher.json), used instead of training one")
-    d.add_argument("--trust-pickle", dest="trust_pickle", action="store_true", default=None,
-                   help="let --teacher-file be SB3's teacher.zip with no teacher.json + "
-                        "teacher.safetensors beside it (a pickle: it runs code when loaded; only "
-                        "for files you trust, see docs/security.md)")
+    add_trust_pickle(d, "let --teacher-file be SB3's teacher.zip with no teacher.json + "
+                        "teacher.safetensors beside it", default=None)
     d.add_argument("--dagger-rounds", dest="rounds", type=int,
                    help="DAgger rounds; beta, the teacher's share of actions, is 1 in the first "
                         "and halves each round (default 6)")
