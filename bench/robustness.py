@@ -61,6 +61,13 @@ BOX = (0, 176, 768, 256)
 ORIGIN = (WINDOW_AT[0] - BOX[0], WINDOW_AT[1] - BOX[1])  # the window's corner, box coordinates
 BAND = (ORIGIN[0], ORIGIN[1] + 160, WINDOW[0], 168)  # the band, box coordinates
 DEADLINE_S = 2.0
+# The window moves (scale, offset) this many frames into the run: the device's crop was set,
+# and its crop check (on, as `pinfactory device run` has it) recorded the border, on the
+# window where it was configured.
+MOVE_AFTER = 30
+# Frames the device may pause with its crop lost before the cell ends as "crop lost"
+# (detected, not encoded), so that a window never found again stops the cell by itself.
+LOST_LIMIT = 600
 PLAYS = 475.0
 TARGET = 0.95  # every cell at least this fraction of the nominal return (issue 29)
 
@@ -120,6 +127,11 @@ CELLS: dict[str, Factory] = {
         _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
         _fixed(cc.FrameDrop(0.1)), label="everything"),
 }
+# Cells whose host changes its display mode MOVE_AFTER frames into the run (the window stays
+# at WINDOW_AT on the larger desktop): the device follows the mode and keeps its crop.
+MODE_CHANGES: dict[str, DisplayMode] = {
+    "host mode 720p -> 1080p mid-run": DisplayMode(1920, 1080, 60.0)}
+CELLS.update({name: _fixed(cc.Identity()) for name in MODE_CHANGES})
 DESCRIBE = {
     "window scale x0.9": "nearest neighbour about the window's top-left corner",
     "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
@@ -131,14 +143,31 @@ DESCRIBE = {
 }
 
 
+GEOMETRY = (cc.WindowScale, cc.WindowOffset)
+
+
+def without_geometry(condition: cc.Condition) -> cc.Condition:
+    """`condition` with its window scale and offset left out (the window still where the
+    crop was configured)."""
+    if isinstance(condition, GEOMETRY):
+        return cc.Identity()
+    if isinstance(condition, cc.Compose):
+        return cc.Compose(tuple(c for c in condition.conditions if not isinstance(c, GEOMETRY)),
+                          label=condition.label)
+    return condition
+
+
 class ConditionedSource:
     """A frame source whose frames pass through a capture condition on their way to the
     device; the condition is redrawn (with `rng`) whenever `new_episode()` says so, and a
-    frame it drops calls `on_drop` and is replaced by the next capture."""
+    frame it drops calls `on_drop` and is replaced by the next capture. For the first
+    MOVE_AFTER frames of the run the condition's geometry is left out (`without_geometry`)."""
 
     def __init__(self, source: Any, factory: Factory, rng: np.random.Generator,
-                 new_episode: Callable[[], bool], on_drop: Callable[[], None]) -> None:
+                 new_episode: Callable[[], bool], on_drop: Callable[[], None],
+                 mode_change: DisplayMode | None = None) -> None:
         self.source = source
+        self.mode_change = mode_change
         self.factory = factory
         self.rng = rng
         self.new_episode = new_episode
@@ -156,11 +185,17 @@ class ConditionedSource:
 
     async def next_frame(self) -> CapturedFrame:
         if self.condition is None or self.new_episode():
-            self.condition = cc.Within(BOX, self.factory(self.rng))
+            drawn = self.factory(self.rng)
+            self.condition = cc.Within(BOX, drawn)
+            self.settling = cc.Within(BOX, without_geometry(drawn))
             self.condition.reset()
+            self.settling.reset()
+        if self.mode_change is not None and self.frames == MOVE_AFTER:
+            self.source.set_mode(self.mode_change)
         while True:
             frame = await self.source.next_frame()
-            pixels = self.condition(frame.pixels, self.rng)
+            condition = self.settling if self.frames < MOVE_AFTER else self.condition
+            pixels = condition(frame.pixels, self.rng)
             if pixels is not None:
                 self.frames += 1
                 return CapturedFrame(pixels, frame.index, frame.t_capture)
@@ -182,6 +217,14 @@ class Cell:
     timeouts: int
     dropped: int
     seconds: float
+    crop_moves: int = 0
+    crop_lost_frames: int = 0
+    episodes: int = 0  # asked for; fewer returns: the cell ended with the crop lost
+
+    @property
+    def paused(self) -> bool:
+        """The device found its crop lost and stopped deciding (detected, not encoded)."""
+        return len(self.returns) < self.episodes
 
     @property
     def mean(self) -> float:
@@ -189,9 +232,11 @@ class Cell:
 
 
 def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
-              seed: int) -> tuple[list[float], dict[str, Any], int]:
-    """`episodes` host episodes through the split loop under one condition (see the module);
-    (returns, the runtime's stats summary, frames dropped)."""
+              seed: int, mode_change: DisplayMode | None = None
+              ) -> tuple[list[float], dict[str, Any], int]:
+    """`episodes` host episodes through the split loop under one condition (see the module),
+    the host switching to `mode_change` MOVE_AFTER frames in if given; (returns, the runtime's
+    stats summary, frames dropped)."""
     from bridge import connect_tcp
     from device.capture import EmulatedDisplayPort
     from device.executors import open_bundle_executor
@@ -228,16 +273,19 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
             return fresh
 
         source = ConditionedSource(raw, factory, np.random.default_rng(seed), new_episode,
-                                   on_drop)
+                                   on_drop, mode_change)
         encoder = open_bundle_executor(bundle, "gl")
         connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID,
                                     key=key)
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=DEADLINE_S,
-                                fallback=Fallback("hold"), crop=crop)
+                                fallback=Fallback("hold"), crop=crop, crop_check=True)
+
+        def finished() -> bool:
+            return len(host.returns) >= episodes or runtime.stats.crop_lost > LOST_LIMIT
 
         async def main() -> None:
             await runtime.connect_first()
-            await runtime.run(episodes * 520, until=lambda: len(host.returns) >= episodes)
+            await runtime.run(episodes * 520, until=finished)
             await runtime.close()
 
         try:
@@ -259,7 +307,7 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
     from trainer.training import TrainConfig
 
     out = RUNS / f"cartpole-demo-s{seed}" if not augment else \
-        RUNS / f"cartpole-demo-s{seed}-aug-{augment.replace(',', '-')}"
+        RUNS / f"cartpole-demo-s{seed}-capture-{augment.replace(',', '-')}"
     if (out / "encoder.json").exists() and (out / "train.json").exists():
         return out
     cfg = TrainConfig(algo="ppo", task="cartpole", encoder="miniconv-4", steps=DEMO_STEPS,
@@ -297,7 +345,10 @@ def summarise(cells: list[Cell], policies: list[str]) -> list[dict[str, Any]]:
         row = rows.setdefault(c.condition, {"condition": c.condition})
         row[c.policy] = {
             "mean": c.mean, "median": float(statistics.median(c.returns)) if c.returns else None,
-            "min": min(c.returns, default=None), "fraction": c.mean / nominal[c.policy],
+            "min": min(c.returns, default=None),
+            "fraction": None if c.paused else c.mean / nominal[c.policy],
+            "paused": c.paused, "episodes": c.episodes, "crop_moves": c.crop_moves,
+            "crop_lost_frames": c.crop_lost_frames,
             "plays": float(np.mean([r >= PLAYS for r in c.returns])) if c.returns else None,
             "returns": c.returns, "decisions": c.decisions, "timeouts": c.timeouts,
             "dropped_frames": c.dropped, "seconds": round(c.seconds, 1)}
@@ -313,8 +364,14 @@ def markdown(rows: list[dict[str, Any]], policies: list[str]) -> str:
         line: list[object] = [row["condition"]]
         for p in policies:
             r = row[p]
+            if r["paused"]:
+                line += [f"crop lost after {len(r['returns'])} of {r['episodes']} episodes",
+                         "detected, paused", "-"]
+                continue
             mark = "" if r["fraction"] >= TARGET else " **<0.95**"
-            line += [f"{r['mean']:.1f}", f"{r['fraction']:.2f}{mark}", f"{r['plays']:.0%}"]
+            moved = f" (crop moved {r['crop_moves']}x)" if r["crop_moves"] else ""
+            line += [f"{r['mean']:.1f}{moved}", f"{r['fraction']:.2f}{mark}",
+                     f"{r['plays']:.0%}"]
         body.append(line)
     return table(headers, body)
 
@@ -329,7 +386,7 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     y = np.arange(len(rows))
     height = 0.8 / len(policies)
     for i, p in enumerate(policies):
-        ax.barh(y + i * height, [r[p]["fraction"] for r in rows], height, label=p)
+        ax.barh(y + i * height, [r[p]["fraction"] or 0.0 for r in rows], height, label=p)
     ax.axvline(TARGET, color="grey", lw=0.8, ls="--")
     ax.set_yticks(y + 0.4 - height / 2)
     ax.set_yticklabels([r["condition"] for r in rows], fontsize=8)
@@ -390,13 +447,17 @@ def main() -> None:
             for name in names:
                 t0 = time.perf_counter()
                 returns, stats, dropped = play_cell(port, key, bundle, CELLS[name],
-                                                    args.episodes, args.seed)
+                                                    args.episodes, args.seed,
+                                                    MODE_CHANGES.get(name))
                 cell = Cell(label, name, returns, stats["decisions"], stats["timeouts"],
-                            dropped, time.perf_counter() - t0)
+                            dropped, time.perf_counter() - t0, stats["crop_moves"],
+                            stats["crop_lost"], args.episodes)
                 cells.append(cell)
                 print(f"{label:>18} | {name:<42} mean {cell.mean:6.1f}  returns "
                       f"{[round(r) for r in returns]}  ({cell.seconds:.0f} s, "
-                      f"{cell.timeouts} timeouts)", flush=True)
+                      f"{cell.timeouts} timeouts, crop moved {cell.crop_moves}x, lost "
+                      f"{cell.crop_lost_frames} frames{', paused' if cell.paused else ''})",
+                      flush=True)
     policies = list(runs)
     rows = summarise(cells, policies)
     md = markdown(rows, policies)

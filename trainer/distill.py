@@ -81,9 +81,10 @@ class DistillConfig:
     threads: int = 1
     filter: str = "nearest"  # the preprocess filter: nearest or area (trainer.envs)
     crop: bool = False  # the task's crop window (trainer.envs.TASK_CROPS)
-    # capture augmentation of each fitted minibatch (`CaptureAugment`): a comma-separated list
-    # of AUGMENTATIONS, or "default" (DEFAULT_AUGMENT); None (the default) fits the frames as
-    # rendered, exactly as before
+    # capture augmentation (`CaptureAugment`): a comma-separated list of AUGMENTATIONS, or
+    # "default" (DEFAULT_AUGMENT); the colour kinds are drawn into the rollouts' rendered
+    # frames before the resize, the others applied to each fitted minibatch; None (the
+    # default) fits the frames as rendered, exactly as before
     augment: str | None = None
 
     def preprocess(self, task: str) -> Any:
@@ -368,13 +369,15 @@ class DaggerRollout:
     """``n_envs`` pixel environments whose state carries over from round to round."""
 
     def __init__(self, task: str, n_envs: int, seed: int, soft: bool = False,
-                 preprocess: Any = None) -> None:
+                 preprocess: Any = None, augment: CaptureAugment | None = None) -> None:
         from trainer.envs import make_pixel_env
 
         self.task = task
         self.soft = soft
         self.state = STATE_TEACHERS[task].state
-        self.envs = [make_pixel_env(task, preprocess=preprocess) for _ in range(n_envs)]
+        self.envs = [make_pixel_env(task, preprocess=preprocess,
+                                    colour=None if augment is None else augment.colour(seed, i))
+                     for i in range(n_envs)]
         self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
         self.rng = np.random.default_rng(seed)
 
@@ -427,7 +430,7 @@ def imitation_and_state_loss(policy: Any, probe: Any, obs: Any, targets: Any, st
     return loss, loss + weight * ((probe(features) - states) ** 2).mean()
 
 
-#: What `CaptureAugment` can do to a minibatch (see its docstring).
+#: What `CaptureAugment` can do (see its docstring).
 AUGMENTATIONS = ("shift", "range", "gamma", "gain", "noise", "repeat")
 #: The set ``augment="default"`` names (why these: docs/benchmarks.md, robustness section).
 DEFAULT_AUGMENT = ("shift", "range", "gamma", "gain", "noise")
@@ -435,20 +438,27 @@ DEFAULT_AUGMENT = ("shift", "range", "gamma", "gain", "noise")
 
 @dataclass(frozen=True)
 class CaptureAugment:
-    """Capture conditions as augmentation of (B, 3k, H, W) uint8 stacks, per sample, the same
-    draw for every frame of a stack (a capture condition lasts longer than a stack):
+    """Capture conditions as augmentation, each where a capture chain applies it.
+
+    The colour kinds act on the rendered picture, before the resize (`colour`, given to the
+    DAgger rollout's environments, `trainer.envs.PixelObservation`):
+
+    - ``range``, ``gamma``, ``gain``: with probability `p` each, the lookup tables of
+      `device.capture.conditions.random_colour_luts` (`QuantRange` in a random direction,
+      `Gamma` within +-0.3, `Gain` within +-10% per channel), composed exactly into one
+      table per colour, drawn per episode and every `trainer.envs.COLOUR_EVERY` frames.
+
+    The others act on each fitted (B, 3k, H, W) uint8 minibatch (``__call__``), per sample,
+    the same draw for every frame of a stack (a capture condition lasts longer than a stack):
 
     - ``shift``: DrQ's random shift, the stack padded by `pad` pixels (edge replicated) and
       cropped back at a random offset (a window moved or scaled a little);
-    - ``range``, ``gamma``, ``gain``: with probability `p` each, the lookup tables of
-      `device.capture.conditions` (`QuantRange` in a random direction, `Gamma` within
-      +-0.3, `Gain` within +-10% per channel), composed exactly into one table per colour;
     - ``noise``: with probability `p`, Gaussian noise of a standard deviation drawn up to
       `sigma` (`SensorNoise`'s rounding);
     - ``repeat``: with probability `p`, one frame of the stack replaced by the one before it
       (a repeated capture).
 
-    All draws come from the ``rng`` given, so a seeded fit stays reproducible.
+    All draws come from seeded generators, so a seeded distillation stays reproducible.
     """
 
     kinds: tuple[str, ...] = DEFAULT_AUGMENT
@@ -467,31 +477,24 @@ class CaptureAugment:
                              f"{', '.join(AUGMENTATIONS)}, or 'default'")
         return cls(kinds)
 
-    def _luts(self, rng: np.random.Generator) -> np.ndarray | None:
-        from device.capture import conditions as cc
+    def colour(self, seed: int, index: int) -> Callable[[], np.ndarray | None] | None:
+        """The colour draw of rollout environment `index` (None without a colour kind)."""
+        from device.capture.conditions import COLOUR_KINDS, random_colour_luts
 
-        luts = None
-        drawn = {"range": cc.QuantRange.random, "gamma": cc.Gamma.random, "gain": cc.Gain.random}
-        for kind in ("gamma", "gain", "range"):  # source colour first, then the link's range
-            if kind in self.kinds and rng.random() < self.p:
-                table = drawn[kind](rng).luts()
-                luts = table if luts is None else cc.compose_luts(luts, table)
-        return luts
+        kinds = tuple(k for k in self.kinds if k in COLOUR_KINDS)
+        if not kinds:
+            return None
+        rng = np.random.default_rng([seed, index, 0xC010])
+        return lambda: random_colour_luts(rng, kinds, self.p)
 
     def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """A fresh augmented copy of the (B, 3k, H, W) uint8 batch `obs`."""
+        """A fresh copy of the (B, 3k, H, W) uint8 batch `obs` with the minibatch kinds."""
         out = obs.copy()
         b, c, h, w = obs.shape
         if "repeat" in self.kinds and c > 3:
             for i in np.flatnonzero(rng.random(b) < self.p):
                 k = int(rng.integers(1, c // 3))
                 out[i, 3 * k:3 * k + 3] = out[i, 3 * k - 3:3 * k]
-        if {"range", "gamma", "gain"} & set(self.kinds):
-            for i in range(b):
-                luts = self._luts(rng)  # the sample's draws composed into one table a colour
-                if luts is not None:
-                    for colour in range(3):
-                        out[i, colour::3] = luts[colour][out[i, colour::3]]
         if "noise" in self.kinds:
             chosen = np.flatnonzero(rng.random(b) < self.p)
             if len(chosen):
@@ -562,7 +565,8 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
                                             n_envs=cfg.n_envs, seed=cfg.seed))
     policy = student.policy
     discrete = hasattr(student.action_space, "n")
-    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre)
+    augment = None if dcfg.augment is None else CaptureAugment.parse(dcfg.augment)
+    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre, augment)
     state_size = len(rollout.state(rollout.envs[0].unwrapped))
     # the probe regresses the state from the features in training only; it is not saved
     probe = torch.nn.Linear(policy.features_dim, state_size)
@@ -574,7 +578,6 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
                    state_size)
     rng = np.random.default_rng(cfg.seed)
-    augment = None if dcfg.augment is None else CaptureAugment.parse(dcfg.augment)
     history: list[RoundStats] = []
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
              cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)

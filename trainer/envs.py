@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import os
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from device.capture.conditions import apply_luts
 from shaders.preprocess import (
     CropWindow,
     Preprocess,
@@ -29,6 +31,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo reads it on import: headless
 
 FRAME_SIZE = 84
 FRAME_STACK = 3
+#: Frames between two draws of a `PixelObservation`'s capture colour within an episode.
+COLOUR_EVERY = 64
+
+ColourDraw = Callable[[], "np.ndarray | None"]
+"""Draws a capture chain's colour: (3, 256) uint8 tables, or None for the nominal colour."""
 
 
 class PixelObservation(gym.ObservationWrapper):
@@ -38,10 +45,15 @@ class PixelObservation(gym.ObservationWrapper):
     ``render()`` then `preprocess_frame`, at about a sixth of the cost. ``direct=False``
     always takes the general path. `preprocess` is the filter and crop (nearest, whole frame
     by default).
+
+    `colour` emulates the colour of a capture chain (`device.capture.conditions`: gamma,
+    gain, quantisation range): its tables are drawn at every reset and every COLOUR_EVERY
+    frames and applied to the rendered picture *before* the resize, where a real chain
+    applies them (after an area filter a curve or a clipping gain is not the same map).
     """
 
     def __init__(self, env: gym.Env, size: int = FRAME_SIZE, direct: bool = True,
-                 preprocess: Preprocess | None = None) -> None:
+                 preprocess: Preprocess | None = None, colour: ColourDraw | None = None) -> None:
         super().__init__(env)
         if env.render_mode != "rgb_array":
             raise ValueError(f"render_mode = {env.render_mode!r}: PixelObservation needs "
@@ -51,11 +63,24 @@ class PixelObservation(gym.ObservationWrapper):
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self.frames = CartPoleFrames(env.unwrapped, size, self.preprocess) if direct \
             and CartPoleFrames.handles(env.unwrapped) else None
+        self.colour = colour
+        self.luts: np.ndarray | None = None
+        self._since_draw = 0
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        self._since_draw = COLOUR_EVERY  # a fresh colour for the new episode's first frame
+        return super().reset(**kwargs)
 
     def observation(self, observation: Any) -> np.ndarray:
+        if self.colour is not None:
+            if self._since_draw >= COLOUR_EVERY:
+                self.luts, self._since_draw = self.colour(), 0
+            self._since_draw += 1
         if self.frames is not None:
-            return self.frames.frame()
+            return self.frames.frame(self.luts)
         frame = np.asarray(self.env.render())
+        if self.luts is not None:
+            frame = apply_luts(frame, self.luts)
         window = self.preprocess.window(*frame.shape[:2])
         return preprocess_frame(frame, self.size, self.size, window,
                                 self.preprocess.filter)[..., :3]
@@ -92,8 +117,9 @@ class CartPoleFrames:
 
         return type(env) is CartPoleEnv
 
-    def frame(self) -> np.ndarray:
-        """The current state's (size, size, 3) uint8 frame."""
+    def frame(self, luts: np.ndarray | None = None) -> np.ndarray:
+        """The current state's (size, size, 3) uint8 frame; with `luts` ((3, 256) uint8)
+        the picture's colours mapped through them before the resize."""
         import pygame
         from pygame import gfxdraw
 
@@ -124,11 +150,15 @@ class CartPoleFrames:
         if self.area:
             w = self.window
             image = view.transpose(1, 0, 2)[::-1]  # render()'s picture, still no copy
-            pixels = area_resize(image[w.y:w.y + w.height, w.x:w.x + w.width],
-                                 self.size, self.size)
-            del image
+            band = image[w.y:w.y + w.height, w.x:w.x + w.width]
+            if luts is not None:
+                band = apply_luts(band, luts)
+            pixels = area_resize(band, self.size, self.size)
+            del image, band
         else:
             pixels = view[self.index]
+            if luts is not None:  # a pointwise map commutes with picking pixels
+                pixels = apply_luts(pixels, luts)
         del view  # unlocks the surface
         return pixels
 
@@ -138,31 +168,73 @@ def _corners(half_width: float, top: float, bottom: float) -> list[tuple[float, 
     return [(-half_width, bottom), (-half_width, top), (half_width, top), (half_width, bottom)]
 
 
-class FrameStack(gym.Wrapper):
-    """Stack the last `k` (H, W, 3) frames along channels -> (H, W, 3k), oldest first.
+class FrameBuffer:
+    """The last ``length`` observations, oldest first; after `reset`, ``length`` copies of the
+    first. ``flat`` (the default): each kept as a flat float32 copy, with the stack's bounds
+    in ``low``/``high`` (the CALF state augmentation, `trainer.calf.augment.Augmenter`);
+    otherwise kept as they come (image frames, `FrameStack`)."""
 
-    After reset the stack holds k copies of the first frame, as the device's stack does.
+    def __init__(self, obs_space: gym.spaces.Space, length: int, flat: bool = True) -> None:
+        if length < 1:
+            raise ValueError(f"frame_stack={length!r} is outside the allowed range [1, inf)")
+        if not isinstance(obs_space, gym.spaces.Box):
+            raise ValueError(f"state augmentation needs a Box observation space, got {obs_space}")
+        self._k = length
+        self._flat = flat
+        self.low = np.tile(obs_space.low.ravel().astype(np.float32), length)
+        self.high = np.tile(obs_space.high.ravel().astype(np.float32), length)
+        self._frames: deque[np.ndarray] = deque(maxlen=length)
+
+    def _keep(self, obs: Any) -> np.ndarray:
+        return np.array(obs, dtype=np.float32).ravel() if self._flat else obs
+
+    def reset(self, obs: Any) -> None:
+        self._frames.extend([self._keep(obs)] * self._k)
+
+    def receive(self, obs: Any) -> None:
+        self._frames.append(self._keep(obs))
+
+    def parts(self) -> list[np.ndarray]:
+        return list(self._frames)
+
+
+class FrameStack(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Stack the last `k` observations along the last axis, oldest first.
+
+    Images (the default): (H, W, 3) frames -> (H, W, 3k) uint8. ``flat=True`` (the CALF
+    state augmentation, `trainer.calf.augment`): each observation flattened to float32 -> one
+    vector, bounds tiled from the inner space. After reset the stack holds k copies of the
+    first frame, as the device's stack does. Behind `trainer.calf.virtual_clock.NetworkDelay`
+    every observation the link delivered this step is pushed (in delivery order, from
+    ``info["net"]["arrived"]``); on any other environment, each one the environment returns.
     """
 
-    def __init__(self, env: gym.Env, k: int = FRAME_STACK) -> None:
-        super().__init__(env)
-        h, w, c = env.observation_space.shape
+    def __init__(self, env: gym.Env, k: int = FRAME_STACK, *, flat: bool = False) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, k=k, flat=flat)
+        gym.Wrapper.__init__(self, env)
         self.k = k
-        self.frames: deque[np.ndarray] = deque(maxlen=k)
-        self.observation_space = gym.spaces.Box(0, 255, (h, w, c * k), np.uint8)
+        self.frames = FrameBuffer(env.observation_space, k, flat)
+        if flat:
+            self.observation_space = gym.spaces.Box(self.frames.low, self.frames.high,
+                                                    dtype=np.float32)
+        else:
+            h, w, c = env.observation_space.shape
+            self.observation_space = gym.spaces.Box(0, 255, (h, w, c * k), np.uint8)
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
         obs, info = self.env.reset(**kwargs)
-        self.frames.extend([obs] * self.k)
+        self.frames.reset(obs)
         return self._stacked(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.frames.append(obs)
+        net = info.get("net", {})
+        for arrived in net["arrived"] if "arrived" in net else (obs,):
+            self.frames.receive(arrived)
         return self._stacked(), reward, terminated, truncated, info
 
     def _stacked(self) -> np.ndarray:
-        return np.concatenate(self.frames, axis=-1)
+        return np.concatenate(self.frames.parts(), axis=-1)
 
 
 class MiniGridPixels(gym.ObservationWrapper):
@@ -266,12 +338,14 @@ def make_mujoco_env(task: str, **kwargs: Any) -> gym.Env:
 
 
 def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
-                   preprocess: Preprocess | None = None, **kwargs: Any) -> gym.Env:
+                   preprocess: Preprocess | None = None, colour: ColourDraw | None = None,
+                   **kwargs: Any) -> gym.Env:
     """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations.
 
     ``direct_render=False`` keeps `PixelObservation` on its general path (for comparisons).
     `preprocess` (see `task_preprocess`) sets the filter and crop of rendered tasks; MiniGrid
-    draws its view at 84x84 already and takes none but the default.
+    draws its view at 84x84 already and takes none but the default. `colour` draws an
+    emulated capture colour (see `PixelObservation`), rendered tasks only.
     """
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
@@ -280,6 +354,9 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     if direct and preprocess is not None and preprocess != Preprocess():
         raise ValueError(f"preprocess: {task} draws its 84x84 view directly; it takes no "
                          f"filter or crop (got {preprocess.to_dict()})")
+    if direct and colour is not None:
+        raise ValueError(f"colour: {task} draws its 84x84 view directly; capture colour "
+                         "applies to rendered tasks only")
     if env_id.startswith("MiniGrid"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
 
@@ -288,5 +365,5 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
         env = make_mujoco_env(task, **kwargs)
     else:
         env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs),
-                               direct=direct_render, preprocess=preprocess)
+                               direct=direct_render, preprocess=preprocess, colour=colour)
     return FrameStack(env, frame_stack)

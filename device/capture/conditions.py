@@ -76,6 +76,26 @@ def compose_luts(first: np.ndarray, then: np.ndarray) -> np.ndarray:
 IDENTITY_LUTS = np.tile(np.arange(256, dtype=np.uint8), (3, 1))
 
 
+#: The pointwise conditions a chain's colour is drawn from, in the order a chain applies them:
+#: the source's transfer curve and gain first, then the link's quantisation range.
+COLOUR_KINDS = ("gamma", "gain", "range")
+
+
+def random_colour_luts(rng: np.random.Generator, kinds: tuple[str, ...] = COLOUR_KINDS,
+                       p: float = 0.5) -> np.ndarray | None:
+    """A capture chain's colour drawn at random, as one (3, 256) table a colour: each of
+    `kinds` (of COLOUR_KINDS) with probability `p`, within the ranges of its ``random``
+    (`Gamma` +-0.3, `Gain` +-10% per channel, `QuantRange` either way), composed exactly in
+    COLOUR_KINDS order; None when none was drawn (the nominal colour)."""
+    drawn = {"gamma": Gamma.random, "gain": Gain.random, "range": QuantRange.random}
+    luts = None
+    for kind in COLOUR_KINDS:
+        if kind in kinds and rng.random() < p:
+            table = drawn[kind](rng).luts()
+            luts = table if luts is None else compose_luts(luts, table)
+    return luts
+
+
 class Condition(ABC):
     """One capture condition: ``condition(frame, rng)`` -> a fresh frame (see the module)."""
 

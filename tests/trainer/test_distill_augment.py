@@ -1,5 +1,5 @@
 """Capture augmentation in distillation (trainer.distill.CaptureAugment): seeded, stack-wise,
-within the capture conditions' ranges, and off unless asked for."""
+within the capture conditions' ranges, colour before the resize, and off unless asked for."""
 
 import numpy as np
 import pytest
@@ -37,20 +37,60 @@ def test_same_seed_same_batch_and_input_untouched():
     assert not np.array_equal(a, aug(obs, np.random.default_rng(4)))
 
 
-def test_photometric_draws_are_the_same_for_every_frame_of_a_stack():
+def test_colour_kinds_leave_the_minibatch_alone_and_draw_seeded_tables():
     obs = batch()
-    out = CaptureAugment(("range", "gamma", "gain"), p=1.0)(obs, np.random.default_rng(1))
-    np.testing.assert_array_equal(out[:, 0:3], out[:, 3:6])
-    np.testing.assert_array_equal(out[:, 3:6], out[:, 6:9])
-    assert not np.array_equal(out, obs)
+    aug = CaptureAugment(("range", "gamma", "gain"), p=1.0)
+    np.testing.assert_array_equal(aug(obs, np.random.default_rng(1)), obs)
+    a, b = aug.colour(7, 0), aug.colour(7, 0)
+    first = a()
+    assert first.shape == (3, 256) and first.dtype == np.uint8
+    np.testing.assert_array_equal(first, b())  # same seed and index, same draws
+    assert not np.array_equal(first, aug.colour(7, 1)())  # each environment its own
+    assert CaptureAugment(("shift",)).colour(7, 0) is None
 
 
-def test_range_alone_is_one_of_the_two_quantisation_tables():
-    obs = batch(16)
-    out = CaptureAugment(("range",), p=1.0)(obs, np.random.default_rng(2))
-    tables = [cc.QuantRange(d).luts()[0] for d in cc.QuantRange.DIRECTIONS]
-    for i in range(len(obs)):
-        assert any(np.array_equal(out[i], t[obs[i]]) for t in tables)
+def test_range_alone_draws_one_of_the_two_quantisation_tables():
+    draw = CaptureAugment(("range",), p=1.0).colour(2, 0)
+    tables = [cc.QuantRange(d).luts() for d in cc.QuantRange.DIRECTIONS]
+    for _ in range(8):
+        luts = draw()
+        assert any(np.array_equal(luts, t) for t in tables)
+
+
+def test_colour_is_drawn_per_episode_and_applied_before_the_resize():
+    """The rollout's frames are render() -> the drawn tables -> the area filter on the crop:
+    the chain's order, which differs from the tables applied after the filter."""
+    from trainer import envs
+
+    draws = []
+
+    def colour():
+        draws.append(cc.Gamma(0.3).luts() if len(draws) % 2 == 0 else None)
+        return draws[-1]
+
+    pre = envs.task_preprocess("cartpole", "area", crop=True)
+    env = envs.make_pixel_env("cartpole", preprocess=pre, colour=colour)
+    obs, _ = env.reset(seed=3)
+    assert len(draws) == 1
+    raw = env.unwrapped.render()
+    expected = envs.preprocess_frame(cc.apply_luts(raw, draws[0]), envs.FRAME_SIZE,
+                                     envs.FRAME_SIZE, pre.window(*raw.shape[:2]), "area")[..., :3]
+    np.testing.assert_array_equal(obs[..., -3:], expected)
+    after = cc.apply_luts(envs.preprocess_frame(raw, envs.FRAME_SIZE, envs.FRAME_SIZE,
+                                                pre.window(*raw.shape[:2]), "area")[..., :3],
+                          draws[0])
+    assert not np.array_equal(expected, after)  # the order matters on the pole's edges
+    pixels = env.env  # the PixelObservation under the frame stack
+    for _ in range(envs.COLOUR_EVERY - 1):
+        pixels.observation(None)  # the next frames of the episode
+    assert len(draws) == 1  # one draw holds for COLOUR_EVERY frames
+    pixels.observation(None)
+    assert len(draws) == 2
+    env.reset(seed=4)
+    assert len(draws) == 3  # and a new episode draws afresh
+    env.close()
+    with pytest.raises(ValueError, match="colour"):
+        envs.make_pixel_env("minigrid-empty", colour=colour)
 
 
 def test_shift_moves_the_whole_stack_by_at_most_pad():
