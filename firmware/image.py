@@ -86,6 +86,8 @@ class OverlayEntry:
 
 
 USB0_NETWORK = "etc/systemd/network/20-usb0.network"
+#: The journal kept in RAM and capped (journald.conf(5) drop-in; docs/firmware.md, "Logs").
+JOURNALD_CONF = "etc/systemd/journald.conf.d/pinfactory.conf"
 #: The device runtime's user and groups (sysusers.d(5)); build_image applies it in the rootfs.
 SYSUSERS_CONF = "usr/lib/sysusers.d/pinfactory.conf"
 #: The units pinfactory installs; pinfactory-gadget.service is started by udev when the USB
@@ -143,6 +145,7 @@ def overlay_entries(bundle: str | Path | None = None,
         ),
         OverlayEntry(USB0_NETWORK, (DATA / "network/20-usb0.network").read_bytes()),
         OverlayEntry(SYSUSERS_CONF, (DATA / "sysusers.d/pinfactory.conf").read_bytes()),
+        OverlayEntry(JOURNALD_CONF, (DATA / "journald.conf.d/pinfactory.conf").read_bytes()),
         OverlayEntry(*NM_UNMANAGED),
         *(OverlayEntry(path, link=target) for path, target in NETWORKD_LINKS.items()),
     ]

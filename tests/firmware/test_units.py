@@ -137,3 +137,28 @@ def test_the_runtime_does_not_wait_for_network_online():
     unit = {key: " ".join(values).split() for key, values in _section("Unit").items()}
     assert "network-online.target" not in unit.get("After", []) + unit.get("Wants", [])
     assert "pinfactory-gadget.service" in unit["After"] and "network.target" in unit["After"]
+
+
+# journald.conf(5) of systemd 252 (Debian bookworm), [Journal] section: the keys used here.
+JOURNALD_KEYS = {"Storage", "RuntimeMaxUse", "RuntimeMaxFileSize", "RuntimeKeepFree",
+                 "RateLimitIntervalSec", "RateLimitBurst", "ForwardToSyslog"}
+
+
+def _size(text: str) -> int:
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    return int(text[:-1]) * units[text[-1]] if text[-1] in units else int(text)
+
+
+def test_the_journal_stays_in_ram_and_capped():
+    import configparser
+
+    entries = {e.path: e for e in image.overlay_entries()}
+    conf = configparser.ConfigParser(interpolation=None)
+    conf.optionxform = str  # journald's keys are case-sensitive
+    conf.read_string(entries[image.JOURNALD_CONF].data.decode())
+    journal = dict(conf["Journal"])
+    assert set(journal) <= JOURNALD_KEYS
+    assert journal["Storage"] == "volatile"  # nothing written to the card
+    assert _size(journal["RuntimeMaxUse"]) <= 16 << 20  # of the Pi Zero 2 W's 512 MB
+    assert _size(journal["RuntimeMaxFileSize"]) < _size(journal["RuntimeMaxUse"])
+    assert image.JOURNALD_CONF.startswith("etc/systemd/journald.conf.d/")
