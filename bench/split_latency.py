@@ -142,6 +142,9 @@ class TorchEncoder:
         x = self.torch.from_numpy(obs).permute(2, 0, 1)[None].float() / 255.0
         return self.encoder.encode_uint8(x)[0].numpy()
 
+    def reset(self) -> None:
+        self.stack.clear()
+
     def close(self) -> None:
         pass
 

@@ -2,7 +2,8 @@
 
 Packets and codecs (``bridge.packets``, ``bridge.codecs``), framing
 (``bridge.framing``), authentication (``bridge.auth``) and asyncio transports over TCP,
-Unix domain sockets and UDP (``bridge.server``, ``bridge.client``, ``bridge.udp``).
+Unix domain sockets and UDP (``bridge.server``, ``bridge.client``, ``bridge.udp``) and NATS
+(``bridge.nats_transport``), each picked by name from one registry (``bridge.transports``).
 The byte layout is specified in docs/protocol.md.
 """
 
@@ -38,12 +39,21 @@ from .packets import (
 )
 from .server import Server, serve_tcp, serve_unix
 from .session import ServerOptions, ServerSession
+from .transports import (
+    TRANSPORTS,
+    Endpoint,
+    Transport,
+    get_transport,
+    register_transport,
+    transport_names,
+)
 from .udp import MAX_DATAGRAM_PAYLOAD, UdpServer, connect_udp, serve_udp
 
 __all__ = [
     "MAX_DATAGRAM_PAYLOAD",
     "MAX_PAYLOAD",
     "PROTOCOL_VERSION",
+    "TRANSPORTS",
     "Action",
     "ActionKind",
     "ActionValue",
@@ -53,6 +63,7 @@ __all__ = [
     "ConnectionClosed",
     "Control",
     "Data",
+    "Endpoint",
     "Error",
     "ErrorCode",
     "FeatureMap",
@@ -72,6 +83,7 @@ __all__ = [
     "ServerOptions",
     "ServerSession",
     "StreamDecoder",
+    "Transport",
     "UdpServer",
     "Vector",
     "auth_response",
@@ -82,7 +94,10 @@ __all__ = [
     "decode_payload",
     "encode",
     "generate_key",
+    "get_transport",
+    "register_transport",
     "serve_tcp",
     "serve_udp",
     "serve_unix",
+    "transport_names",
 ]

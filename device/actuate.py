@@ -6,7 +6,8 @@ run loop opens one by the ``[actuator] type`` of device.toml from :data:`SINKS`,
 picks its HID plug-in: ``hid`` (the USB gadget), ``can`` (a CAN bus, see
 :mod:`device.can_sink`) or ``log`` (log lines only). A plug-in is registered by name with
 :func:`register_sink` as ``"module:factory"``, imported only when chosen, so a sink's library
-(python-can) is needed only where it is used; the factory takes the whole DeviceConfig.
+(python-can) is needed only where it is used; the factory takes the whole DeviceConfig. A
+registered name is at once a valid ``[actuator] type`` (``device.config.SINK_TYPES``).
 """
 
 from __future__ import annotations
@@ -274,7 +275,10 @@ SINKS: dict[str, str] = {
 
 
 def register_sink(name: str, target: str) -> None:
-    """Add (or replace) the sink plug-in ``name``: ``target`` is ``"module:factory"``."""
+    """Add (or replace) the sink plug-in ``name``: ``target`` is ``"module:factory"``. A new
+    name is at once a valid ``[actuator] type`` (the schema's choices are these names)."""
+    if not name or not isinstance(name, str):
+        raise ValueError(f"register_sink: name = {name!r}: expected a non-empty string")
     SINKS[name] = target
 
 

@@ -25,7 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bridge import transports
+from bridge.registry import Names
 from bridge.secure_files import read_private
+from bridge.transports import transport_names
+from device.entry_points import resolve
 from device.schema import (
     Bool,
     ConfigError,
@@ -42,6 +46,12 @@ from device.schema import (
 )
 from device.usb.identity import GADGET_TABLE, GadgetConfig, GadgetConfigError
 
+#: ``[server] transport``: the registered transports a device reaches by host and port or
+#: through a hub (``bridge.transports``; this table has no socket path), plug-ins included.
+DEVICE_TRANSPORTS = transport_names(reaches=("host", "hub"))
+#: ``[actuator] type``: the sink plug-ins registered now (``device.actuate.SINKS``).
+SINK_TYPES = Names(lambda: resolve("device.actuate:SINKS"))
+
 
 @dataclass
 class ServerSection:
@@ -55,8 +65,9 @@ class ServerSection:
     tls: bool = setting(False, Bool(), "connect with TLS")
     server_hostname: str | None = setting(None, Str(min_len=1),
                                           "name to check the TLS certificate against")
-    transport: str = setting("tcp", Str(("tcp", "nexus")),
-                             "tcp: connect to host:port; nexus: through the NEXUS hub")
+    transport: str = setting("tcp", Str(DEVICE_TRANSPORTS),  # type: ignore[arg-type]
+                             "tcp, udp: connect to host:port; nexus: through the NEXUS hub; "
+                             "or a plug-in of bridge.transports")
     hub: str | None = setting(None, Str(min_len=1), "nexus: the hub's nats:// or tls:// URLs, "
                               "comma-separated")
     hub_seed_file: str | None = setting(None, Str(min_len=1),
@@ -126,8 +137,9 @@ class ControlSection:
 class ActuatorSection:
     """Where actions go."""
 
-    type: str = setting("hid", Str(("hid", "can", "log")),
-                        "sink plug-in: HID gadget reports, CAN frames ([can]) or log lines")
+    type: str = setting("hid", Str(SINK_TYPES),  # type: ignore[arg-type]
+                        "sink plug-in: HID gadget reports, CAN frames ([can]), log lines or "
+                        "one registered with device.actuate.register_sink")
     mapping: str = setting("keys", Str(("keys", "nudge", "absolute", "chord")),
                            "action to HID report mapping")
     button: str = setting("none", Str(("none", "click", "drag")),
@@ -160,9 +172,14 @@ class DeviceConfig:
 
     def __post_init__(self) -> None:
         s = self.server
-        if s.transport == "nexus" and not (s.hub and s.hub_seed_file):
-            raise ValueError("[server] transport = 'nexus' needs hub (the hub's URL) and "
-                             "hub_seed_file (this device's NKey seed)")
+        transport = transports.TRANSPORTS.get(s.transport)  # an unknown one: refused in use
+        if transport is not None and transport.reaches == "hub" and not (
+                s.hub and s.hub_seed_file):
+            raise ValueError(f"[server] transport = {s.transport!r} needs hub (the hub's URL) "
+                             "and hub_seed_file (this device's NKey seed)")
+        if s.tls and transport is not None and transport.reaches == "host" and not transport.tls:
+            raise ValueError(f"[server] tls = true: transport = {s.transport!r} carries no TLS "
+                             f"(TLS: {', '.join(transport_names(reaches=('host',), tls=True))})")
         a = self.actuator
         if a.type == "can" and self.can is None:
             raise ValueError("[actuator] type = 'can' needs a [can] table (bus and frames)")

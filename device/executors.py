@@ -1,22 +1,40 @@
-"""Choosing an encoder executor: the GL executor, or the numpy reference when asked for."""
+"""Choosing an encoder executor: the GL executor, or the numpy reference when asked for.
+
+Every executor is a `shaders.executor.Executor` (re-exported here); the GL executor is also a
+`UYVYExecutor`, converting a captured UYVY buffer on the GPU.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
 from shaders.bundle import Bundle
-from shaders.preprocess import Preprocess, bundle_preprocess
+from shaders.executor import Executor
+from shaders.preprocess import CropWindow, Preprocess
 from shaders.reference import NumpyExecutor
 from shaders.spec import EncoderSpec
-from shaders.tensorfile import load_tensors
+
+if TYPE_CHECKING:
+    from device.capture.colour import Encoding
 
 EXECUTORS = ("gl", "numpy")
+__all__ = ["EXECUTORS", "Executor", "UYVYExecutor", "open_bundle_executor", "open_executor"]
+
+
+@runtime_checkable
+class UYVYExecutor(Executor, Protocol):
+    """An executor that also takes a captured UYVY buffer (H, W*2) and converts it on the GPU:
+    `push_frame` of the frame `decode_uyvy(buf, encoding)` gives, byte for byte."""
+
+    def push_uyvy(self, buf: np.ndarray, encoding: Encoding = ...,
+                  crop: CropWindow | None = None) -> np.ndarray: ...
 
 
 def open_executor(kind: str, spec: EncoderSpec, weights: dict[str, np.ndarray],
-                  profile: str = "llvmpipe", preprocess: Preprocess | None = None):
+                  profile: str = "llvmpipe", preprocess: Preprocess | None = None) -> Executor:
     """An executor for a spec and weights; "gl" compiles a bundle for `profile` in memory.
 
     `preprocess` is the training run's filter and crop (nearest, whole frame by default).
@@ -31,7 +49,8 @@ def open_executor(kind: str, spec: EncoderSpec, weights: dict[str, np.ndarray],
     raise ValueError(f"executor = {kind!r}: must be one of {', '.join(EXECUTORS)}")
 
 
-def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl", renderer: str = "any"):
+def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl",
+                         renderer: str = "any") -> Executor:
     """An executor for a compiled bundle (a verified directory or an in-memory bundle).
 
     The numpy executor is used only when `kind` asks for it; a machine without EGL raises
@@ -46,11 +65,5 @@ def open_bundle_executor(bundle: Bundle | str | Path, kind: str = "gl", renderer
 
         return GLExecutor(bundle, renderer=renderer)
     if kind == "numpy":
-        import tempfile
-
-        spec = EncoderSpec.from_dict(bundle.manifest["encoder"])
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "weights.safetensors"
-            path.write_bytes(bundle.files[bundle.manifest["weights"]])
-            return NumpyExecutor(spec, load_tensors(path), bundle_preprocess(bundle.manifest)[0])
+        return NumpyExecutor.from_bundle(bundle)
     raise ValueError(f"executor = {kind!r}: must be one of {', '.join(EXECUTORS)}")

@@ -16,16 +16,16 @@ import signal
 import ssl
 import sys
 import threading
-from collections.abc import Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from pathlib import Path
 from types import FrameType
 
-from bridge import connect_tcp
+from bridge import Connection, Endpoint, get_transport
 from device.actuate import ActionSink, open_sink
 from device.capture.emulated import open_emulated
 from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal
 from device.capture.source import open_source as open_capture_source
-from device.config import DeviceConfig, load_device_config
+from device.config import DEVICE_TRANSPORTS, DeviceConfig, load_device_config
 from device.metrics import LiveMetrics
 from device.runtime import DeviceRuntime, Fallback
 from device.systemd import notify
@@ -62,6 +62,27 @@ def crop_rule(cfg: DeviceConfig):
     return rule
 
 
+def server_connector(cfg: DeviceConfig, *, insecure_permissions: bool = False
+                     ) -> Callable[[], Awaitable[Connection]]:
+    """How the run loop (re)connects to ``[server]``: its transport, looked up by name in
+    the registry (``bridge.transports``), with the endpoint and credentials the config
+    gives. ``insecure_permissions`` accepts a key or seed file that others may read."""
+    s = cfg.server
+    transport = get_transport(s.transport, "[server] transport", among=DEVICE_TRANSPORTS)
+    hub = None
+    if transport.reaches == "hub":
+        from bridge.nats_transport import NexusEndpoint
+
+        hub = NexusEndpoint(tuple((s.hub or "").split(",")), s.policy, s.hub_seed_file or "",
+                            s.hub_ca_file, insecure_permissions=insecure_permissions)
+    context = ssl.create_default_context() if s.tls and transport.tls else None
+    endpoint = Endpoint(s.host, s.port, hub=hub, ssl_context=context,
+                        server_hostname=s.server_hostname)
+    transport.check(endpoint)
+    key = cfg.key(insecure_permissions=insecure_permissions) if transport.keys else None
+    return functools.partial(transport.connect, endpoint, device_id=s.device_id, key=key)
+
+
 def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> DeviceRuntime:
     """The run loop of a device config: its source, encoder, sink and server.
     ``insecure_permissions`` accepts a key or seed file that others may read."""
@@ -70,19 +91,7 @@ def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> D
     encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor,
                                     renderer=cfg.encoder.renderer)
                if cfg.encoder.mode == "split" else None)
-    s = cfg.server
-    if s.transport == "nexus":
-        from bridge.nats_transport import NexusEndpoint, connect_nats
-
-        hub = NexusEndpoint(tuple(s.hub.split(",")), s.policy, s.hub_seed_file, s.hub_ca_file,
-                            insecure_permissions=insecure_permissions)
-        connect = functools.partial(connect_nats, hub, device_id=s.device_id)
-    else:
-        context = ssl.create_default_context() if s.tls else None
-        connect = functools.partial(connect_tcp, s.host, s.port, device_id=s.device_id,
-                                    key=cfg.key(insecure_permissions=insecure_permissions),
-                                    ssl_context=context,
-                                    server_hostname=s.server_hostname)
+    connect = server_connector(cfg, insecure_permissions=insecure_permissions)
     fallback = Fallback(cfg.control.fallback, noop_action=cfg.control.noop_action)
     source = open_source(cfg)
     try:

@@ -32,6 +32,7 @@ from device.actuate import ActionSink, as_sink
 from device.bounded import RateLimit, RingBuffer, as_ring
 from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
 from device.crop_check import CropCheck
+from device.executors import UYVYExecutor
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
@@ -200,9 +201,8 @@ class DeviceRuntime:
 
     def _observation(self, frame: CapturedFrame | UYVYFrame) -> tuple[Any, np.ndarray | None]:
         if self.encoder is not None:
-            push_uyvy = getattr(self.encoder, "push_uyvy", None)
-            if isinstance(frame, UYVYFrame) and push_uyvy is not None:  # converted on the GPU
-                features = push_uyvy(frame.uyvy, frame.encoding, self.crop)
+            if isinstance(frame, UYVYFrame) and isinstance(self.encoder, UYVYExecutor):  # on GPU
+                features = self.encoder.push_uyvy(frame.uyvy, frame.encoding, self.crop)
             else:
                 features = self.encoder.push_frame(frame.pixels, self.crop)
             return FeatureMap(features, 1.0 / 255.0), features
@@ -312,9 +312,8 @@ class DeviceRuntime:
             self.stats.mode_changes += 1
             self._note(logging.INFO, "mode", "capture mode changed: %dx%d -> %dx%d",
                        self._frame_shape[1], self._frame_shape[0], shape[1], shape[0])
-            reset = getattr(self.encoder, "reset", None)
-            if reset is not None:
-                reset()
+            if self.encoder is not None:
+                self.encoder.reset()
         self._frame_shape = shape
         if self._crop_rule is not None:
             self.crop = self._crop_rule(shape[0], shape[1])
@@ -339,9 +338,8 @@ class DeviceRuntime:
             self._note(logging.INFO, "crop-moved", "window found again: crop %s -> %s "
                        "(border mismatch inner %.1f, outer %.1f); decisions resume",
                        _crop_str(old), _crop_str(self.crop), *verdict.mismatch)
-            reset = getattr(self.encoder, "reset", None)
-            if reset is not None:  # no stacked observation mixes the two places
-                reset()
+            if self.encoder is not None:  # no stacked observation mixes the two places
+                self.encoder.reset()
             return True
         self.stats.crop_lost += 1
         if not self._crop_lost:

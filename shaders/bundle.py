@@ -10,7 +10,8 @@ link out of it, to ``/etc/passwd`` say, is refused), refuses any entry of the di
 manifest does not list, and reads no file past its size limit (``MAX_MANIFEST_BYTES``;
 :func:`shader_limit` from the manifest's profile for ``.glsl`` files; ``MAX_FILE_BYTES`` for
 the rest). Every malformed bundle is one :class:`BundleError` line naming the file, the field
-or the limit.
+or the limit; past the files, the manifest's fields are checked by
+:meth:`shaders.manifest.BundleManifest.from_dict`, the typed form every executor reads.
 """
 
 from __future__ import annotations
@@ -24,12 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-# 2: the manifest's `uniforms` must be set on every pass (an executor reading only 1 would
-# leave them zero); 1 is still read, its passes need no uniforms.
-# 3: the manifest's `preprocess` (filter, task crop window) must be applied (an executor
-# reading only 2 would resize nearest, whole frame); 1 and 2 mean exactly that.
-BUNDLE_SCHEMA_VERSION = 3
-READABLE_SCHEMA_VERSIONS = (1, 2, 3)
+from shaders.manifest import BUNDLE_SCHEMA_VERSION as BUNDLE_SCHEMA_VERSION  # its home
+from shaders.manifest import READABLE_SCHEMA_VERSIONS, BundleManifest, ManifestError
+
 MANIFEST = "manifest.json"
 MAX_MANIFEST_BYTES = 1 << 20  # the largest compiled manifest is a few KiB
 MAX_FILE_BYTES = 64 << 20  # weights and other non-shader files
@@ -146,6 +144,10 @@ class Bundle:
         manifest["content_hash"] = content_hash(manifest)
         return cls(manifest, dict(files))
 
+    def parsed_manifest(self) -> BundleManifest:
+        """The manifest as typed values (`shaders.manifest`), checked; what executors read."""
+        return BundleManifest.from_dict(self.manifest)
+
     def text(self, name: str) -> str:
         return self.files[name].decode()
 
@@ -189,6 +191,10 @@ class Bundle:
         manifest = _check_manifest(path, manifest)
         if manifest.get("content_hash") != content_hash(manifest):
             raise BundleError(f"{path}: content_hash does not match the manifest (edited?)")
+        try:
+            BundleManifest.from_dict(manifest)
+        except ManifestError as exc:
+            raise BundleError(f"{path}: {exc}") from None
         listed = manifest["files"]
         unlisted = sorted(set(os.listdir(root)) - set(listed) - {MANIFEST})
         if unlisted:

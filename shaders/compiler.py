@@ -8,32 +8,29 @@ single glReadPixels.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from shaders import glsl
-from shaders.bundle import BUNDLE_SCHEMA_VERSION, Bundle
+from shaders.bundle import Bundle
+from shaders.manifest import (
+    BUNDLE_SCHEMA_VERSION,
+    BundleManifest,
+    InputGeometry,
+    OutputLayout,
+    PassEntry,
+    PreprocessEntry,
+    TextureSize,
+)
 from shaders.preprocess import Preprocess
 from shaders.profiles import DeviceProfile, get_profile
 from shaders.spec import ConvLayer, EncoderSpec
-from shaders.tensorfile import save_tensors
+from shaders.tensorfile import tensors_to_bytes
 from shaders.weights import check_weights, weight_names
 
 VERTEX_SHADER = "vertex.glsl"
 PREPROCESS_SHADER = "preprocess.glsl"
 WEIGHTS_FILE = "weights.safetensors"
 OUTPUT_TEXTURE = "features"
-
-
-def _tensor_bytes(weights: dict[str, np.ndarray]) -> bytes:
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / WEIGHTS_FILE
-        save_tensors(path, weights)
-        return path.read_bytes()
 
 
 def preprocess_taps(preprocess: Preprocess, spec: EncoderSpec,
@@ -73,25 +70,23 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
         VERTEX_SHADER: dialect.vertex_shader().encode(),
         PREPROCESS_SHADER: glsl.preprocess_pass(dialect, spec.height, spec.width, rounding,
                                                 preprocess.filter, taps).encode(),
-        WEIGHTS_FILE: _tensor_bytes(weights),
+        WEIGHTS_FILE: tensors_to_bytes(weights),
     }
     stack = [f"stack{i}" for i in range(spec.frame_stack)]
-    textures: dict[str, dict[str, int]] = {
-        name: {"width": spec.width, "height": spec.height} for name in stack}
-    passes: list[dict[str, Any]] = [{
-        "name": "preprocess", "shader": PREPROCESS_SHADER, "layer": None,
-        "inputs": ["frame"], "output": "stack[newest]", "viewport": [0, 0, spec.width,
-                                                                      spec.height],
-        "samples": taps[0] * taps[1], "textures": 1, "macs": 0,
-    }]
+    textures: dict[str, TextureSize] = {
+        name: TextureSize(spec.width, spec.height) for name in stack}
+    passes: list[PassEntry] = [PassEntry(
+        name="preprocess", shader=PREPROCESS_SHADER, layer=None,
+        inputs=("frame",), output="stack[newest]", viewport=(0, 0, spec.width, spec.height),
+        samples=taps[0] * taps[1], textures=1, macs=0,
+    )]
     geometry = spec.geometry()
     inputs = stack
     for g in geometry:
         last = g.index == len(geometry) - 1
         outs = []
         if last:
-            textures[OUTPUT_TEXTURE] = {"width": g.out_width * g.out_textures,
-                                        "height": g.out_height}
+            textures[OUTPUT_TEXTURE] = TextureSize(g.out_width * g.out_textures, g.out_height)
         for t in range(g.out_textures):
             x_offset = t * g.out_width if last else 0
             if isinstance(g.layer, ConvLayer):
@@ -108,40 +103,40 @@ def compile_encoder(spec: EncoderSpec, weights: dict[str, np.ndarray],
             files[shader] = source.encode()
             out_name = OUTPUT_TEXTURE if last else f"layer{g.index}_t{t}"
             if not last:
-                textures[out_name] = {"width": g.out_width, "height": g.out_height}
+                textures[out_name] = TextureSize(g.out_width, g.out_height)
             outs.append(out_name)
-            passes.append({
-                "name": name, "shader": shader, "layer": g.index, "inputs": list(pass_inputs),
-                "output": out_name, "viewport": [x_offset, 0, g.out_width, g.out_height],
-                "samples": g.samples_per_pass, "textures": g.textures_per_pass, "macs": macs,
-                "quant_scale": 1.0 / 255.0,
-            })
+            passes.append(PassEntry(
+                name=name, shader=shader, layer=g.index, inputs=tuple(pass_inputs),
+                output=out_name, viewport=(x_offset, 0, g.out_width, g.out_height),
+                samples=g.samples_per_pass, textures=g.textures_per_pass, macs=macs,
+                quant_scale=1.0 / 255.0,
+            ))
         inputs = outs
     k, h, w = spec.output_shape
-    manifest = {
-        "schema_version": BUNDLE_SCHEMA_VERSION,
-        "profile": profile.name,
-        "glsl_version": profile.glsl_version,
-        "gles_major": profile.gles_major,
-        "encoder": spec.to_dict(),
-        "input": {"height": spec.height, "width": spec.width, "frame_stack": spec.frame_stack,
-                  "channels_per_frame": spec.channels_per_frame, "frame_format": "RGBA8",
-                  "preprocess": f"{preprocess.filter} resize of a crop window "
-                                "(shaders.preprocess)"},
+    manifest = BundleManifest(
+        schema_version=BUNDLE_SCHEMA_VERSION,
+        profile=profile.name,
+        glsl_version=profile.glsl_version,
+        gles_major=profile.gles_major,
+        encoder=spec,
+        input=InputGeometry(spec.height, spec.width, spec.frame_stack, spec.channels_per_frame,
+                            frame_format="RGBA8",
+                            preprocess=f"{preprocess.filter} resize of a crop window "
+                                       "(shaders.preprocess)"),
         # Read by every executor; a bundle without it (schema 1, 2) is nearest, whole frame.
-        "preprocess": {**preprocess.to_dict(), "taps": list(taps)},
-        "rounding": rounding,
+        preprocess=PreprocessEntry(preprocess, taps),
+        rounding=rounding,
         # Set by the executor on every pass's program that declares them.
-        "uniforms": glsl.uniforms(rounding),
-        "vertex_shader": VERTEX_SHADER,
-        "weights": WEIGHTS_FILE,
-        "textures": textures,
-        "passes": passes,
-        "output": {
-            "texture": OUTPUT_TEXTURE, "shape": [k, h, w], "dtype": "uint8",
-            "bytes": k * h * w, "scale": 1.0 / 255.0,
-            "layout": "channel c is RGBA component c % 4 of atlas columns "
-                      "[(c // 4) * W, (c // 4 + 1) * W); rows top to bottom",
-        },
-    }
-    return Bundle.create(manifest, files)
+        uniforms=glsl.uniforms(rounding),
+        vertex_shader=VERTEX_SHADER,
+        weights=WEIGHTS_FILE,
+        textures=textures,
+        passes=tuple(passes),
+        output=OutputLayout(
+            texture=OUTPUT_TEXTURE, shape=(k, h, w), dtype="uint8",
+            bytes=k * h * w, scale=1.0 / 255.0,
+            layout="channel c is RGBA component c % 4 of atlas columns "
+                   "[(c // 4) * W, (c // 4 + 1) * W); rows top to bottom",
+        ),
+    )
+    return Bundle.create(manifest.to_dict(), files)

@@ -103,10 +103,10 @@ def frame_cost(bundle: Bundle, profile: DeviceProfile | str | None = None,
 
     `frame_size` (height, width) is the captured frame; by default the encoder input size.
     """
-    m = bundle.manifest
-    prof = get_profile(profile or m["profile"]) if not isinstance(profile, DeviceProfile) \
+    m = bundle.parsed_manifest()
+    prof = get_profile(profile or m.profile) if not isinstance(profile, DeviceProfile) \
         else profile
-    costs = [PassCost(p["name"], p["viewport"][2] * p["viewport"][3], p["samples"],
-                      p["textures"], p["macs"]) for p in m["passes"]]
-    h, w = frame_size or (m["input"]["height"], m["input"]["width"])
-    return FrameCost(prof, costs, m["output"]["bytes"], h, w)
+    costs = [PassCost(p.name, p.viewport[2] * p.viewport[3], p.samples, p.textures, p.macs)
+             for p in m.passes]
+    h, w = frame_size or (m.input.height, m.input.width)
+    return FrameCost(prof, costs, m.output.bytes, h, w)

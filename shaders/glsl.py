@@ -23,11 +23,14 @@ def float_literal(value: float) -> str:
     return f"{mantissa}e{int(exponent)}" if exponent and int(exponent) != 0 else mantissa
 
 
+GLSL_VERSIONS = ("100", "300 es")  # GLSL ES 1.00 (GLES 2) and 3.00 (GLES 3)
+
+
 class Dialect:
     """The handful of spellings that differ between GLSL ES 1.00 and 3.00."""
 
     def __init__(self, glsl_version: str) -> None:
-        if glsl_version not in ("100", "300 es"):
+        if glsl_version not in GLSL_VERSIONS:
             raise ValueError(f"glsl_version = {glsl_version!r}: must be '100' or '300 es'")
         self.version = glsl_version
         self.es3 = glsl_version == "300 es"

@@ -1,18 +1,25 @@
 """The numpy reference executor: the CPU fallback for devices without GL and the shader oracle.
 
 It computes exactly the function `shaders.spec` defines, in float32, storing every layer's
-output as RGBA8 bytes. It has the same interface as the device's GL executor.
+output as RGBA8 bytes. It has the same interface as the device's GL executor
+(`shaders.executor.Executor`).
 """
 
 from __future__ import annotations
 
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from shaders.executor import check_observation
 from shaders.preprocess import CropWindow, Preprocess, check_frame, preprocess_frame
 from shaders.spec import CHANNELS_PER_TEXTURE, ConvLayer, EncoderSpec, PoolLayer
+from shaders.tensorfile import tensors_from_bytes
 from shaders.weights import check_weights, weight_names
+
+if TYPE_CHECKING:
+    from shaders.bundle import Bundle
 
 _F255 = np.float32(255.0)
 _HALF = np.float32(0.5)
@@ -91,6 +98,13 @@ class NumpyExecutor:
         self.weights = check_weights(spec, weights)
         self._frames: deque[np.ndarray] = deque(maxlen=spec.frame_stack)
 
+    @classmethod
+    def from_bundle(cls, bundle: Bundle) -> NumpyExecutor:
+        """The executor of a compiled bundle's encoder, weights file and preprocess."""
+        m = bundle.parsed_manifest()
+        return cls(m.encoder, tensors_from_bytes(bundle.files[m.weights], m.weights),
+                   m.preprocess_config[0])
+
     @property
     def output_shape(self) -> tuple[int, int, int]:
         return self.spec.output_shape
@@ -99,11 +113,7 @@ class NumpyExecutor:
         self._frames.clear()
 
     def check_stack(self, stack: np.ndarray) -> None:
-        want = (self.spec.height, self.spec.width, self.spec.observation_channels)
-        if not isinstance(stack, np.ndarray) or stack.dtype != np.uint8 or stack.shape != want:
-            got = f"{stack.dtype} {stack.shape}" if isinstance(stack, np.ndarray) else type(stack)
-            raise ValueError(f"observation: expected uint8 {want} (height, width, 3*frame_stack), "
-                             f"got {got}")
+        check_observation(self.spec, stack)
 
     def encode_stack(self, stack: np.ndarray) -> np.ndarray:
         """Encode a preprocessed (H, W, 3*S) uint8 observation -> (K, H', W') uint8.

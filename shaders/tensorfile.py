@@ -3,7 +3,8 @@
 The device must load encoder weights without torch or the safetensors wheel, and nothing it reads
 may be a pickle. The format is small: an 8-byte little-endian header length, a JSON header
 mapping each tensor name to its dtype, shape and byte offsets, then the raw little-endian data.
-Files written here load with `safetensors.numpy.load_file` and vice versa.
+Files written here load with `safetensors.numpy.load_file` and vice versa. `tensors_to_bytes`
+and `tensors_from_bytes` are the same format in memory (a bundle's weights file, say).
 """
 
 from __future__ import annotations
@@ -24,6 +25,14 @@ MAX_HEADER_BYTES = 100 * 1024 * 1024
 def save_tensors(path: str | Path, tensors: dict[str, np.ndarray],
                  metadata: dict[str, str] | None = None) -> str:
     """Write `tensors` to `path`; return the file's sha256 hex digest."""
+    payload = tensors_to_bytes(tensors, metadata)
+    Path(path).write_bytes(payload)
+    return hashlib.sha256(payload).hexdigest()
+
+
+def tensors_to_bytes(tensors: dict[str, np.ndarray],
+                     metadata: dict[str, str] | None = None) -> bytes:
+    """`tensors` as the bytes of a safetensors file."""
     header: dict[str, object] = {}
     if metadata:
         header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
@@ -39,14 +48,16 @@ def save_tensors(path: str | Path, tensors: dict[str, np.ndarray],
         offset += len(data)
     head = json.dumps(header, separators=(",", ":"), sort_keys=True).encode()
     head += b" " * (-len(head) % 8)
-    payload = struct.pack("<Q", len(head)) + head + b"".join(blobs)
-    Path(path).write_bytes(payload)
-    return hashlib.sha256(payload).hexdigest()
+    return struct.pack("<Q", len(head)) + head + b"".join(blobs)
 
 
 def load_tensors(path: str | Path) -> dict[str, np.ndarray]:
     """Read every tensor of a safetensors file (copies, so the file can be closed)."""
-    raw = Path(path).read_bytes()
+    return tensors_from_bytes(Path(path).read_bytes(), path)
+
+
+def tensors_from_bytes(raw: bytes, path: str | Path = "<bytes>") -> dict[str, np.ndarray]:
+    """Every tensor of the bytes of a safetensors file (copies); errors name ``path``."""
     if len(raw) < 8:
         raise ValueError(f"{path}: too short to be a safetensors file ({len(raw)} bytes)")
     (n,) = struct.unpack_from("<Q", raw, 0)

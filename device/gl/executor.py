@@ -3,7 +3,7 @@
 Programs are compiled once, textures and framebuffers live across frames, the last frames of the
 stack stay on the GPU (a ring of textures; each new frame is preprocessed into the oldest slot),
 and the feature map is read back with one glReadPixels. Same interface as
-`shaders.reference.NumpyExecutor`.
+`shaders.reference.NumpyExecutor` (`shaders.executor.Executor`), plus `push_uyvy`.
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ from device.gl.renderer import RENDERER_CHECKS, RendererRefused, check_renderer
 from device.gl.uyvy import UYVYConverter, check_uyvy
 from shaders import glsl
 from shaders.bundle import Bundle
-from shaders.preprocess import CropWindow, bundle_preprocess, check_frame, check_taps
+from shaders.executor import check_observation
+from shaders.manifest import BundleManifest
+from shaders.preprocess import CropWindow, check_frame, check_taps
 from shaders.profiles import PROFILES
-from shaders.spec import EncoderSpec
 
 _QUAD = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype=np.float32)
 
@@ -53,19 +54,19 @@ class GLExecutor:
 
     def __init__(self, bundle: Bundle, context: EGLContext | None = None,
                  null_passes: bool = False, renderer: str = "any") -> None:
-        m = bundle.manifest
+        m = bundle.parsed_manifest()
         self.bundle = bundle
-        self.spec = EncoderSpec.from_dict(m["encoder"])
-        self.preprocess_config, self._taps = bundle_preprocess(m)
-        profile = PROFILES.get(m.get("profile", ""))
+        self.spec = m.encoder
+        self.preprocess_config, self._taps = m.preprocess_config
+        profile = PROFILES.get(m.profile)
         if renderer not in RENDERER_CHECKS:  # before a context is made
             raise ValueError(f"renderer = {renderer!r}: must be one of "
                              f"{', '.join(RENDERER_CHECKS)}")
         self._own_context = context is None
         self.context = context or EGLContext(
-            m["gles_major"], prefer=profile.egl_platform if profile else "surfaceless")
+            m.gles_major, prefer=profile.egl_platform if profile else "surfaceless")
         try:
-            self.renderer_check = check_renderer(self.context, m.get("profile", ""), renderer)
+            self.renderer_check = check_renderer(self.context, m.profile, renderer)
         except RendererRefused:
             if self._own_context:
                 self.context.close()
@@ -74,7 +75,7 @@ class GLExecutor:
         from OpenGL import GLES2 as gl
 
         self.gl = gl
-        self._dialect = glsl.Dialect(m["glsl_version"])
+        self._dialect = glsl.Dialect(m.glsl_version)
         self._null = null_passes
         self._stack_names = [f"stack{i}" for i in range(self.spec.frame_stack)]
         self._ring = list(range(self.spec.frame_stack))  # ring[j] = slot holding frame j
@@ -141,7 +142,7 @@ class GLExecutor:
             raise RuntimeError(f"framebuffer incomplete (status 0x{status:x})")
         return fbo
 
-    def _setup(self, m: dict) -> None:
+    def _setup(self, m: BundleManifest) -> None:
         gl = self.gl
         gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
         gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
@@ -153,32 +154,32 @@ class GLExecutor:
         gl.glBufferData(gl.GL_ARRAY_BUFFER, _QUAD.nbytes, _QUAD, gl.GL_STATIC_DRAW)
         self.bind_quad()
 
-        for name, size in m["textures"].items():
-            self.textures[name] = self._texture(size["width"], size["height"])
+        for name, size in m.textures.items():
+            self.textures[name] = self._texture(size.width, size.height)
             self.fbos[name] = self._framebuffer(self.textures[name])
         self.textures["frame"] = self._texture(1, 1)
 
-        vertex = self._compile(gl.GL_VERTEX_SHADER, self.bundle.text(m["vertex_shader"]),
+        vertex = self._compile(gl.GL_VERTEX_SHADER, self.bundle.text(m.vertex_shader),
                                "vertex")
         self._vertex = vertex
-        for p in m["passes"]:
-            source = self.bundle.text(p["shader"])
-            if self._null and p["layer"] is not None:
+        for p in m.passes:
+            source = self.bundle.text(p.shader)
+            if self._null and p.layer is not None:
                 source = glsl.null_pass(self._dialect)
-            program = self._link(vertex, source, p["name"])
+            program = self._link(vertex, source, p.name)
             gl.glUseProgram(program)
-            for name, value in m.get("uniforms", {}).items():
+            for name, value in (m.uniforms or {}).items():
                 loc = gl.glGetUniformLocation(program, name)
                 if loc >= 0:
                     gl.glUniform1f(loc, float(value))
-            for j in range(len(p["inputs"])):
+            for j in range(len(p.inputs)):
                 loc = gl.glGetUniformLocation(program, f"u_in{j}")
                 if loc >= 0:
                     gl.glUniform1i(loc, j)
-            x, y, w, h = p["viewport"]
-            viewport = (x, y, 1, 1) if self._null and p["layer"] is not None else (x, y, w, h)
-            fbo = self.fbos.get(p["output"], 0)
-            self.passes.append(_Pass(p["name"], program, fbo, viewport, p["inputs"]))
+            x, y, w, h = p.viewport
+            viewport = (x, y, 1, 1) if self._null and p.layer is not None else (x, y, w, h)
+            fbo = self.fbos.get(p.output, 0)
+            self.passes.append(_Pass(p.name, program, fbo, viewport, list(p.inputs)))
         pre = self.passes[0]
         self._preprocess = pre
         gl.glUseProgram(pre.program)
@@ -187,9 +188,9 @@ class GLExecutor:
         self._u_crop = gl.glGetUniformLocation(pre.program, "u_crop")
         self._layer_passes = self.passes[1:]
         # Bound texture ids per pass, for the common case of the ring in order 0..S-1.
-        out = m["output"]
-        k, h, w = out["shape"]
-        self._out_tex = out["texture"]
+        out = m.output
+        k, h, w = out.shape
+        self._out_tex = out.texture
         self._atlas = np.empty((h, w * (k // 4), 4), dtype=np.uint8)
         self._rgba = np.zeros((self.spec.height, self.spec.width, 4), dtype=np.uint8)
         self._check_error("setup")
@@ -261,11 +262,7 @@ class GLExecutor:
         return np.array(planes, copy=True).reshape(k, oh, ow)
 
     def check_stack(self, stack: np.ndarray) -> None:
-        want = (self.spec.height, self.spec.width, self.spec.observation_channels)
-        if not isinstance(stack, np.ndarray) or stack.dtype != np.uint8 or stack.shape != want:
-            got = f"{stack.dtype} {stack.shape}" if isinstance(stack, np.ndarray) else type(stack)
-            raise ValueError(f"observation: expected uint8 {want} (height, width, 3*frame_stack), "
-                             f"got {got}")
+        check_observation(self.spec, stack)
 
     def upload_stack(self, stack: np.ndarray) -> None:
         """Upload an already preprocessed (H, W, 3*S) observation into the stack textures."""

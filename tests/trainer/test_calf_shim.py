@@ -251,7 +251,7 @@ def test_the_stack_is_one_wrapper_per_concern() -> None:
 def test_frame_stack_receives_every_arrival_of_a_burst() -> None:
     # observations 1 and 2 are held until 60 ms and arrive together, then one a step
     up = LinkModel(TraceDelay((40.0, 20.0, 0.0), offset=0))
-    env = FrameStack(NetworkDelay(CounterEnv(), EdgeModel(uplink=up), period_ms=P), 3)
+    env = FrameStack(NetworkDelay(CounterEnv(), EdgeModel(uplink=up), period_ms=P), 3, flat=True)
     obs, _ = env.reset(seed=0)
     assert obs.tolist() == [0, 0, 0]
     seen = [env.step(1)[0].tolist() for _ in range(3)]
@@ -259,7 +259,7 @@ def test_frame_stack_receives_every_arrival_of_a_burst() -> None:
 
 
 def test_augmentations_also_wrap_a_plain_environment() -> None:
-    env = ObservationAge(ActionHistory(FrameStack(CounterEnv(), 2), 2), period_ms=P)
+    env = ObservationAge(ActionHistory(FrameStack(CounterEnv(), 2, flat=True), 2), period_ms=P)
     obs, _ = env.reset(seed=0)
     assert obs.tolist() == [0, 0] + [0, 0, 0] * 2 + [0]
     obs, *_ = env.step(2)

@@ -18,7 +18,8 @@ Each part is one buffer here (``FrameBuffer``, ``SentActions``, ``ScheduledBuffe
 (``FrameStack``, ``ActionHistory``, ``ScheduledActions``, ``ObservationAge``; each appends its
 part to the flattened observation of the wrapper inside it, and reads what crossed the link
 from ``info["net"]`` and ``info["calf"]``), and together as ``Augmenter``, which a policy
-server builds the same vector with from the packets it receives.
+server builds the same vector with from the packets it receives. ``FrameBuffer`` and
+``FrameStack`` are the pixel tasks' own (``trainer.envs``; ``FrameStack(env, k, flat=True)``).
 """
 
 from __future__ import annotations
@@ -31,16 +32,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from trainer.envs import FrameBuffer, FrameStack
+
+__all__ = ["ActionCode", "ActionHistory", "Augmenter", "FrameBuffer", "FrameStack",
+           "ObservationAge", "ScheduledActions", "ScheduledBuffer", "SentActions", "age_part"]
+
 
 def _box(obs_space: spaces.Space) -> spaces.Box:
     if not isinstance(obs_space, spaces.Box):
         raise ValueError(f"state augmentation needs a Box observation space, got {obs_space}")
     return obs_space
-
-
-def _flat(obs: Any) -> np.ndarray:
-    """A flat float32 copy (to keep)."""
-    return np.array(obs, dtype=np.float32).ravel()
 
 
 def _view(obs: Any) -> np.ndarray:
@@ -71,28 +72,6 @@ class ActionCode:
             start, eye = self._discrete
             return eye[int(action) - start]
         return np.array(action, dtype=np.float32).ravel()
-
-
-class FrameBuffer:
-    """The last ``length`` received observations, flattened, oldest first."""
-
-    def __init__(self, obs_space: spaces.Space, length: int) -> None:
-        if length < 1:
-            raise ValueError(f"frame_stack={length!r} is outside the allowed range [1, inf)")
-        box = _box(obs_space)
-        self._k = length
-        self.low = np.tile(box.low.ravel().astype(np.float32), length)
-        self.high = np.tile(box.high.ravel().astype(np.float32), length)
-        self._frames: deque[np.ndarray] = deque(maxlen=length)
-
-    def reset(self, obs: Any) -> None:
-        self._frames.extend([_flat(obs)] * self._k)
-
-    def receive(self, obs: Any) -> None:
-        self._frames.append(_flat(obs))
-
-    def parts(self) -> list[np.ndarray]:
-        return list(self._frames)
 
 
 class SentActions:
@@ -224,34 +203,6 @@ class Augmenter:
 
 def _link_info(info: dict[str, Any]) -> dict[str, Any]:
     return info.get("net", {})
-
-
-class FrameStack(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """The observation is the last ``length`` *received* observations, flat float32.
-
-    Behind ``NetworkDelay`` every observation the link delivered this step is pushed (in
-    delivery order, from ``info["net"]["arrived"]``); on any other environment, each one the
-    environment returns.
-    """
-
-    def __init__(self, env: gym.Env, length: int) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, length=length)
-        gym.Wrapper.__init__(self, env)
-        self._frames = FrameBuffer(env.observation_space, length)
-        self.observation_space = spaces.Box(self._frames.low, self._frames.high,
-                                            dtype=np.float32)
-
-    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self._frames.reset(obs)
-        return np.concatenate(self._frames.parts()), info
-
-    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        net = _link_info(info)
-        for arrived in net["arrived"] if "arrived" in net else (obs,):
-            self._frames.receive(arrived)
-        return np.concatenate(self._frames.parts()), reward, terminated, truncated, info
 
 
 class _Appending(gym.Wrapper):

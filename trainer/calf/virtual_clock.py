@@ -366,7 +366,7 @@ def virtual_clock(
         return out
     entries = env.action_space
     if frame_stack > 1:
-        out = FrameStack(out, frame_stack)
+        out = FrameStack(out, frame_stack, flat=True)
     if action_history:
         out = ActionHistory(out, action_history, entries)
     ticks = schedule_ticks(action_schedule_ms, float(period_ms))

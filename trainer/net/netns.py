@@ -10,13 +10,17 @@ the split benchmarks (``bench/split_latency.py``) and ``pinfactory calf eval --l
         subprocess.run(link.exec_in("server", ["python", "-m", "..."]))
 
 Check it by hand with ``.venv/bin/python -m trainer.net.netns`` (creates, shapes, shows, removes).
+
+The pieces every topology is built from live here too (``run``, ``ns_exec``, ``add_namespace``,
+``add_veth``, ``attach``, ``delete``): ``trainer.nexus.netns.HubNetns`` (hub, device and server
+namespaces) uses them.
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 PREFIX = "pfsplit"
 SIDES = ("server", "device")
@@ -30,11 +34,43 @@ class NetnsUnavailable(RuntimeError):
     """Network namespaces (or veth, or tc) cannot be used on this machine."""
 
 
-def _run(argv: Sequence[str], check: bool = True) -> subprocess.CompletedProcess:
+def run(argv: Sequence[str], check: bool = True) -> subprocess.CompletedProcess:
+    """Run ``argv``; with ``check``, a failure raises `NetnsUnavailable` naming it."""
     proc = subprocess.run(list(argv), capture_output=True, text=True)
     if check and proc.returncode != 0:
         raise NetnsUnavailable(f"{' '.join(argv)}: {proc.stderr.strip() or proc.returncode}")
     return proc
+
+
+def ns_exec(ns: str, argv: Sequence[str]) -> list[str]:
+    """``argv`` run inside the namespace ``ns``."""
+    return ["ip", "netns", "exec", ns, *argv]
+
+
+def add_namespace(ns: str) -> None:
+    """Create the namespace ``ns`` with its loopback up."""
+    run(["ip", "netns", "add", ns])
+    run(ns_exec(ns, ["ip", "link", "set", "lo", "up"]))
+
+
+def add_veth(end: str, peer: str) -> None:
+    """A veth pair ``end`` <-> ``peer`` (both in the root namespace until `attach`)."""
+    run(["ip", "link", "add", end, "type", "veth", "peer", "name", peer])
+
+
+def attach(iface: str, ns: str, address: str, prefix_len: int) -> None:
+    """Move ``iface`` into ``ns``, give it ``address/prefix_len`` and bring it up."""
+    run(["ip", "link", "set", iface, "netns", ns])
+    run(ns_exec(ns, ["ip", "addr", "add", f"{address}/{prefix_len}", "dev", iface]))
+    run(ns_exec(ns, ["ip", "link", "set", iface, "up"]))
+
+
+def delete(nss: Iterable[str], ifaces: Iterable[str] = ()) -> None:
+    """Delete namespaces, then root-side interfaces; ones already gone are ignored."""
+    for ns in nss:
+        run(["ip", "netns", "del", ns], check=False)
+    for iface in ifaces:
+        run(["ip", "link", "del", iface], check=False)
 
 
 def namespaces(prefix: str = PREFIX) -> dict[str, str]:
@@ -48,17 +84,14 @@ def interfaces(prefix: str = PREFIX) -> dict[str, str]:
 
 
 def list_namespaces() -> list[str]:
-    out = _run(["ip", "netns", "list"], check=False).stdout
+    out = run(["ip", "netns", "list"], check=False).stdout
     return [line.split()[0] for line in out.splitlines() if line.strip()]
 
 
 def remove_stale(prefix: str = PREFIX) -> list[str]:
     """Delete namespaces and root-side interfaces left by an earlier (killed) run."""
     removed = [ns for ns in list_namespaces() if ns.startswith(f"{prefix}-")]
-    for ns in removed:
-        _run(["ip", "netns", "del", ns], check=False)
-    for iface in interfaces(prefix).values():
-        _run(["ip", "link", "del", iface], check=False)
+    delete(removed, interfaces(prefix).values())
     return removed
 
 
@@ -92,23 +125,17 @@ class NetnsLink:
 
     def exec_in(self, side: str, argv: Sequence[str]) -> list[str]:
         """``argv`` run inside the namespace of ``side`` ("server" or "device")."""
-        return ["ip", "netns", "exec", self._ns[side], *argv]
+        return ns_exec(self._ns[side], argv)
 
     def create(self) -> None:
         remove_stale(self.prefix)
         self._created = True
         try:
             for ns in self._ns.values():
-                _run(["ip", "netns", "add", ns])
-            _run(["ip", "link", "add", self._if["server"], "type", "veth",
-                  "peer", "name", self._if["device"]])
+                add_namespace(ns)
+            add_veth(self._if["server"], self._if["device"])
             for side, ns in self._ns.items():
-                iface = self._if[side]
-                _run(["ip", "link", "set", iface, "netns", ns])
-                _run(self.exec_in(side, ["ip", "addr", "add",
-                                         f"{ADDRESSES[side]}/{PREFIX_LEN}", "dev", iface]))
-                _run(self.exec_in(side, ["ip", "link", "set", iface, "up"]))
-                _run(self.exec_in(side, ["ip", "link", "set", "lo", "up"]))
+                attach(self._if[side], ns, ADDRESSES[side], PREFIX_LEN)
         except NetnsUnavailable:
             self.close()
             raise
@@ -116,22 +143,19 @@ class NetnsLink:
     def shape(self, rate_mbit: float) -> None:
         """Limit both directions of the link to ``rate_mbit`` Mb/s (replaces an earlier rate)."""
         for side in SIDES:
-            _run(self.exec_in(side, [
+            run(self.exec_in(side, [
                 "tc", "qdisc", "replace", "dev", self._if[side], "root", "tbf",
                 "rate", f"{rate_mbit}mbit", "burst", str(burst_bytes(rate_mbit)),
                 "latency", QUEUE_LATENCY]))
         self.rate_mbit = rate_mbit
 
     def qdisc(self, side: str) -> str:
-        return _run(self.exec_in(side, ["tc", "qdisc", "show", "dev", self._if[side]])).stdout
+        return run(self.exec_in(side, ["tc", "qdisc", "show", "dev", self._if[side]])).stdout
 
     def close(self) -> None:
         if not self._created:
             return
-        for ns in self._ns.values():
-            _run(["ip", "netns", "del", ns], check=False)
-        for iface in self._if.values():
-            _run(["ip", "link", "del", iface], check=False)
+        delete(self._ns.values(), self._if.values())
         self._created = False
 
 
@@ -140,7 +164,7 @@ def main() -> int:
         link.shape(10)
         print(link.qdisc("device").strip())
         for side in SIDES:
-            print(_run(link.exec_in(side, ["ip", "-br", "addr"])).stdout.strip())
+            print(run(link.exec_in(side, ["ip", "-br", "addr"])).stdout.strip())
     left = [ns for ns in list_namespaces() if ns.startswith(f"{PREFIX}-")]
     print("namespaces left:", left or "none")
     return 0

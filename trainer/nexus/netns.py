@@ -1,7 +1,7 @@
 """Three network namespaces for a device behind NAT: the device and the policy server each
 reach only the hub, on a veth pair of their own; the hub's namespace forwards nothing, so the
 device and the server cannot reach each other and nothing outside can reach the device.
-Needs root (``ip``). Used by the NEXUS tests.
+Needs root (``ip``). Used by the NEXUS tests. Built from the pieces of `trainer.net.netns`.
 
     with HubNetns() as net:
         hub = Hub(HubConfig(host="0.0.0.0", ...), wrap=lambda argv: net.exec_in("hub", argv))
@@ -12,7 +12,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from trainer.net.netns import NetnsUnavailable, _run, list_namespaces
+from trainer.net.netns import (
+    NetnsUnavailable,
+    add_namespace,
+    add_veth,
+    attach,
+    delete,
+    list_namespaces,
+    ns_exec,
+    run,
+)
 
 PREFIX = "pfnexus"
 SIDES = ("device", "server")
@@ -41,36 +50,29 @@ class HubNetns:
 
     def exec_in(self, where: str, argv: Sequence[str]) -> list[str]:
         """``argv`` run inside the namespace ``where`` (hub, device or server)."""
-        return ["ip", "netns", "exec", self.ns[where], *argv]
+        return ns_exec(self.ns[where], argv)
 
     def _veth(self, side: str) -> tuple[str, str]:
         return f"{self.prefix}-h{side[0]}", f"{self.prefix}-{side[0]}"
 
     def remove_stale(self) -> None:
         """Delete namespaces and interfaces an earlier (killed) run left."""
-        for ns in list_namespaces():
-            if ns in self.ns.values():
-                _run(["ip", "netns", "del", ns], check=False)
-        for side in SIDES:
-            _run(["ip", "link", "del", self._veth(side)[0]], check=False)
+        delete([ns for ns in list_namespaces() if ns in self.ns.values()],
+               [self._veth(side)[0] for side in SIDES])
 
     def create(self) -> None:
         self.remove_stale()
         self._created = True
         try:
             for ns in self.ns.values():
-                _run(["ip", "netns", "add", ns])
-                _run(["ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up"])
-            _run(self.exec_in("hub", ["sysctl", "-qw", "net.ipv4.ip_forward=0"]))
+                add_namespace(ns)
+            run(self.exec_in("hub", ["sysctl", "-qw", "net.ipv4.ip_forward=0"]))
             for side in SIDES:
                 hub_end, side_end = self._veth(side)
-                _run(["ip", "link", "add", hub_end, "type", "veth", "peer", "name", side_end])
+                add_veth(hub_end, side_end)
                 for iface, where, addr in ((hub_end, "hub", LINKS[side][0]),
                                            (side_end, side, LINKS[side][1])):
-                    _run(["ip", "link", "set", iface, "netns", self.ns[where]])
-                    _run(self.exec_in(where, ["ip", "addr", "add", f"{addr}/{PREFIX_LEN}",
-                                              "dev", iface]))
-                    _run(self.exec_in(where, ["ip", "link", "set", iface, "up"]))
+                    attach(iface, self.ns[where], addr, PREFIX_LEN)
         except NetnsUnavailable:
             self.close()
             raise
@@ -78,8 +80,7 @@ class HubNetns:
     def close(self) -> None:
         if not self._created:
             return
-        for ns in self.ns.values():
-            _run(["ip", "netns", "del", ns], check=False)
+        delete(self.ns.values())
         self._created = False
 
     def __enter__(self) -> HubNetns:

@@ -5,8 +5,9 @@ The server is the bridge's action handler (``handle``) for every transport. It k
 feeds a ``BatchHandler``'s items to a ``DynamicBatcher`` and calls a plain ``Handler``
 directly, turns a handler's ``ValueError`` into ERROR MALFORMED for that peer only, and
 writes metrics as JSON lines: one ``batch`` record per batch and a ``summary`` record at most
-every ``metrics_interval_s`` and when it closes. ``listen`` starts a TCP, UDP or Unix
-server with or without device keys (challenge-response on HELLO) and TLS.
+every ``metrics_interval_s`` and when it closes. ``listen`` starts a server of any transport
+of the registry (``bridge.transports``: TCP, UDP, Unix, NEXUS or a plug-in) with or without
+device keys (challenge-response on HELLO) and TLS.
 """
 
 from __future__ import annotations
@@ -19,13 +20,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
-from bridge import Data, ErrorCode, ServerOptions, ServerSession
+from bridge import Data, Endpoint, ErrorCode, ServerOptions, ServerSession, get_transport
 from device.bounded import RingBuffer, RotatingWriter
 from trainer.serve.batcher import BatchRecord, DynamicBatcher
 from trainer.serve.handler import BatchHandler, Handler, Session
 
 log = logging.getLogger(__name__)
-TRANSPORTS = ("tcp", "udp", "unix", "nexus")
 WINDOW = 10_000
 """Latest batches kept for the percentiles of a summary."""
 
@@ -159,33 +159,15 @@ class PolicyServer:
                      ssl_context: ssl.SSLContext | None = None, nexus: Any = None) -> Any:
         """Start a bridge server for this policy server; returns it (``close`` to stop).
 
-        ``transport`` is tcp, udp, unix (at ``path``) or nexus (the policy's queue group on
-        the hub ``nexus``, a ``bridge.nats_transport.NexusEndpoint``; the hub authenticates
-        the devices); ``keys`` None accepts any device.
+        ``transport`` names a scheme of the registry (``bridge.transports``): tcp, udp, unix
+        (at ``path``), nexus (the policy's queue group on the hub ``nexus``, a
+        ``bridge.nats_transport.NexusEndpoint``; the hub authenticates the devices) or a
+        registered plug-in; ``keys`` None accepts any device.
         """
-        from bridge import serve_tcp, serve_udp, serve_unix
-        from bridge.udp import DEFAULT_UDP_OPTIONS
-
-        if transport not in TRANSPORTS:
-            raise ValueError(f"transport = {transport!r}: must be one of {', '.join(TRANSPORTS)}")
-        if transport == "nexus":
-            from bridge.nats_transport import DEFAULT_NATS_OPTIONS, serve_nats
-
-            if nexus is None:
-                raise ValueError("transport = 'nexus' needs the hub (a NexusEndpoint)")
-            return await serve_nats(nexus, self.handle, options=self.options(DEFAULT_NATS_OPTIONS))
-        if transport == "udp":
-            if ssl_context is not None:
-                raise ValueError("transport = 'udp': TLS needs a stream transport (tcp, unix)")
-            return await serve_udp(host, port, self.handle, keys=keys,
-                                   options=self.options(DEFAULT_UDP_OPTIONS))
-        if transport == "unix":
-            if not path:
-                raise ValueError("transport = 'unix' needs a socket path")
-            return await serve_unix(path, self.handle, keys=keys, options=self.options(),
-                                    ssl_context=ssl_context)
-        return await serve_tcp(host, port, self.handle, keys=keys, options=self.options(),
-                               ssl_context=ssl_context)
+        scheme = get_transport(transport)
+        endpoint = Endpoint(host, port, path=path, hub=nexus, ssl_context=ssl_context)
+        return await scheme.listen(endpoint, self.handle, keys=keys,
+                                   options=self.options(scheme.options))
 
     # --- metrics --------------------------------------------------------------------------
     def _record_batch(self, rec: BatchRecord) -> None:
