@@ -16,9 +16,10 @@ import asyncio
 import logging
 import math
 import time
+from abc import abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from device.entry_points import resolve
 from device.hid.gadget import HidGadgetWriter, SendResult
@@ -31,16 +32,17 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-class ActionSink:
+@runtime_checkable
+class ActionSink(Protocol):
     """Where actions go. ``send`` must not block the control loop and must not raise for a
     link that is down (count it instead); ``release_all`` and ``close`` may be called more
     than once, and from a signal handler."""
 
     name = "sink"
 
+    @abstractmethod
     def send(self, action: Any) -> None:
         """Act on one decision."""
-        raise NotImplementedError
 
     def release_all(self) -> None:  # noqa: B027  (a sink that holds nothing needs nothing)
         """Let go of everything held (keys, buttons, a moving actuator)."""

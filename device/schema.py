@@ -22,9 +22,10 @@ import dataclasses
 import math
 import re
 import sys
+from abc import abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -61,14 +62,14 @@ def _fail(path: Sequence[str], key: str, value: Any, expected: str) -> ConfigErr
     return ConfigError(f"{_where(path)}{key} = {value!r}: expected {expected}")
 
 
-class Kind:
+class Kind(Protocol):
     """What a key may hold: checks one value, and names what it allows."""
 
     type_name = "value"
 
+    @abstractmethod
     def check(self, value: Any, path: Sequence[str], key: str) -> Any:
         """The value, normalised; ConfigError naming ``path`` and ``key`` otherwise."""
-        raise NotImplementedError
 
     def allowed(self) -> str:
         """What the kind allows beyond its type ("1..65535", "gl, numpy"), or ""."""
@@ -299,6 +300,10 @@ class Deferred(Kind):
 
             self._kind = resolve(self.target)
         return self._kind
+
+    def check(self, value: Any, path: Sequence[str], key: str) -> Any:
+        """The named kind's check."""
+        return self.resolve().check(value, path, key)
 
 
 def _kind(kind: Kind) -> Kind:

@@ -26,8 +26,9 @@ draw one instance within the ranges of the robustness issue, for augmentation.
 from __future__ import annotations
 
 import io
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -96,7 +97,8 @@ def random_colour_luts(rng: np.random.Generator, kinds: tuple[str, ...] = COLOUR
     return luts
 
 
-class Condition(ABC):
+@runtime_checkable
+class Condition(Protocol):
     """One capture condition: ``condition(frame, rng)`` -> a fresh frame (see the module)."""
 
     @property

@@ -9,9 +9,10 @@ cable that is unplugged (or a host that blanks its output) gives `NoSignal` unti
 from __future__ import annotations
 
 import re
+from abc import abstractmethod
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -104,7 +105,8 @@ class NoSignal(Exception):
     """The source has no video: cable unplugged, host asleep or mode change in progress."""
 
 
-class FrameSource:
+@runtime_checkable
+class FrameSource(Protocol):
     """What the run loop reads frames from.
 
     A source reports a mode change (a new resolution, as V4L2's source-change event) simply by
@@ -115,9 +117,9 @@ class FrameSource:
 
     mode: DisplayMode
 
+    @abstractmethod
     async def next_frame(self) -> CapturedFrame:
         """The next frame; raises NoSignal while there is no video."""
-        raise NotImplementedError
 
     def close(self) -> None:  # noqa: B027  (sources without resources need nothing)
         pass

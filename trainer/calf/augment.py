@@ -24,6 +24,7 @@ server builds the same vector with from the packets it receives. ``FrameBuffer``
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, SupportsFloat
@@ -215,11 +216,13 @@ class _Appending(gym.Wrapper):
             np.concatenate([box.low.ravel().astype(np.float32), low]),
             np.concatenate([box.high.ravel().astype(np.float32), high]), dtype=np.float32)
 
+    @abstractmethod
     def _started(self, info: dict[str, Any]) -> list[np.ndarray]:
-        raise NotImplementedError
+        """The parts appended to the first observation of an episode."""
 
+    @abstractmethod
     def _stepped(self, action: Any, info: dict[str, Any]) -> list[np.ndarray]:
-        raise NotImplementedError
+        """The parts appended to the observation after `action`."""
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)

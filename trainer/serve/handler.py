@@ -16,9 +16,9 @@ with the message and ends that session; any other exception is ERROR INTERNAL.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from bridge import Data, ErrorCode, Packet, ServerSession
 
@@ -55,7 +55,8 @@ class Session:
         self.bridge.fail(code, message)
 
 
-class Handler(ABC):
+@runtime_checkable
+class Handler(Protocol):
     """Answers DATA packets, one at a time."""
 
     kind: str = "handler"
@@ -82,7 +83,8 @@ class Handler(ABC):
         return {}
 
 
-class BatchHandler(Handler):
+@runtime_checkable
+class BatchHandler(Handler, Protocol):
     """Answers DATA packets in batches: ``prepare`` each, then ``run_batch`` many at once."""
 
     @abstractmethod
