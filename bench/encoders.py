@@ -5,6 +5,11 @@ implementation before training was made cheap.
 
     .venv/bin/python -m bench.encoders [--throughput-only] [--cartpole-steps N] [--pendulum-steps N]
     .venv/bin/python -m bench.encoders --speed [--ppo-steps N] [--ppo-rounds N]
+    .venv/bin/python -m bench.encoders --first-conv-only   # the first conv's forms (seconds)
+
+`--speed` also compares the first conv's two forms (one or two output columns per pass) inside
+NatureCNN vs miniconv-4 updates, and prints the form `trainer.encoder_tuning` chose on this
+machine; `--first-conv-only` runs just that and updates its part of encoders_speed.json.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from bench.common import RESULTS, median_seconds, table, write_result
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
+from trainer.encoder_tuning import FIRST_CONV_FORMS
 from trainer.extractor import nature_cnn_macs
 from trainer.miniconv import MiniConvEncoder
 
@@ -118,6 +124,7 @@ class Variant:
     module: ModuleType | None = None
     direct_render: bool = True  # pixel CartPole drawn directly (False: render() then resize)
     channels_last: bool = False  # the extractor's weights channels-last (input stays NCHW)
+    first_conv: str = "auto"  # MiniConv's first-conv form (auto: as measured on this machine)
 
     @property
     def before(self) -> bool:
@@ -186,26 +193,33 @@ def features_extractor(v: Variant, features_dim: int = 256) -> torch.nn.Module:
     from trainer.extractor import policy_kwargs_for
 
     space = gym.spaces.Box(0, 255, (9, 84, 84), np.uint8)
-    kw = policy_kwargs_for(v.encoder, features_dim)
+    kw = policy_kwargs_for(v.encoder, features_dim, v.first_conv)
     with encoder_module(v.module):
         net = kw["features_extractor_class"](space, **kw["features_extractor_kwargs"])
     return net.to(memory_format=torch.channels_last) if v.channels_last else net
 
 
 def update_times(variants: list[Variant], batch: int, repeats: int, warmup: int = 3,
-                 seed: int = 0) -> dict[str, dict[str, float]]:
+                 seed: int = 0, adam: bool = False) -> dict[str, dict[str, float]]:
     """Median forward+backward wall and CPU ms per sample, the variants taken in turn: each
     gets the same (batch, 9, 84, 84) float input in [0, 1] (what SB3's image normalisation
-    hands a features extractor), on the same torch thread count, and no optimizer step."""
+    hands a features extractor), on the same torch thread count, and no optimizer step
+    (with `adam`: zeroed gradients and an Adam step each, as a training update)."""
     torch.manual_seed(seed)
     nets = {v.label: features_extractor(v) for v in variants}
+    opts = {k: torch.optim.Adam(n.parameters(), lr=1e-4) for k, n in nets.items()} if adam \
+        else {}
     x = torch.rand(batch, 9, 84, 84)
     wall: dict[str, list[float]] = {k: [] for k in nets}
     cpu: dict[str, list[float]] = {k: [] for k in nets}
     for r in range(warmup + repeats):
         for label, net in nets.items():
             t0, c0 = time.perf_counter(), time.thread_time()
+            if adam:
+                opts[label].zero_grad(set_to_none=True)
             net(x).sum().backward()
+            if adam:
+                opts[label].step()
             t1, c1 = time.perf_counter(), time.thread_time()
             if r >= warmup:
                 wall[label].append((t1 - t0) * 1e3 / batch)
@@ -262,6 +276,69 @@ def ppo_steps_per_second(variants: list[Variant], steps: int, rounds: int,
     return out
 
 
+FORM_BATCHES = (64, 256)
+
+
+def form_variants() -> list[Variant]:
+    """NatureCNN and miniconv-4 with each of its first conv's forms forced."""
+    return [Variant("nature-cnn", "nature-cnn"),
+            *(Variant(f"miniconv-4 ({form})", "miniconv-4", first_conv=form)
+              for form in FIRST_CONV_FORMS)]
+
+
+def chosen_form(batch: int) -> dict:
+    """The form `trainer.encoder_tuning` picks for miniconv-4 at `batch` on this machine (from
+    its cache, else measured now), with its own first-conv timings."""
+    net = features_extractor(Variant("miniconv-4", "miniconv-4"))
+    net(torch.rand(batch, 9, 84, 84)).sum().backward()
+    first = net.encoder.layers[0]
+    if first.choice is None:  # a width two columns cannot split: one form only
+        return {"choice": "one", "source": "only form", "first_conv_ms": {}}
+    return {"choice": first.choice.name, "source": first.choice.source,
+            "timed_batch": first.choice.key["shape"]["batch"],
+            "first_conv_ms": {k: v * 1e3 for k, v in first.choice.seconds.items()}}
+
+
+def first_conv_forms(args: argparse.Namespace) -> dict:
+    """The first conv's forms side by side: the choice made on this machine, and fwd+bwd+Adam
+    ms per sample of NatureCNN and miniconv-4 in each form (medians), batches 64 and 256."""
+    from trainer.encoder_tuning import cache_dir, machine_key
+
+    out: dict = {"key": machine_key(), "cache": str(cache_dir()), "chosen": {}, "update": {},
+                 "ratios": {}}
+    variants = form_variants()
+    for batch in FORM_BATCHES:
+        b = str(batch)
+        out["chosen"][b] = chosen_form(batch)
+        repeats = args.form_repeats if batch < 256 else max(3, args.form_repeats * 2 // 3)
+        out["update"][b] = update_times(variants, batch, repeats, warmup=2, adam=True)
+        rows = out["update"][b]
+        one, two = (rows[f"miniconv-4 ({f})"]["wall_ms_per_sample"] for f in FIRST_CONV_FORMS)
+        out["ratios"][f"one_over_two_b{b}"] = one / two
+        out["ratios"][f"nature_over_fastest_miniconv4_b{b}"] = (
+            rows["nature-cnn"]["wall_ms_per_sample"] / min(one, two))
+    _print_forms(out)
+    return out
+
+
+def _print_forms(out: dict) -> None:
+    key = out["key"]
+    print(f"first conv forms on {key['cpu']} ({key['capability']}, torch {key['torch']}, "
+          f"{key['threads']} thread(s)); cache {out['cache']}")
+    rows = []
+    for b, chosen in out["chosen"].items():
+        up = out["update"][b]
+        tuner = " / ".join(f"{v:.2f}" for v in chosen["first_conv_ms"].values()) or "-"
+        rows.append([b, f"{chosen['choice']} ({chosen['source']})", tuner,
+                     f"{up['nature-cnn']['wall_ms_per_sample']:.3f}",
+                     f"{up['miniconv-4 (one)']['wall_ms_per_sample']:.3f}",
+                     f"{up['miniconv-4 (two)']['wall_ms_per_sample']:.3f}",
+                     f"{out['ratios'][f'one_over_two_b{b}']:.2f}"])
+    print(table(["batch", "chosen", "tuner first conv ms (one / two)",
+                 "nature-cnn ms/sample", "miniconv-4 one", "miniconv-4 two", "one / two"],
+                rows))
+
+
 def speed(args: argparse.Namespace) -> dict:
     before = load_before()
     if before is None:
@@ -282,6 +359,7 @@ def speed(args: argparse.Namespace) -> dict:
     result["ratios"] = _speed_ratios(result, before is not None)
     _print_speed(result, variants)
     _plot_speed(result, variants)
+    result["first_conv"] = first_conv_forms(args)
     return result
 
 
@@ -376,10 +454,23 @@ def main() -> None:
     p.add_argument("--ppo-steps", type=int, default=2048)
     p.add_argument("--ppo-rounds", type=int, default=2)
     p.add_argument("--env-steps", type=int, default=500)
+    p.add_argument("--first-conv-only", action="store_true",
+                   help="only the first conv's forms (the \"first_conv\" part of "
+                        "encoders_speed.json; the rest of that file is kept)")
+    p.add_argument("--form-repeats", type=int, default=7,
+                   help="timed updates per variant for the first-conv forms at batch 64 "
+                        "(2/3 of it at 256)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     if args.speed:
         print(f"wrote {write_result('encoders_speed', speed(args))}")
+        return
+    if args.first_conv_only:
+        path = RESULTS / "encoders_speed.json"
+        # the rest of the file (and its "machine") as it was; this part names its own machine
+        earlier = json.loads(path.read_text()) if path.exists() else {}
+        forms = first_conv_forms(args)
+        print(f"wrote {write_result('encoders_speed', {**earlier, 'first_conv': forms})}")
         return
 
     thr = throughput(args.repeats)

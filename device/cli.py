@@ -41,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="start a new frame stack for every image")
     enc.add_argument("--crop", type=int, nargs=4, metavar=("X", "Y", "W", "H"),
                      help="crop window of each image, in pixels")
-    bench = sub.add_parser("bench", help="frames/s, per-pass time and readback time")
+    bench = sub.add_parser("bench", help="frames/s, and the time of each stage (upload, "
+                           "preprocess, passes, readback) waited for alone")
     bench.add_argument("bundle", help="bundle directory")
     bench.add_argument("--frames", type=positive_int, default=200, help="timed frames")
     bench.add_argument("--frame-size", type=int, nargs=2, metavar=("H", "W"),
@@ -204,22 +205,38 @@ def bench_executor(executor, frames: int, frame_size: tuple[int, int]) -> dict:
               "frame_ms_median": statistics.median(totals) * 1e3,
               "fps_median": 1.0 / statistics.median(totals)}
     if executor.name == "gl":
-        per_pass: list[list[float]] = []
-        readback = []
+        # Each stage of a frame timed to completion (glFinish), so one stage's GPU work is
+        # not counted in the next. A frame above runs the same stages pipelined, without the
+        # waits: the stages' sum (stages_ms_median) may exceed frame_ms_median.
+        gl = executor.gl
+        upload, prep, per_pass, readback, sums = [], [], [], [], []
         for i in range(min(frames, 50)):
+            t0 = time.perf_counter()
             executor.upload_frame(pool[i % len(pool)])
+            gl.glFinish()
+            t1 = time.perf_counter()
             executor.preprocess(None)
+            gl.glFinish()
+            t2 = time.perf_counter()
             timings: list[float] = []
             executor.run_layers(timings)
-            per_pass.append(timings)
-            t0 = time.perf_counter()
+            t3 = time.perf_counter()
             executor.read_features()
-            readback.append(time.perf_counter() - t0)
+            t4 = time.perf_counter()
+            upload.append(t1 - t0)
+            prep.append(t2 - t1)
+            per_pass.append(timings)
+            readback.append(t4 - t3)
+            sums.append(t4 - t0)
         columns = zip(*per_pass, strict=True)
+        result["upload_ms_median"] = statistics.median(upload) * 1e3
+        result["preprocess_ms_median"] = statistics.median(prep) * 1e3
         result["pass_ms_median"] = {n: statistics.median(col) * 1e3
                                     for n, col in zip(executor.layer_pass_names, columns,
                                                       strict=True)}
         result["readback_ms_median"] = statistics.median(readback) * 1e3
+        result["stages_frames"] = len(sums)
+        result["stages_ms_median"] = statistics.median(sums) * 1e3
         result["renderer"] = executor.context.describe()
     return result
 
@@ -235,11 +252,18 @@ def _bench(args: argparse.Namespace) -> int:
     finally:
         executor.close()
     print(f"{result['executor']} executor, {size[1]}x{size[0]} frames: "
-          f"{result['fps_median']:.1f} frames/s (median {result['frame_ms_median']:.3f} ms)")
+          f"{result['fps_median']:.1f} frames/s (median {result['frame_ms_median']:.3f} ms a "
+          "frame, its stages pipelined)")
     if "pass_ms_median" in result:
-        for name, ms in result["pass_ms_median"].items():
+        print(f"  each stage waited for (glFinish), medians of {result['stages_frames']} "
+              "frames:")
+        stages = {"upload": result["upload_ms_median"],
+                  "preprocess": result["preprocess_ms_median"], **result["pass_ms_median"],
+                  "readback": result["readback_ms_median"]}
+        for name, ms in stages.items():
             print(f"  {name:<22}{ms:8.3f} ms")
-        print(f"  {'readback':<22}{result['readback_ms_median']:8.3f} ms")
+        print(f"  {'stages one by one':<22}{result['stages_ms_median']:8.3f} ms (the waits "
+              "add to a pipelined frame's time)")
         print(f"  renderer: {result['renderer']}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")

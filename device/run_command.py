@@ -285,7 +285,7 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
     """A commented run-loop ``device.toml``; ``load_device_config`` reads it as written.
 
     ``settings`` gives values by table and key (``{"server": {"port": 7700}}``); every other
-    key shows the schema's default. ``[capture] paths`` makes the capture type ``"images"``.
+    key shows the schema's default. ``[capture] paths`` makes the capture type ``"files"``.
     """
     defaults = DeviceConfig()
     tables = {name: dict(vars(getattr(defaults, name)))
@@ -297,7 +297,7 @@ def device_toml(settings: Mapping[str, Mapping[str, object]] | None = None) -> s
         tables[table].update(values)
     capture = tables["capture"]
     if (settings or {}).get("capture", {}).get("paths"):
-        capture["type"] = "images"
+        capture["type"] = "files"
     if capture["type"] in ("files", "images") and not capture["paths"]:
         raise ValueError(f"[capture] type = {capture['type']!r} needs at least one image "
                          "path")

@@ -90,8 +90,22 @@ class ArgumentParser(argparse.ArgumentParser):
             namespace._prog = self.prog
         return namespace, extras
 
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        namespace, extras = self.parse_known_args(args, namespace)
+        if extras:  # named by the subcommand that was given them, not the top-level command
+            argv = list(sys.argv[1:] if args is None else args)
+            command = getattr(namespace, "command", None)
+            before = (command in argv and extras[0] in argv
+                      and argv.index(extras[0]) < argv.index(command))
+            self._usage_error(self.prog if before else getattr(namespace, "_prog", self.prog),
+                              f"unrecognized arguments: {' '.join(extras)}")
+        return namespace
+
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self._usage_error(self.prog, message)
+
+    def _usage_error(self, prog: str, message: str) -> None:
+        self.exit(EXIT_USAGE, f"{prog}: error: {message} (see {prog} --help)\n")
 
 
 def version() -> str:

@@ -11,6 +11,7 @@ import argparse
 from typing import TypeVar
 
 from device.schema import Bool, Float, Int, Schema, Str, Table, load_with_args, table_of
+from trainer.encoder_tuning import FIRST_CONV_CHOICES
 from trainer.training import ALGORITHMS, TrainConfig
 
 T = TypeVar("T")
@@ -27,11 +28,12 @@ TRAIN_SCHEMA = Schema(
             "features_dim": Int(1), "n_envs": Int(1), "buffer_size": Int(1),
             "learning_rate": Float(0, lo_open=True), "progress": Bool(), "tensorboard": Bool(),
             "filter": Str(("nearest", "area")), "crop": Bool(),
+            "first_conv": Str(FIRST_CONV_CHOICES),
         },
         docs={
             "algo": "Stable-Baselines3 algorithm",
             "task": "pixel task: cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, "
-                    "hopper",
+                    "hopper, or its Gymnasium id (CartPole-v1, ...)",
             "encoder": "miniconv-4, miniconv-16 or nature-cnn",
             "steps": "environment steps", "seed": "random seed",
             "out": "output directory", "features_dim": "encoder output features",
@@ -43,6 +45,10 @@ TRAIN_SCHEMA = Schema(
                       "output texel's box; keeps thin objects)",
             "crop": "crop the task's window (trainer.envs.TASK_CROPS) before downscaling; "
                     "recorded in the run, so export gives the device the same crop",
+            "first_conv": "MiniConv's first conv: one or two output columns per pass (the same "
+                          "values), or auto: whichever is faster, measured once per machine "
+                          "and shape (under a second) and kept in "
+                          "$XDG_CACHE_HOME/pinfactory/encoder_tuning.json (else ~/.cache)",
         },
     ),
     "`pinfactory train --config FILE`: one training run."

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.imitation import ImitationRound, ImitationStudent, imitate
 from trainer.task_states import (  # noqa: F401  (re-exported: the recipes distillation uses)
     STATE_TEACHERS,
     StateTeacher,
@@ -581,29 +582,38 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     history: list[RoundStats] = []
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
              cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)
-    bar = tqdm(range(dcfg.rounds), desc="DAgger", unit="round", disable=not cfg.progress)
-    try:
-        for i in bar:
-            t0 = time.perf_counter()
-            beta = dcfg.beta_decay ** i
+    bar = tqdm(total=dcfg.rounds, desc="DAgger", unit="round", disable=not cfg.progress)
+
+    class PixelStudent(ImitationStudent):  # this student's part of the one imitation loop
+        def collect(self, index: int, beta: float) -> int:
             data.add(*rollout.collect(per_round, beta, teacher, student))
-            losses = fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng,
-                         probe, dcfg.state_loss, augment)
+            return per_round
+
+        def fit(self, index: int) -> list[float]:
+            return fit(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng,
+                       probe, dcfg.state_loss, augment)
+
+        def report(self, done: ImitationRound, started: float) -> None:
+            i, losses = done.index, done.losses
             tenth = max(1, len(losses) // 10)
             s_ret = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + i,
                                           pre))
             t_ret = _mean(teacher_returns(teacher, cfg.task, dcfg.eval_episodes, cfg.seed + i))
-            stats = RoundStats(i, beta, data.size, float(np.mean(losses[:tenth])),
+            stats = RoundStats(i, done.beta, data.size, float(np.mean(losses[:tenth])),
                                float(np.mean(losses[-tenth:])), s_ret, t_ret,
-                               time.perf_counter() - t0)
+                               time.perf_counter() - started)
             history.append(stats)
+            bar.update(1)
             bar.set_postfix(loss=f"{stats.loss:.3f}", student=f"{s_ret:.1f}",
                             teacher=f"{t_ret:.1f}")
             log.debug("round %d: beta %.3f, %d samples, loss %.3f, student %.1f, teacher %.1f",
-                      i, beta, data.size, stats.loss, s_ret, t_ret)
+                      i, done.beta, data.size, stats.loss, s_ret, t_ret)
             if writer is not None:
                 for name in ("loss", "student_return", "teacher_return", "beta", "samples"):
                     writer.add_scalar(f"distill/{name}", getattr(stats, name), i)
+
+    try:
+        imitate(PixelStudent(), dcfg.rounds, dcfg.beta_decay)
     finally:
         bar.close()
         rollout.close()

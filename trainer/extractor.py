@@ -54,11 +54,11 @@ class MiniConvExtractor(BaseFeaturesExtractor):
 
     def __init__(self, observation_space: gym.spaces.Box, preset: str = "miniconv-4",
                  spec: EncoderSpec | dict[str, Any] | None = None,
-                 features_dim: int = 256) -> None:
+                 features_dim: int = 256, first_conv: str = "auto") -> None:
         resolved = spec_for_observation(observation_space, preset, spec)
         super().__init__(observation_space, features_dim)
         self.spec = resolved
-        self.encoder = MiniConvEncoder(resolved)
+        self.encoder = MiniConvEncoder(resolved, first_conv)
         self.head = MiniConvHead(resolved.output_shape, features_dim)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
@@ -68,14 +68,18 @@ class MiniConvExtractor(BaseFeaturesExtractor):
 ENCODERS = ("miniconv-4", "miniconv-16", "nature-cnn")
 
 
-def policy_kwargs_for(encoder: str, features_dim: int = 256) -> dict[str, Any]:
-    """SB3 `policy_kwargs` selecting one of `ENCODERS`."""
+def policy_kwargs_for(encoder: str, features_dim: int = 256,
+                      first_conv: str = "auto") -> dict[str, Any]:
+    """SB3 `policy_kwargs` selecting one of `ENCODERS` (MiniConv's `first_conv` form recorded
+    only where forced: "auto" is each machine's own measurement)."""
     if encoder == "nature-cnn":
         return dict(features_extractor_class=NatureCNN,
                     features_extractor_kwargs=dict(features_dim=features_dim))
     get_preset(encoder)
-    return dict(features_extractor_class=MiniConvExtractor,
-                features_extractor_kwargs=dict(preset=encoder, features_dim=features_dim))
+    kwargs: dict[str, Any] = dict(preset=encoder, features_dim=features_dim)
+    if first_conv != "auto":
+        kwargs["first_conv"] = first_conv
+    return dict(features_extractor_class=MiniConvExtractor, features_extractor_kwargs=kwargs)
 
 
 def nature_cnn_macs(observation_shape: tuple[int, int, int]) -> int:

@@ -8,8 +8,9 @@ Training speed, with the same function: the zero alpha channel each RGB frame is
 on the device is never materialised (the first conv reads only the weight columns of the RGB
 channels, which is all a zero channel contributes); the observation is padded, made
 channels-last and (if uint8) converted in one copy (numpy's, where no gradient flows to it);
-with 8 output channels and AVX-512 that conv computes two output columns per pass
-(`wide_conv2d`, `first_conv_phases`); the storage step is one autograd function, which also
+that conv computes one or two output columns per pass (`wide_conv2d`), whichever measured
+faster on this machine for the shapes in use (`trainer.encoder_tuning`; `first_conv` forces
+one); the storage step is one autograd function, which also
 writes the zero border the next conv's one-sided 'same' padding needs (the rest of that
 padding is symmetric and done inside the convolution), so no conv pads by a copy or by a
 widened kernel.
@@ -27,6 +28,8 @@ from torch import nn
 from shaders.preprocess import CropWindow, source_indices
 from shaders.spec import CHANNELS_PER_TEXTURE, ConvLayer, EncoderSpec, PoolLayer
 from shaders.weights import check_weights, weight_names
+from trainer import encoder_tuning
+from trainer.encoder_tuning import FIRST_CONV_FORMS, Choice, check_first_conv
 
 
 def _affine(y: torch.Tensor, scale: float, offset: float) -> torch.Tensor:
@@ -211,16 +214,24 @@ def one_sided_border(layer: ConvLayer, in_height: int, in_width: int) -> tuple[i
     return right - left, bottom - top
 
 
-def first_conv_phases(out_channels: int, out_width: int) -> int:
-    """How many output columns the first conv computes per pass (see `wide_conv2d`).
+def first_conv_phases(form: str, out_width: int) -> int:
+    """Output columns per pass of the first conv's `form` ("one" or "two", see `wide_conv2d`)
+    on an output `out_width` wide: two needs an even width (else one)."""
+    phases = FIRST_CONV_FORMS[form]
+    return phases if out_width % phases == 0 else 1
 
-    With AVX-512, oneDNN's kernels hold 16 floats per register, so 8 output channels fill
-    half of one: two columns per pass take about 15% off that conv there. With AVX2 the
-    8 channels fill a register already and the wider conv is 12-15% slower, so it is not
-    used.
-    """
-    wide_registers = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
-    return 2 if wide_registers and out_channels == 8 and out_width % 2 == 0 else 1
+
+# The largest first-conv output (batch x height x width x channels) a measurement times: a
+# larger batch is timed at the largest power of two under it (per-sample cost is what differs).
+MAX_TIMED_OUTPUTS = 128 * 42 * 42 * 8  # miniconv-4 on 84 x 84 at batch 128
+
+
+def timed_batch(batch: int, out_values: int) -> int:
+    """The batch a measurement for `batch` times, given the first conv's output values per
+    sample: `batch` rounded up to a power of two, capped by `MAX_TIMED_OUTPUTS`."""
+    bucket = 1 << max(batch - 1, 0).bit_length()
+    cap = 1 << max(MAX_TIMED_OUTPUTS // max(out_values, 1), 1).bit_length() - 1
+    return min(bucket, cap)
 
 
 class MiniConvConv(nn.Module):
@@ -230,12 +241,14 @@ class MiniConvConv(nn.Module):
     reads the observation and only those of its channels (the others are the zero alpha
     channels of the frames, whose products are zero). Otherwise its input already carries
     the one-sided part of its padding (`one_sided_border`). ``border`` is the zero border its
-    own output gets for the conv after it.
+    own output gets for the conv after it. ``first_conv`` is the form of a layer that reads the
+    observation (see `MiniConvEncoder`); `phases` is the one in use (None before an "auto"
+    layer's first call).
     """
 
     def __init__(self, layer: ConvLayer, in_channels: int, in_height: int, in_width: int,
                  input_channels: list[int] | None = None,
-                 border: tuple[int, int] = (0, 0)) -> None:
+                 border: tuple[int, int] = (0, 0), first_conv: str = "auto") -> None:
         super().__init__()
         self.layer = layer
         self.conv = nn.Conv2d(in_channels, layer.out_channels, layer.kernel, layer.stride)
@@ -244,26 +257,85 @@ class MiniConvConv(nn.Module):
         nn.init.zeros_(self.conv.bias)
         self.padding = same_padding(layer, in_height, in_width)
         self.border = border
-        ow = layer.output_size(in_width)
-        self.phases = first_conv_phases(layer.out_channels, ow) if input_channels else 1
+        self.out_width = layer.output_size(in_width)
+        self.out_values = layer.output_size(in_height) * self.out_width * layer.out_channels
+        # The first conv's form: "auto" picks one per batch size by measurement at first use.
+        self.first_conv = check_first_conv(first_conv) if input_channels else "one"
+        forms = [f for f in FIRST_CONV_FORMS
+                 if first_conv_phases(f, self.out_width) == FIRST_CONV_FORMS[f]]
+        self._forms = forms if self.first_conv == "auto" and len(forms) > 1 else None
+        fixed = "one" if self.first_conv == "auto" else self.first_conv
+        self.phases: int | None = None if self._forms else first_conv_phases(fixed,
+                                                                             self.out_width)
+        self.choice: Choice | None = None  # the last auto choice (with its measured times)
+        self._auto: dict[tuple[int, torch.dtype, torch.dtype], Choice] = {}
         self.offset = 0.5 if layer.activation == "clamp" else 0.0
         index = None if input_channels is None else torch.tensor(input_channels)
         self.register_buffer("input_channels", index, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        weight = self.conv.weight
         if self.input_channels is not None:
-            # The observation: one copy pads it and makes it channels-last (and float).
-            weight = weight.index_select(1, self.input_channels)
-            x = padded_channels_last(x, self.padding, weight.dtype)
-            if self.phases > 1:
-                y = wide_conv2d(x, weight, self.conv.bias, self.layer.stride, self.phases)
-                return store_rgba8(y, self.layer.scale, self.offset, self.border)
-            pad = (0, 0)
-        else:
-            pad = (self.padding[2], self.padding[0])  # (top, left); the rest is in x
-        y = F.conv2d(x, weight, self.conv.bias, self.layer.stride, pad)
+            phases = self._auto_phases(x) if self._forms else self.phases
+            return self._first(x, self.conv.weight, self.conv.bias, phases)
+        pad = (self.padding[2], self.padding[0])  # (top, left); the rest is in x
+        y = F.conv2d(x, self.conv.weight, self.conv.bias, self.layer.stride, pad)
         return store_rgba8(y, self.layer.scale, self.offset, self.border)
+
+    def _first(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+               phases: int) -> torch.Tensor:
+        """The first conv on the observation: one copy pads it and makes it channels-last
+        (and float); the conv computes `phases` output columns per pass."""
+        weight = weight.index_select(1, self.input_channels)
+        x = padded_channels_last(x, self.padding, weight.dtype)
+        if phases > 1:
+            y = wide_conv2d(x, weight, bias, self.layer.stride, phases)
+        else:
+            y = F.conv2d(x, weight, bias, self.layer.stride)
+        return store_rgba8(y, self.layer.scale, self.offset, self.border)
+
+    def _auto_phases(self, x: torch.Tensor) -> int:
+        """The measured form for `x`'s batch size (see `trainer.encoder_tuning`), decided once
+        per process and batch bucket; one column off the CPU and while torch.compile traces."""
+        if x.device.type != "cpu" or torch.compiler.is_compiling():
+            return 1
+        batch = timed_batch(x.shape[0], self.out_values)
+        memo = (batch, x.dtype, self.conv.weight.dtype)
+        if memo not in self._auto:
+            self._auto[memo] = self.measure(x, batch, self._forms)
+        self.choice = self._auto[memo]
+        self.phases = FIRST_CONV_FORMS[self.choice.name]
+        return self.phases
+
+    def tuning_shape(self, x: torch.Tensor, batch: int) -> dict[str, Any]:
+        """The shape part of the tuning key for `x` timed at `batch`."""
+        left, right, top, bottom = self.padding
+        return {"layer": "first_conv", "batch": batch,
+                "input": [len(self.input_channels), x.shape[2] + top + bottom,
+                          x.shape[3] + left + right],
+                "out_channels": self.layer.out_channels, "kernel": self.layer.kernel,
+                "stride": self.layer.stride, "dtype": str(x.dtype).removeprefix("torch."),
+                "weight_dtype": str(self.conv.weight.dtype).removeprefix("torch.")}
+
+    def measure(self, x: torch.Tensor, batch: int, forms: list[str],
+                cache: encoder_tuning.TuningCache | None = None) -> Choice:
+        """Choose among `forms` for `x`'s shape at `batch` (cached per machine): each timed
+        forward+backward on copies of the weights and a fixed input (no global RNG is
+        drawn, no gradient reaches the module; also inside no_grad or inference_mode)."""
+        with torch.inference_mode(False), torch.enable_grad():
+            weight = self.conv.weight.detach().clone().requires_grad_()
+            bias = self.conv.bias.detach().clone().requires_grad_()
+            gen = torch.Generator().manual_seed(0)
+            size = (batch, *x.shape[1:])
+            sample = (torch.randint(0, 256, size, generator=gen, dtype=torch.uint8)
+                      if x.dtype == torch.uint8
+                      else torch.rand(size, generator=gen, dtype=x.dtype))
+
+            def step(phases: int) -> None:
+                y = self._first(sample, weight, bias, phases)
+                torch.autograd.grad(y.sum(), (weight, bias))
+
+            variants = {f: (lambda p=FIRST_CONV_FORMS[f]: step(p)) for f in forms}
+            return encoder_tuning.choose(self.tuning_shape(x, batch), variants, cache=cache)
 
 
 class MiniConvPool(nn.Module):
@@ -295,13 +367,15 @@ class MiniConvEncoder(nn.Module):
 
     Inputs are byte / 255, as SB3's image normalisation gives, or the uint8 bytes themselves
     (converted once, inside the first layer's padded copy). `encode_uint8` returns the map the
-    device sends.
+    device sends. `first_conv` is the first conv's form: "one" or "two" output columns per
+    pass, or "auto", measured (`trainer.encoder_tuning`); the stored values are the same.
     """
 
-    def __init__(self, spec: EncoderSpec) -> None:
+    def __init__(self, spec: EncoderSpec, first_conv: str = "auto") -> None:
         super().__init__()
         spec.validate()
         self.spec = spec
+        self.first_conv = check_first_conv(first_conv)
         blocks: list[nn.Module] = []
         rgb: list[int] | None = rgb_channels(spec.frame_stack)  # until the first conv
         geometry = spec.geometry()
@@ -313,7 +387,7 @@ class MiniConvEncoder(nn.Module):
                 border = one_sided_border(after.layer, after.in_height, after.in_width)
             if isinstance(g.layer, ConvLayer):
                 blocks.append(MiniConvConv(g.layer, g.in_channels, g.in_height, g.in_width, rgb,
-                                           border))
+                                           border, first_conv))
                 rgb = None
             else:
                 blocks.append(MiniConvPool(g.layer, border))

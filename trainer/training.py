@@ -47,6 +47,7 @@ class TrainConfig:
     tensorboard: bool = True
     filter: str = "nearest"
     crop: bool = False
+    first_conv: str = "auto"
 
     def preprocess(self) -> Any:
         """The `shaders.preprocess.Preprocess` (filter, task crop) the frames go through."""
@@ -55,15 +56,16 @@ class TrainConfig:
         return task_preprocess(self.task, self.filter, self.crop)
 
     def validate(self) -> None:
-        from trainer.envs import PIXEL_TASKS
+        from trainer.encoder_tuning import check_first_conv
         from trainer.extractor import ENCODERS
+        from trainer.task_names import pixel_task
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo = {self.algo!r}: must be one of {', '.join(ALGORITHMS)}")
-        if self.task not in PIXEL_TASKS:
-            raise ValueError(f"task = {self.task!r}: must be one of {', '.join(PIXEL_TASKS)}")
+        self.task = pixel_task(self.task, "task")  # a Gymnasium id or another table's name too
         if self.encoder not in ENCODERS:
             raise ValueError(f"encoder = {self.encoder!r}: must be one of {', '.join(ENCODERS)}")
+        check_first_conv(self.first_conv)
         for name in ("steps", "n_envs", "buffer_size", "features_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
@@ -108,7 +110,8 @@ def model_kwargs(cfg: TrainConfig, env: Any) -> dict[str, Any]:
 
     on_policy = cfg.algo in ON_POLICY
     kwargs: dict[str, Any] = dict(
-        policy_kwargs=policy_kwargs_for(cfg.encoder, cfg.features_dim), seed=cfg.seed, verbose=0,
+        policy_kwargs=policy_kwargs_for(cfg.encoder, cfg.features_dim, cfg.first_conv),
+        seed=cfg.seed, verbose=0,
         tensorboard_log=str(Path(cfg.out) / "tb") if cfg.tensorboard else None,
     )
     if cfg.learning_rate is not None:

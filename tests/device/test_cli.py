@@ -88,7 +88,7 @@ def test_init_config_writes_a_commented_config_that_loads(tmp_path, capsys):
     assert (cfg.server.host, cfg.server.port, cfg.server.device_id) == ("10.0.0.2", 7700, "pi-07")
     assert (cfg.server.key_file, cfg.encoder.bundle, cfg.encoder.executor) == (
         "device.key", "b/cp", "numpy")
-    assert (cfg.capture.type, cfg.capture.paths) == ("images", ["a.png", "b.png"])
+    assert (cfg.capture.type, cfg.capture.paths) == ("files", ["a.png", "b.png"])
     assert (cfg.actuator.type, cfg.control.decisions) == ("log", 20)
 
 

@@ -67,9 +67,9 @@ def test_fused_storage_gives_the_plain_values_and_gradient(scale, offset):
                            torch.nan_to_num(ours))
 
 
-def _compare_with_plain(spec: EncoderSpec, seed: int) -> None:
+def _compare_with_plain(spec: EncoderSpec, seed: int, first_conv: str = "one") -> None:
     torch.manual_seed(seed)
-    enc = MiniConvEncoder(spec).double()
+    enc = MiniConvEncoder(spec, first_conv).double()
     for p in enc.parameters():  # biases away from zero, so every branch of the clamp is used
         if p.dim() == 1:
             torch.nn.init.uniform_(p, -0.3, 0.6)
@@ -85,28 +85,25 @@ def _compare_with_plain(spec: EncoderSpec, seed: int) -> None:
         assert p.grad.abs().sum() > 0, name
 
 
-@pytest.mark.parametrize("phases", [1, 2])
+@pytest.mark.parametrize(("first_conv", "phases"), [("one", 1), ("two", 2)])
 @pytest.mark.parametrize("preset", sorted(PRESETS))
-def test_preset_gradients_equal_the_plain_formulation(preset, phases, monkeypatch):
-    # the first conv's one- and two-column forms (chosen by the CPU) on every machine
-    monkeypatch.setattr(miniconv, "first_conv_phases", lambda *_: phases)
+def test_preset_gradients_equal_the_plain_formulation(preset, first_conv, phases):
+    # the first conv's one- and two-column forms (chosen by measurement) on every machine
     spec = PRESETS[preset].with_input(36, 36)
-    assert MiniConvEncoder(spec).layers[0].phases == phases
-    _compare_with_plain(spec, seed=0)
+    assert MiniConvEncoder(spec, first_conv).layers[0].phases == phases
+    _compare_with_plain(spec, seed=0, first_conv=first_conv)
 
 
-def test_the_two_column_first_conv_is_chosen_only_with_avx512(monkeypatch):
-    for capability, wide in [("AVX512", 2), ("AVX2", 1), ("DEFAULT", 1)]:
-        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
-        assert miniconv.first_conv_phases(8, 42) == wide, capability
-        assert miniconv.first_conv_phases(8, 41) == 1, capability  # odd width: one column
-        assert miniconv.first_conv_phases(16, 42) == 1, capability
+def test_a_forced_two_column_first_conv_needs_an_even_output_width():
+    assert miniconv.first_conv_phases("two", 42) == 2
+    assert miniconv.first_conv_phases("two", 41) == 1  # odd width: one column
+    assert miniconv.first_conv_phases("one", 42) == 1
 
 
 def test_gradients_equal_the_plain_formulation_over_random_specs():
     rng = np.random.default_rng(3)
     for i in range(25):
-        _compare_with_plain(random_spec(rng), seed=i)
+        _compare_with_plain(random_spec(rng), seed=i, first_conv=("one", "two")[i % 2])
 
 
 def test_one_sided_same_padding_pool_first_and_stride_one_layers():

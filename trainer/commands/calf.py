@@ -36,7 +36,7 @@ _TUNABLE: dict[str, tuple[type, float, float]] = {
 # flags' too. Choices and ranges are checked by validate() for flags and file alike.
 TRAIN_SCHEMA = Schema("calf-train", Table((
     Key("regime", Str(), doc=f"network regime: {', '.join(_REGIMES)}"),
-    Key("env", Str(), "cartpole", f"environment: {', '.join(_ENVS)}"),
+    Key("env", Str(), "cartpole", f"environment: {', '.join(_ENVS)}, or its Gymnasium id"),
     Key("seeds", List(Int()), [0], "one run per seed"),
     Key("steps", Int(), 150_000, "environment steps per seed"),
     Key("n_envs", Int(), 0, "vectorised environments; 0: the environment's"),
@@ -63,7 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                     "override it; keys: docs/config.md)")
     t.add_argument("--regime", help=f"one of {', '.join(_REGIMES)}")
     t.add_argument("--env", "--task", dest="env",
-                   help=f"one of {', '.join(_ENVS)}")
+                   help=f"one of {', '.join(_ENVS)}, or the Gymnasium id of one "
+                        "(CartPole-v1, MiniGrid-DoorKey-8x8-v0, ...)")
     t.add_argument("--seeds", "--seed", dest="seeds", type=int, nargs="+",
                    help="one run per seed")
     t.add_argument("--steps", type=int, help="environment steps per seed")
@@ -141,7 +142,9 @@ def validate(args: argparse.Namespace) -> None:
     """Raise ValueError naming the field, the value and the limit for any bad argument."""
     if args.calf_command == "train":
         _check_choice("--regime", args.regime, _REGIMES)
-        _check_choice("--env", args.env, _ENVS)
+        from trainer.task_names import calf_env
+
+        args.env = calf_env(args.env, "--env")  # a Gymnasium id or another table's name too
         _check_range("--steps", args.steps, 1, 10_000_000)
         _check_range("--n-envs", args.n_envs, 0, 64)
         _check_range("--checkpoint-every", args.checkpoint_every, 0, 10_000_000)

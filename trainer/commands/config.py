@@ -96,6 +96,10 @@ def check(path: str | Path, kind: str | None = None) -> str:
     found = next(k for k in KINDS if k.name == kind) if kind else kind_of(path)
     try:
         resolve(found.loader)(path)
+    except UnicodeDecodeError as exc:  # a binary file given by mistake
+        from trainer.commands.options import not_text
+
+        raise not_text(path, f"a TOML config file ({found.name})", exc) from None
     except ValueError as exc:
         if not str(exc).startswith(str(path)):
             raise ValueError(f"{path}: {exc}") from None

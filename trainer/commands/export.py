@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
                          "the cost model)")
     if args.out:
         refuse_earlier_output(args.out, args.force, "bundle")
+    _check_exportable(args.model)
     saved = EncoderFile.load(args.model)
     spec = saved.spec.with_input(*args.input_size) if args.input_size else saved.spec
     try:
@@ -54,3 +55,30 @@ def run(args: argparse.Namespace) -> int:
         print(frame_cost(bundle, frame_size=tuple(args.frame_size) if args.frame_size
                          else None).report())
     return 0
+
+
+def _check_exportable(model: str) -> None:
+    """ValueError in one line for a run directory whose encoder no GLSL bundle can hold: a
+    NatureCNN run (no encoder.json) or a CALF run."""
+    import json
+    from pathlib import Path
+
+    from shaders.spec import PRESETS
+
+    d = Path(model)
+    if not d.is_dir() or (d / "encoder.json").exists():
+        return
+    presets = " or ".join(PRESETS)
+    if (d / "train.json").is_file():
+        try:
+            encoder = json.loads((d / "train.json").read_text()).get("encoder")
+        except (OSError, ValueError, AttributeError):
+            encoder = None
+        if encoder and encoder not in PRESETS:
+            raise ValueError(f"{model}: encoder {encoder} cannot be exported to GLSL; only the "
+                             f"MiniConv presets can ({presets}: `pinfactory train --encoder "
+                             f"{next(iter(PRESETS))}`)")
+    elif (d / "config.json").is_file():
+        raise ValueError(f"{model}: a CALF run (`pinfactory calf train`) has no pixel encoder "
+                         f"to export; only `pinfactory train` runs of the MiniConv presets "
+                         f"({presets}) export to GLSL")

@@ -15,6 +15,7 @@ from pathlib import Path
 from trainer.commands.options import (
     add_trust_pickle,
     non_negative_int,
+    not_text,
     positive_int,
     refuse_overwrite,
 )
@@ -63,7 +64,8 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("synth", help="synthesise a graph from a teacher's saliency regimes "
                                      "(thesis section 5.6)")
-    s.add_argument("--env", required=True, help="MiniGrid id (discrete actions, 7x7x3 view)")
+    s.add_argument("--env", required=True, help="MiniGrid id (discrete actions, 7x7x3 view) "
+                   "or a task's short name (minigrid-doorkey, doorkey, ...)")
     s.add_argument("--out", required=True, help="run directory (resumed when it exists)")
     s.add_argument("--teacher", help="a saved PPO teacher (its .json + .safetensors, or a "
                    "name.zip whose name.json is beside it); default: train one")
@@ -120,9 +122,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _synth(args: argparse.Namespace) -> int:
     from trainer.graph.synth.pipeline import SynthConfig, synthesise
+    from trainer.task_names import gym_id
 
-    cfg = SynthConfig(env=args.env, out=args.out, teacher=args.teacher, k=args.k,
-                      curriculum=tuple(x for x in args.curriculum.split(",") if x),
+    cfg = SynthConfig(env=gym_id(args.env), out=args.out, teacher=args.teacher, k=args.k,
+                      curriculum=tuple(gym_id(x) for x in args.curriculum.split(",") if x),
                       teacher_from=args.teacher_from, expert=args.expert,
                       dagger_iterations=args.dagger_iterations,
                       expert_ppo_steps=args.expert_ppo_steps,
@@ -157,7 +160,10 @@ def _example(args: argparse.Namespace) -> int:
 def _trace(args: argparse.Namespace) -> int:
     from trainer.graph.trace import format_trace, plot_timeline, read_trace
 
-    events = read_trace(args.file)
+    try:
+        events = read_trace(args.file)
+    except UnicodeDecodeError as exc:  # a binary file given by mistake
+        raise not_text(args.file, "a JSON-lines call trace (graph run --trace)", exc) from None
     print(format_trace(events, max_calls=args.max_calls))
     if args.png:
         print(f"timeline: {plot_timeline(events, args.png, title=args.file)}")
@@ -171,10 +177,16 @@ def _run(args: argparse.Namespace) -> int:
     from trainer.graph.deploy import deploy
     from trainer.graph.trace import TraceWriter
 
-    cfg = load_config(args.config)
+    try:
+        cfg = load_config(args.config)
+    except UnicodeDecodeError as exc:  # a binary file given by mistake
+        raise not_text(args.config, "a graph TOML config", exc) from None
     env_id = cfg.env.get("id")
     if not env_id:
         raise ValueError(f"{args.config}: [env] id is missing (needed by graph run)")
+    from trainer.task_names import gym_id
+
+    env_id = gym_id(env_id)  # a short task name (cartpole) as well as a Gymnasium id
     import gymnasium as gym
 
     if str(env_id).startswith("MiniGrid"):

@@ -67,7 +67,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.host_command == "stop":
         pid = control.stop_daemon(args.state_dir)
-        print(f"host daemon {pid} stopped with its services")
+        if pid and not _gone(pid):
+            print(f"host daemon {pid} stopped with its services (it has exited; its pid stays "
+                  "listed until its parent reaps it)")
+        else:
+            print(f"host daemon {pid} stopped with its services")
         return 0
     status = control.request(args.state_dir, "status")
     if args.json:
@@ -101,3 +105,27 @@ def _check(args: argparse.Namespace) -> int:
     print(f"{info.path}: ok ({info.kind} {info.name} {info.version}, inputs "
           f"{', '.join(info.inputs) or 'none'}, outputs {', '.join(info.outputs) or 'none'})")
     return 0
+
+
+def _gone(pid: int, timeout_s: float = 5.0) -> bool:
+    """Whether ``pid`` leaves the process table within ``timeout_s``. `stop_daemon` returns
+    once the daemon has exited, but until its parent (init, for a detached daemon) reaps it,
+    ``ps`` and ``kill -0`` still see it."""
+    import os
+    import time
+
+    end = time.monotonic() + timeout_s
+    while True:
+        try:  # a daemon this process started (`host start` in the same process): reap it
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:  # another user's process took the pid: ours is gone
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)

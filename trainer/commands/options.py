@@ -24,8 +24,15 @@ from device.options import (
 )
 
 __all__ = ["MAX_PORT", "add_trust_pickle", "host_port", "int_range", "non_negative_float",
-           "non_negative_int", "port_number", "positive_int", "refuse_earlier_output",
-           "refuse_overwrite"]
+           "non_negative_int", "not_text", "port_number", "positive_int",
+           "refuse_earlier_output", "refuse_overwrite"]
+
+
+def not_text(path: object, what: str, exc: UnicodeDecodeError) -> ValueError:
+    """The one-line error for a file that should be text (``what``: "a TOML config file")
+    but is not UTF-8: a binary file given by mistake."""
+    return ValueError(f"{path}: not a text file (its bytes are not UTF-8: {exc.reason}); "
+                      f"expected {what}")
 
 
 def add_trust_pickle(parser: argparse.ArgumentParser, what: str, **kwargs: Any) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 
+from bridge.transports import Transport, get_transport, transport_names
 from device.schema import Bool, Float, Int, Key, Schema, Str, Table, flags_from_schema
 from trainer.commands.options import (
     add_trust_pickle,
@@ -26,9 +27,59 @@ from trainer.commands.options import (
 )
 from trainer.serve import HEAD_MODES
 
-HANDLERS = ("heads", "calf", "graph")
-TRANSPORTS = ("tcp", "udp")
+TRANSPORTS = transport_names()  # the registry's (bridge.transports), plug-ins included
+#: The option that gives an endpoint beyond host and port, by ``Transport.reaches``. With
+#: --transport left at tcp, giving it picks the transport of its name (``--unix PATH``: unix,
+#: ``--nexus URL``: nexus), the spelling from before --transport named them.
+ENDPOINT_FLAGS = {"path": "unix", "hub": "nexus"}
 ACTION_CHOICES = ("", "greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES and ""
+
+
+def _run_kind(target: str) -> str | None:
+    """What wrote the run directory ``target``: "train" (its train.json), "calf" (a CALF
+    run's config.json without a train.json), or None."""
+    from pathlib import Path
+
+    d = Path(target)
+    if (d / "train.json").is_file():
+        return "train"
+    return "calf" if (d / "config.json").is_file() else None
+
+
+def _heads(args: argparse.Namespace):
+    from trainer.serve.heads import HeadHandler, PolicyHead
+
+    if _run_kind(args.target) == "calf":
+        raise ValueError(f"{args.target}: a CALF run (`pinfactory calf train`), not a "
+                         "`pinfactory train` run; serve it with --handler calf")
+    return HeadHandler(PolicyHead.load(args.target, trust_pickle=args.trust_pickle), args.mode)
+
+
+def _calf(args: argparse.Namespace):
+    from pathlib import Path
+
+    from trainer.calf.realtime import TickedPolicy
+
+    kind = _run_kind(args.target)
+    if kind == "train":
+        raise ValueError(f"{args.target}: a `pinfactory train` run, not a CALF run; serve it "
+                         "with --handler heads (the default)")
+    if kind is None:
+        raise ValueError(f"{args.target}: not a CALF run (needs the config.json and "
+                         "model.json + model.safetensors of `pinfactory calf train`)")
+    return TickedPolicy.load(Path(args.target), tick_age=not args.raw_age,
+                             actions=args.actions or "", trust_pickle=args.trust_pickle)
+
+
+def _graph(args: argparse.Namespace):
+    from trainer.graph.remote import UnitHandler
+
+    return UnitHandler.load(args.target, [n for n in args.units.split(",") if n],
+                            trust_pickle=args.trust_pickle)
+
+
+#: ``--handler`` name -> the function that builds its ``Handler`` from the arguments.
+HANDLERS = {"heads": _heads, "calf": _calf, "graph": _graph}
 # Options that only one handler reads: given to another, they are a mistake.
 HANDLER_ONLY = {"mode": "heads", "raw_age": "calf", "actions": "calf", "units": "graph"}
 
@@ -37,8 +88,9 @@ HANDLER_ONLY = {"mode": "heads", "raw_age": "calf", "actions": "calf", "units": 
 SERVE_SCHEMA = Schema("serve", Table((
     Key("target", Str(min_len=1), doc="training run directory (heads, calf) or graph config "
         "(graph); the TARGET argument"),
-    Key("handler", Str(choices=HANDLERS), "heads", "what is served"),
-    Key("transport", Str(choices=TRANSPORTS), "tcp", "network transport"),
+    Key("handler", Str(choices=tuple(HANDLERS)), "heads", "what is served"),
+    Key("transport", Str(choices=TRANSPORTS), "tcp",  # type: ignore[arg-type]
+        "network transport; unix and nexus need `unix` and `nexus`, which also pick them"),
     Key("host", Str(min_len=1), "127.0.0.1", "address to listen on"),
     Key("port", Int(0, 65535), 7600, "port to listen on; 0 for any free one"),
     Key("unix", Str(), "", "listen on this Unix socket path instead of TCP/UDP"),
@@ -87,10 +139,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "required here or as `target` in --config")
     p.add_argument("--config", help="TOML file with any of the options below (options given "
                                     "override it; keys: docs/config.md)")
-    p.add_argument("--handler", choices=HANDLERS, default="heads",
+    p.add_argument("--handler", choices=tuple(HANDLERS), default="heads",
                    help="what is served (default heads)")
-    p.add_argument("--transport", choices=("tcp", "udp"), default="tcp",
-                   help="network transport (default tcp)")
+    p.add_argument("--transport", choices=TRANSPORTS, default="tcp",
+                   help="network transport: %(choices)s (default tcp; --unix PATH and "
+                        "--nexus URL pick unix and nexus)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=port_number, default=7600,
                    help="port to listen on, 0 for any free one (default 7600)")
@@ -157,9 +210,11 @@ def check_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> Non
             raise ValueError(f"{flag}: applies to --handler {owner}, not {args.handler}")
     if args.handler == "graph" and not args.units:
         raise ValueError("--handler graph needs --units (comma-separated unit names)")
-    if args.unix and args.transport == "udp":
-        raise ValueError("--unix: a Unix socket is a stream transport, not --transport udp")
-    if (args.tls_cert or args.tls_key) and args.transport == "udp":
+    transport = listen_transport(args)
+    if args.unix and transport.reaches != "path" and not args.nexus:
+        raise ValueError("--unix: a Unix socket is a stream transport, not --transport "
+                         f"{transport.name}")
+    if (args.tls_cert or args.tls_key) and not transport.tls and not args.nexus:
         raise ValueError("--tls-cert: TLS needs --transport tcp or --unix")
     if bool(args.tls_cert) != bool(args.tls_key):
         raise ValueError("--tls-cert and --tls-key go together")
@@ -174,31 +229,30 @@ def check_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> Non
             if getattr(args, flag):
                 raise ValueError(f"--{flag.replace('_', '-')}: not with --nexus (the hub "
                                  "authenticates devices; TLS is the hub URL's)")
-        if args.transport != "tcp":
-            raise ValueError(f"--transport {args.transport}: not with --nexus (the hub "
+        if transport.reaches != "hub":
+            raise ValueError(f"--transport {transport.name}: not with --nexus (the hub "
                              "carries the packets)")
     elif args.nexus_seed or args.nexus_ca:
         raise ValueError("--nexus-seed and --nexus-ca apply to --nexus only")
+    args.transport = transport.name
+
+
+def listen_transport(args: argparse.Namespace) -> Transport:
+    """The registry's transport that ``args`` listen on: ``--transport``, or the one
+    ``--unix``/``--nexus`` names while it is tcp; ValueError when its endpoint is missing."""
+    name = args.transport
+    if name == "tcp":
+        name = next((dest for dest in ENDPOINT_FLAGS.values() if getattr(args, dest)), name)
+    transport = get_transport(name, "--transport")
+    dest = ENDPOINT_FLAGS.get(transport.reaches)
+    if dest is not None and not getattr(args, dest):
+        raise ValueError(f"--transport {name} needs --{dest}")
+    return transport
 
 
 def build_handler(args: argparse.Namespace):
-    """The ``Handler`` that ``args`` describes."""
-    from pathlib import Path
-
-    if args.handler == "heads":
-        from trainer.serve.heads import HeadHandler, PolicyHead
-
-        return HeadHandler(PolicyHead.load(args.target, trust_pickle=args.trust_pickle),
-                           args.mode)
-    if args.handler == "calf":
-        from trainer.calf.realtime import TickedPolicy
-
-        return TickedPolicy.load(Path(args.target), tick_age=not args.raw_age,
-                                 actions=args.actions or "", trust_pickle=args.trust_pickle)
-    from trainer.graph.remote import UnitHandler
-
-    return UnitHandler.load(args.target, [n for n in args.units.split(",") if n],
-                            trust_pickle=args.trust_pickle)
+    """The ``Handler`` that ``args`` describes, built by its entry of ``HANDLERS``."""
+    return HANDLERS[args.handler](args)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -238,12 +292,11 @@ def run(args: argparse.Namespace) -> int:
                               max_unauthenticated=args.max_unauthenticated or None,
                               max_unauthenticated_per_address=(
                                   args.max_unauthenticated_per_address))
-        transport = "unix" if args.unix else args.transport
+        transport = args.transport  # resolved by check_arguments
         nexus = None
         if args.nexus:
             from bridge.nats_transport import NexusEndpoint
 
-            transport = "nexus"
             nexus = NexusEndpoint(tuple(args.nexus.split(",")), args.policy, args.nexus_seed,
                                   args.nexus_ca or None,
                                   insecure_permissions=args.insecure_permissions)

@@ -20,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", help="ppo, a2c, dqn, sac, ddpg or td3 (default ppo)")
     p.add_argument("--task", "--env", dest="task",
                    help="cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, hopper "
-                        "(MuJoCo, rendered on MUJOCO_GL=egl) (default cartpole)")
+                        "(MuJoCo, rendered on MUJOCO_GL=egl), or the Gymnasium id of one "
+                        "(CartPole-v1, ...) (default cartpole)")
     p.add_argument("--encoder", help="miniconv-4, miniconv-16 or nature-cnn")
     p.add_argument("--steps", type=int, help="environment steps (default 20000)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
@@ -32,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="downscaling filter of the preprocess (default nearest)")
     p.add_argument("--crop", action="store_const", const=True,
                    help="crop the task's window before downscaling (recorded for export)")
+    p.add_argument("--first-conv", dest="first_conv", choices=("auto", "one", "two"),
+                   help="MiniConv's first conv: one or two output columns per pass, or auto "
+                        "(measured once per machine; default auto)")
     p.add_argument("--critic", choices=("pixels", "state"),
                    help="state: PPO/A2C with a privileged critic (the value network sees the "
                         "task's true state, the actor only pixels; the run files hold the "

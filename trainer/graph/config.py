@@ -90,7 +90,8 @@ GRAPH_SCHEMA = Schema(
         ), "The graph's root and depth bound.")),
         Key("units", Tables(UNIT_TABLE)),
         Key("env", Table((
-            Key("id", Str(min_len=1), None, "Gymnasium id that `pinfactory graph run` steps"),
+            Key("id", Str(min_len=1), None, "Gymnasium id that `pinfactory graph run` steps "
+                "(or a task's short name: cartpole, minigrid-doorkey, ...)"),
             Key("control_period_ms", Float(0, lo_open=True), None,
                 "real-time control period; unset: wait for every decision"),
             Key("hold", Either((Str(("last",)), Int(0), List(Float()))), "last",

@@ -22,6 +22,7 @@ from torch import nn
 from torch.func import functional_call
 
 from shaders.spec import get_preset
+from trainer.imitation import ImitationStudent, imitate
 from trainer.miniconv import MiniConvEncoder
 from trainer.webhost.browser_env import BrowserEnv
 from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH
@@ -205,19 +206,31 @@ def train_student(env: BrowserEnv, cfg: WebDistillConfig, out: str | Path,
     the run's train.json under ``web_distill``) has the run, the labelled clicks, the teacher's
     success on the training episodes, the student's on the evaluation ones, and the times."""
     torch.manual_seed(cfg.seed)
-    t0 = time.perf_counter()
-    obs, targets, teacher_success = collect(env, ScriptedPolicy(env), range(cfg.episodes),
-                                            cfg.decisions)
-    collect_s = time.perf_counter() - t0
-    if log is not None:
-        log(f"labelled {len(obs)} clicks in {cfg.episodes} episodes ({collect_s:.1f} s), "
-            f"teacher success {teacher_success:.0%}")
-    student = PointingStudent(cfg.size, modes=cfg.modes, preset=cfg.preset)
-    t0 = time.perf_counter()
-    errors = fit(student, torch.from_numpy(obs), torch.from_numpy(targets), cfg.epochs, cfg.lr,
-              log)
-    student.sync()
-    fit_s = time.perf_counter() - t0
+
+    class Cloning(ImitationStudent):  # behaviour cloning: one round, the teacher alone
+        def collect(self, index: int, beta: float) -> int:
+            t0 = time.perf_counter()
+            self.obs, self.targets, self.teacher_success = collect(
+                env, ScriptedPolicy(env), range(cfg.episodes), cfg.decisions)
+            self.collect_s = time.perf_counter() - t0
+            if log is not None:
+                log(f"labelled {len(self.obs)} clicks in {cfg.episodes} episodes "
+                    f"({self.collect_s:.1f} s), teacher success {self.teacher_success:.0%}")
+            self.student = PointingStudent(cfg.size, modes=cfg.modes, preset=cfg.preset)
+            return len(self.obs)
+
+        def fit(self, index: int) -> list[float]:
+            t0 = time.perf_counter()
+            errors = fit(self.student, torch.from_numpy(self.obs),
+                         torch.from_numpy(self.targets), cfg.epochs, cfg.lr, log)
+            self.student.sync()
+            self.fit_s = time.perf_counter() - t0
+            return errors
+
+    cloning = Cloning()
+    (done,) = imitate(cloning, rounds=1)
+    obs, errors, student = cloning.obs, done.losses, cloning.student
+    teacher_success, collect_s, fit_s = cloning.teacher_success, cloning.collect_s, cloning.fit_s
     summary: dict[str, Any] = {
         "task": env.host.task, "run": str(out), "labelled_clicks": len(obs),
         "teacher_success": teacher_success, "first_epoch_mse": round(errors[0], 6),

@@ -24,6 +24,7 @@ from trainer.graph.synth.distill import value_loss
 from trainer.graph.synth.envs import make_env
 from trainer.graph.synth.expert import Expert, check_view
 from trainer.graph.synth.rollouts import discounted_returns
+from trainer.imitation import ImitationRound, ImitationStudent, imitate
 
 
 @dataclass
@@ -122,22 +123,34 @@ def train_dagger(env_id: str, cfg: DaggerConfig, path: Path,
     gen = torch.Generator().manual_seed(cfg.seed)
     per_iter = cfg.steps // cfg.iterations
     data: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    history = []
-    try:
-        for it in range(cfg.iterations):
-            beta = 0.5 ** it
-            obs, lab, ret, wins = _episodes(env, expert, model, beta, per_iter, rng,
-                                            cfg.seed + 10_000 * it, cfg.gamma)
+    history: list[dict[str, Any]] = []
+
+    class SynthStudent(ImitationStudent):  # this student's part of the one imitation loop
+        def __init__(self) -> None:
+            self.wins: list[bool] = []  # the latest round's episodes
+
+        def collect(self, index: int, beta: float) -> int:
+            obs, lab, ret, self.wins = _episodes(env, expert, model, beta, per_iter, rng,
+                                                 cfg.seed + 10_000 * index, cfg.gamma)
             data.append((obs, lab, ret))
-            ce = _fit(model, *(np.concatenate(parts) for parts in zip(*data, strict=True)),
-                      cfg, gen)
-            rec = {"iteration": it, "beta": beta, "steps": int(len(lab)),
+            return len(lab)
+
+        def fit(self, index: int) -> list[float]:
+            return [_fit(model, *(np.concatenate(parts) for parts in zip(*data, strict=True)),
+                         cfg, gen)]
+
+        def report(self, done: ImitationRound, started: float) -> None:
+            it, beta, wins, ce = done.index, done.beta, self.wins, done.losses[0]
+            rec = {"iteration": it, "beta": beta, "steps": int(done.samples),
                    "episodes": len(wins), "success_pct": 100.0 * float(np.mean(wins)),
                    "dataset": int(sum(len(d[1]) for d in data)), "cross_entropy": ce}
             history.append(rec)
             log(f"    dagger {it + 1}/{cfg.iterations}: beta {beta:.3f}, success "
                 f"{rec['success_pct']:.1f}% over {len(wins)} episodes (acting policy), "
                 f"dataset {rec['dataset']}, cross-entropy {ce:.3f}")
+
+    try:
+        imitate(SynthStudent(), cfg.iterations, beta_decay=0.5)
     finally:
         env.close()
         vec.close()
