@@ -51,13 +51,15 @@ HOST_SEED = 3_000_000  # the host's episodes: unseen by distillation (seed + i, 
 MODE = DisplayMode(1280, 720, 60.0)
 WINDOW_AT = (64, 48)  # where the host window (600x400) sits on the desktop, as in the demo
 WINDOW = (600, 400)
-# The device reads only the task's band of the window (trainer.envs.TASK_CROPS: rows 160..327
-# of the 600x400 window, so desktop rows 208..375, columns 64..663; checked on the GL
-# executor). Conditions are applied to BOX, the band with the margins every condition here
-# needs (`device.capture.conditions.Within`: the pixels window scale 0.9..1.1 and the offsets
-# sample, a corner on JPEG's 16-pixel grid, 32+ px around the band), which gives the device
-# exactly the pixels the condition on the whole desktop would, at a quarter of its cost.
-BOX = (0, 176, 768, 256)
+# The device encodes only the task's band of the window (trainer.envs.TASK_CROPS: rows
+# 160..327 of the 600x400 window, so desktop rows 208..375, columns 64..663; checked on the GL
+# executor), and its crop check reads the border of its crop, the whole window (desktop
+# 64..663 x 48..447), searching +-64 px around it. Conditions are applied to BOX, the part
+# of the desktop all of that depends on, with the margins every condition here needs
+# (`device.capture.conditions.Within`: the pixels window scale 0.9..1.1 and the offsets
+# sample, a corner on JPEG's 16-pixel grid): the device gets exactly the pixels the
+# condition on the whole desktop would give, at under half of its cost.
+BOX = (0, 0, 768, 512)
 ORIGIN = (WINDOW_AT[0] - BOX[0], WINDOW_AT[1] - BOX[1])  # the window's corner, box coordinates
 BAND = (ORIGIN[0], ORIGIN[1] + 160, WINDOW[0], 168)  # the band, box coordinates
 DEADLINE_S = 2.0
