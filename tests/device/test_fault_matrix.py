@@ -440,3 +440,28 @@ type = "log"
     assert proc.returncode == -signal.SIGTERM, err
     summary = _summary(out)
     assert summary["sink"]["calls"] == 3 and summary["sink"]["releases"] >= 2
+
+
+def test_device_run_through_20_server_restarts_and_20_capture_unplugs(tmp_path):
+    """The long case of the matrix, short: one `device run` process (server-only frames of an
+    emulated display it is told to unplug and replug) through 20 kills and restarts of the
+    server on the same port and 20 unplugs, alternating, with the matrix's accounting after
+    all of them. The long case (1,000 of each, and its memory) is a benchmark:
+    `python -m bench.soak --faults`."""
+    from bench.soak import fault_identity, fault_run
+
+    res = fault_run(tmp_path, 20, 20, gap_s=0.1, deadline=time.monotonic() + 55)
+    s = res["summary"]
+    assert (res["restarts"], res["unplugs"]) == (20, 20), res["violations"]
+    # in every gap: the chord held on the fallback while the server was away, nothing held
+    # and no decision made without a picture, and decisions again after each fault
+    assert res["violations"] == []
+    assert s["decisions"] == s["actions"] + s["timeouts"] + s["disconnected"] + s["interrupted"]
+    # every DATA answered is an action, a late answer, one cut short by the stop, or the one
+    # in flight when a server died (at most one per restart)
+    assert s["actions"] <= res["answered"] <= (s["actions"] + s["timeouts"] + s["interrupted"]
+                                               + res["restarts"]), (res["answered"], s)
+    assert res["host_reports"] == s["sink"]["SENT"] and set(s["sink"]) <= {"SENT"}, s
+    assert s["reconnects"] == 20 and s["no_signal"] >= 20, s
+    assert res["held_at_end"] == (frozenset(), 0, 0)
+    assert fault_identity(res) == []
