@@ -19,12 +19,20 @@ from .codecs import (
     PixelFormat,
     Vector,
 )
-from .errors import ConnectionClosed, ErrorCode, ProtocolError, RemoteError
+from .errors import (
+    FINAL_CODES,
+    AccessRefused,
+    ConnectionClosed,
+    ErrorCode,
+    ProtocolError,
+    RemoteError,
+)
 from .framing import StreamDecoder, decode_datagram
 from .packets import (
     MAX_PAYLOAD,
     PROTOCOL_VERSION,
     Action,
+    BundleClaim,
     Bye,
     Control,
     Data,
@@ -50,14 +58,17 @@ from .transports import (
 from .udp import MAX_DATAGRAM_PAYLOAD, UdpServer, connect_udp, serve_udp
 
 __all__ = [
+    "FINAL_CODES",
     "MAX_DATAGRAM_PAYLOAD",
     "MAX_PAYLOAD",
     "PROTOCOL_VERSION",
     "TRANSPORTS",
+    "AccessRefused",
     "Action",
     "ActionKind",
     "ActionValue",
     "Authenticator",
+    "BundleClaim",
     "Bye",
     "Connection",
     "ConnectionClosed",

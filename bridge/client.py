@@ -17,6 +17,7 @@ from .packets import (
     MAX_PAYLOAD,
     PROTOCOL_VERSION,
     Action,
+    BundleClaim,
     Bye,
     Data,
     Error,
@@ -62,6 +63,8 @@ class Connection:
         # Requests that timed out, oldest first: their late ACTIONs are counted and dropped.
         self._abandoned: dict[tuple[int, int], bool] = {}
         self.late_actions = 0
+        self.remote_error: RemoteError | None = None
+        """The last ERROR the server sent (it closes the connection after one), if any."""
         self._closed = False
         self._lost: asyncio.Future[None] = self._loop.create_future()
         self._writable: asyncio.Future[None] | None = None
@@ -144,7 +147,8 @@ class Connection:
             self._write(encode(Heartbeat(packet.t_ns, echo=True)))
             return
         elif kind is Error:
-            self._fail_pending(RemoteError(packet.code, packet.message))
+            self.remote_error = RemoteError(packet.code, packet.message)
+            self._fail_pending(self.remote_error)
         self._inbox.put_nowait(packet)
 
     def protocol_failed(self, exc: ProtocolError) -> None:
@@ -191,16 +195,20 @@ async def authenticate(
     timeout: float,
     attempts: int = 1,
     padding: int = 0,
+    bundle: BundleClaim | None = None,
 ) -> None:
     """Run the HELLO handshake; each attempt waits at most ``timeout`` seconds.
 
     Retrying (``attempts`` > 1) is for datagram transports, where a HELLO can be lost;
-    a new CLIENT_HELLO restarts the handshake on the server. ``padding`` zero bytes go in
-    the CLIENT_HELLO's token (UDP servers answer only a CLIENT_HELLO as long as their reply).
+    a new CLIENT_HELLO restarts the handshake on the server. The CLIENT_HELLO's token is
+    ``bundle``'s claim (the device's encoder bundle, checked by the server), zero-filled to at
+    least ``padding`` bytes (UDP servers answer only a CLIENT_HELLO as long as their reply).
     """
+    token = bundle.to_token() if bundle is not None else b""
+    token += bytes(max(0, padding - len(token)))
     for attempt in range(1, attempts + 1):
         try:
-            await asyncio.wait_for(_handshake(connection, device_id, key, padding), timeout)
+            await asyncio.wait_for(_handshake(connection, device_id, key, token), timeout)
         except asyncio.TimeoutError:
             if attempt == attempts:
                 raise TimeoutError(
@@ -213,9 +221,9 @@ async def authenticate(
 
 
 async def _handshake(
-    connection: Connection, device_id: str, key: bytes | None, padding: int = 0
+    connection: Connection, device_id: str, key: bytes | None, token: bytes = b""
 ) -> None:
-    await connection.send(Hello(HelloStage.CLIENT_HELLO, device_id, bytes(padding)))
+    await connection.send(Hello(HelloStage.CLIENT_HELLO, device_id, token))
     reply = await _next_hello(connection)
     if reply.stage == HelloStage.CHALLENGE:
         if key is None:
@@ -252,11 +260,13 @@ async def open_authenticated(
     timeout: float,
     attempts: int = 1,
     padding: int = 0,
+    bundle: BundleClaim | None = None,
 ) -> Connection:
     """Authenticate a freshly opened connection, closing it if that fails."""
     try:
         await authenticate(
-            connection, device_id, key, timeout=timeout, attempts=attempts, padding=padding
+            connection, device_id, key, timeout=timeout, attempts=attempts, padding=padding,
+            bundle=bundle,
         )
     except BaseException:
         await connection.close()
@@ -308,12 +318,14 @@ async def _connect_stream(
     key: bytes | None,
     max_payload: int,
     timeout: float,
+    bundle: BundleClaim | None = None,
 ) -> Connection:
     _, protocol = await asyncio.wait_for(
         open_transport(lambda: _StreamClientProtocol(max_payload)), timeout
     )
     assert isinstance(protocol, _StreamClientProtocol)
-    return await open_authenticated(protocol.connection, device_id, key, timeout=timeout)
+    return await open_authenticated(protocol.connection, device_id, key, timeout=timeout,
+                                    bundle=bundle)
 
 
 async def connect_tcp(
@@ -326,10 +338,12 @@ async def connect_tcp(
     server_hostname: str | None = None,
     max_payload: int = MAX_PAYLOAD,
     timeout: float = 10.0,
+    bundle: BundleClaim | None = None,
 ) -> Connection:
     """Connect over TCP (TLS when ``ssl_context`` is given) and authenticate as ``device_id``.
 
-    ``key`` is the device's key, or None for a server that runs without keys.
+    ``key`` is the device's key, or None for a server that runs without keys; ``bundle``
+    announces the device's encoder bundle in the CLIENT_HELLO (None: announce none).
     Raises RemoteError when the server rejects the handshake.
     """
     loop = asyncio.get_running_loop()
@@ -340,6 +354,7 @@ async def connect_tcp(
         key,
         max_payload,
         timeout,
+        bundle,
     )
 
 
@@ -352,6 +367,7 @@ async def connect_unix(
     server_hostname: str | None = None,
     max_payload: int = MAX_PAYLOAD,
     timeout: float = 10.0,
+    bundle: BundleClaim | None = None,
 ) -> Connection:
     """Connect over a Unix domain socket and authenticate; see ``connect_tcp``."""
     loop = asyncio.get_running_loop()
@@ -362,4 +378,5 @@ async def connect_unix(
         key,
         max_payload,
         timeout,
+        bundle,
     )

@@ -24,6 +24,15 @@ class ErrorCode(IntEnum):
     """The peer did not authenticate, or stayed silent, for too long."""
     INTERNAL = 8
     """The receiver failed while handling a valid packet."""
+    BUNDLE_REFUSED = 9
+    """The device's encoder bundle is not the one the served policy was trained with (its
+    encoder hash or its feature map shape differs): a retry with the same bundle cannot help."""
+
+
+FINAL_CODES = frozenset({ErrorCode.AUTH_FAILED, ErrorCode.UNSUPPORTED_VERSION,
+                         ErrorCode.BUNDLE_REFUSED})
+"""ERROR codes that no retry with the same device settings can mend (a wrong key or device id,
+a protocol version the server does not speak, a refused bundle): a client stops on them."""
 
 
 class ProtocolError(ValueError):
@@ -46,6 +55,16 @@ class RemoteError(Exception):
         super().__init__(f"peer error {code_name(code)}: {message}")
         self.code = code
         self.message = message
+
+    @property
+    def final(self) -> bool:
+        """Whether no retry with the same settings can mend it (``FINAL_CODES``)."""
+        return self.code in FINAL_CODES
+
+
+class AccessRefused(ConnectionError):
+    """The far end refused this peer's credentials before any packet (a hub's "Authorization
+    Violation" for an NKey it does not know): retrying with the same ones cannot succeed."""
 
 
 class ConnectionClosed(ConnectionError):

@@ -35,9 +35,18 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from .client import Connection, open_authenticated
-from .errors import ConnectionClosed, ErrorCode, ProtocolError
+from .errors import AccessRefused, ConnectionClosed, ErrorCode, ProtocolError
 from .framing import decode_datagram
-from .packets import MAX_PAYLOAD, PROTOCOL_VERSION, Data, Error, Hello, HelloStage, encode
+from .packets import (
+    MAX_PAYLOAD,
+    PROTOCOL_VERSION,
+    BundleClaim,
+    Data,
+    Error,
+    Hello,
+    HelloStage,
+    encode,
+)
 from .secure_files import check_private
 from .session import ActionHandler, ServerOptions, ServerSession, _State
 
@@ -166,13 +175,23 @@ def _failure_reason(problems: list[Exception], final: BaseException) -> str:
     return str(chosen) or type(chosen).__name__
 
 
+def _credentials_refused(problems: list[Exception]) -> bool:
+    """Whether the hub refused the NKey (an "Authorization Violation"): no retry with the same
+    seed can succeed, unlike a hub that cannot be reached."""
+    from nats import errors
+
+    return any(isinstance(p, errors.AuthorizationError) or (
+        isinstance(p, errors.Error) and "authorization" in str(p).lower()) for p in problems)
+
+
 async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = None,
                     error_cb: Any = None, closed_cb: Any = None,
                     reconnect_attempts: int = -1) -> Any:
     """A connected nats-py client for ``endpoint``, or ConnectionError in one line.
 
-    A hub that cannot be reached, refuses the NKey or the TLS handshake raises
-    ``ConnectionError`` naming the hub URLs. Once connected, nats-py reconnects by itself,
+    A hub that cannot be reached or refuses the TLS handshake raises ``ConnectionError``
+    naming the hub URLs; one that refuses the NKey raises its subclass ``AccessRefused``.
+    Once connected, nats-py reconnects by itself,
     ``reconnect_attempts`` times per URL (-1: for ever); then the client closes and
     ``closed_cb`` is awaited.
     """
@@ -182,6 +201,11 @@ async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = N
                   insecure_ok=endpoint.insecure_permissions)
     nats = _import_nats()
     from nats.errors import Error as NatsError
+
+    try:
+        from nkeys import NkeysError
+    except ImportError:  # pragma: no cover - nats-py without its nkeys extra
+        NkeysError = ()  # noqa: N806
 
     context = tls_context(endpoint.ca_file)
     if context is None and any(u.startswith("tls://") for u in endpoint.servers):
@@ -204,10 +228,18 @@ async def open_nats(endpoint: NexusEndpoint, *, name: str, inbox: str | None = N
             max_reconnect_attempts=CONNECT_ATTEMPTS, reconnect_time_wait=0.5,
             allow_reconnect=True, error_cb=record, closed_cb=closed_cb, **kwargs),
             endpoint.connect_timeout * CONNECT_ATTEMPTS + 1)
+    except NkeysError as exc:
+        with contextlib.suppress(Exception):
+            await client.close()
+        raise ValueError(f"NKey seed file {endpoint.seed_file}: not an NKey seed ({exc}); "
+                         "`pinfactory nexus add-device` writes one") from None
     except (OSError, asyncio.TimeoutError, NatsError, ssl.SSLError) as exc:
         with contextlib.suppress(Exception):
             await client.close()
         why = _failure_reason(problems, exc)
+        if _credentials_refused(problems):
+            raise AccessRefused(f"hub {endpoint.url} refused the NKey of {name!r} (seed file "
+                                f"{endpoint.seed_file}): {why}") from None
         raise ConnectionError(f"hub {endpoint.url} unreachable as {name!r}: {why}") from None
     client.options["max_reconnect_attempts"] = reconnect_attempts  # read at each reconnect
     return client
@@ -223,6 +255,9 @@ class NatsConnection(Connection):
         self.subject = subject
         self.inbox = inbox
         self.reason = ""
+        self.refused: AccessRefused | None = None
+        """Set when the hub refused what this connection publishes or subscribes to (the NKey
+        is another peer's): the connection is closed and not worth reopening."""
         self._subscription: Any = None
         self._closing: asyncio.Task | None = None
 
@@ -247,6 +282,14 @@ class NatsConnection(Connection):
         if self._closing is None:
             self._closing = self._loop.create_task(self._shutdown())
 
+    def hub_refused(self, refused: AccessRefused) -> None:
+        """The hub refused a publish or subscribe of this connection: fail and close it."""
+        if self.refused is None and not self._closed:
+            self.refused = refused
+            self.reason = str(refused)
+            self._fail_pending(refused)
+            self._close_client()
+
     async def _shutdown(self) -> None:
         try:
             with contextlib.suppress(Exception):
@@ -270,10 +313,13 @@ class NatsConnection(Connection):
 
 
 async def connect_nats(endpoint: NexusEndpoint, *, device_id: str,
-                       max_payload: int = MAX_PAYLOAD, timeout: float = 5.0) -> NatsConnection:
-    """Connect to the hub as ``device_id`` and say HELLO to the servers of the policy.
+                       max_payload: int = MAX_PAYLOAD, timeout: float = 5.0,
+                       bundle: BundleClaim | None = None) -> NatsConnection:
+    """Connect to the hub as ``device_id`` and say HELLO to the servers of the policy
+    (announcing ``bundle``, see ``bridge.connect_tcp``).
 
-    Raises ConnectionError when the hub is unreachable or refuses the NKey,
+    Raises ConnectionError when the hub is unreachable (``AccessRefused`` when it refuses the
+    NKey),
     ConnectionClosed when no server of the policy is connected, RemoteError when a server
     refuses the HELLO and TimeoutError when nobody answers within ``timeout``.
     """
@@ -286,8 +332,14 @@ async def connect_nats(endpoint: NexusEndpoint, *, device_id: str,
             holder[0].reason = f"lost the hub {endpoint.url}"
             holder[0].connection_lost(None)
 
+    async def error(exc: Exception) -> None:  # the hub's word: only a refusal ends the link
+        if holder and "permissions violation" in str(exc).lower():
+            holder[0].hub_refused(AccessRefused(
+                f"hub {endpoint.url} refused what {device_id!r} sends ({exc}): seed file "
+                f"{endpoint.seed_file} is the NKey of another peer"))
+
     client = await open_nats(endpoint, name=device_id, inbox=prefix, closed_cb=closed,
-                             reconnect_attempts=DEVICE_RECONNECT_ATTEMPTS)
+                             error_cb=error, reconnect_attempts=DEVICE_RECONNECT_ATTEMPTS)
     connection = NatsConnection(client, subject, client.new_inbox(), max_payload=max_payload)
     holder.append(connection)
     try:
@@ -296,8 +348,11 @@ async def connect_nats(endpoint: NexusEndpoint, *, device_id: str,
         await client.close()
         raise
     try:
-        return await open_authenticated(connection, device_id, None, timeout=timeout)
+        return await open_authenticated(connection, device_id, None, timeout=timeout,
+                                        bundle=bundle)
     except ConnectionClosed:
+        if connection.refused is not None:
+            raise connection.refused from None
         raise ConnectionClosed(connection.reason or f"hub closed the link of {device_id!r}") \
             from None
 
@@ -469,8 +524,23 @@ class NatsServer:
             answer = Error(ErrorCode.AUTH_FAILED,
                            f"device id {hello.device_id!r} differs from the hub's {device!r}")
         else:
-            answer = Hello(HelloStage.ACCEPT, device)
+            try:
+                bundle = BundleClaim.from_token(hello.token)
+            except ProtocolError as exc:
+                answer = Error(exc.code, str(exc))
+            else:
+                answer = self._admit(device, bundle) or Hello(HelloStage.ACCEPT, device)
         self._publish(reply, encode(answer))
+
+    def _admit(self, device: str, bundle: BundleClaim | None) -> Error | None:
+        """``options.admit``'s refusal of the device, or None to accept it."""
+        if self.options.admit is None:
+            return None
+        try:
+            return self.options.admit(device, f"nats:{device}", bundle)
+        except Exception:
+            log.exception("admission check failed for nats:%s", device)
+            return Error(ErrorCode.INTERNAL, "admission check failed")
 
     def _open(self, device: str, reply: str) -> _NatsSession:
         def write(data: bytes | bytearray) -> None:

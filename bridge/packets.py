@@ -9,6 +9,7 @@ packet object.
 from __future__ import annotations
 
 import json
+import re
 import struct
 import time
 from collections.abc import Callable, Mapping
@@ -68,6 +69,65 @@ class Hello:
     device_id: str = ""
     token: bytes = b""
     version: int = PROTOCOL_VERSION
+
+
+BUNDLE_CLAIM = 1
+"""First byte of a CLIENT_HELLO token that announces the device's encoder bundle; a token that
+is empty or starts with any other byte is padding (its content ignored)."""
+_CLAIM_HEAD = 1 + 32 + 1  # the claim byte, the 32-byte encoder hash, the profile length
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+@dataclass(frozen=True, slots=True)
+class BundleClaim:
+    """What a device's CLIENT_HELLO announces about its encoder bundle (docs/protocol.md).
+
+    ``encoder`` is the encoder hash of the bundle, 64 lowercase hex digits (the spec and
+    weights it encodes with; ``shaders.encoder_file.encoder_hash``, the same for the training
+    run the bundle was exported from), ``profile`` the device profile it was compiled for.
+    A server that serves another run's policy refuses it with ERROR(BUNDLE_REFUSED).
+    """
+
+    encoder: str
+    profile: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoder, str) or not _HEX64.fullmatch(self.encoder):
+            raise ValueError(f"bundle claim encoder = {self.encoder!r:.80}: must be 64 "
+                             "lowercase hex digits (a sha256)")
+        size = len(self.profile.encode())
+        if size > _SHORT_TEXT_MAX - _CLAIM_HEAD:
+            raise ValueError(f"bundle claim profile length {size} exceeds "
+                             f"{_SHORT_TEXT_MAX - _CLAIM_HEAD} bytes")
+
+    @property
+    def short(self) -> str:
+        """The first 12 hex digits of the encoder hash, as messages name it."""
+        return self.encoder[:12]
+
+    def to_token(self) -> bytes:
+        """The CLIENT_HELLO token: claim byte 1, the hash's 32 bytes, u8 length, profile."""
+        profile = self.profile.encode()
+        return bytes([BUNDLE_CLAIM]) + bytes.fromhex(self.encoder) + bytes([len(profile)]) \
+            + profile
+
+    @classmethod
+    def from_token(cls, token: bytes | memoryview) -> BundleClaim | None:
+        """The claim a CLIENT_HELLO token carries, or None for padding (empty, or a first byte
+        other than ``BUNDLE_CLAIM``); bytes after the claim are ignored. A claim cut short is
+        a ProtocolError (MALFORMED)."""
+        token = bytes(token)
+        if not token or token[0] != BUNDLE_CLAIM:
+            return None
+        if len(token) < _CLAIM_HEAD:
+            raise ProtocolError(f"CLIENT_HELLO token: a bundle claim is at least {_CLAIM_HEAD} "
+                                f"bytes, got {len(token)}")
+        end = _CLAIM_HEAD + token[_CLAIM_HEAD - 1]
+        if len(token) < end:
+            raise ProtocolError(f"CLIENT_HELLO token: bundle claim profile ends at byte {end}, "
+                                f"past the token's {len(token)}")
+        return cls(token[1:33].hex(), _text("CLIENT_HELLO bundle claim profile",
+                                            token[_CLAIM_HEAD:end]))
 
 
 @dataclass(frozen=True, slots=True, eq=False)

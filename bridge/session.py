@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from .auth import Authenticator
 from .codecs import ActionValue
-from .errors import ErrorCode, ProtocolError
+from .errors import ErrorCode, ProtocolError, code_name
 from .limits import (
     DEFAULT_MAX_UNAUTHENTICATED_PER_ADDRESS,
     HandshakeLimiter,
@@ -27,6 +27,7 @@ from .packets import (
     MAX_PAYLOAD,
     PROTOCOL_VERSION,
     Action,
+    BundleClaim,
     Bye,
     Control,
     Data,
@@ -47,6 +48,11 @@ ActionHandler = Callable[
 
 ControlHandler = Callable[["ServerSession", Control], "Packet | None | Awaitable[Packet | None]"]
 """Handles one CONTROL packet and may return a packet to send back; may be async."""
+
+AdmitHandler = Callable[[str, str, "BundleClaim | None"], "Error | None"]
+"""``admit(device_id, peer, bundle)``: called once a peer has authenticated, before ACCEPT,
+with the bundle its CLIENT_HELLO announced (None: it announced none); an ``Error`` returned is
+sent instead of ACCEPT and the session ends."""
 
 
 HANDSHAKE_MAX_PAYLOAD = 1024
@@ -83,6 +89,9 @@ class ServerOptions:
     a further connection from it is refused, and its pending challenges are bounded alike."""
     control_handler: ControlHandler | None = None
     """Receives CONTROL packets; without one they are ignored."""
+    admit: AdmitHandler | None = None
+    """Checks each authenticated peer before ACCEPT (its device id and announced bundle);
+    without one every authenticated peer is accepted."""
     on_session_closed: Callable[[ServerSession], None] | None = None
     """Called once when a session ends, so handlers can drop per-session state."""
 
@@ -155,6 +164,8 @@ class ServerSession:
         self.source = peer if source is None else source
         self._on_handshake_over = on_handshake_over
         self.device_id: str | None = None
+        self.bundle: BundleClaim | None = None
+        """The encoder bundle the peer's CLIENT_HELLO announced (None: none announced)."""
         self._handler = handler
         self._authenticator = authenticator
         self._options = options
@@ -196,10 +207,11 @@ class ServerSession:
             self.send(Bye(reason))
             self._end()
 
-    def fail(self, code: ErrorCode, message: str) -> None:
+    def fail(self, code: ErrorCode | int, message: str) -> None:
         """Send ERROR(code, message) and end the session."""
         if self._state != _State.CLOSED:
-            logger.info("closing %s (%s): %s: %s", self.peer, self.device_id, code.name, message)
+            logger.info("closing %s (%s): %s: %s", self.peer, self.device_id, code_name(code),
+                        message)
             self.send(Error(code, message))
             self._end()
 
@@ -246,6 +258,11 @@ class ServerSession:
             self._unsupported_version(packet.version)
             return
         self.device_id = packet.device_id
+        try:
+            self.bundle = BundleClaim.from_token(packet.token)
+        except ProtocolError as exc:
+            self.fail(exc.code, str(exc))
+            return
         if self._authenticator is None:
             self._accept()
             return
@@ -278,12 +295,33 @@ class ServerSession:
         self._accept()
 
     def _accept(self) -> None:
+        if not self._admitted():
+            return
         self._state = _State.READY
         self._cancel_timer()
         self._handshake_over()
         if self._options.idle_timeout is not None:
             self._timer = self._loop.call_later(self._options.idle_timeout, self._idle_check)
         self.send(Hello(HelloStage.ACCEPT, self.device_id or ""))
+
+    def _admitted(self) -> bool:
+        """Whether ``options.admit`` lets the peer in; if not, its ERROR has been sent."""
+        admit = self._options.admit
+        if admit is None:
+            return True
+        try:
+            refusal = admit(self.device_id or "", self.peer, self.bundle)
+        except Exception:
+            self._handler_crashed("admission check")
+            return False
+        if refusal is None:
+            return True
+        if self._authenticator is not None:
+            # The RESPONSE proved the peer holds its key at this address, so the whole reason
+            # may go (over UDP an unauthenticated address gets no more than it sent).
+            self._state = _State.READY
+        self.fail(refusal.code, refusal.message)
+        return False
 
     def _on_data(self, data: Data, t_recv_ns: int) -> None:
         try:

@@ -22,6 +22,7 @@ from typing import Any
 
 from .client import Connection, connect_tcp, connect_unix
 from .nats_transport import DEFAULT_NATS_OPTIONS
+from .packets import BundleClaim
 from .registry import Names
 from .server import serve_tcp, serve_unix
 from .session import DEFAULT_OPTIONS, ActionHandler, ServerOptions
@@ -46,6 +47,8 @@ class Endpoint:
     """TLS (a client or a server context), for a transport with ``tls``."""
     server_hostname: str | None = None
     """Client TLS: the name to check the server's certificate against."""
+    bundle: BundleClaim | None = None
+    """Client: the encoder bundle its CLIENT_HELLO announces (None: none; docs/protocol.md)."""
 
 
 Client = Callable[..., Awaitable[Connection]]
@@ -139,7 +142,8 @@ def get_transport(name: str, what: str = "transport",
 # --- the built-in schemes ---------------------------------------------------------------
 async def _tcp_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
     return await connect_tcp(e.host, e.port, device_id=device_id, key=key,
-                             ssl_context=e.ssl_context, server_hostname=e.server_hostname)
+                             ssl_context=e.ssl_context, server_hostname=e.server_hostname,
+                             bundle=e.bundle)
 
 
 async def _tcp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str, bytes] | None,
@@ -149,7 +153,7 @@ async def _tcp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str,
 
 
 async def _udp_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
-    return await connect_udp(e.host, e.port, device_id=device_id, key=key)
+    return await connect_udp(e.host, e.port, device_id=device_id, key=key, bundle=e.bundle)
 
 
 async def _udp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str, bytes] | None,
@@ -160,7 +164,7 @@ async def _udp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str,
 async def _unix_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
     assert e.path is not None
     return await connect_unix(e.path, device_id=device_id, key=key, ssl_context=e.ssl_context,
-                              server_hostname=e.server_hostname)
+                              server_hostname=e.server_hostname, bundle=e.bundle)
 
 
 async def _unix_server(e: Endpoint, handler: ActionHandler, *,
@@ -173,7 +177,7 @@ async def _unix_server(e: Endpoint, handler: ActionHandler, *,
 async def _nexus_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
     from .nats_transport import connect_nats
 
-    return await connect_nats(e.hub, device_id=device_id)  # the hub authenticates
+    return await connect_nats(e.hub, device_id=device_id, bundle=e.bundle)  # hub authenticates
 
 
 async def _nexus_server(e: Endpoint, handler: ActionHandler, *,

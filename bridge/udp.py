@@ -29,7 +29,16 @@ from .client import Connection, open_authenticated
 from .errors import ErrorCode, ProtocolError
 from .framing import decode_datagram
 from .limits import source_address
-from .packets import HEADER_SIZE, Data, Error, Hello, HelloStage, PacketType, encode
+from .packets import (
+    HEADER_SIZE,
+    BundleClaim,
+    Data,
+    Error,
+    Hello,
+    HelloStage,
+    PacketType,
+    encode,
+)
 from .session import ActionHandler, ServerOptions, ServerSession, handshake_guards
 
 logger = logging.getLogger(__name__)
@@ -306,8 +315,10 @@ async def connect_udp(
     max_payload: int = MAX_DATAGRAM_PAYLOAD,
     timeout: float = 2.0,
     attempts: int = 3,
+    bundle: BundleClaim | None = None,
 ) -> Connection:
-    """Open a UDP link and authenticate, retransmitting the handshake up to ``attempts``.
+    """Open a UDP link and authenticate, retransmitting the handshake up to ``attempts``;
+    ``bundle`` is announced in the CLIENT_HELLO (see ``bridge.connect_tcp``).
 
     Use ``request(data, timeout=...)`` on the result: a lost datagram never gets an ACTION.
     """
@@ -318,5 +329,5 @@ async def connect_udp(
     )
     return await open_authenticated(
         protocol.connection, device_id, key, timeout=timeout, attempts=attempts,
-        padding=HELLO_PADDING,
+        padding=HELLO_PADDING, bundle=bundle,
     )

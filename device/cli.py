@@ -7,6 +7,12 @@
     pinfactory device screenshot --source emulated|files|x11|v4l2 ... [--out screenshot.png]
 
 No command replaces a file that exists unless given ``--force``.
+
+``device run`` exits 0 when the run ends as asked; 2 with one line on a settings mistake or a
+refusal no retry mends (a wrong key or unknown device id, a bundle the server does not serve, an
+NKey the hub refuses), at once and without retrying; 3 when a bounded run (``--decisions N``)
+ends without a single ACTION from the server (the line says why). An unreachable server is
+retried, on the fallback, for as long as the run goes on.
 """
 
 from __future__ import annotations
@@ -27,6 +33,11 @@ from device.options import (
 )
 
 CAPTURE_CHOICES = ("emulated", "files", "x11", "v4l2")
+RUN_EXIT_STATUS = """\
+exit status: 0 the run ended as asked; 2 one line: a settings mistake, or a refusal no retry
+mends (wrong key or unknown device id, a bundle not exported from the served run, an NKey the
+hub refuses), at once, no retries; 3 a bounded run (--decisions N) ended without one ACTION
+from the server (the line says why). An unreachable server is retried while the run goes on."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,7 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     bench.add_argument("--executor", default="gl", choices=("gl", "numpy"))
     bench.add_argument("--json", help="also write the figures to this JSON file")
 
-    run = sub.add_parser("run", help="the edge runtime: capture, encode, ask, actuate")
+    run = sub.add_parser("run", help="the edge runtime: capture, encode, ask, actuate",
+                         epilog=RUN_EXIT_STATUS)
     run.add_argument("--config", required=True,
                      help="device TOML (`pinfactory device init-config` writes one)")
     run.add_argument("--decisions", type=non_negative_int,

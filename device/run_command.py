@@ -1,6 +1,13 @@
 """`pinfactory device run --config device.toml`: build the runtime from the config and run it,
 and release every key on the way out, whatever the way.
 
+Exit status: 0 when the run ends as asked; 2 with one line on a mistake in the settings and on
+a refusal that no retry mends (``device.runtime.ServerRefused``: a wrong key or device id, a
+bundle the server does not serve, an NKey the hub refuses), without retrying; 3 when a bounded
+run (``--decisions N`` or ``[control] decisions``) ends without one ACTION from the server (the
+line says why: unreachable, lost, every answer late). A server that cannot be reached is
+retried for as long as the run goes on; a stop signal ends the process by that signal.
+
 Also the starter pieces of the device commands: a commented ``device.toml`` (``device_toml``)
 and one frame from any capture source (``open_capture``, ``capture_screenshot``).
 """
@@ -20,7 +27,7 @@ from collections.abc import Awaitable, Callable, Mapping
 from pathlib import Path
 from types import FrameType
 
-from bridge import Connection, Endpoint, get_transport
+from bridge import BundleClaim, Connection, Endpoint, get_transport
 from device.actuate import ActionSink, open_sink
 from device.capture.emulated import open_emulated
 from device.capture.source import SOURCE_ALIASES, FrameSource, NoSignal
@@ -29,9 +36,16 @@ from device.config import DEVICE_TRANSPORTS, DeviceConfig, load_device_config
 from device.metrics import LiveMetrics
 from device.runtime import DeviceRuntime, Fallback
 from device.systemd import notify
+from shaders.bundle import Bundle
+from shaders.encoder_file import bundle_encoder_hash
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
+
+EXIT_REFUSED = 2
+"""A settings mistake or a refusal no retry mends (the CLI's one-line error status)."""
+EXIT_NO_DECISION = 3
+"""A bounded run ended without a single ACTION from the policy server."""
 
 #: The signals after which `device run` releases every key before it goes: systemctl stop
 #: (SIGTERM), Ctrl-C (SIGINT) and the watchdog (SIGABRT). SIGKILL cannot be caught; the
@@ -62,11 +76,19 @@ def crop_rule(cfg: DeviceConfig):
     return rule
 
 
-def server_connector(cfg: DeviceConfig, *, insecure_permissions: bool = False
-                     ) -> Callable[[], Awaitable[Connection]]:
+def bundle_claim(bundle: Bundle) -> BundleClaim | None:
+    """What the device's HELLO announces of ``bundle``: its encoder hash and profile (None
+    for a bundle without a weights file, whose hash cannot be known)."""
+    digest = bundle_encoder_hash(bundle.manifest)
+    return None if digest is None else BundleClaim(digest, str(bundle.manifest["profile"]))
+
+
+def server_connector(cfg: DeviceConfig, *, insecure_permissions: bool = False,
+                     bundle: BundleClaim | None = None) -> Callable[[], Awaitable[Connection]]:
     """How the run loop (re)connects to ``[server]``: its transport, looked up by name in
     the registry (``bridge.transports``), with the endpoint and credentials the config
-    gives. ``insecure_permissions`` accepts a key or seed file that others may read."""
+    gives, announcing ``bundle`` (the encoder bundle, `bundle_claim`) in its HELLO.
+    ``insecure_permissions`` accepts a key or seed file that others may read."""
     s = cfg.server
     transport = get_transport(s.transport, "[server] transport", among=DEVICE_TRANSPORTS)
     hub = None
@@ -77,7 +99,7 @@ def server_connector(cfg: DeviceConfig, *, insecure_permissions: bool = False
                             s.hub_ca_file, insecure_permissions=insecure_permissions)
     context = ssl.create_default_context() if s.tls and transport.tls else None
     endpoint = Endpoint(s.host, s.port, hub=hub, ssl_context=context,
-                        server_hostname=s.server_hostname)
+                        server_hostname=s.server_hostname, bundle=bundle)
     transport.check(endpoint)
     key = cfg.key(insecure_permissions=insecure_permissions) if transport.keys else None
     return functools.partial(transport.connect, endpoint, device_id=s.device_id, key=key)
@@ -88,10 +110,12 @@ def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> D
     ``insecure_permissions`` accepts a key or seed file that others may read."""
     from device.executors import open_bundle_executor
 
-    encoder = (open_bundle_executor(cfg.encoder.bundle, cfg.encoder.executor,
+    bundle = Bundle.load(cfg.encoder.bundle) if cfg.encoder.mode == "split" else None
+    encoder = (open_bundle_executor(bundle, cfg.encoder.executor,
                                     renderer=cfg.encoder.renderer)
-               if cfg.encoder.mode == "split" else None)
-    connect = server_connector(cfg, insecure_permissions=insecure_permissions)
+               if bundle is not None else None)
+    connect = server_connector(cfg, insecure_permissions=insecure_permissions,
+                               bundle=bundle_claim(bundle) if bundle is not None else None)
     fallback = Fallback(cfg.control.fallback, noop_action=cfg.control.noop_action)
     source = open_source(cfg)
     try:
@@ -168,7 +192,9 @@ def run_device(config_path: str, decisions: int | None = None, metrics: str | No
     """`pinfactory device run`: run the loop until ``decisions`` (or the config's) are made or
     a stop signal; every key is released on every way out, an exception included. With
     ``metrics``, a live record (`device.metrics`) is appended to that file every
-    ``metrics_interval_s``."""
+    ``metrics_interval_s``. Returns the exit status (the module docstring): a refusal raises
+    ``ServerRefused`` (the CLI's one line, status 2); a bounded run without one ACTION prints
+    its summary, then one line, and returns ``EXIT_NO_DECISION``."""
     cfg = load_device_config(config_path)
     runtime = build_runtime(cfg, insecure_permissions=insecure_permissions)
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
@@ -181,7 +207,8 @@ def run_device(config_path: str, decisions: int | None = None, metrics: str | No
             try:
                 await runtime.connect_first(timeout=5.0)
             except asyncio.TimeoutError:
-                log.warning("policy server not reachable yet; starting on the fallback")
+                log.warning("policy server not reachable yet (%s); starting on the fallback",
+                            runtime.last_problem)
             notify("READY=1")
             # The signal's flag as well as its cancel: Python 3.11's wait_for can swallow a
             # cancel that lands as its inner future finishes.
@@ -212,6 +239,13 @@ def run_device(config_path: str, decisions: int | None = None, metrics: str | No
         notify("STOPPING=1")
     print(json.dumps({**runtime.stats.summary(), "sink": runtime.sink.counters()}))
     stop.die_as_signalled()
+    stats = runtime.stats
+    if limit and stats.decisions and not stats.actions:
+        sys.stdout.flush()
+        print(f"pinfactory device run: error: no decision from the policy server: all "
+              f"{stats.decisions} decisions used the fallback ({runtime.fallback.kind}); last: "
+              f"{runtime.last_problem or 'no connection'}", file=sys.stderr)
+        return EXIT_NO_DECISION
     return 0
 
 

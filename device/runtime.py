@@ -2,7 +2,11 @@
 
 A decision whose ACTION misses the deadline uses the local fallback and is counted; a lost
 server is reconnected in the background with exponential backoff while decisions go on with the
-fallback. Every decision is counted once by its outcome: ``decisions = actions + timeouts +
+fallback. A refusal no retry can mend (a wrong key or device id, a refused bundle, a hub that
+refuses the NKey: ``bridge.FINAL_CODES``, ``bridge.AccessRefused``) is not retried: it raises
+:class:`ServerRefused` from `connect_first` or the next `step`, in one line.
+
+Every decision is counted once by its outcome: ``decisions = actions + timeouts +
 disconnected + interrupted`` (the last: a stop arrived while its DATA awaited an answer), so
 nothing is silently lost.
 
@@ -27,7 +31,16 @@ from typing import Any
 
 import numpy as np
 
-from bridge import ConnectionClosed, Data, FeatureMap, Frame, PixelFormat, RemoteError
+from bridge import (
+    AccessRefused,
+    ConnectionClosed,
+    Data,
+    ErrorCode,
+    FeatureMap,
+    Frame,
+    PixelFormat,
+    RemoteError,
+)
 from device.actuate import ActionSink, as_sink
 from device.bounded import RateLimit, RingBuffer, as_ring
 from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
@@ -45,6 +58,40 @@ most once per this many seconds; the repeats in between go to DEBUG and are coun
 
 Connector = Callable[[], Awaitable[Any]]
 CropRule = Callable[[int, int], "CropWindow | None"]
+
+#: What to check, by the server's ERROR code, when it refuses the device for good.
+REFUSAL_HINTS = {
+    ErrorCode.AUTH_FAILED: "[server] device_id and key_file must match an entry of the "
+                           "server's key store (`pinfactory keys new`)",
+    ErrorCode.UNSUPPORTED_VERSION: "the device and the server speak different protocol "
+                                   "versions; update the older one",
+    ErrorCode.BUNDLE_REFUSED: "[encoder] bundle must be exported from the run the server "
+                              "serves (`pinfactory export RUN`)",
+}
+
+
+class ServerRefused(RuntimeError):
+    """The policy server (or the hub before it) refused this device for a reason no retry
+    with the same settings can mend; the message is one line with the reason and what to
+    check. ``device run`` stops on it with exit status 2."""
+
+
+def refusal(exc: BaseException | None) -> ServerRefused | None:
+    """The :class:`ServerRefused` that ``exc`` (a connect or request failure) amounts to, or
+    None for a failure a retry may mend (a server that cannot be reached, a lost link)."""
+    if isinstance(exc, RemoteError) and exc.final:
+        code = ErrorCode(exc.code)
+        return ServerRefused(f"the policy server refused this device ({code.name}): "
+                             f"{exc.message}; {REFUSAL_HINTS[code]}")
+    if isinstance(exc, AccessRefused):
+        return ServerRefused(f"{exc}; [server] hub_seed_file must be the NKey seed the hub "
+                             "knows this device by (`pinfactory nexus add-device`)")
+    return None
+
+
+def _ended_by(conn: Any) -> ServerRefused | None:
+    """The refusal that closed ``conn`` (an ERROR it was sent, a hub's refusal), if any."""
+    return refusal(getattr(conn, "remote_error", None)) or refusal(getattr(conn, "refused", None))
 
 
 @dataclass
@@ -156,6 +203,8 @@ class DeviceRuntime:
         self._last_action: Any = None
         self._seq = 0
         self._ever_connected = False
+        self.last_problem: str | None = None
+        """Why the latest decision on the fallback had no ACTION (for the run's last line)."""
         self._log_limit = RateLimit(LOG_REPEAT_S)
         self._on_fallback = False
         self._fallback_run = 0
@@ -172,6 +221,8 @@ class DeviceRuntime:
         return "split" if self.encoder is not None else "server-only"
 
     async def _reconnect(self) -> None:
+        """Connect, retrying with backoff what a retry may mend; raises ServerRefused (or a
+        settings mistake, such as a key the server asks for and the config lacks) at once."""
         delay = self.backoff[0]
         while True:
             try:
@@ -183,21 +234,39 @@ class DeviceRuntime:
                 self._note(logging.INFO, "connected", "connected to the policy server")
                 return
             except (OSError, ConnectionClosed, RemoteError, asyncio.TimeoutError) as exc:
+                refused = refusal(exc)
+                if refused is not None:
+                    raise refused from None
+                self.last_problem = f"policy server unreachable ({exc or type(exc).__name__})"
                 self._note(logging.WARNING, "unreachable",
-                           "policy server unreachable (%s); retrying in %.2fs", exc, delay)
+                           "policy server unreachable (%s); retrying in %.2fs",
+                           exc or type(exc).__name__, delay)
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, self.backoff[1])
 
     def _ensure_connection(self) -> None:
-        if (self._conn is None or self._conn.closed) and (
-                self._reconnect_task is None or self._reconnect_task.done()):
+        """Start reconnecting when there is no open connection; raises the refusal that
+        ended the last connection or connecting (it is not retried)."""
+        task = self._reconnect_task
+        if task is not None and task.done() and not task.cancelled() and task.exception():
+            raise task.exception()
+        if self._conn is not None and self._conn.closed:
+            refused = _ended_by(self._conn)
+            if refused is not None:
+                raise refused
+        if (self._conn is None or self._conn.closed) and (task is None or task.done()):
             self._conn = None
             self._reconnect_task = asyncio.ensure_future(self._reconnect())
 
     async def connect_first(self, timeout: float = 10.0) -> None:
-        """Connect before the first decision (so a run does not start on the fallback)."""
+        """Connect before the first decision (so a run does not start on the fallback);
+        asyncio.TimeoutError after ``timeout`` (reconnecting goes on), ServerRefused at once."""
         self._ensure_connection()
-        await asyncio.wait_for(asyncio.shield(self._reconnect_task), timeout)
+        try:
+            await asyncio.wait_for(asyncio.shield(self._reconnect_task), timeout)
+        except asyncio.TimeoutError:
+            self.last_problem = self.last_problem or f"no connection within {timeout:g} s"
+            raise
 
     def _observation(self, frame: CapturedFrame | UYVYFrame) -> tuple[Any, np.ndarray | None]:
         if self.encoder is not None:
@@ -256,10 +325,15 @@ class DeviceRuntime:
                 record["outcome"] = "action"
             except (asyncio.TimeoutError, TimeoutError):
                 self.stats.timeouts += 1
+                self.last_problem = f"no ACTION within the {self.deadline_s * 1e3:g} ms deadline"
                 record["outcome"] = "timeout"
             except (ConnectionClosed, RemoteError, OSError) as exc:
-                self._note(logging.WARNING, "lost", "lost the policy server: %s", exc)
                 self.stats.disconnected += 1
+                refused = refusal(exc) or _ended_by(conn)
+                if refused is not None:  # counted, and the run stops: no retry mends it
+                    raise refused from None
+                self._note(logging.WARNING, "lost", "lost the policy server: %s", exc)
+                self.last_problem = f"lost the policy server ({exc})"
                 self._conn = None
                 record["outcome"] = "disconnected"
             except BaseException:  # a stop signal or a cancel: that decision never acts

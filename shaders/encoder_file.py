@@ -2,6 +2,13 @@
 safetensors weights. This is what `pinfactory train` writes and `pinfactory export` and the
 policy server read; it never holds a pickle.
 
+Its **encoder hash** (`encoder_hash`) names the function a device computes: sha256 over the
+canonical JSON (sorted keys, no spaces) of ``{"spec": <the spec's dict>, "weights": <sha256 hex
+of the weights as a safetensors file>}``. The same hash comes from the run
+(`EncoderFile.encoder_hash`) and from every bundle exported from it (`bundle_encoder_hash`,
+whatever its profile: the bundle's ``weights.safetensors`` holds the same bytes), so a policy
+server can tell a bundle of its run from another's (docs/protocol.md, "Bundle claim").
+
 A run directory is data, confined to itself (docs/security.md, "Files"): each file entry of
 ``encoder.json`` must be a plain name whose real path stays inside the directory, and a
 malformed ``encoder.json`` is one ValueError line naming the field.
@@ -9,6 +16,7 @@ malformed ``encoder.json`` is one ValueError line naming the field.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -18,13 +26,35 @@ from typing import Any
 import numpy as np
 
 from shaders.spec import EncoderSpec
-from shaders.tensorfile import file_sha256, load_tensors, save_tensors
+from shaders.tensorfile import file_sha256, load_tensors, save_tensors, tensors_to_bytes
 from shaders.weights import check_weights
 
 ENCODER_MANIFEST = "encoder.json"
 MAX_ENCODER_MANIFEST_BYTES = 1 << 20
 ENCODER_WEIGHTS = "encoder.safetensors"
 HEAD_WEIGHTS = "head.safetensors"
+
+
+def encoder_hash(spec: EncoderSpec, weights: dict[str, np.ndarray]) -> str:
+    """The encoder hash of ``spec`` with ``weights`` (64 hex digits; the module docstring)."""
+    blob = tensors_to_bytes(check_weights(spec, weights))
+    return _encoder_hash(spec, hashlib.sha256(blob).hexdigest())
+
+
+def _encoder_hash(spec: EncoderSpec, weights_sha256: str) -> str:
+    text = json.dumps({"spec": spec.to_dict(), "weights": weights_sha256}, sort_keys=True,
+                      separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def bundle_encoder_hash(manifest: dict[str, Any]) -> str | None:
+    """The encoder hash of a bundle's (verified) manifest: its ``encoder`` spec and the sha256
+    its ``files`` list for its ``weights`` file; None for a bundle without a weights file."""
+    weights = manifest.get("weights")
+    digest = (manifest.get("files") or {}).get(weights) if isinstance(weights, str) else None
+    if not isinstance(digest, str):
+        return None
+    return _encoder_hash(EncoderSpec.from_dict(manifest["encoder"]), digest)
 
 
 @dataclass
@@ -35,6 +65,12 @@ class EncoderFile:
     weights: dict[str, np.ndarray]
     head: dict[str, np.ndarray] | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def encoder_hash(self) -> str:
+        """The encoder hash of the spec and weights (`encoder_hash`): a bundle exported from
+        this file has the same."""
+        return encoder_hash(self.spec, self.weights)
 
     def save(self, directory: str | Path) -> Path:
         d = Path(directory)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge import ConnectionClosed, Data, ErrorCode, RemoteError, Vector, encode
+from bridge import AccessRefused, ConnectionClosed, Data, ErrorCode, RemoteError, Vector, encode
 from bridge.nats_transport import (
     NatsConnection,
     NexusEndpoint,
@@ -100,7 +100,8 @@ def test_a_wrong_nkey_is_refused_with_one_line(hub, tmp_path):
     stranger.write_text(new_seed()[0] + "\n")
     stranger.chmod(0o600)
     bad = NexusEndpoint(tuple(hub.urls), "default", str(stranger), connect_timeout=1)
-    with pytest.raises(ConnectionError, match="unreachable as 'pi-01'.*[Aa]uthorization"):
+    # AccessRefused, a ConnectionError: the device does not retry a refused NKey
+    with pytest.raises(AccessRefused, match="refused the NKey of 'pi-01'.*[Aa]uthorization"):
         asyncio.run(connect_nats(bad, device_id="pi-01"))
 
 

@@ -10,13 +10,26 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import hmac
+import json
 import socket
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from bridge import Data, FeatureMap, Hello, HelloStage, Vector, auth_response, encode, serve_tcp
+from bridge import (
+    BundleClaim,
+    Data,
+    Error,
+    FeatureMap,
+    Hello,
+    HelloStage,
+    ServerOptions,
+    Vector,
+    auth_response,
+    encode,
+    serve_tcp,
+)
 from tests.bridge.bridge_support import DEVICE, KEY, KEYS, run
 
 # --- the client: docs/protocol.md, nothing else -------------------------------------
@@ -74,9 +87,25 @@ class DocClient:
         assert len(token) == token_len
         return version, stage, device_id, token
 
-    def handshake(self, device_id: str, key: bytes | None) -> tuple[int, bytes]:
+    # Bundle claim (the CLIENT_HELLO's token): 1, the 32-byte encoder hash, u8 length, profile.
+    @staticmethod
+    def bundle_claim(encoder_hash: str, profile: str) -> bytes:
+        raw = profile.encode()
+        return struct.pack(">B32sB", 1, bytes.fromhex(encoder_hash), len(raw)) + raw
+
+    # Encoder hash: sha256 of the canonical JSON of {"spec": ..., "weights": sha256 hex}.
+    @staticmethod
+    def encoder_hash(bundle_dir: Path) -> str:
+        manifest = json.loads((bundle_dir / "manifest.json").read_text())
+        weights = manifest["files"][manifest["weights"]]
+        text = json.dumps({"spec": manifest["encoder"], "weights": weights}, sort_keys=True,
+                          separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def handshake(self, device_id: str, key: bytes | None,
+                  token: bytes = b"") -> tuple[int, bytes]:
         """Run the handshake; returns the final packet (ACCEPT's HELLO, or an ERROR)."""
-        self.send_hello(CLIENT_HELLO, device_id)
+        self.send_hello(CLIENT_HELLO, device_id, token)
         ptype, payload = self.recv()
         if ptype == HELLO and self.parse_hello(payload)[1] == CHALLENGE:
             nonce = self.parse_hello(payload)[3]
@@ -206,6 +235,73 @@ def test_client_from_the_document_sees_auth_failure_and_open_servers():
     assert DocClient.parse_hello(hello_payload) == (1, ACCEPT, "anyone", b"")
 
 
+SERVED = "9a8b7c6d5e4f" + "ab" * 26  # the encoder hash the server below serves
+
+
+def served_bundle_only(device_id: str, peer: str, bundle: BundleClaim | None) -> Error | None:
+    """An admission check as `pinfactory serve` has one: refuses another encoder's claim."""
+    if bundle is None or bundle.encoder == SERVED:
+        return None
+    return Error(9, f"bundle refused: the device's encoder {bundle.short} ({bundle.profile} "
+                    f"bundle) is not encoder {SERVED[:12]}")
+
+
+def claim_then_data(port: int, token: bytes) -> tuple[tuple[int, bytes], tuple[int, bytes]]:
+    client = DocClient(port)
+    try:
+        answer = client.handshake(DEVICE, KEY, token)
+        if answer[0] != HELLO:
+            return answer, (0, b"")
+        client.send_data(1, 1, 10, client.vector([2.0]))
+        return answer, client.recv()
+    finally:
+        client.close()
+
+
+def test_client_from_the_document_announces_its_bundle_and_is_refused_or_served():
+    other = "3f2a9c1b0d4e" + "cd" * 26
+
+    async def scenario():
+        options = ServerOptions(admit=served_bundle_only)
+        async with await serve_tcp("127.0.0.1", 0, echo, keys=KEYS, options=options) as server:
+            return [await asyncio.to_thread(claim_then_data, server.port, token) for token in (
+                DocClient.bundle_claim(SERVED, "llvmpipe"),  # this run's bundle
+                DocClient.bundle_claim(other, "pi-zero-2w"),  # another run's
+                b"",  # a device from before claims: served
+                bytes(32))]  # UDP-style zero padding: no claim either
+
+    (served, action), (refused, nothing), (old, old_action), (padded, _) = run(scenario())
+    assert served[0] == HELLO and DocClient.parse_hello(served[1])[1] == ACCEPT
+    assert action[0] == ACTION and DocClient.parse_action(action[1])[5] == [2.0]
+    # ERROR instead of ACCEPT: code 9 BUNDLE_REFUSED, one line naming both hashes (12 digits)
+    assert refused[0] == ERROR and struct.unpack_from(">H", refused[1])[0] == 9
+    message = refused[1][2:].decode()
+    assert "3f2a9c1b0d4e (pi-zero-2w bundle)" in message and "9a8b7c6d5e4f" in message
+    assert "\n" not in message and nothing == (0, b"")
+    assert old[0] == HELLO and old_action[0] == ACTION
+    assert padded[0] == HELLO and DocClient.parse_hello(padded[1])[1] == ACCEPT
+
+
+def test_the_documented_encoder_hash_is_the_one_of_the_run_and_of_its_bundles(tmp_path):
+    from shaders.compiler import compile_encoder
+    from shaders.encoder_file import EncoderFile, bundle_encoder_hash
+    from shaders.spec import get_preset
+    from shaders.weights import random_weights
+
+    spec = get_preset("miniconv-4")
+    EncoderFile(spec, random_weights(spec, np.random.default_rng(3))).save(tmp_path / "run")
+    run_file = EncoderFile.load(tmp_path / "run")
+    hashes = set()
+    for profile in ("llvmpipe", "pi-zero-2w"):
+        bundle = compile_encoder(run_file.spec, run_file.weights, profile)
+        bundle.write(tmp_path / profile)
+        hashes |= {DocClient.encoder_hash(tmp_path / profile),
+                   bundle_encoder_hash(bundle.manifest)}
+    assert hashes == {run_file.encoder_hash}
+    other = EncoderFile(spec, random_weights(spec, np.random.default_rng(4)))
+    assert other.encoder_hash != run_file.encoder_hash  # another seed, another hash
+
+
 DOC = Path(__file__).parents[2] / "docs" / "protocol.md"
 DOC_MAC = "4f5793775bde0d1209466b2624620d769ea060fee359dfcb359c41a931dd45e0"
 
@@ -224,3 +320,9 @@ def test_byte_examples_in_the_document_match_the_implementation():
     documented(challenge[:-32], "01 0000002a 0001 02 05 70692d3031 20")
     documented(encode(Data(0, 0, Vector([1.0, -2.5]), 0))[25:], "03 00000002 3f800000 c0200000")
     documented(auth_response(bytes(range(32)), bytes(32), pi, 1), DOC_MAC)
+    claim = BundleClaim(bytes(range(32)).hex(), "llvmpipe").to_token()
+    assert claim == DocClient.bundle_claim(bytes(range(32)).hex(), "llvmpipe")
+    hello = encode(Hello(HelloStage.CLIENT_HELLO, pi, claim))
+    documented(hello[:16], "01 00000034 0001 01 05 70692d3031 2a 01")
+    assert hello[16:48] == bytes(range(32))
+    documented(hello[48:], "08 6c6c766d70697065")

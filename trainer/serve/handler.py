@@ -11,7 +11,9 @@ A ``BatchHandler`` instead turns each packet into an item (``prepare``) and answ
 items in one call (``run_batch``); the server's batcher decides which items go together.
 
 A handler rejects a bad packet by raising ``ValueError``: the server answers ERROR MALFORMED
-with the message and ends that session; any other exception is ERROR INTERNAL.
+with the message and ends that session (``Refused``, a ValueError: ERROR BUNDLE_REFUSED, which a
+device does not retry); any other exception is ERROR INTERNAL. Before a peer's first packet,
+``admit`` may refuse it (its announced encoder bundle is not the served run's) in one line.
 """
 
 from __future__ import annotations
@@ -20,7 +22,14 @@ from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
-from bridge import Data, ErrorCode, Packet, ServerSession
+from bridge import BundleClaim, Data, ErrorCode, Packet, ServerSession
+
+
+class Refused(ValueError):
+    """A peer whose setup cannot work with what is served (its feature maps are not the
+    served encoder's): ERROR BUNDLE_REFUSED with the message, and the device stops."""
+
+    code = ErrorCode.BUNDLE_REFUSED
 
 
 @dataclass(eq=False)
@@ -68,6 +77,11 @@ class Handler(Protocol):
 
     def close(self, session: Session) -> None:
         """The peer has gone: release what ``session.state`` holds."""
+        return None
+
+    def admit(self, device_id: str, peer: str, bundle: BundleClaim | None) -> str | None:
+        """Before ACCEPT: None to accept the authenticated peer, or the one-line reason it is
+        refused (ERROR BUNDLE_REFUSED); ``bundle`` is what its HELLO announced (None: none)."""
         return None
 
     @abstractmethod

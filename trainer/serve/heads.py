@@ -4,11 +4,18 @@ In split mode a DATA packet carries the device's uint8 feature map; in server-on
 baseline) it carries the raw captured window, which the handler preprocesses, stacks per
 session and runs through the whole network. Either way actions are deterministic and
 computed in batches.
+
+A bundle is bound to its head: in split mode a device whose HELLO announces another encoder
+hash than the run's (``shaders.encoder_file``: another run, another seed, another preset) is
+refused before its first packet, and a feature map of another shape at its first DATA, both as
+ERROR BUNDLE_REFUSED naming the two hashes; a device that announces none (from before bundle
+claims) is served, with a warning.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections import deque
 from pathlib import Path
@@ -17,14 +24,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from bridge import Data, FeatureMap, Frame
+from bridge import BundleClaim, Data, FeatureMap, Frame
 from device.bounded import RingBuffer
+from shaders.encoder_file import EncoderFile, encoder_hash
 from shaders.preprocess import Preprocess, preprocess_frame
 from trainer.extractor import MiniConvExtractor
 from trainer.run_files import load_policy
 from trainer.serve import HEAD_MODES
-from trainer.serve.handler import BatchHandler, Session
+from trainer.serve.handler import BatchHandler, Refused, Session
 from trainer.training import algo_class, find_extractor
+
+log = logging.getLogger(__name__)
 
 
 class PolicyHead:
@@ -42,6 +52,9 @@ class PolicyHead:
         self.feature_shape = tuple(self.spec.output_shape)
         self.action_space = model.action_space
         self.preprocess = Preprocess()  # the run's filter and crop (server-only frames)
+        self.run = "this policy"  # how refusals name the run (its directory, once loaded)
+        # the encoder a device must run (the run's encoder.json's, once loaded)
+        self.encoder_hash = encoder_hash(self.spec, self.extractor.encoder.export_weights())
 
     @classmethod
     def load(cls, run_dir: str | Path, trust_pickle: bool = False) -> PolicyHead:
@@ -54,9 +67,15 @@ class PolicyHead:
                                     "model.json + model.safetensors)")
         algo = json.loads((d / "train.json").read_text())["algo"]
         head = cls(load_policy(d, trust_pickle=trust_pickle, algo=algo_class(algo)))
+        head.run = str(d)
         if (d / "encoder.json").exists():
             meta = json.loads((d / "encoder.json").read_text()).get("metadata", {})
             head.preprocess = Preprocess.from_dict(meta.get("preprocess"))
+            try:  # what `pinfactory export` compiles bundles from
+                head.encoder_hash = EncoderFile.load(d).encoder_hash
+            except (OSError, ValueError) as exc:
+                log.warning("%s: the encoder files do not load (%s); devices are checked "
+                            "against the policy's own encoder", d, exc)
         return head
 
     @torch.no_grad()
@@ -109,8 +128,12 @@ class HeadHandler(BatchHandler):
                 raise ValueError(f"observation: split mode takes feature maps, got "
                                  f"{type(body).__name__}")
             if tuple(body.data.shape) != self.head.feature_shape:
-                raise ValueError(f"feature map shape {tuple(body.data.shape)} does not match "
-                                 f"the policy's {self.head.feature_shape}")
+                claim = getattr(session.bridge, "bundle", None)
+                device = (f"the device's {claim.short}" if claim is not None
+                          else "the device announced none")
+                raise Refused(f"bundle refused: feature map shape {tuple(body.data.shape)} "
+                              f"does not match the policy's {self.head.feature_shape} (encoder "
+                              f"{self.head.encoder_hash[:12]} of {self.head.run}; {device})")
             return body.data
         if not isinstance(body, Frame):
             raise ValueError(f"observation: server-only mode takes raw frames, got "
@@ -130,6 +153,27 @@ class HeadHandler(BatchHandler):
         self.preprocess_ms.append((time.perf_counter() - t0) * 1e3)
         return np.concatenate(frames, axis=-1)
 
+    def admit(self, device_id: str, peer: str, bundle: BundleClaim | None) -> str | None:
+        """Refuse a device whose bundle is not this run's (split mode), or that encodes at
+        all (server-only mode); warn about one that announces no bundle."""
+        head = self.head
+        if self.mode != "split":
+            if bundle is None:
+                return None
+            return (f"bundle refused: this server takes raw frames (--mode {self.mode}), the "
+                    f"device sends features of encoder {bundle.short} ({bundle.profile}); set "
+                    "[encoder] mode = \"server-only\" or serve --mode split")
+        if bundle is None:
+            log.warning("device %r (%s) announced no encoder bundle (a device from before "
+                        "bundle claims): its features are not checked against encoder %s of "
+                        "%s", device_id, peer, head.encoder_hash[:12], head.run)
+            return None
+        if bundle.encoder == head.encoder_hash:
+            return None
+        return (f"bundle refused: the device's encoder {bundle.short} ({bundle.profile} "
+                f"bundle) is not encoder {head.encoder_hash[:12]} of {head.run}, which this "
+                "server serves")
+
     def run_batch(self, items: list[np.ndarray]) -> list[Any]:
         batch = np.stack(items)
         actions = (self.head.act_features(batch) if self.mode == "split"
@@ -137,7 +181,8 @@ class HeadHandler(BatchHandler):
         return [a if a.ndim else int(a) for a in actions]
 
     def describe(self) -> dict[str, Any]:
-        return {"mode": self.mode, "feature_shape": list(self.head.feature_shape)}
+        return {"mode": self.mode, "feature_shape": list(self.head.feature_shape),
+                "encoder": self.head.encoder_hash[:12]}
 
     def summary(self) -> dict[str, Any]:
         p50 = self.preprocess_ms.median()

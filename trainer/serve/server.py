@@ -20,10 +20,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
-from bridge import Data, Endpoint, ErrorCode, ServerOptions, ServerSession, get_transport
+from bridge import (
+    BundleClaim,
+    Data,
+    Endpoint,
+    Error,
+    ErrorCode,
+    ServerOptions,
+    ServerSession,
+    get_transport,
+)
 from device.bounded import RingBuffer, RotatingWriter
 from trainer.serve.batcher import BatchRecord, DynamicBatcher
-from trainer.serve.handler import BatchHandler, Handler, Session
+from trainer.serve.handler import BatchHandler, Handler, Refused, Session
 
 log = logging.getLogger(__name__)
 WINDOW = 10_000
@@ -136,15 +145,28 @@ class PolicyServer:
         if session is not None:
             self.handler.close(session)
 
+    def admit(self, device_id: str, peer: str, bundle: BundleClaim | None) -> Error | None:
+        """Bridge admission check (``ServerOptions.admit``): the handler's ``admit`` refusal
+        as ERROR BUNDLE_REFUSED, logged as a warning, or None to accept the peer."""
+        check = getattr(self.handler, "admit", None)
+        reason = check(device_id, peer, bundle) if check is not None else None
+        if reason is None:
+            return None
+        self.metrics.rejected += 1
+        log.warning("refusing %s (%s): %s", peer, device_id, reason)
+        return Error(ErrorCode.BUNDLE_REFUSED, reason)
+
     def options(self, base: ServerOptions | None = None) -> ServerOptions:
-        """``base`` (the transport's defaults if None) with this server's session hook and
-        its limits on unauthenticated sessions."""
-        return replace(base or ServerOptions(), on_session_closed=self.forget, **self._limits)
+        """``base`` (the transport's defaults if None) with this server's session hooks
+        (admission, end) and its limits on unauthenticated sessions."""
+        return replace(base or ServerOptions(), on_session_closed=self.forget, admit=self.admit,
+                       **self._limits)
 
     def _reject(self, session: Session, exc: Exception) -> None:
         self.metrics.rejected += 1
         log.warning("rejecting %s (%s): %s", session.peer, session.device_id, exc)
-        session.fail(ErrorCode.MALFORMED, str(exc))
+        code = Refused.code if isinstance(exc, Refused) else ErrorCode.MALFORMED
+        session.fail(code, str(exc))
 
     def _failed(self, session: Session, exc: Exception) -> None:
         self.metrics.failed += 1
