@@ -26,6 +26,9 @@ VENV_BIN = Path(sys.executable).parent
 # (flag, README value) -> the value run here
 BUDGETS = {
     ("--steps", "50000"): "256",
+    ("--steps", "100000"): "1024",
+    ("--eval-every", "10000"): "512",
+    ("--checkpoint-every", "10000"): "512",
     ("--steps", "150000"): "256",
     ("--episodes", "50"): "2",
     ("--rt-episodes", "3"): "1",
@@ -137,7 +140,14 @@ def _start_in_background(argv: list[str], cwd: Path, env: dict) -> subprocess.Po
 def _check_results(d: Path, outputs: dict[str, str]) -> None:
     train = outputs["pinfactory train --algo"]
     assert "final return" in train and "random play ~" in train and "max 500" in train
-    for path in ("runs/cp/model.zip", "runs/cp/encoder.json", "bundles/cp/manifest.json",
+    assert "resumed at step 512" in outputs["pinfactory train --resume"]
+    record = json.loads((d / "runs/cp/train.json").read_text())
+    assert record["complete"] and record["steps_done"] == 1024 and record["final_eval"]
+    assert "± " in outputs["pinfactory eval runs/cp"] and "seeds 1000000..1000009" in \
+        outputs["pinfactory eval runs/cp"]
+    for path in ("runs/cp/model.zip", "runs/cp/encoder.json", "runs/cp/best/model.json",
+                 "runs/cp/checkpoints/step_1024/train_state.json", "cp.gif",
+                 "bundles/cp/manifest.json",
                  "keys.json", "device.key", "screenshot.png", "device.toml", "device-pi.toml",
                  "features/screenshot.npy", "metrics.jsonl", "runs/calf/eval_summary.json",
                  "graphs/graph.toml", "trace.jsonl", "timeline.png"):

@@ -23,6 +23,7 @@ from importlib import metadata
 # subcommand -> (module, help). Each module exposes `add_arguments(parser)` and `run(args)`.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("trainer.commands.train", "train a policy with a MiniConv or NatureCNN encoder"),
+    "eval": ("trainer.commands.eval", "a trained run's mean return over unseen episodes"),
     "export": ("trainer.commands.export", "compile a trained encoder to a GLSL bundle"),
     "convert": ("trainer.commands.convert", "rewrite a trusted SB3 model.zip (a pickle) as "
                                             "model.json + model.safetensors (data)"),

@@ -227,7 +227,7 @@ def test_interrupt_is_one_line_and_status_130(tmp_path):
     proc.send_signal(signal.SIGINT)
     rest = proc.stderr.read()
     assert proc.wait(60) == 130
-    assert one_line(rest) == "pinfactory train: interrupted"
+    assert one_line(rest).startswith("pinfactory train: interrupted at step ")  # and saved
 
 
 def test_version_and_defaults_in_help(capsys):

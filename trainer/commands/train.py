@@ -1,10 +1,17 @@
-"""`pinfactory train`: train a pixel policy and save the model, encoder and head weights."""
+"""`pinfactory train`: train a pixel policy and save the model, encoder and head weights.
+
+Its flags are made from the ``train`` config schema (`trainer.config.TRAIN_SCHEMA`): one per
+key, so a key cannot lack its flag. Only the spellings (`ALIASES`), the help where the key's
+doc is not enough (`HELP`) and the argparse-checked choices (`CHOICES`) are written here.
+"""
 
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING
+import sys
+from typing import TYPE_CHECKING, Any
 
+from device.schema import GIVEN, Bool, Float, Int, Str, Table, flags_from_schema, read_toml
 from trainer.commands.options import add_trust_pickle
 
 if TYPE_CHECKING:
@@ -12,30 +19,59 @@ if TYPE_CHECKING:
 
 # the `DistillConfig` fields the command line sets, each only with --teacher state
 TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "trust_pickle", "rounds", "finetune_steps")
+# flag spellings other than --key-name (every one a name of the same key)
+ALIASES = {"task": ("--task", "--env")}
+# keys whose flags argparse checks against the kind's choices (TrainConfig.validate the rest)
+CHOICES = ("filter", "first_conv")
+# help that says more than the key's doc in docs/config.md
+HELP = {
+    "algo": "ppo, a2c, dqn, sac, ddpg or td3",
+    "task": "cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, hopper (MuJoCo, "
+            "rendered on MUJOCO_GL=egl), or the Gymnasium id of one (CartPole-v1, ...)",
+    "steps": "environment steps (with --resume: the total, the run's own unless given)",
+    "n_envs": "parallel envs for on-policy algos",
+    "progress": "show a progress bar",
+    "filter": "downscaling filter of the preprocess",
+    "crop": "crop the task's window before downscaling (recorded for export)",
+    "first_conv": "MiniConv's first conv: one or two output columns per pass, or auto "
+                  "(measured once per machine)",
+}
+
+
+def add_config_flags(p: argparse.ArgumentParser, table: Table) -> None:
+    """One flag per key of ``table`` (booleans as ``--key`` / ``--no-key``), with the schema's
+    defaults and a record of the flags given (`device.schema.flags_from_schema`)."""
+    for key in table.keys:
+        kind = key.kind
+        kwargs: dict[str, Any] = {"dest": key.name, "help": HELP.get(key.name, key.doc)}
+        if isinstance(kind, Bool):  # the help formatter shows no boolean's default
+            kwargs["action"] = argparse.BooleanOptionalAction
+            kwargs["help"] += f" (default: {'on' if key.default else 'off'})"
+        elif isinstance(kind, Int):
+            kwargs.update(type=int, metavar="N")
+        elif isinstance(kind, Float):
+            kwargs.update(type=float, metavar="X")
+        elif isinstance(kind, Str):
+            if key.name in CHOICES and kind.choices:
+                kwargs["choices"] = kind.choices
+        else:
+            raise TypeError(f"train key {key.name}: no flag for a {kind.type_name}")
+        p.add_argument(*ALIASES.get(key.name, ("--" + key.name.replace("_", "-"),)), **kwargs)
+    flags_from_schema(p, table)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from trainer.config import TRAIN_SCHEMA
+
     p.add_argument("--config", help="TOML file with any of the options below (flags given "
                                     "override it; keys: docs/config.md)")
-    p.add_argument("--algo", help="ppo, a2c, dqn, sac, ddpg or td3 (default ppo)")
-    p.add_argument("--task", "--env", dest="task",
-                   help="cartpole, pendulum, minigrid-empty, minigrid-doorkey, walker2d, hopper "
-                        "(MuJoCo, rendered on MUJOCO_GL=egl), or the Gymnasium id of one "
-                        "(CartPole-v1, ...) (default cartpole)")
-    p.add_argument("--encoder", help="miniconv-4, miniconv-16 or nature-cnn")
-    p.add_argument("--steps", type=int, help="environment steps (default 20000)")
-    p.add_argument("--seed", type=int, help="random seed (default 0)")
-    p.add_argument("--out", help="output directory (default runs/train)")
-    p.add_argument("--n-envs", dest="n_envs", type=int, help="parallel envs for on-policy algos")
-    p.add_argument("--no-progress", dest="progress", action="store_const", const=False)
+    add_config_flags(p, TRAIN_SCHEMA.table)
     p.add_argument("--force", action="store_true", help="write over an earlier run in --out")
-    p.add_argument("--filter", choices=("nearest", "area"),
-                   help="downscaling filter of the preprocess (default nearest)")
-    p.add_argument("--crop", action="store_const", const=True,
-                   help="crop the task's window before downscaling (recorded for export)")
-    p.add_argument("--first-conv", dest="first_conv", choices=("auto", "one", "two"),
-                   help="MiniConv's first conv: one or two output columns per pass, or auto "
-                        "(measured once per machine; default auto)")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR (interrupted, or to a larger --steps) "
+                        "from its latest checkpoint, with its config; flags may change only "
+                        "--steps, --eval-every, --eval-episodes, --checkpoint-every, "
+                        "--progress and --tensorboard")
     p.add_argument("--critic", choices=("pixels", "state"),
                    help="state: PPO/A2C with a privileged critic (the value network sees the "
                         "task's true state, the actor only pixels; the run files hold the "
@@ -67,29 +103,89 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="RL steps (--algo) from the distilled weights afterwards (default 0)")
 
 
+def given_keys(args: argparse.Namespace) -> set[str]:
+    """The config keys the user gave, by flag or in --config FILE."""
+    from trainer.config import TRAIN_SCHEMA
+
+    names = set(getattr(args, GIVEN, ()))
+    if getattr(args, "config", None):
+        names |= set(read_toml(args.config)) & set(TRAIN_SCHEMA.table.names())
+    return names
+
+
 def run(args: argparse.Namespace) -> int:
     from trainer.config import config_from
-    from trainer.training import TrainConfig, summary_line
+    from trainer.training import TrainConfig, resume_config
 
-    cfg = config_from(TrainConfig, args)
+    cfg = config_from(TrainConfig, args)  # the file and the flags checked
+    if args.resume is not None:
+        given = {k: getattr(cfg, k) for k in given_keys(args)}
+        cfg = resume_config(args.resume, given)
     cfg.validate()
+    watched = args.resume is not None or cfg.eval_every or cfg.checkpoint_every
     if args.teacher is not None:
         if args.critic is not None:
             raise ValueError("--critic and --teacher: choose one (the distilled student has no "
                              "critic to train)")
+        if watched:
+            raise ValueError("--resume, --eval-every and --checkpoint-every are for RL runs; "
+                             "--teacher state runs take none of them")
         return _distill(cfg, args)
     if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
         raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
                          "--finetune-steps need --teacher state")
-    from trainer.privileged import train_with_critic
+    if args.critic == "state":
+        if watched:
+            raise ValueError("--resume, --eval-every and --checkpoint-every: not with --critic "
+                             "state (its run saves only at the end)")
+        from trainer.privileged import train_with_critic
+        from trainer.training import summary_line
 
-    model, out = train_with_critic(cfg, force=args.force, critic=args.critic or "pixels")
+        model, out = train_with_critic(cfg, force=args.force, critic="state")
+        _saved_lines(cfg, out)
+        print(summary_line(model, cfg))
+        return 0
+    return _train(cfg, args)
+
+
+def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
+    from trainer.training import (
+        BEST,
+        CHECKPOINTS,
+        TrainingInterrupted,
+        format_return,
+        run_training,
+        summary_line,
+    )
+
+    prog = getattr(args, "_prog", "pinfactory train")
+    try:
+        result = run_training(cfg, force=args.force, resume=args.resume is not None)
+    except TrainingInterrupted as exc:
+        r = exc.result
+        print(f"{prog}: interrupted at step {r.steps_done} of {cfg.steps}; saved the run so "
+              f"far in {r.out} (pinfactory train --resume {r.out} continues it)",
+              file=sys.stderr)
+        return 130
+    out = result.out
+    _saved_lines(cfg, out)
+    resumed = f", resumed at step {result.resumed_from}" if result.resumed_from else ""
+    print(f"trained {result.steps_done} steps in {result.wall_time_s:.1f} s{resumed}"
+          + (f"; checkpoints in {out}/{CHECKPOINTS}" if result.checkpoints else ""))
+    if result.final_eval is not None:
+        e, b = result.final_eval, result.best
+        print(f"evaluation: {format_return(e['mean'])} ± {format_return(e['std'])} over "
+              f"{e['episodes']} episodes (seeds from {e['seed']}); best "
+              f"{format_return(b['mean'])} at step {b['step']}, saved in {out}/{BEST}")
+    print(summary_line(result.model, cfg))
+    return 0
+
+
+def _saved_lines(cfg: TrainConfig, out: Any) -> None:
     print(f"saved {out}/model.zip" + (f" and {out}/encoder.json" if cfg.encoder != "nature-cnn"
                                       else ""))
     if cfg.tensorboard:
         print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
-    print(summary_line(model, cfg))
-    return 0
 
 
 def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:

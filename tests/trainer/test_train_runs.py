@@ -1,0 +1,163 @@
+"""Runs you can evaluate and resume, through the command line with tiny budgets: `eval`, periodic
+evaluation with the best model kept, checkpoints, `--resume`, and Ctrl-C that saves the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.trainer.cli_support import call, call_output, one_line
+
+CLI = [sys.executable, "-m", "trainer.cli"]
+# one PPO rollout (128 steps) per 128 environment steps: the quickest pixel runs there are
+TINY = ["--n-envs", "1", "--no-progress", "--no-tensorboard"]
+EVAL_SEED = 1_000_000  # trainer.distill.EVAL_SEED
+
+
+def _record(run):
+    return json.loads((run / "train.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """256 steps of pixel CartPole, evaluated (2 episodes) and checkpointed every 128."""
+    from trainer.cli import main
+
+    out = tmp_path_factory.mktemp("train") / "run"
+    status = main(["train", "--steps", "256", *TINY, "--eval-every", "128",
+                   "--eval-episodes", "2", "--checkpoint-every", "128", "--out", str(out)])
+    assert status == 0
+    return out
+
+
+def test_checkpoints_best_model_and_results_are_saved(run):
+    for step in (128, 256):
+        d = run / "checkpoints" / f"step_{step}"
+        for name in ("model.json", "model.safetensors", "train_state.json",
+                     "train_state.safetensors"):
+            assert (d / name).is_file(), d / name
+        assert json.loads((d / "train_state.json").read_text())["num_timesteps"] == step
+    assert not list(run.rglob("*.pkl")) and not (run / "checkpoints" / "step_128" /
+                                                 "model.zip").exists()
+    best = _record(run / "best")  # a whole run: serve, export and eval take it
+    assert (run / "best" / "model.safetensors").is_file()
+    assert (run / "best" / "encoder.json").is_file() and best["best_eval"]["step"] in (128, 256)
+    record = _record(run)
+    assert record["complete"] is True and record["steps_done"] == 256
+    assert record["wall_time_s"] > 0
+    final = record["final_eval"]
+    assert final["episodes"] == 2 and final["seed"] == EVAL_SEED
+    assert final["min"] <= final["mean"] <= final["max"] and final["std"] >= 0
+    assert record["best_eval"]["mean"] >= final["mean"] and record["best_eval"]["path"] == "best"
+
+
+def test_eval_prints_mean_std_min_max_on_unseen_seeds(run, tmp_path, capsys):
+    gif = tmp_path / "episode.gif"
+    status, out, err = call_output(["eval", str(run), "--episodes", "2", "--gif", str(gif)],
+                                   capsys)
+    assert status == 0, err
+    line = one_line(out)
+    assert re.search(r"return -?[\d.]+ ± [\d.]+ \(min -?[\d.]+, max -?[\d.]+\) over 2 episodes, "
+                     rf"seeds {EVAL_SEED}..{EVAL_SEED + 1} \(deterministic actions; random play",
+                     line), line
+    from PIL import Image
+
+    with Image.open(gif) as im:  # the 84x84 frames the policy got, upscaled 4x
+        assert im.size == (336, 336) and im.n_frames >= 2
+    status, out, err = call_output(["eval", str(run / "best"), "--episodes", "3", "--json"],
+                                   capsys)
+    assert status == 0 and "±" in one_line(err)
+    summary = json.loads(out)
+    assert summary["episodes"] == 3 and len(summary["returns"]) == 3
+    assert summary["seed"] == EVAL_SEED and set(summary) >= {"mean", "std", "min", "max"}
+
+
+def test_train_and_distill_evaluate_on_the_same_seeds():
+    from trainer import distill, training
+
+    assert training.EVAL_SEED == distill.EVAL_SEED == EVAL_SEED
+
+
+def test_eval_of_a_missing_run_is_one_line(tmp_path, capsys):
+    status, err = call(["eval", str(tmp_path / "nope")], capsys)
+    assert status == 2
+    assert one_line(err) == f"pinfactory eval: error: {tmp_path / 'nope'}: no such run directory"
+    (tmp_path / "empty").mkdir()
+    status, err = call(["eval", str(tmp_path / "empty")], capsys)
+    assert status == 2 and "no train.json" in one_line(err)
+
+
+def test_eval_honours_trust_pickle(run, tmp_path, capsys):
+    only_zip = tmp_path / "zip"
+    shutil.copytree(run, only_zip, ignore=shutil.ignore_patterns("checkpoints", "best"))
+    for name in ("model.json", "model.safetensors"):
+        (only_zip / name).unlink()
+    status, err = call(["eval", str(only_zip), "--episodes", "1"], capsys)
+    assert status == 2 and "--trust-pickle" in one_line(err)
+    status, err = call(["eval", str(only_zip), "--episodes", "1", "--trust-pickle"], capsys)
+    assert status == 0, err
+
+
+def test_resume_continues_from_the_latest_checkpoint(run, tmp_path, capsys):
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    status, out, err = call_output(["train", "--resume", str(copy), "--steps", "512",
+                                    "--no-tensorboard"], capsys)
+    assert status == 0, err
+    assert "resumed at step 256" in out and "trained 512 steps" in out
+    record = _record(copy)
+    assert record["steps_done"] == 512 and record["steps"] == 512 and record["complete"]
+    assert record["wall_time_s"] > _record(run)["wall_time_s"]  # the two segments add up
+    assert json.loads((copy / "model.json").read_text())["num_timesteps"] == 512
+    assert (copy / "checkpoints" / "step_384").is_dir()  # its checkpoint_every kept: 128
+    assert record["eval_every"] == 128 and record["final_eval"]["episodes"] == 2
+
+
+def test_resume_keeps_the_config_in_one_line(run, capsys):
+    status, err = call(["train", "--resume", str(run), "--algo", "a2c", "--steps", "512"],
+                       capsys)
+    assert status == 2
+    assert one_line(err) == (f"pinfactory train: error: --resume {run}: algo = 'a2c' (the "
+                             "run's: 'ppo'): a resumed run keeps its config; leave that out, "
+                             "or train a new --out")
+    status, err = call(["train", "--resume", str(run)], capsys)
+    assert status == 2 and "trained for 256 steps already" in one_line(err)
+    status, err = call(["train", "--resume", str(run / "nope")], capsys)
+    assert status == 2 and "no such run directory" in one_line(err)
+
+
+def test_ctrl_c_saves_a_resumable_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([*CLI, "train", "--steps", "1000000", *TINY, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    assert "training PPO" in proc.stderr.readline()  # training has begun
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(60) == 130
+    record = _record(out)
+    done = record["steps_done"]
+    assert one_line(rest) == (f"pinfactory train: interrupted at step {done} of 1000000; saved "
+                              f"the run so far in {out} (pinfactory train --resume {out} "
+                              "continues it)")
+    assert record["complete"] is False and (out / "model.safetensors").is_file()
+    assert (out / "train_state.json").is_file()
+    status, err = call(["train", "--out", str(out), "--steps", "256"], capsys)
+    assert status == 2 and f"interrupted run ({done} of 1000000 steps); continue it with " \
+        f"--resume {out}" in one_line(err)
+    status, out_text, err = call_output(["train", "--resume", str(out), "--steps",
+                                         str(done + 128)], capsys)
+    assert status == 0, err
+    record = _record(out)
+    assert record["complete"] is True and record["steps_done"] >= done + 128
+    assert (f"resumed at step {done}" in out_text) == (done > 0)

@@ -1,0 +1,101 @@
+"""`pinfactory eval RUN`: a trained run's return over unseen episodes.
+
+The policy plays ``--episodes`` episodes of the run's pixel task (its filter and crop), episode
+``i`` on environment seed ``--seed + i``; the seeds start at `trainer.training.EVAL_SEED`
+(1000000, distillation's too), far from the training seeds, so none was played in training.
+Actions are the policy's most likely (deterministic). It runs in torch on this machine, from
+the run's model.json + model.safetensors (an SB3 model.zip only with ``--trust-pickle``).
+``--gif`` writes the first episode as the device would see it: the preprocessed 84x84 frames
+the policy got (the newest of each stack), upscaled. Not through the split loop: its emulated
+device (`trainer.emulation.loop.run_emulated_device`) plays CartPole for a count of decisions,
+not seeded episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from trainer.commands.options import add_trust_pickle, positive_int, refuse_overwrite
+
+GIF_SCALE = 4  # 84x84 -> 336x336
+GIF_FPS = 25
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", metavar="RUN",
+                   help="a `pinfactory train` run directory (its best model: RUN/best; a "
+                        "checkpoint: RUN/checkpoints/step_N)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="episodes to play")
+    p.add_argument("--seed", type=int, default=None,
+                   help="first episode's environment seed (default: 1000000, "
+                        "trainer.training.EVAL_SEED: seeds training never plays)")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON summary on stdout (the line goes to stderr)")
+    p.add_argument("--gif", metavar="PATH",
+                   help=f"write the first episode as the policy saw it: its 84x84 frames, "
+                        f"{GIF_SCALE}x upscaled, {GIF_FPS} fps")
+    p.add_argument("--force", action="store_true", help="write over an existing --gif file")
+    add_trust_pickle(p, "evaluate a run that has only SB3's model.zip")
+
+
+def run_config(run: Path) -> Any:
+    """The `TrainConfig` that trained ``run`` (a run, its best/ or one of its checkpoints)."""
+    from trainer.training import CHECKPOINTS, TrainConfig, read_record
+
+    if not run.exists():
+        raise FileNotFoundError(f"{run}: no such run directory")
+    if not run.is_dir():
+        raise ValueError(f"{run}: not a directory; give a `pinfactory train` run directory")
+    record = read_record(run)
+    if record is None and run.parent.name == CHECKPOINTS:
+        record = read_record(run.parent.parent)
+    if record is None:
+        raise FileNotFoundError(f"{run}: no train.json; not a `pinfactory train` run")
+    names = TrainConfig.__dataclass_fields__
+    cfg = TrainConfig(**{k: v for k, v in record.items() if k in names})
+    cfg.validate()
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from trainer.run_files import load_policy
+    from trainer.training import eval_seed, evaluate, return_scale
+
+    path = Path(args.run)
+    cfg = run_config(path)
+    if args.gif:
+        refuse_overwrite(args.gif, args.force)
+    policy = load_policy(path, trust_pickle=args.trust_pickle, algo=cfg.algo)
+    seed = eval_seed() if args.seed is None else args.seed
+    frames: list[Any] | None = [] if args.gif else None
+    result = evaluate(policy, cfg.task, args.episodes, seed, preprocess=cfg.preprocess(),
+                      frames=frames)
+    assert result is not None  # no stop was given
+    line = (f"eval {path}: return {result.line()} (deterministic actions; "
+            f"{return_scale(cfg.task)})")
+    if frames is not None:
+        write_gif(frames, Path(args.gif))
+        line += f"; episode 1 in {args.gif}"
+    if args.json:
+        print(line, file=sys.stderr)
+        print(json.dumps({"run": str(path), "task": cfg.task, **result.to_dict(),
+                          "returns": result.returns, "actions": "deterministic",
+                          "gif": args.gif}))
+    else:
+        print(line)
+    return 0
+
+
+def write_gif(frames: list[Any], path: Path, scale: int = GIF_SCALE, fps: int = GIF_FPS) -> None:
+    """The (84, 84, 3) uint8 ``frames`` as an animated GIF, each pixel a ``scale``-square."""
+    import numpy as np
+    from PIL import Image
+
+    images = [Image.fromarray(np.repeat(np.repeat(f, scale, axis=0), scale, axis=1))
+              for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=1000 // fps, loop=0)
