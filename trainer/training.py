@@ -8,6 +8,7 @@ import shutil
 import signal
 import threading
 import time
+from abc import abstractmethod
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -539,8 +540,9 @@ def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop) -> list[Any]:
                 self.next += self.every
             return self.act()
 
+        @abstractmethod
         def act(self) -> bool:
-            raise NotImplementedError
+            """What runs every `every` steps; False stops training."""
 
     class Checkpoints(Every):
         every = cfg.checkpoint_every
