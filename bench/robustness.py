@@ -245,7 +245,9 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
     from device.hid.descriptors import KEYBOARD
     from device.hid.gadget import HidGadgetWriter, open_node
     from device.hid.mapping import DiscreteKeyMapping
+    from device.run_command import bundle_claim
     from device.runtime import DeviceRuntime, Fallback
+    from shaders.bundle import Bundle
     from trainer.emulation.host import cartpole_host
     from trainer.emulation.loop import DEVICE_ID
 
@@ -278,7 +280,7 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
                                    on_drop, mode_change)
         encoder = open_bundle_executor(bundle, "gl")
         connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID,
-                                    key=key)
+                                    key=key, bundle=bundle_claim(Bundle.load(bundle)))
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=DEADLINE_S,
                                 fallback=Fallback("hold"), crop=crop, crop_check=True)
 

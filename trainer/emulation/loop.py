@@ -71,6 +71,8 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
 
     ``connect`` opens the bridge connection (default: TCP to ``port`` with ``key``)."""
     from device.executors import open_bundle_executor
+    from device.run_command import bundle_claim
+    from shaders.bundle import Bundle
 
     with tempfile.TemporaryDirectory() as tmp:
         host = cartpole_host(Path(tmp) / "hidg0", seed=seed)
@@ -87,8 +89,9 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
             host.pump()  # the host polls its HID endpoint
 
         encoder = open_bundle_executor(bundle, "gl") if mode == "split" else None
+        claim = bundle_claim(Bundle.load(bundle)) if mode == "split" else None
         connect = connect or functools.partial(connect_tcp, "127.0.0.1", port,
-                                               device_id=DEVICE_ID, key=key)
+                                               device_id=DEVICE_ID, key=key, bundle=claim)
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=deadline_s,
                                 fallback=Fallback("hold"), crop=crop)
 
