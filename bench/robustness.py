@@ -128,6 +128,11 @@ CELLS: dict[str, Factory] = {
         _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
         _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
         _fixed(cc.FrameDrop(0.1)), label="everything"),
+    "everything but the scale": _combined(
+        _fixed(cc.WindowOffset(6, 4)), _pointer, _fixed(cc.Gamma(0.3)), _fixed(WB),
+        _fixed(RANGE), _fixed(cc.Chroma420()), _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)),
+        lambda rng: cc.FrameRepeat(0.1), _fixed(cc.FrameDrop(0.1)),
+        label="everything but the scale"),
 }
 # Cells whose host changes its display mode MOVE_AFTER frames into the run (the window stays
 # at WINDOW_AT on the larger desktop): the device follows the mode and keeps its crop.
@@ -142,6 +147,7 @@ DESCRIBE = {
     "frame drops 10%": "10% of frames lost; the host moves on one step with the held key",
     "everything": "scale 1.05, offset (6, 4), pointer, gamma +0.3, WB, limited, 4:2:0, JPEG, "
                   "noise 2, repeats and drops 10%",
+    "everything but the scale": "'everything' without its window scale",
 }
 
 
@@ -391,6 +397,10 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     height = 0.8 / len(policies)
     for i, p in enumerate(policies):
         ax.barh(y + i * height, [r[p]["fraction"] or 0.0 for r in rows], height, label=p)
+        for j, r in enumerate(rows):
+            if r[p]["paused"]:
+                ax.text(0.01, y[j] + i * height, "crop lost: detected, paused", va="center",
+                        fontsize=7, color="dimgrey")
     ax.axvline(TARGET, color="grey", lw=0.8, ls="--")
     ax.set_yticks(y + 0.4 - height / 2)
     ax.set_yticklabels([r["condition"] for r in rows], fontsize=8)
