@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 
 from bench.common import RESULTS, table, write_result
-from trainer.webhost.chromium import CHROMEDRIVER, CHROMIUM
-from trainer.webhost.page import ELEMENTS_JS
+from trainer.hosts.webhost.chromium import CHROMEDRIVER, CHROMIUM
+from trainer.hosts.webhost.page import ELEMENTS_JS
 
 # a click on the instruction bar: a click every task ignores, so the episode goes on
 QUERY_POINT = (80.0, 20.0)
@@ -79,7 +79,7 @@ class MiniWoBRun:
         self.env.step(self.env.unwrapped.create_action(self.types.CLICK_COORDS, coords=xy))
 
     def episode(self, seed: int) -> tuple[float, int]:
-        from trainer.webhost.scripted import find_target, plan
+        from trainer.hosts.webhost.scripted import find_target, plan
 
         self.reset(seed)
         total, steps = 0.0, 0
@@ -107,8 +107,8 @@ class BrowserEnvRun:
     """BrowserEnv for one task on its own host, the scripted policy acting through HID."""
 
     def __init__(self, task: str) -> None:
-        from trainer.webhost.browser_env import BrowserEnv
-        from trainer.webhost.scripted import ScriptedPolicy
+        from trainer.hosts.webhost.browser_env import BrowserEnv
+        from trainer.hosts.webhost.scripted import ScriptedPolicy
 
         self.env = BrowserEnv(task, action="absolute", text=True, max_steps=10)
         self.policy = ScriptedPolicy(self.env)
@@ -129,7 +129,7 @@ class BrowserEnvRun:
         self.env.step(np.array([x, y, 1.0, -1.0], np.float32))
 
     def episode(self, seed: int) -> tuple[float, int]:
-        from trainer.webhost.scripted import play_episode
+        from trainer.hosts.webhost.scripted import play_episode
 
         ret, steps, _ = play_episode(self.env, self.policy, seed=seed)
         return ret, steps

@@ -23,11 +23,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import RESULTS, write  # noqa: E402
 
-from trainer.calf.envs import env_spec  # noqa: E402
-from trainer.calf.evaluate import SIM_MODES, evaluate_sim, mode_edge  # noqa: E402
-from trainer.calf.policy import ACTION_CHOICES, PolicyRunner  # noqa: E402
-from trainer.calf.report import MODE_LABELS  # noqa: E402
-from trainer.calf.training import load_run_config  # noqa: E402
+from trainer.lab.calf.calf_envs import env_spec  # noqa: E402
+from trainer.lab.calf.calf_training import load_run_config  # noqa: E402
+from trainer.lab.calf.evaluate import SIM_MODES, evaluate_sim, mode_edge  # noqa: E402
+from trainer.lab.calf.policy import ACTION_CHOICES, PolicyRunner  # noqa: E402
+from trainer.lab.calf.report import MODE_LABELS  # noqa: E402
 
 
 def run_label(run: Path) -> str:

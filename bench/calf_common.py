@@ -50,7 +50,7 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
                    **config: Any) -> list[Path]:
     """Train each seed not yet trained at this budget (and ``config``, more ``CalfTrainConfig``
     fields); returns the run directories."""
-    from trainer.calf.training import CalfTrainConfig, train_calf
+    from trainer.lab.calf.calf_training import CalfTrainConfig, train_calf
 
     dirs = []
     for seed in seeds:
@@ -76,8 +76,8 @@ def ensure_trained(runs: Path, env: str, regime: str, seeds: list[int], steps: i
 def ensure_evaluated(dirs: list[Path], modes: tuple[str, ...], episodes: int, rt_episodes: int,
                      reeval: bool) -> list[dict[str, Any]]:
     """Evaluate each run in the modes it lacks; returns the runs' eval records."""
-    from trainer.calf.envs import env_spec
-    from trainer.calf.evaluate import evaluate_run, recorded_actions
+    from trainer.lab.calf.calf_envs import env_spec
+    from trainer.lab.calf.evaluate import evaluate_run, recorded_actions
 
     out = []
     for d in dirs:
@@ -174,7 +174,7 @@ def gap_findings(summary: dict[str, Any], env: str, rows: list[str], metric: str
                  scale: float = 1.0, unit: str = "") -> list[str]:
     """One line per Wi-Fi-degraded mode and row: its gap against the baseline's, how many times
     smaller, and a paired t-test across seeds of ``metric`` (shown x ``scale``)."""
-    from trainer.calf.evaluate import compare_regimes
+    from trainer.lab.calf.evaluate import compare_regimes
 
     lines: list[str] = []
     if f"{env}/baseline" not in summary:
@@ -196,7 +196,7 @@ def gap_findings(summary: dict[str, Any], env: str, rows: list[str], metric: str
 
 def episodes_note(summary: dict[str, Any]) -> str:
     """Episodes per seed in each mode, as evaluated (e.g. real-time modes extended later)."""
-    from trainer.calf.report import MODE_LABELS
+    from trainer.lab.calf.report import MODE_LABELS
 
     counts: dict[str, set[int]] = {}
     for cell in summary.values():

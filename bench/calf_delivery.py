@@ -31,8 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calf_common import RESULTS, write  # noqa: E402
 
-from trainer.calf.virtual_clock import virtual_clock  # noqa: E402
-from trainer.net import (  # noqa: E402
+from trainer.lab.calf.virtual_clock import virtual_clock  # noqa: E402
+from trainer.library.net import (  # noqa: E402
     BernoulliLoss,
     ConstantDelay,
     EdgeModel,

@@ -27,8 +27,8 @@ from calf_common import (  # noqa: E402
     write,
 )
 
-from trainer.calf.evaluate import MODES  # noqa: E402
-from trainer.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
+from trainer.lab.calf.evaluate import MODES  # noqa: E402
+from trainer.lab.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
 
 REGIMES = ("baseline", "delay-only", "full")
 THESIS = {"baseline": (495, 310, 288, 173, 92), "delay-only": (482, 468, 425, 348, 218),

@@ -29,8 +29,8 @@ from calf_common import (  # noqa: E402
     write,
 )
 
-from trainer.calf.evaluate import MODES, recorded_actions  # noqa: E402
-from trainer.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
+from trainer.lab.calf.evaluate import MODES, recorded_actions  # noqa: E402
+from trainer.lab.calf.report import latency_table, markdown_table, plot, summarise  # noqa: E402
 
 THESIS = {"baseline": (94, 76, 73, 61, 44), "delay-only": (91, 87, 84, 77, 64),
           "full": (89, 87, 85, 81, 74)}

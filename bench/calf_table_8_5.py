@@ -29,8 +29,8 @@ from calf_common import (  # noqa: E402
     write,
 )
 
-from trainer.calf.evaluate import compare_regimes  # noqa: E402
-from trainer.calf.report import markdown_table, plot, summarise  # noqa: E402
+from trainer.lab.calf.evaluate import compare_regimes  # noqa: E402
+from trainer.lab.calf.report import markdown_table, plot, summarise  # noqa: E402
 
 # (row label, training regime directory); latency-only shares delay-only's link and runs.
 ROWS = (("baseline", "baseline"), ("latency-only", "delay-only"),

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from trainer.calf.virtual_clock import virtual_clock
-from trainer.net import EdgeModel, WallClockShim, preset
+from trainer.lab.calf.virtual_clock import virtual_clock
+from trainer.library.net import EdgeModel, WallClockShim, preset
 
 RESULTS = Path(__file__).resolve().parent / "results" / "calf_throughput.json"
 PRESET = "wifi-degraded"

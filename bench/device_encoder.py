@@ -27,8 +27,8 @@ from shaders.profiles import get_profile
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
-from trainer.miniconv import MiniConvEncoder
-from trainer.parity import compare, torch_encode
+from trainer.library.miniconv import MiniConvEncoder
+from trainer.library.parity import compare, torch_encode
 
 FORMULATIONS = {"after": "uniform-scale", "before": "constant-scale"}
 

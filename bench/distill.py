@@ -25,15 +25,15 @@ import numpy as np
 import torch
 
 from bench.common import RESULTS, write_result
-from trainer.distill import DistillConfig
+from trainer.lab.distillation.state_distill import DistillConfig
 
 
 def main() -> None:
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
-    from trainer.distill import distill, student_returns
-    from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
-    from trainer.training import TrainConfig
+    from trainer.hosts.emulation.loop import policy_server, run_emulated_device, write_keys
+    from trainer.lab.distillation.state_distill import distill, student_returns
+    from trainer.library.training import TrainConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--encoder", default="miniconv-4")
@@ -53,7 +53,7 @@ def main() -> None:
 
     out = Path(tempfile.mkdtemp(prefix="bench-distill-"))
     if args.run:
-        from trainer.serve.heads import PolicyHead
+        from trainer.library.serve.heads import PolicyHead
 
         head = PolicyHead.load(args.run)
         run_dir, student, pre = args.run, head.model, head.preprocess
@@ -111,7 +111,7 @@ def _plot(rounds: list[dict], path: Path, task: str) -> None:
     """Student and teacher return per DAgger round (`RoundStats` as dicts)."""
     import matplotlib
 
-    from trainer.training import MAX_RETURN
+    from trainer.library.training import MAX_RETURN
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -8,7 +8,7 @@ implementation before training was made cheap.
     .venv/bin/python -m bench.encoders --first-conv-only   # the first conv's forms (seconds)
 
 `--speed` also compares the first conv's two forms (one or two output columns per pass) inside
-NatureCNN vs miniconv-4 updates, and prints the form `trainer.encoder_tuning` chose on this
+NatureCNN vs miniconv-4 updates, and prints the form `trainer.library.encoder_tuning` chose on this
 machine; `--first-conv-only` runs just that and updates its part of encoders_speed.json.
 """
 
@@ -34,9 +34,9 @@ from bench.common import RESULTS, median_seconds, table, write_result
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
-from trainer.encoder_tuning import FIRST_CONV_FORMS
-from trainer.extractor import nature_cnn_macs
-from trainer.miniconv import MiniConvEncoder
+from trainer.library.encoder_tuning import FIRST_CONV_FORMS
+from trainer.library.extractor import nature_cnn_macs
+from trainer.library.miniconv import MiniConvEncoder
 
 LEARNING_ROWS = RESULTS / "encoders_learning.jsonl"
 # The last commit whose trainer/miniconv.py is the unfused implementation (RGBA padding copy,
@@ -78,7 +78,7 @@ def throughput(repeats: int) -> list[dict]:
 def learning(task: str, algo: str, steps: int, seed: int) -> list[dict]:
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from trainer.training import TrainConfig, build_model
+    from trainer.library.training import TrainConfig, build_model
 
     class Returns(BaseCallback):
         def __init__(self) -> None:
@@ -152,7 +152,7 @@ def load_before() -> ModuleType | None:
 @contextlib.contextmanager
 def encoder_module(module: ModuleType | None) -> Iterator[None]:
     """Build `MiniConvExtractor`s from `module`'s encoder and head while inside."""
-    import trainer.extractor as extractor
+    import trainer.library.extractor as extractor
 
     if module is None:
         yield
@@ -190,7 +190,7 @@ def features_extractor(v: Variant, features_dim: int = 256) -> torch.nn.Module:
     """The features extractor PPO's CnnPolicy builds for `v` (encoder and its linear layer)."""
     import gymnasium as gym
 
-    from trainer.extractor import policy_kwargs_for
+    from trainer.library.extractor import policy_kwargs_for
 
     space = gym.spaces.Box(0, 255, (9, 84, 84), np.uint8)
     kw = policy_kwargs_for(v.encoder, features_dim, v.first_conv)
@@ -230,7 +230,7 @@ def update_times(variants: list[Variant], batch: int, repeats: int, warmup: int 
 
 def env_steps_per_second(steps: int, rounds: int, seed: int = 0) -> dict[str, float]:
     """Pixel CartPole steps/s (random actions) on the direct and the general render path."""
-    from trainer.envs import make_pixel_env
+    from trainer.library.pixel_envs import make_pixel_env
 
     rates: dict[str, list[float]] = {"direct": [], "general": []}
     for r in range(rounds):
@@ -251,11 +251,11 @@ def env_steps_per_second(steps: int, rounds: int, seed: int = 0) -> dict[str, fl
 def ppo_steps_per_second(variants: list[Variant], steps: int, rounds: int,
                          seed: int = 0) -> dict[str, list[float]]:
     """SB3 PPO environment steps/s on pixel CartPole with the project's PPO settings
-    (`trainer.training.build_model`)."""
+    (`trainer.library.training.build_model`)."""
     from stable_baselines3.common.env_util import make_vec_env
 
-    from trainer.envs import make_pixel_env
-    from trainer.training import TrainConfig, build_model
+    from trainer.library.pixel_envs import make_pixel_env
+    from trainer.library.training import TrainConfig, build_model
 
     out: dict[str, list[float]] = {v.label: [] for v in variants}
     with tempfile.TemporaryDirectory() as tmp:
@@ -287,8 +287,8 @@ def form_variants() -> list[Variant]:
 
 
 def chosen_form(batch: int) -> dict:
-    """The form `trainer.encoder_tuning` picks for miniconv-4 at `batch` on this machine (from
-    its cache, else measured now), with its own first-conv timings."""
+    """The form `trainer.library.encoder_tuning` picks for miniconv-4 at `batch` on this machine
+    (from its cache, else measured now), with its own first-conv timings."""
     net = features_extractor(Variant("miniconv-4", "miniconv-4"))
     net(torch.rand(batch, 9, 84, 84)).sum().backward()
     first = net.encoder.layers[0]
@@ -302,7 +302,7 @@ def chosen_form(batch: int) -> dict:
 def first_conv_forms(args: argparse.Namespace) -> dict:
     """The first conv's forms side by side: the choice made on this machine, and fwd+bwd+Adam
     ms per sample of NatureCNN and miniconv-4 in each form (medians), batches 64 and 256."""
-    from trainer.encoder_tuning import cache_dir, machine_key
+    from trainer.library.encoder_tuning import cache_dir, machine_key
 
     out: dict = {"key": machine_key(), "cache": str(cache_dir()), "chosen": {}, "update": {},
                  "ratios": {}}

@@ -23,7 +23,7 @@ REMOTE = {"placement": "desktop"}  # a unit served by the desktop process
 def train_ppo(env_fn: Callable[[], Any], steps: int, path: Path, seed: int,
               **kwargs: Any) -> float:
     """Train SB3 PPO (MlpPolicy) on ``env_fn`` and save it; returns seconds taken."""
-    from trainer.run_files import has_policy, save_policy
+    from trainer.library.run_files import has_policy, save_policy
 
     if has_policy(path):
         return 0.0
@@ -90,9 +90,9 @@ def evaluate(config: Path, env_fn: Callable[[], Any], episodes: int, seed: int,
              control_period_ms: float | None, trace_path: Path | None = None,
              success: Callable[[float, dict], bool] | None = None) -> dict[str, Any]:
     """Run ``episodes`` in split mode; returns returns, success, latency percentiles."""
-    from trainer.graph.config import load_config
-    from trainer.graph.deploy import deploy
-    from trainer.graph.trace import TraceWriter
+    from trainer.library.graph.call_trace import TraceWriter
+    from trainer.library.graph.deploy import deploy
+    from trainer.library.graph.graph_config import load_config
 
     cfg = load_config(config)
     cfg.env["control_period_ms"] = control_period_ms  # None: the environment waits

@@ -50,9 +50,9 @@ def runs(seeds: list[int]) -> list[tuple[str, dict[str, Any]]]:
 
 
 def train_one(settings: dict[str, Any], env_fn, steps: int, episodes: int) -> dict[str, Any]:
-    from trainer.routing.hard import HardConfig, HardRouting
-    from trainer.routing.penalty import UsagePenalty
-    from trainer.routing.soft import SoftConfig, SoftRouting
+    from trainer.library.routing.hard import HardConfig, HardRouting
+    from trainer.library.routing.penalty import UsagePenalty
+    from trainer.library.routing.soft import SoftConfig, SoftRouting
 
     seed = settings["seed"]
     t0 = time.perf_counter()
@@ -109,8 +109,8 @@ def time_decisions(model: Any, obs_list: list[np.ndarray], method: str, n: int =
 def speed_comparison(env_fn, repeats: int = 5, n: int = 2000) -> dict[str, Any]:
     """Hard vs soft decisions per second at K=6, measured back to back (weights don't matter
     for speed); the best of ``repeats`` alternating rounds for each, to damp CPU contention."""
-    from trainer.routing.hard import HardConfig, HardRouting
-    from trainer.routing.soft import SoftConfig, SoftRouting
+    from trainer.library.routing.hard import HardConfig, HardRouting
+    from trainer.library.routing.soft import SoftConfig, SoftRouting
 
     models = {"hard": (HardRouting(env_fn, HardConfig(k=K, horizon=10)), {"method": "hard"}),
               "soft": (SoftRouting(env_fn, SoftConfig(k=K)), {"method": "soft"}),

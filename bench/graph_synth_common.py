@@ -22,8 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, machine  # noqa: E402
 
-from trainer.graph.synth.baselines import SPECIALIST_DATA  # noqa: E402
-from trainer.graph.synth.pipeline import SynthConfig, synthesise  # noqa: E402
+from trainer.lab.synthesis.baselines import SPECIALIST_DATA  # noqa: E402
+from trainer.lab.synthesis.pipeline import SynthConfig, synthesise  # noqa: E402
 
 RUNS = RESULTS / "runs" / "graph_synth"
 SHARED = ("teacher.json", "teacher.safetensors", "rollouts.npz", "saliency.npz", "masking.json")

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from graph_synth_common import write
 
-from trainer.graph.synth.dagger import DaggerConfig, train_dagger
-from trainer.graph.synth.envs import make_env
-from trainer.graph.synth.expert import VIEWS, Expert
-from trainer.graph.synth.rollouts import collect
-from trainer.graph.synth.teacher import load_teacher
+from trainer.lab.synthesis.dagger import DaggerConfig, train_dagger
+from trainer.lab.synthesis.expert import VIEWS, Expert
+from trainer.lab.synthesis.grid_envs import make_env
+from trainer.lab.synthesis.rollouts import collect
+from trainer.lab.synthesis.teacher import load_teacher
 
 DEFAULT = ("MiniGrid-KeyCorridorS3R3-v0,MiniGrid-UnlockPickup-v0,MiniGrid-FourRooms-v0,"
            "MiniGrid-MemoryS13-v0")

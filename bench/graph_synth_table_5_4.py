@@ -1,6 +1,6 @@
 """Thesis Table 5.4: the saliency graph against its baselines over fine-tuning seeds.
 
-Conditions (``trainer.graph.synth.baselines``): saliency (ours), random decomposition, raw
+Conditions (``trainer.lab.synthesis.baselines``): saliency (ours), random decomposition, raw
 observation clustering, hidden-state clustering, no temporal smoothing, monolithic students
 with standard and teacher hyperparameters (HMM is in Table 5.5). Every condition starts from
 the base run's teacher, rollouts and saliency (run graph_synth_table_5_3.py first) at the

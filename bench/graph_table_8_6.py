@@ -73,12 +73,12 @@ def configs(seed: int) -> dict[str, Path]:
     env = {"id": "CartPole-v1", "control_period_ms": PERIOD_MS}
     unit = {"kind": "sb3", "algo": "PPO"}
     hierarchy = {
-        "manager": {"kind": "rule", "entry": "trainer.graph.rules:cartpole_manager",
+        "manager": {"kind": "rule", "entry": "trainer.library.graph.rules:cartpole_manager",
                     "params": {"angle_deg": 5.0}, "edges": ["stabiliser", "recenter"]},
         "stabiliser": {"path": "stabiliser.zip", "k_min": 1, "k_max": 25, **unit,
-                       "termination": "trainer.graph.rules:pole_upright"},
+                       "termination": "trainer.library.graph.rules:pole_upright"},
         "recenter": {"path": "recenter.zip", "k_min": 1, "k_max": 25, **unit, **REMOTE,
-                     "termination": "trainer.graph.rules:pole_tilted",
+                     "termination": "trainer.library.graph.rules:pole_tilted",
                      "deadline_ms": 100.0, "fallback": "stabiliser"},
     }
     return deployment_configs(WORK, unit, hierarchy, seed, env)
@@ -139,7 +139,7 @@ def main() -> None:
     doc = {"steps": args.steps, "seed": args.seed, "train_s": train_s, "rows": rows,
            "thesis": THESIS, "manager_threshold_deg": 5.0}
     write_outputs("graph_table_8_6", doc, md, rows, "return_mean", "episode return")
-    from trainer.graph.trace import plot_timeline, read_trace
+    from trainer.library.graph.call_trace import plot_timeline, read_trace
 
     trace = WORK / "trace_0_2.jsonl"
     if trace.exists():

@@ -98,10 +98,10 @@ def configs(seed: int) -> dict[str, Path]:
     # sampled actions: greedy MiniGrid policies at these budgets loop in place
     unit = {"kind": "sb3", "algo": "PPO", "deterministic": False}
     hierarchy = {
-        "manager": {"kind": "rule", "entry": "trainer.graph.rules:doorkey_manager",
+        "manager": {"kind": "rule", "entry": "trainer.library.graph.rules:doorkey_manager",
                     "params": {}, "edges": ["key", "goal"]},
         "key": {"path": "key.zip", "k_min": 1, "k_max": 16,
-                "termination": "trainer.graph.rules:has_key_beta", **unit},
+                "termination": "trainer.library.graph.rules:has_key_beta", **unit},
         "goal": {"path": "goal.zip", "k_min": 1, "k_max": 16, **unit, **REMOTE,
                  "deadline_ms": 300.0, "fallback": "key"},
     }

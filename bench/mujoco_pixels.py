@@ -7,8 +7,8 @@ miniconv-4 student distilled from a state teacher (``pinfactory train --teacher 
     .venv/bin/python -m bench.mujoco_pixels --task hopper --distill --steps 2000 \\
         --teacher-steps 10000
 
-Each run trains `pinfactory train`'s model (`trainer.training.build_model`) and records every
-finished training episode; best / final / mean are the largest episode return, the mean of the
+Each run trains `pinfactory train`'s model (`trainer.library.training.build_model`) and records
+every finished training episode; best / final / mean are the largest episode return, the mean of the
 last 10 episodes and the mean of all (the thesis's tables: best, final, mean over its
 episodes). `--wall` stops a run early (the steps it reached are recorded). A distilled run's
 curve is its DAgger rounds (labelled pixel steps, deterministic student return).
@@ -51,9 +51,9 @@ RENDER_VARIANTS = ("default", "effects_off", "cheap", "cheap_x4")
 def render_variant(task: str, variant: str, steps: int) -> float:
     """Median step+render ms of one scene variant at 84x84: MuJoCo's ``default`` scene; it
     with shadows, reflections, skybox, fog and haze off (``effects_off``); ``cheap``,
-    `trainer.envs.MujocoPixels` (that, plus no multisampling and an 84x84 offscreen buffer);
-    ``cheap_x4``, four of those stepped in turn in one process, as PPO's 4 envs are."""
-    from trainer.envs import PIXEL_TASKS, make_mujoco_env  # noqa: I001  (first: MUJOCO_GL)
+    `trainer.library.pixel_envs.MujocoPixels` (that, plus no multisampling and an 84x84 offscreen
+    buffer); ``cheap_x4``, four of those stepped in turn in one process, as PPO's 4 envs are."""
+    from trainer.library.pixel_envs import PIXEL_TASKS, make_mujoco_env  # noqa: I001  (first: MUJOCO_GL)
     import gymnasium as gym
     import mujoco
 
@@ -143,7 +143,7 @@ def train_one(task: str, encoder: str, steps: int, wall: float, seed: int,
     """One from-scratch run: its episodes, statistics, steps reached and wall seconds."""
     import torch
 
-    from trainer.training import TrainConfig, build_model
+    from trainer.library.training import TrainConfig, build_model
 
     torch.set_num_threads(1)
     cfg = TrainConfig(algo=TASK_ALGOS[task], task=task, encoder=encoder, steps=steps,
@@ -168,8 +168,8 @@ def distill_one(task: str, steps: int, teacher_steps: int, rounds: int, seed: in
                 out: Path, teacher_file: str | None = None) -> dict[str, Any]:
     """The miniconv-4 PPO student distilled from the task's state teacher (trained, or the
     one in ``teacher_file``)."""
-    from trainer.distill import DistillConfig, distill
-    from trainer.training import TrainConfig
+    from trainer.lab.distillation.state_distill import DistillConfig, distill
+    from trainer.library.training import TrainConfig
 
     cfg = TrainConfig(algo="ppo", task=task, encoder="miniconv-4", steps=steps, seed=seed,
                       out=str(out / f"{task}-distilled"), progress=False, tensorboard=False)

@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from bench.split_latency import run_dir
     from bridge.nats_transport import NexusEndpoint
-    from trainer.emulation.loop import start_policy_server
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.hosts.emulation.loop import start_policy_server
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     run = run_dir(84)
     with tempfile.TemporaryDirectory() as tmp:

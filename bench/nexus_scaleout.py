@@ -165,7 +165,7 @@ def measure(args: argparse.Namespace, hub: Any, seeds: dict[str, Path], tmp: Pat
     hub (each policy its own queue group), then ``args.repeats`` climbs of the ladder; the
     result is each configuration's median over the climbs."""
     from bench.split_latency import run_dir
-    from trainer.emulation.loop import start_policy_server
+    from trainer.hosts.emulation.loop import start_policy_server
 
     run = run_dir(84)
     trials: list[dict[str, Any]] = []
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     _short_trials()
 
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:

@@ -48,9 +48,9 @@ def run_one(critic: str, steps: int, seed: int, episodes: int, out: Path) -> dic
     """Train one variant and evaluate its actor; its curve, final and evaluation returns."""
     import torch
 
-    from trainer.distill import student_returns
-    from trainer.privileged import actor_model, build_privileged_model
-    from trainer.training import TrainConfig, build_model
+    from trainer.lab.distillation.privileged_critic import actor_model, build_privileged_model
+    from trainer.lab.distillation.state_distill import student_returns
+    from trainer.library.training import TrainConfig, build_model
 
     torch.set_num_threads(1)
     cfg = TrainConfig(task="cartpole", encoder="miniconv-4", steps=steps, seed=seed,

@@ -2,7 +2,7 @@
 
 Default: the CLI server users run. A tiny training run (``pinfactory train --steps 256``, or
 the one given by ``--run``) is served by two ``pinfactory serve`` processes started through
-``trainer.serve.launcher``: one with the default batching (``--max-batch 64 --max-delay-ms
+``trainer.library.serve.launcher``: one with the default batching (``--max-batch 64 --max-delay-ms
 2``) and one with batching off (``--max-batch 1 --max-delay-ms 0``). Devices send the head's
 feature map (4x11x11 uint8, 484 bytes) and wait for each action (one request in flight each),
 1 and 128 of them at once, each on its own TCP connection, from a separate load process;
@@ -526,7 +526,7 @@ def trained_run(args: argparse.Namespace, tmp: Path) -> Path:
         return Path(args.run)
     out = tmp / "run"
     print(f"training a {args.train_steps}-step run to serve ...", flush=True)
-    subprocess.run([sys.executable, "-m", "trainer.cli", "train", "--steps",
+    subprocess.run([sys.executable, "-m", "device.command_line", "train", "--steps",
                     str(args.train_steps), "--n-envs", "2", "--no-progress", "--out", str(out)],
                    check=True, stdout=subprocess.DEVNULL)
     return out
@@ -544,7 +544,7 @@ def batch_stats(metrics: Path, t_start: float, t_end: float) -> dict[str, float 
 
 def serve_all(args: argparse.Namespace) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every (repeat, clients, batching) measurement against the two CLI servers."""
-    from trainer.serve.launcher import ServerProcess, serve_command
+    from trainer.library.serve.launcher import ServerProcess, serve_command
 
     runs = []
     with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:

@@ -51,7 +51,7 @@ HOST_SEED = 3_000_000  # the host's episodes: unseen by distillation (seed + i, 
 MODE = DisplayMode(1280, 720, 60.0)
 WINDOW_AT = (64, 48)  # where the host window (600x400) sits on the desktop, as in the demo
 WINDOW = (600, 400)
-# The device encodes only the task's band of the window (trainer.envs.TASK_CROPS: rows
+# The device encodes only the task's band of the window (trainer.library.pixel_envs.TASK_CROPS: rows
 # 160..327 of the 600x400 window, so desktop rows 208..375, columns 64..663; checked on the GL
 # executor), and its crop check reads the border of its crop, the whole window (desktop
 # 64..663 x 48..447), searching +-64 px around it. Conditions are applied to BOX, the part
@@ -254,8 +254,8 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
     from device.run_command import bundle_claim
     from device.runtime import DeviceRuntime, Fallback
     from shaders.bundle import Bundle
-    from trainer.emulation.host import cartpole_host
-    from trainer.emulation.loop import DEVICE_ID
+    from trainer.hosts.emulation.gym_host import cartpole_host
+    from trainer.hosts.emulation.loop import DEVICE_ID
 
     with tempfile.TemporaryDirectory() as tmp:
         host = cartpole_host(Path(tmp) / "hidg0", seed=HOST_SEED + seed)
@@ -313,8 +313,8 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
     """The demo's student (its recipe exactly; with `augment`, capture augmentation in the
     fit), distilled once and cached under the temp dir."""
     from trainer.commands.demo import DEMO_ROUNDS, DEMO_STEPS
-    from trainer.distill import DistillConfig, distill
-    from trainer.training import TrainConfig
+    from trainer.lab.distillation.state_distill import DistillConfig, distill
+    from trainer.library.training import TrainConfig
 
     out = RUNS / f"cartpole-demo-s{seed}" if not augment else \
         RUNS / f"cartpole-demo-s{seed}-capture-{augment.replace(',', '-')}"
@@ -416,7 +416,7 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
 def main() -> None:
     import torch
 
-    from trainer.emulation.loop import policy_server, write_keys
+    from trainer.hosts.emulation.loop import policy_server, write_keys
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", action="append", default=[], metavar="LABEL=DIR",

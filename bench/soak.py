@@ -22,8 +22,8 @@ RSS growth is the slope of a least-squares line over the samples after the first
 decisions (or sessions), beside the raw first and last samples.
 
 ``--nexus``: the same loop through the NEXUS hub (nats-server nodes started by
-`trainer.nexus.hub`, NKey users for the device and the server), 10^5 decisions by default, the
-hub's node sampled too; no churn.
+`trainer.services.nexus.hub`, NKey users for the device and the server), 10^5 decisions by default,
+the hub's node sampled too; no churn.
 
 ``--faults``: the fault matrix (`tests/device/test_fault_matrix.py`) at length, in one run:
 ``--restarts`` kills and restarts of the server on the same port (the matrix's server process,
@@ -269,7 +269,7 @@ def servable_run() -> Path:
 
 def bundle_for(run: Path, out: Path) -> Path:
     """The run's encoder compiled for llvmpipe by `pinfactory export`."""
-    from trainer.cli import main as cli
+    from device.command_line import main as cli
 
     if not (out / "manifest.json").exists():
         if cli(["export", str(run), "--profile", "llvmpipe", "--out", str(out), "--force"]):
@@ -449,7 +449,7 @@ def _rss(row: dict[str, Any], name: str) -> str:
 
 def run_loop(args: argparse.Namespace, work: Path, deadline: float) -> dict[str, Any]:
     """The device loop (TCP or the hub), then the churn (TCP); samples and figures."""
-    from trainer.emulation.loop import start_policy_server
+    from trainer.hosts.emulation.loop import start_policy_server
 
     run = servable_run()
     bundle = bundle_for(run, work / "bundle")
@@ -457,7 +457,7 @@ def run_loop(args: argparse.Namespace, work: Path, deadline: float) -> dict[str,
     with contextlib.ExitStack() as stack:
         pids: dict[str, int] = {}
         if args.nexus:
-            from trainer.nexus.hub import Hub, HubConfig
+            from trainer.services.nexus.hub import Hub, HubConfig
 
             hub = Hub(HubConfig(dir=str(work / "hub"), port=0, cluster_port=0, monitor_port=0))
             device_seed = hub.add_device(DEVICE_ID)
@@ -614,7 +614,7 @@ def open_soak_emulated(section: Any) -> Any:
 DEVICE_WRAPPER = """
 import sys
 from device.capture.source import register_source
-from trainer.cli import main
+from device.command_line import main
 register_source("emulated", "bench.soak:open_soak_emulated")
 sys.exit(main(["device", "run", *sys.argv[1:]]))
 """

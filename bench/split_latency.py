@@ -1,8 +1,8 @@
 """Decision latency vs link bandwidth, split policy vs server-only (thesis Table 7.5).
 
 The policy server (`pinfactory serve`) runs in one network namespace and the device in another,
-joined by a veth pair shaped with tbf to 10, 25, 50 and 100 Mb/s (`trainer.net`). The device is
-`device.runtime.DeviceRuntime` fed by an in-memory capture source; decision latency is its
+joined by a veth pair shaped with tbf to 10, 25, 50 and 100 Mb/s (`trainer.library.net`). The device
+is `device.runtime.DeviceRuntime` fed by an in-memory capture source; decision latency is its
 latency: observation available on the device -> ACTION received. In split mode that includes
 the device encoder (`push_frame`: upload, preprocess, MiniConv passes, readback), the transfer
 of the K x X/8 x X/8 uint8 map and the server head; in server-only mode the transfer of the raw
@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from bench.common import RESULTS, machine, table, write_result
-from trainer.emulation.loop import policy_server
-from trainer.net.netns import NetnsLink, burst_bytes
+from trainer.hosts.emulation.loop import policy_server
+from trainer.library.net.netns import NetnsLink, burst_bytes
 
 RUNS = Path(tempfile.gettempdir()) / "pinfactory-split-bench-runs"
 SIZES = (84, 400)
@@ -57,7 +57,7 @@ def run_dir(size: int) -> Path:
     if (out / "model.zip").exists() and (out / "encoder.json").exists():
         return out
     if size == 84:
-        from trainer.training import TrainConfig, train
+        from trainer.library.training import TrainConfig, train
 
         train(TrainConfig(steps=256, out=str(out), progress=False, tensorboard=False))
     else:
@@ -71,8 +71,8 @@ def _untrained_run(size: int, out: Path) -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from trainer.extractor import policy_kwargs_for
-    from trainer.training import TrainConfig, save_run
+    from trainer.library.extractor import policy_kwargs_for
+    from trainer.library.training import TrainConfig, save_run
 
     class Blank(gym.Env):
         observation_space = gym.spaces.Box(0, 255, (9, size, size), np.uint8)
@@ -123,7 +123,7 @@ class TorchEncoder:
     def __init__(self, spec: Any, weights: dict[str, np.ndarray]) -> None:
         import torch
 
-        from trainer.miniconv import MiniConvEncoder
+        from trainer.library.miniconv import MiniConvEncoder
 
         self.torch = torch
         self.spec = spec

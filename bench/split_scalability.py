@@ -301,7 +301,7 @@ def search(pool: LoadPool, port: int, mode: str, start: int, cap: int, server_pi
 
 def measure(args: argparse.Namespace) -> tuple[dict[str, int], list[dict[str, Any]]]:
     from bench.split_latency import run_dir
-    from trainer.emulation.loop import start_policy_server
+    from trainer.hosts.emulation.loop import start_policy_server
 
     run = run_dir(84)
     best: dict[str, int] = {}

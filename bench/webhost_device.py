@@ -1,6 +1,6 @@
 """A distilled MiniWoB++ student played through the device, beside the same student in BrowserEnv.
 
-The host is `trainer.webhost.WebHost` (what `pinfactory webhost run` runs); the head is
+The host is `trainer.hosts.webhost.WebHost` (what `pinfactory webhost run` runs); the head is
 `pinfactory serve RUN`; the device is `pinfactory device run` with ``[capture] type = "x11"`` on
 the host's display (cropped to the task area), the encoder on the GL executor from the bundle
 `pinfactory export RUN` wrote, and the HID sink writing absolute-mouse reports (``mapping =
@@ -36,14 +36,14 @@ from gymnasium.utils import seeding
 
 from bench.common import RESULTS, table, write_result
 from device.run_command import open_capture
-from trainer.parity import compare, torch_encode
-from trainer.serve.heads import PolicyHead
-from trainer.serve.launcher import ServerProcess, serve_command
-from trainer.webhost.browser_env import BrowserEnv
-from trainer.webhost.deploy import device_config, device_run, play_device
-from trainer.webhost.host import WebHost
+from trainer.hosts.webhost.browser_env import BrowserEnv
+from trainer.hosts.webhost.device_config import device_config, device_run, play_device
+from trainer.hosts.webhost.web_host import WebHost
+from trainer.library.parity import compare, torch_encode
+from trainer.library.serve.heads import PolicyHead
+from trainer.library.serve.launcher import ServerProcess, serve_command
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 def play_browser_env(env: BrowserEnv, net: Any, seed: int, decisions: int

@@ -1,11 +1,11 @@
 """MiniConv pixel policies on real pages, distilled from the DOM teacher.
 
-Runs ``pinfactory webhost train`` (`trainer.webhost.distill`): the scripted DOM-reading teacher
-labels BrowserEnv observations (the captured task area, 84x84 or ``--size`` through the
-device's area-filter preprocess) with where it clicks; a MiniConv encoder (``miniconv-4`` or
-``--preset``, one frame) with a spatial-softmax head is fitted to those points by regression;
-the student then plays fresh episodes (seeds 10000..) in BrowserEnv, its clicks going through
-HID like the teacher's. Prints the teacher's success on the training episodes and the
+Runs ``pinfactory webhost train`` (`trainer.lab.web_students.pointing_distill`): the scripted
+DOM-reading teacher labels BrowserEnv observations (the captured task area, 84x84 or ``--size``
+through the device's area-filter preprocess) with where it clicks; a MiniConv encoder
+(``miniconv-4`` or ``--preset``, one frame) with a spatial-softmax head is fitted to those points by
+regression; the student then plays fresh episodes (seeds 10000..) in BrowserEnv, its clicks going
+through HID like the teacher's. Prints the teacher's success on the training episodes and the
 student's on the evaluation ones, and writes bench/results/webhost_distill_<task>.{json,md}.
 
     .venv/bin/python -m bench.webhost_distill [--task click-test] [--train 600] [--eval 100]
@@ -23,7 +23,7 @@ import tempfile
 
 from bench.common import RESULTS, table, write_result
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,14 +2,14 @@
 form (login-user) in BrowserEnv: Xvfb + Chromium, pixels in, HID reports out (thesis 5.7.8,
 BrowserEnv transfer evaluation).
 
-The form environment is :class:`trainer.webhost.form.FormEnv` (wait, 4x10 grid of clicks,
+The form environment is :class:`trainer.hosts.webhost.form.FormEnv` (wait, 4x10 grid of clicks,
 type the instruction's first or second quoted value, scroll down/up). K = 3 units (expert0 =
 typing, expert1 = clicking, expert2 = scrolling, each restricted to its kind of action and
 wait) under a router: hard routing (one unit per call, committed for H steps) with the thesis's
 anti-collapse penalty and without it, or a soft mixture of all three every step. All start
 from the same warm start: the router and units imitate ``--demos`` episodes of the DOM teacher
-played through HID (:mod:`trainer.webhost.form_units`), then PPO runs ``--steps`` environment
-steps per seed.
+played through HID (:mod:`trainer.lab.web_students.form_units`), then PPO runs ``--steps``
+environment steps per seed.
 Evaluation: ``--episodes`` greedy episodes on seeds 10000.. (the same for every run), the
 warm start alone and the teacher included. The hard graph's evaluation episodes of the first
 seed are written as a call trace (JSON lines) and drawn as a timeline.
@@ -36,7 +36,7 @@ import torch
 
 from bench.common import RESULTS, machine
 from bench.graph_hard_vs_soft import summarise, time_decisions
-from trainer.webhost.form import UNITS, FormEnv, FormTeacher, play_form_episode
+from trainer.hosts.webhost.form import UNITS, FormEnv, FormTeacher, play_form_episode
 
 K = len(UNITS)
 EVAL_SEED = 10_000
@@ -78,7 +78,7 @@ def warm_start(env: FormEnv, obs: list[np.ndarray], actions: list[int], to_go: l
                updates: int) -> tuple[dict[str, Any], dict[str, float], float]:
     """The imitation warm start (policies on the teacher's actions, value heads on its
     return to go): state dicts of router and units, accuracies, seconds."""
-    from trainer.webhost.form_units import form_nets, imitate
+    from trainer.lab.web_students.form_units import form_nets, imitate
 
     torch.manual_seed(0)
     router, units = form_nets(env)(K, int(env.action_space.n))
@@ -91,11 +91,11 @@ def warm_start(env: FormEnv, obs: list[np.ndarray], actions: list[int], to_go: l
 def build(settings: dict[str, Any], env_fn: Callable[[], FormEnv], steps: int,
           warm: dict[str, Any], lr: float) -> Any:
     """A hard or soft model over the form's units, loaded with the warm start."""
-    from trainer.routing.hard import HardConfig, HardRouting
-    from trainer.routing.penalty import UsagePenalty
-    from trainer.routing.ppo import PPOConfig
-    from trainer.routing.soft import SoftConfig, SoftRouting
-    from trainer.webhost.form_units import form_nets, pixel_tensor
+    from trainer.lab.web_students.form_units import form_nets, pixel_tensor
+    from trainer.library.routing.hard import HardConfig, HardRouting
+    from trainer.library.routing.penalty import UsagePenalty
+    from trainer.library.routing.ppo import PPOConfig
+    from trainer.library.routing.soft import SoftConfig, SoftRouting
 
     probe = env_fn()
     make_nets = form_nets(probe)
@@ -121,7 +121,7 @@ def build(settings: dict[str, Any], env_fn: Callable[[], FormEnv], steps: int,
 def evaluate(model: Any, settings: dict[str, Any], env_fn: Callable[[], FormEnv],
              episodes: int, trace_path: Path | None = None) -> dict[str, Any]:
     """Greedy episodes on the shared evaluation seeds: returns, success, routing metrics."""
-    from trainer.graph.trace import TraceWriter
+    from trainer.library.graph.call_trace import TraceWriter
 
     env = env_fn()
     try:
@@ -282,7 +282,7 @@ def main() -> None:
     results = doc.setdefault("runs", {})
     todo = [(n, s) for n, s in runs(args.seeds, args.horizon) if n not in results]
     t_start = time.perf_counter()
-    from trainer.webhost.host import WebHost
+    from trainer.hosts.webhost.web_host import WebHost
 
     with WebHost(args.task) as host:
         def env_fn() -> FormEnv:
@@ -325,7 +325,7 @@ def main() -> None:
     plot(rows, RESULTS / f"{STEM}.png")
     trace_path = RESULTS / f"{STEM}_trace.jsonl"
     if trace_path.exists():
-        from trainer.graph.trace import plot_timeline, read_trace
+        from trainer.library.graph.call_trace import plot_timeline, read_trace
 
         plot_timeline(read_trace(trace_path), RESULTS / f"{STEM}_timeline.png",
                       title=f"hard routing (H={args.horizon}) on {args.task}, evaluation "

@@ -34,7 +34,7 @@ import numpy as np
 
 from bench.common import RESULTS, table, write_result
 from device.capture.xdisplay import XDisplaySource, bgrx_to_rgba
-from trainer.webhost.xserver import XServer
+from trainer.hosts.webhost.xserver import XServer
 
 WIDTH, HEIGHT = 1280, 720
 

@@ -70,7 +70,7 @@ REQUIRED_MODULES = ("dwc2", "libcomposite", "usb_f_hid", "usb_f_ncm", "tc358743"
                     "bcm2835-unicam")  # fmt: skip
 LINUXPY = "linuxpy==0.25.0"  # the V4L2 binding of the device extra; pure Python
 IMPORT_CHECKS = ("linuxpy.video.device", "device.capture")  # run in the rootfs after install
-CONSOLE_SCRIPTS = {"pinfactory": "trainer.cli:main"}  # pyproject's [project.scripts]
+CONSOLE_SCRIPTS = {"pinfactory": "device.command_line:main"}  # pyproject's [project.scripts]
 BUNDLE_DIR = "opt/pinfactory/bundle"  # the default of [encoder] bundle in device.toml
 DEVICE_CONFIG = "etc/pinfactory/device.toml"
 

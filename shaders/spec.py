@@ -5,7 +5,7 @@ zero), so its input has ``4 * frame_stack`` channels in groups of four. Every la
 output as RGBA8 textures, four channels per texture, and stores each value exactly as such a
 texture does: clamped to [0, 1] and rounded to a multiple of 1/255.
 
-Layer semantics (identical in `trainer.miniconv`, `shaders.reference` and the GLSL passes):
+Layer semantics (identical in `trainer.library.miniconv`, `shaders.reference` and the GLSL passes):
 
 * ``conv``: ``y = bias + sum(w * x)`` over a k x k window (zero padding outside the input), then
   ``z = scale * y`` for ``relu`` or ``z = 0.5 + scale * y`` for ``clamp`` (a signed activation

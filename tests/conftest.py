@@ -10,8 +10,8 @@ import pytest
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-# Per-machine caches (the measured encoder choice, trainer.encoder_tuning) go to a directory of
-# the session's own, never the user's ~/.cache; subprocesses inherit it.
+# Per-machine caches (the measured encoder choice, trainer.library.encoder_tuning) go to a directory
+# of the session's own, never the user's ~/.cache; subprocesses inherit it.
 os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="pinfactory-test-cache-")
 
 

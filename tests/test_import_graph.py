@@ -188,3 +188,108 @@ def test_the_checker_sees_a_circle_made_by_a_function_local_import(tmp_path: Pat
              for m, p in modules.items()}
     assert graph["pkg.c"] == {"pkg.a"}
     assert _strongly_connected(graph) == [{"pkg.a", "pkg.b"}]
+
+
+# --- trainer/'s layers (issue 28; docs/design.md, "Layers inside trainer/") ---------------
+
+# Lowest first. A module of trainer/ may import its own layer and the layers before it here,
+# never one after it; every import counts, function-local ones too.
+TRAINER_LAYERS: tuple[tuple[str, str], ...] = (
+    ("library", "trainer.library"),    # what trains, serves and routes
+    ("hosts", "trainer.hosts"),        # the computers the device watches
+    ("lab", "trainer.lab"),            # the thesis experiments
+    ("services", "trainer.services"),  # HOST with its console, NEXUS
+    ("commands", "trainer.commands"),  # the trainer's `pinfactory` subcommands
+)
+# Modules of trainer/ in no layer, each with why.
+TRAINER_OUTSIDE_LAYERS: dict[str, str] = {
+    "trainer": "the package; installs the old-name aliases of trainer.moved_modules",
+    "trainer.moved_modules": "old module names as aliases, for runs and configs written before",
+    "trainer.cli": "the old entry point's shim",  # pinfactory-move: keep
+}
+
+
+# Imports that break the order and cannot be undone yet: (module, imported module) -> why.
+# Matched exactly; an entry that no longer matches must be removed.
+KNOWN_LAYER_EXCEPTIONS: dict[tuple[str, str], str] = {
+    # none: an entry is an upward import that cannot be removed yet, with the reason
+}
+
+
+def _layer(module: str) -> int | None:
+    for i, (_, package) in enumerate(TRAINER_LAYERS):
+        if module == package or module.startswith(package + "."):
+            return i
+    return None
+
+
+def _layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    out = []
+    for module, targets in sorted(graph.items()):
+        if module != "trainer" and not module.startswith("trainer."):
+            continue
+        here = _layer(module)
+        if here is None:
+            if module not in TRAINER_OUTSIDE_LAYERS:
+                out.append(f"{module} is in no layer of trainer/ (see TRAINER_LAYERS)")
+            continue
+        for target in sorted(targets):
+            there = _layer(target)
+            known = (module, target) in KNOWN_LAYER_EXCEPTIONS
+            if there is not None and there > here and not known:
+                out.append(f"{module} imports {target} ({TRAINER_LAYERS[here][0]} may not "
+                           f"import {TRAINER_LAYERS[there][0]})")
+    return out
+
+
+def test_trainer_layers_import_only_downward() -> None:
+    graph = _module_graph()
+    violations = _layer_violations(graph)
+    assert not violations, "\n".join(violations)
+    gone = [f"{m} -> {t}" for m, t in KNOWN_LAYER_EXCEPTIONS if t not in graph.get(m, ())]
+    assert not gone, ("KNOWN_LAYER_EXCEPTIONS lists imports that are gone; remove:\n"
+                      + "\n".join(gone))
+
+
+def _folder(module: str) -> str:
+    """A module's folder inside its layer (``trainer.library.graph``; ``trainer.library`` for
+    the layer's own modules)."""
+    parts = module.split(".")
+    return ".".join(parts[:3]) if len(parts) > 3 or _is_package(module) else ".".join(parts[:2])
+
+
+def _is_package(module: str) -> bool:
+    return (ROOT / module.replace(".", "/") / "__init__.py").exists()
+
+
+def test_no_import_cycles_between_folders_of_trainer() -> None:
+    """graph/synth once sat under graph/ and imported routing/, which imports graph/: a
+    circle of folders that no module-level cycle shows. Folders point one way too."""
+    graph: dict[str, set[str]] = {}
+    for module, targets in _module_graph().items():
+        if _layer(module) is None:
+            continue
+        src = _folder(module)
+        graph.setdefault(src, set()).update(
+            _folder(t) for t in targets if _layer(t) is not None and _folder(t) != src
+            and (module, t) not in KNOWN_LAYER_EXCEPTIONS)
+    cycles = _strongly_connected(graph)
+    assert not cycles, "folder cycles:\n" + "\n".join(" -> ".join(sorted(c)) for c in cycles)
+
+
+def test_the_layer_check_refuses_an_upward_import(tmp_path: Path) -> None:
+    """A function-local import from a lower layer to a higher one fails the layer rule."""
+    (tmp_path / "low.py").write_text("def f():\n    from trainer.lab.calf import modes\n")
+    (tmp_path / "modes.py").write_text("")
+    (tmp_path / "high.py").write_text("import trainer.library.low\n")
+    modules = {"trainer.library.low": tmp_path / "low.py",
+               "trainer.lab.calf.modes": tmp_path / "modes.py",
+               "trainer.lab.high": tmp_path / "high.py"}
+    graph = {m: {t for t in (_resolve(n, modules) for n in _imports(m, p, top_level_only=False))
+                 if t is not None and t != m}
+             for m, p in modules.items()}
+    assert _layer_violations(graph) == [
+        "trainer.library.low imports trainer.lab.calf.modes (library may not import lab)"]
+    graph["trainer.stray"] = set()
+    assert _layer_violations(graph)[-1] == "trainer.stray is in no layer of trainer/ (see " \
+        "TRAINER_LAYERS)"

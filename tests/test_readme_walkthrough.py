@@ -82,7 +82,7 @@ def skipped(argv: list[str]) -> str | None:
 def test_readme_commands_are_all_handled():
     """Every line is one the walkthrough runs or skips, and every command line parses (the
     skipped ones included)."""
-    from trainer.cli import build_parser
+    from device.command_line import build_parser
 
     commands = readme_commands((ROOT / "README.md").read_text())
     assert commands[0] == [".", ".venv/bin/activate"]

@@ -1,1 +1,5 @@
 """pinfactory trainer package."""
+
+from trainer import moved_modules
+
+moved_modules.install()

@@ -21,8 +21,8 @@ refresh is woken to wait on the new clock instead.
 With ``wire_format="UYVY"`` every frame crosses the link as a TC358743 delivers it: the desktop
 is encoded to UYVY (`device.capture.colour.rgb_to_uyvy`: 4:2:2 chroma, the encoding's range)
 and decoded back (`decode_uyvy`), so a consumer (and training, through this source or
-`trainer.uyvy`) sees exactly the pixels the V4L2 source would give; `last_uyvy` keeps the bus
-bytes of the last frame for a consumer that converts on the GPU (`GLExecutor.push_uyvy`).
+`trainer.library.uyvy_torch`) sees exactly the pixels the V4L2 source would give; `last_uyvy` keeps
+the bus bytes of the last frame for a consumer that converts on the GPU (`GLExecutor.push_uyvy`).
 """
 
 from __future__ import annotations

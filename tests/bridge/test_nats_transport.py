@@ -30,7 +30,7 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def hub(tmp_path_factory):
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     directory = tmp_path_factory.mktemp("hub")
     hub = Hub(HubConfig(dir=str(directory), port=0, cluster_port=0, monitor_port=0))
@@ -94,7 +94,7 @@ def test_request_reply_carries_the_bridge_packets_unchanged(hub):
 
 
 def test_a_wrong_nkey_is_refused_with_one_line(hub, tmp_path):
-    from trainer.nexus.hub import new_seed
+    from trainer.services.nexus.hub import new_seed
 
     stranger = tmp_path / "stranger.nk"
     stranger.write_text(new_seed()[0] + "\n")
@@ -189,7 +189,7 @@ def test_a_reply_to_somebody_elses_inbox_gets_no_answer(hub):
 def test_no_server_for_the_policy_and_an_unreachable_hub_are_one_line_each(hub):
     with pytest.raises(ConnectionClosed, match="no policy server serves pinfactory.other.pi-01"):
         asyncio.run(connect_nats(endpoint(hub, "pi-01", "other"), device_id="pi-01"))
-    from trainer.nexus.hub import free_port
+    from trainer.services.nexus.hub import free_port
 
     gone = NexusEndpoint((f"nats://127.0.0.1:{free_port()}",), "default",
                          str(hub.seeds["pi-01"]), connect_timeout=1)
@@ -202,8 +202,8 @@ def test_a_server_error_reaches_the_device_as_remote_error(hub):
         raise ValueError("stream 0 wants 3 values")
 
     async def main():
-        from trainer.serve.handler import Handler
-        from trainer.serve.server import PolicyServer
+        from trainer.library.serve.handler import Handler
+        from trainer.library.serve.policy_server import PolicyServer
 
         class Picky(Handler):
             def handle(self, session, data):
@@ -224,7 +224,7 @@ def test_a_server_error_reaches_the_device_as_remote_error(hub):
 
 
 def test_tls_hub_needs_its_ca(tmp_path):
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     hub = Hub(HubConfig(dir=str(tmp_path / "hub"), port=0, cluster_port=0, monitor_port=0,
                         tls=True))

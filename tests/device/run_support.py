@@ -198,7 +198,8 @@ def hid_device_toml(tmp_path, port: int, node, mode: str = "32x24@100",
 
 def start_device(config: Path) -> subprocess.Popen:
     """`pinfactory device run --config CONFIG` as a process of its own."""
-    return subprocess.Popen([sys.executable, "-m", "trainer.cli", "device", "run", "--config",
+    return subprocess.Popen([sys.executable, "-m", "device.command_line", "device", "run",
+                             "--config",
                              str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 

@@ -126,7 +126,7 @@ def test_an_info_log_of_a_1000_decision_run_has_a_constant_number_of_lines(caplo
 def test_the_emulated_host_trims_the_events_it_has_read(tmp_path):
     gym = pytest.importorskip("gymnasium")
     from device.hid.mapping import KEY_RIGHT
-    from trainer.emulation.host import GymHost
+    from trainer.hosts.emulation.gym_host import GymHost
 
     host = GymHost(gym.make("CartPole-v1"), tmp_path / "hidg0")
     try:

@@ -14,10 +14,10 @@ from device.capture import NoSignal, open_source
 from device.capture.source import DisplayMode
 from device.capture.timing import SRC_CH_RESOLUTION, V4L2_EVENT_SOURCE_CHANGE
 from device.capture.xdisplay import XDisplaySource, bgrx_to_rgba
+from device.command_line import main
 from device.config import DeviceConfig
 from tests.device.run_support import ServerThread, emulated_device_toml
-from trainer.cli import main
-from trainer.webhost.xserver import XServer
+from trainer.hosts.webhost.xserver import XServer
 
 COLOUR = (30, 60, 90)
 PATCH = (200, 40, 220, 255)

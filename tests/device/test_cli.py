@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from device.command_line import main
 from shaders.encoder_file import EncoderFile
 from shaders.preprocess import CropWindow
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
-from trainer.cli import main
 
 
 @pytest.fixture()
@@ -64,7 +64,8 @@ def test_no_egl_says_which_packages_provide_it(run_dir, tmp_path):
     assert main(["export", str(run_dir), "--profile", "llvmpipe", "--out", str(bundle)]) == 0
     env = dict(os.environ, __EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent.json",
                EGL_PLATFORM="surfaceless")
-    proc = subprocess.run([sys.executable, "-m", "trainer.cli", "device", "bench", str(bundle),
+    proc = subprocess.run([sys.executable, "-m", "device.command_line", "device", "bench",
+                           str(bundle),
                            "--frames", "1"], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2
     assert "libegl1" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from device.can_sink import CAN_ERR_BUSOFF
+from device.command_line import main
 from device.config import load_device_config
 from tests.device.run_support import CAN_DRIVE_TABLE, ServerThread, emulated_device_toml
-from trainer.cli import main
 
 BUS_OFF_AFTER = 10  # frames the peer sees before it reports bus-off
 DECISIONS = 60

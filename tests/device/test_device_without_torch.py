@@ -22,7 +22,7 @@ def test_device_modules_import_and_encode_with_desktop_libraries_blocked():
         from shaders.weights import random_weights
         spec = get_preset("miniconv-4")
         ex = open_executor("numpy", spec, random_weights(spec, np.random.default_rng(0)))
-        from trainer.cli import build_parser
+        from device.command_line import build_parser
         build_parser()  # every subcommand registers without importing torch
         print(ex.push_frame(np.zeros((100, 100, 4), np.uint8)).shape)
     """)

@@ -13,8 +13,8 @@ Where each runs:
   `device run` as a process of its own, the signals sent to it; the restarted server is a
   process too, killed and started again on the same port.
 - Capture unplug and replug, the capture mode change and CAN bus-off: `device run` in this
-  process (`trainer.cli.main`), as a subprocess has no handle on its emulated display's cable
-  or mode, and python-can's virtual bus reaches only buses in the same process.
+  process (`device.command_line.main`), as a subprocess has no handle on its emulated display's
+  cable or mode, and python-can's virtual bus reaches only buses in the same process.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import pytest
 
 from device.actuate import ActionSink
 from device.capture import source as capture
+from device.command_line import main
 from device.hid.descriptors import KEYBOARD
 from device.hid.emulated import EmulatedGadgetEndpoint
 from device.hid.host import EmulatedHost
@@ -45,7 +46,6 @@ from tests.device.run_support import (
     start_device,
     wait_for,
 )
-from trainer.cli import main
 
 HELD = {KEY_UP, KEY_A, KEY_B}
 DECISIONS = 60  # the in-process runs: 10 before the fault, the rest after it

@@ -12,7 +12,7 @@ from shaders.reference import NumpyExecutor
 from shaders.spec import PRESETS
 from shaders.weights import random_weights
 from tests.strategies import encoder_specs, random_spec, tolerated_mismatches
-from trainer.parity import compare
+from trainer.library.parity import compare
 
 
 def assert_parity(a: np.ndarray, b: np.ndarray) -> None:

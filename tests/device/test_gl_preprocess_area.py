@@ -10,7 +10,7 @@ from shaders.preprocess import CropWindow, Preprocess, preprocess_frame
 from shaders.reference import NumpyExecutor
 from shaders.spec import PRESETS
 from shaders.weights import random_weights
-from trainer.parity import compare
+from trainer.library.parity import compare
 
 SPEC = PRESETS["miniconv-4"]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from device.command_line import main
 from device.config import EncoderSection, load_device_config
 from device.gl import renderer as renderer_mod
 from device.gl.egl import (
@@ -35,7 +36,6 @@ from shaders.profiles import get_profile
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
 from shaders.weights import random_weights
-from trainer.cli import main
 
 SPEC = get_preset("miniconv-4")
 WEIGHTS = random_weights(SPEC, np.random.default_rng(3))

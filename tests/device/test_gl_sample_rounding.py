@@ -11,8 +11,8 @@ from shaders.reference import NumpyExecutor
 from shaders.spec import PRESETS
 from shaders.weights import random_weights
 from tests.strategies import random_spec, tolerated_mismatches
-from trainer.miniconv import MiniConvEncoder
-from trainer.parity import compare, torch_encode
+from trainer.library.miniconv import MiniConvEncoder
+from trainer.library.parity import compare, torch_encode
 
 
 def assert_exact(label: str, a: np.ndarray, b: np.ndarray) -> None:

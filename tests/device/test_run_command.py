@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from device.command_line import main
 from device.config import load_device_config
 from shaders.compiler import compile_encoder
 from shaders.spec import get_preset
 from shaders.weights import random_weights
 from tests.device.run_support import ServerThread, emulated_device_toml
-from trainer.cli import main
 
 
 def test_device_run_from_config_sends_features_and_notifies_systemd(tmp_path, monkeypatch,

@@ -16,8 +16,8 @@ import time
 import pytest
 
 from bridge import ErrorCode, KeyStore, serve_tcp
+from device.command_line import main
 from tests.device.run_support import emulated_device_toml
-from trainer.cli import main
 
 KEY = bytes(range(32))
 

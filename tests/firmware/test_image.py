@@ -115,7 +115,7 @@ def test_install_wheel_lays_out_dist_packages_and_script(tmp_path):
     assert (site / "firmware/__init__.py").exists()
     assert (site / "pinfactory-0.1.0.dist-info/INSTALLER").exists()
     script = (root / "usr/local/bin/pinfactory").read_text()
-    assert script.startswith("#!/usr/bin/python3\n") and "from trainer.cli import main" in script
+    assert script.startswith("#!/usr/bin/python3\n") and "from device.command_line import main" in script  # noqa: E501
 
 
 def test_install_wheel_without_scripts_writes_only_the_package(tmp_path):

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from trainer.net import (
+from trainer.library.net import (
     Bandwidth,
     BernoulliLoss,
     EdgeModel,
@@ -107,7 +107,7 @@ def record_all(make: Callable[..., gym.Env]) -> dict[str, np.ndarray]:
 
 
 if __name__ == "__main__":
-    from trainer.calf.virtual_clock import virtual_clock
+    from trainer.lab.calf.virtual_clock import virtual_clock
 
     np.savez_compressed(REFERENCE, **record_all(virtual_clock))
     print(f"wrote {REFERENCE}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from trainer.cli import main
+from device.command_line import main
 
 
 def call_output(argv: list[str], capsys) -> tuple[int, str, str]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from trainer.graph import Context, Decision, GraphSpec, RuleUnit, UnitSpec
+from trainer.library.graph import Context, Decision, GraphSpec, RuleUnit, UnitSpec
 
 # A two-unit graph: the device-side root "m" delegates to the desktop unit "r", which acts
 # on the parity of its observation.

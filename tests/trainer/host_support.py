@@ -14,7 +14,7 @@ from pathlib import Path
 
 def host_cli(*argv: str, umask: int = -1) -> subprocess.CompletedProcess:
     """`pinfactory host ARGV...` in a process of its own (`umask` -1: this process's)."""
-    return subprocess.run([sys.executable, "-m", "trainer.cli", "host", *argv],
+    return subprocess.run([sys.executable, "-m", "device.command_line", "host", *argv],
                           capture_output=True, text=True, timeout=60, umask=umask)
 
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from bridge.nats_transport import NexusEndpoint
-from trainer.nexus.hub import Hub, HubConfig
-from trainer.serve.handler import Handler
-from trainer.serve.server import PolicyServer
+from trainer.library.serve.handler import Handler
+from trainer.library.serve.policy_server import PolicyServer
+from trainer.services.nexus.hub import Hub, HubConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 NEEDS_NATS = pytest.mark.skipif(

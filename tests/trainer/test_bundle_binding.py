@@ -16,15 +16,15 @@ import pytest
 from PIL import Image
 
 from bridge import Data, ErrorCode, FeatureMap, RemoteError, connect_tcp
+from device.command_line import main
 from shaders.compiler import compile_encoder
 from shaders.encoder_file import EncoderFile
 from shaders.spec import get_preset
 from shaders.weights import random_weights
 from tests.device.run_support import emulated_device_toml
 from tests.trainer.nexus_support import NEEDS_NATS, make_hub
-from trainer.cli import main
-from trainer.emulation.loop import start_policy_server
-from trainer.training import TrainConfig, train
+from trainer.hosts.emulation.loop import start_policy_server
+from trainer.library.training import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +127,7 @@ def test_a_device_from_before_bundle_claims_is_served_with_a_warning(served):
 
 @NEEDS_NATS
 def test_a_nkey_the_hub_refuses_is_one_line_and_exit_2(tmp_path, capsys):
-    from trainer.nexus.hub import new_seed
+    from trainer.services.nexus.hub import new_seed
 
     hub = make_hub(tmp_path / "hub")
     stranger = tmp_path / "stranger.nk"

@@ -34,8 +34,8 @@ def test_set_overrides_ppo_settings_with_their_types() -> None:
 
 
 def test_tunable_settings_are_the_trainers() -> None:
-    from trainer.calf.envs import env_spec
-    from trainer.calf.training import hyperparameters
+    from trainer.lab.calf.calf_envs import env_spec
+    from trainer.lab.calf.calf_training import hyperparameters
 
     for name in ("cartpole", "doorkey"):
         assert set(calf._TUNABLE) <= set(hyperparameters(env_spec(name)))
@@ -92,9 +92,9 @@ def test_module_import_is_light() -> None:
 
 def test_cli_choices_match_the_training_module() -> None:
     # the command keeps its own copies so that building the parser stays light
-    from trainer.calf.policy import ACTION_CHOICES
-    from trainer.calf.training import PLAN_CREDITS
-    from trainer.net.names import REGIMES as TRAIN_REGIMES
+    from trainer.lab.calf.calf_training import PLAN_CREDITS
+    from trainer.lab.calf.policy import ACTION_CHOICES
+    from trainer.library.net.names import REGIMES as TRAIN_REGIMES
 
     assert calf._REGIMES == TRAIN_REGIMES and calf._PLAN_CREDITS == PLAN_CREDITS
     assert calf._ACTIONS == ACTION_CHOICES

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from trainer.net import (
+from trainer.library.net import (
     Bandwidth,
     BernoulliLoss,
     ConstantDelay,
@@ -21,7 +21,7 @@ from trainer.net import (
     preset,
     regime,
 )
-from trainer.net.channel import NewestReceiver, Transmitter
+from trainer.library.net.channel import NewestReceiver, Transmitter
 
 N = 50_000
 

@@ -10,10 +10,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from tests.trainer.test_calf_shim import P, shim
-from trainer.calf.envs import env_spec, make_env
-from trainer.calf.plan_ppo import ActedEntries, PlanPPO
-from trainer.net import ConstantDelay, LinkModel, TraceLoss
-from trainer.net.presets import preset
+from trainer.lab.calf.calf_envs import env_spec, make_env
+from trainer.lab.calf.plan_ppo import ActedEntries, PlanPPO
+from trainer.library.net import ConstantDelay, LinkModel, TraceLoss
+from trainer.library.net.presets import preset
 
 SCHEDULE = 4  # ticks
 PLAN = 3

@@ -75,8 +75,8 @@ def test_sampled_actions_are_drawn_reproducibly_and_greedy_ones_are_fixed(tmp_pa
     import numpy as np
     import pytest
 
-    from trainer.calf.envs import env_spec
-    from trainer.calf.policy import PolicyRunner
+    from trainer.lab.calf.calf_envs import env_spec
+    from trainer.lab.calf.policy import PolicyRunner
 
     out = tmp_path / "runs" / "tiny"
     assert run(["train", "--regime", "baseline", "--seeds", "0", "--steps", "64", "--n-envs",
@@ -109,7 +109,7 @@ def test_train_rejects_a_plan_without_a_schedule(tmp_path) -> None:
 
 
 def _namespaces_work() -> bool:
-    from trainer.net.netns import NetnsLink, NetnsUnavailable
+    from trainer.library.net.netns import NetnsLink, NetnsUnavailable
 
     try:
         with NetnsLink(prefix="pfcalftest"):
@@ -132,6 +132,6 @@ def test_real_time_modes_across_network_namespaces(tmp_path) -> None:
     assert mode["link"] == "netns" and mode["episodes"] == 2 and mode["return"] == 5.0
     # the environment ran in the device namespace and still wrote its traces here
     assert (out / "seed0" / "traces" / "rt-wifi-normal" / "uplink.jsonl").stat().st_size > 0
-    from trainer.net.netns import list_namespaces
+    from trainer.library.net.netns import list_namespaces
 
     assert not [ns for ns in list_namespaces() if ns.startswith(f"pfcalf{os.getpid()}-")]

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from tests.trainer.test_calf_shim import P, shim
-from trainer.calf.envs import env_spec, make_env
-from trainer.net import BernoulliLoss, ConstantDelay, LinkModel, TraceLoss, preset
-from trainer.net.channel import PlanReceiver
+from trainer.lab.calf.calf_envs import env_spec, make_env
+from trainer.library.net import BernoulliLoss, ConstantDelay, LinkModel, TraceLoss, preset
+from trainer.library.net.channel import PlanReceiver
 
 OFFSET = 100  # actions name the observation they were decided on: OFFSET + its tick
 

@@ -11,9 +11,9 @@ import pytest
 from gymnasium import spaces
 
 from tests.trainer.calf_reference import CASES, REFERENCE, record
-from trainer.calf.augment import ActionHistory, FrameStack, ObservationAge, ScheduledActions
-from trainer.calf.virtual_clock import NetworkDelay, virtual_clock
-from trainer.net import (
+from trainer.lab.calf.augment import ActionHistory, FrameStack, ObservationAge, ScheduledActions
+from trainer.lab.calf.virtual_clock import NetworkDelay, virtual_clock
+from trainer.library.net import (
     Bandwidth,
     BernoulliLoss,
     ConstantDelay,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from scipy.stats import ttest_rel
 
-from trainer.calf.evaluate import compare_regimes, gap_stats
+from trainer.lab.calf.evaluate import compare_regimes, gap_stats
 
 
 def test_paired_t_matches_scipy() -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.net import (
+from trainer.library.net import (
     ConstantDelay,
     TraceDelay,
     TraceFormatError,

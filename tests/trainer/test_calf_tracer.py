@@ -9,10 +9,10 @@ import numpy as np
 from scipy import stats
 
 from bridge import Action, Data, Vector, connect_udp, serve_udp
-from trainer.calf.virtual_clock import virtual_clock
-from trainer.net import BernoulliLoss, EdgeModel, LinkModel, NormalDelay, TraceDelay
-from trainer.net.tracer import LatencyTracer, trace_edge
-from trainer.net.wallclock import WallClockShim
+from trainer.lab.calf.virtual_clock import virtual_clock
+from trainer.library.net import BernoulliLoss, EdgeModel, LinkModel, NormalDelay, TraceDelay
+from trainer.library.net.tracer import LatencyTracer, trace_edge
+from trainer.library.net.wallclock import WallClockShim
 
 MS = 1_000_000
 

@@ -8,12 +8,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from trainer.calf.envs import ENV_SPECS, env_spec, make_env
-from trainer.calf.training import CalfTrainConfig, load_run_config, training_edges
-from trainer.calf.virtual_clock import NetworkDelay
-from trainer.net import ConstantDelay, NoLoss, NormalDelay, preset
-from trainer.net.names import REGIMES
-from trainer.net.presets import regime
+from trainer.lab.calf.calf_envs import ENV_SPECS, env_spec, make_env
+from trainer.lab.calf.calf_training import CalfTrainConfig, load_run_config, training_edges
+from trainer.lab.calf.virtual_clock import NetworkDelay
+from trainer.library.net import ConstantDelay, NoLoss, NormalDelay, preset
+from trainer.library.net.names import REGIMES
+from trainer.library.net.presets import regime
 
 
 def test_each_regime_builds_its_links() -> None:
@@ -113,8 +113,8 @@ def test_doorkey_trains_every_map_behind_every_link_and_evaluates_on_8x8() -> No
 
 
 def test_checkpoints_are_runs_that_eval_finds_only_by_name(tmp_path) -> None:
-    from trainer.calf.evaluate import find_runs
-    from trainer.calf.training import train_calf
+    from trainer.lab.calf.calf_training import train_calf
+    from trainer.lab.calf.evaluate import find_runs
 
     cfg = CalfTrainConfig(env="cartpole", regime="baseline", seed=0, steps=256, n_envs=2,
                           hyperparameters={"n_steps": 32})
@@ -130,7 +130,7 @@ def test_checkpoints_are_runs_that_eval_finds_only_by_name(tmp_path) -> None:
 def test_training_continues_from_a_run_with_its_own_regime(tmp_path) -> None:
     import torch
 
-    from trainer.calf.training import train_calf
+    from trainer.lab.calf.calf_training import train_calf
 
     first = CalfTrainConfig(env="cartpole", regime="baseline", seed=0, steps=64, n_envs=1,
                             hyperparameters={"n_steps": 64})
@@ -161,7 +161,7 @@ def test_training_continues_from_a_run_with_its_own_regime(tmp_path) -> None:
 
 
 def test_plan_policies_continue_too(tmp_path) -> None:
-    from trainer.calf.training import train_calf
+    from trainer.lab.calf.calf_training import train_calf
 
     cfg = CalfTrainConfig(env="cartpole", regime="full", seed=0, steps=64, n_envs=1,
                           action_schedule_ms=40, plan_length=3, hyperparameters={"n_steps": 64})

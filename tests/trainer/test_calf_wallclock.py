@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 import time
 
-from trainer.net import BernoulliLoss, ConstantDelay, EdgeModel, LinkModel
-from trainer.net.wallclock import WallClockShim
+from trainer.library.net import BernoulliLoss, ConstantDelay, EdgeModel, LinkModel
+from trainer.library.net.wallclock import WallClockShim
 
 
 class EchoServer:

@@ -15,12 +15,12 @@ from importlib import metadata
 import gymnasium as gym
 import pytest
 
+from device.command_line import describe_error, main
 from tests.trainer.cli_support import call, one_line
-from trainer.cli import describe_error, main
 from trainer.commands.options import port_number
-from trainer.training import ACTION_SPACES, TASK_ACTIONS, TrainConfig, random_return
+from trainer.library.training import ACTION_SPACES, TASK_ACTIONS, TrainConfig, random_return
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 
@@ -30,7 +30,7 @@ def state_model(tmp_path_factory):
     """An (untrained) SB3 model of state CartPole: observes Box(4,), acts in Discrete(2)."""
     from stable_baselines3 import PPO
 
-    from trainer.run_files import save_policy
+    from trainer.library.run_files import save_policy
 
     path = tmp_path_factory.mktemp("model") / "cartpole.zip"
     model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, seed=0,
@@ -45,7 +45,7 @@ GRAPH = """
 root = "manager"
 [units.manager]
 kind = "rule"
-entry = "trainer.graph.rules:cartpole_manager"
+entry = "trainer.library.graph.rules:cartpole_manager"
 edges = ["stabiliser", "recenter"]
 [units.stabiliser]
 kind = "sb3"
@@ -53,7 +53,7 @@ path = "{model}"
 k_max = 5
 [units.recenter]
 kind = "rule"
-entry = "trainer.graph.example:recenter"
+entry = "trainer.library.graph.example:recenter"
 k_max = 5
 placement = "{placement}"
 [env]
@@ -90,7 +90,7 @@ def test_serve_on_a_port_in_use_is_one_line(tmp_path, capsys):
 
 
 def _pixel_run(tmp_path):
-    from trainer.training import TrainConfig, train
+    from trainer.library.training import TrainConfig, train
 
     cfg = TrainConfig(steps=64, n_envs=1, out=str(tmp_path / "run"), progress=False,
                       tensorboard=False)
@@ -125,7 +125,7 @@ def test_algorithm_and_action_space_mismatch(capsys):
 
 @pytest.mark.parametrize("task", sorted(TASK_ACTIONS))
 def test_action_space_table_matches_the_environments(task):
-    from trainer.envs import make_pixel_env
+    from trainer.library.pixel_envs import make_pixel_env
 
     env = make_pixel_env(task)
     kind, name = TASK_ACTIONS[task]

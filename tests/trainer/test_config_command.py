@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from device.command_line import build_parser, main
 from device.schema import load_with_args
-from trainer.cli import build_parser, main
 from trainer.commands.calf import TRAIN_SCHEMA as CALF_TRAIN_SCHEMA
 from trainer.commands.config import KINDS, check, kind_of, reference
 
@@ -66,7 +66,7 @@ def test_config_check_good_and_bad_files_through_the_cli(tmp_path, capsys):
 def test_config_check_in_a_real_process_exits_2_with_one_line(tmp_path):
     bad = write(tmp_path, "graph.toml", '[graph]\nroot = "m"\n[units.m]\nentry = "a.b:c"\n'
                                         "kmax = 25\n")
-    out = subprocess.run([sys.executable, "-m", "trainer.cli", "config", "check", str(bad)],
+    out = subprocess.run([sys.executable, "-m", "device.command_line", "config", "check", str(bad)],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.splitlines() == [
@@ -102,8 +102,8 @@ def test_a_bad_train_toml_is_one_line_and_status_2(tmp_path, capsys, text, messa
 
 
 def test_train_flags_override_the_file(tmp_path):
-    from trainer.config import TRAIN_SCHEMA, config_from
-    from trainer.training import TrainConfig
+    from trainer.commands.train_config import TRAIN_SCHEMA, config_from
+    from trainer.library.training import TrainConfig
 
     path = write(tmp_path, "train.toml", 'algo = "a2c"\nsteps = 100\nlearning_rate = 1\n')
     args = build_parser().parse_args(["train", "--config", str(path), "--steps", "7"])

@@ -15,7 +15,7 @@ import httpx
 import pytest
 
 from tests.trainer.host_support import running_host
-from trainer.host import control
+from trainer.services.host_daemon import control
 
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 DOC_IMAGE = Path(__file__).parents[2] / "docs" / "img" / "console.png"
@@ -31,7 +31,7 @@ def _free_port() -> int:
 
 @pytest.fixture()
 def host(tmp_path):
-    from trainer.training import TrainConfig, train
+    from trainer.library.training import TrainConfig, train
 
     run = tmp_path / "run"
     train(TrainConfig(steps=128, out=str(run), n_envs=2, progress=False, tensorboard=True))

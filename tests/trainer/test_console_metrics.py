@@ -7,9 +7,9 @@ from __future__ import annotations
 import json
 
 from device.runtime import RunStats
-from trainer.console.metrics import TAIL_BYTES, MetricsReader
-from trainer.graph.trace import TraceWriter
-from trainer.serve.server import ServerMetrics
+from trainer.library.graph.call_trace import TraceWriter
+from trainer.library.serve.policy_server import ServerMetrics
+from trainer.services.console.metrics_reader import TAIL_BYTES, MetricsReader
 
 
 def _append(path, *records):

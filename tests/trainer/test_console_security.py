@@ -17,7 +17,7 @@ import pytest
 
 from tests.trainer.host_support import running_host
 
-STATIC = Path(__file__).parents[2] / "trainer" / "console" / "static"
+STATIC = Path(__file__).parents[2] / "trainer" / "services" / "console" / "static"
 WIRING = {"name": "g", "nodes": [{"id": "env", "module": "cartpole"},
                                  {"id": "boss", "module": "manager"}],
           "links": [{"from": "env.observation", "to": "boss.observation"},

@@ -9,10 +9,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from device.command_line import main
 from tests.trainer.cli_support import call, one_line
-from trainer import distill as distill_module
-from trainer.cli import main
-from trainer.distill import (
+from trainer.lab.distillation import state_distill as distill_module
+from trainer.lab.distillation.state_distill import (
     DistillConfig,
     cartpole_state,
     distill,
@@ -20,7 +20,7 @@ from trainer.distill import (
     play,
     summary_line,
 )
-from trainer.training import TrainConfig
+from trainer.library.training import TrainConfig
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_distillation_lowers_its_imitation_loss(distilled):
 def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, tmp_path,
                                                                     capsys):
     from shaders.encoder_file import EncoderFile
-    from trainer.serve.heads import PolicyHead
+    from trainer.library.serve.heads import PolicyHead
 
     cfg, _, result = distilled
     out = result.out
@@ -151,7 +151,7 @@ def test_the_minigrid_state_is_the_fully_observable_grid():
     import minigrid  # noqa: F401
     from minigrid.wrappers import FullyObsWrapper
 
-    from trainer.grid_teacher import minigrid_state
+    from trainer.lab.distillation.grid_teacher import minigrid_state
 
     env = FullyObsWrapper(gym.make("MiniGrid-DoorKey-5x5-v0"))
     obs, _ = env.reset(seed=1)
@@ -179,7 +179,7 @@ def test_the_grid_planner_teaches_a_minigrid_student(tmp_path):
 
 
 def test_a_saved_teacher_is_used_instead_of_training_one(tmp_path, capsys):
-    from trainer.linear_teacher import LinearTeacher
+    from trainer.lab.distillation.linear_teacher import LinearTeacher
 
     saved = tmp_path / "teacher.json"
     LinearTeacher(np.array([0.05, 0.2, 1.0, 0.3], np.float32)).save(saved)
@@ -195,8 +195,8 @@ def test_a_saved_teacher_is_used_instead_of_training_one(tmp_path, capsys):
 
 
 def test_a_teacher_file_of_the_wrong_kind_is_one_line(tmp_path, capsys):
-    from trainer.grid_teacher import GridPlannerTeacher
-    from trainer.linear_teacher import LinearTeacher
+    from trainer.lab.distillation.grid_teacher import GridPlannerTeacher
+    from trainer.lab.distillation.linear_teacher import LinearTeacher
 
     planner, short, junk = (tmp_path / n for n in ("planner.json", "short.json", "junk.zip"))
     GridPlannerTeacher().save(planner)

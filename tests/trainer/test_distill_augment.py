@@ -1,12 +1,13 @@
-"""Capture augmentation in distillation (trainer.distill.CaptureAugment): seeded, stack-wise,
-within the capture conditions' ranges, colour before the resize, and off unless asked for."""
+"""Capture augmentation in distillation (trainer.lab.distillation.state_distill.CaptureAugment):
+seeded, stack-wise, within the capture conditions' ranges, colour before the resize, and off unless
+asked for."""
 
 import numpy as np
 import pytest
 
 from device.capture import conditions as cc
-from trainer.distill import DEFAULT_AUGMENT, CaptureAugment, DistillConfig
-from trainer.training import TrainConfig
+from trainer.lab.distillation.state_distill import DEFAULT_AUGMENT, CaptureAugment, DistillConfig
+from trainer.library.training import TrainConfig
 
 
 def batch(b: int = 8) -> np.ndarray:
@@ -60,7 +61,7 @@ def test_range_alone_draws_one_of_the_two_quantisation_tables():
 def test_colour_is_drawn_per_episode_and_applied_before_the_resize():
     """The rollout's frames are render() -> the drawn tables -> the area filter on the crop:
     the chain's order, which differs from the tables applied after the filter."""
-    from trainer import envs
+    from trainer.library import pixel_envs as envs
 
     draws = []
 

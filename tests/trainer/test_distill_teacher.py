@@ -8,8 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.distill import STATE_TEACHERS, Dataset, imitation_and_state_loss
-from trainer.linear_teacher import LinearTeacher, episode_return, train_linear_teacher
+from trainer.lab.distillation.linear_teacher import (
+    LinearTeacher,
+    episode_return,
+    train_linear_teacher,
+)
+from trainer.lab.distillation.state_distill import STATE_TEACHERS, Dataset, imitation_and_state_loss
 
 
 def test_random_search_finds_a_teacher_that_balances_with_noisy_observations(tmp_path):
@@ -38,7 +42,7 @@ def test_a_budget_too_small_to_balance_stops_at_the_budget():
 
 
 def test_the_state_loss_trains_a_probe_on_the_features_and_only_adds_to_the_loss():
-    from trainer.training import TrainConfig, build_model
+    from trainer.library.training import TrainConfig, build_model
 
     cfg = TrainConfig(out="/nonexistent", n_envs=1, tensorboard=False)
     policy = build_model(cfg).policy
@@ -70,8 +74,8 @@ def test_the_dataset_standardises_the_states_it_holds():
 
 @pytest.mark.parametrize("weight", [-1.0])
 def test_a_negative_state_loss_is_refused(weight):
-    from trainer.distill import DistillConfig
-    from trainer.training import TrainConfig
+    from trainer.lab.distillation.state_distill import DistillConfig
+    from trainer.library.training import TrainConfig
 
     with pytest.raises(ValueError, match=r"state_loss = -1.0: must be >= 0"):
         DistillConfig(state_loss=weight).validate(TrainConfig())

@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from shaders.spec import PRESETS
-from trainer import encoder_tuning
-from trainer.encoder_tuning import TuningCache, choose, machine_key, measure_medians, pick
-from trainer.miniconv import MiniConvEncoder, timed_batch
+from trainer.library import encoder_tuning
+from trainer.library.encoder_tuning import TuningCache, choose, machine_key, measure_medians, pick
+from trainer.library.miniconv import MiniConvEncoder, timed_batch
 
 SHAPE = {"layer": "first_conv", "batch": 64, "input": [9, 85, 85]}
 
@@ -75,7 +75,7 @@ def test_a_corrupt_cache_is_ignored_with_one_line_and_rewritten(tmp_path, caplog
     path = tmp_path / "tuning.json"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
     timer = Timer({"one": 1.0, "two": 1.5})
-    with caplog.at_level(logging.WARNING, logger="trainer.encoder_tuning"):
+    with caplog.at_level(logging.WARNING, logger="trainer.library.encoder_tuning"):
         assert choose(SHAPE, forms(), cache=TuningCache(path), measure=timer).name == "one"
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert len(warnings) == 1 and "ignored" in warnings[0].getMessage()
@@ -213,9 +213,9 @@ def test_a_bad_form_is_one_line_naming_field_value_and_choices():
 
 
 def test_the_train_config_forces_the_form(cache_home, tmp_path):
-    from trainer.config import config_from
-    from trainer.extractor import MiniConvExtractor
-    from trainer.training import TrainConfig, model_kwargs
+    from trainer.commands.train_config import config_from
+    from trainer.library.extractor import MiniConvExtractor
+    from trainer.library.training import TrainConfig, model_kwargs
 
     space = gym.spaces.Box(0, 255, (9, 84, 84), np.uint8)
     for form, phases in (("one", 1), ("two", 2)):

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-import trainer.envs  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
+import trainer.library.pixel_envs  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
 
 pytest.importorskip("mujoco")
 
@@ -18,7 +18,7 @@ pytest.importorskip("mujoco")
 def test_hopper_frames_come_from_the_cheap_scene():
     import mujoco
 
-    from trainer.envs import make_pixel_env
+    from trainer.library.pixel_envs import make_pixel_env
 
     env = make_pixel_env("hopper")
     try:
@@ -48,7 +48,7 @@ def test_hopper_frames_come_from_the_cheap_scene():
 ])
 def test_a_mujoco_task_without_a_working_gl_is_one_line(env, expected, tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "trainer.cli", "train", "--task", "hopper", "--algo", "sac",
+        [sys.executable, "-m", "device.command_line", "train", "--task", "hopper", "--algo", "sac",
          "--steps", "10", "--no-progress", "--out", str(tmp_path / "run")],
         env={**os.environ, "MUJOCO_GL": "egl", **env}, capture_output=True, text=True,
         timeout=120)

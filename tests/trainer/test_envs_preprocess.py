@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shaders.preprocess import Preprocess, area_bounds, preprocess_frame
-from trainer.envs import TASK_CROPS, PixelObservation, make_pixel_env, task_preprocess
+from trainer.library.pixel_envs import TASK_CROPS, PixelObservation, make_pixel_env, task_preprocess
 
 SETTINGS = [task_preprocess("cartpole", "area"), task_preprocess("cartpole", "area", crop=True),
             task_preprocess("cartpole", "nearest", crop=True)]
@@ -118,12 +118,12 @@ def test_one_pixel_track_line_vanishes_with_nearest_and_stays_with_area():
 def test_export_carries_the_runs_preprocess_and_the_device_sees_the_training_pixels(
         tmp_path, capsys):
     """Training pixels (area, CartPole's band) == the exported bundle's GL preprocess pass."""
+    from device.command_line import main
     from device.gl.executor import GLExecutor
     from shaders.bundle import Bundle
     from shaders.encoder_file import EncoderFile
     from shaders.spec import get_preset
     from shaders.weights import random_weights
-    from trainer.cli import main
 
     pre = task_preprocess("cartpole", "area", crop=True)
     spec = get_preset("miniconv-4")
@@ -156,9 +156,9 @@ def test_server_only_mode_preprocesses_frames_as_the_run_recorded(tmp_path):
 
     from bridge import Data, Frame, PixelFormat
     from shaders.encoder_file import EncoderFile
-    from trainer.serve.handler import Session
-    from trainer.serve.heads import HeadHandler, PolicyHead
-    from trainer.training import TrainConfig, train
+    from trainer.library.serve.handler import Session
+    from trainer.library.serve.heads import HeadHandler, PolicyHead
+    from trainer.library.training import TrainConfig, train
 
     out = tmp_path / "run"
     train(TrainConfig(steps=64, out=str(out), n_envs=1, progress=False, tensorboard=False))

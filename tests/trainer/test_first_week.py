@@ -18,7 +18,7 @@ import tomllib
 from tests.trainer.cli_support import call, call_output, one_line
 
 ROOT = Path(__file__).resolve().parents[2]
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 PIXEL_IDS = ("CartPole-v1, Pendulum-v1, MiniGrid-Empty-8x8-v0, MiniGrid-DoorKey-8x8-v0, "
              "Walker2d-v5, Hopper-v5")
 
@@ -103,8 +103,8 @@ def test_calf_unknown_env_names_the_near_ones(capsys):
 
 
 def test_calf_names_match_its_table():
-    from trainer.calf.envs import ENV_SPECS
     from trainer.commands.calf import _ENVS
+    from trainer.lab.calf.calf_envs import ENV_SPECS
 
     assert _ENVS == tuple(ENV_SPECS)
 

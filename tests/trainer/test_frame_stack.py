@@ -3,8 +3,8 @@
 import gymnasium as gym
 import numpy as np
 
-from trainer.calf.augment import Augmenter
-from trainer.envs import FrameStack
+from trainer.lab.calf.augment import Augmenter
+from trainer.library.pixel_envs import FrameStack
 
 
 class Frames(gym.Env):

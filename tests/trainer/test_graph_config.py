@@ -6,7 +6,7 @@ import textwrap
 
 import pytest
 
-from trainer.graph import load_config, parse_config
+from trainer.library.graph import load_config, parse_config
 
 GOOD = """
 [graph]
@@ -15,7 +15,7 @@ max_depth = 2
 
 [units.manager]
 kind = "rule"
-entry = "trainer.graph.rules:cartpole_manager"
+entry = "trainer.library.graph.rules:cartpole_manager"
 params = {}
 edges = ["stabiliser", "recenter"]
 
@@ -124,7 +124,7 @@ def test_options_hold_only_the_keys_given_and_env_keeps_its_keys():
 
 
 def test_example_graph_config_is_valid(tmp_path):
-    from trainer.graph.example import write_example
+    from trainer.library.graph.example import write_example
 
     cfg = load_config(write_example(tmp_path))
     assert cfg.spec.root == "manager" and cfg.network["preset"] == "wifi-normal"

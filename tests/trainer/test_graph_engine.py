@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from tests.trainer.graph_helpers import CountEnv, acts, events_of, first_successor, rule, spec
-from trainer.graph import Decision, GraphRuntimeError, PolicyGraph, TraceWriter
-from trainer.graph.errors import DeadlineMissed
+from trainer.library.graph import Decision, GraphRuntimeError, PolicyGraph, TraceWriter
+from trainer.library.graph.graph_errors import DeadlineMissed
 
 
 def run(graph_spec, units, length=10):

@@ -9,8 +9,8 @@ import pytest
 
 from bridge import Data, FeatureMap, Vector, decode_payload, encode
 from tests.trainer.graph_helpers import CountEnv, first_successor, rule, spec
-from trainer.graph import Decision, PolicyGraph, TraceWriter
-from trainer.graph.remote import (
+from trainer.library.graph import Decision, PolicyGraph, TraceWriter
+from trainer.library.graph.remote import (
     LoopThread,
     RemoteUnit,
     UnitHandler,
@@ -19,7 +19,7 @@ from trainer.graph.remote import (
     observation_body,
     observation_of,
 )
-from trainer.serve.server import PolicyServer
+from trainer.library.serve.policy_server import PolicyServer
 
 
 def _over_the_wire(body):
@@ -151,8 +151,8 @@ seed = 3
 def test_split_deployment_runs_desktop_unit_in_a_server_process(tmp_path, monkeypatch):
     from pathlib import Path
 
-    from trainer.graph import load_config
-    from trainer.graph.deploy import deploy
+    from trainer.library.graph import load_config
+    from trainer.library.graph.deploy import deploy
 
     monkeypatch.chdir(Path(__file__).resolve().parents[2])
     path = tmp_path / "split.toml"

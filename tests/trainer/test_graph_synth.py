@@ -10,13 +10,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from device.command_line import main
 from tests.trainer.cli_support import call_output as call
 from tests.trainer.cli_support import one_line
-from trainer.cli import main
-from trainer.graph.synth.distill import call_labels
-from trainer.graph.synth.pipeline import ARTEFACTS, STAGES, SynthConfig
-from trainer.graph.synth.regimes import majority_filter, merge_short, smooth
-from trainer.graph.synth.rollouts import returns_to_go
+from trainer.lab.synthesis.pipeline import ARTEFACTS, STAGES, SynthConfig
+from trainer.lab.synthesis.regimes import majority_filter, merge_short, smooth
+from trainer.lab.synthesis.rollouts import returns_to_go
+from trainer.lab.synthesis.unit_pretraining import call_labels
 
 ENV = "MiniGrid-Empty-5x5-v0"
 TINY = ["--env", ENV, "--steps", "1024", "--rollout-steps", "400", "--finetune-steps", "256",
@@ -111,9 +111,9 @@ def test_pretrained_value_heads_fit_the_returns_and_can_be_left_out(run_dir, tmp
     """With value pretraining the units' critics start near the teacher's returns to go."""
     import torch
 
-    from trainer.graph.synth import export
-    from trainer.graph.synth.rollouts import load
-    from trainer.routing.nets import grid_tensor
+    from trainer.lab.synthesis import export
+    from trainer.lab.synthesis.rollouts import load
+    from trainer.library.routing.nets import grid_tensor
 
     data = load(run_dir / "rollouts.npz")
     g = returns_to_go(data["rewards"], data["episode"], 0.99)
@@ -194,7 +194,7 @@ def test_bad_input_is_one_line(argv, needle, tmp_path, capsys):
 def test_teacher_of_the_wrong_kind_is_one_line(tmp_path, capsys):
     from stable_baselines3 import PPO
 
-    from trainer.run_files import save_policy
+    from trainer.library.run_files import save_policy
 
     junk = tmp_path / "junk.json"
     junk.write_text("not a model")

@@ -14,9 +14,9 @@ import torch
 
 from tests.trainer.cli_support import call_output as call
 from tests.trainer.cli_support import one_line
-from trainer.graph.synth.envs import make_env
-from trainer.graph.synth.expert import VIEWS, Expert
-from trainer.graph.synth.pipeline import (
+from trainer.lab.synthesis.expert import VIEWS, Expert
+from trainer.lab.synthesis.grid_envs import make_env
+from trainer.lab.synthesis.pipeline import (
     Run,
     SynthConfig,
     stage_rollouts,

@@ -8,7 +8,7 @@ import pytest
 
 from tests.trainer.graph_helpers import CountEnv, acts, rule, spec
 from trainer.commands import graph as graph_cmd
-from trainer.graph import Decision, PolicyGraph, TraceWriter, format_trace, read_trace
+from trainer.library.graph import Decision, PolicyGraph, TraceWriter, format_trace, read_trace
 
 
 def _record(path):

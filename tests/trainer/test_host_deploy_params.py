@@ -22,9 +22,9 @@ import httpx
 import pytest
 
 from tests.trainer.host_support import running_host
-from trainer.host import control
-from trainer.host.manifest import library
-from trainer.host.wiring import plan
+from trainer.services.host_daemon import control
+from trainer.services.host_daemon.module_packages import library
+from trainer.services.host_daemon.wiring import plan
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -216,7 +216,7 @@ def test_a_declared_deploy_still_runs(host):
 
 
 def test_paths_resolve_inside_their_root_and_links_out_are_refused(tmp_path):
-    from trainer.host.manifest import ParamRoots, check_params
+    from trainer.services.host_daemon.module_packages import ParamRoots, check_params
 
     runs = tmp_path / "runs"
     (runs / "a").mkdir(parents=True)
@@ -240,7 +240,7 @@ def test_paths_resolve_inside_their_root_and_links_out_are_refused(tmp_path):
 
 
 def test_a_bad_parameter_declaration_is_one_line_per_mistake(tmp_path):
-    from trainer.host.manifest import ManifestError, check_info
+    from trainer.services.host_daemon.module_packages import ManifestError, check_info
 
     raw = {"name": "m", "kind": "agent", "entry": "service:run", "params": {
         "p": {"type": "path"}, "n": {"type": "int", "min": 5, "max": 1}, "s": "a/b",
@@ -259,7 +259,7 @@ def test_a_bad_parameter_declaration_is_one_line_per_mistake(tmp_path):
 
 
 def test_plain_defaults_still_declare_typed_parameters(tmp_path):
-    from trainer.host.manifest import check_info, check_params
+    from trainer.services.host_daemon.module_packages import check_info, check_params
 
     info = check_info({"name": "m", "kind": "agent", "entry": "service:run",
                        "params": {"count": 50, "rate": 0.5, "on": True, "label": "x-1"}},
@@ -273,7 +273,7 @@ def test_plain_defaults_still_declare_typed_parameters(tmp_path):
 
 
 def test_the_shipped_library_declares_every_parameter():
-    from trainer.host.manifest import LIBRARY
+    from trainer.services.host_daemon.module_packages import LIBRARY
 
     for module in library().values():
         assert module.path.parent == LIBRARY
@@ -311,7 +311,7 @@ def test_plan_writes_the_graph_config_only_when_it_is_valid(tmp_path):
            "tiny": 5e-324, "nested": {"deeper": {"deepest": {}}}}},
 ])
 def test_dumps_round_trips_through_tomllib(doc):
-    from trainer.host.toml_writer import dumps
+    from trainer.services.host_daemon.toml_writer import dumps
 
     text = dumps(doc)
     assert tomllib.loads(text) == doc, text
@@ -319,7 +319,7 @@ def test_dumps_round_trips_through_tomllib(doc):
 
 
 def test_dumps_writes_non_finite_floats_and_refuses_what_toml_lacks():
-    from trainer.host.toml_writer import dumps
+    from trainer.services.host_daemon.toml_writer import dumps
 
     back = tomllib.loads(dumps({"a": math.inf, "b": -math.inf, "c": math.nan}))
     assert back["a"] == math.inf and back["b"] == -math.inf and math.isnan(back["c"])

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from tests.trainer.host_support import host_cli
-from trainer.host import control
-from trainer.host.manifest import ManifestError, library, load_info
+from trainer.services.host_daemon import control
+from trainer.services.host_daemon.module_packages import ManifestError, library, load_info
 
 PING = '''
 import time
@@ -200,8 +200,8 @@ SHIMMED = (("env.observation", "shim.observation_in"), ("shim.observation_out", 
 
 
 def test_a_wiring_becomes_a_graph_config_and_routes(tmp_path):
-    from trainer.graph.config import load_config
-    from trainer.host.wiring import plan
+    from trainer.library.graph.graph_config import load_config
+    from trainer.services.host_daemon.wiring import plan
 
     p = plan(_wiring(*SHIMMED), library(), tmp_path)
     assert p.root == "boss" and [s[0] for s in p.services] == ["g", "env", "shim"]
@@ -223,7 +223,7 @@ def test_a_wiring_becomes_a_graph_config_and_routes(tmp_path):
     (SHIMMED, 0, "max_depth = 0: expected an integer >= 1"),
 ])
 def test_a_graph_the_engine_refuses_is_one_line(tmp_path, links, max_depth, message):
-    from trainer.host.wiring import plan
+    from trainer.services.host_daemon.wiring import plan
 
     with pytest.raises(ValueError) as info:
         plan(_wiring(*links, max_depth=max_depth), library(), tmp_path)

@@ -1,9 +1,9 @@
-"""The one imitation loop (trainer.imitation): the schedule, the order of its steps, and what
+"""The one imitation loop (trainer.lab.imitation): the schedule, the order of its steps, and what
 each round records."""
 
 import pytest
 
-from trainer.imitation import imitate
+from trainer.lab.imitation import imitate
 
 
 class Recorder:

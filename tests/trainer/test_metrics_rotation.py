@@ -9,9 +9,9 @@ import pytest
 from device.bounded import RotatingWriter
 from device.metrics import LiveMetrics
 from device.runtime import RunStats
-from trainer.graph.trace import TraceWriter
-from trainer.serve.batcher import BatchRecord
-from trainer.serve.server import PolicyServer
+from trainer.library.graph.call_trace import TraceWriter
+from trainer.library.serve.batcher import BatchRecord
+from trainer.library.serve.policy_server import PolicyServer
 
 CAP, BACKUPS = 4096, 3
 

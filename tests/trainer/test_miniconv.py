@@ -10,8 +10,8 @@ from shaders.reference import NumpyExecutor
 from shaders.spec import PRESETS
 from shaders.weights import random_weights
 from tests.strategies import encoder_specs, random_spec, tolerated_mismatches
-from trainer.miniconv import MiniConvEncoder, MiniConvHead, store_rgba8
-from trainer.parity import compare, torch_encode, torch_vs_executor
+from trainer.library.miniconv import MiniConvEncoder, MiniConvHead, store_rgba8
+from trainer.library.parity import compare, torch_encode, torch_vs_executor
 
 
 # Fixed draws, as in tests/device/test_gl_parity.py: one flipped rounding boundary in an early
@@ -85,7 +85,7 @@ def test_mismatched_weights_are_refused_before_anything_runs():
 @given(h=st.integers(4, 200), w=st.integers(4, 200), out=st.integers(2, 90), data=st.data())
 def test_torch_preprocess_reads_the_same_pixels_as_the_reference(h, w, out, data):
     from shaders.preprocess import CropWindow, preprocess_frame
-    from trainer.miniconv import preprocess_frames
+    from trainer.library.miniconv import preprocess_frames
 
     cw, ch = data.draw(st.integers(1, w)), data.draw(st.integers(1, h))
     crop = CropWindow(data.draw(st.integers(0, w - cw)), data.draw(st.integers(0, h - ch)), cw, ch)

@@ -9,8 +9,8 @@ import torch.nn.functional as F
 
 from shaders.spec import PRESETS, ConvLayer, EncoderSpec, PoolLayer
 from tests.strategies import random_spec
-from trainer import miniconv
-from trainer.miniconv import MiniConvEncoder, padded_channels_last, store_rgba8, wide_conv2d
+from trainer.library import miniconv
+from trainer.library.miniconv import MiniConvEncoder, padded_channels_last, store_rgba8, wide_conv2d
 
 
 def plain_store(z: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from shaders.preprocess import preprocess_frame
-from trainer.envs import PixelObservation, make_pixel_env
+from trainer.library.pixel_envs import PixelObservation, make_pixel_env
 
 
 def reference(env: gym.Env) -> np.ndarray:

@@ -14,14 +14,14 @@ import time
 import numpy as np
 import pytest
 
-import trainer.envs  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
+import trainer.library.pixel_envs  # noqa: F401  (sets MUJOCO_GL before MuJoCo is imported)
 
 pytest.importorskip("mujoco")
 
 
 def rollout_frames(task: str, seed: int, steps: int) -> tuple[list[np.ndarray], list[float]]:
     """The newest frame after each of ``steps`` seeded random steps, and each step's seconds."""
-    from trainer.envs import make_pixel_env
+    from trainer.library.pixel_envs import make_pixel_env
 
     env = make_pixel_env(task)
     try:
@@ -56,8 +56,8 @@ def test_the_cheap_renderer_gives_fast_deterministic_84x84_frames():
 def test_each_thesis_task_gives_the_pixel_observation_the_encoders_take(task):
     import torch
 
-    from trainer.envs import make_pixel_env
-    from trainer.extractor import ENCODERS, policy_kwargs_for
+    from trainer.library.extractor import ENCODERS, policy_kwargs_for
+    from trainer.library.pixel_envs import make_pixel_env
 
     env = make_pixel_env(task)
     try:
@@ -80,7 +80,7 @@ def test_each_thesis_task_gives_the_pixel_observation_the_encoders_take(task):
 
 
 def test_a_tiny_walker2d_ppo_run_writes_the_run_files(tmp_path):
-    from trainer.cli import main
+    from device.command_line import main
 
     out = tmp_path / "run"
     status = main(["train", "--task", "walker2d", "--algo", "ppo", "--encoder", "miniconv-4",
@@ -94,9 +94,9 @@ def test_a_tiny_walker2d_ppo_run_writes_the_run_files(tmp_path):
 
 
 def test_hopper_distils_from_its_state(tmp_path):
-    from trainer.distill import DistillConfig, distill, mujoco_state
-    from trainer.envs import make_pixel_env
-    from trainer.training import TrainConfig
+    from trainer.lab.distillation.state_distill import DistillConfig, distill, mujoco_state
+    from trainer.library.pixel_envs import make_pixel_env
+    from trainer.library.training import TrainConfig
 
     env = make_pixel_env("hopper")
     try:
@@ -119,8 +119,8 @@ def test_hopper_distils_from_its_state(tmp_path):
                     reason="OSMesa is installed here, so MUJOCO_GL=osmesa renders")
 def test_mujoco_on_a_missing_gl_is_one_line(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "trainer.cli", "train", "--task", "walker2d", "--algo", "ppo",
-         "--steps", "10", "--no-progress", "--out", str(tmp_path / "run")],
+        [sys.executable, "-m", "device.command_line", "train", "--task", "walker2d", "--algo",
+         "ppo", "--steps", "10", "--no-progress", "--out", str(tmp_path / "run")],
         env={**{k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"},
              "MUJOCO_GL": "osmesa"}, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr

@@ -7,11 +7,11 @@ import sys
 
 import pytest
 
-from trainer.calf import modes
-from trainer.calf.training import training_edges
 from trainer.commands import calf as calf_command
-from trainer.net import LINK_PRESETS, REGIME_LINKS, preset, regime
-from trainer.net.names import PRESETS, REGIMES
+from trainer.lab.calf import modes
+from trainer.lab.calf.calf_training import training_edges
+from trainer.library.net import LINK_PRESETS, REGIME_LINKS, preset, regime
+from trainer.library.net.names import PRESETS, REGIMES
 
 
 def test_every_list_is_the_one_list() -> None:
@@ -34,7 +34,7 @@ def test_unknown_names_are_refused_with_the_known_ones_listed() -> None:
 
 
 def test_the_name_lists_import_without_numpy() -> None:
-    code = ("import sys, trainer.net.names, trainer.calf.modes; "
+    code = ("import sys, trainer.library.net.names, trainer.lab.calf.modes; "
             "print('numpy' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.net import (
+from trainer.library.net import (
     Bandwidth,
     BernoulliLoss,
     ConstantDelay,
@@ -24,7 +24,7 @@ from trainer.net import (
     TraceLoss,
     UniformJitter,
 )
-from trainer.net.channel import NewestReceiver, Transmitter
+from trainer.library.net.channel import NewestReceiver, Transmitter
 
 # Arrival times of 1500 packets (one every 3 ms, 240 bits) on each link, seed 42, recorded
 # before delay, loss and bandwidth became toxics.
@@ -129,7 +129,7 @@ def test_reorder_rejects_bad_arguments(kwargs: dict, message: str) -> None:
 def test_an_edge_with_reordering_runs_behind_the_virtual_clock() -> None:
     import gymnasium as gym
 
-    from trainer.calf.virtual_clock import virtual_clock
+    from trainer.lab.calf.virtual_clock import virtual_clock
 
     link = LinkModel(NormalDelay(20.0, 5.0), extra=(Reorder(0.3, 60.0),))
     env = virtual_clock(gym.make("CartPole-v1"), EdgeModel.symmetric(link), seed=0)

@@ -15,8 +15,8 @@ import pytest
 
 from bridge import Data, Vector
 from bridge.nats_transport import connect_nats
+from device.command_line import main
 from tests.trainer.nexus_support import NEEDS_NATS, Chord, NexusServerThread, endpoint, make_hub
-from trainer.cli import main
 
 pytestmark = NEEDS_NATS
 
@@ -52,8 +52,8 @@ def test_a_three_node_cluster_serves_a_device_and_a_server_on_different_nodes(tm
 
 
 def _start_cli(config, *extra) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "trainer.cli", "nexus", "start", "--config",
-                             str(config), *extra], stdin=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "device.command_line", "nexus", "start",
+                             "--config", str(config), *extra], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -125,7 +125,7 @@ def test_a_port_in_use_fails_the_start_and_stops_the_other_nodes(tmp_path):
 def test_serve_through_the_hub_refuses_bad_options_and_an_unreachable_hub_in_one_line(
         tmp_path, capsys):
     from tests.trainer.graph_helpers import GRAPH
-    from trainer.nexus.hub import free_port, new_seed
+    from trainer.services.nexus.hub import free_port, new_seed
 
     graph = tmp_path / "graph.toml"
     graph.write_text(GRAPH)

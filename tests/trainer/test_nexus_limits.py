@@ -15,7 +15,14 @@ import time
 import pytest
 
 from tests.trainer.nexus_support import NEEDS_NATS, endpoint, make_hub
-from trainer.nexus.hub import REDACTED, ROUTE_USER, Hub, HubConfig, free_port, nats_server_binary
+from trainer.services.nexus.hub import (
+    REDACTED,
+    ROUTE_USER,
+    Hub,
+    HubConfig,
+    free_port,
+    nats_server_binary,
+)
 
 PORTS = [{"client": 4222 + i, "cluster": 6222 + i, "monitor": None} for i in range(3)]
 

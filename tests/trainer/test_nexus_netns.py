@@ -11,7 +11,7 @@ import pytest
 
 from tests.trainer.graph_helpers import GRAPH
 from tests.trainer.nexus_support import NEEDS_NATS, ROOT, make_hub
-from trainer.serve.launcher import ServerProcess, serve_command
+from trainer.library.serve.launcher import ServerProcess, serve_command
 
 pytestmark = NEEDS_NATS
 
@@ -38,7 +38,7 @@ asyncio.run(main(*sys.argv[1:]))
 
 
 def test_a_device_behind_nat_is_served_from_another_network(tmp_path, monkeypatch):
-    from trainer.nexus.netns import HubNetns, NetnsUnavailable
+    from trainer.services.nexus.nat_netns import HubNetns, NetnsUnavailable
 
     monkeypatch.chdir(ROOT)  # the graph's unit entries live in the tests package
     graph = tmp_path / "graph.toml"

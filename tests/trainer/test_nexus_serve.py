@@ -22,7 +22,7 @@ from tests.trainer.nexus_support import (
     endpoint,
     make_hub,
 )
-from trainer.serve.launcher import ServerProcess, serve_command
+from trainer.library.serve.launcher import ServerProcess, serve_command
 
 pytestmark = NEEDS_NATS
 

@@ -9,17 +9,17 @@ import numpy as np
 import pytest
 import torch
 
+from device.command_line import main
 from tests.trainer.cli_support import call
-from trainer.cli import main
-from trainer.distill import STATE_TEACHERS
-from trainer.privileged import PrivilegedCriticPolicy, train_with_critic
-from trainer.training import TrainConfig
+from trainer.lab.distillation.privileged_critic import PrivilegedCriticPolicy, train_with_critic
+from trainer.lab.distillation.state_distill import STATE_TEACHERS
+from trainer.library.training import TrainConfig
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A privileged-critic run of 256 steps, and the untrained model's weights beside it."""
-    from trainer.privileged import build_privileged_model
+    from trainer.lab.distillation.privileged_critic import build_privileged_model
 
     out = tmp_path_factory.mktemp("critic") / "run"
     cfg = TrainConfig(steps=256, seed=0, out=str(out), n_envs=2, progress=False,
@@ -71,7 +71,7 @@ def test_the_saved_run_is_the_plain_split_policy_export_and_serve_take(trained, 
     from stable_baselines3 import PPO
 
     from shaders.encoder_file import EncoderFile
-    from trainer.serve.heads import PolicyHead
+    from trainer.library.serve.heads import PolicyHead
 
     cfg, _, plain, run_dir = trained
     for name in ("model.zip", "train.json", "encoder.json", "encoder.safetensors",
@@ -111,7 +111,7 @@ def test_bad_critic_input_is_one_line(argv, expected, tmp_path, capsys, monkeypa
 
 
 def test_the_critic_of_a_minigrid_task_reads_its_full_grid(tmp_path):
-    from trainer.privileged import build_privileged_model
+    from trainer.lab.distillation.privileged_critic import build_privileged_model
 
     cfg = TrainConfig(algo="ppo", task="minigrid-empty", steps=64, n_envs=1, seed=0,
                       out=str(tmp_path / "run"), progress=False, tensorboard=False)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.routing import UsagePenalty, hard_metrics, soft_metrics, switching_penalty
-from trainer.routing import usage_entropy as entropy
-from trainer.routing.ppo import gae
+from trainer.library.routing import UsagePenalty, hard_metrics, soft_metrics, switching_penalty
+from trainer.library.routing import usage_entropy as entropy
+from trainer.library.routing.ppo import gae
 
 
 def test_hard_metrics_of_fixed_horizon_calls():

@@ -8,8 +8,8 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from trainer.graph import Decision, RuleUnit
-from trainer.routing import RouterEnv
+from trainer.library.graph import Decision, RuleUnit
+from trainer.library.routing import RouterEnv
 
 
 def _minigrid():
@@ -54,7 +54,7 @@ def test_router_env_refuses_routing_units():
 
 
 def test_hard_routing_template_updates_units_and_router():
-    from trainer.routing.hard import HardConfig, HardRouting
+    from trainer.library.routing.hard import HardConfig, HardRouting
 
     torch.set_num_threads(1)
     hr = HardRouting(_minigrid, HardConfig(k=3, horizon=4, steps=256, n_steps=128, seed=0))
@@ -73,7 +73,7 @@ def test_hard_routing_template_updates_units_and_router():
 
 
 def test_soft_mixture_top_k_runs_only_k_experts():
-    from trainer.routing.nets import GridActorCritic, SoftMixture, grid_tensor
+    from trainer.library.routing.nets import GridActorCritic, SoftMixture, grid_tensor
 
     torch.manual_seed(0)
     mix = SoftMixture(GridActorCritic(6), [GridActorCritic(3) for _ in range(6)], top_k=2)

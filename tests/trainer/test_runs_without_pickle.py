@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from tests.trainer.cli_support import call, one_line
-from trainer.run_files import PickleRefused, load_policy, policy_files
-from trainer.training import TrainConfig, train
+from trainer.library.run_files import PickleRefused, load_policy, policy_files
+from trainer.library.training import TrainConfig, train
 
 
 class _Payload:
@@ -65,7 +65,7 @@ def test_train_writes_the_policy_as_safetensors_and_json(run_dir):
     assert doc["policy_class"] == "stable_baselines3.common.policies:ActorCriticCnnPolicy"
     params = doc["policy"]
     extractor = params["features_extractor_class"]["__class__"]
-    assert extractor == "trainer.extractor:MiniConvExtractor"
+    assert extractor == "trainer.library.extractor:MiniConvExtractor"
     assert params["features_extractor_kwargs"] == {"preset": "miniconv-4", "features_dim": 256}
     assert params["observation_space"]["__space__"]["type"] == "Box"
     assert (run_dir / "model.safetensors").stat().st_size > 0
@@ -74,7 +74,7 @@ def test_train_writes_the_policy_as_safetensors_and_json(run_dir):
 def test_served_from_safetensors_acts_as_the_sb3_model_it_was_saved_from(run_dir):
     from stable_baselines3 import PPO
 
-    from trainer.serve.heads import PolicyHead
+    from trainer.library.serve.heads import PolicyHead
 
     sb3 = PPO.load(run_dir / "model.zip", device="cpu")
     head = PolicyHead.load(run_dir)
@@ -102,12 +102,12 @@ def test_serve_refuses_a_crafted_model_zip_without_running_it(crafted, capsys):
 def test_every_loader_refuses_the_crafted_zip(crafted, tmp_path):
     import gymnasium as gym
 
-    from trainer.calf.envs import env_spec
-    from trainer.calf.policy import PolicyRunner
-    from trainer.graph.build import build_unit, check_fits
-    from trainer.graph.spec import UnitSpec
-    from trainer.graph.synth.teacher import load_teacher as synth_teacher
-    from trainer.serve.heads import PolicyHead
+    from trainer.lab.calf.calf_envs import env_spec
+    from trainer.lab.calf.policy import PolicyRunner
+    from trainer.lab.synthesis.teacher import load_teacher as synth_teacher
+    from trainer.library.graph.build import build_unit, check_fits
+    from trainer.library.graph.graph_spec import UnitSpec
+    from trainer.library.serve.heads import PolicyHead
 
     run, marker = crafted
     zip_path = run / "model.zip"
@@ -129,8 +129,8 @@ def test_every_loader_refuses_the_crafted_zip(crafted, tmp_path):
 
 
 def test_distillation_and_calf_init_refuse_the_crafted_zip(crafted, tmp_path):
-    from trainer.calf.training import CalfTrainConfig, train_calf
-    from trainer.distill import load_teacher
+    from trainer.lab.calf.calf_training import CalfTrainConfig, train_calf
+    from trainer.lab.distillation.state_distill import load_teacher
 
     run, marker = crafted
     with pytest.raises(ValueError, match="--trust-pickle"):
@@ -145,9 +145,9 @@ def test_distillation_and_calf_init_refuse_the_crafted_zip(crafted, tmp_path):
 
 
 def test_trust_pickle_loads_an_sb3_model_zip(run_dir, tmp_path, capsys):
-    from trainer.graph.build import build_unit
-    from trainer.graph.spec import UnitSpec
-    from trainer.serve.heads import PolicyHead
+    from trainer.library.graph.build import build_unit
+    from trainer.library.graph.graph_spec import UnitSpec
+    from trainer.library.serve.heads import PolicyHead
 
     old = tmp_path / "old"  # a run from before model.json: SB3's zip only
     shutil.copytree(run_dir, old)
@@ -172,9 +172,9 @@ def test_trust_pickle_loads_an_sb3_model_zip(run_dir, tmp_path, capsys):
 def test_a_calf_policy_from_safetensors_acts_as_the_sb3_model(tmp_path):
     from stable_baselines3 import PPO
 
-    from trainer.calf.envs import env_spec
-    from trainer.calf.policy import PolicyRunner
-    from trainer.calf.training import CalfTrainConfig, train_calf
+    from trainer.lab.calf.calf_envs import env_spec
+    from trainer.lab.calf.calf_training import CalfTrainConfig, train_calf
+    from trainer.lab.calf.policy import PolicyRunner
 
     cfg = CalfTrainConfig(env="cartpole", regime="baseline", seed=0, steps=64, n_envs=1,
                           hyperparameters={"n_steps": 64})
@@ -199,7 +199,7 @@ def test_manifests_naming_classes_outside_the_allowed_packages_are_refused(run_d
     (bad / "model.json").write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="'os:system' is outside"):
         load_policy(bad)
-    doc["policy"]["activation_fn"] = {"__class__": "trainer.run_files:load_policy"}
+    doc["policy"]["activation_fn"] = {"__class__": "trainer.library.run_files:load_policy"}
     (bad / "model.json").write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="is not a Module"):
         load_policy(bad)

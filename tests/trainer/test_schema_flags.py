@@ -32,13 +32,13 @@ def test_calf_train_schema_keys_are_its_flags():
 
 @pytest.mark.parametrize("flag", ["--filter", "--crop"])
 def test_train_preprocess_flags_have_schema_keys(flag):
-    from trainer.config import TRAIN_SCHEMA
+    from trainer.commands.train_config import TRAIN_SCHEMA
 
     assert flag.lstrip("-") in TRAIN_SCHEMA.table.names()
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    from trainer.cli import ArgumentParser
+    from device.command_line import ArgumentParser
     from trainer.commands import train
 
     p = ArgumentParser(prog="pinfactory train")
@@ -48,7 +48,7 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def test_every_train_schema_key_is_a_flag():
     """`pinfactory train`'s flags are made from its schema: each key has one, named after it."""
-    from trainer.config import TRAIN_SCHEMA
+    from trainer.commands.train_config import TRAIN_SCHEMA
 
     p = _train_parser()
     flags = {a.dest: a.option_strings for a in p._actions if a.option_strings}
@@ -70,8 +70,8 @@ def test_every_train_schema_key_is_a_flag():
      {"eval_every": 1000, "eval_episodes": 5, "checkpoint_every": 2000}),
 ])
 def test_train_flags_set_their_keys(argv, values):
-    from trainer.config import config_from
-    from trainer.training import TrainConfig
+    from trainer.commands.train_config import config_from
+    from trainer.library.training import TrainConfig
 
     args = _train_parser().parse_args(argv)
     cfg = config_from(TrainConfig, args)
@@ -82,8 +82,8 @@ def test_train_flags_set_their_keys(argv, values):
 
 
 def test_train_flags_override_the_config_file(tmp_path):
-    from trainer.config import config_from
-    from trainer.training import TrainConfig
+    from trainer.commands.train_config import config_from
+    from trainer.library.training import TrainConfig
 
     path = tmp_path / "train.toml"
     path.write_text('learning_rate = 0.01\nfeatures_dim = 32\ntensorboard = false\n')

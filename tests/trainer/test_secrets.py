@@ -26,8 +26,8 @@ from pathlib import Path
 import pytest
 
 from bridge import KeyStore, generate_key
+from device.command_line import main
 from tests.trainer.host_support import host_cli
-from trainer.cli import main
 
 NOBODY = 65534
 SETPRIV = shutil.which("setpriv")
@@ -197,7 +197,7 @@ def test_finding_6_key_files_are_created_exclusive_0600_and_never_chmodded(
 
 def test_finding_6_the_hubs_seeds_are_0600_and_a_readable_hub_seed_is_refused(tmp_path):
     pytest.importorskip("nkeys")
-    from trainer.nexus.hub import HUB_USER, Hub, HubConfig
+    from trainer.services.nexus.hub import HUB_USER, Hub, HubConfig
 
     ports = [{"client": 1, "cluster": 2, "monitor": 3}]
     old = os.umask(0)
@@ -216,7 +216,7 @@ def test_finding_6_the_hubs_seeds_are_0600_and_a_readable_hub_seed_is_refused(tm
 
 
 def test_finding_6_a_hub_directory_another_user_made_is_refused(shared_dir):
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     shared_dir.chmod(0o1777)
     assert _as_nobody("mkdir", str(shared_dir / "hub")).returncode == 0
@@ -274,7 +274,7 @@ def test_finding_6_a_device_key_others_may_read_is_refused_unless_insecure(tmp_p
 def test_finding_6_an_nkey_seed_others_may_read_is_refused_unless_insecure(tmp_path, capsys):
     pytest.importorskip("nats")
     from tests.trainer.graph_helpers import GRAPH
-    from trainer.nexus.hub import free_port, new_seed
+    from trainer.services.nexus.hub import free_port, new_seed
 
     seed = tmp_path / "desk.nk"
     seed.write_text(new_seed()[0] + "\n")

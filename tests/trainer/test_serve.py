@@ -16,9 +16,9 @@ from bridge import (
     connect_tcp,
 )
 from shaders.preprocess import preprocess_frame
-from trainer.serve.heads import HeadHandler, PolicyHead
-from trainer.serve.server import PolicyServer
-from trainer.training import TrainConfig, train
+from trainer.library.serve.heads import HeadHandler, PolicyHead
+from trainer.library.serve.policy_server import PolicyServer
+from trainer.library.training import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

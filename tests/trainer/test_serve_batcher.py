@@ -7,7 +7,7 @@ import asyncio
 
 import pytest
 
-from trainer.serve.batcher import BatchRecord, DynamicBatcher
+from trainer.library.serve.batcher import BatchRecord, DynamicBatcher
 
 
 class Recorder:

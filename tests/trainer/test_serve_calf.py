@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from bridge import Data, FeatureMap, RemoteError, Vector, connect_tcp
-from trainer.calf.realtime import TickedPolicy
 from trainer.commands import calf
-from trainer.serve.server import PolicyServer
+from trainer.lab.calf.realtime import TickedPolicy
+from trainer.library.serve.policy_server import PolicyServer
 
 
 @pytest.fixture(scope="module")

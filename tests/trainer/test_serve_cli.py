@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.cli import main
+from device.command_line import main
 
 
 @pytest.mark.parametrize(("argv", "message"), [

@@ -20,8 +20,8 @@ from bridge import (
     connect_udp,
     generate_key,
 )
-from trainer.serve.handler import BatchHandler, Handler, Session
-from trainer.serve.server import PolicyServer
+from trainer.library.serve.handler import BatchHandler, Handler, Session
+from trainer.library.serve.policy_server import PolicyServer
 
 
 class Counter(Handler):

@@ -15,13 +15,13 @@ import pytest
 
 from bridge import Data, RemoteError, Vector, connect_tcp
 from tests.trainer.graph_helpers import GRAPH
-from trainer.serve.launcher import ServerProcess, ServerStartError, serve_command
+from trainer.library.serve.launcher import ServerProcess, ServerStartError, serve_command
 
 ROOT = Path(__file__).resolve().parents[2]
 
 READY_SCRIPT = """
 import socket, sys, time
-from trainer.serve.launcher import announce_ready
+from trainer.library.serve.launcher import announce_ready
 sock = socket.socket()
 sock.bind(("127.0.0.1", 0))
 print("starting up")  # other lines before the ready line are skipped
@@ -100,7 +100,7 @@ def test_pinfactory_serve_takes_its_options_from_a_config_file(tmp_path, monkeyp
     config = tmp_path / "serve.toml"
     config.write_text(f'target = "{graph}"\nhandler = "graph"\nunits = "m"\nport = 7\n'
                       "until_eof = true\n")
-    cmd = [sys.executable, "-m", "trainer.cli", "serve", "--config", str(config),
+    cmd = [sys.executable, "-m", "device.command_line", "serve", "--config", str(config),
            "--units", "r", "--port", "0"]
     with ServerProcess(cmd, timeout_s=120) as server:
         assert server.ready["handler"] == "graph"

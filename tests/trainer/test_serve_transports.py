@@ -10,11 +10,11 @@ import asyncio
 import pytest
 
 from bridge import Data, Endpoint, Vector, get_transport
+from device.command_line import main
 from tests.bridge.transport_support import PLUGIN, plugin_transport
-from trainer.cli import main
 from trainer.commands import serve as serve_command
-from trainer.serve.handler import Handler
-from trainer.serve.server import PolicyServer
+from trainer.library.serve.handler import Handler
+from trainer.library.serve.policy_server import PolicyServer
 
 
 class Seven(Handler):

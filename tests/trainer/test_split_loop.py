@@ -5,8 +5,8 @@ import pytest
 
 from shaders.compiler import compile_encoder
 from shaders.encoder_file import EncoderFile
-from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
-from trainer.training import TrainConfig, train
+from trainer.hosts.emulation.loop import policy_server, run_emulated_device, write_keys
+from trainer.library.training import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

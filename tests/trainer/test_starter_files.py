@@ -9,7 +9,7 @@ import stat
 import pytest
 
 from bridge import KeyStore
-from trainer.cli import main
+from device.command_line import main
 
 
 def test_keys_new_writes_one_key_for_the_server_and_the_device(tmp_path, capsys):

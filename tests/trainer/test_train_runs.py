@@ -16,10 +16,10 @@ import pytest
 
 from tests.trainer.cli_support import call, call_output, one_line
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 # one PPO rollout (128 steps) per 128 environment steps: the quickest pixel runs there are
 TINY = ["--n-envs", "1", "--no-progress", "--no-tensorboard"]
-EVAL_SEED = 1_000_000  # trainer.distill.EVAL_SEED
+EVAL_SEED = 1_000_000  # trainer.library.training.EVAL_SEED
 
 
 def _record(run):
@@ -29,7 +29,7 @@ def _record(run):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """256 steps of pixel CartPole, evaluated (2 episodes) and checkpointed every 128."""
-    from trainer.cli import main
+    from device.command_line import main
 
     out = tmp_path_factory.mktemp("train") / "run"
     status = main(["train", "--steps", "256", *TINY, "--eval-every", "128",
@@ -81,7 +81,8 @@ def test_eval_prints_mean_std_min_max_on_unseen_seeds(run, tmp_path, capsys):
 
 
 def test_train_and_distill_evaluate_on_the_same_seeds():
-    from trainer import distill, training
+    from trainer.lab.distillation import state_distill as distill
+    from trainer.library import training
 
     assert training.EVAL_SEED == distill.EVAL_SEED == EVAL_SEED
 

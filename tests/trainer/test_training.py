@@ -10,10 +10,10 @@ from stable_baselines3 import DDPG, DQN, PPO, SAC
 from shaders.encoder_file import EncoderFile
 from shaders.reference import NumpyExecutor
 from shaders.spec import get_preset
-from trainer.envs import make_pixel_env
-from trainer.extractor import MiniConvExtractor, nature_cnn_macs, spec_for_observation
-from trainer.parity import torch_vs_executor
-from trainer.training import TrainConfig, find_extractor, train
+from trainer.library.extractor import MiniConvExtractor, nature_cnn_macs, spec_for_observation
+from trainer.library.parity import torch_vs_executor
+from trainer.library.pixel_envs import make_pixel_env
+from trainer.library.training import TrainConfig, find_extractor, train
 
 
 class TinyImageEnv(gym.Env):
@@ -113,8 +113,8 @@ def test_bad_train_config_names_the_field():
 def test_train_with_the_area_filter_and_crop_records_them_for_the_device(tmp_path, capsys):
     """`train --filter area --crop`: the run trains on those frames and export hands the same
     preprocess to the device's bundle."""
-    from trainer.cli import main
-    from trainer.envs import task_preprocess
+    from device.command_line import main
+    from trainer.library.pixel_envs import task_preprocess
 
     out = tmp_path / "run"
     assert main(["train", "--steps", "128", "--n-envs", "2", "--filter", "area", "--crop",

@@ -6,7 +6,7 @@ import torch
 
 from device.capture import colour
 from device.capture.source import TestPattern
-from trainer import uyvy
+from trainer.library import uyvy_torch as uyvy
 
 ENCODINGS = [colour.Encoding(m, full) for m in colour.MATRICES for full in (False, True)]
 IDS = [f"{e.matrix}-{'full' if e.full_range else 'limited'}" for e in ENCODINGS]

@@ -17,12 +17,12 @@ require_browser_host()
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from trainer.procs import alive  # noqa: E402
-from trainer.webhost.browser_env import BrowserEnv  # noqa: E402
-from trainer.webhost.host import WebHost  # noqa: E402
-from trainer.webhost.page import check_task  # noqa: E402
-from trainer.webhost.scripted import ScriptedPolicy, play_episode  # noqa: E402
-from trainer.webhost.xserver import XServer  # noqa: E402
+from trainer.hosts.webhost.browser_env import BrowserEnv  # noqa: E402
+from trainer.hosts.webhost.page import check_task  # noqa: E402
+from trainer.hosts.webhost.scripted import ScriptedPolicy, play_episode  # noqa: E402
+from trainer.hosts.webhost.web_host import WebHost  # noqa: E402
+from trainer.hosts.webhost.xserver import XServer  # noqa: E402
+from trainer.library.procs import alive  # noqa: E402
 
 
 def test_a_scripted_episode_through_hid_gets_the_page_reward_and_stops_everything():
@@ -131,7 +131,7 @@ def test_hosts_run_side_by_side_on_their_own_displays():
     assert not any(alive(p) for p in pids)
 
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 def test_webhost_run_prints_a_ready_line_and_stops_everything():

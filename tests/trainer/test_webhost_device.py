@@ -23,17 +23,17 @@ if not (shutil.which("Xvfb") and Path("/usr/bin/chromium").exists()
 
 from shaders.preprocess import CropWindow, Preprocess  # noqa: E402
 from shaders.spec import get_preset  # noqa: E402
-from trainer.miniconv import MiniConvEncoder  # noqa: E402
-from trainer.serve.launcher import ServerProcess, serve_command  # noqa: E402
-from trainer.webhost.deploy import device_config  # noqa: E402
-from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH  # noqa: E402
-from trainer.webhost.student import (  # noqa: E402
+from trainer.hosts.webhost.device_config import device_config  # noqa: E402
+from trainer.hosts.webhost.page import TASK_HEIGHT, TASK_WIDTH  # noqa: E402
+from trainer.lab.web_students.pointing_student import (  # noqa: E402
     SpatialSoftmaxHead,
     fold_inversion,
     save_student_run,
 )
+from trainer.library.miniconv import MiniConvEncoder  # noqa: E402
+from trainer.library.serve.launcher import ServerProcess, serve_command  # noqa: E402
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 def _alive(pid: int) -> bool:
@@ -115,7 +115,7 @@ def test_folded_first_layer_is_exact_padding_included() -> None:
     import torch
     import torch.nn.functional as F
 
-    from trainer.miniconv import store_rgba8
+    from trainer.library.miniconv import store_rgba8
 
     torch.manual_seed(0)
     preset = get_preset("miniconv-4")  # its first layer alone: the map is the encoder's output
@@ -151,9 +151,9 @@ def test_a_two_click_episode_is_one_device_run_per_click(tmp_path: Path) -> None
     """`play_device` on a two-step page (click-collapsible-nodelay): one `device run` per
     decision until the page's episode ends, each click reaching the page before the next run
     starts, and every process gone afterwards."""
-    from trainer.webhost.browser_env import BrowserEnv
-    from trainer.webhost.deploy import play_device
-    from trainer.webhost.host import WebHost
+    from trainer.hosts.webhost.browser_env import BrowserEnv
+    from trainer.hosts.webhost.device_config import play_device
+    from trainer.hosts.webhost.web_host import WebHost
 
     spec = dataclasses.replace(get_preset("miniconv-4"), frame_stack=1, height=84, width=84)
     encoder = MiniConvEncoder(spec)

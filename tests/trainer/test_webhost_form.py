@@ -15,17 +15,17 @@ require_browser_host()
 
 import torch  # noqa: E402
 
-from trainer.procs import alive  # noqa: E402
-from trainer.routing.hard import HardConfig, HardRouting  # noqa: E402
-from trainer.routing.soft import SoftConfig, SoftRouting  # noqa: E402
-from trainer.webhost.form import UNITS, WAIT, FormEnv, FormTeacher  # noqa: E402
-from trainer.webhost.form_units import (  # noqa: E402
+from trainer.hosts.webhost.form import UNITS, WAIT, FormEnv, FormTeacher  # noqa: E402
+from trainer.hosts.webhost.web_host import WebHost  # noqa: E402
+from trainer.lab.web_students.form_units import (  # noqa: E402
     PixelActorCritic,
     form_nets,
     imitate,
     pixel_tensor,
 )
-from trainer.webhost.host import WebHost  # noqa: E402
+from trainer.library.procs import alive  # noqa: E402
+from trainer.library.routing.hard import HardConfig, HardRouting  # noqa: E402
+from trainer.library.routing.soft import SoftConfig, SoftRouting  # noqa: E402
 
 WHEEL_JS = ("window.__wheel = 0; document.addEventListener('wheel', function (e) {"
             " window.__wheel += e.deltaY > 0 ? 1 : -1; }, true);")

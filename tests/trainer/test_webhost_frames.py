@@ -12,8 +12,8 @@ from tests.trainer.webhost_support import require_browser_host
 
 require_browser_host()
 
-from trainer.webhost.browser_env import BrowserEnv, grab_region  # noqa: E402
-from trainer.webhost.page import TASK_HEIGHT, TASK_WIDTH  # noqa: E402
+from trainer.hosts.webhost.browser_env import BrowserEnv, grab_region  # noqa: E402
+from trainer.hosts.webhost.page import TASK_HEIGHT, TASK_WIDTH  # noqa: E402
 
 # at every mouse move, the frame mark's colour then (the frame the page had last marked)
 RECORD_MOVES_JS = """

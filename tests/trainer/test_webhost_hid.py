@@ -21,15 +21,15 @@ from device.hid.reports import (  # noqa: E402
     KeyboardReport,
     RelMouseReport,
 )
-from trainer.webhost.hid_driver import (  # noqa: E402
+from trainer.hosts.webhost.hid_driver import (  # noqa: E402
     REPEAT_DELAY_S,
     REPEAT_PERIOD_S,
     HostHidDriver,
     linux_keycode,
     x_keycode,
 )
-from trainer.webhost.typing import text_reports  # noqa: E402
-from trainer.webhost.xserver import XServer  # noqa: E402
+from trainer.hosts.webhost.keyboard_text import text_reports  # noqa: E402
+from trainer.hosts.webhost.xserver import XServer  # noqa: E402
 
 CAPS_LOCK = 0x39
 

@@ -12,7 +12,7 @@ import pytest
 from tests.trainer.cli_support import call, one_line
 from tests.trainer.webhost_support import require_browser_host
 
-CLI = [sys.executable, "-m", "trainer.cli"]
+CLI = [sys.executable, "-m", "device.command_line"]
 
 
 def test_a_student_trained_on_the_page_is_a_run_export_takes(tmp_path: Path) -> None:

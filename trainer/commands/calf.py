@@ -16,13 +16,14 @@ from __future__ import annotations
 import argparse
 
 from device.schema import Bool, Float, Int, Key, List, Schema, Str, Table, flags_from_schema
-from trainer.calf.modes import MODES as _MODES
 from trainer.commands.options import add_trust_pickle
-from trainer.net.names import REGIMES as _REGIMES
+from trainer.lab.calf.modes import MODES as _MODES
+from trainer.library.net.names import REGIMES as _REGIMES
 
 _ENVS = ("cartpole", "doorkey", "doorkey-5x5")
-_PLAN_CREDITS = ("acted", "whole")  # trainer.calf.training.PLAN_CREDITS, without its imports
-_ACTIONS = ("greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES
+# trainer.lab.calf.calf_training.PLAN_CREDITS, without its imports
+_PLAN_CREDITS = ("acted", "whole")
+_ACTIONS = ("greedy", "sampled")  # trainer.lab.calf.policy.ACTION_CHOICES
 MAX_EPISODES = 10_000
 # PPO settings `calf train --set` may override, with their allowed ranges
 _TUNABLE: dict[str, tuple[type, float, float]] = {
@@ -142,7 +143,7 @@ def validate(args: argparse.Namespace) -> None:
     """Raise ValueError naming the field, the value and the limit for any bad argument."""
     if args.calf_command == "train":
         _check_choice("--regime", args.regime, _REGIMES)
-        from trainer.task_names import calf_env
+        from trainer.lab.calf.calf_envs import calf_env
 
         args.env = calf_env(args.env, "--env")  # a Gymnasium id or another table's name too
         _check_range("--steps", args.steps, 1, 10_000_000)
@@ -178,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     if args.calf_command == "train":
-        from trainer.calf.training import CalfTrainConfig, train_calf
+        from trainer.lab.calf.calf_training import CalfTrainConfig, train_calf
 
         out = Path(args.out)
         for seed in args.seeds:
@@ -197,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
               "evaluates them")
         return 0
 
-    from trainer.calf.report import evaluate_tree
+    from trainer.lab.calf.report import evaluate_tree
 
     root = Path(args.dir)
     if not root.is_dir():
@@ -218,7 +219,7 @@ def _runs_table(root, modes: tuple[str, ...]) -> str:
     """Each run's figures per mode, from the eval.json files the evaluation wrote."""
     import json
 
-    from trainer.calf.report import find_runs
+    from trainer.lab.calf.report import find_runs
 
     rows = [f"{'run':<24}{'mode':<18}{'return':>9}{'success':>9}{'p50 ms':>9}{'p95 ms':>9}"
             f"{'episodes':>10}"]

@@ -36,7 +36,7 @@ KINDS: tuple[FileKind, ...] = (
              "`pinfactory device run --config`, `pinfactory firmware build --device-config`"),
     FileKind("firstboot", "firmware.firstboot:load_config", ("*firstboot*.toml",),
              "`pinfactory-firstboot.service` on the device's first boot"),
-    FileKind("graph", "trainer.graph.config:load_config",
+    FileKind("graph", "trainer.library.graph.graph_config:load_config",
              ("graph*.toml", "*.graph.toml", "*-graph.toml", "*_graph.toml"),
              "`pinfactory graph run`, `pinfactory serve --handler graph`"),
     FileKind("train", "trainer.commands.config:load_train", ("train*.toml",),
@@ -49,7 +49,8 @@ KINDS: tuple[FileKind, ...] = (
 
 # every schema the reference documents, in order
 SCHEMAS = ("device.config:DEVICE_SCHEMA", "firmware.firstboot:FIRSTBOOT_SCHEMA",
-           "trainer.graph.config:GRAPH_SCHEMA", "trainer.config:TRAIN_SCHEMA",
+           "trainer.library.graph.graph_config:GRAPH_SCHEMA",
+           "trainer.commands.train_config:TRAIN_SCHEMA",
            "trainer.commands.calf:TRAIN_SCHEMA", "trainer.commands.serve:SERVE_SCHEMA")
 
 
@@ -66,7 +67,7 @@ def kind_of(path: str | Path) -> FileKind:
 def load_train(path: str | Path) -> Any:
     """A `pinfactory train` config file, checked as the command checks it."""
     from device.schema import load
-    from trainer.config import TRAIN_SCHEMA
+    from trainer.commands.train_config import TRAIN_SCHEMA
 
     cfg = load(TRAIN_SCHEMA, path)
     cfg.validate()

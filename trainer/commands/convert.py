@@ -5,8 +5,8 @@
 
 SB3's ``NAME.zip`` keeps its ``data`` fields as cloudpickle: loading one runs whatever code
 its author put there. Every pinfactory loader reads ``NAME.json`` + ``NAME.safetensors``
-instead (`trainer.run_files`) and refuses a ``.zip`` alone. For a ``.zip`` you trust (one you
-trained yourself, before those files existed), this command loads it once and writes the two
+instead (`trainer.library.run_files`) and refuses a ``.zip`` alone. For a ``.zip`` you trust (one
+you trained yourself, before those files existed), this command loads it once and writes the two
 files beside it; nothing later needs ``--trust-pickle``. See docs/security.md.
 """
 
@@ -29,7 +29,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.run_files import has_policy, load_policy, policy_files, refusal, save_policy
+    from trainer.library.run_files import (
+        has_policy,
+        load_policy,
+        policy_files,
+        refusal,
+        save_policy,
+    )
 
     manifest, weights, zip_path = policy_files(args.path)
     if not zip_path.is_file():

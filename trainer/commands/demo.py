@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 from trainer.commands.options import non_negative_int, positive_int
 
 if TYPE_CHECKING:
-    from trainer.emulation.loop import LoopResult
+    from trainer.hosts.emulation.loop import LoopResult
 
 DEMO_STEPS = 45_000
 DEMO_ROUNDS = 15
@@ -54,9 +54,9 @@ def _parity(model, out: Path, seed: int, preprocess) -> None:
 
     from device.executors import open_executor
     from shaders.encoder_file import EncoderFile
-    from trainer.envs import make_pixel_env
-    from trainer.parity import compare, torch_encode
-    from trainer.training import find_extractor
+    from trainer.library.parity import compare, torch_encode
+    from trainer.library.pixel_envs import make_pixel_env
+    from trainer.library.training import find_extractor
 
     encoder = find_extractor(model).encoder
     env = make_pixel_env("cartpole", preprocess=preprocess)
@@ -90,9 +90,9 @@ def _parity(model, out: Path, seed: int, preprocess) -> None:
 def run(args: argparse.Namespace) -> int:
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
-    from trainer.distill import DistillConfig, distill, summary_line
-    from trainer.emulation.loop import policy_server, run_emulated_device, write_keys
-    from trainer.training import TrainConfig, check_out_dir
+    from trainer.hosts.emulation.loop import policy_server, run_emulated_device, write_keys
+    from trainer.lab.distillation.state_distill import DistillConfig, distill, summary_line
+    from trainer.library.training import TrainConfig, check_out_dir
 
     if args.out:
         check_out_dir(args.out, args.force)
@@ -147,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _start_hub(directory: Path, stack: contextlib.ExitStack):
     """A one-node hub on a free loopback port with the demo's device and server users."""
-    from trainer.emulation.loop import DEVICE_ID
-    from trainer.nexus.hub import Hub, HubConfig
+    from trainer.hosts.emulation.loop import DEVICE_ID
+    from trainer.services.nexus.hub import Hub, HubConfig
 
     hub = Hub(HubConfig(dir=str(directory), port=0, cluster_port=0, monitor_port=0))
     hub.add_device(DEVICE_ID, force=True)
@@ -164,7 +164,7 @@ def _play_via_hub(hub, run_dir: Path, mode: str, bundle_dir: Path,
     import functools
 
     from bridge.nats_transport import NexusEndpoint, connect_nats
-    from trainer.emulation.loop import DEVICE_ID, run_emulated_device, start_policy_server
+    from trainer.hosts.emulation.loop import DEVICE_ID, run_emulated_device, start_policy_server
 
     extra = ["--nexus", hub.url, "--nexus-seed", str(hub.seed_path("demo-server"))]
     device = NexusEndpoint(tuple(hub.urls), "default", str(hub.seed_path(DEVICE_ID)))

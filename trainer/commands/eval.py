@@ -1,13 +1,13 @@
 """`pinfactory eval RUN`: a trained run's return over unseen episodes.
 
 The policy plays ``--episodes`` episodes of the run's pixel task (its filter and crop), episode
-``i`` on environment seed ``--seed + i``; the seeds start at `trainer.training.EVAL_SEED`
+``i`` on environment seed ``--seed + i``; the seeds start at `trainer.library.training.EVAL_SEED`
 (1000000, distillation's too), far from the training seeds, so none was played in training.
 Actions are the policy's most likely (deterministic). It runs in torch on this machine, from
 the run's model.json + model.safetensors (an SB3 model.zip only with ``--trust-pickle``).
 ``--gif`` writes the first episode as the device would see it: the preprocessed 84x84 frames
 the policy got (the newest of each stack), upscaled. Not through the split loop: its emulated
-device (`trainer.emulation.loop.run_emulated_device`) plays CartPole for a count of decisions,
+device (`trainer.hosts.emulation.loop.run_emulated_device`) plays CartPole for a count of decisions,
 not seeded episodes.
 """
 
@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=positive_int, default=10, help="episodes to play")
     p.add_argument("--seed", type=int, default=None,
                    help="first episode's environment seed (default: 1000000, "
-                        "trainer.training.EVAL_SEED: seeds training never plays)")
+                        "trainer.library.training.EVAL_SEED: seeds training never plays)")
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary on stdout (the line goes to stderr)")
     p.add_argument("--gif", metavar="PATH",
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_config(run: Path) -> Any:
     """The `TrainConfig` that trained ``run`` (a run, its best/ or one of its checkpoints)."""
-    from trainer.training import CHECKPOINTS, TrainConfig, read_record
+    from trainer.library.training import CHECKPOINTS, TrainConfig, read_record
 
     if not run.exists():
         raise FileNotFoundError(f"{run}: no such run directory")
@@ -62,8 +62,8 @@ def run_config(run: Path) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.run_files import load_policy
-    from trainer.training import eval_seed, evaluate, return_scale
+    from trainer.library.run_files import load_policy
+    from trainer.library.training import eval_seed, evaluate, return_scale
 
     path = Path(args.run)
     cfg = run_config(path)

@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _k_choice(text: str) -> int | str:
     """``auto`` or an integer K in 2..6."""
-    from trainer.graph.synth.regimes import K_RANGE
+    from trainer.lab.synthesis.regimes import K_RANGE
 
     if text == "auto":
         return text
@@ -60,7 +60,7 @@ def _k_choice(text: str) -> int | str:
 
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
-    from trainer.graph.synth.baselines import CONDITIONS, SPECIALIST_DATA
+    from trainer.lab.synthesis.baselines import CONDITIONS, SPECIALIST_DATA
 
     s = sub.add_parser("synth", help="synthesise a graph from a teacher's saliency regimes "
                                      "(thesis section 5.6)")
@@ -121,11 +121,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from trainer.graph.synth.pipeline import SynthConfig, synthesise
-    from trainer.task_names import gym_id
+    from trainer.lab.calf.calf_envs import calf_task_ids
+    from trainer.lab.synthesis.pipeline import SynthConfig, synthesise
+    from trainer.library.task_names import gym_id
 
-    cfg = SynthConfig(env=gym_id(args.env), out=args.out, teacher=args.teacher, k=args.k,
-                      curriculum=tuple(gym_id(x) for x in args.curriculum.split(",") if x),
+    calf = calf_task_ids()
+    cfg = SynthConfig(env=gym_id(args.env, calf), out=args.out, teacher=args.teacher, k=args.k,
+                      curriculum=tuple(gym_id(x, calf) for x in args.curriculum.split(",") if x),
                       teacher_from=args.teacher_from, expert=args.expert,
                       dagger_iterations=args.dagger_iterations,
                       expert_ppo_steps=args.expert_ppo_steps,
@@ -148,7 +150,7 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _example(args: argparse.Namespace) -> int:
-    from trainer.graph.example import write_example
+    from trainer.library.graph.example import write_example
 
     refuse_overwrite(Path(args.out) / "graph.toml", args.force)
     path = write_example(args.out)
@@ -158,7 +160,7 @@ def _example(args: argparse.Namespace) -> int:
 
 
 def _trace(args: argparse.Namespace) -> int:
-    from trainer.graph.trace import format_trace, plot_timeline, read_trace
+    from trainer.library.graph.call_trace import format_trace, plot_timeline, read_trace
 
     try:
         events = read_trace(args.file)
@@ -173,9 +175,9 @@ def _trace(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from trainer.graph.config import load_config
-    from trainer.graph.deploy import deploy
-    from trainer.graph.trace import TraceWriter
+    from trainer.library.graph.call_trace import TraceWriter
+    from trainer.library.graph.deploy import deploy
+    from trainer.library.graph.graph_config import load_config
 
     try:
         cfg = load_config(args.config)
@@ -184,9 +186,10 @@ def _run(args: argparse.Namespace) -> int:
     env_id = cfg.env.get("id")
     if not env_id:
         raise ValueError(f"{args.config}: [env] id is missing (needed by graph run)")
-    from trainer.task_names import gym_id
+    from trainer.lab.calf.calf_envs import calf_task_ids
+    from trainer.library.task_names import gym_id
 
-    env_id = gym_id(env_id)  # a short task name (cartpole) as well as a Gymnasium id
+    env_id = gym_id(env_id, calf_task_ids())  # a short task name as well as a Gymnasium id
     import gymnasium as gym
 
     if str(env_id).startswith("MiniGrid"):
@@ -199,7 +202,7 @@ def _run(args: argparse.Namespace) -> int:
         from minigrid.wrappers import ImgObsWrapper
 
         env = ImgObsWrapper(env)
-    from trainer.graph.build import check_fits
+    from trainer.library.graph.build import check_fits
 
     for spec in cfg.spec.units.values():
         check_fits(spec, cfg.base_dir, env, str(env_id), trust_pickle=args.trust_pickle)

@@ -17,7 +17,7 @@ from trainer.commands.options import non_negative_int, port_number
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from trainer.host.control import DEFAULT_STATE
+    from trainer.services.host_daemon.control import DEFAULT_STATE
 
     sub = p.add_subparsers(dest="host_command", required=True)
     s = sub.add_parser("start", help="start the host daemon (services, routing, web console)")
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.host import control
+    from trainer.services.host_daemon import control
 
     if args.host_command == "check":
         return _check(args)
@@ -88,13 +88,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_libraries(dirs: list[str]) -> None:
-    from trainer.host.manifest import library
+    from trainer.services.host_daemon.module_packages import library
 
     library(*dirs)  # a bad info.json is refused here, before any daemon starts
 
 
 def _check(args: argparse.Namespace) -> int:
-    from trainer.host.manifest import ManifestError, load_info
+    from trainer.services.host_daemon.module_packages import ManifestError, load_info
 
     try:
         info = load_info(args.module_dir)

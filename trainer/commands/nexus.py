@@ -58,7 +58,7 @@ def _wait_for_stop(until_eof: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.nexus.hub import Hub, load_hub_config
+    from trainer.services.nexus.hub import Hub, load_hub_config
 
     hub = Hub(load_hub_config(args.config))
     if args.nexus_command == "add-device":

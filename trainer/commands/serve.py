@@ -8,7 +8,7 @@
   remote callers (DATA stream i goes to the unit at config position i).
 
 Whatever the handler, the server prints one JSON line ``{"event": "ready", ...}`` on stdout
-once it listens (see ``trainer.serve.launcher``), writes metrics as JSON lines with
+once it listens (see ``trainer.library.serve.launcher``), writes metrics as JSON lines with
 ``--metrics``, and stops on SIGTERM or Ctrl-C (with ``--until-eof`` also when stdin closes).
 """
 
@@ -25,14 +25,14 @@ from trainer.commands.options import (
     port_number,
     positive_int,
 )
-from trainer.serve import HEAD_MODES
+from trainer.library.serve import HEAD_MODES
 
 TRANSPORTS = transport_names()  # the registry's (bridge.transports), plug-ins included
 #: The option that gives an endpoint beyond host and port, by ``Transport.reaches``. With
 #: --transport left at tcp, giving it picks the transport of its name (``--unix PATH``: unix,
 #: ``--nexus URL``: nexus), the spelling from before --transport named them.
 ENDPOINT_FLAGS = {"path": "unix", "hub": "nexus"}
-ACTION_CHOICES = ("", "greedy", "sampled")  # trainer.calf.policy.ACTION_CHOICES and ""
+ACTION_CHOICES = ("", "greedy", "sampled")  # trainer.lab.calf.policy.ACTION_CHOICES and ""
 
 
 def _run_kind(target: str) -> str | None:
@@ -47,7 +47,7 @@ def _run_kind(target: str) -> str | None:
 
 
 def _heads(args: argparse.Namespace):
-    from trainer.serve.heads import HeadHandler, PolicyHead
+    from trainer.library.serve.heads import HeadHandler, PolicyHead
 
     if _run_kind(args.target) == "calf":
         raise ValueError(f"{args.target}: a CALF run (`pinfactory calf train`), not a "
@@ -58,7 +58,7 @@ def _heads(args: argparse.Namespace):
 def _calf(args: argparse.Namespace):
     from pathlib import Path
 
-    from trainer.calf.realtime import TickedPolicy
+    from trainer.lab.calf.realtime import TickedPolicy
 
     kind = _run_kind(args.target)
     if kind == "train":
@@ -72,7 +72,7 @@ def _calf(args: argparse.Namespace):
 
 
 def _graph(args: argparse.Namespace):
-    from trainer.graph.remote import UnitHandler
+    from trainer.library.graph.remote import UnitHandler
 
     return UnitHandler.load(args.target, [n for n in args.units.split(",") if n],
                             trust_pickle=args.trust_pickle)
@@ -270,8 +270,8 @@ def run(args: argparse.Namespace) -> int:
 
     from bridge import KeyStore
     from device.bounded import RotatingWriter
-    from trainer.serve.process import serve_until_stopped
-    from trainer.serve.server import PolicyServer
+    from trainer.library.serve.policy_server import PolicyServer
+    from trainer.library.serve.process import serve_until_stopped
 
     torch.set_num_threads(args.threads)
     handler = build_handler(args)

@@ -1,7 +1,7 @@
 """`pinfactory train`: train a pixel policy and save the model, encoder and head weights.
 
-Its flags are made from the ``train`` config schema (`trainer.config.TRAIN_SCHEMA`): one per
-key, so a key cannot lack its flag. Only the spellings (`ALIASES`), the help where the key's
+Its flags are made from the ``train`` config schema (`trainer.commands.train_config.TRAIN_SCHEMA`):
+one per key, so a key cannot lack its flag. Only the spellings (`ALIASES`), the help where the key's
 doc is not enough (`HELP`) and the argparse-checked choices (`CHOICES`) are written here.
 """
 
@@ -15,7 +15,7 @@ from device.schema import GIVEN, Bool, Float, Int, Str, Table, flags_from_schema
 from trainer.commands.options import add_trust_pickle
 
 if TYPE_CHECKING:
-    from trainer.training import TrainConfig
+    from trainer.library.training import TrainConfig
 
 # the `DistillConfig` fields the command line sets, each only with --teacher state
 TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "trust_pickle", "rounds", "finetune_steps")
@@ -61,7 +61,7 @@ def add_config_flags(p: argparse.ArgumentParser, table: Table) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from trainer.config import TRAIN_SCHEMA
+    from trainer.commands.train_config import TRAIN_SCHEMA
 
     p.add_argument("--config", help="TOML file with any of the options below (flags given "
                                     "override it; keys: docs/config.md)")
@@ -105,7 +105,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def given_keys(args: argparse.Namespace) -> set[str]:
     """The config keys the user gave, by flag or in --config FILE."""
-    from trainer.config import TRAIN_SCHEMA
+    from trainer.commands.train_config import TRAIN_SCHEMA
 
     names = set(getattr(args, GIVEN, ()))
     if getattr(args, "config", None):
@@ -114,13 +114,16 @@ def given_keys(args: argparse.Namespace) -> set[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from trainer.config import config_from
-    from trainer.training import TrainConfig, resume_config
+    from trainer.commands.train_config import config_from
+    from trainer.lab.calf.calf_envs import calf_task_ids
+    from trainer.library.task_names import pixel_task
+    from trainer.library.training import TrainConfig, resume_config
 
     cfg = config_from(TrainConfig, args)  # the file and the flags checked
     if args.resume is not None:
         given = {k: getattr(cfg, k) for k in given_keys(args)}
         cfg = resume_config(args.resume, given)
+    cfg.task = pixel_task(cfg.task, "task", others=calf_task_ids())  # calf's names as well
     cfg.validate()
     watched = args.resume is not None or cfg.eval_every or cfg.checkpoint_every
     if args.teacher is not None:
@@ -138,8 +141,8 @@ def run(args: argparse.Namespace) -> int:
         if watched:
             raise ValueError("--resume, --eval-every and --checkpoint-every: not with --critic "
                              "state (its run saves only at the end)")
-        from trainer.privileged import train_with_critic
-        from trainer.training import summary_line
+        from trainer.lab.distillation.privileged_critic import train_with_critic
+        from trainer.library.training import summary_line
 
         model, out = train_with_critic(cfg, force=args.force, critic="state")
         _saved_lines(cfg, out)
@@ -149,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
-    from trainer.training import (
+    from trainer.library.training import (
         BEST,
         CHECKPOINTS,
         TrainingInterrupted,
@@ -189,7 +192,12 @@ def _saved_lines(cfg: TrainConfig, out: Any) -> None:
 
 
 def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
-    from trainer.distill import DistillConfig, distill, summary_line, teacher_file
+    from trainer.lab.distillation.state_distill import (
+        DistillConfig,
+        distill,
+        summary_line,
+        teacher_file,
+    )
 
     given = {k: getattr(args, k) for k in TEACHER_OPTIONS if getattr(args, k) is not None}
     dcfg = DistillConfig(teacher=args.teacher, filter=cfg.filter, crop=cfg.crop, **given)

@@ -74,7 +74,7 @@ def _host_options(p: argparse.ArgumentParser) -> None:
 
 
 def _host(args: argparse.Namespace):
-    from trainer.webhost.host import WebHost
+    from trainer.hosts.webhost.web_host import WebHost
 
     if not 0.5 <= args.timeout <= 120:
         raise ValueError(f"--timeout {args.timeout}: out of range 0.5..120 seconds")
@@ -116,8 +116,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _play(args: argparse.Namespace) -> int:
-    from trainer.webhost.browser_env import BrowserEnv
-    from trainer.webhost.scripted import ScriptedPolicy, play_episode
+    from trainer.hosts.webhost.browser_env import BrowserEnv
+    from trainer.hosts.webhost.scripted import ScriptedPolicy, play_episode
 
     host = _host(args)
     with host:
@@ -139,7 +139,12 @@ def _play(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from trainer.webhost.distill import WebDistillConfig, distill_env, parse_size, train_student
+    from trainer.lab.web_students.pointing_distill import (
+        WebDistillConfig,
+        distill_env,
+        parse_size,
+        train_student,
+    )
 
     # every setting is checked before a browser starts or a file is written
     cfg = WebDistillConfig(task=args.task, episodes=args.episodes, eval_episodes=args.eval,
