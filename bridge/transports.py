@@ -47,6 +47,10 @@ class Endpoint:
     """TLS (a client or a server context), for a transport with ``tls``."""
     server_hostname: str | None = None
     """Client TLS: the name to check the server's certificate against."""
+    handshake_timeout_s: float | None = None
+    """Client: seconds each HELLO attempt waits (None: the transport's default)."""
+    handshake_attempts: int | None = None
+    """Client, datagram transports: HELLO attempts before giving up (None: the default)."""
     bundle: BundleClaim | None = None
     """Client: the encoder bundle its CLIENT_HELLO announces (None: none; docs/protocol.md)."""
 
@@ -140,10 +144,20 @@ def get_transport(name: str, what: str = "transport",
 
 
 # --- the built-in schemes ---------------------------------------------------------------
+def _handshake(e: Endpoint, *, attempts: bool = False) -> dict[str, Any]:
+    """The endpoint's handshake settings that override a client's defaults."""
+    out: dict[str, Any] = {}
+    if e.handshake_timeout_s is not None:
+        out["timeout"] = e.handshake_timeout_s
+    if attempts and e.handshake_attempts is not None:
+        out["attempts"] = e.handshake_attempts
+    return out
+
+
 async def _tcp_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
     return await connect_tcp(e.host, e.port, device_id=device_id, key=key,
                              ssl_context=e.ssl_context, server_hostname=e.server_hostname,
-                             bundle=e.bundle)
+                             bundle=e.bundle, **_handshake(e))
 
 
 async def _tcp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str, bytes] | None,
@@ -153,7 +167,8 @@ async def _tcp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str,
 
 
 async def _udp_client(e: Endpoint, *, device_id: str, key: bytes | None) -> Connection:
-    return await connect_udp(e.host, e.port, device_id=device_id, key=key, bundle=e.bundle)
+    return await connect_udp(e.host, e.port, device_id=device_id, key=key, bundle=e.bundle,
+                             **_handshake(e, attempts=True))
 
 
 async def _udp_server(e: Endpoint, handler: ActionHandler, *, keys: Mapping[str, bytes] | None,

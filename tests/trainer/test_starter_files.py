@@ -93,7 +93,8 @@ def test_train_replaces_an_earlier_run_only_with_force_and_reports_its_return(tm
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0] == f"saved {out}/model.zip and {out}/encoder.json"
     assert lines[1].startswith(f"TensorBoard logs in {out}/tb") and (out / "tb").is_dir()
-    assert lines[2].startswith("final return ")
-    assert lines[2].endswith("training episodes; random play ~25.6 over 10 seeded episodes, "
+    assert lines[2].startswith("trained ")  # whole rollouts: at least --steps
+    assert lines[3].startswith("final return ")
+    assert lines[3].endswith("training episodes; random play ~25.6 over 10 seeded episodes, "
                              "max 500)")
     assert (out / "model.zip").read_bytes() != b"earlier"

@@ -41,7 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from bridge import Action, Connection, Data, Vector, connect_tcp, connect_udp
+from bridge import Action, Connection, Data, Vector
+from bridge.transports import Endpoint, get_transport
 from trainer.lab.calf.augment import Augmenter
 from trainer.lab.calf.calf_envs import EnvSpec, make_base_env
 from trainer.lab.calf.inbox import ActionInbox
@@ -195,10 +196,11 @@ class RealtimeEpisode:
 
 
 async def _connect(transport: Transport, address: tuple[str, int]) -> Connection:
-    if transport == "udp":
-        return await connect_udp(*address, device_id="calf-env", key=None, timeout=0.5,
-                                 attempts=20)
-    return await connect_tcp(*address, device_id="calf-env", key=None)
+    # a datagram HELLO may be lost on an emulated lossy link: short waits, many attempts
+    endpoint = Endpoint(*address, handshake_timeout_s=0.5 if transport == "udp" else None,
+                        handshake_attempts=20)
+    return await get_transport(transport, "transport").connect(endpoint, device_id="calf-env",
+                                                               key=None)
 
 
 async def run_episodes(
