@@ -105,11 +105,13 @@ def test_the_runtime_stats_stay_the_same_size_over_a_long_run():
 def test_an_info_log_of_a_1000_decision_run_has_a_constant_number_of_lines(caplog):
     async def flapping(session, data):
         if data.seq % 100 == 0:
-            await asyncio.sleep(0.06)  # misses the 20 ms deadline: fallback entered, then left
+            await asyncio.sleep(0.6)  # misses the 0.25 s deadline: fallback entered, then left
         return 1
 
     caplog.set_level(logging.DEBUG, logger="device")
-    stats = _run(1_000, flapping, LogSink(), deadline_s=0.02)
+    # the deadline is far above a loopback answer on a loaded machine and far below the sleep,
+    # so exactly the ten slow answers miss it
+    stats = _run(1_000, flapping, LogSink(), deadline_s=0.25)
     assert stats.decisions == 1_000 and stats.timeouts == 10
     info = [r for r in caplog.records if r.levelno >= logging.INFO]
     debug_actions = [r for r in caplog.records

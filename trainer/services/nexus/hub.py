@@ -287,9 +287,16 @@ class Hub:
     # --- nodes ------------------------------------------------------------------------
     def _ports(self) -> list[dict[str, int]]:
         c = self.config
+        taken: set[int] = set()
 
         def port(base: int, i: int) -> int:
-            return base + i if base else free_port(c.host)
+            if base:
+                return base + i
+            while True:  # the kernel may hand the same free port out twice in a row
+                chosen = free_port(c.host)
+                if chosen not in taken:
+                    taken.add(chosen)
+                    return chosen
 
         return [{"client": port(c.port, i),
                  "cluster": port(c.cluster_port, i) if c.nodes > 1 else None,
