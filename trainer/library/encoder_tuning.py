@@ -21,12 +21,13 @@ import logging
 import os
 import platform
 import statistics
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from bridge.secure_files import write_private
 
 log = logging.getLogger(__name__)
 
@@ -165,22 +166,10 @@ class TuningCache:
             del entries[min(entries, key=lambda k: entries[k].get("measured_at", 0))]
         text = json.dumps({"schema": SCHEMA, "entries": entries}, indent=1, sort_keys=True) + "\n"
         try:
-            _write_private(self.path, text)
+            self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            write_private(self.path, text, overwrite=True)
         except OSError as exc:
             log.warning("encoder tuning cache %s: not written (%s)", self.path, exc)
-
-
-def _write_private(path: Path, text: str) -> None:
-    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")  # 0600
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 _CACHES: dict[Path, TuningCache] = {}
