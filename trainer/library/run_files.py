@@ -198,18 +198,26 @@ def _load_saved(manifest: Path, weights: Path) -> SavedPolicy:
     return SavedPolicy(policy, str(doc.get("algorithm", "")), int(doc.get("num_timesteps", 0)))
 
 
-def _read_manifest(manifest: Path) -> dict[str, Any]:
-    if manifest.stat().st_size > MAX_MANIFEST_BYTES:
-        raise ValueError(f"{manifest}: larger than {MAX_MANIFEST_BYTES >> 20} MiB")
+def read_format_json(path: Path, fmt: str, version: int, what: str,
+                     max_bytes: int = MAX_MANIFEST_BYTES) -> dict[str, Any]:
+    """A JSON document of ``format`` `fmt` and `version` (a run's policy manifest, a
+    checkpoint's training state), size-capped and checked; one ValueError line otherwise."""
+    if path.stat().st_size > max_bytes:
+        raise ValueError(f"{path}: larger than {max_bytes >> 20} MiB")
     try:
-        doc = json.loads(manifest.read_text())
+        doc = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{manifest}: not JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise ValueError(f"{manifest}: not a policy file (format {FORMAT!r})")
-    if doc.get("version") != VERSION:
-        raise ValueError(f"{manifest}: version {doc.get('version')!r}, this pinfactory reads "
-                         f"{VERSION}")
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise ValueError(f"{path}: not {what} (format {fmt!r})")
+    if doc.get("version") != version:
+        raise ValueError(f"{path}: version {doc.get('version')!r}, this pinfactory reads "
+                         f"{version}")
+    return doc
+
+
+def _read_manifest(manifest: Path) -> dict[str, Any]:
+    doc = read_format_json(manifest, FORMAT, VERSION, "a policy file")
     if "policy" not in doc or "policy_class" not in doc:
         raise ValueError(f"{manifest}: needs 'policy_class' and 'policy'")
     return doc

@@ -350,18 +350,11 @@ def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any]) -
 
 def read_train_state(directory: str | Path) -> dict[str, Any]:
     """``train_state.json`` of a checkpoint, checked; one ValueError line otherwise."""
+    from trainer.library.run_files import read_format_json
+
     path = Path(directory) / f"{STATE}.json"
-    if path.stat().st_size > MAX_STATE_BYTES:
-        raise ValueError(f"{path}: larger than {MAX_STATE_BYTES >> 20} MiB")
-    try:
-        doc = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
-        raise ValueError(f"{path}: not a training state file (format {STATE_FORMAT!r})")
-    if doc.get("version") != STATE_VERSION:
-        raise ValueError(f"{path}: version {doc.get('version')!r}, this pinfactory reads "
-                         f"{STATE_VERSION}")
+    doc = read_format_json(path, STATE_FORMAT, STATE_VERSION, "a training state file",
+                           MAX_STATE_BYTES)
     if not isinstance(doc.get("num_timesteps"), int):
         raise ValueError(f"{path}: needs num_timesteps")
     return doc
