@@ -26,7 +26,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -404,8 +404,16 @@ class DeviceRuntime:
         verdict = check.check(frame, self.crop)
         if verdict.state == "ok":
             return True
+        if verdict.state == "moved" and not self._encoder_takes(check.crop_at(
+                verdict.offset, verdict.size)):
+            check.lost = True  # found, but larger than the bundle's pass reads: stay paused
+            self._note(logging.WARNING, "crop-too-large", "window found again at crop %s, "
+                       "drawn larger than this bundle's area pass reads; decisions stay "
+                       "paused (export the run again for this window size)",
+                       _crop_str(check.crop_at(verdict.offset, verdict.size)))
+            verdict = replace(verdict, state="lost", checked=False)
         if verdict.state == "moved":
-            old, self.crop = self.crop, check.crop_at(verdict.offset)
+            old, self.crop = self.crop, check.crop_at(verdict.offset, verdict.size)
             self.stats.crop_moves += 1
             self._crop_lost = False
             self._log_limit.reset("crop-lost")
@@ -425,6 +433,13 @@ class DeviceRuntime:
                        "paused, window not found within ±%d px", _crop_str(self.crop),
                        *verdict.mismatch, check.lost_threshold, check.search)
         return False
+
+    def _encoder_takes(self, crop: CropWindow) -> bool:
+        """Whether the encoder's preprocess pass can read ``crop`` of the current frames."""
+        takes = getattr(self.encoder, "takes_crop", None)
+        if takes is None or self._frame_shape is None:
+            return True
+        return bool(takes(crop, self._frame_shape[0], self._frame_shape[1]))
 
     async def run(self, decisions: int | None = None,
                   until: Callable[[], bool] | None = None) -> RunStats:

@@ -72,6 +72,7 @@ LINUXPY = "linuxpy==0.25.0"  # the V4L2 binding of the device extra; pure Python
 IMPORT_CHECKS = ("linuxpy.video.device", "device.capture")  # run in the rootfs after install
 CONSOLE_SCRIPTS = {"pinfactory": "device.command_line:main"}  # pyproject's [project.scripts]
 BUNDLE_DIR = "opt/pinfactory/bundle"  # the default of [encoder] bundle in device.toml
+IMAGE_BOARD = "Raspberry Pi"  # the board the image and the overlay are for (its device tree)
 DEVICE_CONFIG = "etc/pinfactory/device.toml"
 
 
@@ -177,6 +178,7 @@ def device_file_entries(bundle: str | Path | None,
         from shaders.bundle import Bundle
 
         loaded = Bundle.load(bundle)  # verified on the way
+        check_bundle_board(loaded.manifest, bundle)
         with tempfile.TemporaryDirectory() as tmp:
             written = loaded.write(tmp)
             out += [OverlayEntry(f"{BUNDLE_DIR}/{f.name}", f.read_bytes())
@@ -187,6 +189,27 @@ def device_file_entries(bundle: str | Path | None,
         load_device_config(device_config)  # refuse a bad config before it reaches an image
         out.append(OverlayEntry(DEVICE_CONFIG, Path(device_config).read_bytes()))
     return out
+
+
+def check_bundle_board(manifest: dict, where: str | Path) -> None:
+    """Refuse, with one line, a bundle compiled for a profile whose board is not the image's.
+
+    The image boots a Raspberry Pi: a bundle for another board's GPU (a jetson-nano bundle is
+    GLSL ES 3.00 for a GLES 3 context, which the Pi's VideoCore IV driver does not offer; an
+    llvmpipe bundle has budgets the VideoCore cannot meet) would only fail at the device's
+    first run, on the card.
+    """
+    from shaders.profiles import PROFILES, get_profile
+
+    name = manifest.get("profile")
+    profile = get_profile(str(name))
+    if IMAGE_BOARD in profile.board_models:
+        return
+    fits = ", ".join(n for n, p in PROFILES.items() if IMAGE_BOARD in p.board_models)
+    raise ValueError(
+        f"{where}: bundle profile = {name!r} ({profile.description}, GLES "
+        f"{profile.gles_major}) is not for a {IMAGE_BOARD}, the board this image boots; "
+        f"export the run with --profile {fits}")
 
 
 def write_overlay_tarball(out: str | Path, entries: Sequence[OverlayEntry] | None = None) -> Path:

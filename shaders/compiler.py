@@ -21,7 +21,7 @@ from shaders.manifest import (
     PreprocessEntry,
     TextureSize,
 )
-from shaders.preprocess import Preprocess
+from shaders.preprocess import RESCALE_HEADROOM, Preprocess
 from shaders.profiles import DeviceProfile, get_profile
 from shaders.spec import ConvLayer, EncoderSpec
 from shaders.tensorfile import tensors_to_bytes
@@ -35,8 +35,15 @@ OUTPUT_TEXTURE = "features"
 
 def preprocess_taps(preprocess: Preprocess, spec: EncoderSpec,
                     profile: DeviceProfile) -> tuple[int, int]:
-    """The preprocess pass's taps per axis, refused when they exceed the profile's budget."""
-    rows, cols = preprocess.taps(spec.height, spec.width)
+    """The preprocess pass's taps per axis, refused when they exceed the profile's budget.
+
+    With the task's window known, the taps leave room for the window drawn up to
+    `RESCALE_HEADROOM` larger (the device finds a rescaled window again) where the budget
+    allows; else they are the window's own.
+    """
+    rows, cols = preprocess.taps(spec.height, spec.width, RESCALE_HEADROOM)
+    if rows * cols > profile.max_samples:
+        rows, cols = preprocess.taps(spec.height, spec.width)
     if rows * cols > profile.max_samples:
         w = preprocess.window(*preprocess.frame_size) if preprocess.frame_size else None
         source = f"a {w.width}x{w.height} window" if w else "the frame"

@@ -50,6 +50,11 @@ FILTERS = ("nearest", "area")
 # samples, the GLES 2 profile's whole per-pass budget; it downsizes by up to 8x per axis (a
 # 672 px window to 84 px).
 AREA_DEFAULT_TAPS = (8, 8)
+# The largest scale a window may be found drawn at again (device.crop_check.SCALES): the area
+# pass gets the taps for its window this much larger when the profile's budget allows, so a
+# window found rescaled still fits the pass. Taps beyond a texel's box are masked out, so the
+# extra taps never change an output texel.
+RESCALE_HEADROOM = 1.1
 
 
 @dataclass(frozen=True)
@@ -135,18 +140,21 @@ class Preprocess:
         y0, y1 = c.y * base.height // fh, (c.y + c.height) * base.height // fh
         return CropWindow(base.x + x0, base.y + y0, max(x1 - x0, 1), max(y1 - y0, 1))
 
-    def taps(self, out_height: int, out_width: int) -> tuple[int, int]:
+    def taps(self, out_height: int, out_width: int,
+             headroom: float = 1.0) -> tuple[int, int]:
         """Source texels per axis (rows, columns) one output texel reads at most.
 
         Nearest reads one. Area reads a box of ``ceil(window / out)`` per axis, for the
-        task's window when its size is known, else `AREA_DEFAULT_TAPS`.
+        task's window when its size is known (times ``headroom``: a window drawn that much
+        larger), else `AREA_DEFAULT_TAPS`.
         """
         if self.filter == "nearest":
             return (1, 1)
         if self.frame_size is None:
             return AREA_DEFAULT_TAPS
         w = self.window(*self.frame_size)
-        return (-(-w.height // out_height), -(-w.width // out_width))
+        rows, cols = round(w.height * headroom), round(w.width * headroom)
+        return (-(-rows // out_height), -(-cols // out_width))
 
     def to_dict(self) -> dict[str, Any]:
         return {"filter": self.filter,
@@ -180,11 +188,18 @@ def bundle_preprocess(manifest: dict[str, Any]) -> tuple[Preprocess, tuple[int, 
     return pre, (tuple(taps) if taps else (1, 1))
 
 
+def fits_taps(window: CropWindow, out_height: int, out_width: int,
+              taps: tuple[int, int]) -> bool:
+    """Whether an area-filter window's boxes fit the `taps` a pass was compiled for."""
+    need = (-(-window.height // out_height), -(-window.width // out_width))
+    return need[0] <= taps[0] and need[1] <= taps[1]
+
+
 def check_taps(window: CropWindow, out_height: int, out_width: int,
                taps: tuple[int, int]) -> None:
     """Refuse an area-filter window whose boxes exceed the `taps` a pass was compiled for."""
     need = (-(-window.height // out_height), -(-window.width // out_width))
-    if need[0] > taps[0] or need[1] > taps[1]:
+    if not fits_taps(window, out_height, out_width, taps):
         raise ValueError(f"crop = {window}: the area filter to {out_width}x{out_height} needs "
                          f"{need[0]}x{need[1]} taps per texel; this bundle's pass has "
                          f"{taps[0]}x{taps[1]} (export it for this frame size, or crop less)")

@@ -22,7 +22,7 @@ from shaders import glsl
 from shaders.bundle import Bundle
 from shaders.executor import check_observation
 from shaders.manifest import BundleManifest
-from shaders.preprocess import CropWindow, check_frame, check_taps
+from shaders.preprocess import CropWindow, check_frame, check_taps, fits_taps
 from shaders.profiles import PROFILES
 
 _QUAD = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype=np.float32)
@@ -326,6 +326,14 @@ class GLExecutor:
         self.preprocess(crop)
         self.run_layers()
         return self.read_features()
+
+    def takes_crop(self, crop: CropWindow, frame_height: int, frame_width: int) -> bool:
+        """Whether the preprocess pass can read ``crop`` of a frame this size (an area filter
+        reads at most the taps per axis it was compiled for)."""
+        if self.preprocess_config.filter != "area":
+            return True
+        window = self.preprocess_config.window(frame_height, frame_width, crop)
+        return fits_taps(window, self.spec.height, self.spec.width, self._taps)
 
     def preprocess(self, crop: CropWindow | None) -> None:
         """Run the preprocess pass from the uploaded frame into the stack (ring advance).

@@ -192,3 +192,48 @@ def test_uyvy_frames_are_checked_on_their_luma():
     moved = np.roll(bus, (4, 12), axis=(0, 1))  # 6 px right (2 bytes a pixel), 4 down
     verdict = check.check(Frame(moved), crop)
     assert verdict.state == "moved" and verdict.offset == (6, 4)
+
+
+class Scaled:
+    """The game's window drawn `scale` times its size (display scaling), nearest neighbour."""
+
+    def __init__(self, game, scale=1.0):
+        self.game, self.scale = game, scale
+
+    def __call__(self):
+        window = self.game()
+        if self.scale == 1.0:
+            return window
+        h, w = round(H * self.scale), round(W * self.scale)
+        rows = np.minimum((np.arange(h) / self.scale).astype(int), H - 1)
+        cols = np.minimum((np.arange(w) / self.scale).astype(int), W - 1)
+        return window[np.ix_(rows, cols)]
+
+
+def test_a_window_drawn_at_another_scale_is_found_with_its_new_size(caplog):
+    for scale in (1.1, 0.9):
+        caplog.clear()
+        caplog.set_level(logging.INFO, logger="device.runtime")
+        game = Scaled(Game(animate=True, seed=3))
+        rt, source, sink, pushed = make(game)
+        assert all(r is not None for r in steps(rt, 2))
+        game.scale = scale
+        after = steps(rt, 12)
+        assert all(r is not None for r in after), scale  # found on the frame that detected it
+        want = (*AT, round(W * scale), round(H * scale))
+        got = (rt.crop.x, rt.crop.y, rt.crop.width, rt.crop.height)
+        # within a pixel: nearest-neighbour scaling draws the 2 px frame 1-3 px wide
+        assert max(abs(a - b) for a, b in zip(got, want, strict=True)) <= 1, (scale, got)
+        # found once, and the rescaled crop holds from then on (the animated interior too)
+        assert rt.stats.crop_moves == 1 and rt.stats.crop_lost == 0, scale
+        moved = [r.getMessage() for r in caplog.records if "found again" in r.getMessage()]
+        assert len(moved) == 1 and f"-> [{', '.join(map(str, got))}]" in moved[0], moved
+
+
+def test_a_window_at_a_scale_outside_the_search_stays_lost():
+    game = Scaled(Game(animate=False))
+    rt, source, sink, pushed = make(game)
+    steps(rt, 2)
+    game.scale = 1.3
+    assert all(r is None for r in steps(rt, 4))
+    assert rt.stats.crop_moves == 0 and rt.stats.crop_lost > 0

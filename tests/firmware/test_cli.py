@@ -76,6 +76,28 @@ def test_build_overlay_only_carries_the_bundle_and_device_config(tmp_path, capsy
     assert len(err) == 1 and "type = 'teleport'" in err[0] and not out.exists()
 
 
+@pytest.mark.parametrize("profile", ["jetson-nano", "llvmpipe"])
+def test_a_bundle_for_another_board_is_refused_before_anything_is_written(tmp_path, capsys,
+                                                                           profile):
+    import numpy as np
+
+    from shaders.compiler import compile_encoder
+    from shaders.spec import get_preset
+    from shaders.weights import random_weights
+
+    spec = get_preset("miniconv-4")
+    bundle = compile_encoder(spec, random_weights(spec, np.random.default_rng(0)), profile)
+    bundle_dir = bundle.write(tmp_path / "bundle")
+    out = tmp_path / "overlay.tar.gz"
+    assert cli.main(["build", "--overlay-only", "--out", str(out), "--bundle",
+                     str(bundle_dir)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert f"bundle profile = '{profile}'" in err[0] and "Raspberry Pi" in err[0]
+    assert "--profile pi-zero-2w" in err[0]
+    assert not out.exists()
+
+
 def test_flash_file_target_and_refusal(tmp_path, capsys):
     img, target = tmp_path / "a.img", tmp_path / "card.bin"
     img.write_bytes(b"\x01" * 4096)

@@ -108,12 +108,17 @@ def test_the_manifest_records_filter_crop_and_taps_within_the_gles2_budget(tmp_p
     m = Bundle.load(bundle.write(tmp_path / "b")).manifest
     assert m["schema_version"] == 3
     assert m["preprocess"] == {"filter": "area", "crop": [0, 0, 600, 400],
-                               "frame_size": [400, 600], "taps": [5, 8]}
+                               "frame_size": [400, 600], "taps": [6, 8]}
     first = m["passes"][0]
-    assert first["name"] == "preprocess" and first["samples"] == 40 <= 64
+    # 400/84 -> 5 rows, but 6 leave room for the window found again drawn 1.1x (440/84)
+    assert first["name"] == "preprocess" and first["samples"] == 48 <= 64
     text = bundle.text(first["shader"])
-    assert "texelFetch" not in text and "for (int j = 0; j < 5; j++)" in text
+    assert "texelFetch" not in text and "for (int j = 0; j < 6; j++)" in text
     assert "for (int i = 0; i < 8; i++)" in text
+    # Where the headroom would pass the budget (672 -> 9 > 8 per axis), the window's own taps.
+    tight = Preprocess("area", CropWindow(0, 0, 672, 672), (672, 672))
+    assert compile_encoder(SPEC, weights, "pi-zero-2w",
+                           preprocess=tight).manifest["preprocess"]["taps"] == [8, 8]
     # Without a known source size the pass takes the whole GLES 2 budget, 8 x 8.
     plain = compile_encoder(SPEC, weights, "pi-zero-2w", preprocess=Preprocess("area"))
     assert plain.manifest["preprocess"]["taps"] == [8, 8]
@@ -132,4 +137,4 @@ def test_an_area_filter_beyond_the_sample_budget_is_refused():
         compile_encoder(SPEC, weights, "pi-zero-2w", preprocess=pre)
     # The same window cropped to the task's band fits.
     band = Preprocess("area", CropWindow(660, 340, 600, 400), (1080, 1920))
-    assert compile_encoder(SPEC, weights, "pi-zero-2w", preprocess=band).passes[0]["samples"] == 40
+    assert compile_encoder(SPEC, weights, "pi-zero-2w", preprocess=band).passes[0]["samples"] == 48

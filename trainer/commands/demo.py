@@ -9,7 +9,7 @@
    emulated device (DisplayPort capture, GL encoder, bridge client, USB HID keyboard gadget) and
    an emulated host that only sees HID reports; then the server-only baseline (raw frames);
 4. prints return, decision latency p50/p95 and bytes per decision for both, what the returns
-   mean (CartPole's maximum is 500; random play scores about 22) and a one-line verdict.
+   mean (CartPole's maximum is 500; random play scores ~25.6 over 10 seeded episodes, the figure `pinfactory train` prints) and a one-line verdict.
 """
 
 from __future__ import annotations
@@ -135,8 +135,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r.mode:<12}{r.episodes:>9}{r.mean_return:>9.1f}{r.latency_ms_p50:>9.2f}"
               f"{r.latency_ms_p95:>9.2f}{r.bytes_per_decision:>16,.0f}{r.timeouts:>10}")
     split, baseline = results
+    from trainer.library.training import return_scale
+
     print("CartPole's return is the number of steps the pole stays up: 500 is the maximum (the "
-          "time limit), random play scores about 22.")
+          f"time limit); {return_scale('cartpole')}.")
     print(_verdict(results))
     print(f"split sends {baseline.bytes_per_decision / split.bytes_per_decision:,.0f}x fewer "
           f"bytes per decision; run and bundle kept in {out}")
