@@ -32,7 +32,8 @@ Cost (tests/device/test_crop_check.py, one shared x86 core, 1920x1080 frame, 128
 ``step = 4``): one check reads ~4,000 points x 3 channels, 0.2-0.4 ms (every 4th frame by
 default); a search, only while lost and once per ``search_every`` frames, ~120 ms at the
 crop's own size; when no offset there matches, the pass over the 10 other scales makes the
-whole search about 5x as long (51 vs 253 ms, median of 5, same frame and machine).
+whole search about 5.5x as long (185 vs 1,022 ms, medians of 7 interleaved, same frame,
+on this 2-core VM at load average 5).
 What it cannot see: a window moved along a border that looks the same shifted (a uniform
 frame on a uniform desktop), and a crop already wrong at the first frame. A game whose
 content changes strongly all along the crop's edges can read as lost.
@@ -250,7 +251,10 @@ class CropCheck:
                 sizes = sorted({(round(ref.width * (scale + d)), round(ref.height * (scale + d)))
                                 for d in steps} - {(ref.width, ref.height)})
                 near = (ref.x + at_scale[2][0], ref.y + at_scale[2][1])
-                refined = self._search_sizes(plane, crop, sizes, near=near, radius=4)
+                # at a scale between two of the grid's, the best offset there lines up one
+                # edge only: it can be off by up to the size difference
+                radius = int(np.ceil(half * max(ref.width, ref.height))) + 4
+                refined = self._search_sizes(plane, crop, sizes, near=near, radius=radius)
                 at_scale = min(at_scale, refined, key=lambda f: f[0])
             found = min(found, at_scale, key=lambda f: f[0])
         score, mismatch, offset, size = found
