@@ -105,6 +105,19 @@ ALLOWED_NAMES: dict[str, tuple[frozenset[str], str]] = {
         "trainer.services.host_daemon.wiring",
     }),
             "three things (configfs steps, a DOM teacher's clicks, a HOST deploy): follow-up"),
+    "check_variant_params": (frozenset({
+        "trainer.lab.craft.families.catcher",
+        "trainer.lab.craft.families.maze",
+        "trainer.lab.craft.families.tetris",
+    }),
+            "one role: an ENV-CRAFT family module's check of one variant's parameters"),
+    "sample_params": (frozenset({
+        "trainer.lab.craft.families.catcher",
+        "trainer.lab.craft.families.maze",
+        "trainer.lab.craft.families.tetris",
+    }),
+            "one role: an ENV-CRAFT family module's parameter sampler, what its Family's "
+            "sample_params returns (trainer.lab.craft.interface.Family)"),
     "validate": (frozenset({"trainer.commands.calf", "trainer.lab.synthesis.masking"}),
             "two things (CALF flags, synthesis masking validation): follow-up"),
     "Condition": (frozenset({"device.capture.conditions", "trainer.lab.synthesis.baselines"}),

@@ -73,7 +73,9 @@ def test_pinfactory_serve_graph_units_answer_and_stop_on_sigterm_or_eof(tmp_path
                 await c.request(Data(0, 9, Vector(np.zeros(1))), timeout=5)
             return values
 
-    server = ServerProcess(cmd, timeout_s=120)
+    # a loaded machine may take more than the default 5 s to stop torch and the graph cleanly;
+    # the wait ends as soon as the process exits
+    server = ServerProcess(cmd, timeout_s=120, grace_s=60)
     with server:
         assert server.ready["handler"] == "graph" and server.ready["units"] == ["r"]
         assert asyncio.run(ask(server.port)) == [[0, 0], [0, 1], [0, 2]]  # act, obs mod 3

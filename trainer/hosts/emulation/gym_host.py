@@ -33,13 +33,27 @@ class GymHost:
     def __post_init__(self) -> None:
         from device.hid.descriptors import KEYBOARD
 
-        self.hid = EmulatedHost()
+        self.hid = self._new_hid()
         self.endpoint = EmulatedGadgetEndpoint(self.fifo, KEYBOARD, self.hid)
         self.env.reset(seed=self.seed)
         self._episode_return = 0.0
 
+    def _new_hid(self) -> EmulatedHost:
+        """The host-side HID state the endpoint feeds (a subclass may keep more of it)."""
+        return EmulatedHost()
+
     def render(self) -> np.ndarray:
         return np.asarray(self.env.render())
+
+    def step(self, action: Any) -> None:
+        """One env step with ``action``, keeping the returns; resets at an episode's end."""
+        _, reward, terminated, truncated, _ = self.env.step(action)
+        self._episode_return += float(reward)
+        self.steps += 1
+        if terminated or truncated:
+            self.returns.append(self._episode_return)
+            self._episode_return = 0.0
+            self.env.reset()
 
     def pump(self) -> int:
         """Read the reports waiting in the gadget FIFO and apply each key press; returns steps."""
@@ -52,14 +66,8 @@ class GymHost:
         for event in events:
             if event.kind != "key_down" or event.code not in self.key_actions:
                 continue
-            _, reward, terminated, truncated, _ = self.env.step(self.key_actions[event.code])
-            self._episode_return += float(reward)
-            self.steps += 1
+            self.step(self.key_actions[event.code])
             stepped += 1
-            if terminated or truncated:
-                self.returns.append(self._episode_return)
-                self._episode_return = 0.0
-                self.env.reset()
         return stepped
 
     def close(self) -> None:

@@ -1,0 +1,1 @@
+"""Tests of trainer.lab.craft (ENV-CRAFT)."""
