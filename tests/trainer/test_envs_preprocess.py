@@ -133,7 +133,7 @@ def test_export_carries_the_runs_preprocess_and_the_device_sees_the_training_pix
                  str(tmp_path / "b")]) == 0
     assert "area preprocess, crop [0, 160, 600, 168]" in capsys.readouterr().out
     bundle = Bundle.load(tmp_path / "b")
-    assert bundle.manifest["preprocess"]["taps"] == [2, 8]
+    assert bundle.manifest["preprocess"]["taps"] == [3, 8]  # 168 rows: 2, 3 for 1.1x (185)
     env = PixelObservation(gym.make("CartPole-v1", render_mode="rgb_array"), preprocess=pre)
     obs, _ = env.reset(seed=5)
     with GLExecutor(bundle) as gl:
