@@ -40,10 +40,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "host": ("trainer.commands.host", "run this machine's services from module packages, with "
                                       "local routing and a web console"),
     "webhost": ("trainer.commands.webhost", "a real host: Xvfb + Chromium + MiniWoB++ via HID"),
+    "fileshost": ("trainer.commands.fileshost", "a real host: Xvfb + PCManFM over a scratch "
+                                                "folder tree via HID"),
     "config": ("trainer.commands.config", "check a config file against its schema; print the "
                                           "reference of every config file"),
     "nexus": ("trainer.commands.nexus", "the NEXUS hub (nats-server): devices and policy "
                                         "servers across networks"),
+    "craft": ("trainer.commands.craft", "ENV-CRAFT environments: generate, validate (sandboxed, "
+                                        "on Ray), privileged rollouts, the generalisation "
+                                        "study"),
 }
 
 EXIT_USAGE = 2

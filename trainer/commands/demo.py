@@ -9,7 +9,8 @@
    emulated device (DisplayPort capture, GL encoder, bridge client, USB HID keyboard gadget) and
    an emulated host that only sees HID reports; then the server-only baseline (raw frames);
 4. prints return, decision latency p50/p95 and bytes per decision for both, what the returns
-   mean (CartPole's maximum is 500; random play scores ~25.6 over 10 seeded episodes, the figure `pinfactory train` prints) and a one-line verdict.
+   mean (CartPole's maximum is 500; random play scores ~25.6 over 10 seeded episodes, the
+   figure `pinfactory train` prints) and a one-line verdict.
 """
 
 from __future__ import annotations

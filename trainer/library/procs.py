@@ -42,6 +42,43 @@ def pids_with(marker: str) -> list[int]:
     return found
 
 
+def descendants(pid: int) -> list[int]:
+    """The live processes below ``pid`` (children, their children, ...), from /proc; for
+    helpers a daemon spawned that may leave its process group (D-Bus activated services)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, stack = [], list(children.get(pid, []))
+    while stack:
+        child = stack.pop()
+        if alive(child):
+            out.append(child)
+        stack.extend(children.get(child, []))
+    return out
+
+
+def group_members(pgid: int) -> list[int]:
+    """The live processes of process group ``pgid`` (also those that double-forked away from
+    their parent but kept the group, as D-Bus activated daemons do)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if len(fields) > 2 and fields[2] == str(pgid) and fields[0] != "Z":
+            out.append(int(entry.name))
+    return out
+
+
 def kill_group(proc: subprocess.Popen | None, timeout_s: float = 3.0) -> None:
     """SIGTERM the process group of ``proc`` (a session leader), then SIGKILL; reap it."""
     if proc is None:

@@ -41,12 +41,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from device.hid.descriptors import ABS_MOUSE, KEYBOARD, REL_MOUSE
-from device.hid.gadget import HidGadgetWriter, SendResult, open_node
-from device.hid.host import EmulatedHost
 from device.hid.mapping import AbsolutePointerMapping, RelativeNudgeMapping
 from shaders.preprocess import CropWindow, Preprocess, check_filter, preprocess_frame
 from trainer.hosts.webhost.chromium import BrowserTimeout
+from trainer.hosts.webhost.gadget_io import GadgetWriters, grab_region, open_screen
 from trainer.hosts.webhost.keyboard_text import text_reports
 from trainer.hosts.webhost.page import TASK_HEIGHT, TASK_WIDTH, wait_mark
 from trainer.hosts.webhost.web_host import WebHost
@@ -72,15 +70,6 @@ def instruction_tokens(utterance: str, slots: int) -> list[str]:
         if w and w not in out:
             out.append(w)
     return out[:slots]
-
-
-def grab_region(sct: Any, left: int, top: int, width: int, height: int) -> np.ndarray:
-    """An (height, width, 4) RGBA uint8 grab of a screen region through ``mss``."""
-    shot = sct.grab({"left": left, "top": top, "width": width, "height": height})
-    bgra = np.frombuffer(shot.bgra, dtype=np.uint8).reshape(height, width, 4)
-    rgba = bgra[..., [2, 1, 0, 3]].copy()
-    rgba[..., 3] = 255
-    return rgba
 
 
 class BrowserEnv(gym.Env):
@@ -132,9 +121,8 @@ class BrowserEnv(gym.Env):
         self._own_host = host is None
         self.host = host if host is not None else WebHost(task or "click-test", mode=mode,
                                                           display=display)
-        self._writers: dict[str, HidGadgetWriter] = {}
+        self._io: GadgetWriters | None = None
         self._sct: Any = None
-        self._sent = 0
         self._state: dict[str, Any] = {}
         self._steps = 0
         self._frame: np.ndarray | None = None
@@ -151,18 +139,16 @@ class BrowserEnv(gym.Env):
     # -- the host's parts --------------------------------------------------------------
 
     def _attach(self) -> None:
-        import mss
-
         drv = self.host.driver
         assert drv is not None
-        for function in (KEYBOARD, ABS_MOUSE, REL_MOUSE):
-            node = drv.path(function)
-            self._writers[function.name] = HidGadgetWriter(function,
-                                                           open_node(node, read=True))
-        self._sct = mss.MSS(display=self.host.display) if hasattr(mss, "MSS") \
-            else mss.mss(display=self.host.display)
-        self._sent = drv.delivered
         self.screen = (self.host.mode.width, self.host.mode.height)
+        self._io = GadgetWriters(drv, self.screen)
+        self._sct = open_screen(self.host.display)
+
+    @property
+    def _sent(self) -> int:
+        """Reports written so far, counted as the driver counts deliveries."""
+        return self._io.sent if self._io is not None else 0
 
     @property
     def origin(self) -> tuple[int, int]:
@@ -259,16 +245,8 @@ class BrowserEnv(gym.Env):
 
     def _send(self, reports: list[Any]) -> tuple[int, int]:
         """Write reports to the gadget nodes; (mouse-ups, key-ups) the page should see."""
-        scratch = EmulatedHost(*self.screen)
-        for r in reports:
-            result = self._writers[r.function.name].send(r)
-            if result is not SendResult.SENT:
-                raise RuntimeError(f"{r.function.name} report not delivered ({result.value})")
-            scratch.apply(r)
-        self._sent += len(reports)
-        ups = sum(1 for e in scratch.events if e.kind == "button_up")
-        keyups = sum(1 for e in scratch.events if e.kind == "key_up")
-        return ups, keyups
+        assert self._io is not None
+        return self._io.send(reports)
 
     # -- the page ------------------------------------------------------------------------
 
@@ -414,12 +392,9 @@ class BrowserEnv(gym.Env):
         self._state = {}
 
     def close(self) -> None:
-        for w in self._writers.values():
-            try:
-                w.close()
-            except OSError:
-                pass
-        self._writers = {}
+        if self._io is not None:
+            self._io.close()
+            self._io = None
         if self._sct is not None:
             self._sct.close()
             self._sct = None

@@ -25,16 +25,20 @@ CLI = [sys.executable, "-m", "device.command_line"]
 
 def device_config(ready: Mapping[str, Any], bundle: str | Path, port: int, *,
                   host: str = "127.0.0.1", executor: str = "gl", decisions: int = 0,
-                  deadline_ms: float = 2000.0, fps: float = 60.0) -> str:
-    """A ``device.toml`` (text) that plays the host of ``ready`` with the policy at
-    ``host:port`` and the encoder ``bundle``."""
+                  deadline_ms: float = 2000.0, fps: float = 60.0,
+                  encoder_mode: str = "split") -> str:
+    """A ``device.toml`` (text) that plays the host of ``ready`` (a web or files host's
+    ready record) with the policy at ``host:port`` and the encoder ``bundle``
+    (``encoder_mode="server-only"``: no encoder, the device sends its frames)."""
+    if encoder_mode not in ("split", "server-only"):
+        raise ValueError(f"encoder_mode = {encoder_mode!r}: must be split or server-only")
     def v(value: object) -> str:
         return json.dumps(value)  # JSON strings, numbers and lists are TOML values
 
     return "\n".join([
         "[server]", f"host = {v(host)}", f"port = {int(port)}", "",
         "[encoder]", f"bundle = {v(str(bundle))}", f"executor = {v(executor)}",
-        'mode = "split"', "",
+        f"mode = {v(encoder_mode)}", "",
         "[capture]", 'type = "x11"', f"display = {v(ready['display'])}", f"fps = {v(fps)}",
         "",
         "[control]", f"deadline_ms = {v(deadline_ms)}", f"decisions = {int(decisions)}", "",
