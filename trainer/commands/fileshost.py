@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 
@@ -24,6 +23,7 @@ from trainer.commands.options import (
     non_negative_int,
     positive_int,
     refuse_earlier_output,
+    stop_on_sigterm,
 )
 
 TASK_HELP = ("select-file, select-type, open-folder, delete-file, copy-file, move-file, "
@@ -69,12 +69,8 @@ def _host(args: argparse.Namespace):
     return FilesHost(args.task, mode=args.mode, display=args.display)
 
 
-def _stop_on_sigterm(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # unwinds the host's `with`, which stops everything
-
-
 def run(args: argparse.Namespace) -> int:
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    stop_on_sigterm()
     if args.fileshost_command == "run":
         return _run(args)
     if args.fileshost_command == "train":

@@ -41,3 +41,14 @@ def add_trust_pickle(parser: argparse.ArgumentParser, what: str, **kwargs: Any) 
     parser.add_argument("--trust-pickle", dest="trust_pickle", action="store_true",
                         help=f"{what} (a pickle: it runs code when loaded; only for files you "
                              "trust, see docs/security.md)", **kwargs)
+
+
+def stop_on_sigterm() -> None:
+    """Make SIGTERM raise KeyboardInterrupt, so a host's ``with`` unwinds and stops everything
+    it started, as Ctrl-C does."""
+    import signal
+
+    def _interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _interrupt)

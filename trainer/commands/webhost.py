@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 
@@ -23,6 +22,7 @@ from trainer.commands.options import (
     non_negative_int,
     positive_int,
     refuse_earlier_output,
+    stop_on_sigterm,
 )
 
 
@@ -81,12 +81,8 @@ def _host(args: argparse.Namespace):
     return WebHost(args.task, mode=args.mode, display=args.display, timeout_s=args.timeout)
 
 
-def _stop_on_sigterm(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # unwinds the host's `with`, which stops everything
-
-
 def run(args: argparse.Namespace) -> int:
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    stop_on_sigterm()
     if args.webhost_command == "run":
         return _run(args)
     if args.webhost_command == "train":
