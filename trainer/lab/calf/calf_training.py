@@ -30,6 +30,7 @@ from trainer.lab.calf.virtual_clock import schedule_ticks
 from trainer.library.net.models import EdgeModel
 from trainer.library.net.names import REGIMES
 from trainer.library.net.presets import preset, regime
+from trainer.library.sb3_logs import without_stray_logs
 
 NO_NETWORK = "no-network"  # a mixture entry for the baseline's transparent link
 MAX_STEPS = 10_000_000
@@ -256,7 +257,8 @@ def train_calf(cfg: CalfTrainConfig, out: Path, progress: bool = True,
         algo_class, args = PlanPPO, (venv,)
     else:
         algo_class, args = PPO, ("MlpPolicy", venv)
-    model = algo_class(*args, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+    model = without_stray_logs(algo_class(*args, seed=cfg.seed, device="cpu", verbose=0,
+                                          **kwargs))
     if cfg.init_from:
         # the saved network's weights (safetensors), with this run's settings; the optimizer
         # starts afresh, as the learning-rate schedule does

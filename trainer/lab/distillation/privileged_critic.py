@@ -24,6 +24,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from trainer.lab.distillation.task_states import STATE_TEACHERS
+from trainer.library.sb3_logs import without_stray_logs
 from trainer.library.training import (
     ON_POLICY,
     algo_class,
@@ -134,7 +135,8 @@ def build_privileged_model(cfg: Any) -> Any:
                               size)
 
     env = make_vec_env(make, n_envs=cfg.n_envs, seed=cfg.seed)
-    return algo_class(cfg.algo)(PrivilegedCriticPolicy, env, **model_kwargs(cfg, env))
+    return without_stray_logs(algo_class(cfg.algo)(PrivilegedCriticPolicy, env,
+                                                   **model_kwargs(cfg, env)))
 
 
 def actor_model(privileged: Any, cfg: Any) -> Any:

@@ -20,6 +20,7 @@ from torch import nn
 
 from trainer.lab.synthesis.grid_envs import make_env
 from trainer.library.routing.nets import _SCALE
+from trainer.library.sb3_logs import without_stray_logs
 
 # SB3 PPO settings of the teacher (also the "teacher hyperparameters" of a baseline)
 TEACHER_PPO: dict[str, Any] = {"n_steps": 128, "batch_size": 256, "n_epochs": 4,
@@ -47,9 +48,10 @@ def new_model(vec: Any, seed: int) -> Any:
     """An untrained teacher: SB3 PPO with ``GridExtractor`` and linear heads on ``vec``."""
     from stable_baselines3 import PPO
 
-    return PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0,
-               policy_kwargs={"features_extractor_class": GridExtractor,
-                              "net_arch": {"pi": [], "vf": []}}, **TEACHER_PPO)
+    return without_stray_logs(PPO("MlpPolicy", vec, seed=seed, device="cpu", verbose=0,
+                                  policy_kwargs={"features_extractor_class": GridExtractor,
+                                                 "net_arch": {"pi": [], "vf": []}},
+                                  **TEACHER_PPO))
 
 
 def train_teacher(env_id: str, steps: int, seed: int, path: Path, progress: Any = None,
