@@ -43,6 +43,10 @@ def test_distillation_lowers_its_imitation_loss(distilled):
     assert last.loss < first.loss_first - 0.02
     assert result.teacher_steps <= dcfg.teacher_steps + 4000
     assert all(r.teacher_return >= 9 and r.student_return >= 8 for r in result.rounds)
+    # steps/s counts collecting and fitting, not the rounds' evaluation episodes
+    assert all(0 < r.train_seconds < r.seconds for r in result.rounds)
+    assert result.steps_per_s == pytest.approx(
+        1200 / sum(r.train_seconds for r in result.rounds))
 
 
 def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, tmp_path,
@@ -71,7 +75,9 @@ def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, t
     assert main(["export", str(out), "--profile", "llvmpipe", "--out",
                  str(tmp_path / "bundle")]) == 0
     assert (tmp_path / "bundle" / "manifest.json").is_file()
-    assert "student return" in summary_line(result, cfg, DistillConfig())
+    line = summary_line(result, cfg, DistillConfig())
+    assert "student return" in line and f"{result.steps_per_s:,.0f} steps/s" in line
+    assert run["distill"]["steps_per_s"] == pytest.approx(result.steps_per_s)
 
 
 def test_state_teachers_see_what_the_state_environment_returns():

@@ -52,7 +52,7 @@ def test_checkpoints_best_model_and_results_are_saved(run):
     assert (run / "best" / "encoder.json").is_file() and best["best_eval"]["step"] in (128, 256)
     record = _record(run)
     assert record["complete"] is True and record["steps_done"] == 256
-    assert record["wall_time_s"] > 0
+    assert record["wall_time_s"] > 0 and record["threads"] == 1  # the default
     final = record["final_eval"]
     assert final["episodes"] == 2 and final["seed"] == EVAL_SEED
     assert final["min"] <= final["mean"] <= final["max"] and final["std"] >= 0
@@ -110,9 +110,17 @@ def test_eval_honours_trust_pickle(run, tmp_path, capsys):
 def test_resume_continues_from_the_latest_checkpoint(run, tmp_path, capsys):
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
-    status, out, err = call_output(["train", "--resume", str(copy), "--steps", "512",
-                                    "--no-tensorboard"], capsys)
-    assert status == 0, err
+    import torch
+
+    before = torch.get_num_threads()
+    try:  # a resumed run may change how many threads train it, not what it trains
+        status, out, err = call_output(["train", "--resume", str(copy), "--steps", "512",
+                                        "--no-tensorboard", "--threads", "2"], capsys)
+        assert status == 0, err
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert _record(copy)["threads"] == 2
     assert "resumed at step 256" in out and "trained 512 steps" in out
     record = _record(copy)
     assert record["steps_done"] == 512 and record["steps"] == 512 and record["complete"]

@@ -51,7 +51,7 @@ STATE_VERSION = 1
 MAX_STATE_BYTES = 16 << 20
 # the keys a resumed run may change: how long it trains and how it is watched, not what it trains
 RUN_CONTROL = ("steps", "out", "progress", "tensorboard", "eval_every", "eval_episodes",
-               "checkpoint_every")
+               "checkpoint_every", "threads")
 
 
 @dataclass
@@ -81,6 +81,9 @@ class TrainConfig:
                                                "OUT/checkpoints/step_N (0: only the end's and "
                                                "an interrupted run's, in OUT); "
                                                "`--resume OUT` continues from the latest")
+    threads: int = setting(1, Int(1, 256), "torch threads for the update (1 is fastest on a "
+                                           "small shared machine, docs/benchmarks.md; more "
+                                           "may sum floats in another order)")
 
     def preprocess(self) -> Any:
         """The `shaders.preprocess.Preprocess` (filter, task crop) the frames go through."""
@@ -134,7 +137,9 @@ def build_model(cfg: TrainConfig, env: Any = None) -> Any:
         preprocess = cfg.preprocess()
         env = make_vec_env(lambda: make_pixel_env(cfg.task, preprocess=preprocess),
                            n_envs=cfg.n_envs if cfg.algo in ON_POLICY else 1, seed=cfg.seed)
-    return algo_class(cfg.algo)("CnnPolicy", env, **model_kwargs(cfg, env))
+    from trainer.library.sb3_logs import without_stray_logs
+
+    return without_stray_logs(algo_class(cfg.algo)("CnnPolicy", env, **model_kwargs(cfg, env)))
 
 
 def model_kwargs(cfg: TrainConfig, env: Any) -> dict[str, Any]:
@@ -616,12 +621,15 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
     at its next step, saves the run as it is (its files, resumable) and raises
     `TrainingInterrupted`; train.json says ``"complete": false`` until the run is done.
     """
+    import torch
+
     from trainer.library.run_files import has_policy
 
     cfg.validate()
     out = Path(cfg.out)
     if not resume:
         check_out_dir(out, force)
+    torch.set_num_threads(cfg.threads)
     model = build_model(cfg)
     done, wall_before, best = 0, 0.0, None
     if resume:

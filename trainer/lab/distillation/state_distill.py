@@ -43,6 +43,7 @@ from trainer.lab.distillation.task_states import (  # noqa: F401  (re-exported: 
     pendulum_state,
 )
 from trainer.lab.imitation import ImitationRound, ImitationStudent, imitate
+from trainer.library.sb3_logs import without_stray_logs
 from trainer.library.training import EVAL_SEED, TrainConfig, build_model, check_out_dir, save_run
 
 log = logging.getLogger(__name__)
@@ -77,7 +78,6 @@ class DistillConfig:
     state_loss: float = 1.0
     eval_episodes: int = 5  # student and teacher episodes evaluated per round
     finetune_steps: int = 0
-    threads: int = 1
     filter: str = "nearest"  # the preprocess filter: nearest or area (trainer.library.pixel_envs)
     crop: bool = False  # the task's crop window (trainer.library.pixel_envs.TASK_CROPS)
     # capture augmentation (`CaptureAugment`): a comma-separated list of AUGMENTATIONS, or
@@ -105,7 +105,7 @@ class DistillConfig:
         if student.algo not in STUDENT_ALGOS:
             raise ValueError(f"--teacher state: algo = {student.algo!r}: the student must be "
                              f"{' or '.join(STUDENT_ALGOS)} (an actor-critic policy)")
-        for name in ("teacher_steps", "rounds", "batch_size", "n_envs", "threads"):
+        for name in ("teacher_steps", "rounds", "batch_size", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
         for name in ("finetune_steps", "eval_episodes", "state_loss"):
@@ -135,7 +135,8 @@ class RoundStats:
     loss: float  # mean loss of the round's last tenth of updates
     student_return: float
     teacher_return: float
-    seconds: float
+    seconds: float  # the whole round, its evaluation included
+    train_seconds: float = 0.0  # collecting and fitting only
 
 
 @dataclass
@@ -150,10 +151,17 @@ class DistillResult:
     student_return: float
     rounds: list[RoundStats]
 
+    @property
+    def steps_per_s(self) -> float:
+        """Labelled pixel steps per second of collecting and fitting (evaluation excluded)."""
+        seconds = sum(r.train_seconds for r in self.rounds)
+        return self.rounds[-1].samples / seconds if self.rounds and seconds > 0 else float("nan")
+
     def summary(self) -> dict[str, Any]:
         return {"teacher_return": self.teacher_return,
                 "teacher_steps_trained": self.teacher_steps,
                 "student_return": self.student_return,
+                "steps_per_s": self.steps_per_s,
                 "rounds": [asdict(r) for r in self.rounds]}
 
 
@@ -224,8 +232,9 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
         log.info("teacher: linear on %s state, return %.1f %s", task, score, how)
         return teacher, score, steps
     env = make_vec_env(recipe.env_id, n_envs=recipe.n_envs, seed=seed)
-    model = algo_class(recipe.algo)("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
-                                    tensorboard_log=str(out) if out else None, **recipe.kwargs)
+    model = without_stray_logs(algo_class(recipe.algo)(
+        "MlpPolicy", env, seed=seed, verbose=0, device="cpu",
+        tensorboard_log=str(out) if out else None, **recipe.kwargs))
     score, steps = float("-inf"), 0
     with tqdm(total=max_steps, desc=f"teacher ({recipe.algo.upper()} on state)",
               unit="step", disable=not progress, leave=False) as bar:
@@ -554,7 +563,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     saved = None if dcfg.teacher_file is None else load_teacher(
         cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed, dcfg.trust_pickle)
     check_out_dir(cfg.out, force)
-    torch.set_num_threads(dcfg.threads)
+    torch.set_num_threads(cfg.threads)  # the train config's key
     out = Path(cfg.out)
     writer = _tensorboard(out, cfg.tensorboard)
     teacher, teacher_score, teacher_steps = saved or train_teacher(
@@ -600,7 +609,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
             t_ret = _mean(teacher_returns(teacher, cfg.task, dcfg.eval_episodes, cfg.seed + i))
             stats = RoundStats(i, done.beta, data.size, float(np.mean(losses[:tenth])),
                                float(np.mean(losses[-tenth:])), s_ret, t_ret,
-                               time.perf_counter() - started)
+                               time.perf_counter() - started, done.seconds)
             history.append(stats)
             bar.update(1)
             bar.set_postfix(loss=f"{stats.loss:.3f}", student=f"{s_ret:.1f}",
@@ -656,9 +665,12 @@ def summary_line(result: DistillResult, cfg: TrainConfig, dcfg: DistillConfig) -
     """Student beside teacher, random play and the task's maximum."""
     from trainer.library.training import format_return, return_scale
 
+    samples = result.rounds[-1].samples if result.rounds else 0
     return (f"student return {format_return(result.student_return)}, teacher "
             f"{format_return(result.teacher_return)} (deterministic, mean of "
-            f"{dcfg.eval_episodes} evaluation episodes; {return_scale(cfg.task)})")
+            f"{dcfg.eval_episodes} evaluation episodes; {return_scale(cfg.task)}); "
+            f"{samples:,} labelled pixel steps at {result.steps_per_s:,.0f} steps/s "
+            f"(collecting and fitting, evaluation excluded)")
 
 
 def _mean(values: list[float]) -> float:
