@@ -15,8 +15,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from device.capture.colour import TC358743_UYVY, Encoding
-from device.gl.egl import EGLContext
-from device.gl.renderer import RENDERER_CHECKS, RendererRefused, check_renderer
+from device.gl.egl import EGLContext, EGLUnavailable
+from device.gl.renderer import (
+    RENDERER_CHECKS,
+    GLVersionRefused,
+    RendererRefused,
+    check_renderer,
+    gles_refusal,
+)
 from device.gl.uyvy import UYVYConverter, check_uyvy
 from shaders import glsl
 from shaders.bundle import Bundle
@@ -46,8 +52,9 @@ class GLExecutor:
 
     `renderer` is the check of the context's GL renderer against the bundle's profile
     (`device.gl.renderer`: "any", "gpu" or "auto"); a refused renderer raises
-    `device.gl.renderer.RendererRefused` before anything is compiled. The context is made on
-    the profile's preferred EGL platform unless ``EGL_PLATFORM`` names one.
+    `device.gl.renderer.RendererRefused` before anything is compiled, and a context (made or
+    given) below the bundle's GLES version `device.gl.renderer.GLVersionRefused`. The context
+    is made on the profile's preferred EGL platform unless ``EGL_PLATFORM`` names one.
     """
 
     name = "gl"
@@ -63,8 +70,16 @@ class GLExecutor:
             raise ValueError(f"renderer = {renderer!r}: must be one of "
                              f"{', '.join(RENDERER_CHECKS)}")
         self._own_context = context is None
-        self.context = context or EGLContext(
-            m.gles_major, prefer=profile.egl_platform if profile else "surfaceless")
+        try:
+            self.context = context or EGLContext(
+                m.gles_major, prefer=profile.egl_platform if profile else "surfaceless")
+        except EGLUnavailable as exc:
+            if m.gles_major < 3:
+                raise
+            raise GLVersionRefused(gles_refusal(m.profile, m.gles_major, str(exc))) from None
+        if self.context.gles_major < m.gles_major:
+            raise GLVersionRefused(gles_refusal(
+                m.profile, m.gles_major, f"the context given is GLES {self.context.gles_major}"))
         try:
             self.renderer_check = check_renderer(self.context, m.profile, renderer)
         except RendererRefused:

@@ -38,6 +38,21 @@ class RendererRefused(RuntimeError):
     """The GL renderer is not one the bundle's profile may run on; the message is one line."""
 
 
+class GLVersionRefused(RendererRefused):
+    """The device's EGL gives no context of the GLES version the bundle was compiled for (a
+    jetson-nano bundle, GLSL ES 3.00, on a Pi's GLES 2.0 driver); the message is one line."""
+
+
+def gles_refusal(profile_name: str, needed: int, why: str) -> str:
+    """The one line a `GLVersionRefused` says: the bundle's profile, the GLES it needs, why
+    this device cannot give it, and the profiles that would run here."""
+    profile = PROFILES.get(profile_name)
+    what = f" ({profile.description})" if profile else ""
+    fits = ", ".join(n for n, p in PROFILES.items() if p.gles_major < needed)
+    return (f"bundle profile = {profile_name!r}{what} needs a GLES {needed} context, which this "
+            f"device's EGL does not give ({why}); export the run with --profile {fits}")
+
+
 class GLStrings(Protocol):
     """What the check reads of a context (an `device.gl.egl.EGLContext`)."""
 

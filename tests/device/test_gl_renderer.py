@@ -22,6 +22,7 @@ from device.gl.egl import (
 )
 from device.gl.executor import GLExecutor
 from device.gl.renderer import (
+    GLVersionRefused,
     RendererRefused,
     board_model,
     check_renderer,
@@ -247,3 +248,52 @@ type = "log"
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and "pi-zero-2w" in err[0] and "llvmpipe" in err[0], err
     assert 'renderer = "any"' in err[0]
+
+
+# --- the GLES version the bundle needs -----------------------------------------------------
+def test_a_gles3_bundle_on_a_gles2_context_is_refused_in_one_line(egl_context, bundles):
+    with pytest.raises(GLVersionRefused) as info:
+        GLExecutor(bundles["jetson-nano"], context=egl_context)
+    line = str(info.value)
+    assert "\n" not in line
+    assert line == ("bundle profile = 'jetson-nano' (NVIDIA Jetson Nano, Maxwell GPU, GLES 3.2 "
+                    "driver) needs a GLES 3 context, which this device's EGL does not give (the "
+                    "context given is GLES 2); export the run with --profile pi-zero-2w, "
+                    "llvmpipe")
+    # the GLES 2 bundles run on the same context
+    with GLExecutor(bundles["pi-zero-2w"], context=egl_context) as gl:
+        assert gl.renderer_check == "any"
+
+
+def _gles2_only_egl(monkeypatch):
+    """EGL as a Pi's VC4 driver answers it: no GLES 3 context. eglCreateContext fails
+    (EGL_BAD_MATCH), which `EGLContext` raises as EGLUnavailable; GLES 2 contexts are real."""
+    from device.gl import executor as executor_mod
+
+    def context(gles_major=2, **kwargs):
+        if gles_major >= 3:
+            raise EGLUnavailable("could not create a GLES 3 context (EGL error 0x3009)")
+        return EGLContext(gles_major, **kwargs)
+
+    monkeypatch.setattr(executor_mod, "EGLContext", context)
+
+
+def test_device_run_refuses_a_gles3_bundle_where_egl_has_no_gles3(tmp_path, bundles, capsys,
+                                                                  monkeypatch):
+    _gles2_only_egl(monkeypatch)
+    bundles["jetson-nano"].write(tmp_path / "bundle")
+    (tmp_path / "s.png").write_bytes(b"")  # never read: the encoder is refused first
+    (tmp_path / "device.toml").write_text(f"""
+[encoder]
+bundle = "{tmp_path / 'bundle'}"
+[capture]
+type = "files"
+paths = ["{tmp_path / 's.png'}"]
+[actuator]
+type = "log"
+""")
+    assert main(["device", "run", "--config", str(tmp_path / "device.toml")]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1, err
+    assert "bundle profile = 'jetson-nano'" in err[0] and "needs a GLES 3 context" in err[0]
+    assert "EGL error 0x3009" in err[0] and "--profile pi-zero-2w" in err[0]
