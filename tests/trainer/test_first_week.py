@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -42,12 +43,13 @@ def nature_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def calf_run(tmp_path_factory):
-    """`pinfactory calf train` on CartPole for 3000 steps (it runs 3072): (run, stderr)."""
+    """`pinfactory calf train` on CartPole for 3000 steps (it runs 3072): (run, stdout,
+    stderr)."""
     out = tmp_path_factory.mktemp("calf") / "runs"
     proc = _cli("calf", "train", "--regime", "full", "--env", "CartPole-v1", "--steps", "3000",
                 "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    return out / "seed0", proc.stderr
+    return out / "seed0", proc.stdout, proc.stderr
 
 
 # ----------------------------------------------------------------- one set of task names
@@ -130,7 +132,7 @@ def test_graph_synth_takes_a_short_name(tmp_path, capsys):
 # --------------------------------------------------------------------- lines made exact
 
 def test_serving_a_calf_run_without_handler_calf(calf_run, capsys):
-    run, _ = calf_run
+    run, _, _ = calf_run
     status, err = call(["serve", str(run), "--port", "0"], capsys)
     assert status == 2 and one_line(err) == (
         f"pinfactory serve: error: {run}: a CALF run (`pinfactory calf train`), not a "
@@ -157,7 +159,7 @@ def test_exporting_a_nature_cnn_run(nature_run, tmp_path, capsys):
 
 
 def test_exporting_a_calf_run(calf_run, tmp_path, capsys):
-    run, _ = calf_run
+    run, _, _ = calf_run
     status, err = call(["export", str(run), "--out", str(tmp_path / "b")], capsys)
     assert status == 2 and one_line(err) == (
         f"pinfactory export: error: {run}: a CALF run (`pinfactory calf train`) has no pixel "
@@ -260,12 +262,14 @@ def test_host_stop_from_another_shell_returns_once_the_daemon_is_gone(tmp_path):
 # ------------------------------------------------------------ calf train's budget, exact
 
 def test_calf_train_progress_stops_at_the_budget_and_says_what_ran(calf_run):
-    _, err = calf_run
+    _, out, err = calf_run
+    # train's rich bar, not a line per step: written to a pipe, its final state on one line
+    bars = [ln for ln in out.splitlines() if ln.startswith("cartpole/full/seed0")]
+    assert len(bars) == 1, out
+    assert re.match(r"cartpole/full/seed0 · return -?\d+\.\d 100% ━+ 3,000/3,000 ", bars[0]), bars
     lines = [ln for ln in err.splitlines() if ln.startswith("  cartpole/full/seed0:")]
-    assert len(lines) <= 4, err  # the first, one every 5 s, the budget's, what ran
-    assert lines[-2].startswith("  cartpole/full/seed0: 3000/3000 steps, return ")
-    assert lines[-1] == ("  cartpole/full/seed0: ran 3072 steps, 72 past --steps 3000: PPO "
-                         "collects whole rollouts of 512 steps (64 steps x 8 envs)")
+    assert lines == ["  cartpole/full/seed0: ran 3072 steps, 72 past --steps 3000: PPO "
+                     "collects whole rollouts of 512 steps (64 steps x 8 envs)"], err
 
 
 # ------------------------------------------------------------------------ licence, docs

@@ -49,7 +49,7 @@ TRAIN_SCHEMA = Schema("calf-train", Table((
     Key("set", List(Str()), [], f"PPO settings as KEY=VALUE, KEY one of {', '.join(_TUNABLE)}"),
     Key("init_from", Str(), "", "continue training this run's policy"),
     Key("out", Str(), doc="output directory (one seed<N> folder each)"),
-    Key("quiet", Bool(), False, "no progress lines"),
+    Key("quiet", Bool(), False, "no progress bar"),
     Key("checkpoint_every", Int(), 0, "also save the run every N steps; 0: never"),
 ), "Every key is also a flag of `pinfactory calf train` (`n_envs` is `--n-envs`); a flag "
    "given overrides the file."),

@@ -175,6 +175,7 @@ def _validate(args: argparse.Namespace) -> int:
         format_stage_table,
         write_validation,
     )
+    from trainer.library.progress import ProgressBar
 
     directory = Path(args.dir)
     folders = candidate_folders(directory)
@@ -186,28 +187,16 @@ def _validate(args: argparse.Namespace) -> int:
              "this process")
     print(f"validating {len(folders)} candidates of {directory} in {where}", file=sys.stderr,
           flush=True)
-    batch = validate_many(folders, limits=limits, stages=stages, backend=backend,
-                          workers=args.workers, ray_address=args.ray_address,
-                          progress=None if args.quiet else _Progress(len(folders)))
+    with ProgressBar(len(folders), "validating", "candidate", enabled=not args.quiet) as bar:
+        batch = validate_many(folders, limits=limits, stages=stages, backend=backend,
+                              workers=args.workers, ray_address=args.ray_address,
+                              progress=lambda done, total: bar.update_to(done))
     print(format_stage_table(batch.verdicts, stages))
     path = write_validation(directory, batch.verdicts, stages, limits)
     kept = sum(v.accepted for v in batch.verdicts)
     print(f"validated {len(folders)} candidates in {batch.wall_s:.1f} s "
           f"({1000 * batch.wall_s / len(folders):.0f} ms each); {kept} accepted; wrote {path}")
     return 0
-
-
-class _Progress:
-    """A line on stderr at each tenth of the candidates."""
-
-    def __init__(self, total: int) -> None:
-        self.total, self.start, self.next = total, time.monotonic(), max(1, total // 10)
-
-    def __call__(self, done: int, total: int) -> None:
-        if done >= self.next or done == total:
-            self.next = done + max(1, total // 10)
-            print(f"  {done}/{total} candidates ({time.monotonic() - self.start:.0f} s)",
-                  file=sys.stderr, flush=True)
 
 
 def _rollouts(args: argparse.Namespace) -> int:

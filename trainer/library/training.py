@@ -668,9 +668,14 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
 
     stop = _Stop()
     with _graceful_sigint(stop):
-        model.learn(total_timesteps=cfg.steps - done, progress_bar=cfg.progress,
-                    tb_log_name=cfg.encoder, reset_num_timesteps=not done,
-                    callback=CallbackList(_callbacks(cfg, run, stop)))
+        callbacks = _callbacks(cfg, run, stop)
+        if cfg.progress:
+            from trainer.library.progress import training_progress
+
+            callbacks.append(training_progress(cfg.steps - done, f"{cfg.algo.upper()} "
+                                               f"{cfg.encoder} on {cfg.task}"))
+        model.learn(total_timesteps=cfg.steps - done, tb_log_name=cfg.encoder,
+                    reset_num_timesteps=not done, callback=CallbackList(callbacks))
         n = int(model.num_timesteps)
         final = None
         if cfg.eval_every and not stop.requested:

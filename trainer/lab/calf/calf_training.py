@@ -133,42 +133,20 @@ def hyperparameters(spec: EnvSpec, scheduled: bool = False,
             "policy_kwargs": {"net_arch": [256, 256] if scheduled else [64, 64]}}
 
 
-def _progress_callback(total: int, label: str, every_s: float = 5.0):
-    from stable_baselines3.common.callbacks import BaseCallback
+def _progress_callback(total: int, label: str):
+    """`train`'s progress bar to the budget, and at the end one line on stderr saying how far
+    the last rollout ran past it (PPO only stops between rollouts)."""
+    from trainer.library.progress import training_progress
 
-    class Progress(BaseCallback):
-        """One line on stderr every few seconds: steps done and recent mean return; one at
-        the budget, then none; and at the end one saying how far the last rollout ran past
-        it (PPO only stops between rollouts)."""
+    def overshoot(callback: Any) -> None:
+        ran, model = callback.num_timesteps, callback.model
+        if ran > total:
+            rollout = model.n_steps * model.n_envs
+            print(f"  {label}: ran {ran} steps, {ran - total} past --steps {total}: PPO "
+                  f"collects whole rollouts of {rollout} steps ({model.n_steps} steps x "
+                  f"{model.n_envs} envs)", file=sys.stderr, flush=True)
 
-        def __init__(self) -> None:
-            super().__init__()
-            self._next = 0.0
-            self._t0 = time.monotonic()
-            self._done = False  # the line at the budget was printed
-
-        def _on_step(self) -> bool:
-            now = time.monotonic()
-            reached = self.num_timesteps >= total
-            if not self._done and (now >= self._next or reached):
-                self._next = now + every_s
-                self._done = reached
-                buf = self.model.ep_info_buffer
-                ret = sum(e["r"] for e in buf) / len(buf) if buf else float("nan")
-                rate = self.num_timesteps / max(now - self._t0, 1e-9)
-                print(f"  {label}: {self.num_timesteps}/{total} steps, "
-                      f"return {ret:.1f}, {rate:.0f} steps/s", file=sys.stderr, flush=True)
-            return True
-
-        def _on_training_end(self) -> None:
-            ran, model = self.num_timesteps, self.model
-            if ran > total:
-                rollout = model.n_steps * model.n_envs
-                print(f"  {label}: ran {ran} steps, {ran - total} past --steps {total}: PPO "
-                      f"collects whole rollouts of {rollout} steps ({model.n_steps} steps x "
-                      f"{model.n_envs} envs)", file=sys.stderr, flush=True)
-
-    return Progress()
+    return training_progress(total, label, on_end=overshoot)
 
 
 def _checkpoint_callback(every: int, save: Callable[[Any, int], None]):

@@ -24,6 +24,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from trainer.lab.distillation.task_states import STATE_TEACHERS
+from trainer.library.progress import training_progress
 from trainer.library.sb3_logs import without_stray_logs
 from trainer.library.training import (
     ON_POLICY,
@@ -168,7 +169,10 @@ def train_with_critic(cfg: Any, force: bool = True, critic: str = "pixels") -> t
     model = build_privileged_model(cfg)
     log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)",
              cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, critic)
-    model.learn(total_timesteps=cfg.steps, progress_bar=cfg.progress, tb_log_name=cfg.encoder)
+    model.learn(total_timesteps=cfg.steps, tb_log_name=cfg.encoder,
+                callback=training_progress(cfg.steps, f"{cfg.algo.upper()} {cfg.encoder} on "
+                                           f"{cfg.task}, privileged critic")
+                if cfg.progress else None)
     plain = actor_model(model, cfg)
     out = save_run(plain, cfg, extra={"critic": critic}, preprocess=cfg.preprocess())
     model.save(out / "privileged.zip")

@@ -206,8 +206,8 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
     reaches the task's target (an SB3 one in chunks, evaluated after each); returns (model,
     return, steps)."""
     from stable_baselines3.common.env_util import make_vec_env
-    from tqdm import tqdm
 
+    from trainer.library.progress import ProgressBar
     from trainer.library.training import algo_class
 
     recipe = STATE_TEACHERS[task]
@@ -236,15 +236,15 @@ def train_teacher(task: str, max_steps: int, seed: int = 0, out: Path | None = N
         "MlpPolicy", env, seed=seed, verbose=0, device="cpu",
         tensorboard_log=str(out) if out else None, **recipe.kwargs))
     score, steps = float("-inf"), 0
-    with tqdm(total=max_steps, desc=f"teacher ({recipe.algo.upper()} on state)",
-              unit="step", disable=not progress, leave=False) as bar:
+    with ProgressBar(max_steps, f"teacher ({recipe.algo.upper()} on state)", enabled=progress,
+                     leave=False) as bar:
         while steps < max_steps:
             chunk = min(recipe.chunk, max_steps - steps)
             model.learn(chunk, reset_num_timesteps=steps == 0, tb_log_name="teacher")
             steps = model.num_timesteps
-            bar.update(steps - bar.n)
+            bar.update_to(steps)
             score = float(np.mean(teacher_returns(model, task, eval_episodes, seed)))
-            bar.set_postfix(ret=f"{score:.1f}")
+            bar.note(ret=f"{score:.1f}")
             if score >= recipe.target:
                 break
     env.close()
@@ -554,9 +554,9 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     `save_teacher`)."""
     import torch
     from stable_baselines3.common.env_util import make_vec_env
-    from tqdm import tqdm
 
     from trainer.library.pixel_envs import make_pixel_env
+    from trainer.library.progress import ProgressBar, training_progress
 
     dcfg.validate(cfg)
     # a saved teacher is checked before anything is written
@@ -590,7 +590,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     history: list[RoundStats] = []
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
              cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)
-    bar = tqdm(total=dcfg.rounds, desc="DAgger", unit="round", disable=not cfg.progress)
+    bar = ProgressBar(dcfg.rounds, "DAgger", "round", enabled=cfg.progress)
 
     class PixelStudent(ImitationStudent):  # this student's part of the one imitation loop
         def collect(self, index: int, beta: float) -> int:
@@ -612,8 +612,7 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
                                time.perf_counter() - started, done.seconds)
             history.append(stats)
             bar.update(1)
-            bar.set_postfix(loss=f"{stats.loss:.3f}", student=f"{s_ret:.1f}",
-                            teacher=f"{t_ret:.1f}")
+            bar.note(loss=f"{stats.loss:.3f}", student=f"{s_ret:.1f}", teacher=f"{t_ret:.1f}")
             log.debug("round %d: beta %.3f, %d samples, loss %.3f, student %.1f, teacher %.1f",
                       i, done.beta, data.size, stats.loss, s_ret, t_ret)
             if writer is not None:
@@ -628,7 +627,9 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     if dcfg.finetune_steps:
         log.info("fine-tuning the student with %s for %d steps", cfg.algo.upper(),
                  dcfg.finetune_steps)
-        student.learn(dcfg.finetune_steps, progress_bar=cfg.progress, tb_log_name="finetune")
+        student.learn(dcfg.finetune_steps, tb_log_name="finetune",
+                      callback=training_progress(dcfg.finetune_steps, "fine-tuning")
+                      if cfg.progress else None)
     final = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + dcfg.rounds,
                                   pre)) if dcfg.finetune_steps else history[-1].student_return
     if writer is not None:
