@@ -76,3 +76,32 @@ def test_bad_trace_line_is_named(tmp_path):
 def test_unknown_event_is_refused():
     with pytest.raises(ValueError, match="event='teleport'"):
         TraceWriter().emit("teleport")
+
+
+def test_the_timeline_explains_its_marks_whatever_its_title(tmp_path):
+    from trainer.library.graph.call_trace import timeline_figure
+
+    events = read_trace(_record_path(tmp_path))
+    events.insert(3, {"event": "fallback", "episode": 0, "step": 1, "unit": "a", "to": "b",
+                      "reason": "deadline"})
+    fig = timeline_figure(events, title="active unit per step: t.jsonl")
+    (ax,) = fig.axes
+    assert ax.get_title() == "active unit per step: t.jsonl"
+    assert ax.get_xlabel() == "environment step (episodes concatenated)"
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["a", "b"]
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == [
+        "the unit acted", "fallback (on the row of the unit fallen back to)", "episode start"]
+    # the legend sits below the axes, clear of the title and the bars
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    assert legend.get_window_extent(renderer).y1 <= ax.get_tightbbox(renderer).y0 + 1
+    crosses = [line for line in ax.lines if line.get_marker() == "x"]
+    assert len(crosses) == 1 and list(crosses[0].get_ydata()) == [1]  # b's row
+    assert sum(line.get_linestyle() == ":" for line in ax.lines) == 1  # the second episode
+
+
+def _record_path(tmp_path):
+    path = tmp_path / "t.jsonl"
+    _record(path)
+    return path

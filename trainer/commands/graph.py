@@ -168,7 +168,8 @@ def _trace(args: argparse.Namespace) -> int:
         raise not_text(args.file, "a JSON-lines call trace (graph run --trace)", exc) from None
     print(format_trace(events, max_calls=args.max_calls))
     if args.png:
-        print(f"timeline: {plot_timeline(events, args.png, title=args.file)}")
+        title = f"active unit per step: {args.file}"
+        print(f"timeline: {plot_timeline(events, args.png, title=title)}")
     return 0
 
 

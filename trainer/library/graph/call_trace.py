@@ -155,12 +155,15 @@ def format_trace(events: list[dict[str, Any]], *, max_calls: int = 40) -> str:
     return "\n".join(lines)
 
 
-def plot_timeline(events: list[dict[str, Any]], out: str | Path, *, title: str = "") -> Path:
-    """Draw which unit acted at every step (episodes side by side) to a PNG."""
+def timeline_figure(events: list[dict[str, Any]], *, title: str = "") -> Any:
+    """The matplotlib figure `plot_timeline` saves: one row per unit, a bar where it acted, a
+    red x where the graph fell back (on the row of the unit it fell back to), a dotted line
+    where an episode starts; a legend below the axes says so whatever the title."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     acts = [ev for ev in events if ev["event"] == "act"]
     units = list(dict.fromkeys(ev.get("by", ev["unit"]) for ev in acts))
@@ -183,7 +186,7 @@ def plot_timeline(events: list[dict[str, Any]], out: str | Path, *, title: str =
                 span.append((x, 1))
         elif ev["event"] == "fallback":
             fallback_x.append((offset + ev["step"], ev["to"]))
-    fig, ax = plt.subplots(figsize=(10, 1.0 + 0.5 * max(1, len(units))))
+    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.5 * max(1, len(units))))
     for u, i in row.items():
         ax.broken_barh(spans[u], (i - 0.4, 0.8), color=f"C{i % 10}")
     for x, to in fallback_x:
@@ -191,9 +194,24 @@ def plot_timeline(events: list[dict[str, Any]], out: str | Path, *, title: str =
     for x in starts[1:]:
         ax.axvline(x, color="k", linewidth=0.5, linestyle=":")
     ax.set_yticks(range(len(units)), units)
+    ax.set_ylabel("unit")
     ax.set_xlabel("environment step (episodes concatenated)")
-    ax.set_title(title or "active unit per step (x: fallback)")
-    fig.tight_layout()
+    ax.set_title(title or "active unit per step")
+    key = [Line2D([], [], color="C0", linewidth=6, label="the unit acted"),
+           Line2D([], [], color="r", marker="x", linestyle="none",
+                  label="fallback (on the row of the unit fallen back to)"),
+           Line2D([], [], color="k", linewidth=0.5, linestyle=":", label="episode start")]
+    fig.legend(handles=key, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    return fig
+
+
+def plot_timeline(events: list[dict[str, Any]], out: str | Path, *, title: str = "") -> Path:
+    """Draw which unit acted at every step (episodes side by side) to a PNG
+    (`timeline_figure`)."""
+    import matplotlib.pyplot as plt
+
+    fig = timeline_figure(events, title=title)
     out = Path(out)
     fig.savefig(out, dpi=100)
     plt.close(fig)
