@@ -334,13 +334,9 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
 
 def compile_bundle(run: Path, out: Path) -> Path:
     """The run's encoder as a GLSL bundle for llvmpipe, on the preprocess it trained on."""
-    from shaders.compiler import compile_encoder
-    from shaders.encoder_file import EncoderFile
-    from shaders.preprocess import Preprocess
+    from trainer.library.run_files import run_bundle
 
-    saved = EncoderFile.load(run)
-    pre = Preprocess.from_dict(saved.metadata.get("preprocess"))
-    return compile_encoder(saved.spec, saved.weights, "llvmpipe", preprocess=pre).write(out)
+    return run_bundle(run, "llvmpipe").write(out)
 
 
 # --- the table ------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from device.options import (
     host_port,
+    non_negative_float,
     non_negative_int,
     positive_float,
     positive_int,
@@ -72,6 +73,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                           "(decisions/s, latency, connection, sink counters; docs/host.md)")
     run.add_argument("--metrics-interval", type=positive_float, default=0.5, metavar="S",
                      help="seconds between --metrics records")
+    run.add_argument("--thumbnail-every", type=non_negative_float, default=0.0, metavar="S",
+                     help="with --metrics FILE: every S seconds replace FILE's .frame.png with "
+                          "the latest captured frame, 160 px wide, its crop outlined, for the "
+                          "host console (default 0: off)")
     run.add_argument("--insecure-permissions", action="store_true",
                      help="use a key_file or hub_seed_file that others may read (refused "
                           "otherwise, like ssh; better: chmod 600 it)")
@@ -116,8 +121,12 @@ def run(args: argparse.Namespace) -> int:
     if args.device_command == "run":
         from device.run_command import run_device
 
+        if args.thumbnail_every and not args.metrics:
+            raise ValueError(f"--thumbnail-every {args.thumbnail_every:g}: needs --metrics FILE "
+                             "(the thumbnail goes beside it)")
         return run_device(args.config, args.decisions, args.metrics, args.metrics_interval,
-                          insecure_permissions=args.insecure_permissions)
+                          insecure_permissions=args.insecure_permissions,
+                          thumbnail_every_s=args.thumbnail_every)
     if args.device_command == "init-config":
         return _init_config(args)
     if args.device_command == "screenshot":

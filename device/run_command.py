@@ -188,7 +188,8 @@ class _ReleaseOnSignal:
 
 
 def run_device(config_path: str, decisions: int | None = None, metrics: str | None = None,
-               metrics_interval_s: float = 0.5, *, insecure_permissions: bool = False) -> int:
+               metrics_interval_s: float = 0.5, *, insecure_permissions: bool = False,
+               thumbnail_every_s: float = 0.0) -> int:
     """`pinfactory device run`: run the loop until ``decisions`` (or the config's) are made or
     a stop signal; every key is released on every way out, an exception included. With
     ``metrics``, a live record (`device.metrics`) is appended to that file every
@@ -198,7 +199,8 @@ def run_device(config_path: str, decisions: int | None = None, metrics: str | No
     cfg = load_device_config(config_path)
     runtime = build_runtime(cfg, insecure_permissions=insecure_permissions)
     limit = decisions if decisions is not None else (cfg.control.decisions or None)
-    live = (LiveMetrics.to_file(runtime, cfg.server.device_id, metrics, metrics_interval_s)
+    live = (LiveMetrics.to_file(runtime, cfg.server.device_id, metrics, metrics_interval_s,
+                                thumbnail_every_s=thumbnail_every_s)
             if metrics else None)
 
     async def main() -> None:

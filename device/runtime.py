@@ -201,6 +201,7 @@ class DeviceRuntime:
         self._conn: Any = None
         self._reconnect_task: asyncio.Task | None = None
         self._last_action: Any = None
+        self.last_frame: CapturedFrame | UYVYFrame | None = None  # the latest captured frame
         self._seq = 0
         self._ever_connected = False
         self.last_problem: str | None = None
@@ -210,6 +211,11 @@ class DeviceRuntime:
         self._fallback_run = 0
         self.crop_check = CropCheck() if crop_check is True else (crop_check or None)
         self._crop_lost = False
+
+    @property
+    def last_action(self) -> Any:
+        """The action the sink last sent (None before the first decision)."""
+        return self._last_action
 
     @property
     def connected(self) -> bool:
@@ -301,6 +307,7 @@ class DeviceRuntime:
             self._note(logging.INFO, "picture-back", "picture back, decisions resume")
         self._released_without_signal = False
         t0 = time.perf_counter()
+        self.last_frame = frame
         self._follow_mode(frame.shape)
         if not self._follow_crop(frame):
             return None

@@ -122,7 +122,8 @@ def test_device_run_writes_live_metrics_while_it_runs(tmp_path, capsys):
                                   mode="32x24@100")
     try:
         assert main(["device", "run", "--config", str(config), "--decisions", "40",
-                     "--metrics", str(metrics), "--metrics-interval", "0.1"]) == 0
+                     "--metrics", str(metrics), "--metrics-interval", "0.1",
+                     "--thumbnail-every", "0.1"]) == 0
     finally:
         server.stop()
     records = [json.loads(line) for line in metrics.read_text().splitlines()]
@@ -135,6 +136,13 @@ def test_device_run_writes_live_metrics_while_it_runs(tmp_path, capsys):
     assert records[0]["connected"] and records[0]["decisions_per_s"] > 0
     assert records[-1]["latency_ms_p95"] >= records[-1]["latency_ms_p50"] > 0
     assert records[-1]["sink"]["name"] == "log"
+    # what it sees, beside the records: the latest frame (32x24 is under the 160 px width)
+    assert records[-1]["thumbnail"] == "device.frame.png" and records[-1]["last_action"] == 1
+    from PIL import Image
+
+    with Image.open(tmp_path / "device.frame.png") as image:
+        assert image.size == (32, 24)
+    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_device_run_refuses_a_zero_metrics_interval(tmp_path, capsys):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import time
@@ -129,8 +130,31 @@ def test_console_live_figures_wiring_deploy_and_token(host, browser, tmp_path):
     # the device may start on its fallback before the server listens, then connects
     assert _until(lambda: _cell(browser, "devices-table", "connected") == "yes", 30)
     assert float(_cell(browser, "devices-table", "dps")) > 0
+    # what the device sees: its latest frame (the emulated display's pattern), the action sent
+    width = _until(lambda: browser.execute_script(
+        "const i = document.querySelector('#device-view img');"
+        "return i && i.complete && i.naturalWidth"), 20)
+    assert width and 0 < width <= 160, width  # the emulated display's width, at most 160
+    caption = browser.find_element("css selector", "#device-view figcaption").text
+    assert caption.startswith("what pi-0 sees (red: the crop it encodes); last action sent: ")
+    assert httpx.get(base + "api/thumbnail/pi-0").status_code == 401
+    shot_png = httpx.get(base + "api/thumbnail/pi-0", headers=bearer)
+    assert shot_png.status_code == 200 and shot_png.content[:4] == b"\x89PNG"
+    assert httpx.get(base + "api/thumbnail/nobody", headers=bearer).status_code == 404
     assert float(_cell(browser, "devices-table", "p95")) > 0
     assert _until(lambda: int(_cell(browser, "servers-table", "requests") or 0) > 0, 15)
+    # the server by its service and the run it serves, not by its metrics file
+    assert _cell(browser, "servers-table", "name") == f"server: {run.name}"
+    # the charts have axes: a time axis ending now, round ticks on y
+    chart = browser.find_element("id", "chart-devices")
+    x_ticks = _until(lambda: chart.get_attribute("data-x-ticks"), 15)
+    assert x_ticks and re.fullmatch(r"((-[\d.]+ s|now) ?)+", x_ticks), x_ticks
+    assert len(set(x_ticks.split(" s"))) == len(x_ticks.split(" s")), x_ticks  # none twice
+    y_ticks = chart.get_attribute("data-y-ticks").split()
+    assert len(y_ticks) >= 2 and y_ticks[0] == "0", y_ticks
+    assert browser.execute_script(
+        "return [fmtNum(0.0012), fmtNum(0.5), fmtNum(1234.5), fmtNum(0), niceTicks(0, 97, 4)]"
+    ) == ["0.0012", "0.5", "1,235", "0", [0, 20, 40, 60, 80]]
 
     # training curves from the run's TensorBoard events
     browser.find_element("css selector", "#tabs button[data-page=training]").click()

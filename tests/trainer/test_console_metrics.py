@@ -40,6 +40,11 @@ def test_records_are_filed_by_their_shape(tmp_path):
     (srv,) = snap["servers"]
     assert srv["requests"] == 7 and srv["batch_size_mean"] == 7 / 3 and srv["sessions"] == 2
     assert srv["last_batch"]["size"] == 2
+    assert srv["name"] == "srv"  # a summary without a name: its metrics file's
+    _append(metrics / "srv.jsonl", {**server.summary(), "server": "cartpole-run",
+                                    "handler": "heads", "t": 3.0})
+    reader.poll()
+    assert reader.snapshot()["servers"][0]["name"] == "cartpole-run"
     (dev,) = snap["devices"]
     assert dev["decisions"] == 10 and dev["timeouts"] == 1 and dev["sink"] == {"sent": 9}
     assert snap["links"][0]["loss"] == 0.02

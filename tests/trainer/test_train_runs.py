@@ -66,7 +66,8 @@ def test_eval_prints_mean_std_min_max_on_unseen_seeds(run, tmp_path, capsys):
     assert status == 0, err
     line = one_line(out)
     assert re.search(r"return -?[\d.]+ ± [\d.]+ \(min -?[\d.]+, max -?[\d.]+\) over 2 episodes, "
-                     rf"seeds {EVAL_SEED}..{EVAL_SEED + 1} \(deterministic actions; random play",
+                     rf"seeds {EVAL_SEED}..{EVAL_SEED + 1} \(deterministic actions, torch; "
+                     "random play",
                      line), line
     from PIL import Image
 
@@ -78,6 +79,36 @@ def test_eval_prints_mean_std_min_max_on_unseen_seeds(run, tmp_path, capsys):
     summary = json.loads(out)
     assert summary["episodes"] == 3 and len(summary["returns"]) == 3
     assert summary["seed"] == EVAL_SEED and set(summary) >= {"mean", "std", "min", "max"}
+
+
+def test_eval_through_the_split_loop_plays_the_same_seeded_episodes(run, capsys):
+    """GL encoder, bridge, a served head and HID key reports to an emulated host: the seeds'
+    episodes as torch plays them, up to the few features GL rounds to the other side."""
+    status, out, err = call_output(["eval", str(run), "--episodes", "3", "--split", "--json"],
+                                   capsys)
+    assert status == 0, err
+    line = one_line(err)
+    assert f"over 3 episodes, seeds {EVAL_SEED}..{EVAL_SEED + 2}" in line, line
+    assert "(deterministic actions, split loop: GL encoder, " in line and " 0 timeouts;" in line
+    split = json.loads(out)
+    assert split["loop"] == "split" and len(split["returns"]) == 3
+    status, out, _ = call_output(["eval", str(run), "--episodes", "3", "--json"], capsys)
+    torch_returns = json.loads(out)["returns"]
+    assert all(1 <= r <= 500 for r in split["returns"])
+    # the same episodes: within a few steps of torch's (GL and torch may differ in a feature's
+    # last bit, which can flip a near-tie action)
+    assert abs(split["mean"] - sum(torch_returns) / 3) <= 0.25 * max(torch_returns) + 3, \
+        (split["returns"], torch_returns)
+
+
+def test_eval_split_refuses_a_task_without_an_emulated_host(capsys, tmp_path):
+    run = tmp_path / "mg"
+    run.mkdir()
+    (run / "train.json").write_text(json.dumps({"task": "minigrid-empty", "algo": "ppo"}))
+    status, err = call(["eval", str(run), "--split"], capsys)
+    assert status == 2 and one_line(err) == (
+        "pinfactory eval: error: --split: minigrid-empty has no emulated host to play it "
+        "through the split loop (only cartpole); leave --split out to evaluate it in torch")
 
 
 def test_train_and_distill_evaluate_on_the_same_seeds():

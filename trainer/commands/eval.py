@@ -6,9 +6,13 @@ The policy plays ``--episodes`` episodes of the run's pixel task (its filter and
 Actions are the policy's most likely (deterministic). It runs in torch on this machine, from
 the run's model.json + model.safetensors (an SB3 model.zip only with ``--trust-pickle``).
 ``--gif`` writes the first episode as the device would see it: the preprocessed 84x84 frames
-the policy got (the newest of each stack), upscaled. Not through the split loop: its emulated
-device (`trainer.hosts.emulation.loop.run_emulated_device`) plays CartPole for a count of decisions,
-not seeded episodes.
+the policy got (the newest of each stack), upscaled.
+
+``--split`` plays the same seeded episodes through the split loop instead, as a device does:
+the run's encoder compiled to GLSL (llvmpipe profile) on this machine's GL driver, the
+features over the bridge to a `pinfactory serve` of the run (split mode, a device key), the
+action back as USB HID key reports to an emulated host, whose episode ``i`` starts on seed
+``--seed + i``. Tasks with an emulated host only (CartPole).
 """
 
 from __future__ import annotations
@@ -39,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"write the first episode as the policy saw it: its 84x84 frames, "
                         f"{GIF_SCALE}x upscaled, {GIF_FPS} fps")
     p.add_argument("--force", action="store_true", help="write over an existing --gif file")
+    p.add_argument("--split", action="store_true",
+                   help="play through the split loop (GL encoder, bridge, served head, HID "
+                        "to an emulated host) instead of torch; CartPole")
     add_trust_pickle(p, "evaluate a run that has only SB3's model.zip")
 
 
@@ -69,13 +76,20 @@ def run(args: argparse.Namespace) -> int:
     cfg = run_config(path)
     if args.gif:
         refuse_overwrite(args.gif, args.force)
-    policy = load_policy(path, trust_pickle=args.trust_pickle, algo=cfg.algo)
     seed = eval_seed() if args.seed is None else args.seed
     frames: list[Any] | None = [] if args.gif else None
-    result = evaluate(policy, cfg.task, args.episodes, seed, preprocess=cfg.preprocess(),
-                      frames=frames)
+    if args.split:
+        if args.gif:
+            raise ValueError("--gif: the split loop's frames are the device's; give --gif "
+                             "without --split (the same episodes in torch)")
+        result, how = split_returns(path, cfg, args.episodes, seed, args.trust_pickle)
+    else:
+        policy = load_policy(path, trust_pickle=args.trust_pickle, algo=cfg.algo)
+        result = evaluate(policy, cfg.task, args.episodes, seed, preprocess=cfg.preprocess(),
+                          frames=frames)
+        how = "torch"
     assert result is not None  # no stop was given
-    line = (f"eval {path}: return {result.line()} (deterministic actions; "
+    line = (f"eval {path}: return {result.line()} (deterministic actions, {how}; "
             f"{return_scale(cfg.task)})")
     if frames is not None:
         write_gif(frames, Path(args.gif))
@@ -84,10 +98,46 @@ def run(args: argparse.Namespace) -> int:
         print(line, file=sys.stderr)
         print(json.dumps({"run": str(path), "task": cfg.task, **result.to_dict(),
                           "returns": result.returns, "actions": "deterministic",
-                          "gif": args.gif}))
+                          "loop": "split" if args.split else "torch", "gif": args.gif}))
     else:
         print(line)
     return 0
+
+
+# the tasks an emulated host plays (trainer.hosts.emulation), with their longest episode
+SPLIT_TASKS = {"cartpole": 500}
+SPLIT_DEADLINE_S = 2.0  # far above a loopback answer: the figure is the policy's, not the load's
+
+
+def split_returns(run: Path, cfg: Any, episodes: int, seed: int,
+                  trust_pickle: bool) -> tuple[Any, str]:
+    """``episodes`` seeded episodes through the split loop (see the module); the result and a
+    few words on how it was played."""
+    import tempfile
+
+    from trainer.hosts.emulation.loop import policy_server, run_emulated_device, write_keys
+    from trainer.library.run_files import run_bundle
+    from trainer.library.training import EvalResult
+
+    if cfg.task not in SPLIT_TASKS:
+        raise ValueError(f"--split: {cfg.task} has no emulated host to play it through the "
+                         f"split loop (only {', '.join(SPLIT_TASKS)}); leave --split out to "
+                         "evaluate it in torch")
+    with tempfile.TemporaryDirectory(prefix="pinfactory-eval-") as tmp:
+        work = Path(tmp)
+        bundle = run_bundle(run, "llvmpipe").write(work / "bundle")
+        keys_file, key = write_keys(work)
+        extra = ["--trust-pickle"] if trust_pickle else None
+        with policy_server(run, "split", keys_file, extra=extra) as port:
+            loop = run_emulated_device(port, key, "split", bundle,
+                                       episodes * (SPLIT_TASKS[cfg.task] + 1), seed=seed,
+                                       deadline_s=SPLIT_DEADLINE_S, episodes=episodes)
+    if len(loop.returns) < episodes:
+        raise RuntimeError(f"--split: {len(loop.returns)} of {episodes} episodes finished in "
+                           f"{loop.decisions} decisions ({loop.timeouts} timeouts)")
+    how = (f"split loop: GL encoder, {loop.stats['bytes_per_decision']:.0f} B a decision, "
+           f"{loop.timeouts} timeouts")
+    return EvalResult(loop.returns[:episodes], seed), how
 
 
 def write_gif(frames: list[Any], path: Path, scale: int = GIF_SCALE, fps: int = GIF_FPS) -> None:

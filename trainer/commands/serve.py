@@ -15,6 +15,7 @@ once it listens (see ``trainer.library.serve.launcher``), writes metrics as JSON
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from bridge.transports import Transport, get_transport, transport_names
 from device.schema import Bool, Float, Int, Key, Schema, Str, Table, flags_from_schema
@@ -98,6 +99,8 @@ SERVE_SCHEMA = Schema("serve", Table((
     Key("tls_cert", Str(), "", "PEM certificate for TLS (tcp, unix)"),
     Key("tls_key", Str(), "", "PEM private key for TLS"),
     Key("metrics", Str(), "", "JSON-lines metrics file ('-' for stdout)"),
+    Key("name", Str(), "", "the server's name in its metrics records and the host console; "
+        "empty: the served run's directory name"),
     Key("max_batch", Int(1, 4096), 64, "largest batch; 1 turns batching off"),
     Key("max_delay_ms", Float(0.0, 1000.0), 2.0, "longest a forming batch waits for devices "
         "known to be sending; a lone request never waits"),
@@ -153,6 +156,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tls-key", help="PEM private key for TLS")
     p.add_argument("--metrics", help="JSON-lines metrics file ('-' for stdout); rotated at "
                    "10 MiB, 3 older files kept (FILE.1 ... FILE.3)")
+    p.add_argument("--name", help="the server's name in its metrics records and the host "
+                   "console (default: the served run's directory name)")
     p.add_argument("--max-batch", type=positive_int, default=64,
                    help="largest batch; 1 turns batching off (default 64)")
     p.add_argument("--max-delay-ms", type=non_negative_float, default=2.0,
@@ -287,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
             out = sys.stdout
         elif args.metrics:
             out = stack.enter_context(RotatingWriter(args.metrics))  # 10 MiB x 3, rotated
-        server = PolicyServer(handler, max_batch=args.max_batch,
+        name = args.name or (Path(args.target).resolve().name if args.target else None)
+        server = PolicyServer(handler, max_batch=args.max_batch, name=name,
                               max_delay_s=args.max_delay_ms / 1e3, metrics_out=out,
                               max_unauthenticated=args.max_unauthenticated or None,
                               max_unauthenticated_per_address=(

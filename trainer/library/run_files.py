@@ -149,6 +149,22 @@ def has_policy(path: str | Path) -> bool:
     return manifest.is_file() and weights.is_file()
 
 
+def run_bundle(run: str | Path, profile: str = "llvmpipe") -> Any:
+    """The run's encoder compiled to a GLSL bundle (`shaders.bundle.Bundle`) for ``profile``,
+    on the preprocess it trained on (its encoder.json's ``metadata.preprocess``; nearest and
+    the whole frame when it has none), as `pinfactory export` writes it."""
+    from shaders.compiler import compile_encoder
+    from shaders.encoder_file import EncoderFile
+    from shaders.preprocess import Preprocess
+
+    saved = EncoderFile.load(run)
+    try:
+        preprocess = Preprocess.from_dict(saved.metadata.get("preprocess"))
+    except ValueError as exc:
+        raise ValueError(f"{run}: {exc}") from None
+    return compile_encoder(saved.spec, saved.weights, profile, preprocess=preprocess)
+
+
 def load_weights(policy: Any, path: str | Path) -> None:
     """Load the safetensors weights of the policy at ``path`` into ``policy`` (one line when
     the shapes or names differ)."""

@@ -20,7 +20,9 @@ class GymHost:
     """Steps `env` once per key press it receives; `key_actions` maps HID key codes to actions.
 
     The host reads the gadget's FIFO (`endpoint`), exactly the bytes a real host's HID driver
-    would get, and never sees the device's actions directly.
+    would get, and never sees the device's actions directly. The first episode starts on
+    environment seed `seed`; with `reseed`, episode ``i`` on ``seed + i`` (as `pinfactory eval`
+    seeds its episodes), else the environment's own generator goes on.
     """
 
     env: gym.Env
@@ -28,6 +30,7 @@ class GymHost:
     key_actions: dict[int, int] = field(default_factory=lambda: {KEY_LEFT: 0, KEY_RIGHT: 1})
     seed: int = 0
     returns: list[float] = field(default_factory=list)
+    reseed: bool = False
     steps: int = 0
 
     def __post_init__(self) -> None:
@@ -53,7 +56,7 @@ class GymHost:
         if terminated or truncated:
             self.returns.append(self._episode_return)
             self._episode_return = 0.0
-            self.env.reset()
+            self.env.reset(seed=self.seed + len(self.returns) if self.reseed else None)
 
     def pump(self) -> int:
         """Read the reports waiting in the gadget FIFO and apply each key press; returns steps."""

@@ -9,7 +9,7 @@ import functools
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,22 +60,26 @@ class LoopResult:
     bytes_per_decision: float
     timeouts: int
     stats: dict[str, Any]
+    returns: list[float] = field(default_factory=list)  # every finished episode's, in order
 
 
 def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
                         decisions: int, seed: int = 0, deadline_s: float = 0.1,
                         display: DisplayMode | None = None,
                         window_at: tuple[int, int] = (64, 48),
-                        connect: Callable[[], Any] | None = None) -> LoopResult:
+                        connect: Callable[[], Any] | None = None,
+                        episodes: int | None = None) -> LoopResult:
     """Play pixel CartPole through capture -> encoder -> bridge -> HID gadget -> host.
 
-    ``connect`` opens the bridge connection (default: TCP to ``port`` with ``key``)."""
+    ``connect`` opens the bridge connection (default: TCP to ``port`` with ``key``). With
+    ``episodes``, the host's episode ``i`` starts on seed ``seed + i`` and the run ends when
+    that many are over (or after ``decisions``)."""
     from device.executors import open_bundle_executor
     from device.run_command import bundle_claim
     from shaders.bundle import Bundle
 
     with tempfile.TemporaryDirectory() as tmp:
-        host = cartpole_host(Path(tmp) / "hidg0", seed=seed)
+        host = cartpole_host(Path(tmp) / "hidg0", seed=seed, reseed=episodes is not None)
         source = EmulatedDisplayPort(host.render, display or DisplayMode(1280, 720, 60.0),
                                      window_at=window_at, realtime=False)
         frame_h, frame_w = host.render().shape[:2]
@@ -97,7 +101,8 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
 
         async def main() -> None:
             await runtime.connect_first()
-            await runtime.run(decisions)
+            await runtime.run(decisions, until=None if episodes is None else
+                              lambda: len(host.returns) >= episodes)
             await runtime.close()
 
         try:
@@ -110,7 +115,8 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
         returns = host.returns or [float("nan")]
         return LoopResult(mode, s["decisions"], len(host.returns),
                           float(sum(returns) / len(returns)), s["latency_ms_p50"],
-                          s["latency_ms_p95"], s["bytes_per_decision"], s["timeouts"], s)
+                          s["latency_ms_p95"], s["bytes_per_decision"], s["timeouts"], s,
+                          list(host.returns))
 
 
 def write_keys(directory: Path) -> tuple[Path, bytes]:

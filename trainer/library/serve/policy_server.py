@@ -80,11 +80,14 @@ class PolicyServer:
                  metrics_out: TextIO | RotatingWriter | None = None,
                  metrics_interval_s: float = 1.0,
                  max_unauthenticated: int | None = None,
-                 max_unauthenticated_per_address: int | None = None) -> None:
+                 max_unauthenticated_per_address: int | None = None,
+                 name: str | None = None) -> None:
         """``max_unauthenticated`` (None: the bridge default, 256 at most a quarter of
         RLIMIT_NOFILE) and ``max_unauthenticated_per_address`` (None: 16) cap the sessions
-        that have connected but not completed HELLO (``bridge.ServerOptions``)."""
+        that have connected but not completed HELLO (``bridge.ServerOptions``); ``name``
+        goes into every metrics summary as ``"server"`` (the host console's name for it)."""
         self.handler = handler
+        self.name = name
         self._limits: dict[str, int] = {}
         if max_unauthenticated is not None:
             self._limits["max_unauthenticated"] = max_unauthenticated
@@ -206,7 +209,8 @@ class PolicyServer:
 
     def summary(self) -> dict[str, Any]:
         """The metrics summary now, with the handler's own figures."""
-        return {**self.metrics.summary(), "handler": self.handler.kind,
+        named = {"server": self.name} if self.name else {}
+        return {**self.metrics.summary(), **named, "handler": self.handler.kind,
                 **self.handler.summary(), "sessions": len(self.sessions), "t": time.time()}
 
     def _maybe_summary(self) -> None:

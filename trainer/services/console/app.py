@@ -184,6 +184,18 @@ def create_app(daemon: HostDaemon, extra_hosts: tuple[str, ...] = ()) -> Starlet
         await daemon.undeploy(request.path_params["name"])
         return JSONResponse({"ok": True})
 
+    async def thumbnail(request: Request) -> Response:
+        """The latest frame a device captured (its records name the file; see
+        `device.metrics.Thumbnail`), or 404 while it has none."""
+        path = reader.thumbnails.get(request.path_params["device"])
+        if path is None or not path.is_file():
+            return JSONResponse({"error": f"no picture from device "
+                                          f"{request.path_params['device']!r} yet"},
+                                status_code=404)
+        response = Response(path.read_bytes(), media_type="image/png")
+        response.headers["Cache-Control"] = "no-store"
+        return response
+
     async def live(ws: WebSocket) -> None:
         problem = origin_problem(ws, check_origin=True, extra_hosts=extra_hosts)
         if problem:
@@ -214,6 +226,7 @@ def create_app(daemon: HostDaemon, extra_hosts: tuple[str, ...] = ()) -> Starlet
         Route("/api/modules", guarded(modules)),
         Route("/api/metrics", guarded(metrics)),
         Route("/api/training", guarded(training)),
+        Route("/api/thumbnail/{device}", guarded(thumbnail)),
         Route("/api/graph/validate", guarded(validate), methods=["POST"]),
         Route("/api/graph/deploy", guarded(deploy), methods=["POST"]),
         Route("/api/deployments/{name}/stop", guarded(undeploy), methods=["POST"]),

@@ -5,9 +5,12 @@ watched paths (new lines only, from where it left off) and files each record by 
 
 - ``{"type": "device", ...}`` (the emulated-device service) and the summary line
   ``pinfactory device run`` prints at its end (``decisions``, ``latency_ms_p50``, ``sink``):
-  a device;
+  a device; its ``"thumbnail"`` names the PNG of its latest frame beside the file
+  (`device.metrics.Thumbnail`), served by the console at ``/api/thumbnail/DEVICE``;
 - ``{"type": "summary", "handler": ...}`` and ``{"type": "batch", ...}`` of
-  ``pinfactory serve --metrics`` (trainer.library.serve.policy_server): a policy server;
+  ``pinfactory serve --metrics`` (trainer.library.serve.policy_server): a policy server,
+  named by its summaries' ``"server"`` (`pinfactory serve --name`, by default the served run's
+  directory name), else by its metrics file;
 - ``{"type": "link", ...}``: a CALF link measured by the LatencyTracer;
 - ``{"event": "act" | "call" | ...}`` in ``*.trace.jsonl``: a graph's call trace;
 - ``{"type": "episode", ...}``: an environment's episode returns;
@@ -46,6 +49,7 @@ class MetricsReader:
         self.episodes: dict[str, deque] = {}
         self.traces: dict[str, deque] = {}
         self.history: dict[str, deque] = {}
+        self.thumbnails: dict[str, Path] = {}  # device -> its latest frame (device.metrics)
         self._training: dict[str, Any] = {}
         self._training_read = 0.0
 
@@ -110,10 +114,15 @@ class MetricsReader:
                                   and "latency_ms_p50" in rec and "sink" in rec):
             name = str(rec.get("device_id") or source)
             self.devices[name] = {**rec, "source": source, "seen": time.time()}
+            shown = rec.get("thumbnail")
+            # only a picture beside the record's own file: a record cannot point elsewhere
+            if isinstance(shown, str) and shown == Path(shown).name and shown.endswith(".png"):
+                self.thumbnails[name] = path.parent / shown
             self._series(f"device/{name}/decisions_per_s", t, rec.get("decisions_per_s"))
             self._series(f"device/{name}/latency_ms_p95", t, rec.get("latency_ms_p95"))
         elif kind == "summary" and "handler" in rec:
-            self.servers[source] = {**self.servers.get(source, {}), **rec, "source": source}
+            self.servers[source] = {**self.servers.get(source, {}), **rec, "source": source,
+                                    "name": str(rec.get("server") or source)}
             self._series(f"server/{source}/queue_ms_p95", t, rec.get("queue_ms_p95"))
         elif kind == "batch":
             srv = self.servers.setdefault(source, {"source": source})

@@ -34,26 +34,91 @@ document.querySelectorAll("#tabs button").forEach((b) => b.addEventListener("cli
 }));
 
 // --- charts ----------------------------------------------------------------------------
-function lineChart(canvas, series, title) {
+// A number as a person reads it: thousands grouped, three significant digits below that, and
+// small values (a KL of 0.0012) not rounded to zero.
+function fmtNum(v) {
+  if (v === null || v === undefined || !Number.isFinite(v)) return "–";
+  const a = Math.abs(v);
+  if (a === 0) return "0";
+  if (a >= 1000) return Math.round(v).toLocaleString("en-US");
+  if (a < 1e-3) return v.toExponential(1);
+  return String(Number(v.toPrecision(3)));
+}
+
+// About `n` round tick values in [lo, hi], 1, 2 or 5 times a power of ten apart (the step
+// nearest (hi - lo) / n).
+function niceTicks(lo, hi, n = 4) {
+  if (!(hi > lo)) return [lo];
+  const raw = (hi - lo) / n, mag = Math.pow(10, Math.floor(Math.log10(raw)));
+  const step = [1, 2, 5, 10].map((k) => k * mag)
+    .reduce((best, k) => (Math.abs(Math.log(k / raw)) < Math.abs(Math.log(best / raw)) ? k : best));
+  const out = [];
+  for (let t = Math.ceil(lo / step) * step; t <= hi + step * 1e-9; t += step) {
+    out.push(Number(t.toPrecision(12)));
+  }
+  return out;
+}
+
+// Seconds before the newest point, for the live charts' time axis.
+const ago = (t, newest) => {
+  const s = newest - t;
+  return Math.abs(s) < 0.05 ? "now" : `-${fmtNum(s >= 10 ? Math.round(s) : s)} s`;
+};
+
+// series: [{label, points: [[x, y], ...]}]; xAxis: {label, tick(x, x1)} (default: the value).
+function lineChart(canvas, series, title, xAxis = { label: "", tick: fmtNum }) {
   const ctx = canvas.getContext("2d");
   const w = canvas.width, h = canvas.height;
+  const left = 52, right = 10, top = 34, bottom = xAxis.label ? 30 : 18;
   ctx.clearRect(0, 0, w, h);
-  ctx.fillStyle = "#444"; ctx.font = "12px sans-serif"; ctx.fillText(title, 6, 14);
-  const pts = series.flatMap((s) => s.points);
-  if (!pts.length) { ctx.fillText("no data yet", w / 2 - 30, h / 2); return; }
-  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
-  const x0 = Math.min(...xs), x1 = Math.max(...xs) || 1;
-  const y0 = Math.min(0, ...ys), y1 = Math.max(...ys) || 1;
-  const X = (x) => 40 + (w - 50) * (x - x0) / ((x1 - x0) || 1);
-  const Y = (y) => h - 16 - (h - 36) * (y - y0) / ((y1 - y0) || 1);
-  ctx.fillText(fmt(y1), 2, 28); ctx.fillText(fmt(y0), 2, h - 16);
+  ctx.font = "12px sans-serif"; ctx.textBaseline = "alphabetic"; ctx.textAlign = "left";
+  ctx.fillStyle = "#222"; ctx.fillText(title, 6, 13);
+  // the legend on its own row under the title, so neither runs into the other
+  let lx = 6;
+  ctx.font = "11px sans-serif";
   series.forEach((s, i) => {
-    ctx.strokeStyle = COLORS[i % COLORS.length]; ctx.beginPath();
+    if (lx > w - 40) return;
+    ctx.fillStyle = COLORS[i % COLORS.length]; ctx.fillRect(lx, 20, 10, 3);
+    ctx.fillStyle = "#444"; ctx.fillText(s.label, lx + 14, 26);
+    lx += 24 + ctx.measureText(s.label).width;
+  });
+  const pts = series.flatMap((s) => s.points).filter((p) => Number.isFinite(p[1]));
+  if (!pts.length) { ctx.fillText("no data yet", w / 2 - 30, h / 2 + 10); return; }
+  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+  const x0 = Math.min(...xs), x1 = Math.max(...xs);
+  let y0 = Math.min(0, ...ys), y1 = Math.max(0, ...ys);
+  if (y1 === y0) y1 = y0 + 1;
+  const yt = niceTicks(y0, y1, 3);
+  y0 = Math.min(y0, yt[0]); y1 = Math.max(y1, yt[yt.length - 1]);
+  const X = (x) => left + (w - left - right) * (x - x0) / ((x1 - x0) || 1);
+  const Y = (y) => h - bottom - (h - top - bottom) * (y - y0) / ((y1 - y0) || 1);
+  // axes, grid and ticks
+  ctx.strokeStyle = "#ddd"; ctx.fillStyle = "#555"; ctx.lineWidth = 1;
+  ctx.textAlign = "right"; ctx.textBaseline = "middle";
+  yt.forEach((t) => {
+    ctx.beginPath(); ctx.moveTo(left, Y(t)); ctx.lineTo(w - right, Y(t)); ctx.stroke();
+    ctx.fillText(fmtNum(t), left - 4, Y(t));
+  });
+  ctx.textAlign = "center"; ctx.textBaseline = "top";
+  // a time axis counts back from the newest point, so its ticks are round seconds ago
+  const xt = !(x1 > x0) ? [x0] : xAxis.fromNewest ?
+    niceTicks(x0 - x1, 0, 5).map((v) => v + x1) : niceTicks(x0, x1, 5);
+  xt.forEach((t) => ctx.fillText(xAxis.tick(t, x1), X(t), h - bottom + 3));
+  if (xAxis.label) ctx.fillText(xAxis.label, left + (w - left - right) / 2, h - 13);
+  ctx.strokeStyle = "#888";
+  ctx.beginPath(); ctx.moveTo(left, top - 2); ctx.lineTo(left, h - bottom);
+  ctx.lineTo(w - right, h - bottom); ctx.stroke();
+  ctx.textAlign = "left"; ctx.textBaseline = "alphabetic";
+  series.forEach((s, i) => {
+    ctx.strokeStyle = COLORS[i % COLORS.length]; ctx.lineWidth = 1.5; ctx.beginPath();
     s.points.forEach((p, j) => (j ? ctx.lineTo(X(p[0]), Y(p[1])) : ctx.moveTo(X(p[0]), Y(p[1]))));
     ctx.stroke();
-    ctx.fillStyle = ctx.strokeStyle; ctx.fillText(s.label, 120 + 180 * i, 14);
   });
+  ctx.lineWidth = 1;
+  canvas.dataset.yTicks = yt.map(fmtNum).join(" ");
+  canvas.dataset.xTicks = xt.map((t) => xAxis.tick(t, x1)).join(" ");
 }
+const TIME_AXIS = { label: "seconds before the newest point", tick: ago, fromNewest: true };
 
 function traceChart(canvas, events) {
   // per environment step of the latest episode: the acting unit (full bar) and the units
@@ -106,6 +171,32 @@ function rows(tbody, items, cells, key) {
   });
 }
 
+// --- what each device sees ------------------------------------------------------------
+// A device whose records name a thumbnail (`device run --thumbnail-every`, the emulated-device
+// service) gets a picture: its latest captured frame, the crop it encodes outlined in red,
+// and the action its sink sent last. Fetched with the session cookie, once per new record.
+function showDevices(devices) {
+  const box = $("#device-view");
+  devices.filter((d) => d.thumbnail).forEach((d) => {
+    const id = d.device_id || d.source;
+    let fig = box.querySelector(`figure[data-device="${CSS.escape(id)}"]`);
+    if (!fig) {
+      fig = document.createElement("figure"); fig.dataset.device = id;
+      fig.innerHTML = "<img width='320'><figcaption></figcaption>";
+      box.appendChild(fig);
+    }
+    const stamp = `${d.decisions}`;
+    if (fig.dataset.stamp !== stamp) {
+      fig.dataset.stamp = stamp;
+      fig.querySelector("img").src = `/api/thumbnail/${encodeURIComponent(id)}?at=${stamp}`;
+    }
+    const action = Array.isArray(d.last_action) ? d.last_action.map(fmtNum).join(", ") :
+      (d.last_action === null || d.last_action === undefined ? "none yet" : String(d.last_action));
+    fig.querySelector("figcaption").textContent =
+      `what ${id} sees (red: the crop it encodes); last action sent: ${action}`;
+  });
+}
+
 // --- live updates ----------------------------------------------------------------------
 function render(msg) {
   const m = msg.metrics, st = msg.status;
@@ -121,7 +212,7 @@ function render(msg) {
     ["sink", (d) => d.sink ? Object.entries(d.sink).map(([k, v]) => `${k}=${v}`).join(" ") : "–"],
   ], (d) => d.device_id || d.source);
   rows($("#servers-table tbody"), m.servers, [
-    ["name", (s) => s.source], ["handler", (s) => s.handler || "–"],
+    ["name", (s) => s.name || s.source], ["handler", (s) => s.handler || "–"],
     ["sessions", (s) => fmt(s.sessions, 0)], ["requests", (s) => fmt(s.requests, 0)],
     ["batches", (s) => fmt(s.batches, 0)], ["batch", (s) => fmt(s.batch_size_mean)],
     ["q50", (s) => fmt(s.queue_ms_p50, 3)], ["q95", (s) => fmt(s.queue_ms_p95, 3)],
@@ -134,16 +225,24 @@ function render(msg) {
     ["down", (l) => `${fmt(l.downlink_ms_p50, 3)} / ${fmt(l.downlink_ms_p95, 3)}`],
     ["rtt", (l) => fmt(l.rtt_ms_p50, 3)],
   ], (l) => l.link);
+  showDevices(m.devices);
   const hist = (prefix, suffix) => Object.entries(m.history)
     .filter(([k]) => k.startsWith(prefix) && k.endsWith(suffix))
     .map(([k, pts]) => ({ label: k, points: pts }));
-  lineChart($("#chart-devices"), hist("device/", "decisions_per_s"), "decisions/s per device");
-  lineChart($("#chart-servers"), hist("server/", "/batch_size"), "batch size per server");
+  const serverNames = Object.fromEntries(m.servers.map((s) => [s.source, s.name || s.source]));
+  const named = (items, names = {}) => items.map((it) => {
+    const id = it.label.split("/")[1];
+    return { ...it, label: names[id] || id };
+  });
+  lineChart($("#chart-devices"), named(hist("device/", "decisions_per_s")),
+    "decisions per second, per device", TIME_AXIS);
+  lineChart($("#chart-servers"), named(hist("server/", "/batch_size"), serverNames),
+    "batch size (decisions answered together), per server", TIME_AXIS);
   const traces = Object.entries(m.traces);
   const n = traces.length ? traceChart($("#chart-trace"), traces[0][1]) : traceChart($("#chart-trace"), []);
   $("#trace-info").textContent = traces.length ? `${traces[0][0]}: ${n} actions in the latest episode` : "";
   lineChart($("#chart-episodes"), Object.entries(m.episodes).map(([k, v]) => ({ label: k, points: v })),
-    "episode return");
+    "episode return", { label: "episode", tick: fmtNum });
   rows($("#services-table tbody"), st.services, [
     ["name", (s) => s.name], ["module", (s) => s.module], ["kind", (s) => s.kind],
     ["state", (s) => s.state], ["pid", (s) => s.pid || "–"], ["restarts", (s) => s.restarts],
@@ -307,7 +406,8 @@ async function loadTraining() {
     names.forEach((run) => Object.entries(runs[run]).forEach(([tag, pts]) => {
       const c = document.createElement("canvas"); c.width = 700; c.height = 120;
       c.className = "training-chart"; box.appendChild(c);
-      lineChart(c, [{ label: tag, points: pts }], run.split("/").slice(-2).join("/"));
+      lineChart(c, [{ label: tag, points: pts }], `${run.split("/").slice(-2).join("/")}: ${tag}`,
+        { label: "environment step", tick: fmtNum });
     }));
   } catch (e) { $("#training-info").textContent = e.message; }
 }

@@ -5,7 +5,8 @@ add a table) for server-only frames of an emulated display to ``host:port``, fro
 parameters its info.json declares; a deploy names no config file. Every 0.5 s it writes the
 record of ``device.metrics.LiveMetrics`` (the one ``pinfactory device run --metrics``
 writes): the run's counters, decisions per second and p50/p95 latency over the last window,
-whether the server is connected, and the action sink's name and counters.
+whether the server is connected, and the action sink's name and counters; every second the
+frame it captured last (`device.metrics.Thumbnail`) for the console's view of the device.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import asyncio
 import logging
 
 from device.config import load_device_config
-from device.metrics import LiveMetrics
+from device.metrics import LiveMetrics, Thumbnail, thumbnail_path
 from device.run_command import build_runtime
 from trainer.services.host_daemon.service_context import ServiceContext
 from trainer.services.host_daemon.toml_writer import dumps
@@ -50,7 +51,8 @@ async def _loop(ctx, runtime) -> None:
         await runtime.connect_first(timeout=5.0)
     except asyncio.TimeoutError:
         ctx.log.warning("policy server not reachable yet; starting on the fallback")
-    metrics = LiveMetrics(runtime, ctx.params["device_id"], ctx.metric, interval_s=0.5)
+    metrics = LiveMetrics(runtime, ctx.params["device_id"], ctx.metric, interval_s=0.5,
+                          thumbnail=Thumbnail(thumbnail_path(ctx.metrics_path), every_s=1.0))
     try:
         while not ctx.stopping.is_set():
             await runtime.step()

@@ -6,12 +6,14 @@ server that exits is this service failing (the supervisor restarts it).
 Its command line is built here from the declared parameters only (info.json): ``target`` (a
 run directory the daemon confined to STATE/runs or a ``--watch`` directory), ``handler``,
 ``mode``, ``port`` and ``max_batch``. The server listens on 127.0.0.1 and writes metrics to
-this service's own file; no flag, address or file path comes from a deploy.
+this service's own file, named "SERVICE: RUN" (the console's name for it); no flag, address
+or file path comes from a deploy.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from trainer.library.serve.launcher import ServerProcess, serve_command
 from trainer.services.host_daemon.service_context import ServiceContext
@@ -23,7 +25,8 @@ def run(ctx: ServiceContext) -> int:
     if not p.get("target"):
         raise ValueError(f"service {ctx.name!r}: params.target (a training run) is required")
     args = ["--host", "127.0.0.1", "--port", str(int(p["port"])),
-            "--max-batch", str(int(p["max_batch"])), "--metrics", str(ctx.metrics_path)]
+            "--max-batch", str(int(p["max_batch"])), "--metrics", str(ctx.metrics_path),
+            "--name", f"{ctx.name}: {Path(str(p['target'])).name}"]
     if p["handler"] == "heads":
         args += ["--mode", p["mode"]]
     server = ServerProcess(serve_command(p["handler"], p["target"], *args),
