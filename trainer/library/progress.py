@@ -15,6 +15,32 @@ from typing import Any
 LOG_WIDTH = 120  # columns of a bar written to a file or a pipe
 
 
+def _columns(unit: str) -> tuple[Any, ...]:
+    """tqdm's rich columns, with a rate that reads "13.2 s/round" when a unit takes longer
+    than a second (tqdm's would say "0 round/s")."""
+    from rich.progress import (
+        BarColumn,
+        ProgressColumn,
+        Text,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from tqdm.rich import FractionColumn
+
+    class Rate(ProgressColumn):
+        def render(self, task: Any) -> Any:
+            speed = task.speed
+            if not speed:
+                return Text(f"? {unit}/s", style="progress.data.speed")
+            text = f"{speed:,.0f} {unit}/s" if speed >= 1 else f"{1 / speed:,.1f} s/{unit}"
+            return Text(text, style="progress.data.speed")
+
+    return ("[progress.description]{task.description}"
+            "[progress.percentage]{task.percentage:>4.0f}%", BarColumn(bar_width=None),
+            FractionColumn(), "[", TimeElapsedColumn(), "<", TimeRemainingColumn(), ",", Rate(),
+            "]")
+
+
 class ProgressBar:
     """A rich progress bar over ``total`` ``unit``s titled ``title``; a no-op when not
     ``enabled``. A context manager; ``close`` prints the final state."""
@@ -33,7 +59,7 @@ class ProgressBar:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", TqdmExperimentalWarning)
             self._bar = tqdm(total=total, desc=title, unit=unit, disable=not enabled,
-                             leave=leave, options=options)
+                             leave=leave, options=options, progress=_columns(unit))
 
     @property
     def n(self) -> float:
