@@ -1,5 +1,5 @@
-"""Robustness to capture conditions: the CartPole student through the real split loop under each
-capture condition alone and a few combined; return as a fraction of the nominal return.
+"""Robustness to capture conditions: pixel students (CartPole, MiniGrid) through the real split loop
+under each capture condition alone and a few combined; return as a fraction of the nominal.
 
 Each cell plays pixel CartPole through the whole split policy, as `pinfactory demo` does: a
 policy server process (`pinfactory serve`, heads, split mode), an emulated device
@@ -23,8 +23,13 @@ deadline is generous (2 s) so that a loaded machine measures the policy, not its
 ``--run LABEL=DIR`` (repeatable) evaluates saved runs (`pinfactory demo --out`, `pinfactory
 train --teacher state`) side by side; without one the bench distils the demo's recipe (45,000
 frames, 15 rounds, area filter on the crop; cached under the temp dir) and, with
-``--augmented``, the same recipe with capture augmentation (`DistillConfig.augment`). Writes
-bench/results/robustness.json and robustness.png.
+``--augmented``, the same recipe with capture augmentation (`DistillConfig.augment`).
+``--minigrid TASK`` plays a MiniGrid pixel student distilled from the grid planner
+(`MINIGRID_RECIPES`): its host draws the 84x84 view the student was trained on at 4x in a
+framed window (`trainer.hosts.emulation.gym_host.ViewScreen`), the device's crop is the
+window and the bundle crops the view inside it (nearest, the same pixels), the actions are its
+seven keys (`MINIGRID_KEYS`); an episode counts as played when it succeeds. Each task has its
+`HostKind`. Writes bench/results/robustness.json and robustness.png (``--name``).
 """
 
 from __future__ import annotations
@@ -80,10 +85,13 @@ def _fixed(condition: cc.Condition) -> Factory:
     return lambda rng: condition
 
 
-def _pointer(rng: np.random.Generator) -> cc.Condition:
-    """The pointer resting at a seeded spot over the task's band (a new one each episode)."""
-    x, y, w, h = BAND
-    return cc.Pointer(at=(int(x + rng.integers(w)), int(y + rng.integers(h))))
+def _pointer_over(band: tuple[int, int, int, int]) -> Factory:
+    """The pointer resting at a seeded spot over ``band`` (box coordinates; a new spot each
+    episode)."""
+    def draw(rng: np.random.Generator) -> cc.Condition:
+        x, y, w, h = band
+        return cc.Pointer(at=(int(x + rng.integers(w)), int(y + rng.integers(h))))
+    return draw
 
 
 def _combined(*parts: Factory, label: str) -> Factory:
@@ -92,53 +100,119 @@ def _combined(*parts: Factory, label: str) -> Factory:
 
 SCALE_ORIGIN = ORIGIN  # the window grows or shrinks from its top-left corner
 RANGE, WB = cc.QuantRange("full_to_limited"), cc.Gain((1.1, 1.0, 0.9))
-CELLS: dict[str, Factory] = {
-    "nominal": _fixed(cc.Identity()),
-    "range full->limited": _fixed(RANGE),
-    "range limited->full": _fixed(cc.QuantRange("limited_to_full")),
-    "gamma +0.3": _fixed(cc.Gamma(0.3)),
-    "gamma -0.3": _fixed(cc.Gamma(-0.3)),
-    "gain x0.9": _fixed(cc.Gain((0.9, 0.9, 0.9))),
-    "gain x1.1": _fixed(cc.Gain((1.1, 1.1, 1.1))),
-    "white balance (1.1, 1, 0.9)": _fixed(WB),
-    "white balance (0.9, 1, 1.1)": _fixed(cc.Gain((0.9, 1.0, 1.1))),
-    "chroma 4:2:2": _fixed(cc.Chroma422()),
-    "chroma 4:2:0": _fixed(cc.Chroma420()),
-    "window scale x0.9": _fixed(cc.WindowScale(0.9, SCALE_ORIGIN)),
-    "window scale x1.1": _fixed(cc.WindowScale(1.1, SCALE_ORIGIN)),
-    "window offset (+12, +8)": _fixed(cc.WindowOffset(12, 8)),
-    "window offset (-12, -8)": _fixed(cc.WindowOffset(-12, -8)),
-    "pointer over the band": _pointer,
-    "frame repeats 10%": lambda rng: cc.FrameRepeat(0.1),
-    "frame drops 10%": _fixed(cc.FrameDrop(0.1)),
-    "JPEG q75": _fixed(cc.Jpeg(75)),
-    "sensor noise sigma 3": _fixed(cc.SensorNoise(3.0)),
-    # combined, in the order a chain applies them: host window, source colour, link, stream
-    "HDMI capture: limited + 4:2:2 + noise 2": _combined(
-        _fixed(RANGE), _fixed(cc.Chroma422()), _fixed(cc.SensorNoise(2.0)),
-        label="HDMI capture: limited + 4:2:2 + noise 2"),
-    "colour: gamma +0.3 + WB + limited": _combined(
-        _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE),
-        label="colour: gamma +0.3 + WB + limited"),
-    "stream: pointer + JPEG + repeats + drops": _combined(
-        _pointer, _fixed(cc.Jpeg(75)), lambda rng: cc.FrameRepeat(0.1),
-        _fixed(cc.FrameDrop(0.1)), label="stream: pointer + JPEG + repeats + drops"),
-    "everything": _combined(
-        _fixed(cc.WindowScale(1.05, SCALE_ORIGIN)), _fixed(cc.WindowOffset(6, 4)), _pointer,
-        _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
-        _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
-        _fixed(cc.FrameDrop(0.1)), label="everything"),
-    "everything but the scale": _combined(
-        _fixed(cc.WindowOffset(6, 4)), _pointer, _fixed(cc.Gamma(0.3)), _fixed(WB),
-        _fixed(RANGE), _fixed(cc.Chroma420()), _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)),
-        lambda rng: cc.FrameRepeat(0.1), _fixed(cc.FrameDrop(0.1)),
-        label="everything but the scale"),
-}
+
+
+def cells(band: tuple[int, int, int, int]) -> dict[str, Factory]:
+    """Every condition of the table, the pointer drawn over ``band`` (the task's picture)."""
+    _pointer = _pointer_over(band)
+    return {
+        "nominal": _fixed(cc.Identity()),
+        "range full->limited": _fixed(RANGE),
+        "range limited->full": _fixed(cc.QuantRange("limited_to_full")),
+        "gamma +0.3": _fixed(cc.Gamma(0.3)),
+        "gamma -0.3": _fixed(cc.Gamma(-0.3)),
+        "gain x0.9": _fixed(cc.Gain((0.9, 0.9, 0.9))),
+        "gain x1.1": _fixed(cc.Gain((1.1, 1.1, 1.1))),
+        "white balance (1.1, 1, 0.9)": _fixed(WB),
+        "white balance (0.9, 1, 1.1)": _fixed(cc.Gain((0.9, 1.0, 1.1))),
+        "chroma 4:2:2": _fixed(cc.Chroma422()),
+        "chroma 4:2:0": _fixed(cc.Chroma420()),
+        "window scale x0.9": _fixed(cc.WindowScale(0.9, SCALE_ORIGIN)),
+        "window scale x1.1": _fixed(cc.WindowScale(1.1, SCALE_ORIGIN)),
+        "window offset (+12, +8)": _fixed(cc.WindowOffset(12, 8)),
+        "window offset (-12, -8)": _fixed(cc.WindowOffset(-12, -8)),
+        "pointer over the band": _pointer,
+        "frame repeats 10%": lambda rng: cc.FrameRepeat(0.1),
+        "frame drops 10%": _fixed(cc.FrameDrop(0.1)),
+        "JPEG q75": _fixed(cc.Jpeg(75)),
+        "sensor noise sigma 3": _fixed(cc.SensorNoise(3.0)),
+        # combined, in the order a chain applies them: host window, source colour, link, stream
+        "HDMI capture: limited + 4:2:2 + noise 2": _combined(
+            _fixed(RANGE), _fixed(cc.Chroma422()), _fixed(cc.SensorNoise(2.0)),
+            label="HDMI capture: limited + 4:2:2 + noise 2"),
+        "colour: gamma +0.3 + WB + limited": _combined(
+            _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE),
+            label="colour: gamma +0.3 + WB + limited"),
+        "stream: pointer + JPEG + repeats + drops": _combined(
+            _pointer, _fixed(cc.Jpeg(75)), lambda rng: cc.FrameRepeat(0.1),
+            _fixed(cc.FrameDrop(0.1)), label="stream: pointer + JPEG + repeats + drops"),
+        "everything": _combined(
+            _fixed(cc.WindowScale(1.05, SCALE_ORIGIN)), _fixed(cc.WindowOffset(6, 4)), _pointer,
+            _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
+            _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
+            _fixed(cc.FrameDrop(0.1)), label="everything"),
+        "everything but the scale": _combined(
+            _fixed(cc.WindowOffset(6, 4)), _pointer, _fixed(cc.Gamma(0.3)), _fixed(WB),
+            _fixed(RANGE), _fixed(cc.Chroma420()), _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)),
+            lambda rng: cc.FrameRepeat(0.1), _fixed(cc.FrameDrop(0.1)),
+            label="everything but the scale"),
+        **{name: _fixed(cc.Identity()) for name in MODE_CHANGES},
+    }
+
+
 # Cells whose host changes its display mode MOVE_AFTER frames into the run (the window stays
 # at WINDOW_AT on the larger desktop): the device follows the mode and keeps its crop.
 MODE_CHANGES: dict[str, DisplayMode] = {
     "host mode 720p -> 1080p mid-run": DisplayMode(1920, 1080, 60.0)}
-CELLS.update({name: _fixed(cc.Identity()) for name in MODE_CHANGES})
+CELLS = cells(BAND)  # CartPole's; every task has the same conditions by name
+
+
+@dataclass(frozen=True)
+class HostKind:
+    """A task the bench plays through the split loop: its host window on the desktop (at
+    WINDOW_AT), where the pointer may rest, how long an episode may last, and what counts as
+    an episode played."""
+
+    task: str
+    window: tuple[int, int]  # width, height
+    band: tuple[int, int, int, int]  # the pointer's area, box coordinates
+    max_steps: int
+    plays: float  # an episode with at least this return is played (CartPole: 475 of 500)
+    plays_label: str
+    # where the task's picture lies in the window, when the bundle must crop it there (x, y,
+    # width, height; MiniGrid's view inside its window frame); None: the run's own preprocess
+    view: tuple[int, int, int, int] | None = None
+
+    def preprocess(self) -> Any:
+        """The bundle's preprocess for this window (None: the run's)."""
+        from shaders.preprocess import CropWindow, Preprocess
+
+        if self.view is None:
+            return None
+        return Preprocess("nearest", CropWindow(*self.view), (self.window[1], self.window[0]))
+
+    def host(self, fifo: Path, seed: int) -> Any:
+        from trainer.hosts.emulation.gym_host import cartpole_host, minigrid_host
+
+        if self.task == "cartpole":
+            return cartpole_host(fifo, seed=seed)
+        return minigrid_host(fifo, self.task, seed=seed)
+
+    def mapping(self) -> Any:
+        from device.hid.mapping import DiscreteKeyMapping
+        from trainer.hosts.emulation.gym_host import MINIGRID_KEYS
+
+        return DiscreteKeyMapping() if self.task == "cartpole" else \
+            DiscreteKeyMapping(keys=MINIGRID_KEYS)
+
+
+def _minigrid(task: str, max_steps: int) -> HostKind:
+    """MiniGrid's 84x84 view at 4x in its framed window (`gym_host.ViewScreen`); its return is
+    1 - 0.9 * steps / max_steps on success, 0 on failure."""
+    from trainer.hosts.emulation.gym_host import BORDER, MINIGRID_SCALE, TITLE_BAR
+
+    side = 84 * MINIGRID_SCALE
+    view = (BORDER, TITLE_BAR, side, side)
+    window = (side + 2 * BORDER, TITLE_BAR + side + BORDER)
+    band = (ORIGIN[0] + BORDER, ORIGIN[1] + TITLE_BAR, side, side)
+    return HostKind(task, window, band, max_steps, 1e-9, "success", view)
+
+
+KINDS: dict[str, HostKind] = {
+    "cartpole": HostKind("cartpole", WINDOW, BAND, 500, PLAYS, "episodes >= 475"),
+    "minigrid-doorkey": _minigrid("minigrid-doorkey", 640),
+    "minigrid-empty": _minigrid("minigrid-empty", 256),
+}
 DESCRIBE = {
     "window scale x0.9": "nearest neighbour about the window's top-left corner",
     "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
@@ -228,6 +302,7 @@ class Cell:
     crop_moves: int = 0
     crop_lost_frames: int = 0
     episodes: int = 0  # asked for; fewer returns: the cell ended with the crop lost
+    plays: float = PLAYS  # the return an episode needs to count as played (`HostKind.plays`)
 
     @property
     def paused(self) -> bool:
@@ -240,8 +315,8 @@ class Cell:
 
 
 def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
-              seed: int, mode_change: DisplayMode | None = None
-              ) -> tuple[list[float], dict[str, Any], int]:
+              seed: int, mode_change: DisplayMode | None = None,
+              kind: HostKind = KINDS["cartpole"]) -> tuple[list[float], dict[str, Any], int]:
     """`episodes` host episodes through the split loop under one condition (see the module),
     the host switching to `mode_change` MOVE_AFTER frames in if given; (returns, the runtime's
     stats summary, frames dropped)."""
@@ -250,19 +325,17 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
     from device.executors import open_bundle_executor
     from device.hid.descriptors import KEYBOARD
     from device.hid.gadget import HidGadgetWriter, open_node
-    from device.hid.mapping import DiscreteKeyMapping
     from device.run_command import bundle_claim
     from device.runtime import DeviceRuntime, Fallback
     from shaders.bundle import Bundle
-    from trainer.hosts.emulation.gym_host import cartpole_host
     from trainer.hosts.emulation.loop import DEVICE_ID
 
     with tempfile.TemporaryDirectory() as tmp:
-        host = cartpole_host(Path(tmp) / "hidg0", seed=HOST_SEED + seed)
+        host = kind.host(Path(tmp) / "hidg0", HOST_SEED + seed)
         raw = EmulatedDisplayPort(host.render, MODE, window_at=WINDOW_AT, realtime=False)
         crop = raw.window_crop(*host.render().shape[:2])
         writer = HidGadgetWriter(KEYBOARD, open_node(host.fifo))
-        mapping = DiscreteKeyMapping()
+        mapping = kind.mapping()
         last: list[Any] = []
 
         def sink(action: Any) -> None:
@@ -295,7 +368,7 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
 
         async def main() -> None:
             await runtime.connect_first()
-            await runtime.run(episodes * 520, until=finished)
+            await runtime.run(episodes * (kind.max_steps + 20), until=finished)
             await runtime.close()
 
         try:
@@ -332,11 +405,46 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
     return out
 
 
-def compile_bundle(run: Path, out: Path) -> Path:
-    """The run's encoder as a GLSL bundle for llvmpipe, on the preprocess it trained on."""
+# the recipes of docs/benchmarks.md's MiniGrid section (`pinfactory train --teacher state`)
+MINIGRID_RECIPES = {"minigrid-empty": (6_000, 4), "minigrid-doorkey": (30_000, 8)}
+
+
+def minigrid_run(task: str, seed: int) -> Path:
+    """A MiniGrid pixel student distilled from the grid planner (labelled frames, rounds as
+    `MINIGRID_RECIPES`), once, cached under the temp dir."""
+    from trainer.lab.distillation.state_distill import DistillConfig, distill
+    from trainer.library.training import TrainConfig
+
+    out = RUNS / f"{task}-s{seed}"
+    if (out / "encoder.json").exists() and (out / "train.json").exists():
+        return out
+    steps, rounds = MINIGRID_RECIPES[task]
+    cfg = TrainConfig(algo="ppo", task=task, encoder="miniconv-4", steps=steps, seed=seed,
+                      out=str(out), n_envs=4, tensorboard=False)
+    t0 = time.perf_counter()
+    result = distill(cfg, DistillConfig(rounds=rounds, eval_episodes=3))
+    print(f"distilled {out.name} in {time.perf_counter() - t0:.0f} s: student return "
+          f"{result.student_return:.3f} (its last round's evaluation)")
+    return out
+
+
+def run_task(run: Path) -> str:
+    """The pixel task a saved run trained on (its train.json)."""
+    import json
+
+    task = json.loads((run / "train.json").read_text()).get("task", "cartpole")
+    if task not in KINDS:
+        raise SystemExit(f"--run {run}: task {task!r} has no emulated host here (known: "
+                         f"{', '.join(KINDS)})")
+    return task
+
+
+def compile_bundle(run: Path, out: Path, kind: HostKind | None = None) -> Path:
+    """The run's encoder as a GLSL bundle for llvmpipe, on the preprocess it trained on (or
+    the one `kind`'s window needs: the same pixels, found inside the window's frame)."""
     from trainer.library.run_files import run_bundle
 
-    return run_bundle(run, "llvmpipe").write(out)
+    return run_bundle(run, "llvmpipe", kind.preprocess() if kind else None).write(out)
 
 
 # --- the table ------------------------------------------------------------------------------
@@ -344,7 +452,7 @@ def compile_bundle(run: Path, out: Path) -> Path:
 
 def summarise(cells: list[Cell], policies: list[str]) -> list[dict[str, Any]]:
     """One row per condition: each policy's mean return and its fraction of that policy's
-    nominal mean, with the share of episodes that reached PLAYS."""
+    nominal mean, with the share of episodes played (`HostKind.plays`)."""
     nominal = {c.policy: c.mean for c in cells if c.condition == "nominal"}
     rows: dict[str, dict[str, Any]] = {}
     for c in cells:
@@ -355,16 +463,18 @@ def summarise(cells: list[Cell], policies: list[str]) -> list[dict[str, Any]]:
             "fraction": None if c.paused else c.mean / nominal[c.policy],
             "paused": c.paused, "episodes": c.episodes, "crop_moves": c.crop_moves,
             "crop_lost_frames": c.crop_lost_frames,
-            "plays": float(np.mean([r >= PLAYS for r in c.returns])) if c.returns else None,
+            "plays": float(np.mean([r >= c.plays for r in c.returns])) if c.returns else None,
             "returns": c.returns, "decisions": c.decisions, "timeouts": c.timeouts,
             "dropped_frames": c.dropped, "seconds": round(c.seconds, 1)}
     return list(rows.values())
 
 
-def markdown(rows: list[dict[str, Any]], policies: list[str]) -> str:
+def markdown(rows: list[dict[str, Any]], policies: list[str],
+             played: dict[str, str] | None = None) -> str:
     headers = ["condition"]
     for p in policies:
-        headers += [f"{p}: mean return", f"{p}: fraction of nominal", f"{p}: episodes >= 475"]
+        label = (played or {}).get(p, KINDS["cartpole"].plays_label)
+        headers += [f"{p}: mean return", f"{p}: fraction of nominal", f"{p}: {label}"]
     body = []
     for row in rows:
         line: list[object] = [row["condition"]]
@@ -376,8 +486,8 @@ def markdown(rows: list[dict[str, Any]], policies: list[str]) -> str:
                 continue
             mark = "" if r["fraction"] >= TARGET else " **<0.95**"
             moved = f" (crop moved {r['crop_moves']}x)" if r["crop_moves"] else ""
-            line += [f"{r['mean']:.1f}{moved}", f"{r['fraction']:.2f}{mark}",
-                     f"{r['plays']:.0%}"]
+            mean = f"{r['mean']:.1f}" if abs(r["mean"]) >= 10 else f"{r['mean']:.3f}"
+            line += [f"{mean}{moved}", f"{r['fraction']:.2f}{mark}", f"{r['plays']:.0%}"]
         body.append(line)
     return table(headers, body)
 
@@ -403,7 +513,7 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     ax.invert_yaxis()
     ax.set_xlim(0, 1.1)
     ax.set_xlabel("return as a fraction of the nominal return (split loop, GL encoder)")
-    ax.set_title("CartPole student under capture conditions")
+    ax.set_title("Students under capture conditions, played through the split loop")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -421,6 +531,10 @@ def main() -> None:
     p.add_argument("--augmented", metavar="LIST", nargs="?", const="default",
                    help="without --run: also distil the demo recipe with capture augmentation "
                         "(DistillConfig.augment; default list if none given)")
+    p.add_argument("--minigrid", action="append", default=[], choices=list(MINIGRID_RECIPES),
+                   help="distil a MiniGrid pixel student for this task and play it (its "
+                        "84x84 view drawn 4x on the host's screen; repeatable); alone, "
+                        "without the CartPole students")
     p.add_argument("--episodes", type=int, default=5, help="host episodes per cell")
     p.add_argument("--seed", type=int, default=0,
                    help="cell seed (conditions' draws) and host seed offset")
@@ -438,41 +552,49 @@ def main() -> None:
         label, _, path = item.rpartition("=")
         runs[label or Path(path).name] = Path(path)
     trusted = set(runs) if args.trust_pickle else set()
-    if not runs:
+    if not runs and (args.augmented or not args.minigrid):
         runs["demo student"] = distilled_run(0)
         if args.augmented:
             runs["augmented student"] = distilled_run(0, args.augmented)
         trusted = set(runs)
+    for task in args.minigrid:
+        label = f"{task} student"
+        runs[label] = minigrid_run(task, 0)
+        trusted.add(label)
+    kinds = {label: KINDS[run_task(run)] for label, run in runs.items()}
     names = ["nominal", *[c for c in (args.cells or CELLS) if c != "nominal"]]
     work = Path(tempfile.mkdtemp(prefix="bench-robustness-"))
     keys_file, key = write_keys(work)
-    cells: list[Cell] = []
+    played: list[Cell] = []
     t_all = time.perf_counter()
     for label, run in runs.items():
-        bundle = compile_bundle(run, work / f"bundle-{len(cells)}")
+        bundle = compile_bundle(run, work / f"bundle-{len(played)}", kinds[label])
         # a run with only SB3's model.zip (a pickle) is served only when trusted
         pickle = label in trusted and not (run / "model.safetensors").exists()
         with policy_server(run, "split", keys_file,
                            extra=["--trust-pickle"] if pickle else None) as port:
+            kind = kinds[label]
+            conditions = cells(kind.band)
             for name in names:
                 t0 = time.perf_counter()
-                returns, stats, dropped = play_cell(port, key, bundle, CELLS[name],
+                returns, stats, dropped = play_cell(port, key, bundle, conditions[name],
                                                     args.episodes, args.seed,
-                                                    MODE_CHANGES.get(name))
+                                                    MODE_CHANGES.get(name), kind)
                 cell = Cell(label, name, returns, stats["decisions"], stats["timeouts"],
                             dropped, time.perf_counter() - t0, stats["crop_moves"],
-                            stats["crop_lost"], args.episodes)
-                cells.append(cell)
-                print(f"{label:>18} | {name:<42} mean {cell.mean:6.1f}  returns "
-                      f"{[round(r) for r in returns]}  ({cell.seconds:.0f} s, "
+                            stats["crop_lost"], args.episodes, kind.plays)
+                played.append(cell)
+                print(f"{label:>18} | {name:<42} mean {cell.mean:6.3g}  returns "
+                      f"{[round(r, 3) for r in returns]}  ({cell.seconds:.0f} s, "
                       f"{cell.timeouts} timeouts, crop moved {cell.crop_moves}x, lost "
                       f"{cell.crop_lost_frames} frames{', paused' if cell.paused else ''})",
                       flush=True)
     policies = list(runs)
-    rows = summarise(cells, policies)
-    md = markdown(rows, policies)
+    rows = summarise(played, policies)
+    md = markdown(rows, policies, {label: kinds[label].plays_label for label in policies})
     print(md)
     data = {"policies": {label: str(run) for label, run in runs.items()},
+            "tasks": {label: kinds[label].task for label in policies},
             "episodes_per_cell": args.episodes, "seed": args.seed,
             "host_seed": HOST_SEED + args.seed, "display": str(MODE), "window_at": WINDOW_AT,
             "deadline_s": DEADLINE_S, "target_fraction": TARGET, "describe": DESCRIBE,

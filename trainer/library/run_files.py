@@ -149,19 +149,22 @@ def has_policy(path: str | Path) -> bool:
     return manifest.is_file() and weights.is_file()
 
 
-def run_bundle(run: str | Path, profile: str = "llvmpipe") -> Any:
+def run_bundle(run: str | Path, profile: str = "llvmpipe", preprocess: Any = None) -> Any:
     """The run's encoder compiled to a GLSL bundle (`shaders.bundle.Bundle`) for ``profile``,
     on the preprocess it trained on (its encoder.json's ``metadata.preprocess``; nearest and
-    the whole frame when it has none), as `pinfactory export` writes it."""
+    the whole frame when it has none), as `pinfactory export` writes it; or on
+    ``preprocess`` (a `shaders.preprocess.Preprocess`) where the device's window holds the
+    task's picture elsewhere."""
     from shaders.compiler import compile_encoder
     from shaders.encoder_file import EncoderFile
     from shaders.preprocess import Preprocess
 
     saved = EncoderFile.load(run)
-    try:
-        preprocess = Preprocess.from_dict(saved.metadata.get("preprocess"))
-    except ValueError as exc:
-        raise ValueError(f"{run}: {exc}") from None
+    if preprocess is None:
+        try:
+            preprocess = Preprocess.from_dict(saved.metadata.get("preprocess"))
+        except ValueError as exc:
+            raise ValueError(f"{run}: {exc}") from None
     return compile_encoder(saved.spec, saved.weights, profile, preprocess=preprocess)
 
 

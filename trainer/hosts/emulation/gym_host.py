@@ -12,7 +12,7 @@ import numpy as np
 
 from device.hid.emulated import EmulatedGadgetEndpoint
 from device.hid.host import EmulatedHost
-from device.hid.mapping import KEY_LEFT, KEY_RIGHT
+from device.hid.mapping import KEY_LEFT, KEY_RIGHT, KEY_UP
 
 
 @dataclass
@@ -80,3 +80,62 @@ class GymHost:
 
 def cartpole_host(fifo: Path, seed: int = 0, **kwargs: Any) -> GymHost:
     return GymHost(gym.make("CartPole-v1", render_mode="rgb_array"), fifo, seed=seed, **kwargs)
+
+
+# MiniGrid's seven actions as key presses: turn left, turn right, forward, pick up, drop,
+# toggle (open a door), done
+MINIGRID_KEYS = (KEY_LEFT, KEY_RIGHT, KEY_UP, 0x13, 0x07, 0x17, 0x28)  # ←, →, ↑, P, D, T, Enter
+MINIGRID_SCALE = 4  # the 84x84 view drawn at 336x336 on the host's screen
+
+
+# the window the view is drawn in: a title bar and a border, as a desktop's window manager
+# draws them (the device's crop check reads a window's frame, which does not change while the
+# view does)
+TITLE_BAR, BORDER = 24, 8
+TITLE_COLOUR, BORDER_COLOUR = (38, 58, 92), (200, 200, 200)
+
+
+class ViewScreen(gym.Wrapper):
+    """A pixel environment whose screen is its own observation (MiniGrid's 84x84 view, what
+    the pixel policy was trained on), drawn ``scale`` times larger, each pixel a square, in a
+    window with a title bar and a border; `view_box` is where the view lies in the window."""
+
+    def __init__(self, env: gym.Env, scale: int = MINIGRID_SCALE) -> None:
+        super().__init__(env)
+        self.scale = scale
+        self._view: np.ndarray | None = None
+        h, w = (int(n) * scale for n in env.observation_space.shape[:2])
+        self.view_box = (BORDER, TITLE_BAR, w, h)  # x, y, width, height in the window
+        self._window = np.empty((TITLE_BAR + h + BORDER, w + 2 * BORDER, 3), np.uint8)
+        self._window[:] = BORDER_COLOUR
+        self._window[:TITLE_BAR] = TITLE_COLOUR
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        self._view = np.asarray(obs)
+        return obs, info
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._view = np.asarray(obs)
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        if self._view is None:
+            raise RuntimeError("render before reset")
+        s, (x, y, w, h) = self.scale, self.view_box
+        self._window[y:y + h, x:x + w] = np.repeat(np.repeat(self._view, s, axis=0), s, axis=1)
+        return self._window.copy()
+
+
+def minigrid_host(fifo: Path, task: str = "minigrid-doorkey", seed: int = 0,
+                  **kwargs: Any) -> GymHost:
+    """A MiniGrid task as the host: its screen the agent's 84x84 view (`MiniGridPixels`, one
+    frame) at 4x in a framed window (`ViewScreen`), its input the seven `MINIGRID_KEYS`."""
+    from trainer.library.pixel_envs import PIXEL_TASKS, make_pixel_env
+
+    if not PIXEL_TASKS.get(task, "").startswith("MiniGrid"):
+        raise ValueError(f"minigrid_host: task {task!r} is not a MiniGrid pixel task")
+    env = ViewScreen(make_pixel_env(task, frame_stack=1))
+    return GymHost(env, fifo, key_actions={k: i for i, k in enumerate(MINIGRID_KEYS)},
+                   seed=seed, **kwargs)
