@@ -201,3 +201,47 @@ def test_ctrl_c_saves_a_resumable_run(tmp_path, capsys):
     record = _record(out)
     assert record["complete"] is True and record["steps_done"] >= done + 128
     assert (f"resumed at step {done}" in out_text) == (done > 0)
+
+
+def test_eval_plays_on_the_preprocess_the_encoder_was_trained_on(tmp_path):
+    """A run whose encoder.json records another preprocess than its train.json (a distilled
+    run made before distillation recorded its own) is evaluated on the encoder's."""
+    import numpy as np
+
+    from shaders.encoder_file import EncoderFile
+    from shaders.spec import PRESETS
+    from shaders.weights import random_weights
+    from trainer.commands.eval import run_config, run_preprocess
+    from trainer.library.pixel_envs import task_preprocess
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train.json").write_text(json.dumps({"task": "cartpole", "algo": "ppo",
+                                                "filter": "nearest", "crop": False}))
+    cfg = run_config(run)
+    assert run_preprocess(run, cfg) == task_preprocess("cartpole")  # no encoder.json
+    spec = PRESETS["miniconv-4"]
+    trained = task_preprocess("cartpole", "area", crop=True)
+    EncoderFile(spec, random_weights(spec, np.random.default_rng(0)),
+                metadata={"preprocess": trained.to_dict()}).save(run)
+    assert run_preprocess(run, cfg) == trained
+
+
+def test_distillation_records_the_preprocess_its_student_trains_on(tmp_path, monkeypatch):
+    from trainer.lab.distillation import state_distill
+    from trainer.library.training import TrainConfig
+
+    seen = {}
+
+    def stop(cfg, *args, **kwargs):  # the student's model is built from the config it saves
+        seen["cfg"] = cfg
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(state_distill, "build_model", stop)
+    cfg = TrainConfig(task="cartpole", out=str(tmp_path / "d"), filter="nearest", crop=False,
+                      progress=False, tensorboard=False)
+    dcfg = state_distill.DistillConfig(filter="area", crop=True)
+    with pytest.raises(RuntimeError, match="stop here"):
+        state_distill.distill(cfg, dcfg, force=False)
+    assert (seen["cfg"].filter, seen["cfg"].crop) == ("area", True)
+    assert (cfg.filter, cfg.crop) == ("nearest", False)  # the caller's config is left alone

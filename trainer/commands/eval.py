@@ -85,8 +85,8 @@ def run(args: argparse.Namespace) -> int:
         result, how = split_returns(path, cfg, args.episodes, seed, args.trust_pickle)
     else:
         policy = load_policy(path, trust_pickle=args.trust_pickle, algo=cfg.algo)
-        result = evaluate(policy, cfg.task, args.episodes, seed, preprocess=cfg.preprocess(),
-                          frames=frames)
+        result = evaluate(policy, cfg.task, args.episodes, seed,
+                          preprocess=run_preprocess(path, cfg), frames=frames)
         how = "torch"
     assert result is not None  # no stop was given
     line = (f"eval {path}: return {result.line()} (deterministic actions, {how}; "
@@ -106,6 +106,19 @@ def run(args: argparse.Namespace) -> int:
 
 # the tasks an emulated host plays (trainer.hosts.emulation), with their longest episode
 SPLIT_TASKS = {"cartpole": 500}
+
+
+def run_preprocess(run: Path, cfg: Any) -> Any:
+    """The preprocess the run's encoder was trained on: its encoder.json's (what export gives
+    the device), else the train config's (a NatureCNN run, a checkpoint folder)."""
+    from shaders.encoder_file import EncoderFile
+    from shaders.preprocess import Preprocess
+
+    if (run / "encoder.json").is_file():
+        recorded = EncoderFile.load(run).metadata.get("preprocess")
+        if recorded is not None:
+            return Preprocess.from_dict(recorded)
+    return cfg.preprocess()
 SPLIT_DEADLINE_S = 2.0  # far above a loopback answer: the figure is the policy's, not the load's
 
 

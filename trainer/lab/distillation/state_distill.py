@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -559,6 +559,9 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
     from trainer.library.progress import ProgressBar, training_progress
 
     dcfg.validate(cfg)
+    # the run records the preprocess the student trains on (train.json's filter and crop are
+    # what `eval` and `--resume` read), whatever the caller's TrainConfig said
+    cfg = replace(cfg, filter=dcfg.filter, crop=dcfg.crop)
     # a saved teacher is checked before anything is written
     saved = None if dcfg.teacher_file is None else load_teacher(
         cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed, dcfg.trust_pickle)
