@@ -409,20 +409,23 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
 MINIGRID_RECIPES = {"minigrid-empty": (6_000, 4), "minigrid-doorkey": (30_000, 8)}
 
 
-def minigrid_run(task: str, seed: int) -> Path:
+def minigrid_run(task: str, seed: int, augment: str | None = None) -> Path:
     """A MiniGrid pixel student distilled from the grid planner (labelled frames, rounds as
-    `MINIGRID_RECIPES`), once, cached under the temp dir."""
+    `MINIGRID_RECIPES`; with `augment`, capture augmentation in the fit and the view's colour
+    drawn as a chain would), once, cached under the temp dir."""
     from trainer.lab.distillation.state_distill import DistillConfig, distill
     from trainer.library.training import TrainConfig
 
-    out = RUNS / f"{task}-s{seed}"
+    out = RUNS / (f"{task}-s{seed}" if not augment else
+                  f"{task}-s{seed}-capture-{augment.replace(',', '-')}")
     if (out / "encoder.json").exists() and (out / "train.json").exists():
         return out
     steps, rounds = MINIGRID_RECIPES[task]
+    extra = {"augment": augment} if augment else {}
     cfg = TrainConfig(algo="ppo", task=task, encoder="miniconv-4", steps=steps, seed=seed,
                       out=str(out), n_envs=4, tensorboard=False)
     t0 = time.perf_counter()
-    result = distill(cfg, DistillConfig(rounds=rounds, eval_episodes=3))
+    result = distill(cfg, DistillConfig(rounds=rounds, eval_episodes=3, **extra))
     print(f"distilled {out.name} in {time.perf_counter() - t0:.0f} s: student return "
           f"{result.student_return:.3f} (its last round's evaluation)")
     return out
@@ -535,6 +538,9 @@ def main() -> None:
                    help="distil a MiniGrid pixel student for this task and play it (its "
                         "84x84 view drawn 4x on the host's screen; repeatable); alone, "
                         "without the CartPole students")
+    p.add_argument("--minigrid-augmented", metavar="LIST", nargs="?", const="default",
+                   help="with --minigrid: also distil its student with capture augmentation "
+                        "(DistillConfig.augment; default list if none given)")
     p.add_argument("--episodes", type=int, default=5, help="host episodes per cell")
     p.add_argument("--seed", type=int, default=0,
                    help="cell seed (conditions' draws) and host seed offset")
@@ -561,6 +567,10 @@ def main() -> None:
         label = f"{task} student"
         runs[label] = minigrid_run(task, 0)
         trusted.add(label)
+        if args.minigrid_augmented:
+            label = f"augmented {task} student"
+            runs[label] = minigrid_run(task, 0, args.minigrid_augmented)
+            trusted.add(label)
     kinds = {label: KINDS[run_task(run)] for label, run in runs.items()}
     names = ["nominal", *[c for c in (args.cells or CELLS) if c != "nominal"]]
     work = Path(tempfile.mkdtemp(prefix="bench-robustness-"))

@@ -90,8 +90,24 @@ def test_colour_is_drawn_per_episode_and_applied_before_the_resize():
     env.reset(seed=4)
     assert len(draws) == 3  # and a new episode draws afresh
     env.close()
-    with pytest.raises(ValueError, match="colour"):
-        envs.make_pixel_env("minigrid-empty", colour=colour)
+    with pytest.raises(ValueError, match="colour: hopper draws its 84x84 view directly"):
+        envs.make_pixel_env("hopper", colour=colour)
+
+
+def test_minigrids_view_takes_the_colour_as_its_host_screen_would_show_it():
+    """The host draws the view with each pixel repeated and the device's nearest resample
+    takes one back: the chain's colour on the screen is the same colour on the view."""
+    from trainer.library import pixel_envs as envs
+
+    luts = cc.Gain((1.1, 1.0, 0.9)).luts()
+    plain = envs.make_pixel_env("minigrid-doorkey", frame_stack=1)
+    coloured = envs.make_pixel_env("minigrid-doorkey", frame_stack=1, colour=lambda: luts)
+    a, b = plain.reset(seed=5)[0], coloured.reset(seed=5)[0]
+    np.testing.assert_array_equal(b, cc.apply_luts(a, luts))
+    assert not np.array_equal(a, b)
+    for action in (1, 2, 2):
+        a, b = plain.step(action)[0], coloured.step(action)[0]
+        np.testing.assert_array_equal(b, cc.apply_luts(a, luts))
 
 
 def test_shift_moves_the_whole_stack_by_at_most_pad():

@@ -38,6 +38,27 @@ ColourDraw = Callable[[], "np.ndarray | None"]
 """Draws a capture chain's colour: (3, 256) uint8 tables, or None for the nominal colour."""
 
 
+class ColourSchedule:
+    """When an environment's capture colour is drawn: at its first frame after every reset,
+    and every COLOUR_EVERY frames after that (a chain's colour lasts, but not forever)."""
+
+    def __init__(self, draw: ColourDraw | None) -> None:
+        self.draw = draw
+        self.luts: np.ndarray | None = None
+        self._since_draw = 0
+
+    def reset(self) -> None:
+        self._since_draw = COLOUR_EVERY  # a fresh colour for the new episode's first frame
+
+    def next_frame(self) -> np.ndarray | None:
+        """The tables for the next frame (None: nominal colour)."""
+        if self.draw is not None:
+            if self._since_draw >= COLOUR_EVERY:
+                self.luts, self._since_draw = self.draw(), 0
+            self._since_draw += 1
+        return self.luts
+
+
 class PixelObservation(gym.ObservationWrapper):
     """Replace the observation by the rendered frame preprocessed to (size, size, 3) uint8.
 
@@ -63,24 +84,19 @@ class PixelObservation(gym.ObservationWrapper):
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self.frames = CartPoleFrames(env.unwrapped, size, self.preprocess) if direct \
             and CartPoleFrames.handles(env.unwrapped) else None
-        self.colour = colour
-        self.luts: np.ndarray | None = None
-        self._since_draw = 0
+        self.colour = ColourSchedule(colour)
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
-        self._since_draw = COLOUR_EVERY  # a fresh colour for the new episode's first frame
+        self.colour.reset()
         return super().reset(**kwargs)
 
     def observation(self, observation: Any) -> np.ndarray:
-        if self.colour is not None:
-            if self._since_draw >= COLOUR_EVERY:
-                self.luts, self._since_draw = self.colour(), 0
-            self._since_draw += 1
+        luts = self.colour.next_frame()
         if self.frames is not None:
-            return self.frames.frame(self.luts)
+            return self.frames.frame(luts)
         frame = np.asarray(self.env.render())
-        if self.luts is not None:
-            frame = apply_luts(frame, self.luts)
+        if luts is not None:
+            frame = apply_luts(frame, luts)
         window = self.preprocess.window(*frame.shape[:2])
         return preprocess_frame(frame, self.size, self.size, window,
                                 self.preprocess.filter)[..., :3]
@@ -238,16 +254,28 @@ class FrameStack(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 class MiniGridPixels(gym.ObservationWrapper):
-    """MiniGrid's partial RGB view (7 tiles of 12 px = 84 px), without the mission string."""
+    """MiniGrid's partial RGB view (7 tiles of 12 px = 84 px), without the mission string.
 
-    def __init__(self, env: gym.Env, tile_size: int = FRAME_SIZE // 7) -> None:
+    `colour` (see `PixelObservation`) maps the view's colours: a host draws this view with
+    each pixel repeated (`trainer.hosts.emulation.gym_host.ViewScreen`) and a nearest
+    resample takes one of each back, so a capture chain's colour on the screen is exactly
+    this colour on the view."""
+
+    def __init__(self, env: gym.Env, tile_size: int = FRAME_SIZE // 7,
+                 colour: ColourDraw | None = None) -> None:
         from minigrid.wrappers import ImgObsWrapper, RGBImgPartialObsWrapper
 
         super().__init__(ImgObsWrapper(RGBImgPartialObsWrapper(env, tile_size=tile_size)))
         self.observation_space = self.env.observation_space
+        self.colour = ColourSchedule(colour)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict]:
+        self.colour.reset()
+        return super().reset(**kwargs)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        return observation
+        luts = self.colour.next_frame()
+        return observation if luts is None else apply_luts(observation, luts)
 
 
 class MujocoPixels(gym.ObservationWrapper):
@@ -345,7 +373,7 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     ``direct_render=False`` keeps `PixelObservation` on its general path (for comparisons).
     `preprocess` (see `task_preprocess`) sets the filter and crop of rendered tasks; MiniGrid
     draws its view at 84x84 already and takes none but the default. `colour` draws an
-    emulated capture colour (see `PixelObservation`), rendered tasks only.
+    emulated capture colour (see `PixelObservation`), rendered tasks and MiniGrid only.
     """
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
@@ -354,13 +382,13 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     if direct and preprocess is not None and preprocess != Preprocess():
         raise ValueError(f"preprocess: {task} draws its 84x84 view directly; it takes no "
                          f"filter or crop (got {preprocess.to_dict()})")
-    if direct and colour is not None:
+    if task in MUJOCO_TASKS and colour is not None:
         raise ValueError(f"colour: {task} draws its 84x84 view directly; capture colour "
-                         "applies to rendered tasks only")
+                         "applies to rendered tasks and MiniGrid's view only")
     if env_id.startswith("MiniGrid"):
         import minigrid  # noqa: F401  (registers the MiniGrid ids)
 
-        env: gym.Env = MiniGridPixels(gym.make(env_id, **kwargs))
+        env: gym.Env = MiniGridPixels(gym.make(env_id, **kwargs), colour=colour)
     elif task in MUJOCO_TASKS:
         env = make_mujoco_env(task, **kwargs)
     else:
