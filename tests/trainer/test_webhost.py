@@ -88,6 +88,23 @@ def test_scripted_teacher_solves_typing_and_nudging_tasks(host):
         env.close()
 
 
+def test_the_scripted_policy_counts_the_steps_it_found_nothing_to_do(host):
+    """What `webhost play` warns about: a task whose plan names an element the page lacks
+    (click-dialog's button, asked of the click-test page) is played as no-ops, each counted."""
+    env = BrowserEnv(host=host, action="absolute", max_steps=4)
+    policy = ScriptedPolicy(env)
+    try:
+        host.task = "click-dialog"  # the plan; the page is still click-test's
+        ret, steps, _ = play_episode(env, policy, seed=2)
+        assert steps == 4 and policy.lost_steps == 4 and ret <= 0
+        host.task = "click-test"
+        ret, steps, _ = play_episode(env, policy, seed=2)
+        assert ret > 0 and policy.lost_steps == 0
+    finally:
+        host.task = "click-test"
+        env.close()
+
+
 def test_a_page_that_stops_answering_is_restarted_cleanly(host):
     env = BrowserEnv(host=host, action="absolute")
     env.reset(seed=1)

@@ -113,7 +113,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _play(args: argparse.Namespace) -> int:
     from trainer.hosts.webhost.browser_env import BrowserEnv
-    from trainer.hosts.webhost.scripted import ScriptedPolicy, play_episode
+    from trainer.hosts.webhost.scripted import PLANNED_TASKS, ScriptedPolicy, play_episode
 
     host = _host(args)
     with host:
@@ -126,6 +126,11 @@ def _play(args: argparse.Namespace) -> int:
             steps += n
             print(f"episode {i + 1}/{args.episodes}: return {ret:+.3f} in {n} steps",
                   file=sys.stderr, flush=True)
+            if policy.lost_steps == n:
+                print(f"warning: the scripted policy found no target on {args.task}'s page: "
+                      f"{n} no-op steps (it has plans for {', '.join(PLANNED_TASKS)}; others "
+                      "get a guess: the instruction's quoted text, else a button)",
+                      file=sys.stderr, flush=True)
         env.close()
         dt = time.monotonic() - t0
     print(json.dumps({"task": args.task, "policy": args.policy, "action": args.action,

@@ -24,6 +24,11 @@ QUOTED = re.compile(r'"([^"]+)"')
 CLICKABLE = "button, a, input[type=submit], input[type=button], span, div, label"
 
 
+# the tasks `plan` has steps for; any other gets a guess (the quoted text, else a button)
+PLANNED_TASKS = ("click-test", "click-test-2", "click-dialog", "focus-text", "click-collapsible",
+                 "click-collapsible-nodelay", "enter-text", "login-user")
+
+
 def plan(task: str, utterance: str) -> list[tuple[str, str]]:
     """The steps for a task: ("click", CSS selector or ``text=...``) and ("type", word)."""
     quoted = QUOTED.findall(utterance)
@@ -92,13 +97,16 @@ class ScriptedPolicy:
     def __init__(self, env: BrowserEnv) -> None:
         self.env = env
         self.plan = PlanCursor()
+        self.lost_steps = 0
 
     def reset(self) -> None:
         """Forget the plan (call after env.reset)."""
         self.plan.reset()
+        self.lost_steps = 0
 
     def act(self, info: dict[str, Any]) -> Any:
-        """The next action, given the last ``info`` from reset or step."""
+        """The next action, given the last ``info`` from reset or step; `lost_steps` counts
+        the episode's no-op steps taken because its plan's target is not on the page."""
         step = self.plan.current(self.env.host.task, info)
         if step is None:
             return self._noop()
@@ -108,6 +116,7 @@ class ScriptedPolicy:
             return self._type(arg)
         point = find_target(self.env.elements, arg)
         if point is None:
+            self.lost_steps += 1
             return self._noop()
         tx, ty = point
         if self.env.action_kind == "absolute":
@@ -170,5 +179,5 @@ def play_episode(env: BrowserEnv, policy: ScriptedPolicy, seed: int | None = Non
             return total, steps, info
 
 
-__all__ = ["FIXED_VOCAB", "ScriptedPolicy", "find_target", "instruction_tokens",
-           "play_episode", "plan"]
+__all__ = ["FIXED_VOCAB", "PLANNED_TASKS", "ScriptedPolicy", "find_target",
+           "instruction_tokens", "play_episode", "plan"]
