@@ -75,6 +75,8 @@ def test_distilled_run_is_a_split_policy_that_export_and_serve_take(distilled, t
     assert main(["export", str(out), "--profile", "llvmpipe", "--out",
                  str(tmp_path / "bundle")]) == 0
     assert (tmp_path / "bundle" / "manifest.json").is_file()
+    # a distilled run is a run `eval` takes, on its student's own preprocess
+    assert main(["eval", str(out), "--episodes", "2", "--json"]) == 0
     line = summary_line(result, cfg, DistillConfig())
     assert "student return" in line and f"{result.steps_per_s:,.0f} steps/s" in line
     assert run["distill"]["steps_per_s"] == pytest.approx(result.steps_per_s)
