@@ -50,6 +50,7 @@ import numpy as np
 from bench.common import RESULTS, machine, table, write_result
 from device.capture import conditions as cc
 from device.capture.source import CapturedFrame, DisplayMode
+from trainer.hosts.emulation.host_kinds import HOST_KINDS, HostKind
 
 RUNS = Path(tempfile.gettempdir()) / "pinfactory-robustness-runs"
 HOST_SEED = 3_000_000  # the host's episodes: unseen by distillation (seed + i, 1_000_000 + ...)
@@ -157,62 +158,16 @@ MODE_CHANGES: dict[str, DisplayMode] = {
 CELLS = cells(BAND)  # CartPole's; every task has the same conditions by name
 
 
-@dataclass(frozen=True)
-class HostKind:
-    """A task the bench plays through the split loop: its host window on the desktop (at
-    WINDOW_AT), where the pointer may rest, how long an episode may last, and what counts as
-    an episode played."""
-
-    task: str
-    window: tuple[int, int]  # width, height
-    band: tuple[int, int, int, int]  # the pointer's area, box coordinates
-    max_steps: int
-    plays: float  # an episode with at least this return is played (CartPole: 475 of 500)
-    plays_label: str
-    # where the task's picture lies in the window, when the bundle must crop it there (x, y,
-    # width, height; MiniGrid's view inside its window frame); None: the run's own preprocess
-    view: tuple[int, int, int, int] | None = None
-
-    def preprocess(self) -> Any:
-        """The bundle's preprocess for this window (None: the run's)."""
-        from shaders.preprocess import CropWindow, Preprocess
-
-        if self.view is None:
-            return None
-        return Preprocess("nearest", CropWindow(*self.view), (self.window[1], self.window[0]))
-
-    def host(self, fifo: Path, seed: int) -> Any:
-        from trainer.hosts.emulation.gym_host import cartpole_host, minigrid_host
-
-        if self.task == "cartpole":
-            return cartpole_host(fifo, seed=seed)
-        return minigrid_host(fifo, self.task, seed=seed)
-
-    def mapping(self) -> Any:
-        from device.hid.mapping import DiscreteKeyMapping
-        from trainer.hosts.emulation.gym_host import MINIGRID_KEYS
-
-        return DiscreteKeyMapping() if self.task == "cartpole" else \
-            DiscreteKeyMapping(keys=MINIGRID_KEYS)
+def _box(kind: HostKind) -> tuple[int, int, int, int]:
+    """Where the pointer may rest for `kind`, in box coordinates: the task's picture (CartPole's
+    band, MiniGrid's view)."""
+    if kind.task == "cartpole":
+        return BAND
+    x, y, w, h = kind.view or (0, 0, *kind.window)
+    return (ORIGIN[0] + x, ORIGIN[1] + y, w, h)
 
 
-def _minigrid(task: str, max_steps: int) -> HostKind:
-    """MiniGrid's 84x84 view at 4x in its framed window (`gym_host.ViewScreen`); its return is
-    1 - 0.9 * steps / max_steps on success, 0 on failure."""
-    from trainer.hosts.emulation.gym_host import BORDER, MINIGRID_SCALE, TITLE_BAR
-
-    side = 84 * MINIGRID_SCALE
-    view = (BORDER, TITLE_BAR, side, side)
-    window = (side + 2 * BORDER, TITLE_BAR + side + BORDER)
-    band = (ORIGIN[0] + BORDER, ORIGIN[1] + TITLE_BAR, side, side)
-    return HostKind(task, window, band, max_steps, 1e-9, "success", view)
-
-
-KINDS: dict[str, HostKind] = {
-    "cartpole": HostKind("cartpole", WINDOW, BAND, 500, PLAYS, "episodes >= 475"),
-    "minigrid-doorkey": _minigrid("minigrid-doorkey", 640),
-    "minigrid-empty": _minigrid("minigrid-empty", 256),
-}
+KINDS = HOST_KINDS
 DESCRIBE = {
     "window scale x0.9": "nearest neighbour about the window's top-left corner",
     "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
@@ -516,7 +471,7 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     ax.invert_yaxis()
     ax.set_xlim(0, 1.1)
     ax.set_xlabel("return as a fraction of the nominal return (split loop, GL encoder)")
-    ax.set_title("Students under capture conditions, played through the split loop")
+    ax.set_title("Students under capture conditions (split loop)")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -584,7 +539,7 @@ def main() -> None:
         with policy_server(run, "split", keys_file,
                            extra=["--trust-pickle"] if pickle else None) as port:
             kind = kinds[label]
-            conditions = cells(kind.band)
+            conditions = cells(_box(kind))
             for name in names:
                 t0 = time.perf_counter()
                 returns, stats, dropped = play_cell(port, key, bundle, conditions[name],

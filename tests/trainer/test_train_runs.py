@@ -102,13 +102,32 @@ def test_eval_through_the_split_loop_plays_the_same_seeded_episodes(run, capsys)
 
 
 def test_eval_split_refuses_a_task_without_an_emulated_host(capsys, tmp_path):
-    run = tmp_path / "mg"
+    run = tmp_path / "pd"
     run.mkdir()
-    (run / "train.json").write_text(json.dumps({"task": "minigrid-empty", "algo": "ppo"}))
+    (run / "train.json").write_text(json.dumps({"task": "pendulum", "algo": "sac"}))
     status, err = call(["eval", str(run), "--split"], capsys)
     assert status == 2 and one_line(err) == (
-        "pinfactory eval: error: --split: minigrid-empty has no emulated host to play it "
-        "through the split loop (only cartpole); leave --split out to evaluate it in torch")
+        "pinfactory eval: error: --split: pendulum has no emulated host to play it through the "
+        "split loop (only cartpole, minigrid-doorkey, minigrid-empty); leave --split out to "
+        "evaluate it in torch")
+
+
+def test_eval_split_plays_minigrid_through_its_framed_window(tmp_path, capsys):
+    """MiniGrid's host draws the view at 4x in a window frame; the bundle crops the view back,
+    so the split loop's episode is torch's: the same seed, the same return."""
+    from device.command_line import main
+
+    out = tmp_path / "mg"
+    assert main(["train", "--task", "minigrid-empty", "--steps", "128", *TINY,
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    status, out_split, err = call_output(["eval", str(out), "--episodes", "1", "--split",
+                                          "--json"], capsys)
+    assert status == 0, err
+    status, out_torch, _ = call_output(["eval", str(out), "--episodes", "1", "--json"], capsys)
+    split, torch_eval = json.loads(out_split), json.loads(out_torch)
+    assert split["loop"] == "split" and split["episodes"] == 1
+    assert split["returns"] == pytest.approx(torch_eval["returns"], abs=0.05)
 
 
 def test_train_and_distill_evaluate_on_the_same_seeds():

@@ -12,7 +12,8 @@ the policy got (the newest of each stack), upscaled.
 the run's encoder compiled to GLSL (llvmpipe profile) on this machine's GL driver, the
 features over the bridge to a `pinfactory serve` of the run (split mode, a device key), the
 action back as USB HID key reports to an emulated host, whose episode ``i`` starts on seed
-``--seed + i``. Tasks with an emulated host only (CartPole).
+``--seed + i``. Tasks with an emulated host only (`trainer.hosts.emulation.host_kinds`:
+CartPole, MiniGrid).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="write over an existing --gif file")
     p.add_argument("--split", action="store_true",
                    help="play through the split loop (GL encoder, bridge, served head, HID "
-                        "to an emulated host) instead of torch; CartPole")
+                        "to an emulated host) instead of torch; CartPole and MiniGrid")
     add_trust_pickle(p, "evaluate a run that has only SB3's model.zip")
 
 
@@ -104,8 +105,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-# the tasks an emulated host plays (trainer.hosts.emulation), with their longest episode
-SPLIT_TASKS = {"cartpole": 500}
 
 
 def run_preprocess(run: Path, cfg: Any) -> Any:
@@ -128,23 +127,26 @@ def split_returns(run: Path, cfg: Any, episodes: int, seed: int,
     few words on how it was played."""
     import tempfile
 
+    from trainer.hosts.emulation.host_kinds import host_kind
     from trainer.hosts.emulation.loop import policy_server, run_emulated_device, write_keys
     from trainer.library.run_files import run_bundle
     from trainer.library.training import EvalResult
 
-    if cfg.task not in SPLIT_TASKS:
-        raise ValueError(f"--split: {cfg.task} has no emulated host to play it through the "
-                         f"split loop (only {', '.join(SPLIT_TASKS)}); leave --split out to "
-                         "evaluate it in torch")
+    try:
+        kind = host_kind(cfg.task, "--split")
+    except ValueError as exc:
+        raise ValueError(f"{exc}; leave --split out to evaluate it in torch") from None
     with tempfile.TemporaryDirectory(prefix="pinfactory-eval-") as tmp:
         work = Path(tmp)
-        bundle = run_bundle(run, "llvmpipe").write(work / "bundle")
+        # the host's window: the run's own preprocess, or the crop that finds its picture there
+        bundle = run_bundle(run, "llvmpipe", kind.preprocess()).write(work / "bundle")
         keys_file, key = write_keys(work)
         extra = ["--trust-pickle"] if trust_pickle else None
         with policy_server(run, "split", keys_file, extra=extra) as port:
             loop = run_emulated_device(port, key, "split", bundle,
-                                       episodes * (SPLIT_TASKS[cfg.task] + 1), seed=seed,
-                                       deadline_s=SPLIT_DEADLINE_S, episodes=episodes)
+                                       episodes * (kind.max_steps + 1), seed=seed,
+                                       deadline_s=SPLIT_DEADLINE_S, episodes=episodes,
+                                       task=cfg.task)
     if len(loop.returns) < episodes:
         raise RuntimeError(f"--split: {len(loop.returns)} of {episodes} episodes finished in "
                            f"{loop.decisions} decisions ({loop.timeouts} timeouts)")

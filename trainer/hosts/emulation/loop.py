@@ -17,9 +17,7 @@ from bridge import KeyStore, connect_tcp, generate_key
 from device.capture import DisplayMode, EmulatedDisplayPort
 from device.hid.descriptors import KEYBOARD
 from device.hid.gadget import HidGadgetWriter, open_node
-from device.hid.mapping import DiscreteKeyMapping
 from device.runtime import DeviceRuntime, Fallback
-from trainer.hosts.emulation.gym_host import cartpole_host
 from trainer.library.serve.launcher import ServerProcess, serve_command
 
 DEVICE_ID = "demo-device"
@@ -68,24 +66,29 @@ def run_emulated_device(port: int, key: bytes, mode: str, bundle: Path | None,
                         display: DisplayMode | None = None,
                         window_at: tuple[int, int] = (64, 48),
                         connect: Callable[[], Any] | None = None,
-                        episodes: int | None = None) -> LoopResult:
-    """Play pixel CartPole through capture -> encoder -> bridge -> HID gadget -> host.
+                        episodes: int | None = None, task: str = "cartpole") -> LoopResult:
+    """Play a pixel task (CartPole unless ``task`` names another of
+    `trainer.hosts.emulation.host_kinds.HOST_KINDS`) through capture -> encoder -> bridge ->
+    HID gadget -> host.
 
     ``connect`` opens the bridge connection (default: TCP to ``port`` with ``key``). With
     ``episodes``, the host's episode ``i`` starts on seed ``seed + i`` and the run ends when
     that many are over (or after ``decisions``)."""
+    from trainer.hosts.emulation.host_kinds import host_kind
+
+    kind = host_kind(task, "run_emulated_device")
     from device.executors import open_bundle_executor
     from device.run_command import bundle_claim
     from shaders.bundle import Bundle
 
     with tempfile.TemporaryDirectory() as tmp:
-        host = cartpole_host(Path(tmp) / "hidg0", seed=seed, reseed=episodes is not None)
+        host = kind.host(Path(tmp) / "hidg0", seed, reseed=episodes is not None)
         source = EmulatedDisplayPort(host.render, display or DisplayMode(1280, 720, 60.0),
                                      window_at=window_at, realtime=False)
         frame_h, frame_w = host.render().shape[:2]
         crop = source.window_crop(frame_h, frame_w)
         writer = HidGadgetWriter(KEYBOARD, open_node(host.fifo))
-        mapping = DiscreteKeyMapping()
+        mapping = kind.mapping()
 
         def sink(action: Any) -> None:
             for report in mapping(action):
