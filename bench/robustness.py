@@ -166,8 +166,6 @@ def _box(kind: HostKind) -> tuple[int, int, int, int]:
     x, y, w, h = kind.view or (0, 0, *kind.window)
     return (ORIGIN[0] + x, ORIGIN[1] + y, w, h)
 
-
-KINDS = HOST_KINDS
 DESCRIBE = {
     "window scale x0.9": "nearest neighbour about the window's top-left corner",
     "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
@@ -271,7 +269,7 @@ class Cell:
 
 def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
               seed: int, mode_change: DisplayMode | None = None,
-              kind: HostKind = KINDS["cartpole"]) -> tuple[list[float], dict[str, Any], int]:
+              kind: HostKind = HOST_KINDS["cartpole"]) -> tuple[list[float], dict[str, Any], int]:
     """`episodes` host episodes through the split loop under one condition (see the module),
     the host switching to `mode_change` MOVE_AFTER frames in if given; (returns, the runtime's
     stats summary, frames dropped)."""
@@ -391,9 +389,9 @@ def run_task(run: Path) -> str:
     import json
 
     task = json.loads((run / "train.json").read_text()).get("task", "cartpole")
-    if task not in KINDS:
+    if task not in HOST_KINDS:
         raise SystemExit(f"--run {run}: task {task!r} has no emulated host here (known: "
-                         f"{', '.join(KINDS)})")
+                         f"{', '.join(HOST_KINDS)})")
     return task
 
 
@@ -431,7 +429,7 @@ def markdown(rows: list[dict[str, Any]], policies: list[str],
              played: dict[str, str] | None = None) -> str:
     headers = ["condition"]
     for p in policies:
-        label = (played or {}).get(p, KINDS["cartpole"].plays_label)
+        label = (played or {}).get(p, HOST_KINDS["cartpole"].plays_label)
         headers += [f"{p}: mean return", f"{p}: fraction of nominal", f"{p}: {label}"]
     body = []
     for row in rows:
@@ -526,7 +524,7 @@ def main() -> None:
             label = f"augmented {task} student"
             runs[label] = minigrid_run(task, 0, args.minigrid_augmented)
             trusted.add(label)
-    kinds = {label: KINDS[run_task(run)] for label, run in runs.items()}
+    kinds = {label: HOST_KINDS[run_task(run)] for label, run in runs.items()}
     names = ["nominal", *[c for c in (args.cells or CELLS) if c != "nominal"]]
     work = Path(tempfile.mkdtemp(prefix="bench-robustness-"))
     keys_file, key = write_keys(work)

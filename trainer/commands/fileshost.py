@@ -19,6 +19,7 @@ import sys
 import time
 
 from trainer.commands.options import (
+    hold_host,
     int_range,
     non_negative_int,
     positive_int,
@@ -85,15 +86,7 @@ def _run(args: argparse.Namespace) -> int:
     with host:
         host.new_episode(args.seed)
         display = host.display
-        deadline = time.monotonic() + args.seconds if args.seconds else None
-        try:  # a SIGTERM right after the ready line reaches its reader still stops cleanly
-            print(host.ready_line(), flush=True)
-            while deadline is None or time.monotonic() < deadline:
-                if host.xserver is not None and not host.xserver.running:
-                    raise RuntimeError(f"Xvfb on {host.display} exited")
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
+        hold_host(host, args.seconds)
     print(json.dumps({"event": "stopped", "display": display}), flush=True)
     return 0
 

@@ -52,3 +52,22 @@ def stop_on_sigterm() -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _interrupt)
+
+
+def hold_host(host: object, seconds: float) -> None:
+    """Print a started host's ready line, then keep it up for ``seconds`` (0: until Ctrl-C or
+    SIGTERM, see `stop_on_sigterm`); RuntimeError when its Xvfb exits meanwhile. The line is
+    printed inside the wait, so a stop signal right after it still unwinds cleanly."""
+    import time
+
+    deadline = time.monotonic() + seconds if seconds else None
+    try:
+        print(host.ready_line(), flush=True)  # type: ignore[attr-defined]
+        while deadline is None or time.monotonic() < deadline:
+            xserver = host.xserver  # type: ignore[attr-defined]
+            if xserver is not None and not xserver.running:
+                raise RuntimeError(f"Xvfb on {host.display} exited")  # type: ignore[attr-defined]
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+

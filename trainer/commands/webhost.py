@@ -18,6 +18,7 @@ import sys
 import time
 
 from trainer.commands.options import (
+    hold_host,
     int_range,
     non_negative_int,
     positive_int,
@@ -97,16 +98,8 @@ def _run(args: argparse.Namespace) -> int:
     with host:
         if args.episode:
             host.browser.call(host.page.start_episode, None)
-        print(host.ready_line(), flush=True)
         display = host.display
-        deadline = time.monotonic() + args.seconds if args.seconds else None
-        try:
-            while deadline is None or time.monotonic() < deadline:
-                if host.xserver is not None and not host.xserver.running:
-                    raise RuntimeError(f"Xvfb on {host.display} exited")
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
+        hold_host(host, args.seconds)
     print(json.dumps({"event": "stopped", "display": display}), flush=True)
     return 0
 
