@@ -3,6 +3,8 @@
     .venv/bin/python -m bench.craft_study                    # the recorded run (34 min here)
     .venv/bin/python -m bench.craft_study --variants 12 --sizes 2,6 --online-steps 2000 \\
         --pretrain-updates 200 --eval-episodes 5              # a probe of a few minutes
+    .venv/bin/python -m bench.craft_study --budget per-env --steps-per-env 1000 \\
+        --name craft_study_per_env                            # the thesis's budget rule
 
 Tetris variants (`craft generate --family tetris`), validated (`craft validate`, all stages;
 the study uses the accepted ones), k-fold cross-validation with nested training sets of
@@ -78,13 +80,20 @@ def measure_speed(family: Any, encoder: str, threads: int) -> dict[str, float]:
             "greedy_actions_per_s": act_rate}
 
 
-def projected_seconds(speed: dict[str, float], args: argparse.Namespace, runs: int) -> float:
+def online_steps(args: argparse.Namespace, size: int) -> int:
+    """A run's online steps on `size` training variants under ``--budget``."""
+    return args.steps_per_env * size if args.budget == "per-env" else args.online_steps
+
+
+def projected_seconds(speed: dict[str, float], args: argparse.Namespace,
+                      sizes: tuple[int, ...]) -> float:
     """A rough time for the study: per run, pretraining, online steps (an action and a
     quarter update each) and seeding; evaluation is not counted."""
     per_step = 1 / speed["env_steps_per_s"] + 1 / speed["greedy_actions_per_s"] \
         + 0.25 / speed["updates_per_s"]
-    per_run = args.pretrain_updates / speed["updates_per_s"] + args.online_steps * per_step
-    return runs * per_run
+    online = sum(online_steps(args, size) for size in sizes)
+    return args.folds * (len(sizes) * args.pretrain_updates / speed["updates_per_s"]
+                         + online * per_step)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,7 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--folds", type=int, default=3)
     ap.add_argument("--sizes", default="3,10,30", help="training-set sizes")
     ap.add_argument("--online-steps", type=int, default=15_000,
-                    help="online steps per run (every size the same)")
+                    help="online steps per run (every size the same; budget equal)")
+    ap.add_argument("--budget", choices=("equal", "per-env"), default="equal",
+                    help="per-env: a run gets its size x --steps-per-env online steps (the "
+                         "thesis's rule; default --steps-per-env 1000 then)")
     ap.add_argument("--steps-per-env", type=int, default=None,
                     help="curriculum: steps on one variant before rotating (default: online "
                          "steps / the largest size, one cycle through the largest set)")
@@ -119,11 +131,14 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     sizes = tuple(sorted(int(s) for s in args.sizes.split(",")))
     if args.steps_per_env is None:
-        args.steps_per_env = max(args.online_steps // max(sizes), 1)
+        args.steps_per_env = 1000 if args.budget == "per-env" \
+            else max(args.online_steps // max(sizes), 1)
+    per_env = args.budget == "per-env"
+    largest_online = online_steps(args, max(sizes))
     t_all = time.perf_counter()
     speed = measure_speed(FAMILIES["tetris"], args.encoder, args.threads)
     runs = args.folds * len(sizes)
-    projection = projected_seconds(speed, args, runs)
+    projection = projected_seconds(speed, args, sizes)
     print(f"speed here: {speed['env_steps_per_s']:.0f} random env steps/s, "
           f"{speed['updates_per_s']:.1f} updates/s (batch 32), "
           f"{speed['greedy_actions_per_s']:.0f} greedy actions/s; "
@@ -157,14 +172,15 @@ def main(argv: list[str] | None = None) -> int:
         else:
             variants = load_variants(candidates)[:args.variants]
         config = StudyConfig(folds=args.folds, sizes=sizes, steps_per_env=args.steps_per_env,
-                             online_steps=args.online_steps,
+                             online_steps=None if per_env else args.online_steps,
+                             budget=args.budget,
                              pretrain_updates=args.pretrain_updates,
                              seed_transitions=args.seed_transitions,
                              eval_episodes=args.eval_episodes, encoder=args.encoder,
                              seed=args.seed,
-                             dqn={"eps_anneal_steps": args.online_steps // 4,
+                             dqn={"eps_anneal_steps": largest_online // 4,
                                   "per_beta_steps": args.pretrain_updates
-                                  + args.online_steps // 4})
+                                  + largest_online // 4})
         out = work / "study"
         doc = run_study(variants, config, out, family="tetris",
                         log=lambda line: print("  " + line, flush=True))
@@ -204,12 +220,14 @@ def main(argv: list[str] | None = None) -> int:
                            "sizes": list(sizes),
                            "seeded_transitions_per_env": args.seed_transitions,
                            "pretrain_updates": args.pretrain_updates,
-                           "online_steps_per_run": args.online_steps,
+                           "budget": args.budget,
+                           "online_steps_per_run": {size: online_steps(args, size)
+                                                    for size in sizes},
                            "steps_per_env": args.steps_per_env,
                            "eval_episodes": args.eval_episodes, "encoder": args.encoder,
                            "threads": args.threads},
               "thesis": THESIS,
-              "online_steps_ratio_to_thesis": args.online_steps
+              "online_steps_ratio_to_thesis": largest_online
               / THESIS["online_steps_per_split"]}
     path = write_result(args.name, {"speed": speed, "projected_seconds": projection,
                                     "wall_seconds": round(wall, 1), "budget": budget,

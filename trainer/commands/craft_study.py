@@ -15,6 +15,10 @@ from pathlib import Path
 
 from trainer.commands.options import non_negative_int, positive_int, refuse_earlier_output
 
+# trainer.lab.craft.study.BUDGETS, spelled here so that building the parser imports no
+# study code (tests/trainer/craft/test_study.py checks the two agree)
+BUDGET_CHOICES = ("equal", "per-env")
+
 
 def sizes_list(text: str) -> tuple[int, ...]:
     """``"10,30,90"`` -> (10, 30, 90): positive, distinct integers."""
@@ -39,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--online-steps", type=non_negative_int, default=None,
                    help="online steps per run, the same for every size (default: "
                         "--steps-per-env x the largest size)")
+    p.add_argument("--budget", choices=BUDGET_CHOICES, default="equal",
+                   help="equal: every size gets --online-steps (sizes differ in diversity "
+                        "only); per-env: a run gets its size x --steps-per-env, the thesis's "
+                        "protocol, and its epsilon schedule in proportion")
     p.add_argument("--pretrain-updates", type=non_negative_int, default=200,
                    help="gradient updates on the seeded replay alone before online training")
     p.add_argument("--seed-transitions", type=non_negative_int, default=200,
@@ -69,11 +77,15 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     variants = load_variants(Path(args.dir))
     families = {v.family for v in variants}
-    online = args.online_steps if args.online_steps is not None \
-        else args.steps_per_env * max(args.sizes)
+    if args.budget == "per-env" and args.online_steps is not None:
+        raise SystemExit("craft study: --online-steps and --budget per-env exclude each other "
+                         "(a per-env run gets its size x --steps-per-env)")
+    largest = args.steps_per_env * max(args.sizes)
+    online = args.online_steps if args.online_steps is not None else largest
     anneal = args.eps_anneal_steps if args.eps_anneal_steps is not None else online // 4
     config = StudyConfig(folds=args.folds, sizes=args.sizes, steps_per_env=args.steps_per_env,
-                         online_steps=online, pretrain_updates=args.pretrain_updates,
+                         online_steps=None if args.budget == "per-env" else online,
+                         budget=args.budget, pretrain_updates=args.pretrain_updates,
                          seed_transitions=args.seed_transitions,
                          eval_episodes=args.eval_episodes, control=not args.no_control,
                          encoder=args.encoder, seed=args.seed,

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.commands.craft_study import sizes_list
+from trainer.commands.craft_study import BUDGET_CHOICES, sizes_list
 from trainer.lab.craft.dqn import load_agent
 from trainer.lab.craft.interface import ACTION_NVEC, MAX_STEPS, OBSERVATION_SHAPE
 from trainer.lab.craft.study import (
+    BUDGETS,
     StudyConfig,
     assign_folds,
     episode_lengths,
@@ -153,6 +154,35 @@ def test_tiny_study_end_to_end(tmp_path) -> None:
     assert all(b["n"] == 4 for b in doc["by_size"])
     for name in ("split.png", "scaling.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_per_env_budget_grows_each_run_with_its_size(tmp_path) -> None:
+    fam = HazardFamily()
+    rng = np.random.default_rng(1)
+    variants = [family_variant(f"hz-{i}", fam, fam.sample_params(rng)) for i in range(6)]
+    config = StudyConfig(folds=2, sizes=(1, 3), steps_per_env=6, budget="per-env",
+                         pretrain_updates=0, seed_transitions=0, eval_episodes=2,
+                         control=False,
+                         dqn={"first_conv": "one", "features_dim": 16, "hidden": 16,
+                              "batch_size": 4, "learning_starts": 2, "eps_anneal_steps": 9})
+    doc = run_study(variants, config, tmp_path, log=lambda _: None, figures=False)
+    assert [(r["size"], r["online_steps"]) for r in doc["runs"]] == [(1, 6), (3, 18)] * 2
+    assert doc["config"]["budget"] == "per-env" and doc["config"]["total_online_steps"] == 18
+    for run in doc["runs"]:
+        agent = load_agent(tmp_path / "runs" / f"fold{run['fold']}-size{run['size']}" /
+                           "policy.json")
+        # the largest size's epsilon schedule, scaled to the run's share of the steps
+        assert agent.config.eps_anneal_steps == {1: 3, 3: 9}[run["size"]]
+        assert agent.env_steps == run["online_steps"]
+    # the equal budget (the default) gives every size the same steps and the same schedule
+    equal = StudyConfig(sizes=(1, 3), steps_per_env=6, dqn={"eps_anneal_steps": 9})
+    assert [equal.online_steps_for(s) for s in (1, 3)] == [18, 18]
+    assert equal.dqn_for(1)["eps_anneal_steps"] == 9
+    with pytest.raises(ValueError, match="budget = 'thesis': must be one of equal, per-env"):
+        StudyConfig(budget="thesis").validate()
+    with pytest.raises(ValueError, match="online_steps = 100: must be unset with budget"):
+        StudyConfig(budget="per-env", online_steps=100).validate()
+    assert BUDGET_CHOICES == BUDGETS
 
 
 def test_study_config_and_cli_errors(tmp_path) -> None:

@@ -8,10 +8,13 @@ Protocol, per fold ``f`` (the held-out variants) and training-set size ``s``:
 2. `seed_transitions` privileged transitions per training variant
    (`trainer.lab.craft.privileged_rollouts.record_rollouts`) seed the replay, kept for good;
 3. `pretrain_updates` gradient steps on that replay alone (TD loss only);
-4. `online_steps` environment steps of online training over a curriculum cycling through the
-   training variants, `steps_per_env` steps on each before rotating. The online budget is the
-   same for every size, so the sizes differ only in diversity (the thesis's 10,000 steps per
-   environment grows the budget with the size instead);
+4. online training over a curriculum cycling through the training variants, `steps_per_env`
+   steps on each before rotating. With ``budget="equal"`` (the default) every size gets
+   `online_steps`, so the sizes differ only in diversity; with ``budget="per-env"`` a run of
+   ``s`` variants gets ``s * steps_per_env`` (the thesis's protocol, 10,000 steps per
+   environment), so the budget grows with the diversity and the two are not separated. A
+   per-environment run's epsilon schedule (``dqn["eps_anneal_steps"]``, given for the largest
+   size) is scaled to its own budget;
 5. on every held-out variant, `eval_episodes` episodes of the greedy policy and as many of a
    uniform random policy, on the same episode seeds; the score is the percentage change in
    mean episode length, ``100 (L_trained / L_random - 1)``.
@@ -123,6 +126,9 @@ def candidate_variant(candidate: Any) -> Variant:
                      "runs only inside the validation sandbox)")
 
 
+BUDGETS = ("equal", "per-env")
+
+
 @dataclass
 class StudyConfig:
     """The study's budgets and settings (see the module doc)."""
@@ -131,6 +137,7 @@ class StudyConfig:
     sizes: tuple[int, ...] = (2, 6)
     steps_per_env: int = 500
     online_steps: int | None = None  # None: steps_per_env * max(sizes)
+    budget: str = "equal"  # or "per-env": a run's online steps = its size * steps_per_env
     pretrain_updates: int = 200
     seed_transitions: int = 200
     eval_episodes: int = 10
@@ -142,13 +149,34 @@ class StudyConfig:
 
     @property
     def total_online_steps(self) -> int:
+        """The largest size's online steps."""
+        return self.online_steps_for(max(self.sizes))
+
+    def online_steps_for(self, size: int) -> int:
+        """Online steps of a run on `size` training variants."""
+        if self.budget == "per-env":
+            return self.steps_per_env * size
         return self.online_steps if self.online_steps is not None \
             else self.steps_per_env * max(self.sizes)
+
+    def dqn_for(self, size: int) -> dict[str, Any]:
+        """`dqn` for a run on `size` variants: under the per-environment budget its epsilon
+        schedule is the largest size's, scaled to this run's share of the steps."""
+        dqn = dict(self.dqn)
+        if self.budget == "per-env" and "eps_anneal_steps" in dqn:
+            dqn["eps_anneal_steps"] = max(1, round(dqn["eps_anneal_steps"] * size
+                                                   / max(self.sizes)))
+        return dqn
 
     def validate(self, n_variants: int | None = None) -> None:
         """One ValueError naming the first bad field, its value and its limit."""
         if self.folds < 2:
             raise ValueError(f"folds = {self.folds}: must be at least 2")
+        if self.budget not in BUDGETS:
+            raise ValueError(f"budget = {self.budget!r}: must be one of {', '.join(BUDGETS)}")
+        if self.budget == "per-env" and self.online_steps is not None:
+            raise ValueError(f"online_steps = {self.online_steps}: must be unset with budget "
+                             "'per-env' (each run gets its size x steps_per_env)")
         if not self.sizes or any(s < 1 for s in self.sizes):
             raise ValueError(f"sizes = {list(self.sizes)}: must be positive integers")
         for name in ("steps_per_env", "eval_episodes"):
@@ -334,9 +362,10 @@ def run_one(variants: Mapping[str, Variant], train_ids: Sequence[str],
     policy on each variant's `eval_seeds`, the episode seeds of its `random_lengths` and
     `control_lengths`). `run_seed` fixes the initial network and the run's randomness."""
     t0 = time.perf_counter()
-    dqn = DQNConfig.from_dict({**config.dqn, "encoder": config.encoder, "seed": run_seed})
+    dqn = DQNConfig.from_dict({**config.dqn_for(len(train_ids)), "encoder": config.encoder,
+                               "seed": run_seed})
     agent = DQNAgent(dqn)
-    online = config.total_online_steps
+    online = config.online_steps_for(len(train_ids))
     capacity = len(train_ids) * config.seed_transitions + min(online, dqn.buffer_size) + 1
     replay = PrioritizedReplay(capacity, dqn.per_alpha)
     seeded = 0
