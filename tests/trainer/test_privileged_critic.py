@@ -1,17 +1,23 @@
 """PPO with a privileged critic on a tiny budget: the critic reads the state and the actor does
-not, both learn, and the saved run is a plain split policy that `export` and `serve` take."""
+not, both learn, the saved run is a plain split policy that `export` and `serve` take, and the
+run evaluates, checkpoints and resumes as a plain one."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from device.command_line import main
-from tests.trainer.cli_support import call
-from trainer.lab.distillation.privileged_critic import PrivilegedCriticPolicy, train_with_critic
+from tests.trainer.cli_support import call, call_output
+from trainer.lab.distillation.privileged_critic import (
+    PrivilegedCriticPolicy,
+    load_privileged,
+    train_with_critic,
+)
 from trainer.lab.distillation.state_distill import STATE_TEACHERS
 from trainer.library.training import TrainConfig
 
@@ -37,10 +43,8 @@ def _obs(policy: PrivilegedCriticPolicy, seed: int) -> dict[str, torch.Tensor]:
 
 
 def test_the_critic_reads_the_state_and_the_actor_only_pixels(trained):
-    from stable_baselines3 import PPO
-
-    _, _, _, run_dir = trained
-    policy = PPO.load(run_dir / "privileged.zip", device="cpu").policy
+    cfg, _, _, run_dir = trained
+    policy = load_privileged(run_dir, cfg).policy
     assert isinstance(policy, PrivilegedCriticPolicy)
     a, b = _obs(policy, 0), _obs(policy, 1)
     same_pixels = {"pixels": a["pixels"], "state": b["state"]}
@@ -57,10 +61,8 @@ def test_the_critic_reads_the_state_and_the_actor_only_pixels(trained):
 
 
 def test_training_moves_the_actor_encoder_and_the_state_critic(trained, tmp_path):
-    from stable_baselines3 import PPO
-
-    _, before, _, run_dir = trained
-    after = PPO.load(run_dir / "privileged.zip", device="cpu").policy.state_dict()
+    cfg, before, _, run_dir = trained
+    after = load_privileged(run_dir, cfg).policy.state_dict()
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     for prefix in ("pi_features_extractor.inner.encoder.", "pi_features_extractor.inner.head.",
                    "vf_features_extractor.linear.", "action_net.", "value_net."):
@@ -75,13 +77,14 @@ def test_the_saved_run_is_the_plain_split_policy_export_and_serve_take(trained, 
 
     cfg, _, plain, run_dir = trained
     for name in ("model.zip", "train.json", "encoder.json", "encoder.safetensors",
-                 "head.safetensors", "privileged.zip"):
+                 "head.safetensors", "train_state.json", "train_state_policy.safetensors"):
         assert (run_dir / name).is_file(), name
     assert json.loads((run_dir / "train.json").read_text())["critic"] == "state"
     saved = PPO.load(run_dir / "model.zip", device="cpu")
     assert type(saved.policy).__name__ == "ActorCriticCnnPolicy"
     assert saved.observation_space.shape == (9, 84, 84)
-    privileged = PPO.load(run_dir / "privileged.zip", device="cpu").policy
+    assert not (run_dir / "privileged.zip").exists()  # nothing a loader would unpickle
+    privileged = load_privileged(run_dir, cfg).policy
     obs = _obs(privileged, 2)
     with torch.no_grad():  # the deployed actor is the privileged model's actor
         np.testing.assert_allclose(
@@ -120,3 +123,45 @@ def test_the_critic_of_a_minigrid_task_reads_its_full_grid(tmp_path):
     assert model.observation_space["state"].shape == (8 * 8 * 3 + 2,)  # grid cells, carrying
     assert obs["state"].shape == (1, 8 * 8 * 3 + 2)
     assert obs["pixels"].shape[1:] == (9, 84, 84)
+
+
+def test_a_critic_run_evaluates_checkpoints_and_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny = ["--n-envs", "2", "--no-progress", "--no-tensorboard", "--filter", "area", "--crop"]
+    status, stdout, err = call_output(["train", "--critic", "state", "--steps", "256", *tiny,
+                                       "--eval-every", "256", "--eval-episodes", "2",
+                                       "--checkpoint-every", "256", "--out", str(out)], capsys)
+    assert status == 0, err
+    assert "trained 256 steps" in stdout and "evaluation: " in stdout
+    record = json.loads((out / "train.json").read_text())
+    assert record["critic"] == "state" and record["complete"] and record["steps_done"] == 256
+    assert record["final_eval"]["episodes"] == 2 and record["best_eval"]["step"] == 256
+    best = json.loads((out / "best" / "train.json").read_text())
+    assert best["critic"] == "state" and (out / "best" / "encoder.json").is_file()
+    step = out / "checkpoints" / "step_256"
+    assert (step / "model.json").is_file()
+    assert (step / "train_state_policy.safetensors").is_file()
+    cfg = TrainConfig(steps=256, seed=0, out=str(out), n_envs=2, filter="area", crop=True)
+    at_256 = {k: v.clone() for k, v in load_privileged(out, cfg).policy.state_dict().items()}
+    # a checkpoint holds the privileged model as it was at that step (for PPO, before the
+    # update its rollout ends with, as SB3's own checkpoints)
+    saved = load_privileged(step, cfg)
+    assert isinstance(saved.policy, PrivilegedCriticPolicy) and saved.num_timesteps == 256
+    assert sorted(saved.policy.state_dict()) == sorted(at_256)
+
+    status, err = call(["train", "--resume", str(out), "--critic", "pixels", "--steps", "512"],
+                       capsys)
+    assert status == 2 and err.strip().splitlines()[-1].endswith(
+        f"--resume {out}: --critic pixels, but the run was trained with --critic state; "
+        "leave --critic out")
+    status, stdout, err = call_output(["train", "--resume", str(out), "--steps", "512",
+                                       "--no-progress"], capsys)
+    assert status == 0, err
+    assert "resumed at step 256" in stdout and "trained 512 steps" in stdout
+    record = json.loads((out / "train.json").read_text())
+    assert record["critic"] == "state" and record["steps_done"] == 512 and record["complete"]
+    resumed = load_privileged(out, replace(cfg, steps=512))
+    assert resumed.num_timesteps == 512
+    moved = [k for k, v in resumed.policy.state_dict().items() if not torch.equal(v, at_256[k])]
+    assert any(k.startswith("vf_features_extractor.") for k in moved)  # the critic trained on
+    assert (out / "checkpoints" / "step_512").is_dir()

@@ -123,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume is not None:
         given = {k: getattr(cfg, k) for k in given_keys(args)}
         cfg = resume_config(args.resume, given)
+        args.critic = resumed_critic(args.resume, args.critic)
     cfg.task = pixel_task(cfg.task, "task", others=calf_task_ids())  # calf's names as well
     cfg.validate()
     watched = args.resume is not None or cfg.eval_every or cfg.checkpoint_every
@@ -138,17 +139,22 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
                          "--finetune-steps need --teacher state")
     if args.critic == "state":
-        if watched:
-            raise ValueError("--resume, --eval-every and --checkpoint-every: not with --critic "
-                             "state (its run saves only at the end)")
-        from trainer.lab.distillation.privileged_critic import train_with_critic
-        from trainer.library.training import summary_line
+        from trainer.lab.distillation.privileged_critic import check_critic
 
-        model, out = train_with_critic(cfg, force=args.force, critic="state")
-        _saved_lines(cfg, out)
-        print(summary_line(model, cfg))
-        return 0
+        check_critic("state", cfg)
     return _train(cfg, args)
+
+
+def resumed_critic(run: str, given: str | None) -> str:
+    """The critic of the run --resume continues: its train.json's; a different --critic is one
+    line."""
+    from trainer.library.training import read_record
+
+    critic = (read_record(run) or {}).get("critic", "pixels")
+    if given is not None and given != critic:
+        raise ValueError(f"--resume {run}: --critic {given}, but the run was trained with "
+                         f"--critic {critic}; leave --critic out")
+    return critic
 
 
 def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
@@ -162,8 +168,14 @@ def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
     )
 
     prog = getattr(args, "_prog", "pinfactory train")
+    recipe = None
+    if args.critic == "state":
+        from trainer.lab.distillation.privileged_critic import STATE_CRITIC
+
+        recipe = STATE_CRITIC
     try:
-        result = run_training(cfg, force=args.force, resume=args.resume is not None)
+        result = run_training(cfg, force=args.force, resume=args.resume is not None,
+                              recipe=recipe)
     except TrainingInterrupted as exc:
         r = exc.result
         print(f"{prog}: interrupted at step {r.steps_done} of {cfg.steps}; saved the run so "

@@ -46,6 +46,7 @@ BEST = "best"
 # what `--resume` needs beyond the policy: the optimizers' state (safetensors) and the counters
 # (JSON) of SB3's algorithm, beside a policy's model.json; written last, so it marks a whole save
 STATE = "train_state"
+TRAINED_POLICY = f"{STATE}_policy.safetensors"  # a ModelRecipe's trained policy, beside it
 STATE_FORMAT = "pinfactory-train-state"
 STATE_VERSION = 1
 MAX_STATE_BYTES = 16 << 20
@@ -311,12 +312,17 @@ def evaluate(policy: Any, task: str, episodes: int, seed: int | None = None,
 # ------------------------------------------------------------------ checkpoints and resuming
 
 
-def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any]) -> Path:
+def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any],
+                     with_policy: bool = False) -> Path:
     """Write what resuming needs beside the policy at ``directory``: every optimizer's state and
     SB3's other tensors (``train_state.safetensors``), the step and episode counters, the last
-    episodes' returns and ``extra`` (``train_state.json``, written last). No pickle."""
+    episodes' returns and ``extra`` (``train_state.json``, written last). No pickle.
+
+    ``with_policy``: the trained policy's weights go into ``train_state_policy.safetensors``
+    too, for a run whose saved policy is not the model it trains (a `ModelRecipe`'s deployed
+    model)."""
     import torch
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file, save_model
     from stable_baselines3.common.save_util import recursive_getattr
 
     d = Path(directory)
@@ -342,12 +348,14 @@ def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any]) -
     for name in variables:
         tensors[f"var/{name}"] = recursive_getattr(model, name).detach().cpu().contiguous()
     save_file(tensors, str(d / f"{STATE}.safetensors"))
+    if with_policy:  # save_model: modules shared by two names (SB3's extractors) stored once
+        save_model(model.policy, str(d / TRAINED_POLICY))
     episodes = [{k: float(v) for k, v in info.items() if k in ("r", "l", "t")}
                 for info in list(model.ep_info_buffer or [])]
     doc = {"format": STATE_FORMAT, "version": STATE_VERSION, "algorithm": type(model).__name__,
            "num_timesteps": int(model.num_timesteps), "episode_num": int(model._episode_num),
            "episodes": episodes, "optimizers": optimizers, "variables": list(variables),
-           **extra}
+           "policy_in_state": with_policy, **extra}
     path = d / f"{STATE}.json"
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return path
@@ -386,7 +394,7 @@ def load_train_state(model: Any, directory: str | Path) -> dict[str, Any]:
     an SB3 algorithm built with the run's config; returns train_state.json's contents."""
     from collections import deque
 
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file, load_model
     from stable_baselines3.common.save_util import recursive_getattr
 
     from trainer.library.run_files import load_weights
@@ -396,7 +404,6 @@ def load_train_state(model: Any, directory: str | Path) -> dict[str, Any]:
     if doc.get("algorithm") not in (None, type(model).__name__):
         raise ValueError(f"{d}: a {doc['algorithm']} checkpoint, the run is "
                          f"{type(model).__name__}")
-    load_weights(model.policy, d / "model")
     weights = d / f"{STATE}.safetensors"
     tensors = load_file(str(weights)) if weights.is_file() else {}
     names, variables = model._get_torch_save_params()
@@ -405,6 +412,15 @@ def load_train_state(model: Any, directory: str | Path) -> dict[str, Any]:
         if key not in tensors:
             raise ValueError(f"{weights}: no tensor {key!r}")
         return tensors[key]
+
+    if doc.get("policy_in_state"):
+        try:
+            load_model(model.policy, str(d / TRAINED_POLICY))
+        except (OSError, RuntimeError) as exc:
+            raise ValueError(f"{d / TRAINED_POLICY}: not the trained policy of this "
+                             f"{type(model.policy).__name__} ({exc})") from None
+    else:
+        load_weights(model.policy, d / "model")
 
     for name, layout in (doc.get("optimizers") or {}).items():
         if name not in names or name == "policy":
@@ -438,9 +454,9 @@ def resume_config(run: str | Path, given: dict[str, Any]) -> TrainConfig:
         if not run.is_dir():
             raise FileNotFoundError(f"--resume {run}: no such run directory")
         raise FileNotFoundError(f"--resume {run}: no train.json; not a pinfactory train run")
-    if record.get("critic", "pixels") != "pixels" or "teacher" in record:
-        raise ValueError(f"--resume {run}: a --critic state or --teacher run; --resume "
-                         f"continues plain RL runs only")
+    if "teacher" in record:
+        raise ValueError(f"--resume {run}: a --teacher run; --resume continues RL runs (plain "
+                         f"or --critic state) only")
     names = [f.name for f in fields(TrainConfig)]
     stored = TrainConfig(**{k: record[k] for k in names if k in record})
     stored.validate()
@@ -465,8 +481,9 @@ def resume_config(run: str | Path, given: dict[str, Any]) -> TrainConfig:
 
 @dataclass
 class RunResult:
-    """What `run_training` did: the model, where it is, how far it got and its evaluations
-    (each `EvalResult.to_dict`; ``best`` also names its ``step``)."""
+    """What `run_training` did: the run's policy (a `ModelRecipe`'s deployed model), where it
+    is, how far it got and its evaluations (each `EvalResult.to_dict`; ``best`` also names its
+    ``step``)."""
 
     model: Any
     out: Path
@@ -477,6 +494,25 @@ class RunResult:
     final_eval: dict[str, Any] | None = None
     best: dict[str, Any] | None = None
     checkpoints: list[Path] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ModelRecipe:
+    """A model `run_training` trains in place of `build_model`'s plain pixel model.
+
+    `build` makes the SB3 model that is trained; `deployed` gives the plain pixel model that
+    carries its actor: the one every evaluation plays and every save writes as the run's policy
+    (``model.*``, the encoder files), while the trained model's whole policy goes into
+    ``train_state.safetensors`` so that `--resume` continues it. `record` names the recipe in
+    train.json (``{"critic": "state"}``)."""
+
+    build: Callable[[TrainConfig], Any]
+    deployed: Callable[[Any, TrainConfig], Any]
+    record: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def policy_in_state(self) -> bool:
+        return self is not PLAIN
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -516,7 +552,8 @@ def _graceful_sigint(stop: _Stop) -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop) -> list[Any]:
+def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop,
+               recipe: ModelRecipe) -> list[Any]:
     """SB3 callbacks: stop on Ctrl-C; checkpoints every ``checkpoint_every`` steps; an
     evaluation every ``eval_every`` steps, the best policy saved as a whole run in OUT/best."""
     from stable_baselines3.common.callbacks import BaseCallback
@@ -547,7 +584,7 @@ def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop) -> list[Any]:
 
         def act(self) -> bool:
             d = Path(cfg.out) / CHECKPOINTS / f"step_{self.num_timesteps}"
-            save_checkpoint(self.model, d, run)
+            save_checkpoint(self.model, d, run, cfg, recipe)
             run["checkpoints"].append(d)
             return True
 
@@ -564,12 +601,13 @@ def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop) -> list[Any]:
             self.env.close()
 
         def act(self) -> bool:
-            result = evaluate(self.model, cfg.task, cfg.eval_episodes, env=self.env, stop=stop)
+            policy = recipe.deployed(self.model, cfg)
+            result = evaluate(policy, cfg.task, cfg.eval_episodes, env=self.env, stop=stop)
             if result is None:
                 return False
             self.logger.record("eval/mean_return", result.mean)
             self.logger.record("eval/std_return", result.std)
-            note_evaluation(self.model, cfg, run, result)
+            note_evaluation(policy, cfg, run, result, recipe)
             return True
 
     out: list[Any] = [StopOnRequest()]
@@ -580,13 +618,16 @@ def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop) -> list[Any]:
     return out
 
 
-def save_checkpoint(model: Any, directory: str | Path, run: dict[str, Any]) -> Path:
-    """The policy (model.json + model.safetensors) and `save_train_state` in ``directory``."""
+def save_checkpoint(model: Any, directory: str | Path, run: dict[str, Any], cfg: TrainConfig,
+                    recipe: ModelRecipe | None = None) -> Path:
+    """The run's policy (model.json + model.safetensors; `recipe`'s deployed model) and
+    `save_train_state` of the trained ``model`` in ``directory``."""
     from trainer.library.run_files import save_policy
 
+    recipe = recipe or PLAIN
     d = Path(directory)
-    save_policy(model, d / "model")
-    save_train_state(model, d, _state_extra(run))
+    save_policy(recipe.deployed(model, cfg), d / "model")
+    save_train_state(model, d, _state_extra(run), recipe.policy_in_state)
     return d
 
 
@@ -596,8 +637,9 @@ def _state_extra(run: dict[str, Any]) -> dict[str, Any]:
 
 
 def note_evaluation(model: Any, cfg: TrainConfig, run: dict[str, Any],
-                    result: EvalResult) -> None:
-    """Log an evaluation and keep the policy in OUT/best when it is the best so far."""
+                    result: EvalResult, recipe: ModelRecipe | None = None) -> None:
+    """Log an evaluation of ``model`` (the run's policy, a recipe's deployed model) and keep
+    it in OUT/best when it is the best so far."""
     n = int(model.num_timesteps)
     run["last_eval"] = (n, result)
     best = run["best"]
@@ -606,12 +648,14 @@ def note_evaluation(model: Any, cfg: TrainConfig, run: dict[str, Any],
     if better:
         run["best"] = {**result.to_dict(), "step": n}
         save_run(model, replace(cfg, out=str(Path(cfg.out) / BEST)),
-                 extra={"best_eval": run["best"], "steps_done": n},
+                 extra={**(recipe or PLAIN).record, "best_eval": run["best"], "steps_done": n},
                  preprocess=cfg.preprocess())
 
 
-def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) -> RunResult:
-    """Train and save, with the periodic evaluations and checkpoints ``cfg`` asks for.
+def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False,
+                 recipe: ModelRecipe | None = None) -> RunResult:
+    """Train and save, with the periodic evaluations and checkpoints ``cfg`` asks for; the
+    model trained is `build_model`'s, or `recipe`'s (`ModelRecipe`).
 
     A new run refuses an output directory that holds files already unless ``force`` (which
     also drops its earlier checkpoints and best model). ``resume`` continues the run in
@@ -630,7 +674,8 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
     if not resume:
         check_out_dir(out, force)
     torch.set_num_threads(cfg.threads)
-    model = build_model(cfg)
+    recipe = recipe or PLAIN
+    model = recipe.build(cfg)
     done, wall_before, best = 0, 0.0, None
     if resume:
         found = latest_checkpoint(out)
@@ -638,6 +683,9 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
             state = load_train_state(model, found)
             done, wall_before = model.num_timesteps, float(state.get("wall_time_s") or 0.0)
             best = state.get("best")
+        elif has_policy(out) and recipe.policy_in_state:
+            raise ValueError(f"--resume {out}: no {STATE}.json beside its policy, which holds "
+                             "only the deployed actor; this run cannot be continued")
         elif has_policy(out):  # a run saved before checkpoints: its policy, fresh optimizers
             from trainer.library.run_files import load_weights
 
@@ -658,17 +706,18 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
             shutil.rmtree(out / name, ignore_errors=True)
         (out / f"{STATE}.json").unlink(missing_ok=True)
     log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)%s",
-             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, "pixels",
-             f", resumed at step {done}" if done else "")
+             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed,
+             recipe.record.get("critic", "pixels"), f", resumed at step {done}" if done else "")
     run: dict[str, Any] = {"t0": time.monotonic(), "wall_before": wall_before, "best": best,
                            "last_eval": None, "checkpoints": []}
     out.mkdir(parents=True, exist_ok=True)
-    _write_record(cfg, {"complete": False, "steps_done": done, "wall_time_s": wall_before})
+    _write_record(cfg, {**recipe.record, "complete": False, "steps_done": done,
+                        "wall_time_s": wall_before})
     from stable_baselines3.common.callbacks import CallbackList
 
     stop = _Stop()
     with _graceful_sigint(stop):
-        callbacks = _callbacks(cfg, run, stop)
+        callbacks = _callbacks(cfg, run, stop, recipe)
         if cfg.progress:
             from trainer.library.progress import training_progress
 
@@ -677,23 +726,25 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False) ->
         model.learn(total_timesteps=cfg.steps - done, tb_log_name=cfg.encoder,
                     reset_num_timesteps=not done, callback=CallbackList(callbacks))
         n = int(model.num_timesteps)
+        policy = recipe.deployed(model, cfg)
         final = None
         if cfg.eval_every and not stop.requested:
             last = run["last_eval"]
             if last is not None and last[0] == n:  # the last periodic one was at the end
                 final = last[1]
             else:
-                final = evaluate(model, cfg.task, cfg.eval_episodes,
+                final = evaluate(policy, cfg.task, cfg.eval_episodes,
                                  preprocess=cfg.preprocess(), stop=stop)
                 if final is not None:
-                    note_evaluation(model, cfg, run, final)
+                    note_evaluation(policy, cfg, run, final, recipe)
         complete = n >= cfg.steps
         extra = _state_extra(run)
-        result = RunResult(model, out, n, extra["wall_time_s"], done, not complete,
+        result = RunResult(policy, out, n, extra["wall_time_s"], done, not complete,
                            None if final is None else final.to_dict(), run["best"],
                            run["checkpoints"])
-        save_run(model, cfg, extra=_results(result), preprocess=cfg.preprocess())
-        save_train_state(model, out, extra)
+        save_run(policy, cfg, extra={**recipe.record, **_results(result)},
+                 preprocess=cfg.preprocess())
+        save_train_state(model, out, extra, recipe.policy_in_state)
     if stop.requested and not complete:
         raise TrainingInterrupted(result)
     return result
@@ -709,6 +760,9 @@ def _results(result: RunResult) -> dict[str, Any]:
 def _write_record(cfg: TrainConfig, extra: dict[str, Any]) -> None:
     (Path(cfg.out) / "train.json").write_text(json.dumps({**asdict(cfg), **extra}, indent=2)
                                               + "\n")
+
+
+PLAIN = ModelRecipe(build_model, lambda model, cfg: model)
 
 
 def train(cfg: TrainConfig, force: bool = True) -> tuple[Any, Path]:

@@ -7,7 +7,9 @@ gradient uses come from a value function that need not be learnt from pixels (as
 actor-critic). Only the actor is deployed: `actor_model` copies its weights into the plain
 pixel model `trainer.library.training.build_model` builds, and that model is saved as every run is
 (``model.zip``, ``encoder.json``, weights), so ``export`` and ``serve`` take it unchanged; the
-trained privileged model is kept beside it as ``privileged.zip``.
+trained privileged policy is kept in ``train_state_policy.safetensors`` beside the optimizer
+state, so ``--eval-every``, ``--checkpoint-every`` and ``--resume`` work as for a plain run
+(`STATE_CRITIC`, a `trainer.library.training.ModelRecipe`).
 """
 
 from __future__ import annotations
@@ -24,16 +26,15 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from trainer.lab.distillation.task_states import STATE_TEACHERS
-from trainer.library.progress import training_progress
 from trainer.library.sb3_logs import without_stray_logs
 from trainer.library.training import (
     ON_POLICY,
+    ModelRecipe,
     algo_class,
     build_model,
-    check_out_dir,
+    load_train_state,
     model_kwargs,
-    save_run,
-    train,
+    run_training,
 )
 
 log = logging.getLogger(__name__)
@@ -143,8 +144,11 @@ def build_privileged_model(cfg: Any) -> Any:
 def actor_model(privileged: Any, cfg: Any) -> Any:
     """The plain pixel model of `cfg` carrying ``privileged``'s actor: its extractor, policy
     MLP, action net (and log std). Its own critic stays as built (untrained): only the actor
-    acts on the device and the server."""
-    plain = build_model(cfg)
+    acts on the device and the server. Built once per privileged model (its environments
+    too) and refreshed on every later call: a run asks at each evaluation and checkpoint."""
+    plain = getattr(privileged, "_deployed_actor", None)
+    if plain is None:
+        plain = privileged._deployed_actor = build_model(cfg)
     src, dst = privileged.policy, plain.policy
     dst.features_extractor.load_state_dict(src.pi_features_extractor.inner.state_dict())
     dst.mlp_extractor.policy_net.load_state_dict(src.mlp_extractor.policy_net.state_dict())
@@ -156,24 +160,27 @@ def actor_model(privileged: Any, cfg: Any) -> Any:
     return plain
 
 
-def train_with_critic(cfg: Any, force: bool = True, critic: str = "pixels") -> tuple[Any, Path]:
+#: `run_training`'s recipe for ``--critic state``: the privileged model is trained, its actor is
+#: the run's policy, and the whole privileged policy is kept in train_state_policy.safetensors.
+STATE_CRITIC = ModelRecipe(build_privileged_model, actor_model, {"critic": STATE})
+
+
+def train_with_critic(cfg: Any, force: bool = True, critic: str = "pixels",
+                      resume: bool = False) -> tuple[Any, Path]:
     """`trainer.library.training.train` with the critic chosen; returns the model and the output
     directory. ``critic="pixels"`` is the plain run; ``"state"`` trains PPO/A2C with the
-    privileged critic and returns and saves the plain pixel model carrying its actor (plus
-    ``privileged.zip``, the whole trained model)."""
+    privileged critic and returns and saves the plain pixel model carrying its actor (the whole
+    privileged policy in ``train_state_policy.safetensors``, which `load_privileged` reads).
+    Evaluations, checkpoints and `resume` are `run_training`'s, for either critic."""
     cfg.validate()
     check_critic(critic, cfg)
-    if critic == "pixels":
-        return train(cfg, force)
-    check_out_dir(cfg.out, force)
+    result = run_training(cfg, force, resume, None if critic == PIXELS else STATE_CRITIC)
+    return result.model, result.out
+
+
+def load_privileged(run: str | Path, cfg: Any) -> Any:
+    """The privileged model of a ``--critic state`` run (or checkpoint) directory: built from
+    `cfg` (the run's config) with its weights, optimizer and counters as saved."""
     model = build_privileged_model(cfg)
-    log.info("training %s with %s on pixel %s for %d steps (seed %d, %s critic)",
-             cfg.algo.upper(), cfg.encoder, cfg.task, cfg.steps, cfg.seed, critic)
-    model.learn(total_timesteps=cfg.steps, tb_log_name=cfg.encoder,
-                callback=training_progress(cfg.steps, f"{cfg.algo.upper()} {cfg.encoder} on "
-                                           f"{cfg.task}, privileged critic")
-                if cfg.progress else None)
-    plain = actor_model(model, cfg)
-    out = save_run(plain, cfg, extra={"critic": critic}, preprocess=cfg.preprocess())
-    model.save(out / "privileged.zip")
-    return plain, out
+    load_train_state(model, run)
+    return model
