@@ -43,3 +43,12 @@ def test_one_round_is_behaviour_cloning_the_teacher_alone():
 def test_bad_settings_name_the_field(rounds, decay, field):
     with pytest.raises(ValueError, match=field):
         imitate(Recorder(), rounds, decay)
+
+
+def test_a_resumed_loop_starts_after_the_rounds_done():
+    student = Recorder()
+    history = imitate(student, rounds=4, beta_decay=0.5, start=2)
+    assert [r.index for r in history] == [2, 3]
+    assert student.calls[0] == ("collect", 2, 0.25)
+    with pytest.raises(ValueError, match="start = 4: must be in 0..3"):
+        imitate(Recorder(), rounds=4, start=4)

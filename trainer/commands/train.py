@@ -120,21 +120,21 @@ def run(args: argparse.Namespace) -> int:
     from trainer.library.training import TrainConfig, resume_config
 
     cfg = config_from(TrainConfig, args)  # the file and the flags checked
+    resumed_distill = None
     if args.resume is not None:
         given = {k: getattr(cfg, k) for k in given_keys(args)}
         cfg = resume_config(args.resume, given)
         args.critic = resumed_critic(args.resume, args.critic)
+        resumed_distill = resumed_distillation(args.resume, cfg, args)
+        if resumed_distill is not None:
+            args.teacher = resumed_distill.teacher
     cfg.task = pixel_task(cfg.task, "task", others=calf_task_ids())  # calf's names as well
     cfg.validate()
-    watched = args.resume is not None or cfg.eval_every or cfg.checkpoint_every
     if args.teacher is not None:
-        if args.critic is not None:
+        if args.critic not in (None, "pixels") or (args.critic and args.resume is None):
             raise ValueError("--critic and --teacher: choose one (the distilled student has no "
                              "critic to train)")
-        if watched:
-            raise ValueError("--resume, --eval-every and --checkpoint-every are for RL runs; "
-                             "--teacher state runs take none of them")
-        return _distill(cfg, args)
+        return _distill(cfg, args, resumed_distill)
     if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
         raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
                          "--finetune-steps need --teacher state")
@@ -145,12 +145,47 @@ def run(args: argparse.Namespace) -> int:
     return _train(cfg, args)
 
 
+def resumed_distillation(run: str, cfg: TrainConfig, args: argparse.Namespace) -> Any:
+    """The `DistillConfig` of the ``--teacher state`` run --resume continues (None for an RL
+    run), from its train.json; teacher options or another --steps are one line."""
+    from dataclasses import fields
+
+    from trainer.lab.distillation.state_distill import DistillConfig
+    from trainer.library.training import read_record
+
+    record = read_record(run) or {}
+    distilled = record.get("distill")
+    if not isinstance(distilled, dict):
+        if args.teacher is not None:
+            raise ValueError(f"--resume {run}: --teacher {args.teacher}, but the run was "
+                             "trained without --teacher; leave it out")
+        return None
+    given = [k for k in ("teacher", *TEACHER_OPTIONS) if getattr(args, k) is not None]
+    if given:
+        flags = ", ".join("--" + ("dagger-rounds" if k == "rounds" else k.replace("_", "-"))
+                          for k in given)
+        raise ValueError(f"--resume {run}: {flags}: a resumed distillation keeps its teacher "
+                         "and rounds; leave them out")
+    if cfg.steps != record.get("steps"):
+        raise ValueError(f"--resume {run}: steps = {cfg.steps} (the run's: "
+                         f"{record.get('steps')}): a resumed distillation keeps its labelled "
+                         "steps; leave --steps out")
+    names = {f.name for f in fields(DistillConfig)} - {"teacher_file"}  # the run's own now
+    # train.json's distill.rounds are the rounds' statistics; their number is dagger_rounds
+    kept = {k: v for k, v in distilled.items() if k in names and k != "rounds"}
+    if not isinstance(distilled.get("dagger_rounds"), int):
+        raise ValueError(f"--resume {run}: its train.json has no distill.dagger_rounds (a run "
+                         "distilled before distillations could be resumed)")
+    return DistillConfig(**kept, rounds=distilled["dagger_rounds"])
+
+
 def resumed_critic(run: str, given: str | None) -> str:
     """The critic of the run --resume continues: its train.json's; a different --critic is one
     line."""
     from trainer.library.training import read_record
 
-    critic = (read_record(run) or {}).get("critic", "pixels")
+    record = read_record(run) or {}
+    critic = record.get("critic", "pixels")
     if given is not None and given != critic:
         raise ValueError(f"--resume {run}: --critic {given}, but the run was trained with "
                          f"--critic {critic}; leave --critic out")
@@ -159,10 +194,7 @@ def resumed_critic(run: str, given: str | None) -> str:
 
 def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
     from trainer.library.training import (
-        BEST,
-        CHECKPOINTS,
         TrainingInterrupted,
-        format_return,
         run_training,
         summary_line,
     )
@@ -177,23 +209,33 @@ def _train(cfg: TrainConfig, args: argparse.Namespace) -> int:
         result = run_training(cfg, force=args.force, resume=args.resume is not None,
                               recipe=recipe)
     except TrainingInterrupted as exc:
-        r = exc.result
-        print(f"{prog}: interrupted at step {r.steps_done} of {cfg.steps}; saved the run so "
-              f"far in {r.out} (pinfactory train --resume {r.out} continues it)",
-              file=sys.stderr)
+        _interrupted(prog, exc.result, cfg.steps, "step")
         return 130
     out = result.out
     _saved_lines(cfg, out)
     resumed = f", resumed at step {result.resumed_from}" if result.resumed_from else ""
-    print(f"trained {result.steps_done} steps in {result.wall_time_s:.1f} s{resumed}"
-          + (f"; checkpoints in {out}/{CHECKPOINTS}" if result.checkpoints else ""))
-    if result.final_eval is not None:
-        e, b = result.final_eval, result.best
+    print(f"trained {result.steps_done} steps in {result.wall_time_s:.1f} s{resumed}")
+    _evaluation_lines(out, result.final_eval, result.best, result.checkpoints)
+    print(summary_line(result.model, cfg))
+    return 0
+
+
+def _interrupted(prog: str, result: Any, steps: int, unit: str) -> None:
+    print(f"{prog}: interrupted at {unit} {result.steps_done} of {steps}; saved the run so "
+          f"far in {result.out} (pinfactory train --resume {result.out} continues it)",
+          file=sys.stderr)
+
+
+def _evaluation_lines(out: Any, final_eval: Any, best: Any, checkpoints: Any) -> None:
+    from trainer.library.training import BEST, CHECKPOINTS, format_return
+
+    if checkpoints:
+        print(f"checkpoints in {out}/{CHECKPOINTS}")
+    if final_eval is not None:
+        e, b = final_eval, best
         print(f"evaluation: {format_return(e['mean'])} ± {format_return(e['std'])} over "
               f"{e['episodes']} episodes (seeds from {e['seed']}); best "
               f"{format_return(b['mean'])} at step {b['step']}, saved in {out}/{BEST}")
-    print(summary_line(result.model, cfg))
-    return 0
 
 
 def _saved_lines(cfg: TrainConfig, out: Any) -> None:
@@ -203,22 +245,34 @@ def _saved_lines(cfg: TrainConfig, out: Any) -> None:
         print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
 
 
-def _distill(cfg: TrainConfig, args: argparse.Namespace) -> int:
+def _distill(cfg: TrainConfig, args: argparse.Namespace, resumed: Any = None) -> int:
     from trainer.lab.distillation.state_distill import (
         DistillConfig,
         distill,
         summary_line,
         teacher_file,
     )
+    from trainer.library.training import TrainingInterrupted
 
-    given = {k: getattr(args, k) for k in TEACHER_OPTIONS if getattr(args, k) is not None}
-    dcfg = DistillConfig(teacher=args.teacher, filter=cfg.filter, crop=cfg.crop, **given)
+    if resumed is None:
+        given = {k: getattr(args, k) for k in TEACHER_OPTIONS if getattr(args, k) is not None}
+        dcfg = DistillConfig(teacher=args.teacher, filter=cfg.filter, crop=cfg.crop, **given)
+    else:
+        dcfg = resumed
     dcfg.validate(cfg)
-    result = distill(cfg, dcfg, force=args.force)
+    prog = getattr(args, "_prog", "pinfactory train")
+    try:
+        result = distill(cfg, dcfg, force=args.force, resume=resumed is not None)
+    except TrainingInterrupted as exc:
+        _interrupted(prog, exc.result, cfg.steps, "labelled step")
+        return 130
     out = result.out
     print(f"saved {out}/model.zip, {out}/encoder.json and the teacher in "
           f"{out}/{teacher_file(cfg.task)}")
     if cfg.tensorboard:
         print(f"TensorBoard logs in {out}/tb (tensorboard --logdir {out}/tb)")
+    if result.resumed_from:
+        print(f"resumed at labelled step {result.resumed_from}")
+    _evaluation_lines(out, result.final_eval, result.best, result.checkpoints)
     print(summary_line(result, cfg, dcfg))
     return 0

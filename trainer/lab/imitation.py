@@ -51,15 +51,18 @@ def beta(index: int, beta_decay: float) -> float:
     return beta_decay ** index
 
 
-def imitate(student: ImitationStudent, rounds: int, beta_decay: float = 0.5
+def imitate(student: ImitationStudent, rounds: int, beta_decay: float = 0.5, start: int = 0
             ) -> list[ImitationRound]:
-    """`rounds` rounds of collect, fit, report; every round as it happened."""
+    """Rounds `start` .. `rounds` - 1 of collect, fit, report (a resumed run starts after
+    the rounds it has done); every round as it happened."""
     if rounds < 1:
         raise ValueError(f"rounds = {rounds}: must be >= 1")
+    if not 0 <= start < rounds:
+        raise ValueError(f"start = {start}: must be in 0..{rounds - 1}")
     if not 0 <= beta_decay <= 1:
         raise ValueError(f"beta_decay = {beta_decay}: must be in [0, 1]")
     history = []
-    for index in range(rounds):
+    for index in range(start, rounds):
         started = time.perf_counter()
         share = beta(index, beta_decay)
         samples = student.collect(index, share)

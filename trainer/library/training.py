@@ -321,7 +321,6 @@ def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any],
     ``with_policy``: the trained policy's weights go into ``train_state_policy.safetensors``
     too, for a run whose saved policy is not the model it trains (a `ModelRecipe`'s deployed
     model)."""
-    import torch
     from safetensors.torch import save_file, save_model
     from stable_baselines3.common.save_util import recursive_getattr
 
@@ -331,20 +330,8 @@ def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any],
     optimizers: dict[str, Any] = {}
     names, variables = model._get_torch_save_params()
     for name in names:
-        if name == "policy":  # the policy's weights are model.safetensors
-            continue
-        sd = recursive_getattr(model, name).state_dict()
-        state: dict[str, dict[str, Any]] = {}
-        for idx, entry in sd["state"].items():
-            state[str(idx)] = {}
-            for k, v in entry.items():
-                if torch.is_tensor(v):
-                    key = f"{name}/{idx}/{k}"
-                    tensors[key] = v.detach().cpu().contiguous()
-                    state[str(idx)][k] = {"__tensor__": key}
-                else:
-                    state[str(idx)][k] = v
-        optimizers[name] = {"state": state, "param_groups": sd["param_groups"]}
+        if name != "policy":  # the policy's weights are model.safetensors
+            optimizers[name] = optimizer_layout(recursive_getattr(model, name), name, tensors)
     for name in variables:
         tensors[f"var/{name}"] = recursive_getattr(model, name).detach().cpu().contiguous()
     save_file(tensors, str(d / f"{STATE}.safetensors"))
@@ -359,6 +346,38 @@ def save_train_state(model: Any, directory: str | Path, extra: dict[str, Any],
     path = d / f"{STATE}.json"
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return path
+
+
+def optimizer_layout(optimizer: Any, name: str, tensors: dict[str, Any]) -> dict[str, Any]:
+    """A torch optimizer's state as JSON-able data, its tensors added to ``tensors`` under
+    ``NAME/INDEX/KEY`` (for one safetensors file; no pickle)."""
+    import torch
+
+    sd = optimizer.state_dict()
+    state: dict[str, dict[str, Any]] = {}
+    for idx, entry in sd["state"].items():
+        state[str(idx)] = {}
+        for k, v in entry.items():
+            if torch.is_tensor(v):
+                key = f"{name}/{idx}/{k}"
+                tensors[key] = v.detach().cpu().contiguous()
+                state[str(idx)][k] = {"__tensor__": key}
+            else:
+                state[str(idx)][k] = v
+    return {"state": state, "param_groups": sd["param_groups"]}
+
+
+def load_optimizer_layout(optimizer: Any, layout: dict[str, Any],
+                          tensor: Callable[[str], Any], where: str) -> None:
+    """Load `optimizer_layout`'s data into ``optimizer``; ``tensor(key)`` gives its tensors. A
+    layout that does not fit is one ValueError naming ``where``."""
+    try:
+        state = {int(idx): {k: tensor(v["__tensor__"]) if isinstance(v, dict) else v
+                            for k, v in entry.items()}
+                 for idx, entry in layout["state"].items()}
+        optimizer.load_state_dict({"state": state, "param_groups": layout["param_groups"]})
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise ValueError(f"{where}: the optimizer state does not fit ({exc})") from None
 
 
 def read_train_state(directory: str | Path) -> dict[str, Any]:
@@ -425,14 +444,7 @@ def load_train_state(model: Any, directory: str | Path) -> dict[str, Any]:
     for name, layout in (doc.get("optimizers") or {}).items():
         if name not in names or name == "policy":
             raise ValueError(f"{d}: {type(model).__name__} has no optimizer {name!r}")
-        try:
-            state = {int(idx): {k: tensor(v["__tensor__"]) if isinstance(v, dict) else v
-                                for k, v in entry.items()}
-                     for idx, entry in layout["state"].items()}
-            recursive_getattr(model, name).load_state_dict(
-                {"state": state, "param_groups": layout["param_groups"]})
-        except (KeyError, TypeError, RuntimeError) as exc:
-            raise ValueError(f"{d}: the state of {name} does not fit ({exc})") from None
+        load_optimizer_layout(recursive_getattr(model, name), layout, tensor, f"{d}: {name}")
     for name in doc.get("variables") or []:
         if name not in variables:
             raise ValueError(f"{d}: {type(model).__name__} has no variable {name!r}")
@@ -454,9 +466,6 @@ def resume_config(run: str | Path, given: dict[str, Any]) -> TrainConfig:
         if not run.is_dir():
             raise FileNotFoundError(f"--resume {run}: no such run directory")
         raise FileNotFoundError(f"--resume {run}: no train.json; not a pinfactory train run")
-    if "teacher" in record:
-        raise ValueError(f"--resume {run}: a --teacher run; --resume continues RL runs (plain "
-                         f"or --critic state) only")
     names = [f.name for f in fields(TrainConfig)]
     stored = TrainConfig(**{k: record[k] for k in names if k in record})
     stored.validate()
@@ -523,7 +532,7 @@ class TrainingInterrupted(KeyboardInterrupt):
         self.result = result
 
 
-class _Stop:
+class StopRequest:
     """Set by the first Ctrl-C; the callbacks end training at the next step."""
 
     requested = False
@@ -533,7 +542,7 @@ class _Stop:
 
 
 @contextmanager
-def _graceful_sigint(stop: _Stop) -> Iterator[None]:
+def graceful_sigint(stop: StopRequest) -> Iterator[None]:
     """The first SIGINT sets ``stop`` (training ends at its next step and saves); a second
     raises KeyboardInterrupt at once. Only in the main thread (where signals are handled)."""
     if threading.current_thread() is not threading.main_thread():
@@ -552,7 +561,7 @@ def _graceful_sigint(stop: _Stop) -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: _Stop,
+def _callbacks(cfg: TrainConfig, run: dict[str, Any], stop: StopRequest,
                recipe: ModelRecipe) -> list[Any]:
     """SB3 callbacks: stop on Ctrl-C; checkpoints every ``checkpoint_every`` steps; an
     evaluation every ``eval_every`` steps, the best policy saved as a whole run in OUT/best."""
@@ -715,8 +724,8 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False,
                         "wall_time_s": wall_before})
     from stable_baselines3.common.callbacks import CallbackList
 
-    stop = _Stop()
-    with _graceful_sigint(stop):
+    stop = StopRequest()
+    with graceful_sigint(stop):
         callbacks = _callbacks(cfg, run, stop, recipe)
         if cfg.progress:
             from trainer.library.progress import training_progress
@@ -742,7 +751,7 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False,
         result = RunResult(policy, out, n, extra["wall_time_s"], done, not complete,
                            None if final is None else final.to_dict(), run["best"],
                            run["checkpoints"])
-        save_run(policy, cfg, extra={**recipe.record, **_results(result)},
+        save_run(policy, cfg, extra={**recipe.record, **results_record(result)},
                  preprocess=cfg.preprocess())
         save_train_state(model, out, extra, recipe.policy_in_state)
     if stop.requested and not complete:
@@ -750,7 +759,7 @@ def run_training(cfg: TrainConfig, force: bool = False, resume: bool = False,
     return result
 
 
-def _results(result: RunResult) -> dict[str, Any]:
+def results_record(result: RunResult) -> dict[str, Any]:
     """What train.json records of a run beside its config."""
     return {"complete": not result.interrupted, "steps_done": result.steps_done,
             "wall_time_s": round(result.wall_time_s, 3), "final_eval": result.final_eval,

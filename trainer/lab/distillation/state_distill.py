@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,14 @@ from trainer.lab.distillation.task_states import (  # noqa: F401  (re-exported: 
 )
 from trainer.lab.imitation import ImitationRound, ImitationStudent, imitate
 from trainer.library.sb3_logs import without_stray_logs
-from trainer.library.training import EVAL_SEED, TrainConfig, build_model, check_out_dir, save_run
+from trainer.library.training import (
+    EVAL_SEED,
+    StopRequest,
+    TrainConfig,
+    build_model,
+    check_out_dir,
+    save_run,
+)
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +157,10 @@ class DistillResult:
     teacher_steps: int
     student_return: float
     rounds: list[RoundStats]
+    resumed_from: int = 0  # labelled steps done before a resumed run went on
+    final_eval: dict[str, Any] | None = None  # with eval_every (EvalResult.to_dict)
+    best: dict[str, Any] | None = None
+    checkpoints: list[Path] = field(default_factory=list)
 
     @property
     def steps_per_s(self) -> float:
@@ -373,6 +384,10 @@ def teacher_targets(teacher: Any, states: np.ndarray, n_actions: int | None,
     return actions, probs.cpu().numpy().astype(np.float32)
 
 
+class RoundInterrupted(Exception):
+    """A DAgger round stopped part-way (Ctrl-C): what it gathered is dropped."""
+
+
 class DaggerRollout:
     """``n_envs`` pixel environments whose state carries over from round to round."""
 
@@ -389,14 +404,17 @@ class DaggerRollout:
         self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
         self.rng = np.random.default_rng(seed)
 
-    def collect(self, steps: int, beta: float, teacher: Any,
-                student: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def collect(self, steps: int, beta: float, teacher: Any, student: Any,
+                stop: Callable[[], bool] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``steps`` visited observations (channel-first) with the teacher's targets on each
         one's state, and the states; each step is acted by the teacher with probability
-        ``beta``."""
+        ``beta``. `RoundInterrupted` when ``stop()`` turns true."""
         n_actions = getattr(self.envs[0].action_space, "n", None)
         observations, labels, visited = [], [], []
         while sum(len(o) for o in observations) < steps:
+            if stop is not None and stop():
+                raise RoundInterrupted
             states = np.stack([self.state(env.unwrapped) for env in self.envs])
             obs = self.obs.transpose(0, 3, 1, 2).copy()  # self.obs is overwritten below
             expert, targets = teacher_targets(teacher, states, n_actions, self.soft,
@@ -522,17 +540,22 @@ class CaptureAugment:
 
 def fit_student(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_size: int,
                 discrete: bool, rng: np.random.Generator, probe: Any = None,
-                state_loss: float = 0.0, augment: CaptureAugment | None = None) -> list[float]:
+                state_loss: float = 0.0, augment: CaptureAugment | None = None,
+                stop: Callable[[], bool] | None = None) -> list[float]:
     """``updates`` Adam steps on minibatches drawn from the whole dataset; their imitation
     losses. With a ``probe`` (a module on the features) and ``state_loss`` > 0 the features
     also regress the standardised true state (see `DistillConfig.state_loss`); with
-    ``augment`` each minibatch is augmented first (`CaptureAugment`)."""
+    ``augment`` each minibatch is augmented first (`CaptureAugment`). `RoundInterrupted`
+    when ``stop()`` turns true."""
     import torch
 
     policy.set_training_mode(True)
     mean, std = (torch.from_numpy(x) for x in data.state_scale())
     losses = []
     for _ in range(updates):
+        if stop is not None and stop():
+            policy.set_training_mode(False)
+            raise RoundInterrupted
         idx = rng.integers(0, data.size, min(batch_size, data.size))
         batch = data.obs[idx] if augment is None else augment(data.obs[idx], rng)
         obs = torch.from_numpy(batch).float()  # the policy divides by 255
@@ -548,61 +571,161 @@ def fit_student(policy: Any, optimizer: Any, data: Dataset, updates: int, batch_
     return losses
 
 
-def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> DistillResult:
+def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True,
+            resume: bool = False) -> DistillResult:
     """Train the teacher, distil it into the pixel student with DAgger, optionally fine-tune
     with RL, and save the student as ``pinfactory train`` saves a run (plus the teacher,
-    `save_teacher`)."""
+    `save_teacher`, written as soon as it exists).
+
+    As a plain run: ``cfg.eval_every`` evaluates the student on unseen seeds after the rounds
+    that reach each multiple of it (in labelled steps) and at the end, keeping the best in
+    OUT/best; ``cfg.checkpoint_every`` saves the student in OUT/checkpoints/step_N and the
+    resumable state (`trainer.lab.distillation.distill_state`) in OUT; Ctrl-C during the
+    rounds drops the round under way, saves the run and that state, and raises
+    `trainer.library.training.TrainingInterrupted`. ``resume`` continues the run in
+    ``cfg.out`` from that state (its teacher, student, optimizer, dataset and generators;
+    fresh episodes), redoing the interrupted round. Fine-tuning is not resumable.
+    """
+    import shutil
+
     import torch
     from stable_baselines3.common.env_util import make_vec_env
 
+    from trainer.lab.distillation import distill_state
     from trainer.library.pixel_envs import make_pixel_env
     from trainer.library.progress import ProgressBar, training_progress
+    from trainer.library.training import (
+        BEST,
+        CHECKPOINTS,
+        RunResult,
+        TrainingInterrupted,
+        evaluate,
+        graceful_sigint,
+        note_evaluation,
+        results_record,
+    )
 
     dcfg.validate(cfg)
     # the run records the preprocess the student trains on (train.json's filter and crop are
     # what `eval` and `--resume` read), whatever the caller's TrainConfig said
     cfg = replace(cfg, filter=dcfg.filter, crop=dcfg.crop)
-    # a saved teacher is checked before anything is written
-    saved = None if dcfg.teacher_file is None else load_teacher(
-        cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed, dcfg.trust_pickle)
-    check_out_dir(cfg.out, force)
-    torch.set_num_threads(cfg.threads)  # the train config's key
     out = Path(cfg.out)
+    if resume:
+        if not distill_state.has_distill_state(out):
+            raise ValueError(f"--resume {out}: no {distill_state.FOLDER}/ to continue from (a "
+                             "--teacher state run keeps one when interrupted or with "
+                             "--checkpoint-every; a completed run has none)")
+        saved = load_teacher(cfg.task, out / teacher_file(cfg.task), 1, cfg.seed)
+    else:
+        # a saved teacher is checked before anything is written
+        saved = None if dcfg.teacher_file is None else load_teacher(
+            cfg.task, dcfg.teacher_file, max(dcfg.eval_episodes, 1), cfg.seed,
+            dcfg.trust_pickle)
+        check_out_dir(cfg.out, force)
+        for name in (CHECKPOINTS, BEST, distill_state.FOLDER):
+            shutil.rmtree(out / name, ignore_errors=True)
+    torch.set_num_threads(cfg.threads)  # the train config's key
     writer = _tensorboard(out, cfg.tensorboard)
     teacher, teacher_score, teacher_steps = saved or train_teacher(
         cfg.task, dcfg.teacher_steps, cfg.seed, out / "tb" if cfg.tensorboard else None,
         cfg.progress, max(dcfg.eval_episodes, 1))
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        save_teacher(teacher, out / teacher_file(cfg.task))
     pre = dcfg.preprocess(cfg.task)
     student = build_model(cfg, make_vec_env(lambda: make_pixel_env(cfg.task, preprocess=pre),
                                             n_envs=cfg.n_envs, seed=cfg.seed))
     policy = student.policy
     discrete = hasattr(student.action_space, "n")
     augment = None if dcfg.augment is None else CaptureAugment.parse(dcfg.augment)
-    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed, dcfg.soft_targets, pre, augment)
-    state_size = len(rollout.state(rollout.envs[0].unwrapped))
-    # the probe regresses the state from the features in training only; it is not saved
-    probe = torch.nn.Linear(policy.features_dim, state_size)
-    optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
-                                 lr=cfg.learning_rate or dcfg.learning_rate)
     per_round = cfg.steps // dcfg.rounds
     updates = max(1, round(dcfg.epochs * per_round / dcfg.batch_size))
     target_shape = (student.action_space.n,) if discrete else student.action_space.shape
-    data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
-                   state_size)
     rng = np.random.default_rng(cfg.seed)
     history: list[RoundStats] = []
-    log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates each",
-             cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates)
-    bar = ProgressBar(dcfg.rounds, "DAgger", "round", enabled=cfg.progress)
+    start, wall_before, best = 0, 0.0, None
+    rollout_rng = None
+    if resume:  # what the state is loaded into, built as a new run builds it below
+        state_size = STATE_TEACHERS[cfg.task].state_size()
+        probe = torch.nn.Linear(policy.features_dim, state_size)
+        optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
+                                     lr=cfg.learning_rate or dcfg.learning_rate)
+        data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
+                       state_size)
+        state = distill_state.load_distill_state(out, student, optimizer, probe, data)
+        start, wall_before, best = state.rounds_done, state.wall_time_s, state.best
+        history = [RoundStats(**r) for r in state.history]
+        teacher_score, teacher_steps = state.teacher_return, state.teacher_steps
+        rng.bit_generator.state = state.fit_rng
+        rollout_rng = state.rollout_rng
+        if start >= dcfg.rounds:
+            raise ValueError(f"--resume {out}: its {dcfg.rounds} rounds are done already")
+    # a resumed run plays fresh episodes, as a resumed RL run does
+    rollout = DaggerRollout(cfg.task, dcfg.n_envs, cfg.seed + start * per_round,
+                            dcfg.soft_targets, pre, augment)
+    if rollout_rng is not None:
+        rollout.rng.bit_generator.state = rollout_rng
+    if not resume:
+        state_size = len(rollout.state(rollout.envs[0].unwrapped))
+        # the probe regresses the state from the features in training only; it is not saved
+        probe = torch.nn.Linear(policy.features_dim, state_size)
+        optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
+                                     lr=cfg.learning_rate or dcfg.learning_rate)
+        data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
+                       state_size)
+    log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates "
+             "each%s", cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates,
+             f", resumed after round {start - 1}" if start else "")
+    bar = ProgressBar(dcfg.rounds - start, "DAgger", "round", enabled=cfg.progress)
+    run: dict[str, Any] = {"t0": time.monotonic(), "wall_before": wall_before, "best": best,
+                           "last_eval": None, "checkpoints": []}
+    stop = StopRequest()
+    # the generators and dataset size as the round under way found them: an interrupted
+    # round is dropped and done again on resume
+    at_round: dict[str, Any] = {}
+
+    def snapshot() -> None:
+        at_round.update(size=data.size, fit=rng.bit_generator.state,
+                        rollout=rollout.rng.bit_generator.state)
+
+    def state_now() -> distill_state.DistillState:
+        return distill_state.DistillState(
+            len(history), [asdict(r) for r in history], teacher_score, teacher_steps,
+            at_round["fit"], at_round["rollout"],
+            run["wall_before"] + time.monotonic() - run["t0"], run["best"])
+
+    def record(final_eval: Any = None, student_return: float | None = None) -> dict[str, Any]:
+        """train.json's entries beside the config; complete once `student_return` is given."""
+        last = history[-1].student_return if history else float("nan")
+        result = DistillResult(student, teacher, out, teacher_score, teacher_steps,
+                               last if student_return is None else student_return, history)
+        progress = RunResult(student, out, data.size, state_now().wall_time_s, 0,
+                             student_return is None, final_eval, run["best"],
+                             run["checkpoints"])
+        return {"distill": {**asdict(dcfg), "dagger_rounds": dcfg.rounds, **result.summary()},
+                **results_record(progress)}
+
+    marks = {"eval": (start * per_round // cfg.eval_every + 1) * cfg.eval_every
+             if cfg.eval_every else 0,
+             "checkpoint": (start * per_round // cfg.checkpoint_every + 1)
+             * cfg.checkpoint_every if cfg.checkpoint_every else 0}
+
+    def crossed(name: str, every: int) -> bool:
+        if not every or data.size < marks[name]:
+            return False
+        while marks[name] <= data.size:
+            marks[name] += every
+        return True
 
     class PixelStudent(ImitationStudent):  # this student's part of the one imitation loop
         def collect(self, index: int, beta: float) -> int:
-            data.add(*rollout.collect(per_round, beta, teacher, student))
+            snapshot()
+            data.add(*rollout.collect(per_round, beta, teacher, student, stop))
             return per_round
 
         def fit(self, index: int) -> list[float]:
             return fit_student(policy, optimizer, data, updates, dcfg.batch_size, discrete, rng,
-                               probe, dcfg.state_loss, augment)
+                               probe, dcfg.state_loss, augment, stop)
 
         def report(self, done: ImitationRound, started: float) -> None:
             i, losses = done.index, done.losses
@@ -621,9 +744,31 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
             if writer is not None:
                 for name in ("loss", "student_return", "teacher_return", "beta", "samples"):
                     writer.add_scalar(f"distill/{name}", getattr(stats, name), i)
+            student.num_timesteps = data.size  # the steps of a checkpoint or the best's
+            if crossed("eval", cfg.eval_every):
+                result = evaluate(student, cfg.task, cfg.eval_episodes, preprocess=pre)
+                note_evaluation(student, cfg, run, result)
+            if crossed("checkpoint", cfg.checkpoint_every):
+                from trainer.library.run_files import save_policy
+
+                snapshot()  # the state after this round
+                checkpoint = out / CHECKPOINTS / f"step_{data.size}"
+                save_policy(student, checkpoint / "model")
+                run["checkpoints"].append(checkpoint)
+                distill_state.save_distill_state(out, state_now(), student, optimizer, probe, data)
+                save_run(student, cfg, extra=record(), preprocess=pre)
 
     try:
-        imitate(PixelStudent(), dcfg.rounds, dcfg.beta_decay)
+        with graceful_sigint(stop):
+            imitate(PixelStudent(), dcfg.rounds, dcfg.beta_decay, start=start)
+    except RoundInterrupted:
+        data.size = at_round["size"]
+        student.num_timesteps = data.size
+        distill_state.save_distill_state(out, state_now(), student, optimizer, probe, data)
+        save_run(student, cfg, extra=record(), preprocess=pre)
+        raise TrainingInterrupted(RunResult(student, out, data.size, state_now().wall_time_s,
+                                            start * per_round, True, None, run["best"],
+                                            run["checkpoints"])) from None
     finally:
         bar.close()
         rollout.close()
@@ -635,13 +780,22 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True) -> Distil
                       if cfg.progress else None)
     final = _mean(student_returns(student, cfg.task, dcfg.eval_episodes, cfg.seed + dcfg.rounds,
                                   pre)) if dcfg.finetune_steps else history[-1].student_return
+    final_eval = None
+    if cfg.eval_every:
+        last = run["last_eval"]
+        if last is not None and last[0] == student.num_timesteps and not dcfg.finetune_steps:
+            evaluation = last[1]
+        else:
+            evaluation = evaluate(student, cfg.task, cfg.eval_episodes, preprocess=pre)
+            note_evaluation(student, cfg, run, evaluation)
+        final_eval = evaluation.to_dict()
     if writer is not None:
         writer.close()
-    result = DistillResult(student, teacher, out, teacher_score, teacher_steps, final, history)
-    save_run(student, cfg, extra={"distill": {**asdict(dcfg), **result.summary()}},
-             preprocess=pre)
-    save_teacher(teacher, out / teacher_file(cfg.task))
-    return result
+    snapshot()
+    save_run(student, cfg, extra=record(final_eval, final), preprocess=pre)
+    distill_state.remove_distill_state(out)  # complete: nothing to resume
+    return DistillResult(student, teacher, out, teacher_score, teacher_steps, final, history,
+                         start * per_round, final_eval, run["best"], run["checkpoints"])
 
 
 def save_teacher(teacher: Any, path: Path) -> None:
