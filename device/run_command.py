@@ -15,6 +15,7 @@ and one frame from any capture source (``open_capture``, ``capture_screenshot``)
 from __future__ import annotations
 
 import asyncio
+import faulthandler
 import functools
 import json
 import logging
@@ -175,8 +176,14 @@ class _ReleaseOnSignal:
         raise _Stopped(signum)
 
     def __exit__(self, *exc: object) -> None:
+        outside_python = False
         for sig, handler in self._previous.items():
-            signal.signal(sig, handler)  # type: ignore[arg-type]
+            # None: the handler was installed outside Python (faulthandler's, for SIGABRT,
+            # under PYTHONFAULTHANDLER or -X faulthandler), which signal cannot put back
+            outside_python |= handler is None
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # type: ignore[arg-type]
+        if outside_python and faulthandler.is_enabled():
+            faulthandler.enable(all_threads=True)  # reinstalls its handlers
 
     def die_as_signalled(self) -> None:
         """End the process by the signal that stopped it (what systemd and shells expect)."""

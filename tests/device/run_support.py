@@ -196,12 +196,13 @@ def hid_device_toml(tmp_path, port: int, node, mode: str = "32x24@100",
     return emulated_device_toml(tmp_path, port, actuator, mode, decisions)
 
 
-def start_device(config: Path) -> subprocess.Popen:
-    """`pinfactory device run --config CONFIG` as a process of its own."""
+def start_device(config: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """`pinfactory device run --config CONFIG` as a process of its own (``env`` added to this
+    process's environment)."""
     return subprocess.Popen([sys.executable, "-m", "device.command_line", "device", "run",
                              "--config",
                              str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, env={**os.environ, **(env or {})})
 
 
 def exec_stop_post_argv(config: Path) -> list[str]:

@@ -1,6 +1,7 @@
 """`pinfactory device run` as a real process holding keys on an emulated /dev/hidg0: after every
 kind of exit (SIGTERM, SIGINT, SIGABRT, an unhandled exception, and SIGKILL followed by the
-unit's ExecStopPost) the emulated host sees every key up."""
+unit's ExecStopPost) the emulated host sees every key up; a bounded run ends cleanly with
+Python's fault handler on."""
 
 import json
 import signal
@@ -91,3 +92,22 @@ def test_after_sigkill_the_exec_stop_post_command_releases_every_key(rig):
     assert "abs-mouse /dev/hidg1" in release.stdout  # the gadget's other nodes, absent here
     ep.poll()
     assert host.keys == frozenset() and host.modifiers == 0
+
+
+def test_a_bounded_run_with_the_fault_handler_on_ends_with_its_summary(tmp_path):
+    # faulthandler holds SIGABRT from C, so the stop handlers found no Python handler to put
+    # back; the run used to end with a TypeError (status 1) instead of its summary
+    host = EmulatedHost()
+    ep = EmulatedGadgetEndpoint(tmp_path / "hidg0", KEYBOARD, host)
+    server = ServerThread(lambda seq: np.array([1, 0, 0]))
+    try:
+        config = hid_device_toml(tmp_path, server.port, ep.path, decisions=20)
+        proc = start_device(config, env={"PYTHONFAULTHANDLER": "1"})
+        _wait(lambda: proc.poll() is not None, ep, proc, timeout=60)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert json.loads(out.strip().splitlines()[-1])["decisions"] == 20
+        assert "Traceback" not in err
+    finally:
+        server.stop()
+        ep.close()
