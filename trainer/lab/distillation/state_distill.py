@@ -667,7 +667,8 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True,
         rollout.rng.bit_generator.state = rollout_rng
     if not resume:
         state_size = len(rollout.state(rollout.envs[0].unwrapped))
-        # the probe regresses the state from the features in training only; it is not saved
+        # the probe regresses the state from the features in training only: it is not part
+        # of the run's policy (a resumable state keeps it)
         probe = torch.nn.Linear(policy.features_dim, state_size)
         optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
                                      lr=cfg.learning_rate or dcfg.learning_rate)
