@@ -11,9 +11,9 @@ read by the emulated host in this process. The device's live
 metrics (``--metrics``) go to a FIFO this process reads; at each record (every ``--sample-s``)
 both processes are sampled from /proc: VmRSS and Threads (``status``), open descriptors
 (``fd``), bytes sent to the storage layer (``io`` write_bytes; the logs go to files on disk, as
-journald would keep them; the FIFOs standing in for device nodes are on /dev/shm). GL objects
-are not sampled: the GL executor keeps no count of them (it creates its textures,
-framebuffers, programs and buffer once, in its setup, and none per frame).
+journald would keep them; the FIFOs standing in for device nodes are on /dev/shm). The
+device's GL objects come with each metrics record (``gl_objects``: the driver asked about every
+name in use plus a margin, `device.gl.objects`), counted per kind and checked flat.
 
 Then ``--churn`` sessions against the same server: connect, authenticate, one DATA, close, one
 after another, sampling the server every 1/200 of them.
@@ -38,7 +38,8 @@ descriptors and threads flat). A restart costs about a second (a new server proc
 device's reconnect backoff), so 1,000 of each take about half an hour.
 
 Writes ``bench/results/soak.json`` and ``soak.png`` (``soak_nexus.*``, ``soak_faults.*`` for
-the variants). Stops by itself after ``--wall-s`` and stops every process it started on exit.
+the variants; ``--name`` another stem). Stops by itself after ``--wall-s`` and stops every
+process it started on exit.
 
     .venv/bin/python -m bench.soak [--decisions 1000000] [--churn 10000] [--wall-s 28800]
     .venv/bin/python -m bench.soak --nexus [--decisions 100000]
@@ -244,6 +245,36 @@ def process_figures(series: list[tuple[int, ProcSample]], per: float,
                               "per_1k_after_warmup": per_thousand(wb[k], wb[-1], xs[k], xs[-1]),
                               "per_1k": per_thousand(wb[0], wb[-1], xs[0], xs[-1])}
     return out
+
+
+def gl_object_figures(rows: list[dict[str, Any]],
+                      fraction: float = WARMUP_FRACTION) -> dict[str, Any] | None:
+    """The device's GL objects per kind over the samples that carry them (`spread`, whole run
+    and after warm-up); None when none does (a server-only device, or an older device)."""
+    counted = [(r["x"], r["gl_objects"]) for r in rows if r.get("gl_objects")]
+    if not counted:
+        return None
+    k = after_warmup([x for x, _ in counted], fraction)
+    kinds = sorted({kind for _, c in counted for kind in c})
+    out: dict[str, Any] = {}
+    for kind in kinds:
+        values = [c.get(kind, 0) for _, c in counted]
+        out[kind] = {**spread(values), "after_warmup": spread(values[k:])}
+    out["flat"] = all(out[kind]["after_warmup"]["flat"] for kind in kinds)
+    return out
+
+
+def gl_objects_line(figures: dict[str, Any] | None) -> str:
+    """One sentence of `gl_object_figures`."""
+    if not figures:
+        return "GL objects: not in the device's records."
+    def count(kind: str) -> str:
+        low, high = figures[kind]["min"], figures[kind]["max"]
+        return f"{kind} {low}" if low == high else f"{kind} {low}-{high}"
+
+    counts = ", ".join(count(k) for k in figures if k != "flat")
+    verdict = "flat" if figures["flat"] else "NOT flat"
+    return f"GL objects (asked of the driver): {counts}; {verdict}."
 
 
 def verdicts(figures: dict[str, Any], rss_target_kb: float | None = RSS_TARGET_KB,
@@ -505,7 +536,8 @@ def run_loop(args: argparse.Namespace, work: Path, deadline: float) -> dict[str,
                 continue  # the last record, written after the connection closed
             last = sampler.sample(rec["decisions"], rate=rec.get("decisions_per_s"),
                                   reconnects=rec.get("reconnects"),
-                                  timeouts=rec.get("timeouts"))
+                                  timeouts=rec.get("timeouts"),
+                                  gl_objects=rec.get("gl_objects"))
             if progress.due():
                 print(f"  {progress.elapsed:6.0f} s  {rec['decisions']:>9,} decisions  "
                       f"{rec.get('decisions_per_s', 0):6.0f}/s  device {_rss(last, 'device')}"
@@ -526,6 +558,7 @@ def run_loop(args: argparse.Namespace, work: Path, deadline: float) -> dict[str,
                 "host_reports": usb.host.reports, **logs,
                 "figures": {name: process_figures(sampler.series(name), 1e6)
                             for name in ("device", "server", "hub") if name in pids},
+                "gl_objects": gl_object_figures(sampler.rows),
                 "samples": sampler.rows}
         loop["verdicts"] = {name: verdicts(f) for name, f in loop["figures"].items()}
         churn = None
@@ -847,8 +880,8 @@ def report_loop(result: dict[str, Any], args: argparse.Namespace) -> str:
                   f"actions {s['actions']:,}, timeouts {s['timeouts']}, disconnected "
                   f"{s['disconnected']}, reconnects {s['reconnects']}; host reports "
                   f"{loop['host_reports']:,}; log bytes device {loop['device_log_bytes']:,}, "
-                  f"server {loop['server_log_bytes']:,}. GL objects: not counted (the GL "
-                  "executor keeps no count; it creates them once in its setup)."]
+                  f"server {loop['server_log_bytes']:,}. "
+                  f"{gl_objects_line(loop.get('gl_objects'))}"]
     if churn:
         f = churn["figures"]
         lines += ["", f"## Churn: {churn['sessions']:,} sessions in {churn['wall_s']:.0f} s "
@@ -860,15 +893,13 @@ def report_loop(result: dict[str, Any], args: argparse.Namespace) -> str:
 
 
 def main_loop(args: argparse.Namespace) -> int:
-    name = "soak_nexus" if args.nexus else "soak"
+    name = result_name(args)
     with tempfile.TemporaryDirectory(prefix="pinfactory-soak-") as tmp:
         t0 = time.monotonic()
         result = run_loop(args, Path(tmp), t0 + args.wall_s)
     setup = {"command": " ".join(sys.argv), "mode": args.mode, "sample_s": args.sample_s,
              "warmup_fraction": WARMUP_FRACTION, "rss_target_kb_per_1e6": RSS_TARGET_KB,
-             "disk_target_bytes_per_1e3": DISK_TARGET_BYTES, "load_average": os.getloadavg(),
-             "gl_objects": "not counted: the GL executor keeps no count (created once in "
-                           "its setup, none per frame)"}
+             "disk_target_bytes_per_1e3": DISK_TARGET_BYTES, "load_average": os.getloadavg()}
     return write_loop(name, result, setup, args)
 
 
@@ -890,14 +921,14 @@ def series_of(rows: list[dict[str, Any]], name: str) -> list[tuple[int, ProcSamp
 
 def reanalyse(args: argparse.Namespace) -> int:
     """Figures, tables and plots again from the samples a run saved."""
-    name = "soak_faults" if args.faults else "soak_nexus" if args.nexus else "soak"
+    name = result_name(args)
     saved = json.loads((RESULTS / f"{name}.json").read_text())
     saved.pop("machine", None)
     if args.faults:
         res = saved["faults"]
         res["figures"] = process_figures(series_of(res["samples"], "device"), 1e3)
         res["held_at_end"] = (frozenset(res["held_at_end"][0]), *res["held_at_end"][1:])
-        return write_faults(res, saved["setup"])
+        return write_faults(res, saved["setup"], name)
     loop, churn = saved["loop"], saved.get("churn")
     names = [n for n in ("device", "server", "hub") if n in loop["figures"]]
     loop["figures"] = {n: process_figures(series_of(loop["samples"], n), 1e6) for n in names}
@@ -916,10 +947,17 @@ def main_faults(args: argparse.Namespace) -> int:
         res = fault_run(work, args.restarts, args.unplugs, bundle=bundle,
                         deadline=time.monotonic() + args.wall_s,
                         log=lambda line: print(line, flush=True))
-    return write_faults(res, {"command": " ".join(sys.argv), "load_average": os.getloadavg()})
+    return write_faults(res, {"command": " ".join(sys.argv), "load_average": os.getloadavg()},
+                        result_name(args))
 
 
-def write_faults(res: dict[str, Any], setup: dict[str, Any]) -> int:
+def result_name(args: argparse.Namespace) -> str:
+    """The results' file stem: ``--name``, else soak, soak_nexus or soak_faults."""
+    return args.name or ("soak_faults" if args.faults else "soak_nexus" if args.nexus
+                         else "soak")
+
+
+def write_faults(res: dict[str, Any], setup: dict[str, Any], name: str = "soak_faults") -> int:
     wrong = fault_identity(res)
     faults = res["restarts"] + res["unplugs"]
     f = res["figures"]
@@ -939,9 +977,9 @@ def write_faults(res: dict[str, Any], setup: dict[str, Any]) -> int:
                         + "; ".join(wrong[:5]))])
     print(text)
     res["held_at_end"] = [sorted(res["held_at_end"][0]), *res["held_at_end"][1:]]
-    write_result("soak_faults", {"setup": setup, "faults": res, "identity_violations": wrong})
-    plot({"faults": res}, RESULTS / "soak_faults.png")
-    (RESULTS / "soak_faults.md").write_text(text + f"\n\nMachine: {machine()}\n")
+    write_result(name, {"setup": setup, "faults": res, "identity_violations": wrong})
+    plot({"faults": res}, RESULTS / f"{name}.png")
+    (RESULTS / f"{name}.md").write_text(text + f"\n\nMachine: {machine()}\n")
     return 0 if not wrong else 1
 
 
@@ -964,6 +1002,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"seconds between samples (default {SAMPLE_S:g})")
     p.add_argument("--wall-s", type=float, default=WALL_S,
                    help=f"stop by itself after this many seconds (default {WALL_S:g})")
+    p.add_argument("--name", help="result file stem in bench/results (default soak, "
+                                  "soak_nexus or soak_faults)")
     p.add_argument("--reanalyse", action="store_true",
                    help="figures, tables and plot again from the saved JSON (with --nexus or "
                         "--faults: that variant's) without measuring")

@@ -107,6 +107,13 @@ def json_action(action: Any) -> Any:
     return str(action)
 
 
+def gl_objects(runtime: Any) -> dict[str, Any]:
+    """``{"gl_objects": {kind: count}}`` of a runtime whose encoder runs on GL (asked of the
+    driver, `device.gl.objects`), else nothing."""
+    count = getattr(getattr(runtime, "encoder", None), "gl_objects", None)
+    return {"gl_objects": count()} if callable(count) else {}
+
+
 class LiveMetrics:
     """Emits a record of `runtime` through `emit` whenever `interval_s` has gone by since the
     last (call `tick` after each decision, `close` once at the end for the last record)."""
@@ -177,7 +184,7 @@ class LiveMetrics:
                 "fallbacks": stats.timeouts + stats.disconnected,
                 **{k: summary[k] for k in COUNTERS},
                 "sink": {"name": getattr(rt.sink, "name", type(rt.sink).__name__),
-                         **rt.sink.counters()}, **shown}
+                         **rt.sink.counters()}, **shown, **gl_objects(rt)}
 
     def _emit_window(self) -> None:
         now = time.monotonic()

@@ -16,6 +16,7 @@ import numpy as np
 
 from device.capture.colour import TC358743_UYVY, Encoding
 from device.gl.egl import EGLContext, EGLUnavailable
+from device.gl.objects import count_gl_objects
 from device.gl.renderer import (
     RENDERER_CHECKS,
     GLVersionRefused,
@@ -396,6 +397,15 @@ class GLExecutor:
         gl.glReadPixels(0, 0, self.spec.width, self.spec.height, gl.GL_RGBA,
                         gl.GL_UNSIGNED_BYTE, out)
         return out
+
+    def gl_objects(self) -> dict[str, int]:
+        """The live GL objects of each kind in this executor's context, asked of the driver
+        (`device.gl.objects.count_gl_objects`): constant while it runs, since everything is
+        made at setup (and one conversion pass per UYVY encoding met)."""
+        known = [*self.textures.values(), *self.fbos.values(),
+                 *(p.program for p in self.passes), getattr(self, "_vertex", 0) or 0,
+                 getattr(self, "_vbo", 0) or 0]
+        return count_gl_objects(self.gl, max(known, default=0))
 
     def close(self) -> None:
         if getattr(self, "context", None) is None:

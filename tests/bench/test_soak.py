@@ -16,6 +16,8 @@ from bench.soak import (
     after_warmup,
     fault_identity,
     fit_line,
+    gl_object_figures,
+    gl_objects_line,
     growth,
     parse_io,
     parse_status,
@@ -154,6 +156,21 @@ def _fault_result(**changes):
     for key, value in changes.items():
         (summary if key in summary else result)[key] = value
     return result
+
+
+def test_gl_objects_flat_and_a_leak():
+    flat = [{"x": i * 100, "gl_objects": {"textures": 7, "buffers": 1}} for i in range(20)]
+    figures = gl_object_figures(flat)
+    assert figures["flat"] and figures["textures"]["min"] == figures["textures"]["max"] == 7
+    assert gl_objects_line(figures) == ("GL objects (asked of the driver): buffers 1, "
+                                        "textures 7; flat.")
+    leaking = [{"x": i * 100, "gl_objects": {"textures": 7 + i // 5, "buffers": 1}}
+               for i in range(20)]
+    figures = gl_object_figures(leaking)
+    assert not figures["flat"] and not figures["textures"]["after_warmup"]["flat"]
+    assert gl_objects_line(figures).endswith("textures 7-10; NOT flat.")
+    assert gl_object_figures([{"x": 1}, {"x": 2, "gl_objects": None}]) is None
+    assert gl_objects_line(None) == "GL objects: not in the device's records."
 
 
 def test_fault_identity_holds_for_a_consistent_run():
