@@ -76,12 +76,16 @@ class TrainConfig:
     first_conv: str = "auto"
     eval_every: int = setting(0, Int(0), "evaluate the policy every this many steps (0: never) "
                                          "on eval_episodes unseen seeds, keeping the best in "
-                                         "OUT/best; and once more at the end")
+                                         "OUT/best; and once more at the end (--teacher "
+                                         "state: labelled steps, after the rounds that reach "
+                                         "each multiple)")
     eval_episodes: int = setting(10, Int(1, 10_000), "episodes per evaluation")
     checkpoint_every: int = setting(0, Int(0), "save a checkpoint every this many steps in "
                                                "OUT/checkpoints/step_N (0: only the end's and "
                                                "an interrupted run's, in OUT); "
-                                               "`--resume OUT` continues from the latest")
+                                               "`--resume OUT` continues from the latest "
+                                               "(--teacher state: labelled steps; the "
+                                               "resumable state is OUT/distill_state)")
     threads: int = setting(1, Int(1, 256), "torch threads for the update (1 is fastest on a "
                                            "small shared machine, docs/benchmarks.md; more "
                                            "may sum floats in another order)")
