@@ -10,8 +10,11 @@ goes through one `device.capture.conditions` condition (or a composition), drawn
 the cell's seeded generator at each episode start: the frames the device encodes are what a
 real capture chain would deliver (applied to the part of the desktop the device reads, with
 margins; see BOX). A frame `FrameDrop` loses is one the host moved on from
-without the device seeing it: the device's last key press is sent again through the gadget
-(its input stays in effect for that frame) and the next frame is captured.
+without the device seeing it: for a real-time host (CartPole) the device's last key press is
+sent again through the gadget (its input stays in effect for that frame) and the next frame
+is captured; a turn-based host (`HostKind.turn_based`, MiniGrid) waits for the next key, so a
+lost frame changes nothing there, and its device skips repeated frames (`[control]
+skip_repeats_ms`, SKIP_REPEATS_S), as docs/capture.md advises for such hosts.
 
 Every cell plays the same host episodes (the host's seed HOST_SEED + seed, far from the seeds
 distillation trains and evaluates on), so cells differ only by the condition. The decision
@@ -53,6 +56,9 @@ from device.capture.source import CapturedFrame, DisplayMode
 from trainer.hosts.emulation.host_kinds import HOST_KINDS, HostKind
 
 RUNS = Path(tempfile.gettempdir()) / "pinfactory-robustness-runs"
+# a turn-based host's device skips a repeated frame for up to this long (`[control]
+# skip_repeats_ms`, docs/capture.md)
+SKIP_REPEATS_S = 0.25
 HOST_SEED = 3_000_000  # the host's episodes: unseen by distillation (seed + i, 1_000_000 + ...)
 MODE = DisplayMode(1280, 720, 60.0)
 WINDOW_AT = (64, 48)  # where the host window (600x400) sits on the desktop, as in the demo
@@ -171,7 +177,7 @@ DESCRIBE = {
     "window offset (+12, +8)": "window moved 12 px right, 8 px down; the crop stays",
     "pointer over the band": "12x19 arrow at a seeded spot over the task's band, per episode",
     "frame repeats 10%": "10% of frames are the previous frame again",
-    "frame drops 10%": "10% of frames lost; the host moves on one step with the held key",
+    "frame drops 10%": "10% of frames lost; a real-time host moves on one step with the held key",
     "everything": "scale 1.05, offset (6, 4), pointer, gamma +0.3, WB, limited, 4:2:0, JPEG, "
                   "noise 2, repeats and drops 10%",
     "everything but the scale": "'everything' without its window scale",
@@ -297,8 +303,10 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
             host.pump()  # the host polls its HID endpoint
             last[:] = [action]
 
-        def on_drop() -> None:  # the host shows a frame the device never sees: key still held
-            if last:
+        def on_drop() -> None:
+            # A real-time host shows a frame the device never sees, with the key still held; a
+            # turn-based one waits for the next key, so a missed frame changes nothing.
+            if last and not kind.turn_based:
                 sink(last[0])
 
         seen = [0]
@@ -314,7 +322,8 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
         connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID,
                                     key=key, bundle=bundle_claim(Bundle.load(bundle)))
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=DEADLINE_S,
-                                fallback=Fallback("hold"), crop=crop, crop_check=True)
+                                fallback=Fallback("hold"), crop=crop, crop_check=True,
+                                skip_repeats_s=SKIP_REPEATS_S if kind.turn_based else 0.0)
 
         def finished() -> bool:
             return len(host.returns) >= episodes or runtime.stats.crop_lost > LOST_LIMIT

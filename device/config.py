@@ -6,7 +6,8 @@ gadget and the CAN sink.
                renderer ("auto" | "gpu" | "any")
     [capture]  type ("emulated" | "v4l2" | "x11" | "files"), device, display, paths, mode,
                fps, crop, crop_check
-    [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever)
+    [control]  deadline_ms, fallback ("hold" | "noop"), noop_action, decisions (0: forever),
+               skip_repeats_ms
     [actuator] type ("hid" | "can" | "log"), mapping ("keys" | "nudge" | "absolute" | "chord"),
                button, node, tap_ms
     [gadget]   the USB identity and functions (device.usb.identity), read by the firmware
@@ -131,6 +132,12 @@ class ControlSection:
                             "on a missed deadline: hold the last action or send noop_action")
     noop_action: int = setting(0, Int(0), "the action sent by fallback = \"noop\"")
     decisions: int = setting(0, Int(0), "stop after this many decisions; 0: run forever")
+    skip_repeats_ms: float = setting(0.0, Float(0, 60_000),
+                                     "for a host that waits for each key (a turn-based game): "
+                                     "a frame byte for byte the last one decided on is not "
+                                     "decided on, for up to this long after that decision, "
+                                     "so a picture that has not caught up with the last key "
+                                     "does not press again; 0: decide on every frame")
 
 
 @dataclass

@@ -127,7 +127,8 @@ def build_runtime(cfg: DeviceConfig, *, insecure_permissions: bool = False) -> D
     return DeviceRuntime(source, encoder, sink, connect,
                          deadline_s=cfg.control.deadline_ms / 1e3, fallback=fallback,
                          crop=crop_rule(cfg),
-                         crop_check=cfg.capture.crop is not None and cfg.capture.crop_check)
+                         crop_check=cfg.capture.crop is not None and cfg.capture.crop_check,
+                         skip_repeats_s=cfg.control.skip_repeats_ms / 1e3)
 
 
 class _Stopped(BaseException):

@@ -137,6 +137,7 @@ class RunStats:
     mode_changes: int = 0
     crop_lost: int = 0  # frames not encoded: the crop no longer held the task's window
     crop_moves: int = 0  # times the window was found again and the crop moved to it
+    repeats_skipped: int = 0  # frames identical to the last one decided on, not decided on
     bytes_sent: int = 0
     latency_ms: RingBuffer = field(default_factory=RingBuffer)
     encode_ms: RingBuffer = field(default_factory=RingBuffer)
@@ -153,6 +154,7 @@ class RunStats:
             "no_signal": self.no_signal,
             "reconnects": self.reconnects, "mode_changes": self.mode_changes,
             "crop_lost": self.crop_lost, "crop_moves": self.crop_moves,
+            "repeats_skipped": self.repeats_skipped,
             "bytes_per_decision": self.bytes_sent / self.decisions if self.decisions else 0,
             "latency_ms_p50": self.latency_ms.percentile(50),
             "latency_ms_p95": self.latency_ms.percentile(95),
@@ -181,9 +183,12 @@ class DeviceRuntime:
                  crop: CropWindow | CropRule | None = None, stream_id: int = 0,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
                  on_decision: Callable[[dict], None] | None = None,
-                 crop_check: CropCheck | bool | None = None) -> None:
+                 crop_check: CropCheck | bool | None = None,
+                 skip_repeats_s: float = 0.0) -> None:
         if deadline_s <= 0:
             raise ValueError(f"deadline_s = {deadline_s}: must be > 0")
+        if skip_repeats_s < 0:
+            raise ValueError(f"skip_repeats_s = {skip_repeats_s}: must be >= 0")
         self.source = source
         self.encoder = encoder
         self.sink = as_sink(sink)
@@ -211,6 +216,9 @@ class DeviceRuntime:
         self._fallback_run = 0
         self.crop_check = CropCheck() if crop_check is True else (crop_check or None)
         self._crop_lost = False
+        self.skip_repeats_s = skip_repeats_s
+        self._decided_on: np.ndarray | None = None  # the last frame decided on (skip_repeats_s)
+        self._decided_at = 0.0
 
     @property
     def last_action(self) -> Any:
@@ -306,6 +314,9 @@ class DeviceRuntime:
         if self._released_without_signal:
             self._note(logging.INFO, "picture-back", "picture back, decisions resume")
         self._released_without_signal = False
+        if self._is_repeat(frame):
+            self.stats.repeats_skipped += 1
+            return None
         t0 = time.perf_counter()
         self.last_frame = frame
         self._follow_mode(frame.shape)
@@ -358,6 +369,23 @@ class DeviceRuntime:
         if self.on_decision:
             self.on_decision(record)
         return record
+
+    def _is_repeat(self, frame: CapturedFrame | UYVYFrame) -> bool:
+        """With `skip_repeats_s`: whether `frame` is byte for byte the last frame decided on,
+        less than `skip_repeats_s` after that decision. A host that waits for each key (a
+        turn-based game) shows the same picture until the last key lands, and a decision on
+        it would press again; the hold ends the skipping where an action left the picture
+        as it was (walking into a wall), so the policy decides on it again."""
+        if not self.skip_repeats_s:
+            return False
+        data = frame.uyvy if isinstance(frame, UYVYFrame) else frame.pixels
+        now = time.monotonic()
+        last = self._decided_on
+        if (last is not None and now - self._decided_at < self.skip_repeats_s
+                and last.shape == data.shape and np.array_equal(last, data)):
+            return True
+        self._decided_on, self._decided_at = np.array(data, copy=True), now
+        return False
 
     def _note(self, level: int, key: str, msg: str, *args: Any) -> None:
         """Log a change at ``level``, at most once per ``LOG_REPEAT_S`` per ``key``; the

@@ -158,3 +158,54 @@ def test_a_mode_change_rederives_the_crop_and_restarts_the_frame_stack():
     for f in frames[:3]:
         stale.push_frame(f, CropWindow(0, 0, 32, 24))
     assert not np.array_equal(sent[3], stale.push_frame(frames[3], CropWindow(0, 0, 64, 48)))
+
+
+class _Frames:
+    """A capture delivering the given pictures in turn (the host's screen, stale or new)."""
+
+    def __init__(self, pictures, pause_s=0.0):
+        self.pictures = list(pictures)
+        self.pause_s = pause_s
+        self.i = 0
+
+    async def next_frame(self):
+        from device.capture.source import CapturedFrame
+
+        if self.pause_s:
+            await asyncio.sleep(self.pause_s)
+        picture = self.pictures[min(self.i, len(self.pictures) - 1)]
+        self.i += 1
+        return CapturedFrame(picture.copy(), self.i - 1, 0.0)
+
+    def close(self):
+        pass
+
+
+def _pictures(*seeds):
+    return [np.random.default_rng(s).integers(0, 256, (48, 64, 3), np.uint8) for s in seeds]
+
+
+def test_skip_repeats_decides_once_per_new_picture_and_again_after_the_hold():
+    async def main(source, skip_s, steps):
+        srv = await serve_tcp("127.0.0.1", 0, lambda s, d: 1, keys=None)
+        actions = []
+        rt, _ = make_runtime(srv.port, actions)
+        rt.source, rt.skip_repeats_s = source, skip_s
+        await rt.connect_first()
+        for _ in range(steps):
+            await rt.step()
+        await rt.close()
+        srv.close()
+        return rt.stats
+
+    a, b, c = _pictures(1, 2, 3)
+    # a stale picture between new ones (the host had not drawn the last key yet): skipped
+    stats = asyncio.run(main(_Frames([a, a, b, b, b, c]), 10.0, 6))
+    assert stats.decisions == 3 and stats.repeats_skipped == 3
+    assert stats.summary()["repeats_skipped"] == 3
+    # off (the default): every frame is decided on
+    stats = asyncio.run(main(_Frames([a, a, b]), 0.0, 3))
+    assert stats.decisions == 3 and stats.repeats_skipped == 0
+    # a picture that stays (an action that changed nothing) is decided on again after the hold
+    stats = asyncio.run(main(_Frames([a, a, a, a], pause_s=0.6), 1.0, 4))
+    assert stats.decisions == 2 and stats.repeats_skipped == 2

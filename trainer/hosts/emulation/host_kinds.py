@@ -37,6 +37,10 @@ class HostKind:
     # where the task's picture lies in the window (x, y, width, height), when the bundle must
     # crop it there (MiniGrid's view inside its window frame); None: the run's own preprocess
     view: tuple[int, int, int, int] | None = None
+    # a host that waits for each key (MiniGrid): a frame the device misses changes nothing,
+    # and a device for it skips repeated frames (`[control] skip_repeats_ms`); False: the task
+    # moves on by itself (CartPole: a missed frame is a step with the key held)
+    turn_based: bool = False
 
     def preprocess(self) -> Any:
         """The bundle's preprocess for this window (None: the one the run recorded)."""
@@ -65,7 +69,7 @@ def _minigrid(task: str, max_steps: int) -> HostKind:
     1 - 0.9 * steps / max_steps on success, 0 on failure."""
     side = 84 * MINIGRID_SCALE
     return HostKind(task, (side + 2 * BORDER, TITLE_BAR + side + BORDER), max_steps, 1e-9,
-                    "success", (BORDER, TITLE_BAR, side, side))
+                    "success", (BORDER, TITLE_BAR, side, side), turn_based=True)
 
 
 HOST_KINDS: dict[str, HostKind] = {
