@@ -275,10 +275,12 @@ class Cell:
 
 def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
               seed: int, mode_change: DisplayMode | None = None,
-              kind: HostKind = HOST_KINDS["cartpole"]) -> tuple[list[float], dict[str, Any], int]:
+              kind: HostKind = HOST_KINDS["cartpole"], skip_repeats_s: float = SKIP_REPEATS_S
+              ) -> tuple[list[float], dict[str, Any], int]:
     """`episodes` host episodes through the split loop under one condition (see the module),
-    the host switching to `mode_change` MOVE_AFTER frames in if given; (returns, the runtime's
-    stats summary, frames dropped)."""
+    the host switching to `mode_change` MOVE_AFTER frames in if given; a turn-based host's
+    device skips repeated frames for `skip_repeats_s`; (returns, the runtime's stats summary,
+    frames dropped)."""
     from bridge import connect_tcp
     from device.capture import EmulatedDisplayPort
     from device.executors import open_bundle_executor
@@ -323,7 +325,7 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
                                     key=key, bundle=bundle_claim(Bundle.load(bundle)))
         runtime = DeviceRuntime(source, encoder, sink, connect, deadline_s=DEADLINE_S,
                                 fallback=Fallback("hold"), crop=crop, crop_check=True,
-                                skip_repeats_s=SKIP_REPEATS_S if kind.turn_based else 0.0)
+                                skip_repeats_s=skip_repeats_s if kind.turn_based else 0.0)
 
         def finished() -> bool:
             return len(host.returns) >= episodes or runtime.stats.crop_lost > LOST_LIMIT
@@ -508,6 +510,9 @@ def main() -> None:
                    help="cell seed (conditions' draws) and host seed offset")
     p.add_argument("--cells", nargs="*", choices=list(CELLS), help="only these conditions "
                    "(nominal is always played)")
+    p.add_argument("--skip-repeats-ms", type=float, default=SKIP_REPEATS_S * 1e3,
+                   help="a turn-based host's device: [control] skip_repeats_ms (default "
+                        f"{SKIP_REPEATS_S * 1e3:g}; 0: decide on every frame)")
     p.add_argument("--name", default="robustness", help="result file name in bench/results")
     p.add_argument("--trust-pickle", action="store_true",
                    help="serve a --run that has only an SB3 model.zip (runs the bench distils "
@@ -551,7 +556,8 @@ def main() -> None:
                 t0 = time.perf_counter()
                 returns, stats, dropped = play_cell(port, key, bundle, conditions[name],
                                                     args.episodes, args.seed,
-                                                    MODE_CHANGES.get(name), kind)
+                                                    MODE_CHANGES.get(name), kind,
+                                                    args.skip_repeats_ms / 1e3)
                 cell = Cell(label, name, returns, stats["decisions"], stats["timeouts"],
                             dropped, time.perf_counter() - t0, stats["crop_moves"],
                             stats["crop_lost"], args.episodes, kind.plays)
@@ -569,7 +575,8 @@ def main() -> None:
             "tasks": {label: kinds[label].task for label in policies},
             "episodes_per_cell": args.episodes, "seed": args.seed,
             "host_seed": HOST_SEED + args.seed, "display": str(MODE), "window_at": WINDOW_AT,
-            "deadline_s": DEADLINE_S, "target_fraction": TARGET, "describe": DESCRIBE,
+            "deadline_s": DEADLINE_S, "skip_repeats_ms": args.skip_repeats_ms,
+            "target_fraction": TARGET, "describe": DESCRIBE,
             "seconds": round(time.perf_counter() - t_all, 1), "rows": rows, "markdown": md}
     path = write_result(args.name, data)
     plot(rows, policies, RESULTS / f"{args.name}.png")
