@@ -80,20 +80,14 @@ def measure_speed(family: Any, encoder: str, threads: int) -> dict[str, float]:
             "greedy_actions_per_s": act_rate}
 
 
-def online_steps(args: argparse.Namespace, size: int) -> int:
-    """A run's online steps on `size` training variants under ``--budget``."""
-    return args.steps_per_env * size if args.budget == "per-env" else args.online_steps
-
-
-def projected_seconds(speed: dict[str, float], args: argparse.Namespace,
-                      sizes: tuple[int, ...]) -> float:
-    """A rough time for the study: per run, pretraining, online steps (an action and a
-    quarter update each) and seeding; evaluation is not counted."""
+def projected_seconds(speed: dict[str, float], config: Any) -> float:
+    """A rough time for the study (a `StudyConfig`): per run, pretraining, online steps (an
+    action and a quarter update each) and seeding; evaluation is not counted."""
     per_step = 1 / speed["env_steps_per_s"] + 1 / speed["greedy_actions_per_s"] \
         + 0.25 / speed["updates_per_s"]
-    online = sum(online_steps(args, size) for size in sizes)
-    return args.folds * (len(sizes) * args.pretrain_updates / speed["updates_per_s"]
-                         + online * per_step)
+    online = sum(config.online_steps_for(size) for size in config.sizes)
+    return config.folds * (len(config.sizes) * config.pretrain_updates / speed["updates_per_s"]
+                           + online * per_step)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,11 +128,21 @@ def main(argv: list[str] | None = None) -> int:
         args.steps_per_env = 1000 if args.budget == "per-env" \
             else max(args.online_steps // max(sizes), 1)
     per_env = args.budget == "per-env"
-    largest_online = online_steps(args, max(sizes))
+    config = StudyConfig(folds=args.folds, sizes=sizes, steps_per_env=args.steps_per_env,
+                         online_steps=None if per_env else args.online_steps,
+                         budget=args.budget,
+                         pretrain_updates=args.pretrain_updates,
+                         seed_transitions=args.seed_transitions,
+                         eval_episodes=args.eval_episodes, encoder=args.encoder,
+                         seed=args.seed)
+    largest_online = config.total_online_steps  # the largest size's, under either budget
+    config.dqn = {"eps_anneal_steps": largest_online // 4,
+                  "per_beta_steps": args.pretrain_updates + largest_online // 4}
+    config.validate()
     t_all = time.perf_counter()
     speed = measure_speed(FAMILIES["tetris"], args.encoder, args.threads)
     runs = args.folds * len(sizes)
-    projection = projected_seconds(speed, args, sizes)
+    projection = projected_seconds(speed, config)
     print(f"speed here: {speed['env_steps_per_s']:.0f} random env steps/s, "
           f"{speed['updates_per_s']:.1f} updates/s (batch 32), "
           f"{speed['greedy_actions_per_s']:.0f} greedy actions/s; "
@@ -171,16 +175,6 @@ def main(argv: list[str] | None = None) -> int:
             variants = load_variants(candidates, accepted[:args.variants])
         else:
             variants = load_variants(candidates)[:args.variants]
-        config = StudyConfig(folds=args.folds, sizes=sizes, steps_per_env=args.steps_per_env,
-                             online_steps=None if per_env else args.online_steps,
-                             budget=args.budget,
-                             pretrain_updates=args.pretrain_updates,
-                             seed_transitions=args.seed_transitions,
-                             eval_episodes=args.eval_episodes, encoder=args.encoder,
-                             seed=args.seed,
-                             dqn={"eps_anneal_steps": largest_online // 4,
-                                  "per_beta_steps": args.pretrain_updates
-                                  + largest_online // 4})
         out = work / "study"
         doc = run_study(variants, config, out, family="tetris",
                         log=lambda line: print("  " + line, flush=True))
@@ -221,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                            "seeded_transitions_per_env": args.seed_transitions,
                            "pretrain_updates": args.pretrain_updates,
                            "budget": args.budget,
-                           "online_steps_per_run": {size: online_steps(args, size)
+                           "online_steps_per_run": {size: config.online_steps_for(size)
                                                     for size in sizes},
                            "steps_per_env": args.steps_per_env,
                            "eval_episodes": args.eval_episodes, "encoder": args.encoder,
