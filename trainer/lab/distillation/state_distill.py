@@ -645,13 +645,20 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True,
     history: list[RoundStats] = []
     start, wall_before, best = 0, 0.0, None
     rollout_rng = None
-    if resume:  # what the state is loaded into, built as a new run builds it below
-        state_size = STATE_TEACHERS[cfg.task].state_size()
+
+    def fitting(state_size: int) -> tuple[Any, Any, Dataset]:
+        """The state probe (it regresses the state from the features in training only: not
+        part of the run's policy, though a resumable state keeps it), the optimizer and the
+        dataset."""
         probe = torch.nn.Linear(policy.features_dim, state_size)
         optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
                                      lr=cfg.learning_rate or dcfg.learning_rate)
-        data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
-                       state_size)
+        return probe, optimizer, Dataset(per_round * dcfg.rounds,
+                                         student.observation_space.shape, target_shape,
+                                         state_size)
+
+    if resume:  # what the state is loaded into
+        probe, optimizer, data = fitting(STATE_TEACHERS[cfg.task].state_size())
         state = distill_state.load_distill_state(out, student, optimizer, probe, data)
         start, wall_before, best = state.rounds_done, state.wall_time_s, state.best
         history = [RoundStats(**r) for r in state.history]
@@ -665,15 +672,8 @@ def distill(cfg: TrainConfig, dcfg: DistillConfig, force: bool = True,
                             dcfg.soft_targets, pre, augment)
     if rollout_rng is not None:
         rollout.rng.bit_generator.state = rollout_rng
-    if not resume:
-        state_size = len(rollout.state(rollout.envs[0].unwrapped))
-        # the probe regresses the state from the features in training only: it is not part
-        # of the run's policy (a resumable state keeps it)
-        probe = torch.nn.Linear(policy.features_dim, state_size)
-        optimizer = torch.optim.Adam([*policy.parameters(), *probe.parameters()],
-                                     lr=cfg.learning_rate or dcfg.learning_rate)
-        data = Dataset(per_round * dcfg.rounds, student.observation_space.shape, target_shape,
-                       state_size)
+    if not resume:  # after the rollout, as before resuming existed (the same draws)
+        probe, optimizer, data = fitting(len(rollout.state(rollout.envs[0].unwrapped)))
     log.info("distilling into %s + %s: %d rounds of %d labelled pixel steps, %d updates "
              "each%s", cfg.algo.upper(), cfg.encoder, dcfg.rounds, per_round, updates,
              f", resumed after round {start - 1}" if start else "")
