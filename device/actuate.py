@@ -18,12 +18,17 @@ import math
 import time
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from device.entry_points import resolve
 from device.hid.gadget import HidGadgetWriter, SendResult
-from device.hid.mapping import MAPPINGS, make_mapping  # noqa: F401  (MAPPINGS re-exported)
+from device.hid.mapping import (  # noqa: F401  (MAPPINGS re-exported)
+    MAPPINGS,
+    AbsolutePointerMapping,
+    WindowMove,
+    make_mapping,
+)
 from device.hid.reports import Report, releases
 
 if TYPE_CHECKING:
@@ -49,6 +54,10 @@ class ActionSink(Protocol):
 
     def close(self) -> None:  # noqa: B027
         """Release everything and free the sink's resources."""
+
+    def follow_window(self, move: WindowMove) -> None:  # noqa: B027  (nothing aims at the screen)
+        """The task's window moved on the host's screen (or the screen changed mode): a sink
+        whose actions are screen positions aims them at the window where it is now."""
 
     def counters(self) -> dict[str, int]:
         """What happened to the actions, for the run summary."""
@@ -141,6 +150,11 @@ class HidActionSink(ActionSink):
         self._retry: asyncio.TimerHandle | None = None
         self._retry_delay_s = RELEASE_RETRY_S
         self._closed = False
+
+    def follow_window(self, move: WindowMove) -> None:
+        """An absolute pointer's positions follow the task's window (`WindowMove`)."""
+        if isinstance(self.mapping, AbsolutePointerMapping):
+            self.mapping = replace(self.mapping, window=move)
 
     def send(self, action: object) -> None:
         reports = self.mapping(action)  # a bad action is refused before anything is sent

@@ -46,6 +46,7 @@ from device.bounded import RateLimit, RingBuffer, as_ring
 from device.capture.source import CapturedFrame, FrameSource, NoSignal, UYVYFrame
 from device.crop_check import CropCheck
 from device.executors import UYVYExecutor
+from device.hid.mapping import WindowMove
 from shaders.preprocess import CropWindow
 
 log = logging.getLogger(__name__)
@@ -198,6 +199,9 @@ class DeviceRuntime:
         self._crop_rule = crop if callable(crop) else None
         self.crop: CropWindow | None = None if callable(crop) else crop
         self._frame_shape: tuple[int, ...] | None = None
+        # the crop and the screen's (width, height) at the first frame: where a pointer
+        # policy's targets were aimed (see _aim_sink)
+        self._window_at_start: tuple[tuple[int, int, int, int], tuple[int, int]] | None = None
         self.stream_id = stream_id
         self.backoff = (backoff_initial_s, backoff_max_s)
         self.on_decision = on_decision
@@ -429,6 +433,21 @@ class DeviceRuntime:
         if self.crop_check is not None:
             self.crop_check.forget()  # the (new) crop's border is recorded at this frame
             self._crop_lost = False
+        self._aim_sink()
+
+    def _aim_sink(self) -> None:
+        """Tell the sink where the task's window is now against where it was at the first
+        frame (a pointer aimed at the screen follows the window: `WindowMove`)."""
+        if self.crop is None or self._frame_shape is None:
+            return
+        c, screen = self.crop, (self._frame_shape[1], self._frame_shape[0])
+        window = (c.x, c.y, c.width, c.height)
+        if self._window_at_start is None:
+            self._window_at_start = (window, screen)
+            return
+        follow = getattr(self.sink, "follow_window", None)
+        if follow is not None:
+            follow(WindowMove(*self._window_at_start, window, screen))
 
     def _follow_crop(self, frame: CapturedFrame | UYVYFrame) -> bool:
         """False while the crop no longer holds the task's window (nothing is encoded or
@@ -455,6 +474,7 @@ class DeviceRuntime:
             self._note(logging.INFO, "crop-moved", "window found again: crop %s -> %s "
                        "(border mismatch inner %.1f, outer %.1f); decisions resume",
                        _crop_str(old), _crop_str(self.crop), *verdict.mismatch)
+            self._aim_sink()
             if self.encoder is not None:  # no stacked observation mixes the two places
                 self.encoder.reset()
             return True

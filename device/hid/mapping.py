@@ -126,18 +126,51 @@ class DiscreteKeyMapping:
 
 
 @dataclass(frozen=True)
+class WindowMove:
+    """The task's window moved or resized on the host's screen, or the screen changed mode.
+
+    ``reference`` is the window's crop (x, y, width, height, screen pixels) on a screen of
+    ``reference_screen`` (width, height) when the policy's pointer targets were fixed (the
+    device's first frame); ``current`` and ``current_screen`` are where it is now. A point
+    aimed at the reference window maps to the same place in the current one: its position
+    relative to the window is kept, scaled with the window's size. Absolute HID positions are
+    fractions of the screen (the host puts fraction f at pixel f * (size - 1)), so a mode
+    change alone moves every target too.
+    """
+
+    reference: tuple[int, int, int, int]
+    reference_screen: tuple[int, int]
+    current: tuple[int, int, int, int]
+    current_screen: tuple[int, int]
+
+    def __call__(self, fx: float, fy: float) -> tuple[float, float]:
+        """The screen fractions (0..1) ``(fx, fy)`` aimed at the reference window, for the
+        current window (clipped to the screen)."""
+        out = []
+        for f, axis in ((fx, 0), (fy, 1)):
+            start, size = self.reference[axis], self.reference[axis + 2]
+            now_start, now_size = self.current[axis], self.current[axis + 2]
+            inside = (f * (self.reference_screen[axis] - 1) - start) / size
+            pixel = now_start + inside * now_size
+            out.append(min(max(pixel / (self.current_screen[axis] - 1), 0.0), 1.0))
+        return out[0], out[1]
+
+
+@dataclass(frozen=True)
 class AbsolutePointerMapping:
     """Box(low, high, shape=(2,)) -> absolute pointer position; ``low`` is -1.0 or 0.0.
 
     The ends of the box map to 0 and ABS_AXIS_MAX, rounding to the nearest logical unit.
     ``button`` adds a third action value for the left button: ``"click"`` clicks (move, press,
     release) where it is above the middle of the box; ``"drag"`` holds the button down while
-    it is above the middle, so the pointer drags until a step lets it go.
+    it is above the middle, so the pointer drags until a step lets it go. With ``window`` (a
+    :class:`WindowMove`) the position is first carried to where the task's window is now.
     """
 
     low: float = -1.0
     high: float = 1.0
     button: str = "none"
+    window: WindowMove | None = None
 
     name = "absolute"
     function = ABS_MOUSE
@@ -164,8 +197,10 @@ class AbsolutePointerMapping:
             if not (self.low <= v <= self.high):  # also rejects NaN
                 raise ValueError(f"action {name}={v} out of range {self.low}..{self.high}")
             values.append(v)
-        x, y = (round((v - self.low) / (self.high - self.low) * ABS_AXIS_MAX)
-                for v in values[:2])
+        fx, fy = ((v - self.low) / (self.high - self.low) for v in values[:2])
+        if self.window is not None:
+            fx, fy = self.window(fx, fy)
+        x, y = (round(f * ABS_AXIS_MAX) for f in (fx, fy))
         pressed = len(values) == 3 and values[2] > (self.low + self.high) / 2
         if self.button == "click" and pressed:
             return [AbsMouseReport(x=x, y=y), AbsMouseReport(BUTTON_LEFT, x, y),
