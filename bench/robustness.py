@@ -202,12 +202,15 @@ class ConditionedSource:
     """A frame source whose frames pass through a capture condition on their way to the
     device; the condition is redrawn (with `rng`) whenever `new_episode()` says so, and a
     frame it drops calls `on_drop` and is replaced by the next capture. For the first
-    MOVE_AFTER frames of the run the condition's geometry is left out (`without_geometry`)."""
+    MOVE_AFTER frames of the run the condition's geometry is left out (`without_geometry`).
+    The condition applies to `box` of each frame (`device.capture.conditions.Within`)."""
 
     def __init__(self, source: Any, factory: Factory, rng: np.random.Generator,
                  new_episode: Callable[[], bool], on_drop: Callable[[], None],
-                 mode_change: DisplayMode | None = None) -> None:
+                 mode_change: DisplayMode | None = None,
+                 box: tuple[int, int, int, int] = BOX) -> None:
         self.source = source
+        self.box = box
         self.mode_change = mode_change
         self.factory = factory
         self.rng = rng
@@ -227,8 +230,8 @@ class ConditionedSource:
     async def next_frame(self) -> CapturedFrame:
         if self.condition is None or self.new_episode():
             drawn = self.factory(self.rng)
-            self.condition = cc.Within(BOX, drawn)
-            self.settling = cc.Within(BOX, without_geometry(drawn))
+            self.condition = cc.Within(self.box, drawn)
+            self.settling = cc.Within(self.box, without_geometry(drawn))
             self.condition.reset()
             self.settling.reset()
         if self.mode_change is not None and self.frames == MOVE_AFTER:
@@ -486,6 +489,23 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def parse_runs(items: list[str]) -> dict[str, Path]:
+    """``--run LABEL=DIR`` values (a bare DIR is labelled by its name), in order."""
+    runs: dict[str, Path] = {}
+    for item in items:
+        label, _, path = item.rpartition("=")
+        runs[label or Path(path).name] = Path(path)
+    return runs
+
+
+def write_outputs(name: str, data: dict[str, Any], rows: list[dict[str, Any]],
+                  policies: list[str]) -> None:
+    """bench/results/NAME.json (``data``) and NAME.png (the table's fractions)."""
+    path = write_result(name, data)
+    plot(rows, policies, RESULTS / f"{name}.png")
+    print(f"wrote {path} and {name}.png ({machine()['cpu']})")
+
+
 def main() -> None:
     import torch
 
@@ -520,10 +540,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
 
-    runs: dict[str, Path] = {}
-    for item in args.run:
-        label, _, path = item.rpartition("=")
-        runs[label or Path(path).name] = Path(path)
+    runs = parse_runs(args.run)
     trusted = set(runs) if args.trust_pickle else set()
     if not runs and (args.augmented or not args.minigrid):
         runs["demo student"] = distilled_run(0)
@@ -578,9 +595,7 @@ def main() -> None:
             "deadline_s": DEADLINE_S, "skip_repeats_ms": args.skip_repeats_ms,
             "target_fraction": TARGET, "describe": DESCRIBE,
             "seconds": round(time.perf_counter() - t_all, 1), "rows": rows, "markdown": md}
-    path = write_result(args.name, data)
-    plot(rows, policies, RESULTS / f"{args.name}.png")
-    print(f"wrote {path} and {args.name}.png ({machine()['cpu']})")
+    write_outputs(args.name, data, rows, policies)
 
 
 if __name__ == "__main__":

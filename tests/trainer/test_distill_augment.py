@@ -127,3 +127,40 @@ def test_repeat_copies_a_frame_onto_the_next():
         same = [np.array_equal(out[i, 3 * k:3 * k + 3], out[i, 3 * k - 3:3 * k])
                 for k in (1, 2)]
         assert any(same)
+
+
+def test_a_lost_frame_moves_the_host_one_more_step_with_the_input_held():
+    from trainer.library.pixel_envs import FrameDrops, make_pixel_env
+
+    augment = CaptureAugment.parse("drop")
+    rate, rng = augment.drops(seed=0, index=1)
+    assert rate == 0.1 and CaptureAugment.parse("gamma").drops(0, 1) is None
+    lossy = make_pixel_env("cartpole", drops=(0.5, rng))
+    plain = make_pixel_env("cartpole")
+    drops = next(w for w in _wrappers(lossy) if isinstance(w, FrameDrops))
+    obs, _ = lossy.reset(seed=7)
+    plain_obs, _ = plain.reset(seed=7)
+    np.testing.assert_array_equal(obs, plain_obs)
+    for step in range(12):
+        action = step % 2
+        before = drops.dropped
+        obs, reward, terminated, _, _ = lossy.step(action)
+        plain_obs, plain_reward, plain_terminated, _, _ = plain.step(action)
+        if drops.dropped > before and not plain_terminated:  # lost: the host stepped again
+            plain_obs, again, plain_terminated, _, _ = plain.step(action)
+            plain_reward += again
+        # the stack took only the step's last frame (after a loss: the second one's)
+        np.testing.assert_array_equal(obs[..., -3:], plain_obs[..., -3:])
+        np.testing.assert_array_equal(lossy.unwrapped.state, plain.unwrapped.state)
+        assert reward == plain_reward and terminated == plain_terminated
+        if terminated:
+            break
+    assert drops.dropped > 0  # seeded: some frames were lost in these 12 steps
+    with pytest.raises(ValueError, match="turn-based"):
+        make_pixel_env("minigrid-empty", drops=(0.1, np.random.default_rng(0)))
+
+
+def _wrappers(env):
+    while hasattr(env, "env"):
+        yield env
+        env = env.env

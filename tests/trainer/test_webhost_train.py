@@ -37,12 +37,29 @@ def test_a_student_trained_on_the_page_is_a_run_export_takes(tmp_path: Path) -> 
     assert (bundle / "manifest.json").exists()
 
 
+def test_a_student_fitted_with_capture_colour_keeps_each_click_s_capture(tmp_path: Path) -> None:
+    require_browser_host()
+    run = tmp_path / "run"
+    proc = subprocess.run([*CLI, "webhost", "train", "--task", "click-test", "--episodes", "4",
+                           "--epochs", "20", "--eval", "0", "--augment", "--out", str(run)],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["labelled_clicks"] == 4
+    # the observations are made again from the captures every epoch, and still fitted
+    assert summary["last_epoch_mse"] < summary["first_epoch_mse"]
+    saved = json.loads((run / "train.json").read_text())
+    assert saved["web_distill"]["config"]["augment"] == "default"
+
+
 @pytest.mark.parametrize(("options", "message"), [
     (["--size", "8x8"], "size = 8x8: height must be in 16..210, width in 16..160"),
     (["--size", "big"], "size = 'big': expected HxW, e.g. 84x84"),
     (["--lr", "0"], "lr = 0.0: out of range (0, 1]"),
     (["--preset", "miniconv-99"], "miniconv-99"),
     (["--decisions", "21"], "argument --decisions: 21 is outside the allowed range [1, 20]"),
+    (["--augment", "shift"], "augment = 'shift': a comma-separated list of gamma, gain, range, "
+                             "or 'default'"),
 ])
 def test_bad_settings_are_one_line_before_a_browser_starts(options, message, tmp_path, capsys):
     status, err = call(["webhost", "train", "--out", str(tmp_path / "run"), *options], capsys)

@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "page's state decides between visible targets)")
     t.add_argument("--preset", default="miniconv-4", help="the encoder (a MiniConv preset)")
     t.add_argument("--seed", type=non_negative_int, default=0, help="torch's seed")
+    t.add_argument("--augment", metavar="LIST", nargs="?", const="default",
+                   help="fit on the captures with a capture chain's colour drawn afresh each "
+                        "epoch: 'default' (range, gamma, gain) or a comma-separated list")
 
 
 def _host_options(p: argparse.ArgumentParser) -> None:
@@ -144,7 +147,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = WebDistillConfig(task=args.task, episodes=args.episodes, eval_episodes=args.eval,
                            epochs=args.epochs, lr=args.lr, size=parse_size(args.size),
                            decisions=args.decisions, modes=args.modes, preset=args.preset,
-                           seed=args.seed)
+                           seed=args.seed, augment=args.augment)
     refuse_earlier_output(args.out, args.force)
     host = _host(args)
     with host:

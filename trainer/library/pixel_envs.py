@@ -214,6 +214,29 @@ class FrameBuffer:
         return list(self._frames)
 
 
+class FrameDrops(gym.Wrapper):
+    """A capture chain that loses frames, for a real-time host: after each step, with
+    probability `rate` (seeded generator `rng`), the frame is lost and the host moves on one
+    more step with the same input held (the device's key stays down until its next decision);
+    the observation is that second step's, the reward the sum of both. Counted in `dropped`.
+    """
+
+    def __init__(self, env: gym.Env, rate: float, rng: np.random.Generator) -> None:
+        super().__init__(env)
+        if not 0.0 <= rate < 1.0:
+            raise ValueError(f"drop rate = {rate}: must be in [0, 1)")
+        self.rate, self.rng = rate, rng
+        self.dropped = 0
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if not (terminated or truncated) and self.rng.random() < self.rate:
+            self.dropped += 1
+            obs, again, terminated, truncated, info = self.env.step(action)
+            reward = float(reward) + float(again)
+        return obs, reward, terminated, truncated, info
+
+
 class FrameStack(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Stack the last `k` observations along the last axis, oldest first.
 
@@ -367,6 +390,7 @@ def make_mujoco_env(task: str, **kwargs: Any) -> gym.Env:
 
 def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
                    preprocess: Preprocess | None = None, colour: ColourDraw | None = None,
+                   drops: tuple[float, np.random.Generator] | None = None,
                    **kwargs: Any) -> gym.Env:
     """One of `PIXEL_TASKS` as (84, 84, 3*frame_stack) uint8 observations.
 
@@ -374,7 +398,11 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     `preprocess` (see `task_preprocess`) sets the filter and crop of rendered tasks; MiniGrid
     draws its view at 84x84 already and takes none but the default. `colour` draws an
     emulated capture colour (see `PixelObservation`), rendered tasks and MiniGrid only.
+    `drops` = (rate, generator) loses frames below the stack (`FrameDrops`); real-time tasks
+    only (a turn-based host, MiniGrid, waits for the next key, so a lost frame changes nothing).
     """
+    if drops is not None and PIXEL_TASKS.get(task, "").startswith("MiniGrid"):
+        raise ValueError(f"drops: {task} is turn-based; a lost frame changes nothing there")
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")
     env_id = PIXEL_TASKS[task]
@@ -394,4 +422,6 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     else:
         env = PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs),
                                direct=direct_render, preprocess=preprocess, colour=colour)
+    if drops is not None:
+        env = FrameDrops(env, *drops)
     return FrameStack(env, frame_stack)

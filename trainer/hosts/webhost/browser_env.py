@@ -163,6 +163,12 @@ class BrowserEnv(gym.Env):
         w, h = self.screen
         return Preprocess(self.filter, CropWindow(ox, oy, TASK_WIDTH, TASK_HEIGHT), (h, w))
 
+    @property
+    def last_capture(self) -> np.ndarray | None:
+        """The screen region the last observation was made from, as captured (before the
+        preprocess's resize): the task area, or the fovea's part inside the screen."""
+        return self._frame
+
     def cursor(self) -> tuple[int, int]:
         """The host's cursor in screen pixels (as the host's HID driver placed it)."""
         assert self.host.driver is not None

@@ -399,7 +399,8 @@ class DaggerRollout:
         self.soft = soft
         self.state = STATE_TEACHERS[task].state
         self.envs = [make_pixel_env(task, preprocess=preprocess,
-                                    colour=None if augment is None else augment.colour(seed, i))
+                                    colour=None if augment is None else augment.colour(seed, i),
+                                    drops=None if augment is None else augment.drops(seed, i))
                      for i in range(n_envs)]
         self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
         self.rng = np.random.default_rng(seed)
@@ -456,8 +457,20 @@ def imitation_and_state_loss(policy: Any, probe: Any, obs: Any, targets: Any, st
     return loss, loss + weight * ((probe(features) - states) ** 2).mean()
 
 
+def parse_augment(text: str, allowed: tuple[str, ...], default: tuple[str, ...],
+                  default_note: str = "") -> tuple[str, ...]:
+    """An ``augment`` setting: ``"default"`` (`default`) or a comma-separated list of `allowed`
+    kinds; ValueError in one line naming the setting, its value and the choices."""
+    kinds = default if text.strip() == "default" else tuple(
+        k.strip() for k in text.split(",") if k.strip())
+    if not kinds or any(k not in allowed for k in kinds):
+        raise ValueError(f"augment = {text!r}: a comma-separated list of {', '.join(allowed)}, "
+                         f"or 'default'{default_note}")
+    return kinds
+
+
 #: What `CaptureAugment` can do (see its docstring).
-AUGMENTATIONS = ("shift", "range", "gamma", "gain", "noise", "repeat")
+AUGMENTATIONS = ("shift", "range", "gamma", "gain", "noise", "repeat", "drop")
 #: The set ``augment="default"`` names (why these: docs/benchmarks.md, robustness section).
 DEFAULT_AUGMENT = ("shift", "range", "gamma", "gain", "noise")
 
@@ -474,6 +487,11 @@ class CaptureAugment:
       `Gamma` within +-0.3, `Gain` within +-10% per channel), composed exactly into one
       table per colour, drawn per episode and every `trainer.library.pixel_envs.COLOUR_EVERY`
       frames.
+
+    ``drop`` acts on the rollouts too: each rollout environment loses frames at `drop_rate`
+    (`trainer.library.pixel_envs.FrameDrops`: the host moves on one more step with the input
+    held, and the stack receives only the second frame), so DAgger visits, and the teacher
+    labels, the states after a lost frame as the device meets them. Real-time tasks only.
 
     The others act on each fitted (B, 3k, H, W) uint8 minibatch (``__call__``), per sample,
     the same draw for every frame of a stack (a capture condition lasts longer than a stack):
@@ -492,17 +510,12 @@ class CaptureAugment:
     pad: int = 4
     p: float = 0.5
     sigma: float = 3.0
+    drop_rate: float = 0.1
 
     @classmethod
     def parse(cls, text: str) -> CaptureAugment:
         """``"default"`` or a comma-separated list of AUGMENTATIONS; ValueError in one line."""
-        kinds = DEFAULT_AUGMENT if text.strip() == "default" else tuple(
-            k.strip() for k in text.split(",") if k.strip())
-        bad = [k for k in kinds if k not in AUGMENTATIONS]
-        if bad or not kinds:
-            raise ValueError(f"augment = {text!r}: a comma-separated list of "
-                             f"{', '.join(AUGMENTATIONS)}, or 'default'")
-        return cls(kinds)
+        return cls(parse_augment(text, AUGMENTATIONS, DEFAULT_AUGMENT))
 
     def colour(self, seed: int, index: int) -> Callable[[], np.ndarray | None] | None:
         """The colour draw of rollout environment `index` (None without a colour kind)."""
@@ -513,6 +526,12 @@ class CaptureAugment:
             return None
         rng = np.random.default_rng([seed, index, 0xC010])
         return lambda: random_colour_luts(rng, kinds, self.p)
+
+    def drops(self, seed: int, index: int) -> tuple[float, np.random.Generator] | None:
+        """Rollout environment `index`'s frame drops (rate, generator); None without ``drop``."""
+        if "drop" not in self.kinds:
+            return None
+        return self.drop_rate, np.random.default_rng([seed, index, 0xD209])
 
     def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """A fresh copy of the (B, 3k, H, W) uint8 batch `obs` with the minibatch kinds."""

@@ -21,10 +21,12 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from device.capture.conditions import COLOUR_KINDS
 from shaders.spec import get_preset
 from trainer.hosts.webhost.browser_env import BrowserEnv
 from trainer.hosts.webhost.page import TASK_HEIGHT, TASK_WIDTH
 from trainer.hosts.webhost.scripted import ScriptedPolicy
+from trainer.lab.distillation.state_distill import parse_augment
 from trainer.lab.imitation import ImitationStudent, imitate
 from trainer.lab.web_students.pointing_student import SpatialSoftmaxHead, folded, save_student_run
 from trainer.library.miniconv import MiniConvEncoder
@@ -94,6 +96,7 @@ class WebDistillConfig:
     modes: int = 1           # the head's pointing modes
     preset: str = "miniconv-4"
     seed: int = 0
+    augment: str | None = None  # capture colour in the fit: "default" or a list of COLOUR_AUGMENT
 
     def __post_init__(self) -> None:
         checks = [("episodes", self.episodes, 1, 100_000),
@@ -108,6 +111,44 @@ class WebDistillConfig:
             raise ValueError(f"lr = {self.lr}: out of range (0, 1]")
         check_size(self.size)
         get_preset(self.preset)  # an unknown preset names the known ones
+        if self.augment is not None:
+            colour_kinds(self.augment)
+
+
+#: What a pointing student's fit can augment: a capture chain's colour (the kinds of
+#: `device.capture.conditions.random_colour_luts`). Geometry (a shift) would move the picture
+#: under its click label, and a single frame has nothing to repeat.
+COLOUR_AUGMENT = COLOUR_KINDS
+
+
+def colour_kinds(text: str) -> tuple[str, ...]:
+    """``"default"`` (every one of COLOUR_AUGMENT) or a comma-separated list of them."""
+    return parse_augment(text, COLOUR_AUGMENT, COLOUR_AUGMENT, " (all of them)")
+
+
+class ColourAugmentedFrames:
+    """The training observations made again from their captures with a capture chain's colour
+    (each sample, each epoch, a fresh draw: `random_colour_luts`, each kind with probability
+    0.5), mapped before the resize, where a chain applies it, then through the same
+    preprocess as the environment's (`preprocess_frame`, its filter, to ``size``)."""
+
+    def __init__(self, captures: list[np.ndarray], size: tuple[int, int], filter: str,
+                 kinds: tuple[str, ...], seed: int) -> None:
+        self.captures, self.size, self.filter, self.kinds = captures, size, filter, kinds
+        self.rng = np.random.default_rng([seed, 0xC010])
+
+    def epoch(self) -> np.ndarray:
+        """Every observation once, each with its own colour draw: (N, H, W, 3) uint8."""
+        from device.capture.conditions import apply_luts, random_colour_luts
+        from shaders.preprocess import preprocess_frame
+
+        h, w = self.size
+        out = []
+        for capture in self.captures:
+            luts = random_colour_luts(self.rng, self.kinds)
+            frame = capture if luts is None else apply_luts(capture, luts)
+            out.append(preprocess_frame(frame, h, w, None, self.filter)[..., :3])
+        return np.stack(out)
 
 
 def check_size(size: tuple[int, int]) -> tuple[int, int]:
@@ -129,12 +170,16 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def fit_pointing_student(student: PointingStudent, x: torch.Tensor, y: torch.Tensor, epochs: int,
-                         lr: float, log: Any = None) -> list[float]:
+                         lr: float, log: Any = None,
+                         augmented: ColourAugmentedFrames | None = None) -> list[float]:
     """Regress the student's click points on the teacher's (Adam, batches of 64); each
-    epoch's mean squared error. ``log(text)`` hears every tenth epoch's error."""
+    epoch's mean squared error. ``log(text)`` hears every tenth epoch's error. With
+    ``augmented`` each epoch fits its observations made again with a fresh colour draw."""
     opt = torch.optim.Adam(student.parameters(), lr=lr)
     errors = []
     for epoch in range(epochs):
+        if augmented is not None:
+            x = torch.from_numpy(augmented.epoch())
         perm = torch.randperm(len(x))
         total = 0.0
         for i in range(0, len(x), 64):
@@ -150,10 +195,11 @@ def fit_pointing_student(student: PointingStudent, x: torch.Tensor, y: torch.Ten
     return errors
 
 
-def collect(env: BrowserEnv, teacher: ScriptedPolicy, seeds: range, decisions: int = 1
-            ) -> tuple[np.ndarray, np.ndarray, float]:
+def collect(env: BrowserEnv, teacher: ScriptedPolicy, seeds: range, decisions: int = 1,
+            captures: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """The observation before each of the teacher's clicks, its click points, and the
-    teacher's success, playing each seed for at most ``decisions`` actions."""
+    teacher's success, playing each seed for at most ``decisions`` actions. With a
+    ``captures`` list, each observation's capture (`BrowserEnv.last_capture`) is appended."""
     obs_list, targets, wins = [], [], 0
     for seed in seeds:
         obs, info = env.reset(seed=seed)
@@ -163,6 +209,8 @@ def collect(env: BrowserEnv, teacher: ScriptedPolicy, seeds: range, decisions: i
             if action[2] > 0:
                 obs_list.append(obs)
                 targets.append(action[:2])
+                if captures is not None:
+                    captures.append(env.last_capture.copy())
             obs, reward, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
@@ -211,8 +259,9 @@ def train_student(env: BrowserEnv, cfg: WebDistillConfig, out: str | Path,
     class Cloning(ImitationStudent):  # behaviour cloning: one round, the teacher alone
         def collect(self, index: int, beta: float) -> int:
             t0 = time.perf_counter()
+            self.captures: list[np.ndarray] | None = [] if cfg.augment else None
             self.obs, self.targets, self.teacher_success = collect(
-                env, ScriptedPolicy(env), range(cfg.episodes), cfg.decisions)
+                env, ScriptedPolicy(env), range(cfg.episodes), cfg.decisions, self.captures)
             self.collect_s = time.perf_counter() - t0
             if log is not None:
                 log(f"labelled {len(self.obs)} clicks in {cfg.episodes} episodes "
@@ -222,8 +271,11 @@ def train_student(env: BrowserEnv, cfg: WebDistillConfig, out: str | Path,
 
         def fit(self, index: int) -> list[float]:
             t0 = time.perf_counter()
+            augmented = None if self.captures is None else ColourAugmentedFrames(
+                self.captures, cfg.size, env.filter, colour_kinds(cfg.augment or ""), cfg.seed)
             errors = fit_pointing_student(self.student, torch.from_numpy(self.obs),
-                                          torch.from_numpy(self.targets), cfg.epochs, cfg.lr, log)
+                                          torch.from_numpy(self.targets), cfg.epochs, cfg.lr, log,
+                                          augmented)
             self.student.sync()
             self.fit_s = time.perf_counter() - t0
             return errors
