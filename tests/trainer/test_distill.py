@@ -115,6 +115,9 @@ def test_play_runs_each_seeded_episode_once():
     (["--algo", "dqn"], "--teacher state: algo = 'dqn': the student must be ppo or a2c"),
     (["--teacher", "oracle"], "teacher = 'oracle': must be one of state"),
     (["--dagger-rounds", "0"], "rounds = 0: must be >= 1"),
+    (["--augment", "blur"], "augment = 'blur': a comma-separated list of shift, range, gamma"),
+    (["--task", "minigrid-empty", "--augment", "drop"],
+     "augment = 'drop': drop: minigrid-empty is turn-based; a lost frame changes nothing there"),
 ])
 def test_bad_teacher_input_is_one_line(argv, expected, tmp_path, capsys, monkeypatch):
     # every task has a state teacher today; one without stands in for a task added later
@@ -129,9 +132,9 @@ def test_bad_teacher_input_is_one_line(argv, expected, tmp_path, capsys, monkeyp
 
 
 def test_teacher_options_need_the_teacher(tmp_path, capsys):
-    status, err = call(["train", "--finetune-steps", "100", "--out", str(tmp_path / "r")],
-                       capsys)
-    assert status == 2 and "need --teacher state" in one_line(err)
+    for flag in (["--finetune-steps", "100"], ["--augment"]):
+        status, err = call(["train", *flag, "--out", str(tmp_path / "r")], capsys)
+        assert status == 2 and "need --teacher state" in one_line(err)
 
 
 def test_continuous_actions_regress_the_student_mean_onto_a_sac_teacher(tmp_path):

@@ -18,7 +18,8 @@ if TYPE_CHECKING:
     from trainer.library.training import TrainConfig
 
 # the `DistillConfig` fields the command line sets, each only with --teacher state
-TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "trust_pickle", "rounds", "finetune_steps")
+TEACHER_OPTIONS = ("teacher_steps", "teacher_file", "trust_pickle", "rounds", "finetune_steps",
+                   "augment")
 # flag spellings other than --key-name (every one a name of the same key)
 ALIASES = {"task": ("--task", "--env")}
 # keys whose flags argparse checks against the kind's choices (TrainConfig.validate the rest)
@@ -101,6 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "and halves each round (default 6)")
     d.add_argument("--finetune-steps", dest="finetune_steps", type=int,
                    help="RL steps (--algo) from the distilled weights afterwards (default 0)")
+    d.add_argument("--augment", metavar="LIST", nargs="?", const="default",
+                   help="capture augmentation: 'default' (shift, range, gamma, gain, noise; "
+                        "--augment alone) or a comma-separated list of those and repeat, drop")
 
 
 def given_keys(args: argparse.Namespace) -> set[str]:
@@ -136,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
                              "critic to train)")
         return _distill(cfg, args, resumed_distill)
     if any(getattr(args, k) is not None for k in TEACHER_OPTIONS):
-        raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds and "
-                         "--finetune-steps need --teacher state")
+        raise ValueError("--teacher-steps, --teacher-file, --trust-pickle, --dagger-rounds, "
+                         "--finetune-steps and --augment need --teacher state")
     if args.critic == "state":
         from trainer.lab.distillation.privileged_critic import check_critic
 
