@@ -278,12 +278,12 @@ class Cell:
 
 def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: int,
               seed: int, mode_change: DisplayMode | None = None,
-              kind: HostKind = HOST_KINDS["cartpole"], skip_repeats_s: float = SKIP_REPEATS_S
-              ) -> tuple[list[float], dict[str, Any], int]:
+              kind: HostKind = HOST_KINDS["cartpole"], skip_repeats_s: float = SKIP_REPEATS_S,
+              condition_seed: int | None = None) -> tuple[list[float], dict[str, Any], int]:
     """`episodes` host episodes through the split loop under one condition (see the module),
     the host switching to `mode_change` MOVE_AFTER frames in if given; a turn-based host's
-    device skips repeated frames for `skip_repeats_s`; (returns, the runtime's stats summary,
-    frames dropped)."""
+    device skips repeated frames for `skip_repeats_s`; the condition's draws are seeded with
+    `condition_seed` (default `seed`); (returns, the runtime's stats summary, frames dropped)."""
     from bridge import connect_tcp
     from device.capture import EmulatedDisplayPort
     from device.executors import open_bundle_executor
@@ -321,7 +321,8 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
             fresh, seen[0] = done != seen[0], done
             return fresh
 
-        source = ConditionedSource(raw, factory, np.random.default_rng(seed), new_episode,
+        rng = np.random.default_rng(seed if condition_seed is None else condition_seed)
+        source = ConditionedSource(raw, factory, rng, new_episode,
                                    on_drop, mode_change)
         encoder = open_bundle_executor(bundle, "gl")
         connect = functools.partial(connect_tcp, "127.0.0.1", port, device_id=DEVICE_ID,
@@ -489,6 +490,48 @@ def plot(rows: list[dict[str, Any]], policies: list[str], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+# The parts of "everything but the scale" (without its offset), for `--sweep`: which of them
+# together cost the CartPole student its failed episodes. "picture" is its photometric part:
+# gamma +0.3, white balance, limited range, 4:2:0, JPEG q75, noise 2; "stream": repeats and
+# drops, 10% each.
+SWEEPS = {
+    "pointer + picture + stream": ("pointer", "picture", "repeats", "drops"),
+    "picture + stream": ("picture", "repeats", "drops"),
+    "picture + repeats": ("picture", "repeats"),
+    "picture + drops": ("picture", "drops"),
+    "drops": ("drops",),
+}
+
+
+def sweep_factory(parts: tuple[str, ...], band: tuple[int, int, int, int]) -> Factory:
+    """A combination of "everything but the scale"'s parts (SWEEPS), in a chain's order."""
+    picture = [_fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
+              _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0))]
+    pieces = {"pointer": [_pointer_over(band)], "picture": picture,
+              "repeats": [lambda rng: cc.FrameRepeat(0.1)], "drops": [_fixed(cc.FrameDrop(0.1))]}
+    return _combined(*[f for part in parts for f in pieces[part]], label=" + ".join(parts))
+
+
+def sweep(port: int, key: bytes, bundle: Path, kind: HostKind, names: list[str],
+          draws: int, label: str) -> list[dict[str, Any]]:
+    """Each of SWEEPS' `names` on the same host episode (the bench's first) under `draws`
+    condition draws (seeds 1000..): which parts of the stack fail it, and how often."""
+    out = []
+    for name in names:
+        factory = sweep_factory(SWEEPS[name], _box(kind))
+        returns = []
+        for draw in range(draws):
+            got, _, _ = play_cell(port, key, bundle, factory, 1, 0, kind=kind,
+                                  condition_seed=1000 + draw)
+            returns += got
+        fails = [r for r in returns if r < kind.plays]
+        print(f"{label:>18} | {name:<28} returns {returns}  ({len(fails)} of {draws} below "
+              f"{kind.plays:g})", flush=True)
+        out.append({"policy": label, "parts": name, "returns": returns,
+                    "mean": float(np.mean(returns)), "below_played": len(fails)})
+    return out
+
+
 def parse_runs(items: list[str]) -> dict[str, Path]:
     """``--run LABEL=DIR`` values (a bare DIR is labelled by its name), in order."""
     runs: dict[str, Path] = {}
@@ -533,6 +576,11 @@ def main() -> None:
     p.add_argument("--skip-repeats-ms", type=float, default=SKIP_REPEATS_S * 1e3,
                    help="a turn-based host's device: [control] skip_repeats_ms (default "
                         f"{SKIP_REPEATS_S * 1e3:g}; 0: decide on every frame)")
+    p.add_argument("--sweep", nargs="*", choices=list(SWEEPS), metavar="PARTS",
+                   help="instead of the table: each combination of \"everything but the "
+                        "scale\"'s parts (all if none named) on the first host episode under "
+                        "--sweep-draws condition draws")
+    p.add_argument("--sweep-draws", type=int, default=10)
     p.add_argument("--name", default="robustness", help="result file name in bench/results")
     p.add_argument("--trust-pickle", action="store_true",
                    help="serve a --run that has only an SB3 model.zip (runs the bench distils "
@@ -561,13 +609,18 @@ def main() -> None:
     keys_file, key = write_keys(work)
     played: list[Cell] = []
     t_all = time.perf_counter()
+    swept: list[dict[str, Any]] = []
     for label, run in runs.items():
-        bundle = compile_bundle(run, work / f"bundle-{len(played)}", kinds[label])
+        bundle = compile_bundle(run, work / f"bundle-{len(played)}-{len(swept)}", kinds[label])
         # a run with only SB3's model.zip (a pickle) is served only when trusted
         pickle = label in trusted and not (run / "model.safetensors").exists()
         with policy_server(run, "split", keys_file,
                            extra=["--trust-pickle"] if pickle else None) as port:
             kind = kinds[label]
+            if args.sweep is not None:
+                swept += sweep(port, key, bundle, kind, args.sweep or list(SWEEPS),
+                               args.sweep_draws, label)
+                continue
             conditions = cells(_box(kind))
             for name in names:
                 t0 = time.perf_counter()
@@ -584,6 +637,13 @@ def main() -> None:
                       f"{cell.timeouts} timeouts, crop moved {cell.crop_moves}x, lost "
                       f"{cell.crop_lost_frames} frames{', paused' if cell.paused else ''})",
                       flush=True)
+    if args.sweep is not None:
+        write_result(args.name, {"policies": {k: str(v) for k, v in runs.items()},
+                                 "host_seed": HOST_SEED, "condition_seeds": [
+                                     1000, 999 + args.sweep_draws], "sweeps": swept,
+                                 "seconds": round(time.perf_counter() - t_all, 1)})
+        print(f"wrote bench/results/{args.name}.json ({machine()['cpu']})")
+        return
     policies = list(runs)
     rows = summarise(played, policies)
     md = markdown(rows, policies, {label: kinds[label].plays_label for label in policies})
