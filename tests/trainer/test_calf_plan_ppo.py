@@ -14,6 +14,7 @@ from trainer.lab.calf.calf_envs import env_spec, make_env
 from trainer.lab.calf.plan_ppo import ActedEntries, PlanPPO
 from trainer.library.net import ConstantDelay, LinkModel, TraceLoss
 from trainer.library.net.presets import preset
+from trainer.library.sb3_logs import without_stray_logs
 
 SCHEDULE = 4  # ticks
 PLAN = 3
@@ -93,7 +94,8 @@ def test_plan_ppo_learns_and_saves_a_model_that_loads_as_ppo(tmp_path) -> None:
     venv = ActedEntries(DummyVecEnv([lambda: make_env(spec, preset("wifi-degraded"),
                                                       action_schedule_ms=160.0, plan_length=10)]
                                     * 2), 8, spec.period_ms)
-    model = PlanPPO(venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu")
+    model = without_stray_logs(PlanPPO(venv, n_steps=64, batch_size=64, n_epochs=2, seed=0,
+                                       device="cpu"))
     model.learn(256)
     buf = model.rollout_buffer
     # some entries did not act (flagged by the offset), and some did

@@ -24,6 +24,7 @@ from trainer.library.net import (
     preset,
     regime,
 )
+from trainer.library.sb3_logs import without_stray_logs
 
 P = 20.0  # control period, ms
 
@@ -203,7 +204,8 @@ def test_sb3_ppo_learns_through_the_shim() -> None:
                             wrapper_class=virtual_clock, wrapper_kwargs=kwargs)
 
     venv = make()
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model = without_stray_logs(PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0,
+                                   device="cpu"))
     model.learn(total_timesteps=256)
     assert model.num_timesteps >= 256
     # Two identically seeded vectorised envs step identically.

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 from trainer.library.graph import Decision, RuleUnit
 from trainer.library.routing import RouterEnv
+from trainer.library.sb3_logs import without_stray_logs
 
 
 def _minigrid():
@@ -40,7 +41,8 @@ def test_router_env_trains_with_sb3_ppo():
 
     torch.set_num_threads(1)
     env = RouterEnv(gym.make("CartPole-v1"), _cartpole_units(), horizon=4)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=2, seed=0, device="cpu")
+    model = without_stray_logs(PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=2, seed=0,
+                                   device="cpu"))
     model.learn(256)
     action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
     assert 0 <= int(action) < 3
