@@ -202,15 +202,16 @@ class ConditionedSource:
     """A frame source whose frames pass through a capture condition on their way to the
     device; the condition is redrawn (with `rng`) whenever `new_episode()` says so, and a
     frame it drops calls `on_drop` and is replaced by the next capture. For the first
-    MOVE_AFTER frames of the run the condition's geometry is left out (`without_geometry`).
+    `move_after` frames of the run the condition's geometry is left out (`without_geometry`).
     The condition applies to `box` of each frame (`device.capture.conditions.Within`)."""
 
     def __init__(self, source: Any, factory: Factory, rng: np.random.Generator,
                  new_episode: Callable[[], bool], on_drop: Callable[[], None],
                  mode_change: DisplayMode | None = None,
-                 box: tuple[int, int, int, int] = BOX) -> None:
+                 box: tuple[int, int, int, int] = BOX, move_after: int = MOVE_AFTER) -> None:
         self.source = source
         self.box = box
+        self.move_after = move_after
         self.mode_change = mode_change
         self.factory = factory
         self.rng = rng
@@ -234,11 +235,11 @@ class ConditionedSource:
             self.settling = cc.Within(self.box, without_geometry(drawn))
             self.condition.reset()
             self.settling.reset()
-        if self.mode_change is not None and self.frames == MOVE_AFTER:
+        if self.mode_change is not None and self.frames == self.move_after:
             self.source.set_mode(self.mode_change)
         while True:
             frame = await self.source.next_frame()
-            condition = self.settling if self.frames < MOVE_AFTER else self.condition
+            condition = self.settling if self.frames < self.move_after else self.condition
             pixels = condition(frame.pixels, self.rng)
             if pixels is not None:
                 self.frames += 1

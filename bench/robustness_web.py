@@ -135,9 +135,9 @@ def play_web_cell(env: Any, port: int, bundle: Path, node: str, factory: Factory
         return was
 
     raw = open_capture("x11", display=env.host.display)
+    # no settling frames (move_after 0): the page's picture never moves
     source = ConditionedSource(raw, factory, np.random.default_rng(cell_seed), new_episode,
-                               lambda: None, box=box)
-    source.frames = 1 << 30  # no settling frames: the page's picture never moves
+                               lambda: None, box=box, move_after=0)
     encoder = open_bundle_executor(bundle, "gl")
     sink = HidActionSink(AbsolutePointerMapping(button="click"),
                          HidGadgetWriter(ABS_MOUSE, open_node(node)))

@@ -494,7 +494,9 @@ class CaptureAugment:
     ``drop`` acts on the rollouts too: each rollout environment loses frames at `drop_rate`
     (`trainer.library.pixel_envs.FrameDrops`: the host moves on one more step with the input
     held, and the stack receives only the second frame), so DAgger visits, and the teacher
-    labels, the states after a lost frame as the device meets them. Real-time tasks only.
+    labels, the states after a lost frame as the device meets them. Real-time tasks only. (On
+    pixel CartPole it did not make the student hold lost frames better: docs/benchmarks.md,
+    the robustness section.)
 
     The others act on each fitted (B, 3k, H, W) uint8 minibatch (``__call__``), per sample,
     the same draw for every frame of a stack (a capture condition lasts longer than a stack):
