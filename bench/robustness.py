@@ -109,6 +109,18 @@ SCALE_ORIGIN = ORIGIN  # the window grows or shrinks from its top-left corner
 RANGE, WB = cc.QuantRange("full_to_limited"), cc.Gain((1.1, 1.0, 0.9))
 
 
+def _picture() -> list[Factory]:
+    """The photometric part of "everything", in a chain's order: gamma +0.3, white balance,
+    limited range, 4:2:0, JPEG q75, noise 2."""
+    return [_fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
+            _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0))]
+
+
+def _stream() -> list[Factory]:
+    """The stream part of "everything": 10% repeated and 10% lost frames."""
+    return [lambda rng: cc.FrameRepeat(0.1), _fixed(cc.FrameDrop(0.1))]
+
+
 def cells(band: tuple[int, int, int, int]) -> dict[str, Factory]:
     """Every condition of the table, the pointer drawn over ``band`` (the task's picture)."""
     _pointer = _pointer_over(band)
@@ -145,13 +157,9 @@ def cells(band: tuple[int, int, int, int]) -> dict[str, Factory]:
             _fixed(cc.FrameDrop(0.1)), label="stream: pointer + JPEG + repeats + drops"),
         "everything": _combined(
             _fixed(cc.WindowScale(1.05, SCALE_ORIGIN)), _fixed(cc.WindowOffset(6, 4)), _pointer,
-            _fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
-            _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)), lambda rng: cc.FrameRepeat(0.1),
-            _fixed(cc.FrameDrop(0.1)), label="everything"),
+            *_picture(), *_stream(), label="everything"),
         "everything but the scale": _combined(
-            _fixed(cc.WindowOffset(6, 4)), _pointer, _fixed(cc.Gamma(0.3)), _fixed(WB),
-            _fixed(RANGE), _fixed(cc.Chroma420()), _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0)),
-            lambda rng: cc.FrameRepeat(0.1), _fixed(cc.FrameDrop(0.1)),
+            _fixed(cc.WindowOffset(6, 4)), _pointer, *_picture(), *_stream(),
             label="everything but the scale"),
         **{name: _fixed(cc.Identity()) for name in MODE_CHANGES},
     }
@@ -351,6 +359,14 @@ def play_cell(port: int, key: bytes, bundle: Path, factory: Factory, episodes: i
 # --- the students ---------------------------------------------------------------------------
 
 
+def cached_run(stem: str, seed: int, augment: str | None = None) -> tuple[Path, bool]:
+    """Where a student of `stem` (seed, capture augmentation) is cached under the temp dir,
+    and whether a finished run is there already."""
+    name = f"{stem}-s{seed}" + (f"-capture-{augment.replace(',', '-')}" if augment else "")
+    out = RUNS / name
+    return out, (out / "encoder.json").exists() and (out / "train.json").exists()
+
+
 def distilled_run(seed: int, augment: str | None = None) -> Path:
     """The demo's student (its recipe exactly; with `augment`, capture augmentation in the
     fit), distilled once and cached under the temp dir."""
@@ -358,9 +374,8 @@ def distilled_run(seed: int, augment: str | None = None) -> Path:
     from trainer.lab.distillation.state_distill import DistillConfig, distill
     from trainer.library.training import TrainConfig
 
-    out = RUNS / f"cartpole-demo-s{seed}" if not augment else \
-        RUNS / f"cartpole-demo-s{seed}-capture-{augment.replace(',', '-')}"
-    if (out / "encoder.json").exists() and (out / "train.json").exists():
+    out, done = cached_run("cartpole-demo", seed, augment)
+    if done:
         return out
     cfg = TrainConfig(algo="ppo", task="cartpole", encoder="miniconv-4", steps=DEMO_STEPS,
                       seed=seed, out=str(out), n_envs=4, tensorboard=False)
@@ -385,9 +400,8 @@ def minigrid_run(task: str, seed: int, augment: str | None = None) -> Path:
     from trainer.lab.distillation.state_distill import DistillConfig, distill
     from trainer.library.training import TrainConfig
 
-    out = RUNS / (f"{task}-s{seed}" if not augment else
-                  f"{task}-s{seed}-capture-{augment.replace(',', '-')}")
-    if (out / "encoder.json").exists() and (out / "train.json").exists():
+    out, done = cached_run(task, seed, augment)
+    if done:
         return out
     steps, rounds = MINIGRID_RECIPES[task]
     extra = {"augment": augment} if augment else {}
@@ -506,10 +520,9 @@ SWEEPS = {
 
 def sweep_factory(parts: tuple[str, ...], band: tuple[int, int, int, int]) -> Factory:
     """A combination of "everything but the scale"'s parts (SWEEPS), in a chain's order."""
-    picture = [_fixed(cc.Gamma(0.3)), _fixed(WB), _fixed(RANGE), _fixed(cc.Chroma420()),
-              _fixed(cc.Jpeg(75)), _fixed(cc.SensorNoise(2.0))]
-    pieces = {"pointer": [_pointer_over(band)], "picture": picture,
-              "repeats": [lambda rng: cc.FrameRepeat(0.1)], "drops": [_fixed(cc.FrameDrop(0.1))]}
+    repeats, drops = _stream()
+    pieces = {"pointer": [_pointer_over(band)], "picture": _picture(), "repeats": [repeats],
+              "drops": [drops]}
     return _combined(*[f for part in parts for f in pieces[part]], label=" + ".join(parts))
 
 
@@ -611,8 +624,8 @@ def main() -> None:
     played: list[Cell] = []
     t_all = time.perf_counter()
     swept: list[dict[str, Any]] = []
-    for label, run in runs.items():
-        bundle = compile_bundle(run, work / f"bundle-{len(played)}-{len(swept)}", kinds[label])
+    for i, (label, run) in enumerate(runs.items()):
+        bundle = compile_bundle(run, work / f"bundle-{i}", kinds[label])
         # a run with only SB3's model.zip (a pickle) is served only when trusted
         pickle = label in trusted and not (run / "model.safetensors").exists()
         with policy_server(run, "split", keys_file,

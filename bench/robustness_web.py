@@ -49,12 +49,12 @@ import torch
 from bench.robustness import (
     GEOMETRY,
     MODE_CHANGES,
-    RUNS,
     SKIP_REPEATS_S,
     TARGET,
     Cell,
     ConditionedSource,
     Factory,
+    cached_run,
     cells,
     markdown,
     parse_runs,
@@ -87,9 +87,8 @@ def web_cells() -> list[str]:
 def trained_run(task: str, seed: int = 0, augment: str | None = None) -> Path:
     """The task's pointing student (`pinfactory webhost train`, RECIPES; with `augment`, its
     ``--augment``), trained once and cached under the temp dir."""
-    out = RUNS / (f"webhost-{task}-s{seed}" if not augment else
-                  f"webhost-{task}-s{seed}-capture-{augment.replace(',', '-')}")
-    if (out / "train.json").exists() and (out / "encoder.json").exists():
+    out, done = cached_run(f"webhost-{task}", seed, augment)
+    if done:
         return out
     episodes, extra = RECIPES[task]
     if augment:

@@ -388,6 +388,12 @@ def make_mujoco_env(task: str, **kwargs: Any) -> gym.Env:
     return env
 
 
+def turn_based(task: str) -> bool:
+    """Whether `task`'s host waits for each input (MiniGrid): a lost frame changes nothing
+    there, so frame drops do not apply."""
+    return PIXEL_TASKS.get(task, "").startswith("MiniGrid")
+
+
 def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: bool = True,
                    preprocess: Preprocess | None = None, colour: ColourDraw | None = None,
                    drops: tuple[float, np.random.Generator] | None = None,
@@ -401,7 +407,7 @@ def make_pixel_env(task: str, frame_stack: int = FRAME_STACK, *, direct_render: 
     `drops` = (rate, generator) loses frames below the stack (`FrameDrops`); real-time tasks
     only (a turn-based host, MiniGrid, waits for the next key, so a lost frame changes nothing).
     """
-    if drops is not None and PIXEL_TASKS.get(task, "").startswith("MiniGrid"):
+    if drops is not None and turn_based(task):
         raise ValueError(f"drops: {task} is turn-based; a lost frame changes nothing there")
     if task not in PIXEL_TASKS:
         raise ValueError(f"task {task!r} is unknown; known tasks: {', '.join(PIXEL_TASKS)}")

@@ -125,8 +125,10 @@ class DistillConfig:
             raise ValueError(f"beta_decay = {self.beta_decay}: must be in [0, 1]")
         self.preprocess(student.task)  # a bad filter or crop, in one line
         if self.augment is not None:
+            from trainer.library.pixel_envs import turn_based
+
             kinds = CaptureAugment.parse(self.augment).kinds  # an unknown one, in one line
-            if "drop" in kinds and student.task.startswith("minigrid"):
+            if "drop" in kinds and turn_based(student.task):
                 raise ValueError(f"augment = {self.augment!r}: drop: {student.task} is "
                                  "turn-based; a lost frame changes nothing there")
         if student.steps < self.rounds:
